@@ -1,0 +1,308 @@
+"""VQ-VAE semantic encoder (paper §3.1, Eq. 1).
+
+The encoder maps a BEV image to a grid of latent vectors z_e (default 16 channels on a
+16×16 grid for 64×64 inputs); the quantiser snaps each cell to its nearest codebook entry
+(K=128 by default), which gives the per-cell *codes* that SEMI's masks are built from
+(§3.2). Masking needs z_e *and* the codes, so both are exposed separately (`encode`,
+`quantize`), and `decode` accepts any latent (e.g. a masked z_e) so figures like Fig. 3
+can be drawn.
+
+Loss (Eq. 1): reconstruction MSE (the Gaussian log-likelihood up to constants) +
+codebook ‖sg[z_e] − e‖² + β·commitment ‖z_e − sg[e]‖², β = 0.25. Gradients reach the
+encoder through the reconstruction term via the straight-through estimator.
+
+Optional (off by default, as in the paper): EMA codebook updates (the codebook then gets
+no gradient and the codebook term is only logged) and re-seeding of dead codes with
+random encoder outputs, two common fixes for codebook collapse.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["VQVAEConfig", "VectorQuantizer", "VQVAE"]
+
+
+@dataclass
+class VQVAEConfig:
+    """Hyper-parameters; `asdict(cfg)` is what checkpoints store (plain types only)."""
+
+    num_codes: int = 128  # K, Table 1 "Num_embeddings"
+    embedding_dim: int = 16  # D, Table 1 "Embedding dimension"
+    in_channels: int = 3
+    hidden_channels: int = 64
+    num_downsamples: int = 2  # 64×64 -> 16×16
+    num_res_blocks: int = 2
+    beta: float = 0.25
+    ema: bool = False
+    ema_decay: float = 0.99
+    reseed_dead_codes: bool = False
+    dead_code_threshold: float = 1e-3  # EMA usage fraction below which a code is dead
+
+    def __post_init__(self) -> None:
+        for name in ("num_codes", "embedding_dim", "in_channels", "hidden_channels"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_downsamples < 1:
+            raise ValueError(f"num_downsamples must be >= 1, got {self.num_downsamples}")
+        if self.num_res_blocks < 0:
+            raise ValueError(f"num_res_blocks must be >= 0, got {self.num_res_blocks}")
+        if self.beta < 0:
+            raise ValueError(f"beta must be >= 0, got {self.beta}")
+        if not 0.0 < self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in (0, 1), got {self.ema_decay}")
+
+
+class _ResBlock(nn.Module):
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.ReLU(),
+            nn.Conv2d(channels, channels, 3, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(channels, channels, 1),
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.net(x)
+
+
+class VectorQuantizer(nn.Module):
+    """Nearest-neighbour codebook lookup with a straight-through gradient.
+
+    Works on channel-first latents `[N, D, h, w]`. Returns the straight-through z_q (its
+    value is the codebook vector, its gradient flows to z_e), the codes `[N, h, w]` and a
+    dict of loss terms / statistics.
+    """
+
+    def __init__(
+        self,
+        num_codes: int = 128,
+        dim: int = 16,
+        beta: float = 0.25,
+        *,
+        ema: bool = False,
+        ema_decay: float = 0.99,
+        reseed_dead_codes: bool = False,
+        dead_code_threshold: float = 1e-3,
+        eps: float = 1e-5,
+    ) -> None:
+        super().__init__()
+        self.num_codes, self.dim, self.beta = int(num_codes), int(dim), float(beta)
+        self.ema, self.ema_decay, self.eps = bool(ema), float(ema_decay), float(eps)
+        self.reseed_dead_codes = bool(reseed_dead_codes)
+        self.dead_code_threshold = float(dead_code_threshold)
+        weight = torch.empty(self.num_codes, self.dim).uniform_(
+            -1.0 / self.num_codes, 1.0 / self.num_codes
+        )
+        self.codebook = nn.Parameter(weight, requires_grad=not self.ema)
+        # EMA statistics; also the usage tracker for dead-code re-seeding.
+        self.register_buffer("ema_count", torch.full((self.num_codes,), 1.0 / self.num_codes))
+        self.register_buffer("ema_sum", weight / self.num_codes)  # = codebook * count
+
+    def nearest(self, flat: Tensor) -> Tensor:
+        """Index of the nearest codebook vector for each row of `flat` [N, D]."""
+        cb = self.codebook.detach()
+        dist = flat.pow(2).sum(1, keepdim=True) - 2.0 * flat @ cb.t() + cb.pow(2).sum(1)[None]
+        return dist.argmin(1)
+
+    def lookup(self, codes: Tensor) -> Tensor:
+        """Codebook vectors for integer codes `[*B, h, w]` -> `[*B, D, h, w]`."""
+        if codes.dtype.is_floating_point or codes.dtype == torch.bool:
+            raise ValueError(f"codes must be an integer tensor, got dtype {codes.dtype}")
+        if codes.numel() and (int(codes.min()) < 0 or int(codes.max()) >= self.num_codes):
+            raise ValueError(
+                f"codes must lie in [0, {self.num_codes}), got range "
+                f"[{int(codes.min())}, {int(codes.max())}]"
+            )
+        return F.embedding(codes, self.codebook).movedim(-1, -3)
+
+    def forward(self, z_e: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        if z_e.ndim != 4 or z_e.shape[1] != self.dim:
+            raise ValueError(
+                f"z_e must have shape [N, {self.dim}, h, w], got {tuple(z_e.shape)}"
+            )
+        n, d, h, w = z_e.shape
+        flat = z_e.permute(0, 2, 3, 1).reshape(-1, d)
+        codes = self.nearest(flat.detach())
+        onehot = F.one_hot(codes, self.num_codes).to(flat.dtype)
+        if self.training and (self.ema or self.reseed_dead_codes):
+            self._update_codebook(flat.detach(), onehot)
+        z_q_flat = F.embedding(codes, self.codebook)
+        codebook_loss = F.mse_loss(z_q_flat, flat.detach())
+        commitment_loss = F.mse_loss(flat, z_q_flat.detach())
+        # Straight-through: forward value is z_q, backward is identity onto z_e.
+        z_q_st = flat + (z_q_flat - flat).detach()
+        z_q = z_q_st.view(n, h, w, d).permute(0, 3, 1, 2)
+        probs = onehot.mean(0)
+        stats = {
+            "codebook_loss": codebook_loss,
+            "commitment_loss": commitment_loss,
+            # With EMA the codebook learns from the moving averages, not from this term.
+            "vq_loss": (0.0 if self.ema else 1.0) * codebook_loss + self.beta * commitment_loss,
+            "perplexity": torch.exp(-(probs * torch.log(probs + 1e-10)).sum()).detach(),
+            "code_usage": (probs > 0).float().mean().detach(),
+        }
+        return z_q, codes.view(n, h, w), stats
+
+    @torch.no_grad()
+    def _update_codebook(self, flat: Tensor, onehot: Tensor) -> None:
+        count = onehot.sum(0)
+        decay = self.ema_decay
+        self.ema_count.mul_(decay).add_(count / max(flat.shape[0], 1), alpha=1 - decay)
+        if self.ema:
+            self.ema_sum.mul_(decay).add_(onehot.t() @ flat / max(flat.shape[0], 1), alpha=1 - decay)
+            total = self.ema_count.sum()
+            smoothed = (self.ema_count + self.eps) / (total + self.num_codes * self.eps) * total
+            self.codebook.data.copy_(self.ema_sum / smoothed[:, None])
+        if self.reseed_dead_codes:
+            dead = (self.ema_count < self.dead_code_threshold).nonzero().flatten()
+            if dead.numel():
+                pick = torch.randint(0, flat.shape[0], (dead.numel(),), device=flat.device)
+                self.codebook.data[dead] = flat[pick]
+                self.ema_sum[dead] = flat[pick] / self.num_codes
+                self.ema_count[dead] = 1.0 / self.num_codes
+
+
+class VQVAE(nn.Module):
+    """Conv encoder + `VectorQuantizer` + transposed-conv decoder.
+
+    All image-facing methods accept any leading batch dims (e.g. `[B, T, 3, H, W]`) and
+    pixels either as uint8 in [0, 255] (scaled here) or as floats already in [0, 1].
+    """
+
+    def __init__(self, cfg: VQVAEConfig | None = None, **overrides) -> None:
+        super().__init__()
+        if cfg is None:
+            cfg = VQVAEConfig(**overrides)
+        elif overrides:
+            cfg = VQVAEConfig(**{**asdict(cfg), **overrides})
+        self.cfg = cfg
+        c, hid, d = cfg.in_channels, cfg.hidden_channels, cfg.embedding_dim
+        enc: list[nn.Module] = []
+        ch = c
+        for i in range(cfg.num_downsamples):
+            out = hid if i == cfg.num_downsamples - 1 else max(hid // 2, 1)
+            enc += [nn.Conv2d(ch, out, 4, stride=2, padding=1), nn.ReLU()]
+            ch = out
+        enc += [nn.Conv2d(ch, hid, 3, padding=1)]
+        enc += [_ResBlock(hid) for _ in range(cfg.num_res_blocks)]
+        enc += [nn.ReLU(), nn.Conv2d(hid, d, 1)]
+        self.encoder = nn.Sequential(*enc)
+        self.quantizer = VectorQuantizer(
+            cfg.num_codes,
+            d,
+            cfg.beta,
+            ema=cfg.ema,
+            ema_decay=cfg.ema_decay,
+            reseed_dead_codes=cfg.reseed_dead_codes,
+            dead_code_threshold=cfg.dead_code_threshold,
+        )
+        dec: list[nn.Module] = [nn.Conv2d(d, hid, 3, padding=1)]
+        dec += [_ResBlock(hid) for _ in range(cfg.num_res_blocks)]
+        dec += [nn.ReLU()]
+        ch = hid
+        for i in range(cfg.num_downsamples):
+            last = i == cfg.num_downsamples - 1
+            out = c if last else max(hid // 2, 1)
+            dec += [nn.ConvTranspose2d(ch, out, 4, stride=2, padding=1)]
+            dec += [] if last else [nn.ReLU()]
+            ch = out
+        # Sigmoid: targets are in [0, 1], and bounded outputs keep figures well-defined.
+        dec += [nn.Sigmoid()]
+        self.decoder = nn.Sequential(*dec)
+
+    # ----------------------------------------------------------------- shapes / checks
+    @property
+    def downsample(self) -> int:
+        return 2**self.cfg.num_downsamples
+
+    def latent_shape(self, image_hw: tuple[int, int] = (64, 64)) -> tuple[int, int, int]:
+        """(D, h, w) of `encode` for images of size `image_hw`."""
+        h, w = image_hw
+        self._check_hw(h, w)
+        return self.cfg.embedding_dim, h // self.downsample, w // self.downsample
+
+    def _check_hw(self, h: int, w: int) -> None:
+        f = self.downsample
+        if h % f or w % f or h < f or w < f:
+            raise ValueError(
+                f"image height/width must be positive multiples of {f} "
+                f"(2**num_downsamples), got {h}x{w}"
+            )
+
+    def _prepare_pixels(self, pixels: Tensor) -> Tensor:
+        if not isinstance(pixels, Tensor):
+            raise ValueError(f"pixels must be a torch.Tensor, got {type(pixels).__name__}")
+        if pixels.ndim < 4 or pixels.shape[-3] != self.cfg.in_channels:
+            raise ValueError(
+                f"pixels must have shape [*B, {self.cfg.in_channels}, H, W] with at least one "
+                f"batch dim, got {tuple(pixels.shape)}"
+            )
+        self._check_hw(pixels.shape[-2], pixels.shape[-1])
+        if pixels.dtype == torch.uint8:
+            return pixels.float().div_(255.0)
+        if pixels.dtype.is_floating_point:
+            return pixels.float()
+        raise ValueError(f"pixels must be uint8 or floating point, got dtype {pixels.dtype}")
+
+    def _check_latent(self, z: Tensor) -> None:
+        if z.ndim < 4 or z.shape[-3] != self.cfg.embedding_dim:
+            raise ValueError(
+                f"latent must have shape [*B, {self.cfg.embedding_dim}, h, w], "
+                f"got {tuple(z.shape)}"
+            )
+
+    # ------------------------------------------------------------------------ API
+    def encode(self, pixels: Tensor) -> Tensor:
+        """Encoder output z_e `[*B, D, h, w]` (float) for pixels `[*B, 3, H, W]`."""
+        x = self._prepare_pixels(pixels)
+        lead = x.shape[:-3]
+        z = self.encoder(x.reshape(-1, *x.shape[-3:]))
+        return z.reshape(*lead, *z.shape[-3:])
+
+    def quantize(self, z_e: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        """(straight-through z_q `[*B, D, h, w]`, codes `[*B, h, w]` long, loss terms)."""
+        self._check_latent(z_e)
+        lead = z_e.shape[:-3]
+        z_q, codes, stats = self.quantizer(z_e.reshape(-1, *z_e.shape[-3:]))
+        return z_q.reshape(*lead, *z_q.shape[-3:]), codes.reshape(*lead, *codes.shape[-2:]), stats
+
+    def codes(self, pixels: Tensor) -> Tensor:
+        """Codes `[*B, h, w]` only (no loss terms, no codebook updates)."""
+        z = self.encode(pixels)
+        flat = z.movedim(-3, -1).reshape(-1, z.shape[-3])
+        return self.quantizer.nearest(flat).reshape(*z.shape[:-3], *z.shape[-2:])
+
+    def decode(self, z: Tensor) -> Tensor:
+        """Image `[*B, 3, H, W]` in [0, 1] from any latent (z_q, z_e or a masked z_e)."""
+        self._check_latent(z)
+        lead = z.shape[:-3]
+        x = self.decoder(z.reshape(-1, *z.shape[-3:]))
+        return x.reshape(*lead, *x.shape[-3:])
+
+    def decode_codes(self, codes: Tensor) -> Tensor:
+        """Image `[*B, 3, H, W]` from integer codes `[*B, h, w]`."""
+        if codes.ndim < 3:
+            raise ValueError(f"codes must have shape [*B, h, w], got {tuple(codes.shape)}")
+        return self.decode(self.quantizer.lookup(codes))
+
+    def forward(self, pixels: Tensor) -> dict[str, Tensor]:
+        """Eq. 1 on a batch: returns `loss` plus its terms and codebook statistics."""
+        x = self._prepare_pixels(pixels)
+        z_e = self.encode(x)
+        z_q, codes, stats = self.quantize(z_e)
+        recon = self.decode(z_q)
+        recon_loss = F.mse_loss(recon, x)
+        return {
+            "loss": recon_loss + stats["vq_loss"],
+            "recon_loss": recon_loss,
+            **stats,
+            "recon": recon,
+            "codes": codes,
+            "z_e": z_e,
+        }

@@ -1,0 +1,152 @@
+"""VQ-VAE (Eq. 1): loss terms, gradient paths, codebook statistics and input validation."""
+
+import pytest
+import torch
+
+from semi_torchrl.vqvae import VQVAE, VectorQuantizer, VQVAEConfig
+
+
+def small_model(**kw) -> VQVAE:
+    torch.manual_seed(0)
+    return VQVAE(hidden_channels=8, num_res_blocks=1, **kw)
+
+
+def pixels(*shape: int) -> torch.Tensor:
+    return torch.randint(0, 256, (*shape, 3, 16, 16), dtype=torch.uint8)
+
+
+def test_shapes_with_leading_time_dim():
+    m = small_model()
+    x = pixels(2, 3)
+    z = m.encode(x)
+    assert z.shape == (2, 3, 16, 4, 4)
+    z_q, codes, _ = m.quantize(z)
+    assert z_q.shape == z.shape and codes.shape == (2, 3, 4, 4) and codes.dtype == torch.long
+    assert m.decode(z_q).shape == (2, 3, 3, 16, 16)
+    assert m.latent_shape((16, 16)) == (16, 4, 4)
+    assert torch.equal(m.codes(x), codes)
+    assert torch.allclose(m.decode_codes(codes), m.decode(z_q), atol=1e-6)
+
+
+def test_uint8_and_float_pixels_agree():
+    m = small_model()
+    x = pixels(2)
+    assert torch.allclose(m.encode(x), m.encode(x.float() / 255), atol=1e-6)
+
+
+def test_codes_are_nearest_codebook_entries():
+    m = small_model()
+    z = m.encode(pixels(4))
+    _, codes, _ = m.quantize(z)
+    flat = z.movedim(1, -1).reshape(-1, 16)
+    brute = torch.cdist(flat, m.quantizer.codebook).argmin(1)
+    assert torch.equal(codes.flatten(), brute)
+
+
+def test_loss_is_sum_of_eq1_terms():
+    m = small_model()
+    out = m(pixels(4))
+    z_e = out["z_e"]
+    e = m.quantizer.codebook[out["codes"]].movedim(-1, 1)
+    manual = ((z_e - e) ** 2).mean()
+    assert torch.allclose(out["codebook_loss"], manual)
+    assert torch.allclose(out["commitment_loss"], manual)
+    expected = out["recon_loss"] + out["codebook_loss"] + 0.25 * out["commitment_loss"]
+    assert torch.allclose(out["loss"], expected)
+
+
+def test_straight_through_reconstruction_gradient_reaches_encoder():
+    m = small_model()
+    out = m(pixels(4))
+    out["recon_loss"].backward()
+    enc_grad = sum(p.grad.abs().sum() for p in m.encoder.parameters() if p.grad is not None)
+    assert enc_grad > 0
+    # The reconstruction term does not train the codebook (only Eq. 1's 2nd term does).
+    assert m.quantizer.codebook.grad is None or m.quantizer.codebook.grad.abs().sum() == 0
+
+
+def test_codebook_and_commitment_gradients():
+    m = small_model()
+    out = m(pixels(4))
+    out["codebook_loss"].backward(retain_graph=True)
+    g = m.quantizer.codebook.grad
+    used = torch.zeros(128, dtype=torch.bool)
+    used[out["codes"].flatten()] = True
+    assert g[used].abs().sum() > 0 and g[~used].abs().sum() == 0
+    assert all(p.grad is None for p in m.encoder.parameters())  # sg[z_e]
+    m.zero_grad()
+    out["commitment_loss"].backward()
+    assert sum(p.grad.abs().sum() for p in m.encoder.parameters()) > 0
+    assert m.quantizer.codebook.grad is None or m.quantizer.codebook.grad.abs().sum() == 0
+
+
+def test_perplexity_and_usage():
+    q = VectorQuantizer(num_codes=8, dim=2)
+    with torch.no_grad():
+        q.codebook.copy_(torch.arange(16.0).view(8, 2))
+    # 4 codes used uniformly (each twice) -> perplexity 4, usage 4/8.
+    codes = torch.tensor([0, 1, 2, 3, 0, 1, 2, 3])
+    z = q.codebook[codes].t().reshape(1, 2, 2, 4).detach()
+    _, got, stats = q(z)
+    assert torch.equal(got.flatten(), codes)
+    assert stats["perplexity"].item() == pytest.approx(4.0, rel=1e-4)
+    assert stats["code_usage"].item() == pytest.approx(0.5)
+    assert stats["codebook_loss"].item() == pytest.approx(0.0, abs=1e-10)
+
+
+def test_ema_updates_move_codebook_without_gradient():
+    torch.manual_seed(0)
+    q = VectorQuantizer(num_codes=4, dim=2, ema=True, ema_decay=0.5)
+    assert not q.codebook.requires_grad
+    target = torch.tensor([3.0, -2.0])
+    z = target.view(1, 2, 1, 1).expand(1, 2, 4, 4).contiguous()
+    before = (q.codebook - target).norm(dim=1).min()
+    for _ in range(10):
+        q(z)
+    assert (q.codebook - target).norm(dim=1).min() < 0.05 * before
+    q.eval()
+    cb = q.codebook.clone()
+    q(z)
+    assert torch.equal(cb, q.codebook)  # no updates in eval mode
+
+
+def test_dead_codes_are_reseeded_with_encoder_outputs():
+    torch.manual_seed(0)
+    q = VectorQuantizer(num_codes=16, dim=2, reseed_dead_codes=True, dead_code_threshold=0.05,
+                        ema_decay=0.5)
+    z = torch.randn(2, 2, 4, 4) + 10.0  # far from the tiny init, so one code wins all
+    for _ in range(20):
+        _, _, stats = q(z)
+    flat = z.movedim(1, -1).reshape(-1, 2)
+    # Every codebook row is now (a copy of) an encoder output.
+    dist = torch.cdist(q.codebook.detach(), flat).min(1).values
+    assert (dist < 1e-5).sum() >= 8
+    assert stats["code_usage"] > 1 / 16
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (torch.zeros(2, 1, 16, 16, dtype=torch.uint8), "shape"),
+        (torch.zeros(3, 16, 16, dtype=torch.uint8), "at least one batch dim"),
+        (torch.zeros(2, 3, 15, 16, dtype=torch.uint8), "multiples of 4"),
+        (torch.zeros(2, 3, 16, 16, dtype=torch.int32), "uint8 or floating"),
+    ],
+)
+def test_bad_pixels(bad, match):
+    with pytest.raises(ValueError, match=match):
+        small_model().encode(bad)
+
+
+def test_bad_codes_and_latents_and_config():
+    m = small_model()
+    with pytest.raises(ValueError, match=r"\[0, 128\)"):
+        m.decode_codes(torch.full((1, 4, 4), 128))
+    with pytest.raises(ValueError, match="integer"):
+        m.decode_codes(torch.zeros(1, 4, 4))
+    with pytest.raises(ValueError, match="latent must have shape"):
+        m.decode(torch.zeros(1, 8, 4, 4))
+    with pytest.raises(ValueError, match="num_codes"):
+        VQVAEConfig(num_codes=0)
+    with pytest.raises(ValueError, match="beta"):
+        VQVAEConfig(beta=-1.0)
