@@ -1,0 +1,436 @@
+"""Evaluation metrics of paper §5.1, per route, per town and in total.
+
+The paper names four metrics (after Anzalone et al.) but defines them only in words;
+this module fixes one exact reading so every method is scored identically.
+
+Per route (one test = one rollout of one route with one seed, paper: "each model will
+run test once"; stopped by the env at 2500 frames or at a collision):
+
+* ``frames`` F: frames driven. A rollout is cut after its first ``("next","done")``,
+  because frames after it belong to an auto-reset episode, not to this route.
+* ``collision_rate`` (%) = collision frames / F × 100 ("crash rate of a single frame").
+* ``timesteps`` (surviving frames) = number of frames before the first collision frame,
+  or F if the route never collided ("the number of frames without collision").
+* ``similarity`` (%) = mean over the F frames of
+  ``s_t = max(0, cos(heading_error_t)) · max(0, 1 − |lateral_offset_t| / tol)`` × 100,
+  ``tol`` = ``DEFAULT_LATERAL_TOLERANCE_M`` = 2.0 m: half of a 4 m lane, so a vehicle
+  centred on the lane heading along it scores 1, one whose centre reaches the lane edge
+  or that is perpendicular (or reversed) scores 0.  ("alignment between vehicle and
+  planned road"; the paper gives no formula.)
+* ``avg_speed_kmh`` = mean over the F frames of speed (m/s) × 3.6.
+* ``completion`` (%) = final ``route_progress`` × 100, ``None`` when the env has none.
+
+Town (paper: "weight of routes: model's surviving frames in one route divided by
+surviving frames in [all] routes"): collision rate, similarity and average speed are
+``Σ_i w_i m_i`` with ``w_i = timesteps_i / Σ_j timesteps_j`` over the town's tests
+(all routes × seeds).  If every test has 0 surviving frames the weights fall back to
+uniform (``Aggregate.uniform_fallback``).  Caveat of the paper's scheme: a test that
+crashes on its first frame has weight 0, so its 100 % collision rate does not count;
+the plain mean ± CI table exists to show that side.
+Average timesteps and completion are the plain mean over tests, not survival-weighted:
+weighting timesteps by themselves (Σt²/Σt) does not reproduce the paper, while the
+plain mean does (the Total of Table 2 is the plain mean of the town columns, e.g.
+OREO (1216+534+840+1318+1010)/5 = 983.6 → 984).
+
+Total (paper: "the sum of weighted metrics from all towns"): ``Σ_k W_k m_k`` with
+``W_k = S_k / Σ_l S_l``, ``S_k`` = town k's surviving frames.  Because ``m_k`` is itself
+survival-weighted, this equals pooling all tests of all towns with
+``w_i = timesteps_i / Σ_all timesteps``, which is how it is computed.  This reproduces
+Table 2's Total columns from its town columns to rounding for OREO, CNN and SEMI
+(SW's collision rate and speed Totals are off by more than rounding in the paper
+itself).  Total timesteps = all surviving frames / number of tests (= mean of the town
+columns when towns have equal test counts, as in the paper).
+
+Plain statistics: ``mean_ci`` gives mean ± Student-t 95 % CI over tests (routes and
+seeds pooled).  With n = 1 the CI is undefined and reported as NaN; with n = 0 the mean
+is NaN too.
+
+Failed tests (policy raised, produced NaN, ...) are recorded as ``RouteResult`` with
+``failed=True`` and a ``reason``; they are excluded from every metric mean and weight
+but counted (``Aggregate.n_failed``) and listed (``Aggregate.failures``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+DEFAULT_LATERAL_TOLERANCE_M = 2.0
+KMH_PER_MS = 3.6
+# Metrics a RouteResult carries, in Table 2 order (completion is ours, not the paper's).
+METRICS = ("collision_rate", "similarity", "avg_speed_kmh", "timesteps", "completion")
+# Direction of "best" used for bolding; speed follows the paper, which bolds the highest.
+HIGHER_IS_BETTER = {
+    "collision_rate": False,
+    "similarity": True,
+    "avg_speed_kmh": True,
+    "timesteps": True,
+    "completion": True,
+}
+# Metrics the paper survival-weights; the others are plain means (see module docstring).
+WEIGHTED_METRICS = ("collision_rate", "similarity", "avg_speed_kmh")
+_FLOAT_FIELDS = ("similarity", "avg_speed_kmh", "collision_rate")
+
+
+def check_metric(metric: str) -> str:
+    """Return ``metric`` or raise a ValueError naming the valid ones (typos fail loudly)."""
+    if metric not in METRICS:
+        raise ValueError(f"unknown metric {metric!r}; expected one of {METRICS}")
+    return metric
+
+
+@dataclass
+class RouteResult:
+    """Metrics of one test (town, route, seed, method); the unit everything aggregates."""
+
+    town: str
+    route: int
+    seed: int
+    method: str
+    frames: int = 0
+    collision_frames: int = 0
+    collided: bool = False
+    timesteps: int = 0
+    similarity: float = math.nan
+    avg_speed_kmh: float = math.nan
+    collision_rate: float = math.nan
+    completion: float | None = None
+    failed: bool = False
+    reason: str = ""
+
+    @property
+    def key(self) -> tuple[str, int, int, str]:
+        return (self.town, self.route, self.seed, self.method)
+
+    @classmethod
+    def failure(
+        cls, *, town: str, route: int, seed: int, method: str, reason: str, frames: int = 0
+    ) -> RouteResult:
+        """A test that produced no metrics; kept so failures are counted, not hidden."""
+        if not reason:
+            raise ValueError("a failed route needs a reason")
+        return cls(town=town, route=int(route), seed=int(seed), method=method,
+                   frames=int(frames), failed=True, reason=str(reason))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe dict: NaN becomes None (strict JSON has no NaN)."""
+        d = asdict(self)
+        for k, v in d.items():
+            if isinstance(v, float) and not math.isfinite(v):
+                d[k] = None
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> RouteResult:
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown RouteResult fields: {sorted(unknown)}")
+        kw = dict(d)
+        for k in _FLOAT_FIELDS:
+            if k in kw:
+                kw[k] = math.nan if kw[k] is None else float(kw[k])
+        for k in ("route", "seed", "frames", "collision_frames", "timesteps"):
+            if k in kw:
+                kw[k] = int(kw[k])
+        if kw.get("completion") is not None:
+            kw["completion"] = float(kw["completion"])
+        return cls(**kw)
+
+
+def frame_similarity(
+    heading_error: Any, lateral_offset: Any, lateral_tolerance_m: float = DEFAULT_LATERAL_TOLERANCE_M
+) -> np.ndarray:
+    """Per-frame route alignment s_t in [0, 1] (formula in the module docstring)."""
+    if not lateral_tolerance_m > 0:
+        raise ValueError(f"lateral_tolerance_m must be > 0, got {lateral_tolerance_m}")
+    he = _as_1d(heading_error, "route_heading_error")
+    lo = _as_1d(lateral_offset, "route_lateral_offset")
+    if he.shape != lo.shape:
+        raise ValueError(f"heading_error has {he.size} frames, lateral_offset {lo.size}")
+    return np.maximum(0.0, np.cos(he)) * np.maximum(0.0, 1.0 - np.abs(lo) / lateral_tolerance_m)
+
+
+def _as_1d(x: Any, name: str) -> np.ndarray:
+    if hasattr(x, "detach"):  # torch tensor
+        x = x.detach().cpu().numpy()
+    a = np.asarray(x)
+    if a.ndim == 2 and a.shape[1] == 1:
+        a = a[:, 0]
+    if a.ndim != 1:
+        raise ValueError(f"{name} must have shape [T] or [T, 1], got {a.shape}")
+    return a
+
+
+_KEYS = ("collision", "speed", "route_heading_error", "route_lateral_offset")
+
+
+def _read(source: Any, key: str, required: bool) -> np.ndarray | None:
+    """Read ``key`` from a rollout TensorDict (under "next") or a plain mapping."""
+    if hasattr(source, "batch_size"):  # TensorDictBase, without importing tensordict
+        if len(source.batch_size) != 1:
+            raise ValueError(f"expected a rollout of one route, shape [T], got {tuple(source.batch_size)}")
+        nk = ("next", key)
+        if nk in source.keys(include_nested=True):
+            return _as_1d(source.get(nk), key)
+    elif isinstance(source, Mapping):
+        if key in source and source[key] is not None:
+            return _as_1d(source[key], key)
+    else:
+        raise ValueError(f"expected a TensorDict rollout or a mapping of arrays, got {type(source)}")
+    if required:
+        raise ValueError(f"rollout lacks required key {key!r}")
+    return None
+
+
+def route_metrics(
+    source: Any,
+    *,
+    town: str,
+    route: int,
+    method: str,
+    seed: int = 0,
+    lateral_tolerance_m: float = DEFAULT_LATERAL_TOLERANCE_M,
+) -> RouteResult:
+    """Score one test from a TorchRL rollout (shape [T]) or a mapping of arrays.
+
+    ``source`` is a TensorDict as returned by ``env.rollout`` (keys read under "next"),
+    or a mapping with keys ``collision``, ``speed``, ``route_heading_error``,
+    ``route_lateral_offset`` and optionally ``done``, ``route_progress``.
+    Raises ValueError on empty, mismatched or non-finite input; the caller decides
+    whether to record that as ``RouteResult.failure``.
+    """
+    arrs = {k: _read(source, k, True) for k in _KEYS}
+    done = _read(source, "done", False)
+    progress = _read(source, "route_progress", False)
+    lengths = {k: a.size for k, a in arrs.items()}
+    if done is not None:
+        lengths["done"] = done.size
+    if progress is not None:
+        lengths["route_progress"] = progress.size
+    if len(set(lengths.values())) != 1:
+        raise ValueError(f"mismatched rollout lengths: {lengths}")
+    n = next(iter(lengths.values()))
+    if n == 0:
+        raise ValueError("empty rollout: a route needs at least one frame")
+    if done is not None and done.astype(bool).any():
+        n = int(np.argmax(done.astype(bool))) + 1  # frames after done belong to a reset
+    coll = arrs["collision"][:n].astype(bool)
+    speed = arrs["speed"][:n].astype(np.float64)
+    he = arrs["route_heading_error"][:n].astype(np.float64)
+    lo = arrs["route_lateral_offset"][:n].astype(np.float64)
+    for name, a in (("speed", speed), ("route_heading_error", he), ("route_lateral_offset", lo)):
+        if not np.isfinite(a).all():
+            raise ValueError(f"non-finite {name} in rollout")
+    collided = bool(coll.any())
+    timesteps = int(np.argmax(coll)) if collided else n
+    completion = None
+    if progress is not None:
+        p = float(progress[n - 1])
+        if not math.isfinite(p):
+            raise ValueError("non-finite route_progress in rollout")
+        completion = p * 100.0
+    return RouteResult(
+        town=str(town), route=int(route), seed=int(seed), method=str(method),
+        frames=n, collision_frames=int(coll.sum()), collided=collided, timesteps=timesteps,
+        similarity=float(frame_similarity(he, lo, lateral_tolerance_m).mean() * 100.0),
+        avg_speed_kmh=float(speed.mean() * KMH_PER_MS),
+        collision_rate=float(coll.sum() / n * 100.0),
+        completion=completion,
+    )
+
+
+# ---------------------------------------------------------------- statistics
+
+
+def _betacf(a: float, b: float, x: float) -> float:
+    """Continued fraction of the incomplete beta (modified Lentz); no scipy in the venv."""
+    tiny, qab, qap, qam = 1e-300, a + b, a + 1.0, a - 1.0
+    c, d = 1.0, 1.0 - qab * x / qap
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    h = d
+    for m in range(1, 300):
+        m2 = 2 * m
+        for aa in (m * (b - m) * x / ((qam + m2) * (a + m2)),
+                   -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2))):
+            d = 1.0 + aa * d
+            d = 1.0 / (d if abs(d) > tiny else tiny)
+            c = 1.0 + aa / c
+            c = c if abs(c) > tiny else tiny
+            h *= d * c
+        if abs(d * c - 1.0) < 1e-15:
+            break
+    return h
+
+
+def _betainc(a: float, b: float, x: float) -> float:
+    """Regularised incomplete beta I_x(a, b)."""
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    lbt = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
+    if x < (a + 1.0) / (a + b + 2.0):
+        return math.exp(lbt) * _betacf(a, b, x) / a
+    return 1.0 - math.exp(lbt) * _betacf(b, a, 1.0 - x) / b
+
+
+def t_cdf(t: float, df: float) -> float:
+    """Student-t CDF."""
+    tail = 0.5 * _betainc(df / 2.0, 0.5, df / (df + t * t))
+    return 1.0 - tail if t >= 0 else tail
+
+
+def t_quantile(p: float, df: float) -> float:
+    """Student-t quantile by bisection on ``t_cdf`` (accurate to ~1e-12)."""
+    if not 0.0 < p < 1.0 or df <= 0:
+        raise ValueError(f"need 0 < p < 1 and df > 0, got p={p}, df={df}")
+    if p < 0.5:
+        return -t_quantile(1.0 - p, df)
+    lo, hi = 0.0, 1.0
+    while t_cdf(hi, df) < p:
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if t_cdf(mid, df) < p else (lo, mid)
+        if hi - lo < 1e-12 * max(1.0, hi):
+            break
+    return 0.5 * (lo + hi)
+
+
+@dataclass
+class MetricSummary:
+    """Plain mean over tests with a Student-t CI; ``half_width`` NaN when n < 2."""
+
+    mean: float
+    half_width: float
+    low: float
+    high: float
+    n: int
+
+
+def mean_ci(values: Iterable[float], confidence: float = 0.95) -> MetricSummary:
+    """Mean ± t_{(1+c)/2, n−1} · s / √n, s the sample std (ddof=1); NaN CI when n < 2."""
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    v = np.asarray([float(x) for x in values], dtype=np.float64)
+    if not np.isfinite(v).all():
+        raise ValueError("mean_ci got non-finite values; exclude failed routes first")
+    n = int(v.size)
+    if n == 0:
+        return MetricSummary(math.nan, math.nan, math.nan, math.nan, 0)
+    mean = float(v.mean())
+    if n == 1:
+        return MetricSummary(mean, math.nan, math.nan, math.nan, 1)
+    hw = t_quantile(0.5 + confidence / 2.0, n - 1) * float(v.std(ddof=1)) / math.sqrt(n)
+    return MetricSummary(mean, hw, mean - hw, mean + hw, n)
+
+
+# ---------------------------------------------------------------- aggregation
+
+
+def metric_values(results: Iterable[RouteResult], metric: str) -> list[float]:
+    """Values of ``metric`` over the non-failed tests (completion: where present)."""
+    check_metric(metric)
+    out = []
+    for r in results:
+        if r.failed:
+            continue
+        v = getattr(r, metric)
+        if v is not None:
+            out.append(float(v))
+    return out
+
+
+@dataclass
+class Aggregate:
+    """One cell column of Table 2: a method in a town (or "Total")."""
+
+    scope: str
+    method: str
+    n_tests: int
+    n_failed: int
+    frames: int
+    surviving_frames: int
+    weighted: dict[str, float]
+    plain: dict[str, MetricSummary]
+    uniform_fallback: bool = False
+    failures: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+
+        def clean(x: Any) -> Any:
+            if isinstance(x, float) and not math.isfinite(x):
+                return None
+            if isinstance(x, dict):
+                return {k: clean(v) for k, v in x.items()}
+            if isinstance(x, list):
+                return [clean(v) for v in x]
+            return x
+
+        return clean(d)
+
+
+def _aggregate(results: Sequence[RouteResult], scope: str) -> Aggregate:
+    results = list(results)
+    if not results:
+        raise ValueError("cannot aggregate an empty list of route results")
+    methods = {r.method for r in results}
+    if len(methods) != 1:
+        raise ValueError(f"aggregate one method at a time, got {sorted(methods)}")
+    keys = [r.key for r in results]
+    if len(set(keys)) != len(keys):
+        dup = sorted({k for k in keys if keys.count(k) > 1})
+        raise ValueError(f"duplicate (town, route, seed, method) results: {dup}")
+    ok = [r for r in results if not r.failed]
+    surv = np.asarray([r.timesteps for r in ok], dtype=np.float64)
+    total = float(surv.sum())
+    uniform = bool(ok) and total == 0
+    w = surv / total if total > 0 else np.full(len(ok), 1.0 / max(len(ok), 1))
+    weighted: dict[str, float] = {}
+    for m in WEIGHTED_METRICS:
+        weighted[m] = float(np.dot(w, [getattr(r, m) for r in ok])) if ok else math.nan
+    plain = {m: mean_ci(metric_values(ok, m)) for m in METRICS}
+    weighted["timesteps"] = plain["timesteps"].mean
+    weighted["completion"] = plain["completion"].mean
+    return Aggregate(
+        scope=scope, method=results[0].method, n_tests=len(results),
+        n_failed=len(results) - len(ok), frames=sum(r.frames for r in ok),
+        surviving_frames=int(total), weighted=weighted, plain=plain, uniform_fallback=uniform,
+        failures=[{"town": r.town, "route": r.route, "seed": r.seed, "reason": r.reason}
+                  for r in results if r.failed],
+    )
+
+
+def aggregate_town(results: Sequence[RouteResult]) -> Aggregate:
+    """Survival-weighted metrics of one method in one town (all its routes and seeds)."""
+    towns = {r.town for r in results}
+    if len(towns) > 1:
+        raise ValueError(f"aggregate_town needs one town, got {sorted(towns)}")
+    return _aggregate(results, next(iter(towns)) if towns else "")
+
+
+def aggregate_total(results: Sequence[RouteResult]) -> Aggregate:
+    """Table 2 "Total" of one method: survival-weighted over all tests of all towns."""
+    return _aggregate(results, "Total")
+
+
+def aggregate_all(results: Iterable[RouteResult]) -> dict[str, dict[str, Aggregate]]:
+    """``{method: {town: Aggregate, ..., "Total": Aggregate}}`` for every method present."""
+    by: dict[str, dict[str, list[RouteResult]]] = {}
+    for r in results:
+        if r.town == "Total":
+            raise ValueError('"Total" is reserved for the all-town column; rename the town')
+        by.setdefault(r.method, {}).setdefault(r.town, []).append(r)
+    if not by:
+        raise ValueError("no route results to aggregate")
+    out: dict[str, dict[str, Aggregate]] = {}
+    for method, towns in by.items():
+        out[method] = {t: aggregate_town(rs) for t, rs in towns.items()}
+        out[method]["Total"] = aggregate_total([r for rs in towns.values() for r in rs])
+    return out
