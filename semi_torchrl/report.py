@@ -1,0 +1,359 @@
+"""Table 2 style report (Markdown, JSON, PNG plots) from per-route results.
+
+Why this shape: the paper reports one survival-weighted number per method, town and
+metric (Table 2) with no spread, so we print that table in the same layout (and the
+paper's own numbers beside it), then a mean ± 95 % CI table over routes and seeds so a
+reader can see whether differences are beyond noise.  Definitions live in
+``semi_torchrl.metrics``.
+
+Every file is written atomically (temporary file in the same folder, fsync, then
+``os.replace``) so an interrupted evaluation never leaves a half-written report;
+``append_route_result`` streams results as routes finish, one JSON line each.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import tempfile
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from semi_torchrl.metrics import (
+    HIGHER_IS_BETTER,
+    METRICS,
+    Aggregate,
+    RouteResult,
+    aggregate_all,
+    check_metric,
+)
+
+LABELS = {
+    "collision_rate": "Collision Rate(%)",
+    "similarity": "Similarity(%)",
+    "avg_speed_kmh": "Average Speed(km/h)",
+    "timesteps": "Average Timesteps",
+    "completion": "Route Completion(%)",
+}
+FORMATS = {
+    "collision_rate": "{:.2f}",
+    "similarity": "{:.1f}",
+    "avg_speed_kmh": "{:.1f}",
+    "timesteps": "{:.0f}",
+    "completion": "{:.1f}",
+}
+TOTAL = "Total"
+MISSING = "—"
+
+# Paper Table 2, copied verbatim from the text (as printed, so "0.60" and "14" keep their
+# form); columns PAPER_TABLE2_COLUMNS, methods keyed by short name (PAPER_METHOD_LABELS
+# holds the paper's row labels).  PAPER_TABLE2 holds the same numbers as floats.
+PAPER_TABLE2_COLUMNS = ("Town1", "Town2", "Town3", "Town4", "Town5", "Total")
+PAPER_METHOD_LABELS = {"OREO": "OREO [5]", "CNN": "CNN [18]", "SW": "SW", "SEMI": "SEMI(Ours)"}
+PAPER_TABLE2_TEXT: dict[str, dict[str, tuple[str, ...]]] = {
+    "collision_rate": {
+        "OREO": ("0.32", "0.74", "1.19", "0.60", "0.59", "0.64"),
+        "CNN": ("1.28", "8.47", "1.21", "0.86", "3.14", "1.68"),
+        "SW": ("0.92", "0.77", "0.54", "0.23", "0.87", "0.59"),
+        "SEMI": ("0.19", "0.52", "0.46", "0.19", "0.44", "0.33"),
+    },
+    "similarity": {
+        "OREO": ("92.3", "84.6", "91.0", "94.2", "74.4", "88.07"),
+        "CNN": ("92.3", "61.1", "91.1", "83.1", "63.3", "83.33"),
+        "SW": ("91.6", "88.7", "89.9", "95.8", "75.6", "89.21"),
+        "SEMI": ("84.8", "87.6", "94.5", "93.3", "81.4", "88.41"),
+    },
+    "avg_speed_kmh": {
+        "OREO": ("15.5", "15.2", "42.9", "22.5", "21.9", "23.34"),
+        "CNN": ("15.5", "7.68", "26.7", "26.2", "21.7", "23.58"),
+        "SW": ("18.0", "13.4", "18.8", "16.4", "15.5", "16.12"),
+        "SEMI": ("16.5", "14.6", "19.2", "19.9", "14", "17.11"),
+    },
+    "timesteps": {
+        "OREO": ("1216", "534", "840", "1318", "1010", "984"),
+        "CNN": ("312", "118", "825", "928", "318", "500"),
+        "SW": ("431", "1036", "1324", "1681", "918", "1078"),
+        "SEMI": ("2047", "1148", "1303", "2009", "1352", "1572"),
+    },
+}
+PAPER_TABLE2: dict[str, dict[str, tuple[float, ...]]] = {
+    metric: {meth: tuple(float(v) for v in vals) for meth, vals in rows.items()}
+    for metric, rows in PAPER_TABLE2_TEXT.items()
+}
+
+
+# ---------------------------------------------------------------- atomic I/O
+
+
+def _atomic_write(path: Path, write: Callable[[Any], None], binary: bool = False) -> Path:
+    """Write via ``write(fileobj)`` to a temp file beside ``path``, fsync, then replace."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def append_route_result(path_jsonl: str | os.PathLike, result: RouteResult) -> None:
+    """Append one result as a JSON line and fsync, so finished routes survive a crash."""
+    line = json.dumps(result.to_dict(), allow_nan=False) + "\n"
+    path = Path(path_jsonl)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(line)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def load_results(path: str | os.PathLike) -> list[RouteResult]:
+    """Read results from ``*.jsonl`` (streamed) or a report/list ``*.json``.
+
+    A malformed *last* JSONL line (write cut by an interruption) is skipped with a
+    warning; a malformed earlier line is corruption and raises.  When the same
+    (town, route, seed, method) appears twice (a route re-run after resuming), the
+    later entry wins.
+    """
+    path = Path(path)
+    text = path.read_text(encoding="utf-8")
+    if path.suffix == ".jsonl":
+        lines = [ln for ln in text.splitlines() if ln.strip()]
+        rows = []
+        for i, ln in enumerate(lines):
+            try:
+                rows.append(json.loads(ln))
+            except json.JSONDecodeError as e:
+                if i == len(lines) - 1:
+                    warnings.warn(f"{path}: skipping truncated last line", stacklevel=2)
+                    break
+                raise ValueError(f"{path}:{i + 1}: malformed JSON line") from e
+    else:
+        data = json.loads(text)
+        rows = data["routes"] if isinstance(data, dict) else data
+    by_key: dict[tuple, RouteResult] = {}
+    for row in rows:
+        r = RouteResult.from_dict(row)
+        by_key.pop(r.key, None)
+        by_key[r.key] = r
+    return list(by_key.values())
+
+
+# ---------------------------------------------------------------- tables
+
+
+def _natural_key(s: str) -> list:
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s)]
+
+
+def _display(metric: str, v: float | None) -> str:
+    return MISSING if v is None or not math.isfinite(v) else FORMATS[metric].format(v)
+
+
+def best_methods(values: Mapping[str, float | None], metric: str) -> set[str]:
+    """Methods whose *displayed* value is best (ties as printed all win, as in the paper)."""
+    check_metric(metric)
+    shown = {m: float(_display(metric, v)) for m, v in values.items() if _display(metric, v) != MISSING}
+    if not shown:
+        return set()
+    best = (max if HIGHER_IS_BETTER[metric] else min)(shown.values())
+    return {m for m, v in shown.items() if v == best}
+
+
+def render_table(
+    values: Mapping[str, Mapping[str, Sequence[float | None]]],
+    columns: Sequence[str],
+    *,
+    method_labels: Mapping[str, str] | None = None,
+    fmt: Callable[[str, float | None], str] = _display,
+) -> str:
+    """Markdown table: rows metric × method, one column per town + Total, best in bold.
+
+    ``values[metric][method]`` is a sequence aligned with ``columns``.
+    """
+    labels = method_labels or {}
+    head = "| Metric | Method | " + " | ".join(columns) + " |"
+    lines = [head, "|" + "---|" * (len(columns) + 2)]
+    for metric, per_method in values.items():
+        check_metric(metric)
+        for vals in per_method.values():
+            if len(vals) != len(columns):
+                raise ValueError(f"{metric}: {len(vals)} values for {len(columns)} columns")
+        bold = [best_methods({m: v[j] for m, v in per_method.items()}, metric)
+                for j in range(len(columns))]
+        for i, (method, vals) in enumerate(per_method.items()):
+            cells = []
+            for j, v in enumerate(vals):
+                s = fmt(metric, v)
+                cells.append(f"**{s}**" if method in bold[j] else s)
+            name = f"**{LABELS[metric]}**" if i == 0 else ""
+            lines.append(f"| {name} | {labels.get(method, method)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def paper_table2_markdown() -> str:
+    """The paper's Table 2, bolded by the same rule as ours (matches the paper's bolding)."""
+    printed = {
+        (metric, v): text
+        for metric, rows in PAPER_TABLE2_TEXT.items()
+        for vals in rows.values()
+        for text in vals
+        for v in (float(text),)
+    }
+    return render_table(
+        PAPER_TABLE2, PAPER_TABLE2_COLUMNS, method_labels=PAPER_METHOD_LABELS,
+        fmt=lambda metric, v: printed[(metric, v)],
+    )
+
+
+def _layout(aggs: Mapping[str, Mapping[str, Aggregate]], results: Sequence[RouteResult]):
+    towns = sorted({t for per in aggs.values() for t in per if t != TOTAL}, key=_natural_key)
+    metrics = [m for m in METRICS
+               if m != "completion" or any(r.completion is not None for r in results)]
+    return towns + [TOTAL], metrics
+
+
+def _cell(aggs, method, col, fn):
+    a = aggs[method].get(col)
+    return None if a is None else fn(a)
+
+
+def _ci_text(metric: str, s: Any) -> str:
+    if s is None or s.n == 0:
+        return MISSING
+    hw = "n/a" if not math.isfinite(s.half_width) else FORMATS[metric].format(s.half_width)
+    return f"{FORMATS[metric].format(s.mean)} ± {hw}"
+
+
+def report_markdown(results: Sequence[RouteResult], *, title: str, notes: str = "") -> str:
+    """Whole Markdown report: survival-weighted table, mean ± CI table, failures, paper."""
+    results = list(results)
+    aggs = aggregate_all(results)
+    columns, metrics = _layout(aggs, results)
+    methods = list(aggs)
+    weighted = {m: {meth: [_cell(aggs, meth, c, lambda a, m=m: a.weighted[m]) for c in columns]
+                    for meth in methods} for m in metrics}
+    out = [f"# {title}", ""]
+    if notes:
+        out += [notes, ""]
+    test_sets = {meth: {r.key[:3] for r in results if r.method == meth} for meth in methods}
+    if len({frozenset(s) for s in test_sets.values()}) > 1:
+        out += ["> **Warning:** methods were run on different (town, route, seed) sets, so "
+                "their columns are not directly comparable.", ""]
+    out += [
+        "## Table 2 (ours): survival-weighted, as paper §5.1", "",
+        "Collision rate, similarity and speed: each test weighted by its surviving frames; "
+        "average timesteps and completion: plain mean over tests. Total pools all towns the "
+        "same way. Bold = best per column: lowest collision rate, highest otherwise "
+        "(highest speed is bolded as in the paper, though faster is not safer).", "",
+        render_table(weighted, columns), "",
+        "## Mean ± 95% CI over routes and seeds (Student-t; n/a when n = 1)", "",
+        "| Metric | Method | " + " | ".join(columns) + " |", "|" + "---|" * (len(columns) + 2),
+    ]
+    for m in metrics:
+        for i, meth in enumerate(methods):
+            cells = [_ci_text(m, _cell(aggs, meth, c, lambda a, m=m: a.plain[m])) for c in columns]
+            out.append(f"| {f'**{LABELS[m]}**' if i == 0 else ''} | {meth} | " + " | ".join(cells) + " |")
+    for i, meth in enumerate(methods):
+        cells = [_cell(aggs, meth, c, lambda a: f"{a.n_tests - a.n_failed}/{a.n_failed}") or MISSING
+                 for c in columns]
+        out.append(f"| {'**Tests (ok/failed)**' if i == 0 else ''} | {meth} | " + " | ".join(cells) + " |")
+    failed = [r for r in results if r.failed]
+    out += ["", "## Failed tests (excluded from all metrics)", ""]
+    out += [f"- {r.method} {r.town} route {r.route} seed {r.seed}: {r.reason}" for r in failed] or ["None."]
+    fallback = [f"{meth} {c}" for meth in methods for c, a in aggs[meth].items() if a.uniform_fallback]
+    if fallback:
+        out += ["", "Uniform weights (no surviving frames at all): " + ", ".join(fallback)]
+    out += ["", "## Paper Table 2 (for reference; CARLA, not comparable in absolute terms)", "",
+            paper_table2_markdown(), ""]
+    return "\n".join(out)
+
+
+# ---------------------------------------------------------------- plots
+
+
+def plot_metric(aggs: Mapping[str, Mapping[str, Aggregate]], columns: Sequence[str],
+                metric: str, path: str | os.PathLike) -> Path:
+    """Grouped bars (plain mean, 95 % CI whiskers) per town, methods side by side;
+    an ``x`` marks the survival-weighted Table 2 value."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # no global backend switch
+    from matplotlib.figure import Figure
+
+    check_metric(metric)
+    methods = list(aggs)
+    fig = Figure(figsize=(max(6.0, 1.4 * len(columns)), 4.0))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    x = np.arange(len(columns))
+    width = 0.8 / max(len(methods), 1)
+    for i, meth in enumerate(methods):
+        pos = x - 0.4 + width * (i + 0.5)
+        summ = [aggs[meth].get(c) for c in columns]
+        mean = [a.plain[metric].mean if a else np.nan for a in summ]
+        err = [a.plain[metric].half_width if a else np.nan for a in summ]
+        err = [0.0 if not math.isfinite(e) else e for e in err]
+        ax.bar(pos, mean, width, yerr=err, capsize=3, label=meth)
+        ax.scatter(pos, [a.weighted[metric] if a else np.nan for a in summ], marker="x",
+                   color="black", zorder=3, label="survival-weighted" if i == 0 else None)
+    ax.set_xticks(x, list(columns))
+    ax.set_ylabel(LABELS[metric])
+    ax.set_title(f"{LABELS[metric]}: mean ± 95% CI over routes and seeds")
+    ax.legend(fontsize="small")
+    fig.tight_layout()
+    return _atomic_write(Path(path), lambda f: fig.savefig(f, format="png", dpi=100), binary=True)
+
+
+# ---------------------------------------------------------------- entry point
+
+
+def write_report(
+    results: Sequence[RouteResult] | str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    title: str,
+    notes: str = "",
+) -> dict[str, Path]:
+    """Write ``report.md``, ``results.json`` and ``<metric>.png`` into ``out_dir``.
+
+    ``results`` is a list of RouteResult or a path accepted by ``load_results``.
+    Returns ``{"markdown": ..., "json": ..., "plot_<metric>": ...}``.
+    """
+    if isinstance(results, (str, os.PathLike)):
+        results = load_results(results)
+    results = list(results)
+    if not results:
+        raise ValueError("write_report needs at least one route result")
+    out = Path(out_dir)
+    aggs = aggregate_all(results)
+    columns, metrics = _layout(aggs, results)
+    payload = {
+        "title": title,
+        "notes": notes,
+        "definitions": "see semi_torchrl.metrics module docstring",
+        "columns": columns,
+        "routes": [r.to_dict() for r in results],
+        "aggregates": {meth: {c: a.to_dict() for c, a in per.items()} for meth, per in aggs.items()},
+        "paper_table2": {"columns": list(PAPER_TABLE2_COLUMNS), "values": PAPER_TABLE2},
+    }
+    md = report_markdown(results, title=title, notes=notes)
+    paths = {
+        "markdown": _atomic_write(out / "report.md", lambda f: f.write(md)),
+        "json": _atomic_write(out / "results.json",
+                              lambda f: json.dump(payload, f, indent=1, allow_nan=False)),
+    }
+    for m in metrics:
+        paths[f"plot_{m}"] = plot_metric(aggs, columns, m, out / f"{m}.png")
+    return paths
