@@ -1,0 +1,52 @@
+"""``make_env``: a town of the suite as a TorchRL environment.
+
+The gymnasium :class:`~semi_torchrl.driving_env.DrivingEnv` is wrapped by TorchRL's
+``GymWrapper`` (its Dict observation becomes TensorDict entries, at the root and under
+``"next"``), plus a ``StepCounter``. The result passes ``check_env_specs`` and runs inside
+``SerialEnv``/``ParallelEnv`` and TorchRL collectors (build it with ``functools.partial``).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from torchrl.envs import GymWrapper, StepCounter, TransformedEnv
+
+from semi_torchrl.driving_env import DrivingEnv
+from semi_torchrl.towns import check_collection_seed, check_seed, get_town, is_eval_seed
+
+
+def make_env(
+    town: str,
+    *,
+    seed: int,
+    split: Literal["collect", "eval"] | None = None,
+    device: str | None = None,
+    **options: Any,
+) -> TransformedEnv:
+    """A seeded TorchRL env of ``town``.
+
+    Args:
+        town: a key of :data:`semi_torchrl.TOWNS`.
+        seed: the first episode's seed (an evaluation route when in the reserved eval range);
+            later episodes continue the seeded random stream.
+        split: ``"collect"`` refuses evaluation seeds (demonstrations never see an eval route),
+            ``"eval"`` requires one; ``None`` checks nothing.
+        device: TorchRL device of the outputs (default CPU).
+        **options: passed to :class:`DrivingEnv` (``bev_size``, ``meters_per_pixel``,
+            ``policy_frequency``, ``simulation_frequency``, ``max_steps``, ``density``,
+            ``confounded``, ``expert``, ``offroad_is_collision``, ``render_mode``).
+    """
+    get_town(town)
+    seed = check_seed(seed)
+    if split == "collect":
+        check_collection_seed(seed)
+    elif split == "eval":
+        if not is_eval_seed(seed):
+            raise ValueError(f"split='eval' needs an evaluation route seed, got {seed}")
+    elif split is not None:
+        raise ValueError(f"split must be 'collect', 'eval' or None, got {split!r}")
+    base = GymWrapper(DrivingEnv(town, **options), device=device)
+    env = TransformedEnv(base, StepCounter())
+    env.set_seed(seed)
+    return env
