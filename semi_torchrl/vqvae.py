@@ -171,7 +171,7 @@ class VectorQuantizer(nn.Module):
 class VQVAE(nn.Module):
     """Conv encoder + `VectorQuantizer` + transposed-conv decoder.
 
-    All image-facing methods accept any leading batch dims (e.g. `[B, T, 3, H, W]`) and
+    All image-facing methods accept any leading batch dims (none, `[B]`, `[B, T]`, ...) and
     pixels either as uint8 in [0, 255] (scaled here) or as floats already in [0, 1].
     """
 
@@ -238,10 +238,10 @@ class VQVAE(nn.Module):
     def _prepare_pixels(self, pixels: Tensor) -> Tensor:
         if not isinstance(pixels, Tensor):
             raise ValueError(f"pixels must be a torch.Tensor, got {type(pixels).__name__}")
-        if pixels.ndim < 4 or pixels.shape[-3] != self.cfg.in_channels:
+        if pixels.ndim < 3 or pixels.shape[-3] != self.cfg.in_channels:
             raise ValueError(
-                f"pixels must have shape [*B, {self.cfg.in_channels}, H, W] with at least one "
-                f"batch dim, got {tuple(pixels.shape)}"
+                f"pixels must have shape [*B, {self.cfg.in_channels}, H, W], "
+                f"got {tuple(pixels.shape)}"
             )
         self._check_hw(pixels.shape[-2], pixels.shape[-1])
         if pixels.dtype == torch.uint8:
@@ -251,7 +251,7 @@ class VQVAE(nn.Module):
         raise ValueError(f"pixels must be uint8 or floating point, got dtype {pixels.dtype}")
 
     def _check_latent(self, z: Tensor) -> None:
-        if z.ndim < 4 or z.shape[-3] != self.cfg.embedding_dim:
+        if z.ndim < 3 or z.shape[-3] != self.cfg.embedding_dim:
             raise ValueError(
                 f"latent must have shape [*B, {self.cfg.embedding_dim}, h, w], "
                 f"got {tuple(z.shape)}"
@@ -287,7 +287,7 @@ class VQVAE(nn.Module):
 
     def decode_codes(self, codes: Tensor) -> Tensor:
         """Image `[*B, 3, H, W]` from integer codes `[*B, h, w]`."""
-        if codes.ndim < 3:
+        if codes.ndim < 2:
             raise ValueError(f"codes must have shape [*B, h, w], got {tuple(codes.shape)}")
         return self.decode(self.quantizer.lookup(codes))
 

@@ -25,6 +25,7 @@ def test_shapes_with_leading_time_dim():
     assert m.decode(z_q).shape == (2, 3, 3, 16, 16)
     assert m.latent_shape((16, 16)) == (16, 4, 4)
     assert torch.equal(m.codes(x), codes)
+    assert m.encode(x[0, 0]).shape == (16, 4, 4)  # unbatched single frame (env use)
     assert torch.allclose(m.decode_codes(codes), m.decode(z_q), atol=1e-6)
 
 
@@ -128,7 +129,7 @@ def test_dead_codes_are_reseeded_with_encoder_outputs():
     "bad, match",
     [
         (torch.zeros(2, 1, 16, 16, dtype=torch.uint8), "shape"),
-        (torch.zeros(3, 16, 16, dtype=torch.uint8), "at least one batch dim"),
+        (torch.zeros(16, 16, dtype=torch.uint8), "shape"),
         (torch.zeros(2, 3, 15, 16, dtype=torch.uint8), "multiples of 4"),
         (torch.zeros(2, 3, 16, 16, dtype=torch.int32), "uint8 or floating"),
     ],
