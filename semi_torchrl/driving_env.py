@@ -38,6 +38,7 @@ ACTION_LOW = np.array([0.0, 0.0, -1.0], np.float32)
 ACTION_HIGH = np.array([1.0, 1.0, 1.0], np.float32)
 BRAKE_LIGHT_THRESHOLD = 0.05  # previous brake above this lights the confounder
 MAX_SPEED = 40.0
+OFFROAD_MARGIN = 1.0  # m beyond the nearest lane's edge (the whole car has left the road)
 
 
 def action_to_controls(action: np.ndarray) -> tuple[float, float]:
@@ -297,7 +298,9 @@ class DrivingEnv(gym.Env):
         self.prev_brake = float(clipped_a[1])
         self.last_action = clipped_a
         self._update_route()
-        offroad = self.offroad_is_collision and not self.ego.on_road
+        offroad = self.offroad_is_collision and not self.ego.lane.on_lane(
+            self.ego.position, margin=OFFROAD_MARGIN
+        )
         collision = bool(self.ego.crashed or offroad)
         obs = self._observe(collision=collision, clipped=clipped)
         progress = float(obs["route_progress"][0])

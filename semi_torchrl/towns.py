@@ -36,6 +36,8 @@ class Town:
         density_keys: config keys scaled by the ``density`` option (None: traffic is hard-coded
             by the scenario, so ``density < 1`` thins it by removing vehicles at reset).
         max_steps: default episode cap in policy steps.
+        cruise_speed: the expert's desired speed on a straight, free road (m/s).
+        multi_lane: the expert may change lanes (MOBIL) here.
     """
 
     name: str
@@ -49,6 +51,8 @@ class Town:
     config: Mapping[str, Any] = field(default_factory=dict)
     density_keys: tuple[str, ...] = ()
     max_steps: int = 300
+    cruise_speed: float = 10.0
+    multi_lane: bool = False
 
 
 TOWNS: Mapping[str, Town] = MappingProxyType(
@@ -75,6 +79,8 @@ TOWNS: Mapping[str, Town] = MappingProxyType(
                 destinations=("1",),
                 config={"lanes_count": 4, "vehicles_count": 40, "vehicles_density": 1.5},
                 density_keys=("vehicles_density",),
+                cruise_speed=25.0,
+                multi_lane=True,
             ),
             Town(
                 name="intersection",
@@ -87,6 +93,7 @@ TOWNS: Mapping[str, Town] = MappingProxyType(
                 destinations=("o1", "o2", "o3"),
                 config={"initial_vehicle_count": 10, "spawn_probability": 0.6},
                 density_keys=("spawn_probability", "initial_vehicle_count"),
+                cruise_speed=9.0,
             ),
             Town(
                 name="racetrack",
@@ -109,6 +116,7 @@ TOWNS: Mapping[str, Town] = MappingProxyType(
                 eval=True,
                 start="a",
                 destinations=("b",),
+                cruise_speed=20.0,
             ),
         )
     }

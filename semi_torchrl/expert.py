@@ -1,0 +1,226 @@
+"""A privileged scripted expert: reads the simulator state (never the image) and drives the route.
+
+The paper recorded a human with a gamepad; we need demonstrations of at least that quality,
+reproducibly. The expert combines:
+
+* **lateral**: pure pursuit on the route centreline (geometric, so it stays stable at the 5 Hz
+  policy rate, where highway-env's 15 Hz-tuned proportional steering gains oscillate);
+* **longitudinal**: IDM towards a cruise speed limited by the route's curvature ahead; the
+  leader is the nearest vehicle *in the planned path* (not only in the same lane), which covers
+  vehicles merging in at junctions and roundabouts;
+* **yielding**: constant-velocity predictions of nearby vehicles against the ego's predicted
+  path; a predicted conflict within the horizon becomes a virtual stopped leader before the
+  conflict point (highway-env's ``RegulatedRoad`` never makes a plain-``Vehicle`` ego yield);
+* **MOBIL lane changes** on multi-lane roads (highway): incentive and safety criteria with the
+  IDM accelerations of the ego and of the new follower.
+
+It runs *inside* the env (``DrivingEnv(expert=True)`` writes ``"expert_action"`` every step),
+because the simulator state lives in each worker of a ``ParallelEnv``/collector while policies
+run in the parent. :func:`make_expert` is the policy that reads that entry.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from semi_torchrl.bev import lane_points
+
+if TYPE_CHECKING:
+    from semi_torchrl.driving_env import DrivingEnv
+
+A_MAX, B_COMFORT = 2.5, 4.0  # IDM: max acceleration, comfortable deceleration (m/s²)
+TIME_HEADWAY, GAP_MIN, DELTA = 1.5, 4.0, 4.0
+A_LAT_MAX = 2.5  # m/s², curve speed limit
+HORIZON, DT_PRED = 3.0, 0.25  # conflict prediction horizon and step (s)
+CONFLICT_RADIUS = 4.0  # m between centres
+PATH_HALF_WIDTH = 2.2  # m, a vehicle closer than this to the path is "in the path"
+MOBIL_GAIN, MOBIL_SAFE_BRAKE, LANE_CHANGE_COOLDOWN = 0.4, 2.0, 2.0
+
+
+def idm_acceleration(speed: float, v0: float, gap: float | None, lead_speed: float) -> float:
+    """Intelligent Driver Model acceleration (free road when ``gap`` is None)."""
+    acc = A_MAX * (1.0 - (max(speed, 0.0) / max(v0, 0.1)) ** DELTA)
+    if gap is not None:
+        dv = speed - lead_speed
+        s_star = GAP_MIN + max(0.0, speed * TIME_HEADWAY + speed * dv / (2 * np.sqrt(A_MAX * B_COMFORT)))
+        acc -= A_MAX * (s_star / max(gap, 0.5)) ** 2
+    return float(acc)
+
+
+class ExpertDriver:
+    """Computes the expert command ``[throttle, brake, steer]`` for the current state of an env."""
+
+    def __init__(self, env: DrivingEnv) -> None:
+        self.env = env
+        self.cruise = env.town.cruise_speed
+
+    def reset(self) -> None:
+        self.target_lane_id: int | None = None
+        self.last_change_time = -np.inf
+
+    # -------------------------------------------------------------- geometry
+    def _path(self, length: float = 60.0, step: float = 1.0) -> np.ndarray:
+        """World points of the planned path ahead of the ego, every ``step`` m, ``[N, 2]``."""
+        env, ego = self.env, self.env.ego
+        net = env.sim.road.network
+        k = env.route_k
+        pts, remaining = [], length
+        for j in range(k, len(env.route)):
+            a, b, lane_id = env.route[j]
+            if j == k and self.target_lane_id is not None:
+                lane_id = min(self.target_lane_id, len(net.graph[a][b]) - 1)
+            lane = net.get_lane((a, b, lane_id))
+            s0 = lane.local_coordinates(ego.position)[0] if j == k else 0.0
+            s0 = float(np.clip(s0, 0.0, lane.length))
+            n = int(max(1, min(remaining, lane.length - s0) // step))
+            s = s0 + step * np.arange(1, n + 1)
+            seg = lane_points(lane, s, np.zeros_like(s))
+            prev = pts[-1][-1] if pts else ego.position
+            gap = float(np.linalg.norm(seg[0] - prev))
+            if gap > 1.5 * step:  # lanes of a junction need not touch: bridge the gap
+                t = np.arange(1, int(gap // step) + 1)[:, None] * step / gap
+                seg = np.concatenate([prev + t * (seg[0] - prev), seg], 0)
+            pts.append(seg)
+            remaining -= n * step
+            if remaining <= step:
+                break
+        if not pts:
+            return ego.position[None] + ego.direction[None] * step
+        return np.concatenate(pts, 0)
+
+    def _steer(self, path: np.ndarray) -> float:
+        ego = self.env.ego
+        ld = float(np.clip(0.8 * ego.speed + 4.0, 5.0, 20.0))
+        # Target chosen by arc length along the path, so it never jumps across a junction.
+        arc = np.cumsum(np.linalg.norm(np.diff(path, axis=0, prepend=ego.position[None]), axis=1))
+        idx = int(np.argmax(arc >= ld)) if (arc >= ld).any() else len(path) - 1
+        dx, dy = path[idx] - ego.position
+        alpha = np.arctan2(dy, dx) - ego.heading
+        alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
+        kappa = 2.0 * np.sin(alpha) / max(float(np.hypot(dx, dy)), 1e-3)
+        beta = np.arcsin(np.clip(kappa * ego.LENGTH / 2, -1, 1))
+        return float(np.arctan(2 * np.tan(beta)))
+
+    def _curve_speed(self, path: np.ndarray) -> float:
+        if len(path) < 3:
+            return self.cruise
+        d = np.diff(path, axis=0)
+        heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        seg = np.linalg.norm(d, axis=1)
+        kappa = np.abs(np.diff(heading)) / np.maximum(seg[1:], 1e-3)
+        kmax = float(kappa[: min(len(kappa), 40)].max()) if len(kappa) else 0.0
+        return min(self.cruise, np.sqrt(A_LAT_MAX / max(kmax, 1e-4)))
+
+    def _leader_in_path(self, path: np.ndarray, others) -> tuple[float | None, float]:
+        """(gap to the nearest vehicle in the path, its speed along the path)."""
+        ego = self.env.ego
+        best, lead_speed = None, 0.0
+        for v in others:
+            rel = v.position - ego.position
+            if rel @ ego.direction < 0 or np.hypot(*rel) > 70:
+                continue
+            d = np.linalg.norm(path - v.position, axis=1)
+            i = int(d.argmin())
+            if d[i] < PATH_HALF_WIDTH:
+                gap = (i + 1) * 1.0 - (ego.LENGTH + v.LENGTH) / 2
+                if best is None or gap < best:
+                    best, lead_speed = gap, float(v.speed * np.cos(v.heading - ego.heading))
+        return best, max(lead_speed, 0.0)
+
+    def _yield_gap(self, path: np.ndarray, others) -> float | None:
+        """Distance to stop before a predicted crossing conflict, or None."""
+        ego = self.env.ego
+        times = np.arange(DT_PRED, HORIZON + 1e-9, DT_PRED)
+        s_ego = np.clip(max(ego.speed, 4.0) * times, 0, len(path) - 1).astype(int)
+        ego_pred = path[s_ego]
+        gap = None
+        for v in others:
+            rel = v.position - ego.position
+            if np.hypot(*rel) > 45 or rel @ ego.direction < -ego.LENGTH:
+                continue  # far away or behind us
+            d_path = np.linalg.norm(path - v.position, axis=1).min()
+            if d_path < PATH_HALF_WIDTH:
+                continue  # already in our path: the IDM leader handles it
+            pred = v.position[None] + v.speed * times[:, None] * v.direction[None]
+            hit = np.linalg.norm(pred - ego_pred, axis=1) < CONFLICT_RADIUS
+            if hit.any():
+                s_conflict = float(s_ego[int(hit.argmax())])
+                g = s_conflict - ego.LENGTH
+                gap = g if gap is None else min(gap, g)
+        return gap
+
+    def _mobil(self, others) -> None:
+        env, ego = self.env, self.env.ego
+        net = env.sim.road.network
+        a, b, cur = ego.lane_index
+        if env.sim.time - self.last_change_time < LANE_CHANGE_COOLDOWN or len(net.graph[a][b]) < 2:
+            return
+        road = env.sim.road
+        if self.target_lane_id is not None and self.target_lane_id != cur:
+            return  # a change is in progress
+        f_old, _ = road.neighbour_vehicles(ego, (a, b, cur))
+        acc_old = self._idm_to(ego, f_old)
+        best, best_gain = None, MOBIL_GAIN
+        for lane_id in (cur - 1, cur + 1):
+            if not 0 <= lane_id < len(net.graph[a][b]):
+                continue
+            front, rear = road.neighbour_vehicles(ego, (a, b, lane_id))
+            if rear is not None and self._idm_to(rear, ego) < -MOBIL_SAFE_BRAKE:
+                continue
+            if front is not None and ego.lane_distance_to(front) < ego.LENGTH + 2:
+                continue
+            gain = self._idm_to(ego, front) - acc_old
+            if gain > best_gain:
+                best, best_gain = lane_id, gain
+        if best is not None:
+            self.target_lane_id = best
+            self.last_change_time = env.sim.time
+
+    def _idm_to(self, follower, leader) -> float:
+        v0 = self.cruise if follower is self.env.ego else max(getattr(follower, "target_speed", follower.speed), 1.0)
+        if leader is None:
+            return idm_acceleration(follower.speed, v0, None, 0.0)
+        gap = follower.lane_distance_to(leader) - (follower.LENGTH + leader.LENGTH) / 2
+        return idm_acceleration(follower.speed, v0, gap, leader.speed)
+
+    # -------------------------------------------------------------- command
+    def act(self) -> np.ndarray:
+        """The expert's ``[throttle, brake, steer]`` for the current state."""
+        from semi_torchrl.driving_env import controls_to_action
+
+        env, ego = self.env, self.env.ego
+        others = [v for v in env.sim.road.vehicles if v is not ego]
+        if env.town.multi_lane:
+            self._mobil(others)
+        path = self._path()
+        steering = self._steer(path)
+        v0 = self._curve_speed(path)
+        gap, lead_speed = self._leader_in_path(path, others)
+        acc = idm_acceleration(ego.speed, v0, gap, lead_speed)
+        ygap = self._yield_gap(path, others)
+        if ygap is not None:
+            acc = min(acc, idm_acceleration(ego.speed, v0, ygap, 0.0))
+        return controls_to_action(acc, steering)
+
+
+class _ReadExpertAction(nn.Module):
+    def forward(self, expert_action: torch.Tensor) -> torch.Tensor:
+        return expert_action.clone()
+
+
+def make_expert(env=None) -> TensorDictModule:
+    """The expert as a TorchRL policy: copies the env's ``"expert_action"`` into ``"action"``.
+
+    ``env`` (optional) is checked to be a ``make_env(..., expert=True)`` env, so a missing
+    ``expert_action`` entry fails here with a clear message instead of deep inside a rollout.
+    """
+    if env is not None and "expert_action" not in env.observation_spec.keys():
+        raise ValueError(
+            "this env does not compute expert actions; build it with make_env(..., expert=True)"
+        )
+    return TensorDictModule(_ReadExpertAction(), in_keys=["expert_action"], out_keys=["action"])
