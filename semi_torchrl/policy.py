@@ -1,0 +1,220 @@
+"""SEMI policy network (§3.3, §4.1) and the CNN baseline, as TensorDict modules.
+
+Feature compressor: an MLP over the flattened latents of the n_s frames. Action
+predictors: three MLPs (throttle, brake, steer), each producing one scalar, combined
+into `action` `[3]`. Outputs are bounded to the action ranges of DESIGN.md: sigmoid for
+throttle/brake ([0, 1]) and tanh for steer ([-1, 1]); the paper does not state its output
+activations, this keeps every prediction a valid command.
+
+Speed (`use_speed`, default on): the paper records the ego speed with every frame, and a
+BEV frame alone does not show how fast the ego moves, which throttle/brake depend on. The
+scaled speed is concatenated to the *compressed* features (the heads' input) rather than to
+the 16k flattened latents, where one scalar would be swamped at initialisation. Turn it
+off to rule speed out as a causal-confusion shortcut (it correlates with past actions).
+
+Latent key: training reads `masked_latent` (output of a mask transform, with the trailing
+num_masks batch dim), evaluation reads `latent`; `with_latent_key` returns a module on the
+other key that shares the weights. Any leading batch dims are accepted.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import Tensor, nn
+
+__all__ = ["METHODS", "ActionHeads", "SEMINet", "CNNNet", "SEMIPolicy", "CNNPolicy", "make_policy"]
+
+METHODS = ("cnn", "oreo", "sw", "semi", "dropout")
+
+
+def mlp(in_dim: int, hidden: Sequence[int]) -> tuple[nn.Sequential, int]:
+    """Linear+ReLU stack; returns it and its output width."""
+    layers: list[nn.Module] = []
+    for h in hidden:
+        layers += [nn.Linear(in_dim, int(h)), nn.ReLU()]
+        in_dim = int(h)
+    return nn.Sequential(*layers), in_dim
+
+
+class ActionHeads(nn.Module):
+    """Three scalar predictors -> `[throttle, brake, steer]` with bounded outputs."""
+
+    names = ("throttle", "brake", "steer")
+
+    def __init__(self, in_dim: int, hidden: Sequence[int] = (64,)) -> None:
+        super().__init__()
+        self.heads = nn.ModuleDict()
+        for name in self.names:
+            body, out = mlp(in_dim, hidden)
+            self.heads[name] = nn.Sequential(body, nn.Linear(out, 1))
+
+    def forward(self, features: Tensor) -> Tensor:
+        throttle = torch.sigmoid(self.heads["throttle"](features))
+        brake = torch.sigmoid(self.heads["brake"](features))
+        steer = torch.tanh(self.heads["steer"](features))
+        return torch.cat([throttle, brake, steer], dim=-1)
+
+
+class _SpeedHeads(nn.Module):
+    """Shared tail: optional scaled speed concat, then `ActionHeads`."""
+
+    def __init__(self, feat_dim: int, use_speed: bool, speed_scale: float, head_hidden) -> None:
+        super().__init__()
+        self.use_speed, self.speed_scale = bool(use_speed), float(speed_scale)
+        self.heads = ActionHeads(feat_dim + int(self.use_speed), head_hidden)
+
+    def forward(self, feat: Tensor, speed: Tensor | None) -> Tensor:
+        if self.use_speed:
+            if speed is None:
+                raise ValueError("use_speed=True but no speed was given")
+            if speed.shape != (*feat.shape[:-1], 1):
+                raise ValueError(
+                    f"speed must have shape {(*feat.shape[:-1], 1)} (one value per sample), "
+                    f"got {tuple(speed.shape)}"
+                )
+            feat = torch.cat([feat, speed.to(feat.dtype) * self.speed_scale], dim=-1)
+        return self.heads(feat)
+
+
+class SEMINet(nn.Module):
+    """Plain `nn.Module`: latents `[*B, (n_s,) D, h, w]` (+ speed `[*B, 1]`) -> `[*B, 3]`.
+
+    `n_s=None` means single-frame latents `[*B, D, h, w]` (OREO); an int means sequences.
+    """
+
+    def __init__(
+        self,
+        latent_shape: Sequence[int] = (16, 16, 16),
+        n_s: int | None = 4,
+        *,
+        use_speed: bool = True,
+        speed_scale: float = 0.1,
+        compressor: Sequence[int] = (512, 256),
+        head_hidden: Sequence[int] = (64,),
+    ) -> None:
+        super().__init__()
+        if len(latent_shape) != 3 or min(latent_shape) < 1:
+            raise ValueError(f"latent_shape must be (D, h, w) of positive ints, got {latent_shape}")
+        if n_s is not None and (isinstance(n_s, bool) or not isinstance(n_s, int) or n_s < 1):
+            raise ValueError(f"n_s must be None (single frame) or an int >= 1, got {n_s!r}")
+        if not compressor:
+            raise ValueError("compressor needs at least one hidden layer width")
+        self.in_shape = tuple(latent_shape) if n_s is None else (n_s, *latent_shape)
+        in_dim = int(torch.tensor(self.in_shape).prod())
+        self.compressor, out = mlp(in_dim, compressor)
+        self.tail = _SpeedHeads(out, use_speed, speed_scale, head_hidden)
+
+    def forward(self, latent: Tensor, speed: Tensor | None = None) -> Tensor:
+        k = len(self.in_shape)
+        if latent.ndim < k or tuple(latent.shape[-k:]) != self.in_shape:
+            raise ValueError(
+                f"latent must end with shape {self.in_shape}, got {tuple(latent.shape)}"
+            )
+        feat = self.compressor(latent.reshape(*latent.shape[:-k], -1))
+        return self.tail(feat, speed)
+
+
+class CNNNet(nn.Module):
+    """`cnn` baseline: raw uint8 pixels `[*B, 3, H, W]` (+ speed) -> `[*B, 3]`."""
+
+    def __init__(
+        self,
+        image_size: Sequence[int] = (64, 64),
+        *,
+        channels: Sequence[int] = (32, 64, 64, 64),
+        use_speed: bool = True,
+        speed_scale: float = 0.1,
+        compressor: Sequence[int] = (256,),
+        head_hidden: Sequence[int] = (64,),
+    ) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        c = 3
+        for out in channels:
+            layers += [nn.Conv2d(c, int(out), 4, stride=2, padding=1), nn.ReLU()]
+            c = int(out)
+        self.conv = nn.Sequential(*layers)
+        self.image_size = tuple(int(s) for s in image_size)
+        with torch.no_grad():
+            n = self.conv(torch.zeros(1, 3, *self.image_size)).numel()
+        self.compressor, width = mlp(n, compressor)
+        self.tail = _SpeedHeads(width, use_speed, speed_scale, head_hidden)
+
+    def forward(self, pixels: Tensor, speed: Tensor | None = None) -> Tensor:
+        if pixels.ndim < 3 or tuple(pixels.shape[-3:]) != (3, *self.image_size):
+            raise ValueError(
+                f"pixels must end with shape {(3, *self.image_size)}, got {tuple(pixels.shape)}"
+            )
+        x = pixels.float() / 255.0 if pixels.dtype == torch.uint8 else pixels.float()
+        lead = x.shape[:-3]
+        feat = self.conv(x.reshape(-1, *x.shape[-3:])).flatten(1)
+        feat = self.compressor(feat).reshape(*lead, -1)
+        return self.tail(feat, speed)
+
+
+class _KeyedPolicy(TensorDictModule):
+    """TensorDictModule reading `[obs_key, speed_key?]` and writing `action_key`."""
+
+    def __init__(self, net: nn.Module, obs_key, speed_key, action_key) -> None:
+        in_keys = [obs_key, speed_key] if net.tail.use_speed else [obs_key]
+        super().__init__(net, in_keys=in_keys, out_keys=[action_key])
+        self.obs_key, self.speed_key, self.action_key = obs_key, speed_key, action_key
+
+    def with_latent_key(self, key: NestedKey) -> TensorDictModule:
+        """Same weights, reading `key` (e.g. `"latent"` at evaluation)."""
+        return _KeyedPolicy(self.module, key, self.speed_key, self.action_key)
+
+
+class SEMIPolicy(_KeyedPolicy):
+    """SEMI / SW / OREO / dropout policy over VQ latents. See `SEMINet` for the args."""
+
+    def __init__(
+        self,
+        latent_shape: Sequence[int] = (16, 16, 16),
+        n_s: int | None = 4,
+        *,
+        latent_key: NestedKey = "masked_latent",
+        speed_key: NestedKey = "speed",
+        action_key: NestedKey = "action",
+        **net_kwargs,
+    ) -> None:
+        super().__init__(SEMINet(latent_shape, n_s, **net_kwargs), latent_key, speed_key, action_key)
+
+
+class CNNPolicy(_KeyedPolicy):
+    """`cnn` baseline policy on single raw frames (`pixels`)."""
+
+    def __init__(
+        self,
+        image_size: Sequence[int] = (64, 64),
+        *,
+        pixels_key: NestedKey = "pixels",
+        speed_key: NestedKey = "speed",
+        action_key: NestedKey = "action",
+        **net_kwargs,
+    ) -> None:
+        super().__init__(CNNNet(image_size, **net_kwargs), pixels_key, speed_key, action_key)
+
+
+def make_policy(method: str, **cfg) -> _KeyedPolicy:
+    """Policy for one of `METHODS`.
+
+    `oreo`: single-frame latents; `sw`: n_s-frame latents read from `latent` (no mask);
+    `semi`, `dropout`: n_s-frame latents read from `masked_latent`; `cnn`: raw pixels.
+    `cfg` goes to the policy class (e.g. `latent_shape`, `n_s`, `use_speed`, `compressor`,
+    `latent_key` to override the default key).
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
+    if method == "cnn":
+        return CNNPolicy(**cfg)
+    if method == "oreo":
+        if cfg.pop("n_s", None) not in (None, 1):
+            raise ValueError("method 'oreo' is single-frame: n_s must be None or 1")
+        return SEMIPolicy(n_s=None, **{"latent_key": "masked_latent", **cfg})
+    default_key = "latent" if method == "sw" else "masked_latent"
+    return SEMIPolicy(**{"n_s": 4, "latent_key": default_key, **cfg})

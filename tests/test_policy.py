@@ -1,0 +1,155 @@
+"""Policy shapes, bounds and gradients; Eq. 2 loss incl. the trailing num_masks dim."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.objectives import BCLoss
+
+from semi_torchrl.loss import SEMIBCLoss
+from semi_torchrl.policy import METHODS, CNNPolicy, SEMIPolicy, make_policy
+from semi_torchrl.transforms import SemanticMaskTransform
+
+LAT = (4, 4, 4)  # small (D, h, w) keeps the tests fast
+SMALL = dict(latent_shape=LAT, compressor=(32,), head_hidden=(8,))
+
+
+def batch(b=5, m=3, n_s=4, scale=1.0, seed=0) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    target = torch.cat([torch.rand(b, 2, generator=g), torch.rand(b, 1, generator=g) * 2 - 1], -1)
+    td = TensorDict(
+        {
+            "latent": torch.randn(b, n_s, *LAT, generator=g) * scale,
+            "codes": torch.randint(0, 8, (b, n_s, *LAT[1:]), generator=g),
+            "speed": torch.rand(b, 1, generator=g) * 20,
+            "action": target,
+        },
+        [b],
+    )
+    return SemanticMaskTransform(8, 0.5, m, generator=seed)(td) if m else td
+
+
+def test_semi_policy_shapes_and_bounds_with_trailing_mask_dim():
+    torch.manual_seed(0)
+    pol = SEMIPolicy(**SMALL)
+    assert pol.in_keys == ["masked_latent", "speed"] and pol.out_keys == ["action"]
+    for scale in (1.0, 1e4):  # huge inputs saturate, never exceed the ranges
+        out = pol(batch(scale=scale).exclude("action"))
+        a = out["action"]
+        assert a.shape == (5, 3, 3)
+        assert ((a[..., :2] >= 0) & (a[..., :2] <= 1)).all()
+        assert ((a[..., 2] >= -1) & (a[..., 2] <= 1)).all()
+
+
+def test_eval_key_shares_weights():
+    torch.manual_seed(0)
+    pol = SEMIPolicy(**SMALL)
+    ev = pol.with_latent_key("latent")
+    assert ev.in_keys == ["latent", "speed"] and ev.module is pol.module
+    td = batch(m=0)
+    td_masked = SemanticMaskTransform(8, 0.0, 1)(td)  # p=0: masked_latent == latent
+    torch.testing.assert_close(ev(td.clone())["action"], pol(td_masked)["action"][:, 0])
+
+
+def test_speed_option():
+    torch.manual_seed(0)
+    pol = SEMIPolicy(**SMALL)
+    td = batch(m=0).rename_key_("latent", "masked_latent")
+    a = pol(td.clone())["action"]
+    td2 = td.clone()
+    td2["speed"] = td2["speed"] + 10
+    assert not torch.allclose(a, pol(td2)["action"])
+    nospeed = SEMIPolicy(use_speed=False, **SMALL)
+    assert nospeed.in_keys == ["masked_latent"]
+    assert nospeed(td.exclude("speed"))["action"].shape == (5, 3)
+
+
+def test_gradients_reach_every_parameter():
+    torch.manual_seed(0)
+    pol = SEMIPolicy(**SMALL)
+    loss = SEMIBCLoss(pol)
+    loss(batch())["loss"].backward()
+    for name, p in pol.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def test_shape_errors():
+    pol = SEMIPolicy(**SMALL)
+    td = batch()
+    with pytest.raises(ValueError, match=r"end with shape \(4, 4, 4, 4\)"):
+        pol.module(td["masked_latent"][..., :2], td["speed"])
+    with pytest.raises(ValueError, match="speed must have shape"):
+        pol.module(td["masked_latent"], td["speed"][:, :1])
+    with pytest.raises(ValueError, match="n_s"):
+        SEMIPolicy(n_s=0, **SMALL)
+
+
+def test_oreo_single_frame_and_cnn():
+    torch.manual_seed(0)
+    oreo = make_policy("oreo", **SMALL)
+    single = TensorDict({"masked_latent": torch.randn(6, 2, *LAT), "speed": torch.ones(6, 2, 1)}, [6, 2])
+    assert oreo(single)["action"].shape == (6, 2, 3)
+    cnn = CNNPolicy(image_size=(32, 32), channels=(8, 8), compressor=(16,), head_hidden=(8,))
+    px = TensorDict({"pixels": torch.randint(0, 256, (4, 3, 32, 32), dtype=torch.uint8),
+                     "speed": torch.ones(4, 1), "action": torch.rand(4, 3)}, [4])
+    a = cnn(px.clone())["action"]
+    assert a.shape == (4, 3) and ((a[:, :2] >= 0) & (a[:, :2] <= 1)).all()
+    SEMIBCLoss(cnn)(px)["loss"].backward()
+    assert all(p.grad is not None for p in cnn.parameters())
+    with pytest.raises(ValueError, match=r"end with shape \(3, 32, 32\)"):
+        cnn.module(torch.zeros(4, 3, 64, 64, dtype=torch.uint8), torch.ones(4, 1))
+
+
+def test_make_policy_methods():
+    keys = {m: make_policy(m, **({} if m == "cnn" else SMALL)).in_keys[0] for m in METHODS}
+    assert keys == {"cnn": "pixels", "oreo": "masked_latent", "sw": "latent",
+                    "semi": "masked_latent", "dropout": "masked_latent"}
+    assert make_policy("semi", **SMALL).module.in_shape == (4, *LAT)
+    assert make_policy("sw", n_s=2, **SMALL).module.in_shape == (2, *LAT)
+    assert make_policy("oreo", **SMALL).module.in_shape == LAT
+    with pytest.raises(ValueError, match="valid methods: cnn, oreo, sw, semi, dropout"):
+        make_policy("bc")
+    with pytest.raises(ValueError, match="single-frame"):
+        make_policy("oreo", n_s=4, **SMALL)
+
+
+@pytest.mark.filterwarnings("ignore:The name target_actor_network_params")  # BCLoss quirk
+def test_loss_is_sum_of_per_head_mse_over_all_masked_samples():
+    torch.manual_seed(0)
+    pol = SEMIPolicy(**SMALL)
+    td = batch(b=4, m=3)
+    assert td["action"].shape == (4, 3, 3) and td["action"].stride(1) == 0  # expanded target
+    out = SEMIBCLoss(pol)(td)
+    pred = pol(td.clone())["action"]
+    se = (pred - td["action"]) ** 2  # [4, 3, 3]
+    for i, h in enumerate(("throttle", "brake", "steer")):
+        torch.testing.assert_close(out[f"loss_{h}"], se[..., i].mean())
+    torch.testing.assert_close(out["loss"], se.mean((0, 1)).sum())
+    # Relation to TorchRL's BCLoss (mean over all elements, i.e. Eq. 2 / 3).
+    bc = BCLoss(pol, loss_function="mse")(td)["loss_bc"]
+    torch.testing.assert_close(out["loss"], 3 * bc)
+    assert set(out.keys()) == {"loss", "loss_throttle", "loss_brake", "loss_steer"}
+
+
+@pytest.fixture()
+def one_thread():
+    """Tiny nets: intra-op threads only add sync overhead (large when cores are shared)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_loss_errors_and_training_reduces_it(one_thread):
+    torch.manual_seed(0)
+    pol = SEMIPolicy(**SMALL)
+    loss = SEMIBCLoss(pol)
+    with pytest.raises(KeyError, match="action"):
+        loss(batch().exclude("action"))
+    td = batch(b=16, m=2)
+    opt = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    first = loss(td)["loss"].item()
+    for _ in range(30):
+        opt.zero_grad()
+        loss(td)["loss"].backward()
+        opt.step()
+    assert loss(td)["loss"].item() < 0.5 * first
