@@ -106,15 +106,22 @@ class ExpertDriver:
         beta = np.arcsin(np.clip(kappa * ego.LENGTH / 2, -1, 1))
         return float(np.arctan(2 * np.tan(beta)))
 
-    def _curve_speed(self, path: np.ndarray) -> float:
-        if len(path) < 3:
+    def _curve_speed(self, path: np.ndarray, window: int = 6) -> float:
+        """Cruise speed capped by the sharpest bend in the next ~40 m (``v² κ ≤ A_LAT_MAX``)."""
+        if len(path) < window + 2:
             return self.cruise
         d = np.diff(path, axis=0)
-        heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
         seg = np.linalg.norm(d, axis=1)
-        kappa = np.abs(np.diff(heading)) / np.maximum(seg[1:], 1e-3)
-        kmax = float(kappa[: min(len(kappa), 40)].max()) if len(kappa) else 0.0
-        return min(self.cruise, np.sqrt(A_LAT_MAX / max(kmax, 1e-4)))
+        keep = seg > 1e-3
+        d, seg = d[keep], seg[keep]
+        if len(d) < window + 1:
+            return self.cruise
+        heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        arc = np.cumsum(seg)
+        # Curvature over a window of several metres: robust to kinks where lanes join.
+        kappa = np.abs(heading[window:] - heading[:-window]) / np.maximum(arc[window:] - arc[:-window], 1.0)
+        kmax = float(kappa[:40].max())
+        return float(min(self.cruise, np.sqrt(A_LAT_MAX / max(kmax, 1e-4))))
 
     def _leader_in_path(self, path: np.ndarray, others) -> tuple[float | None, float]:
         """(gap to the nearest vehicle in the path, its speed along the path)."""

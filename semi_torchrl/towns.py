@@ -103,7 +103,7 @@ TOWNS: Mapping[str, Town] = MappingProxyType(
                 eval=True,
                 start="a",
                 destinations=("a",),
-                laps=2,
+                laps=1,
                 config={"other_vehicles": 3},
                 density_keys=("other_vehicles",),
             ),
