@@ -1,0 +1,137 @@
+"""Training loops: resumable checkpoints reproduce an uninterrupted run; NaN/mismatch errors."""
+
+import shutil
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from semi_torchrl.policy import METHODS
+from semi_torchrl.sequences import SequenceSampler
+from semi_torchrl.training import load_policy, load_vqvae, train_policy, train_vqvae
+
+LAT = (4, 4, 4)
+POLICY = dict(latent_shape=LAT, compressor=(16,), head_hidden=(8,))
+CNN = dict(image_size=(16, 16), channels=(4, 4), compressor=(8,), head_hidden=(4,))
+VQ = dict(hidden_channels=8, num_res_blocks=1, num_codes=8, embedding_dim=4)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def buffer(n=40, ep_len=10) -> TensorDictReplayBuffer:
+    g = torch.Generator().manual_seed(0)
+    td = TensorDict(
+        {
+            "pixels": torch.randint(0, 256, (n, 3, 16, 16), dtype=torch.uint8, generator=g),
+            "latent": torch.randn(n, *LAT, generator=g),
+            "codes": torch.randint(0, 8, (n, 4, 4), generator=g),
+            "speed": torch.rand(n, 1, generator=g),
+            "action": torch.rand(n, 3, generator=g),
+            "episode": torch.arange(n) // ep_len,
+            "step": torch.arange(n) % ep_len,
+        },
+        [n],
+    )
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n))
+    rb.extend(td)
+    return rb
+
+
+def cfg(method="semi", **kw):
+    base = dict(method=method, steps=6, batch_size=4, lr=1e-3, num_codes=8, ckpt_every=3,
+                policy=CNN if method == "cnn" else POLICY)
+    return base | kw
+
+
+def sampler(method="semi"):
+    if method == "cnn":
+        return SequenceSampler(buffer(), 1, seq_keys=("pixels",))
+    return SequenceSampler(buffer(), 1 if method == "oreo" else 4)
+
+
+def same_weights(a, b):
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_method_trains_and_reloads(tmp_path, method):
+    policy, hist = train_policy(sampler(method), cfg(method, steps=2), tmp_path)
+    assert len(hist) == 2 and all(h["loss"] > 0 for h in hist)
+    ck = torch.load(tmp_path / f"policy_{method}.pt", weights_only=True)
+    assert ck["step"] == 2 and ck["config"]["method"] == method
+    assert same_weights(load_policy(tmp_path / f"policy_{method}.pt", method), policy)
+    assert not list(tmp_path.glob("*.tmp"))  # atomic write left nothing behind
+
+
+def test_policy_resume_matches_uninterrupted_run(tmp_path):
+    full, hist_full = train_policy(sampler(), cfg(), tmp_path / "a")
+    train_policy(sampler(), cfg(steps=3), tmp_path / "b")  # "interrupted" after 3 steps
+    resumed, hist_res = train_policy(sampler(), cfg(), tmp_path / "b")
+    assert same_weights(full, resumed)
+    assert hist_full == hist_res
+    other, _ = train_policy(sampler(), cfg(seed=1), tmp_path / "c")
+    assert not same_weights(full, other)
+
+
+def test_vqvae_trains_resumes_and_reloads(tmp_path):
+    vq_cfg = dict(steps=4, batch_size=4, ckpt_every=2, vqvae=VQ)
+    full = train_vqvae(buffer(), vq_cfg, tmp_path / "a")
+    train_vqvae(buffer(), vq_cfg | dict(steps=2), tmp_path / "b")
+    resumed = train_vqvae(buffer(), vq_cfg, tmp_path / "b")
+    assert same_weights(full, resumed)
+    assert same_weights(load_vqvae(tmp_path / "a" / "vqvae.pt"), full)
+    hist = torch.load(tmp_path / "a" / "vqvae.pt", weights_only=True)["history"]
+    assert [h["step"] for h in hist] == [1, 2, 3, 4] and "perplexity" in hist[0]
+
+
+class NaNAfter:
+    """A sequence source that starts returning NaN latents after `good` batches."""
+
+    def __init__(self, inner, good):
+        self.inner, self.good, self.calls = inner, good, 0
+
+    def sample(self, batch_size):
+        self.calls += 1
+        batch = self.inner.sample(batch_size)
+        if self.calls > self.good:
+            batch["latent"] = torch.full_like(batch["latent"], float("nan"))
+        return batch
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path):
+    src = NaNAfter(sampler(), good=2)
+    with pytest.raises(FloatingPointError, match=r"step 3.*last good checkpoint"):
+        train_policy(src, cfg(steps=5, ckpt_every=1), tmp_path)
+    ck = torch.load(tmp_path / "policy_semi.pt", weights_only=True)
+    assert ck["step"] == 2
+    assert all(torch.isfinite(v).all() for v in ck["model"].values())
+
+
+def test_mismatched_checkpoints_fail_clearly(tmp_path):
+    train_policy(sampler("sw"), cfg("sw", steps=1), tmp_path)
+    with pytest.raises(ValueError, match="holds a 'sw' policy, expected 'semi'"):
+        load_policy(tmp_path / "policy_sw.pt", "semi")
+    shutil.copy(tmp_path / "policy_sw.pt", tmp_path / "policy_semi.pt")
+    with pytest.raises(ValueError, match="trained with method 'sw'.*'semi'"):
+        train_policy(sampler(), cfg(steps=2), tmp_path)
+    with pytest.raises(ValueError, match=r"different config for \['policy'\]"):
+        train_policy(sampler("sw"), cfg("sw", steps=2, policy=POLICY | dict(compressor=(8,))), tmp_path)
+    ck = torch.load(tmp_path / "policy_sw.pt", weights_only=True)
+    ck["model"]["module.compressor.0.weight"] = torch.zeros(3, 3)
+    torch.save(ck, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="does not fit the model"):
+        load_policy(tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="not a vqvae checkpoint"):
+        load_vqvae(tmp_path / "policy_sw.pt")
+    with pytest.raises(ValueError, match="valid methods"):
+        train_policy(sampler(), cfg("bc"), tmp_path)
+    with pytest.raises(ValueError, match="single-frame"):
+        train_policy(sampler("semi"), cfg("oreo"), tmp_path / "o")
