@@ -1,0 +1,134 @@
+"""Figures: masked reconstructions (paper Fig. 3) and first-layer saliency over the BEV.
+
+Uses matplotlib's object API (`Figure`, no pyplot), so it needs no display and does not
+change the global backend of whoever imports it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from matplotlib.figure import Figure
+from tensordict import TensorDict
+from torch import Tensor, nn
+
+from semi_torchrl.policy import SEMINet
+from semi_torchrl.transforms import SemanticMaskTransform
+from semi_torchrl.vqvae import VQVAE
+
+__all__ = [
+    "masked_reconstructions",
+    "save_masked_reconstructions",
+    "first_layer_saliency",
+    "save_saliency_overlay",
+]
+
+
+@torch.no_grad()
+def masked_reconstructions(
+    vqvae: VQVAE,
+    pixels: Tensor,
+    *,
+    num_masks: int = 4,
+    mask_prob: float = 0.6,
+    generator: torch.Generator | int | None = None,
+    from_codes: bool = True,
+) -> dict[str, Tensor]:
+    """Decode a sequence after SEMI's first-frame masks.
+
+    `pixels` `[n_s, 3, H, W]`. With `from_codes` the masked latent is the quantised z_q
+    (decoding masked codes, as in Fig. 3), otherwise z_e. Masks are applied without
+    rescaling, so kept cells decode as they are. Returns `original`, `recon` `[n_s, 3, H, W]`,
+    `masked` `[M, n_s, 3, H, W]` and `keep` `[M, h, w]` (the spatial mask, True = kept).
+    """
+    if pixels.ndim != 4:
+        raise ValueError(f"pixels must be one sequence [n_s, 3, H, W], got {tuple(pixels.shape)}")
+    codes = vqvae.codes(pixels)  # [n_s, h, w]
+    z = vqvae.quantizer.lookup(codes) if from_codes else vqvae.encode(pixels)
+    # An extra all-ones channel comes out of the mask as the mask itself.
+    z1 = torch.cat([z, torch.ones_like(z[:, :1])], dim=1)
+    mask = SemanticMaskTransform(
+        vqvae.cfg.num_codes, mask_prob, num_masks, rescale=False, generator=generator
+    )
+    out = mask(TensorDict({"latent": z1[None], "codes": codes[None]}, [1]))["masked_latent"][0]
+    masked, keep = out[:, :, :-1], out[:, 0, -1] > 0
+    x = pixels.float() / 255 if pixels.dtype == torch.uint8 else pixels.float()
+    return {
+        "original": x,
+        "recon": vqvae.decode(z),
+        "masked": vqvae.decode(masked),
+        "keep": keep,
+    }
+
+
+def _show(ax, img: Tensor, title: str | None = None) -> None:
+    ax.imshow(img.permute(1, 2, 0).clamp(0, 1).cpu().numpy())
+    ax.set_xticks([])
+    ax.set_yticks([])
+    if title:
+        ax.set_title(title, fontsize=8)
+
+
+def save_masked_reconstructions(vqvae: VQVAE, pixels: Tensor, path: str | Path, **kwargs) -> Path:
+    """PNG grid: original frames, plain reconstructions, one row per masked copy."""
+    r = masked_reconstructions(vqvae, pixels, **kwargs)
+    n_s, m = r["original"].shape[0], r["masked"].shape[0]
+    fig = Figure(figsize=(1.6 * n_s, 1.6 * (m + 2)))
+    axes = fig.subplots(m + 2, n_s, squeeze=False)
+    for t in range(n_s):
+        _show(axes[0, t], r["original"][t], f"frame {t}")
+        _show(axes[1, t], r["recon"][t], "recon" if t == 0 else None)
+        for j in range(m):
+            _show(axes[2 + j, t], r["masked"][j, t], f"mask {j}" if t == 0 else None)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    return path
+
+
+def _semi_net(policy: nn.Module) -> SEMINet:
+    net = getattr(policy, "module", policy)
+    if not isinstance(net, SEMINet):
+        raise ValueError(
+            f"saliency needs a latent policy (SEMINet), got {type(net).__name__}; "
+            "the cnn baseline has no latent grid"
+        )
+    return net
+
+
+def first_layer_saliency(policy: nn.Module) -> Tensor:
+    """Σ|W| of the compressor's first layer per latent cell: `[n_s, h, w]` (or `[h, w]`).
+
+    Summed over hidden units and the D channels, normalised to max 1: how strongly each
+    grid cell of each frame feeds the policy at all.
+    """
+    net = _semi_net(policy)
+    w = net.compressor[0].weight.detach().abs()  # [H1, prod(in_shape)]
+    sal = w.sum(0).reshape(net.in_shape).sum(-3)  # drop D
+    return sal / sal.max().clamp_min(1e-12)
+
+
+def save_saliency_overlay(
+    policy: nn.Module, bev: Tensor, path: str | Path, *, alpha: float = 0.5
+) -> Path:
+    """PNG: the saliency map of each frame, upsampled and overlaid on a BEV `[3, H, W]`."""
+    sal = first_layer_saliency(policy)
+    sal = sal[None] if sal.ndim == 2 else sal  # [n_s, h, w]
+    if bev.ndim != 3 or bev.shape[0] != 3:
+        raise ValueError(f"bev must be [3, H, W], got {tuple(bev.shape)}")
+    img = bev.float() / 255 if bev.dtype == torch.uint8 else bev.float()
+    up = F.interpolate(sal[:, None], size=img.shape[-2:], mode="nearest")[:, 0]
+    fig = Figure(figsize=(2.2 * up.shape[0], 2.4))
+    axes = fig.subplots(1, up.shape[0], squeeze=False)
+    for t in range(up.shape[0]):
+        ax = axes[0, t]
+        _show(ax, img, f"frame t-{up.shape[0] - 1 - t}")
+        ax.imshow(up[t].numpy(), cmap="inferno", alpha=alpha, vmin=0, vmax=1)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    return path
