@@ -226,9 +226,13 @@ class DrivingEnv(gym.Env):
                     new = self.route[:k] + self._assign_lanes(roads, ego_lane[2])
                     self._set_route(new)
                 break
-        lane = self.route_lanes[self.route_k]
-        s, _ = lane.local_coordinates(self.ego.position)
-        if s > lane.length and self.route_k + 1 < len(self.route):
+        # Junction lanes need not touch: hand over to the next route lane as soon as it is the
+        # closer one (lane distance counts both lateral offset and overshoot of the lane ends).
+        pos = self.ego.position
+        while (
+            self.route_k + 1 < len(self.route)
+            and self.route_lanes[self.route_k + 1].distance(pos) < self.route_lanes[self.route_k].distance(pos)
+        ):
             self.route_k += 1
 
     def route_signals(self) -> tuple[float, float, float]:

@@ -1,0 +1,195 @@
+"""The scenario suite and the TorchRL env: registry, seeds, action mapping, specs, routes."""
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from semi_torchrl import TOWNS, eval_route_seeds, eval_towns, make_env, train_towns
+from semi_torchrl.driving_env import (
+    ACCEL_MAX,
+    BRAKE_MAX,
+    STEER_MAX,
+    DrivingEnv,
+    action_to_controls,
+    controls_to_action,
+)
+from semi_torchrl.towns import EVAL_SEED_BASE, check_collection_seed, get_town
+
+
+def test_registry_has_train_and_five_eval_towns_with_descriptions():
+    assert len(train_towns()) >= 1
+    assert len(eval_towns()) >= 5
+    for name, town in TOWNS.items():
+        assert town.name == name and town.description.strip()
+        assert isinstance(town.train, bool) and isinstance(town.eval, bool)
+    assert get_town("roundabout").train  # curves + junction traffic, like Town03
+
+
+def test_unknown_town_lists_valid_towns():
+    with pytest.raises(ValueError, match="roundabout") as e:
+        get_town("town03")
+    assert "town03" in str(e.value)
+    with pytest.raises(ValueError, match="valid towns"):
+        make_env("nowhere", seed=0)
+
+
+def test_eval_routes_are_fixed_and_refused_for_collection():
+    for town in eval_towns():
+        seeds = eval_route_seeds(town)
+        assert len(seeds) >= 10 and seeds == eval_route_seeds(town)
+        for s in seeds:
+            with pytest.raises(ValueError, match="reserved for evaluation"):
+                check_collection_seed(s)
+    assert check_collection_seed(0) == 0
+    with pytest.raises(ValueError, match="reserved"):
+        make_env("roundabout", seed=EVAL_SEED_BASE + 3, split="collect")
+    with pytest.raises(ValueError, match="evaluation route seed"):
+        make_env("roundabout", seed=5, split="eval")
+
+
+def test_action_mapping_and_inverse():
+    assert action_to_controls(np.array([1.0, 0.0, 0.0])) == (ACCEL_MAX, 0.0)
+    assert action_to_controls(np.array([0.0, 1.0, 0.0])) == (-BRAKE_MAX, 0.0)
+    acc, steer = action_to_controls(np.array([0.5, 0.25, -1.0]))
+    assert acc == pytest.approx(0.5 * ACCEL_MAX - 0.25 * BRAKE_MAX) and steer == pytest.approx(-STEER_MAX)
+    np.testing.assert_allclose(controls_to_action(2.0, STEER_MAX / 2), [2.0 / ACCEL_MAX, 0.0, 0.5])
+    np.testing.assert_allclose(controls_to_action(-4.0, 0.0), [0.0, 0.5, 0.0])
+    np.testing.assert_allclose(controls_to_action(100.0, -10.0), [1.0, 0.0, -1.0])  # clipped
+
+
+def test_out_of_range_actions_are_clipped_and_counted_nan_raises():
+    env = DrivingEnv("two_way", bev_size=32)
+    env.reset(seed=1)
+    obs, *_ = env.step([2.0, -1.0, 0.0])
+    assert env.num_clipped_actions == 1 and bool(obs["action_clipped"][0])
+    obs, *_ = env.step([0.5, 0.0, 0.0])
+    assert env.num_clipped_actions == 1 and not bool(obs["action_clipped"][0])
+    with pytest.raises(ValueError, match="finite"):
+        env.step([np.nan, 0.0, 0.0])
+    with pytest.raises(ValueError, match="3 entries"):
+        env.step([0.0, 0.0])
+
+
+def test_braking_never_drives_backwards():
+    env = DrivingEnv("two_way", bev_size=32)
+    obs, _ = env.reset(seed=2)
+    for _ in range(40):
+        obs, _, term, trunc, _ = env.step([0.0, 1.0, 0.0])
+        assert obs["speed"][0] >= 0.0
+    assert obs["speed"][0] == 0.0
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"bev_size": 8}, "bev size"),
+        ({"bev_size": 64.5}, "bev size"),
+        ({"policy_frequency": 4}, "multiple of"),
+        ({"policy_frequency": 0}, "positive int"),
+        ({"max_steps": 0}, "max_steps"),
+        ({"density": -1.0}, "density"),
+        ({"density": 2.0}, "hard-coded traffic"),
+        ({"meters_per_pixel": 0.0}, "meters_per_pixel"),
+    ],
+)
+def test_bad_options_raise_clear_errors(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        DrivingEnv("roundabout", **kwargs)
+
+
+@pytest.mark.parametrize("seed", [-1, 2**31, "3", 1.5])
+def test_bad_seeds_raise(seed):
+    with pytest.raises(ValueError, match="seed"):
+        make_env("roundabout", seed=seed)
+
+
+@pytest.mark.parametrize("town", sorted(TOWNS))
+def test_check_env_specs_and_route_for_every_town(town):
+    env = make_env(town, seed=7, bev_size=32, expert=True)
+    check_env_specs(env)
+    base = env.base_env._env
+    assert base.route and base.ego.lane_index[:2] in [r[:2] for r in base.route]
+    assert base.route_length > 20.0
+    td = env.rollout(15, break_when_any_done=False)
+    for key in ("collision", "speed", "route_heading_error", "route_lateral_offset", "route_progress"):
+        assert key in td.keys() and ("next", key) in td.keys(True)
+    assert td["next", "collision"].dtype == torch.bool
+    assert td["pixels"].dtype == torch.uint8 and td["pixels"].shape[-3:] == (3, 32, 32)
+
+
+@pytest.mark.parametrize("town", sorted(TOWNS))
+def test_expert_follows_the_route_in_every_town(town):
+    env = DrivingEnv(town, bev_size=32, expert=True, max_steps=60)
+    obs, _ = env.reset(seed=11)
+    p0 = float(obs["route_progress"][0])
+    for _ in range(60):
+        obs, _, term, trunc, _ = env.step(obs["expert_action"])
+        assert abs(obs["route_lateral_offset"][0]) < 3.0
+        if term or trunc:
+            break
+    assert not term, f"expert collided in {town}"
+    assert obs["route_progress"][0] > p0
+
+
+def test_same_seed_same_traffic_different_seed_differs():
+    def run(seed):
+        env = make_env("roundabout", seed=seed, bev_size=32)
+
+        def policy(td):
+            return td.set("action", torch.tensor([0.3, 0.0, 0.0]))
+
+        return env.rollout(10, policy, break_when_any_done=False)["next", "pixels"]
+
+    a, b, c = run(3), run(3), run(4)
+    assert torch.equal(a, b)
+    assert not torch.equal(a, c)
+
+
+def test_seeded_first_episode_is_reproduced_by_rollout_reset():
+    env = make_env("intersection", seed=EVAL_SEED_BASE, bev_size=32)
+    first = env.rollout(3, break_when_any_done=False)["pixels"][0]
+    again = make_env("intersection", seed=EVAL_SEED_BASE, bev_size=32).reset()["pixels"]
+    assert torch.equal(first, again)
+
+
+def test_episode_cap_truncates():
+    env = DrivingEnv("two_way", bev_size=32, max_steps=5, expert=True)
+    obs, _ = env.reset(seed=0)
+    for i in range(5):
+        obs, _, term, trunc, _ = env.step(obs["expert_action"])
+    assert trunc and not term and i == 4
+
+
+def test_traffic_density_option():
+    dense = DrivingEnv("highway", bev_size=32, density=1.0)
+    sparse = DrivingEnv("highway", bev_size=32, density=0.3)
+    dense.reset(seed=0)
+    sparse.reset(seed=0)
+    assert len(sparse.sim.road.vehicles) < len(dense.sim.road.vehicles)
+    thin = DrivingEnv("roundabout", bev_size=32, density=0.0)
+    thin.reset(seed=0)
+    assert len(thin.sim.road.vehicles) == 1  # only the ego
+
+
+@pytest.mark.slow
+def test_parallel_env_and_collector():
+    from functools import partial
+
+    from torchrl.collectors import Collector
+    from torchrl.envs import ParallelEnv
+
+    from semi_torchrl.expert import make_expert
+
+    penv = ParallelEnv(2, [partial(make_env, "roundabout", seed=s, bev_size=32, expert=True) for s in (0, 1)])
+    try:
+        td = penv.rollout(5, make_expert(penv), break_when_any_done=False)
+        assert td.batch_size == (2, 5)
+        assert not torch.equal(td["pixels"][0], td["pixels"][1])
+    finally:
+        penv.close()
+    env = make_env("roundabout", seed=0, bev_size=32, expert=True)
+    coll = Collector(env, make_expert(env), frames_per_batch=8, total_frames=16)
+    n = sum(b.numel() for b in coll)
+    coll.shutdown()
+    assert n == 16
