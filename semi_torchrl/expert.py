@@ -95,7 +95,7 @@ class ExpertDriver:
 
     def _steer(self, path: np.ndarray) -> float:
         ego = self.env.ego
-        ld = float(np.clip(0.8 * ego.speed + 4.0, 5.0, 20.0))
+        ld = float(np.clip(0.4 * ego.speed + 3.0, 3.5, 12.0))
         # Target chosen by arc length along the path, so it never jumps across a junction.
         arc = np.cumsum(np.linalg.norm(np.diff(path, axis=0, prepend=ego.position[None]), axis=1))
         idx = int(np.argmax(arc >= ld)) if (arc >= ld).any() else len(path) - 1

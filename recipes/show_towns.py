@@ -1,0 +1,52 @@
+"""Render what each town looks like to the policy: the expert drives, BEV frames are saved.
+
+    python recipes/show_towns.py out_dir=docs/images
+
+Writes ``<out_dir>/bev_<town>.png`` (five frames of one route, 4× nearest upscaling) and
+``<out_dir>/bev_confounded.png`` (the confounded variant: the brake light behind the ego).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+
+from semi_torchrl import TOWNS
+from semi_torchrl.driving_env import DrivingEnv
+
+
+def strip(town: str, *, seed: int = 0, frames: int = 5, every: int = 12, confounded: bool = False) -> np.ndarray:
+    env = DrivingEnv(town, expert=True, confounded=confounded)
+    obs, _ = env.reset(seed=seed)
+    shots = []
+    for i in range(frames * every):
+        if i % every == 0:
+            shots.append(obs["pixels"].transpose(1, 2, 0))
+        obs, _, term, trunc, _ = env.step(obs["expert_action"])
+        if term or trunc:
+            break
+    while len(shots) < frames:
+        shots.append(obs["pixels"].transpose(1, 2, 0))
+    pad = np.full((shots[0].shape[0], 2, 3), 255, np.uint8)
+    row = np.concatenate([x for s in shots for x in (s, pad)][:-1], axis=1)
+    return np.kron(row, np.ones((4, 4, 1), np.uint8))
+
+
+def main(argv: list[str]) -> None:
+    opts = dict(a.split("=", 1) for a in argv)
+    out = Path(opts.pop("out_dir", "docs/images"))
+    if opts:
+        raise SystemExit(f"unknown options {sorted(opts)}; allowed: out_dir")
+    out.mkdir(parents=True, exist_ok=True)
+    for town in TOWNS:
+        iio.imwrite(out / f"bev_{town}.png", strip(town))
+        print("wrote", out / f"bev_{town}.png")
+    iio.imwrite(out / "bev_confounded.png", strip("roundabout", confounded=True, every=6))
+    print("wrote", out / "bev_confounded.png")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
