@@ -10,22 +10,36 @@ as an uninterrupted one with the same seed (on the same machine / thread count).
 
 A non-finite loss stops training *before* the optimiser step, with a message naming the
 step and the last good checkpoint, which is left untouched.
+
+Monitoring (`semi_torchrl.train_monitor`): a tqdm bar, a TorchRL logger (CSV by default,
+under `out_dir/logs/<name>/scalars/`) and, when a held-out source is given, a validation
+loss every `val_every` steps on a fixed subset of it. Validation draws from no RNG of the
+loop, so it never changes the weights; its values go into the history entry of their step
+(`val_loss`, ...) and the checkpoint keeps the best/last summary under `"val"`.
 """
 
 from __future__ import annotations
 
-import json
-import os
-from dataclasses import asdict, dataclass, field, fields
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
 import torch
 from tensordict import TensorDictBase
 
+from semi_torchrl.checkpoint import (
+    as_config,
+    atomic_save,
+    check_compatible,
+    check_finite,
+    load_checkpoint,
+    load_weights,
+)
 from semi_torchrl.loss import SEMIBCLoss
 from semi_torchrl.policy import METHODS, make_policy
 from semi_torchrl.sequences import FrameSource, frames_view
+from semi_torchrl.train_monitor import TrainMonitor, make_logger, val_subset, val_summary
 from semi_torchrl.transforms import RandomDropoutTransform, SemanticMaskTransform
 from semi_torchrl.vqvae import VQVAE, VQVAEConfig
 
@@ -39,9 +53,6 @@ __all__ = [
     "make_mask_transform",
 ]
 
-# Keys that may change between a run and its resumption.
-_RESUMABLE = {"steps", "ckpt_every", "resume"}
-
 
 @dataclass
 class VQTrainConfig:
@@ -51,6 +62,9 @@ class VQTrainConfig:
     seed: int = 0
     ckpt_every: int = 500
     resume: bool = True
+    log_every: int = 50  # logger: windowed means every N steps
+    val_every: int = 500  # validation every N steps (and at the last), when a val buffer is given
+    val_size: int = 512  # held-out frames scored (a fixed subset)
     vqvae: dict = field(default_factory=dict)  # VQVAEConfig overrides
 
 
@@ -68,6 +82,9 @@ class PolicyTrainConfig:
     seed: int = 0
     ckpt_every: int = 500
     resume: bool = True
+    log_every: int = 50  # logger: windowed means every N steps
+    val_every: int = 250  # validation every N steps (and at the last), when a val source is given
+    val_size: int = 1024  # held-out sequences scored (a fixed subset)
     policy: dict = field(default_factory=dict)  # make_policy kwargs
 
     def __post_init__(self) -> None:
@@ -79,64 +96,23 @@ class SequenceSource(Protocol):
     def sample(self, batch_size: int) -> TensorDictBase: ...
 
 
-def _as_cfg(cls, cfg):
-    if isinstance(cfg, cls):
-        return cfg
-    if isinstance(cfg, dict):
-        unknown = set(cfg) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown {cls.__name__} keys: {sorted(unknown)}")
-        return cls(**cfg)
-    raise TypeError(f"cfg must be a {cls.__name__} or a dict, got {type(cfg).__name__}")
+class ValSource(Protocol):
+    """What validation needs of a `SequenceSampler`: its end frames and a gather."""
+
+    end_indices: torch.Tensor
+
+    def gather(self, end_idx: torch.Tensor) -> TensorDictBase: ...
 
 
-def _plain(x: Any) -> Any:
-    """JSON round trip: tuples -> lists, so stored and current configs compare equal."""
-    return json.loads(json.dumps(x))
+def _check_every(cfg) -> None:
+    for name in ("steps", "batch_size", "ckpt_every", "log_every", "val_every", "val_size"):
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "steps" else 1):
+            raise ValueError(f"{name} must be a positive int, got {v!r}")
 
 
-def _atomic_save(obj: dict, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def _load(path: Path, kind: str) -> dict:
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(ckpt, dict) or ckpt.get("kind") != kind:
-        got = ckpt.get("kind") if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise ValueError(f"{path} is not a {kind} checkpoint (kind={got!r})")
-    return ckpt
-
-
-def _check_compatible(path: Path, stored: dict, current: dict) -> None:
-    if stored.get("method") != current.get("method"):
-        raise ValueError(
-            f"checkpoint {path} was trained with method {stored.get('method')!r}, "
-            f"but the config asks for {current.get('method')!r}"
-        )
-    diff = sorted(
-        k for k in set(stored) | set(current)
-        if k not in _RESUMABLE and _plain(stored.get(k)) != _plain(current.get(k))
-    )
-    if diff:
-        raise ValueError(
-            f"checkpoint {path} has a different config for {diff}: "
-            + "; ".join(f"{k}: checkpoint {stored.get(k)!r} vs config {current.get(k)!r}" for k in diff)
-        )
-
-
-def _load_weights(module: torch.nn.Module, state: dict, path: Path) -> None:
-    try:
-        module.load_state_dict(state)
-    except RuntimeError as err:
-        raise ValueError(f"checkpoint {path} does not fit the model (wrong shapes?): {err}") from err
-
-
-def _check_finite(loss: torch.Tensor, step: int, ckpt: Path) -> None:
-    if not torch.isfinite(loss):
-        last = f"{ckpt} is the last good checkpoint" if ckpt.exists() else "no checkpoint was written"
-        raise FloatingPointError(f"non-finite loss {loss.item()} at step {step + 1}; stopping ({last})")
+def _due(step: int, every: int, last: int) -> bool:
+    return step % every == 0 or step == last
 
 
 def _record(out: dict, keys) -> dict:
@@ -144,15 +120,59 @@ def _record(out: dict, keys) -> dict:
 
 
 # ------------------------------------------------------------------------------- VQ-VAE
-def train_vqvae(buffer: FrameSource, cfg: VQTrainConfig | dict, out_dir: str | Path) -> VQVAE:
-    """Train a VQ-VAE on the `pixels` of a frame buffer; checkpoint at `out_dir/vqvae.pt`."""
-    cfg = _as_cfg(VQTrainConfig, cfg)
+_VQ_KEYS = ("loss", "recon_loss", "codebook_loss", "commitment_loss", "perplexity", "code_usage")
+
+
+@torch.no_grad()
+def _vqvae_val(model: VQVAE, pixels: torch.Tensor, chunk: int = 256) -> dict[str, float]:
+    """Held-out loss terms (frame-weighted means) and the code statistics of all val frames."""
+    was = model.training
+    model.eval()
+    sums: dict[str, float] = {"loss": 0.0, "recon_loss": 0.0}
+    counts = torch.zeros(model.cfg.num_codes)
+    for start in range(0, pixels.shape[0], chunk):
+        out = model(pixels[start : start + chunk])
+        n = out["codes"].shape[0]
+        for k in sums:
+            sums[k] += float(out[k]) * n
+        counts += torch.bincount(out["codes"].flatten(), minlength=model.cfg.num_codes).float()
+    model.train(was)
+    probs = counts / counts.sum()
+    rec = {f"val_{k}": v / pixels.shape[0] for k, v in sums.items()}
+    rec["val_perplexity"] = float(torch.exp(-(probs * torch.log(probs + 1e-10)).sum()))
+    rec["val_code_usage"] = float((probs > 0).float().mean())
+    return rec
+
+
+def train_vqvae(
+    buffer: FrameSource,
+    cfg: VQTrainConfig | dict,
+    out_dir: str | Path,
+    *,
+    val_buffer: FrameSource | None = None,
+    logger: str | Any | None = "csv",
+    progress: bool = True,
+) -> VQVAE:
+    """Train a VQ-VAE on the `pixels` of a frame buffer; checkpoint at `out_dir/vqvae.pt`.
+
+    `val_buffer` (held-out frames) adds `val_recon_loss`, `val_perplexity`, ... to the
+    history every `val_every` steps. `logger`: "csv", "tensorboard", "none"/None or a
+    TorchRL `Logger`.
+    """
+    cfg = as_config(VQTrainConfig, cfg)
+    _check_every(cfg)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = out_dir / "vqvae.pt"
     pixels = frames_view(buffer).get("pixels", default=None)
     if pixels is None or pixels.shape[0] == 0:
         raise ValueError("the buffer must hold at least one frame with a 'pixels' entry")
+    val_pixels = None
+    if val_buffer is not None:
+        vp = frames_view(val_buffer).get("pixels", default=None)
+        if vp is None or vp.shape[0] == 0:
+            raise ValueError("val_buffer must hold at least one frame with a 'pixels' entry")
+        val_pixels = vp[val_subset(vp.shape[0], cfg.val_size, cfg.seed + 3)].clone()
     torch.manual_seed(cfg.seed)
     model = VQVAE(VQVAEConfig(**cfg.vqvae)).train()
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
@@ -160,42 +180,49 @@ def train_vqvae(buffer: FrameSource, cfg: VQTrainConfig | dict, out_dir: str | P
     step, history = 0, []
     stored_cfg = asdict(cfg)
     if cfg.resume and ckpt_path.exists():
-        ck = _load(ckpt_path, "vqvae")
-        _check_compatible(ckpt_path, {**ck["config"], "method": "vqvae"}, {**stored_cfg, "method": "vqvae"})
-        _load_weights(model, ck["model"], ckpt_path)
+        ck = load_checkpoint(ckpt_path, "vqvae")
+        check_compatible(ckpt_path, {**ck["config"], "method": "vqvae"}, {**stored_cfg, "method": "vqvae"})
+        load_weights(model, ck["model"], ckpt_path)
         opt.load_state_dict(ck["optim"])
         gen.set_state(ck["rng"]["sample"])
         torch.set_rng_state(ck["rng"]["torch"])
         step, history = ck["step"], ck["history"]
 
     def save() -> None:
-        _atomic_save(
+        atomic_save(
             {"kind": "vqvae", "config": stored_cfg, "model_cfg": asdict(model.cfg), "step": step,
              "model": model.state_dict(), "optim": opt.state_dict(), "history": history,
+             "val": val_summary(history),
              "rng": {"sample": gen.get_state(), "torch": torch.get_rng_state()}},
             ckpt_path,
         )
 
-    keys = ("loss", "recon_loss", "codebook_loss", "commitment_loss", "perplexity", "code_usage")
-    while step < cfg.steps:
-        idx = torch.randint(0, pixels.shape[0], (cfg.batch_size,), generator=gen)
-        out = model(pixels[idx])
-        _check_finite(out["loss"], step, ckpt_path)
-        opt.zero_grad()
-        out["loss"].backward()
-        opt.step()
-        step += 1
-        history.append({"step": step, **_record(out, keys)})
-        if step % cfg.ckpt_every == 0 or step == cfg.steps:
-            save()
+    log = make_logger(logger, out_dir / "logs", "vqvae")
+    with TrainMonitor("vqvae", cfg.steps, step, progress=progress, logger=log,
+                      log_every=cfg.log_every) as mon:
+        while step < cfg.steps:
+            idx = torch.randint(0, pixels.shape[0], (cfg.batch_size,), generator=gen)
+            out = model(pixels[idx])
+            check_finite(out["loss"], step, ckpt_path)
+            opt.zero_grad()
+            out["loss"].backward()
+            opt.step()
+            step += 1
+            history.append({"step": step, **_record(out, _VQ_KEYS)})
+            mon.step(step, history[-1])
+            if val_pixels is not None and _due(step, cfg.val_every, cfg.steps):
+                history[-1].update(_vqvae_val(model, val_pixels))
+                mon.validation(step, {k: v for k, v in history[-1].items() if k.startswith("val_")})
+            if _due(step, cfg.ckpt_every, cfg.steps):
+                save()
     return model.eval()
 
 
 def load_vqvae(path: str | Path) -> VQVAE:
     path = Path(path)
-    ck = _load(path, "vqvae")
+    ck = load_checkpoint(path, "vqvae")
     model = VQVAE(VQVAEConfig(**ck["model_cfg"]))
-    _load_weights(model, ck["model"], path)
+    load_weights(model, ck["model"], path)
     return model.eval()
 
 
@@ -226,17 +253,52 @@ def _prepare(batch: TensorDictBase, method: str) -> TensorDictBase:
     return batch
 
 
+@torch.no_grad()
+def _policy_val(loss_mod: SEMIBCLoss, policy, val_source: ValSource, end_idx: torch.Tensor,
+                method: str, chunk: int = 256) -> dict[str, float]:
+    """Eq. 2 on held-out sequences, *unmasked* (what the policy sees when it drives).
+
+    Masked methods read `masked_latent`; here it is the plain latent, as at evaluation.
+    """
+    was = loss_mod.training
+    loss_mod.eval()
+    sums: dict[str, float] = defaultdict(float)
+    for start in range(0, end_idx.numel(), chunk):
+        batch = _prepare(val_source.gather(end_idx[start : start + chunk]), method)
+        if policy.obs_key not in batch.keys() and "latent" in batch.keys():
+            batch.set(policy.obs_key, batch.get("latent"))
+        out = loss_mod(batch)
+        n = batch.batch_size[0]
+        for k in _POLICY_KEYS:
+            sums[k] += float(out[k]) * n
+    loss_mod.train(was)
+    return {f"val_{k}": v / end_idx.numel() for k, v in sums.items()}
+
+
+_POLICY_KEYS = ("loss", "loss_throttle", "loss_brake", "loss_steer")
+
+
 def train_policy(
-    seq_source: SequenceSource, cfg: PolicyTrainConfig | dict, out_dir: str | Path
+    seq_source: SequenceSource,
+    cfg: PolicyTrainConfig | dict,
+    out_dir: str | Path,
+    *,
+    val_source: ValSource | None = None,
+    logger: str | Any | None = "csv",
+    progress: bool = True,
 ) -> tuple[torch.nn.Module, list[dict]]:
     """BC training for `cfg.method`; checkpoint at `out_dir/policy_<method>.pt`.
 
     `seq_source.sample(batch_size)` must return a batch like `SequenceSampler`'s
     (latent/codes sequences for latent methods, `pixels` with n_s=1 for `cnn`, plus
     `speed` and `action`). If it has a `generator` attribute it is replaced by a seeded one
-    so that resuming reproduces the batches.
+    so that resuming reproduces the batches. `val_source` (a `SequenceSampler` over
+    held-out episodes) adds `val_loss`, `val_loss_<head>` to the history every `val_every`
+    steps (`train_monitor.val_summary(history)` gives best/last). `logger`: "csv",
+    "tensorboard", "none"/None or a TorchRL `Logger`.
     """
-    cfg = _as_cfg(PolicyTrainConfig, cfg)
+    cfg = as_config(PolicyTrainConfig, cfg)
+    _check_every(cfg)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = out_dir / f"policy_{cfg.method}.pt"
@@ -249,12 +311,16 @@ def train_policy(
     sample_gen = torch.Generator().manual_seed(cfg.seed + 2)
     if hasattr(seq_source, "generator"):
         seq_source.generator = sample_gen
+    val_idx = None
+    if val_source is not None:
+        ends = torch.as_tensor(val_source.end_indices)
+        val_idx = ends[val_subset(ends.numel(), cfg.val_size, cfg.seed + 3)]
     step, history = 0, []
     stored_cfg = asdict(cfg)
     if cfg.resume and ckpt_path.exists():
-        ck = _load(ckpt_path, "policy")
-        _check_compatible(ckpt_path, ck["config"], stored_cfg)
-        _load_weights(policy, ck["model"], ckpt_path)
+        ck = load_checkpoint(ckpt_path, "policy")
+        check_compatible(ckpt_path, ck["config"], stored_cfg)
+        load_weights(policy, ck["model"], ckpt_path)
         opt.load_state_dict(ck["optim"])
         mask_gen.set_state(ck["rng"]["mask"])
         sample_gen.set_state(ck["rng"]["sample"])
@@ -262,38 +328,45 @@ def train_policy(
         step, history = ck["step"], ck["history"]
 
     def save() -> None:
-        _atomic_save(
+        atomic_save(
             {"kind": "policy", "config": stored_cfg, "step": step, "model": policy.state_dict(),
-             "optim": opt.state_dict(), "history": history,
+             "optim": opt.state_dict(), "history": history, "val": val_summary(history),
              "rng": {"mask": mask_gen.get_state(), "sample": sample_gen.get_state(),
                      "torch": torch.get_rng_state()}},
             ckpt_path,
         )
 
-    keys = ("loss", "loss_throttle", "loss_brake", "loss_steer")
-    while step < cfg.steps:
-        batch = _prepare(seq_source.sample(cfg.batch_size), cfg.method)
-        if mask is not None:
-            batch = mask(batch)
-        out = loss_mod(batch)
-        _check_finite(out["loss"], step, ckpt_path)
-        opt.zero_grad()
-        out["loss"].backward()
-        opt.step()
-        step += 1
-        history.append({"step": step, **_record(out, keys)})
-        if step % cfg.ckpt_every == 0 or step == cfg.steps:
-            save()
+    log = make_logger(logger, out_dir / "logs", f"policy_{cfg.method}")
+    with TrainMonitor(f"policy {cfg.method}", cfg.steps, step, progress=progress, logger=log,
+                      log_every=cfg.log_every) as mon:
+        while step < cfg.steps:
+            batch = _prepare(seq_source.sample(cfg.batch_size), cfg.method)
+            if mask is not None:
+                batch = mask(batch)
+            out = loss_mod(batch)
+            check_finite(out["loss"], step, ckpt_path)
+            opt.zero_grad()
+            out["loss"].backward()
+            opt.step()
+            step += 1
+            history.append({"step": step, **_record(out, _POLICY_KEYS)})
+            mon.step(step, history[-1])
+            if val_idx is not None and _due(step, cfg.val_every, cfg.steps):
+                rec = _policy_val(loss_mod, policy, val_source, val_idx, cfg.method)
+                history[-1].update(rec)
+                mon.validation(step, rec)
+            if _due(step, cfg.ckpt_every, cfg.steps):
+                save()
     return policy, history
 
 
 def load_policy(path: str | Path, expected_method: str | None = None) -> torch.nn.Module:
     """Rebuild a trained policy from its checkpoint (config + weights)."""
     path = Path(path)
-    ck = _load(path, "policy")
+    ck = load_checkpoint(path, "policy")
     method = ck["config"]["method"]
     if expected_method is not None and method != expected_method:
         raise ValueError(f"checkpoint {path} holds a {method!r} policy, expected {expected_method!r}")
     policy = make_policy(method, **ck["config"]["policy"])
-    _load_weights(policy, ck["model"], path)
+    load_weights(policy, ck["model"], path)
     return policy

@@ -135,3 +135,86 @@ def test_mismatched_checkpoints_fail_clearly(tmp_path):
         train_policy(sampler(), cfg("bc"), tmp_path)
     with pytest.raises(ValueError, match="single-frame"):
         train_policy(sampler("semi"), cfg("oreo"), tmp_path / "o")
+
+
+# ------------------------------------------------------------------ monitoring / validation
+def val_sampler(method="semi"):
+    """Held-out source: the last two episodes of the toy buffer."""
+    n_s = 1 if method in ("oreo", "cnn") else 4
+    keys = ("pixels",) if method == "cnn" else ("latent", "codes")
+    return SequenceSampler(buffer(), n_s, end_indices=torch.arange(20, 40), seq_keys=keys)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_validation_is_recorded_and_does_not_change_training(tmp_path, method):
+    plain, _ = train_policy(sampler(method), cfg(method), tmp_path / "a", logger=None)
+    with_val, hist = train_policy(sampler(method), cfg(method, val_every=4), tmp_path / "b",
+                                  val_source=val_sampler(method), logger=None)
+    assert same_weights(plain, with_val)
+    assert [h["step"] for h in hist if "val_loss" in h] == [4, 6]  # every 4 and the last
+    assert all(h["val_loss"] > 0 and "val_loss_steer" in h for h in hist if "val_loss" in h)
+    ck = torch.load(tmp_path / "b" / f"policy_{method}.pt", weights_only=True)
+    vals = [h["val_loss"] for h in hist if "val_loss" in h]
+    assert ck["val"]["last_val_loss"] == vals[-1] and ck["val"]["best_val_loss"] == min(vals)
+
+
+def test_validation_survives_resume(tmp_path):
+    kw = dict(val_source=val_sampler(), logger=None)
+    _, full = train_policy(sampler(), cfg(val_every=2), tmp_path / "a", **kw)
+    train_policy(sampler(), cfg(steps=4, val_every=2), tmp_path / "b", **kw)
+    _, resumed = train_policy(sampler(), cfg(val_every=2), tmp_path / "b", **kw)
+    assert resumed == full  # the val subset is fixed, so even the val numbers agree
+
+
+def test_validation_is_unmasked(tmp_path):
+    """Val loss is Eq. 2 on the plain (unmasked) latents, chunk-size independent."""
+    src = val_sampler()
+    from semi_torchrl.loss import SEMIBCLoss
+    from semi_torchrl.training import _policy_val
+
+    policy, _ = train_policy(sampler(), cfg(), tmp_path, logger=None)
+    idx = torch.arange(20, 40)
+    a = _policy_val(SEMIBCLoss(policy), policy, src, idx, "semi")
+    b = _policy_val(SEMIBCLoss(policy), policy, src, idx, "semi", chunk=3)
+    assert a["val_loss"] == pytest.approx(b["val_loss"], rel=1e-5)  # chunking is weighted
+    batch = src.gather(idx)
+    batch["masked_latent"] = batch["latent"]
+    with torch.no_grad():
+        ref = SEMIBCLoss(policy)(batch)["loss"]
+    assert a["val_loss"] == pytest.approx(float(ref), rel=1e-5)
+
+
+def test_csv_logger_writes_windowed_means(tmp_path):
+    _, hist = train_policy(sampler(), cfg(log_every=2, val_every=3), tmp_path,
+                           val_source=val_sampler(), progress=False)
+    scal = tmp_path / "logs" / "policy_semi" / "scalars"
+    rows = [line.split(",") for line in (scal / "train" / "loss.csv").read_text().split()]
+    assert [int(r[0]) for r in rows] == [2, 4, 6]
+    assert float(rows[0][1]) == pytest.approx((hist[0]["loss"] + hist[1]["loss"]) / 2)
+    val_rows = (scal / "val" / "loss.csv").read_text().split()
+    assert [int(r.split(",")[0]) for r in val_rows] == [3, 6]
+
+
+def test_logger_and_progress_options(tmp_path, capsys):
+    train_policy(sampler(), cfg(steps=2), tmp_path / "a", logger="none", progress=False)
+    assert not (tmp_path / "a" / "logs").exists()
+    assert "policy semi" not in capsys.readouterr().err
+    train_policy(sampler(), cfg(steps=2), tmp_path / "b", logger=None, progress=True)
+    assert "policy semi" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="unknown logger 'wandb'"):
+        train_policy(sampler(), cfg(steps=2), tmp_path / "c", logger="wandb")
+    with pytest.raises(ValueError, match="val_every must be a positive int"):
+        train_policy(sampler(), cfg(val_every=0), tmp_path / "d")
+
+
+def test_vqvae_validation_and_logs(tmp_path):
+    vq_cfg = dict(steps=4, batch_size=4, ckpt_every=2, log_every=2, val_every=2, vqvae=VQ)
+    frames = buffer()
+    train_vqvae(frames, vq_cfg, tmp_path, val_buffer=frames, progress=False)
+    ck = torch.load(tmp_path / "vqvae.pt", weights_only=True)
+    vals = [h for h in ck["history"] if "val_recon_loss" in h]
+    assert [h["step"] for h in vals] == [2, 4]
+    assert 1 <= vals[-1]["val_perplexity"] <= 8 and 0 < vals[-1]["val_code_usage"] <= 1
+    assert ck["val"]["last_val_step"] == 4
+    assert (tmp_path / "logs" / "vqvae" / "scalars" / "train" / "perplexity.csv").exists()
+    assert (tmp_path / "logs" / "vqvae" / "scalars" / "train" / "code_usage.csv").exists()

@@ -1,0 +1,83 @@
+"""Checkpoint plumbing of the training loops: atomic `weights_only` files, clear mismatch errors.
+
+Kept apart from `semi_torchrl.training` so the loops read as optimisation only. A checkpoint
+is a dict of plain data (state dicts, config dicts, RNG states, the history) with a
+`"kind"` tag, so loading it with `torch.load(weights_only=True)` is safe and a VQ-VAE file
+passed where a policy is expected fails with a message instead of a shape error.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+__all__ = ["RESUMABLE", "as_config", "atomic_save", "load_checkpoint", "check_compatible",
+           "load_weights", "check_finite"]
+
+import torch
+
+# Keys that may change between a run and its resumption (they do not change the weights).
+RESUMABLE = {"steps", "ckpt_every", "resume", "log_every", "val_every", "val_size"}
+
+
+def as_config(cls, cfg):
+    if isinstance(cfg, cls):
+        return cfg
+    if isinstance(cfg, dict):
+        unknown = set(cfg) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown {cls.__name__} keys: {sorted(unknown)}")
+        return cls(**cfg)
+    raise TypeError(f"cfg must be a {cls.__name__} or a dict, got {type(cfg).__name__}")
+
+
+def plain(x: Any) -> Any:
+    """JSON round trip: tuples -> lists, so stored and current configs compare equal."""
+    return json.loads(json.dumps(x))
+
+
+def atomic_save(obj: dict, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, kind: str) -> dict:
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(ckpt, dict) or ckpt.get("kind") != kind:
+        got = ckpt.get("kind") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise ValueError(f"{path} is not a {kind} checkpoint (kind={got!r})")
+    return ckpt
+
+
+def check_compatible(path: Path, stored: dict, current: dict) -> None:
+    if stored.get("method") != current.get("method"):
+        raise ValueError(
+            f"checkpoint {path} was trained with method {stored.get('method')!r}, "
+            f"but the config asks for {current.get('method')!r}"
+        )
+    diff = sorted(
+        k for k in set(stored) | set(current)
+        if k not in RESUMABLE and plain(stored.get(k)) != plain(current.get(k))
+    )
+    if diff:
+        raise ValueError(
+            f"checkpoint {path} has a different config for {diff}: "
+            + "; ".join(f"{k}: checkpoint {stored.get(k)!r} vs config {current.get(k)!r}" for k in diff)
+        )
+
+
+def load_weights(module: torch.nn.Module, state: dict, path: Path) -> None:
+    try:
+        module.load_state_dict(state)
+    except RuntimeError as err:
+        raise ValueError(f"checkpoint {path} does not fit the model (wrong shapes?): {err}") from err
+
+
+def check_finite(loss: torch.Tensor, step: int, ckpt: Path) -> None:
+    if not torch.isfinite(loss):
+        last = f"{ckpt} is the last good checkpoint" if ckpt.exists() else "no checkpoint was written"
+        raise FloatingPointError(f"non-finite loss {loss.item()} at step {step + 1}; stopping ({last})")

@@ -1,0 +1,131 @@
+"""What a training loop shows and records besides the weights: progress bar, logger, validation.
+
+Why a separate module: the loops in `semi_torchrl.training` stay about optimisation and
+exact resumption; everything here is observation only and draws from no RNG the loops use,
+so turning the bar, the logger or validation on or off never changes the trained weights.
+
+* Progress: a tqdm bar over the optimiser steps (starting at the resumed step), showing
+  the windowed training loss and the last validation loss. `progress=False` disables it.
+* Logger: a TorchRL logger (`CSVLogger` by default; `TensorboardLogger` when asked and
+  installed). Every `log_every` steps the *mean* of each recorded term over the window is
+  logged as `train/<term>` (means, not the last step's value: BC losses on 32-sample
+  batches are noisy). Validation is logged as `val/<term>`. After a resume, the steps
+  between the last checkpoint and the interruption are logged again (CSV rows are
+  appended; the later row of a step wins).
+* Validation: a fixed subset of held-out samples (chosen once by its own seeded generator),
+  scored in eval mode without gradients; the same subset every time, so the numbers are
+  comparable across steps and across a resume.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import torch
+from torchrl.record.loggers import CSVLogger, Logger
+
+__all__ = ["LOGGERS", "make_logger", "TrainMonitor", "val_subset", "val_summary"]
+
+LOGGERS = ("csv", "tensorboard", "none")
+
+
+def make_logger(kind: str | Logger | None, log_dir: str | Path, exp_name: str) -> Logger | None:
+    """A TorchRL logger writing under `log_dir/exp_name` (None or "none": no logger)."""
+    if kind is None or isinstance(kind, Logger):
+        return kind
+    if kind not in LOGGERS:
+        raise ValueError(f"unknown logger {kind!r}; valid loggers: {', '.join(LOGGERS)}")
+    if kind == "none":
+        return None
+    if kind == "csv":
+        return CSVLogger(exp_name=exp_name, log_dir=str(log_dir))
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        raise ValueError("logger 'tensorboard' needs the tensorboard package; use logger=csv") from None
+    from torchrl.record.loggers import TensorboardLogger
+
+    return TensorboardLogger(exp_name=exp_name, log_dir=str(log_dir))
+
+
+def val_subset(n: int, size: int, seed: int) -> torch.Tensor:
+    """Positions `[k]` (sorted) of a fixed validation subset of `min(n, size)` out of `n`."""
+    if n <= size:
+        return torch.arange(n)
+    g = torch.Generator().manual_seed(seed)
+    return torch.randperm(n, generator=g)[:size].sort().values
+
+
+def val_summary(history: Iterable[dict]) -> dict[str, float | int] | None:
+    """Best and last validation loss of a history (entries with a `val_loss`), else None."""
+    vals = [(h["step"], h["val_loss"]) for h in history if "val_loss" in h]
+    if not vals:
+        return None
+    best_step, best = min(vals, key=lambda sv: sv[1])
+    return {"best_val_loss": best, "best_val_step": best_step,
+            "last_val_loss": vals[-1][1], "last_val_step": vals[-1][0]}
+
+
+class TrainMonitor:
+    """Progress bar + windowed-mean logging for one loop; `close()` (or `with`) when done."""
+
+    def __init__(
+        self,
+        desc: str,
+        total: int,
+        start: int,
+        *,
+        progress: bool = True,
+        logger: Logger | None = None,
+        log_every: int = 50,
+    ) -> None:
+        from tqdm.auto import tqdm
+
+        if isinstance(log_every, bool) or not isinstance(log_every, int) or log_every < 1:
+            raise ValueError(f"log_every must be an int >= 1, got {log_every!r}")
+        self.logger, self.log_every = logger, log_every
+        self.bar = tqdm(total=total, initial=start, desc=desc, unit="step", disable=not progress,
+                        dynamic_ncols=True, mininterval=1.0)
+        self._sums: dict[str, float] = defaultdict(float)
+        self._count = 0
+        self._postfix: dict[str, str] = {}
+
+    def step(self, step: int, record: dict[str, Any]) -> None:
+        """One finished optimiser step with its recorded scalars (`record["step"]` ignored)."""
+        for k, v in record.items():
+            if k != "step":
+                self._sums[k] += float(v)
+        self._count += 1
+        self.bar.update(1)
+        if step % self.log_every == 0:
+            means = {k: s / self._count for k, s in self._sums.items()}
+            if self.logger is not None:
+                for k, v in means.items():
+                    if math.isfinite(v):
+                        self.logger.log_scalar(f"train/{k}", v, step=step)
+            self._postfix["loss"] = f"{means.get('loss', math.nan):.4g}"
+            self.bar.set_postfix(self._postfix, refresh=False)
+            self._sums.clear()
+            self._count = 0
+
+    def validation(self, step: int, record: dict[str, float]) -> None:
+        """Validation scalars of `step` (keys like `val_loss`), logged as `val/<term>`."""
+        if self.logger is not None:
+            for k, v in record.items():
+                self.logger.log_scalar("val/" + k.removeprefix("val_"), float(v), step=step)
+        if "val_loss" in record:
+            self._postfix["val"] = f"{record['val_loss']:.4g}"
+            self.bar.set_postfix(self._postfix, refresh=False)
+
+    def close(self) -> None:
+        self.bar.close()
+
+    def __enter__(self) -> TrainMonitor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
