@@ -1,0 +1,155 @@
+"""Evaluate policy checkpoints (plus expert / zero-action rows) on the town suite → Table 2.
+
+    python recipes/evaluate.py checkpoints=[runs/semi/policy_semi.pt,runs/cnn/policy_cnn.pt] \
+        vqvae=runs/vqvae/vqvae.pt towns=[roundabout,highway] num_routes=10 expert=true \
+        zero=true out_dir=runs/eval
+
+Writes into ``out_dir``: ``routes.jsonl`` (one line per finished route; a re-run resumes),
+``report.md`` / ``results.json`` / ``<metric>.png`` (``write_report``) and
+``videos/<label>_<town>.gif`` (route 0 of the first checkpoint, or of the first row).
+Each policy checkpoint carries its method, policy config and training seed; the VQ-VAE is a
+separate checkpoint (``train_vqvae``'s ``vqvae.pt``), passed as ``vqvae=``. Checkpoints of
+one method with different training seeds pool into one row (the seed dimension of the CIs).
+Hydra neither changes directory nor writes an output folder: relative paths are the cwd's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import hydra
+import torch
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from semi_torchrl.evaluation import LATENT_METHODS, evaluate_policy, record_video
+from semi_torchrl.report import write_report
+from semi_torchrl.towns import eval_route_seeds, eval_towns
+from semi_torchrl.training import load_policy, load_vqvae
+
+
+@dataclass
+class Row:
+    """One policy to evaluate: its row label, method, module, VQ-VAE, training seed, BEV size."""
+
+    label: str
+    method: str
+    policy: Any
+    vqvae: Any
+    seed: int
+    bev_size: int | None
+
+
+def _as_list(x: Any) -> list:
+    if x is None:
+        return []
+    if isinstance(x, (list, tuple, ListConfig)):
+        return list(x)
+    return [x]
+
+
+def _bev_size(policy: Any, method: str, vqvae: Any) -> int | None:
+    """The BEV size the policy was trained on, read off its input layer."""
+    net = getattr(policy, "module", policy)
+    if method == "cnn":
+        return int(net.image_size[0])
+    if method in LATENT_METHODS:
+        return int(net.in_shape[-1]) * int(vqvae.downsample)
+    return None
+
+
+def load_rows(cfg: DictConfig) -> list[Row]:
+    """Policy rows from the checkpoints (method, seed and config from each file)."""
+    ckpts = [str(c) for c in _as_list(cfg.checkpoints)]
+    labels = _as_list(cfg.labels)
+    vq_paths = _as_list(cfg.vqvae)
+    if labels and len(labels) != len(ckpts):
+        raise ValueError(f"labels has {len(labels)} entries for {len(ckpts)} checkpoints")
+    if len(vq_paths) > 1 and len(vq_paths) != len(ckpts):
+        raise ValueError(f"vqvae lists {len(vq_paths)} paths for {len(ckpts)} checkpoints")
+    cache: dict[str, Any] = {}
+    rows: list[Row] = []
+    for k, path in enumerate(ckpts):
+        meta = torch.load(path, map_location="cpu", weights_only=True)["config"]
+        method, seed = meta["method"], int(meta["seed"])
+        policy = load_policy(path)
+        vq = None
+        if method in LATENT_METHODS:
+            if not vq_paths:
+                raise ValueError(f"{path} is a {method!r} policy: pass vqvae=<vqvae.pt>")
+            vp = str(vq_paths[k] if len(vq_paths) > 1 else vq_paths[0])
+            vq = cache.setdefault(vp, load_vqvae(vp))
+        label = str(labels[k]) if labels else method
+        bev = cfg.bev_size if cfg.bev_size is not None else _bev_size(policy, method, vq)
+        rows.append(Row(label, method, policy, vq, seed, bev))
+    seen: dict[tuple[str, int], str] = {}
+    for r, path in zip(rows, ckpts, strict=True):
+        if (r.label, r.seed) in seen:
+            raise ValueError(f"{path} and {seen[r.label, r.seed]} are both {r.label!r} with training "
+                             f"seed {r.seed}: give them different labels=[...]")
+        seen[r.label, r.seed] = path
+    if cfg.expert:
+        rows.append(Row("expert", "expert", None, None, 0, cfg.bev_size))
+    if cfg.zero:
+        rows.append(Row("zero", "zero", None, None, 0, cfg.bev_size))
+    if not rows:
+        raise ValueError("nothing to evaluate: give checkpoints=[...] and/or expert=true / zero=true")
+    return rows
+
+
+def _env_options(cfg: DictConfig, row: Row) -> dict:
+    opts = {"confounded": bool(cfg.confounded), "density": float(cfg.density),
+            **OmegaConf.to_container(cfg.env_options, resolve=True)}
+    if row.bev_size is not None:
+        opts["bev_size"] = int(row.bev_size)
+    return opts
+
+
+def run(cfg: DictConfig) -> dict[str, Path]:
+    """Evaluate every row, write the report and videos; returns ``write_report``'s paths."""
+    torch.set_num_threads(int(cfg.threads))
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    towns = [str(t) for t in _as_list(cfg.towns)] or eval_towns()
+    rows = load_rows(cfg)
+    jsonl = out / "routes.jsonl"
+    results = []
+    for row in rows:
+        print(f"[evaluate] {row.label} (method {row.method}, seed {row.seed}) on {towns}", flush=True)
+        results += evaluate_policy(
+            row.policy, method=row.method, towns=towns, num_routes=int(cfg.num_routes),
+            max_steps=cfg.max_steps, vqvae=row.vqvae, seeds=(row.seed,), label=row.label,
+            env_options=_env_options(cfg, row), jsonl_path=jsonl, parallel=bool(cfg.parallel),
+            num_workers=int(cfg.num_workers), retry_failed=bool(cfg.retry_failed),
+        )
+    failed = [r for r in results if r.failed]
+    notes = (
+        f"checkpoints: {list(_as_list(cfg.checkpoints))}; vqvae: {cfg.vqvae}; towns: {towns}; "
+        f"num_routes: {cfg.num_routes}; max_steps: {cfg.max_steps or 'town default'}; "
+        f"confounded: {cfg.confounded}; density: {cfg.density}; failed routes: {len(failed)}"
+    )
+    paths = write_report(results, out, title=str(cfg.title), notes=notes)
+    if cfg.video:
+        row = rows[0]
+        vmax = cfg.video_max_steps if cfg.video_max_steps is not None else cfg.max_steps
+        for town in towns:
+            dest = out / "videos" / f"{row.label}_{town}.gif"
+            try:
+                record_video(row.policy, town, eval_route_seeds(town, 1)[0], dest, method=row.method,
+                             vqvae=row.vqvae, max_steps=vmax, env_options=_env_options(cfg, row))
+            except Exception as err:  # noqa: BLE001  (a video is a diagnostic, not a result)
+                print(f"[evaluate] no video for {town}: {type(err).__name__}: {err}", flush=True)
+    print(paths["markdown"].read_text(encoding="utf-8"))
+    for r in failed:
+        print(f"[evaluate] FAILED {r.method} {r.town} route {r.route} seed {r.seed}: {r.reason}")
+    return paths
+
+
+@hydra.main(version_base=None, config_path="configs/evaluate", config_name="default")
+def main(cfg: DictConfig) -> None:
+    run(cfg)
+
+
+if __name__ == "__main__":
+    main()
