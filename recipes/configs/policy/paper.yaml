@@ -1,0 +1,12 @@
+# Table 1 literally: lr 1e-7, batch 32, 4 masks, mask prob 0.6 (n_s 4, D 16, K 128 elsewhere).
+defaults:
+  - default
+  - _self_
+train:
+  steps: 100000
+  lr: 1.0e-7
+  batch_size: 32
+  num_masks: 4
+  mask_prob: 0.6
+  ckpt_every: 2000
+  val_every: 2000

@@ -1,0 +1,14 @@
+# @package _global_
+# Paper scale: 100k frames, Table 1 hyper-parameters, 10 routes per town, 2500-frame cap.
+defaults:
+  - default
+  - override /vqvae: paper
+  - override /policy: paper
+  - _self_
+
+out_dir: runs/semi_bc_paper
+collect:
+  frames: 100000
+eval:
+  num_routes: 10
+  max_steps: 2500

@@ -1,0 +1,239 @@
+"""The main job (``recipes/semi_bc.py``): collect → VQ-VAE → encode → policy → evaluate → report.
+
+One output directory per run::
+
+    <out_dir>/
+      config.yaml     the resolved config of the last invocation
+      stages.jsonl    stage log: start / done / reused / failed, with wall times
+      stages/         one marker per finished stage (config + result)
+      timings.md      this invocation's stage times
+      dataset/        demonstrations (unless dataset_dir= reuses another one)
+      vqvae/          vqvae.pt, reconstructions.png, logs/
+      latents/        the dataset encoded once by the VQ-VAE (memmap)
+      policy/         policy_<method>.pt, masked_reconstructions.png, saliency.png, logs/
+      eval/           routes.jsonl (one line per finished route; a re-run resumes)
+      report/         report.md, results.json, <metric>.png, <method>_<town>.gif
+
+Stage reuse and restarts are `semi_torchrl.stages.Stages`. Each stage's config is its own
+settings *plus those of every stage it depends on*, so changing, say, the VQ-VAE settings of
+a finished run is reported against the VQ-VAE stage and everything after it. All stage
+configs are checked before anything runs, so a mismatch fails at once, not after an hour.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from semi_torchrl import dataset as ds
+from semi_torchrl.evaluation import evaluate_policy, record_video
+from semi_torchrl.pipeline import (
+    check_method,
+    encode_cached,
+    open_dataset,
+    run_train_policy,
+    run_train_vqvae,
+    vqvae_train_config,
+)
+from semi_torchrl.recipe_config import ConfigError, to_plain
+from semi_torchrl.report import load_results, write_report
+from semi_torchrl.stages import Stages
+from semi_torchrl.towns import eval_route_seeds, eval_towns, get_town
+from semi_torchrl.training import load_policy, load_vqvae
+
+__all__ = ["stage_configs", "run_semi_bc", "summarize"]
+
+
+def _towns(node: Any) -> list[str]:
+    towns = list(to_plain(node) or []) or eval_towns()
+    for t in towns:
+        try:
+            get_town(t)
+        except ValueError as err:
+            raise ConfigError(f"eval.towns: {err}") from None
+    return towns
+
+
+def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
+    """The config each stage depends on (its own keys + its upstream stages'), in order."""
+    method = check_method(str(cfg.method))
+    data = {"dataset_dir": str(Path(cfg.dataset_dir).resolve()) if cfg.dataset_dir else None}
+    if cfg.dataset_dir is None:
+        data["collect"] = to_plain(cfg.collect) | {"bev_size": cfg.bev_size}
+    split = {**data, "val_fraction": cfg.data.val_fraction}
+    vq = {**split, "seed": cfg.seed, "vqvae": to_plain(cfg.vqvae)}
+    pol = {**(split if method == "cnn" else vq), "method": method, "n_s": cfg.n_s,
+           "undersample": to_plain(cfg.data.undersample), "policy": to_plain(cfg.policy)}
+    ev = {**pol, "eval": to_plain(cfg.eval) | {"towns": _towns(cfg.eval.towns)}}
+    out = {"collect": data}
+    if method != "cnn":
+        out |= {"vqvae": vq, "encode": vq}
+    return out | {"policy": pol, "evaluate": ev, "report": {**ev, "report": to_plain(cfg.report)}}
+
+
+def _collect(cfg: DictConfig, out: Path) -> dict[str, Any]:
+    if cfg.dataset_dir:
+        _, info, frames = open_dataset(cfg.dataset_dir)
+        path = Path(cfg.dataset_dir)
+    else:
+        c = cfg.collect
+        env_options = {"bev_size": int(cfg.bev_size), **to_plain(c.env_options)}
+        try:
+            ds.collect(out / "dataset", towns=list(c.towns), frames=int(c.frames), seed=int(c.seed),
+                       num_workers=int(c.num_workers), env_options=env_options,
+                       noise=float(c.noise), progress=bool(cfg.progress))
+        except ValueError as err:
+            if "different config" in str(err) or "not a dataset" in str(err):
+                raise ConfigError(f"collect: {err}") from None
+            raise
+        path = out / "dataset"
+        _, info, frames = open_dataset(path)
+    return {"dataset_dir": str(path), "frames": info.frames, "episodes": info.episodes,
+            "bev_size": int(frames.get("pixels").shape[-1])}
+
+
+def summarize(results: list) -> dict[str, dict[str, float]]:
+    """Per method: mean timesteps / completion / collision rate over its finished routes."""
+    out: dict[str, dict[str, float]] = {}
+    for method in dict.fromkeys(r.method for r in results):
+        ok = [r for r in results if r.method == method and not r.failed]
+
+        def mean(xs: list[float]) -> float:
+            xs = [x for x in xs if x is not None and math.isfinite(x)]
+            return sum(xs) / len(xs) if xs else math.nan
+
+        out[method] = {
+            "routes": len(ok),
+            "failed": sum(r.method == method and r.failed for r in results),
+            "timesteps": mean([r.timesteps for r in ok]),
+            "completion": mean([r.completion for r in ok]),
+            "collision_rate": mean([r.collision_rate for r in ok]),
+            "collided_routes": sum(r.collided for r in ok),
+            "avg_speed_kmh": mean([r.avg_speed_kmh for r in ok]),
+        }
+        out[method] = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                       for k, v in out[method].items()}
+    return out
+
+
+def _rows(cfg: DictConfig, policy_ckpt: str, vqvae_path: str | None) -> list[tuple[str, Any]]:
+    rows: list[tuple[str, Any]] = [(str(cfg.method), load_policy(policy_ckpt, str(cfg.method)))]
+    if cfg.eval.expert:
+        rows.append(("expert", None))
+    if cfg.eval.zero:
+        rows.append(("zero", None))
+    return rows
+
+
+def _env_options(cfg: DictConfig, bev_size: int) -> dict[str, Any]:
+    return {"bev_size": bev_size, **to_plain(cfg.eval.env_options)}
+
+
+def _evaluate(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
+    vqvae_path = res.get("vqvae", {}).get("checkpoint")
+    vqvae = load_vqvae(vqvae_path) if vqvae_path else None
+    e = cfg.eval
+    results = []
+    for method, policy in _rows(cfg, res["policy"]["checkpoint"], vqvae_path):
+        print(f"[evaluate] {method} on {_towns(e.towns)}, {e.num_routes} route(s) each", flush=True)
+        results += evaluate_policy(
+            policy, method=method, towns=_towns(e.towns), num_routes=int(e.num_routes),
+            max_steps=e.max_steps, vqvae=vqvae, seeds=(int(cfg.seed),),
+            env_options=_env_options(cfg, res["collect"]["bev_size"]),
+            jsonl_path=out / "eval" / "routes.jsonl", parallel=bool(e.parallel),
+            num_workers=int(e.num_workers),
+        )
+    return {"routes_jsonl": str(out / "eval" / "routes.jsonl"), "summary": summarize(results)}
+
+
+def _notes(cfg: DictConfig, res: dict[str, Any]) -> str:
+    c, p, s = res["collect"], res["policy"], res["evaluate"]["summary"]
+    lines = [
+        f"Run `{cfg.out_dir}` (method `{cfg.method}`, n_s {cfg.n_s}, seed {cfg.seed}). Dataset "
+        f"`{c['dataset_dir']}`: {c['frames']} frames, {c['episodes']} episodes; "
+        f"{p['split']['val_episodes']} held out for validation; {p['end_frames']} training end "
+        f"frames ({'undersampled' if cfg.data.undersample else 'no undersampling'}). Policy: {p['steps']} steps, last train loss "
+        f"{p['last_train_loss']:.4f}" + (
+            f", val loss best {p['val']['best_val_loss']:.4f} (step {p['val']['best_val_step']}), "
+            f"last {p['val']['last_val_loss']:.4f}." if p.get("val") else "."),
+    ]
+    if "vqvae" in res and res["vqvae"].get("val"):
+        v = res["vqvae"]
+        lines.append(f"VQ-VAE: {v['steps']} steps, last val recon loss "
+                     f"{v['val']['last_val_loss']:.5f}; last train perplexity "
+                     f"{v['last'].get('perplexity', float('nan')):.1f}.")
+    lines += ["", "Average timesteps (frames before the first collision; mean over routes):", ""]
+    lines += [f"- {m}: {v['timesteps']:.1f} (completion {v['completion'] or 0:.1f} %, "
+              f"{v['collided_routes']}/{v['routes']} routes collided, {v['failed']} failed)"
+              for m, v in s.items() if v["timesteps"] is not None]
+    return "\n".join(lines)
+
+
+def _report(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
+    rep = out / "report"
+    results = load_results(res["evaluate"]["routes_jsonl"])
+    paths = write_report(results, rep, title=str(cfg.report.title), notes=_notes(cfg, res))
+    videos = {}
+    if cfg.report.video:
+        vqvae_path = res.get("vqvae", {}).get("checkpoint")
+        vqvae = load_vqvae(vqvae_path) if vqvae_path else None
+        policy = load_policy(res["policy"]["checkpoint"], str(cfg.method))
+        cap = cfg.report.video_max_steps or cfg.eval.max_steps
+        for town in _towns(cfg.eval.towns):
+            dest = rep / f"{cfg.method}_{town}.gif"
+            record_video(policy, town, eval_route_seeds(town, 1)[0], dest, method=str(cfg.method),
+                         vqvae=vqvae, max_steps=cap,
+                         env_options=_env_options(cfg, res["collect"]["bev_size"]))
+            videos[town] = str(dest)
+    return {"markdown": str(paths["markdown"]), "json": str(paths["json"]), "videos": videos}
+
+
+def run_semi_bc(cfg: DictConfig) -> dict[str, Any]:
+    """Run (or resume) every stage of the main job; returns the stage results."""
+    out = Path(cfg.out_dir)
+    configs = stage_configs(cfg)
+    stages = Stages(out)
+    for name, sc in configs.items():  # fail fast on a finished stage with other settings
+        stages.check(name, sc)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / ".config.yaml.tmp"
+    tmp.write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    os.replace(tmp, out / "config.yaml")
+    torch.set_num_threads(int(cfg.threads))
+    log, prog = str(cfg.logger), bool(cfg.progress)
+    res: dict[str, Any] = {}
+    res["collect"] = stages.run("collect", lambda: _collect(cfg, out), config=configs["collect"])
+    data_dir = res["collect"]["dataset_dir"]
+    vqvae_path = None
+    if "vqvae" in configs:
+        vq_cfg = vqvae_train_config(cfg.vqvae, int(cfg.seed))
+        res["vqvae"] = stages.run("vqvae", lambda: run_train_vqvae(
+            data_dir, out / "vqvae", vq_cfg, val_fraction=float(cfg.data.val_fraction),
+            logger=log, progress=prog), config=configs["vqvae"])
+        vqvae_path = res["vqvae"]["checkpoint"]
+
+        def encode() -> dict[str, Any]:
+            lat = encode_cached(data_dir, vqvae_path, out / "latents")
+            return {"latents": str(out / "latents"), "frames": int(lat.shape[0])}
+
+        res["encode"] = stages.run("encode", encode, config=configs["encode"])
+    res["policy"] = stages.run("policy", lambda: run_train_policy(
+        data_dir, out / "policy", cfg.policy, method=str(cfg.method), n_s=int(cfg.n_s),
+        seed=int(cfg.seed), vqvae_path=vqvae_path, val_fraction=float(cfg.data.val_fraction),
+        undersample=to_plain(cfg.data.undersample), latents_dir=out / "latents", logger=log,
+        progress=prog), config=configs["policy"])
+    torch.set_num_threads(int(cfg.eval.threads))
+    res["evaluate"] = stages.run("evaluate", lambda: _evaluate(cfg, out, res), config=configs["evaluate"])
+    res["report"] = stages.run("report", lambda: _report(cfg, out, res), config=configs["report"])
+    table = stages.timing_table()
+    (out / "timings.md").write_text(f"# Stage timings ({out})\n\n{table}\n")
+    print("\n" + table)
+    for m, v in res["evaluate"]["summary"].items():
+        print(f"[result] {m}: average timesteps {v['timesteps']}, completion {v['completion']}")
+    print(f"\nReport: {res['report']['markdown']}")
+    return res

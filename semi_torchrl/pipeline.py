@@ -1,0 +1,318 @@
+"""Building blocks of the recipes: dataset → VQ-VAE → cached latents → BC policy (+ figures).
+
+Why here and not in the recipes: ``recipes/train_vqvae.py``, ``recipes/train_policy.py`` and
+the main job ``recipes/semi_bc.py`` do the same steps with different presets, so the steps
+live in the library once and the recipes only parse a config and call them.
+
+Data handling decisions:
+
+* Held-out episodes: the last ``val_fraction`` of the episodes (at least one when there
+  are two or more) are for validation only, for the VQ-VAE and the policy. Episodes are
+  stored contiguously in order, so the split is one row boundary and the training frames
+  are a view of the memmap, never a copy.
+* Rare-event undersampling (§3.3) picks which *end frames* the BC sampler draws: the
+  dataset's ``undersample_indices`` restricted to the training episodes. Every frame is a
+  valid end frame (``semi_torchrl.sequences`` pads episode starts), so the restriction is
+  to the training rows only. Validation uses every held-out frame: it measures the
+  distribution the policy will drive in, not the rebalanced one.
+* Latents are encoded once (``encode_frames_once``) into ``<out>/latents`` and reused while
+  the VQ-VAE checkpoint and the dataset are unchanged (``latents/cache.json`` holds their
+  fingerprints). Encoding writes into a temporary folder renamed at the end, so an
+  interrupted encode is redone, never half-reused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from matplotlib.figure import Figure
+from tensordict import TensorDict, TensorDictBase
+
+from semi_torchrl import dataset as ds
+from semi_torchrl.figures import save_masked_reconstructions, save_saliency_overlay
+from semi_torchrl.policy import METHODS
+from semi_torchrl.recipe_config import ConfigError, to_dataclass, to_plain
+from semi_torchrl.sequences import SequenceSampler, encode_frames_once, frames_view
+from semi_torchrl.train_monitor import val_summary
+from semi_torchrl.training import (
+    PolicyTrainConfig,
+    VQTrainConfig,
+    load_policy,
+    load_vqvae,
+    train_policy,
+    train_vqvae,
+)
+from semi_torchrl.vqvae import VQVAE, VQVAEConfig
+
+__all__ = [
+    "Split",
+    "open_dataset",
+    "split_episodes",
+    "end_frames",
+    "make_sampler",
+    "check_method",
+    "vqvae_train_config",
+    "policy_train_config",
+    "run_train_vqvae",
+    "encode_cached",
+    "run_train_policy",
+    "save_reconstructions",
+]
+
+SINGLE_FRAME = ("cnn", "oreo")
+
+
+def check_method(method: str) -> str:
+    if method not in METHODS:
+        raise ConfigError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
+    return method
+
+
+def open_dataset(path: str | os.PathLike) -> tuple[Any, Any, TensorDictBase]:
+    """``(buffer, info, frames)`` of a dataset directory; a bad path is a ConfigError."""
+    try:
+        rb, info = ds.load_dataset(path)
+    except ValueError as err:
+        raise ConfigError(f"dataset_dir: {err}") from None
+    if info.frames == 0:
+        raise ConfigError(f"dataset_dir: {path} holds no frames yet")
+    return rb, info, frames_view(rb)
+
+
+# ------------------------------------------------------------------------------ split
+@dataclass(frozen=True)
+class Split:
+    """Rows ``[0, boundary)`` are training episodes, ``[boundary, n)`` held-out ones."""
+
+    boundary: int
+    n: int
+    train_episodes: int
+    val_episodes: int
+
+    @property
+    def val_rows(self) -> torch.Tensor:
+        return torch.arange(self.boundary, self.n)
+
+    def to_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+
+def split_episodes(frames: TensorDictBase, val_fraction: float) -> Split:
+    """Hold out the last ``val_fraction`` of the episodes (≥ 1 of them if there are ≥ 2)."""
+    if not 0.0 <= float(val_fraction) < 1.0:
+        raise ConfigError(f"val_fraction must be in [0, 1), got {val_fraction!r}")
+    ep = torch.as_tensor(frames.get("episode")).reshape(-1)
+    uniq, counts = torch.unique_consecutive(ep, return_counts=True)
+    n_ep = uniq.numel()
+    n_val = 0
+    if val_fraction > 0 and n_ep >= 2:
+        n_val = min(max(1, round(val_fraction * n_ep)), n_ep - 1)
+    boundary = int(counts[: n_ep - n_val].sum())
+    return Split(boundary, int(ep.numel()), n_ep - n_val, n_val)
+
+
+def end_frames(frames: TensorDictBase, split: Split, undersample: dict | None) -> torch.Tensor:
+    """Training end frames: ``undersample_indices`` (§3.3) restricted to training rows."""
+    rows = torch.arange(split.boundary)
+    if not undersample:
+        return rows
+    fn = getattr(ds, "undersample_indices", None)
+    if fn is None:
+        raise ConfigError("data.undersample is set, but semi_torchrl.dataset has no "
+                          "undersample_indices; set data.undersample=null")
+    try:
+        idx = torch.as_tensor(fn(frames, **undersample)).long().reshape(-1)
+    except TypeError as err:
+        raise ConfigError(f"data.undersample: {err}") from None
+    idx = idx[idx < split.boundary]
+    if idx.numel() == 0:
+        raise ConfigError("undersampling kept no training frame; loosen data.undersample")
+    return idx
+
+
+def make_sampler(frames: TensorDictBase, method: str, n_s: int, ends: torch.Tensor) -> SequenceSampler:
+    """The BC batch source of ``method``: pixels (cnn) or latents, n_s=1 for single-frame."""
+    keys = ("pixels",) if method == "cnn" else ("latent", "codes")
+    return SequenceSampler(frames, 1 if method in SINGLE_FRAME else n_s, end_indices=ends, seq_keys=keys)
+
+
+# ------------------------------------------------------------------------------ configs
+def vqvae_train_config(node: Any, seed: int) -> VQTrainConfig:
+    """``VQTrainConfig`` from a ``vqvae`` section ``{model: VQVAEConfig, train: ...}``."""
+    node = to_plain(node)
+    model = asdict(to_dataclass(VQVAEConfig, node.get("model"), "vqvae.model"))
+    return to_dataclass(VQTrainConfig, {**(node.get("train") or {}), "seed": seed, "vqvae": model},
+                        "vqvae.train")
+
+
+def policy_train_config(
+    node: Any, *, method: str, n_s: int, seed: int, vqvae: VQVAE | None, image_size: tuple[int, int]
+) -> PolicyTrainConfig:
+    """``PolicyTrainConfig`` from a ``policy`` section; input shapes come from the data."""
+    check_method(method)
+    node = to_plain(node)
+    if isinstance(n_s, bool) or not isinstance(n_s, int) or n_s < 1:
+        raise ConfigError(f"n_s must be an int >= 1, got {n_s!r}")
+    if method == "cnn":
+        net = {**(node.get("cnn") or {}), "image_size": list(image_size)}
+        num_codes = vqvae.cfg.num_codes if vqvae is not None else 128
+    else:
+        if vqvae is None:
+            raise ConfigError(f"method {method!r} reads VQ-VAE latents: give a VQ-VAE checkpoint")
+        net = {**(node.get("net") or {}), "latent_shape": list(vqvae.latent_shape(image_size))}
+        if method not in SINGLE_FRAME:
+            net["n_s"] = n_s
+        num_codes = vqvae.cfg.num_codes
+    train = {**(node.get("train") or {}), "method": method, "seed": seed, "num_codes": num_codes,
+             "policy": net}
+    return to_dataclass(PolicyTrainConfig, train, "policy.train")
+
+
+# ------------------------------------------------------------------------------ figures
+@torch.no_grad()
+def save_reconstructions(vqvae: VQVAE, pixels: torch.Tensor, path: str | Path) -> Path:
+    """PNG: inputs (top row) vs their VQ-VAE reconstructions from the codes (bottom row)."""
+    recon = vqvae.eval().decode_codes(vqvae.codes(pixels))
+    x = pixels.float() / 255 if pixels.dtype == torch.uint8 else pixels.float()
+    n = x.shape[0]
+    fig = Figure(figsize=(1.6 * n, 3.4))
+    axes = fig.subplots(2, n, squeeze=False)
+    for i in range(n):
+        for row, img, title in ((0, x[i], "input"), (1, recon[i], "recon")):
+            ax = axes[row, i]
+            ax.imshow(img.permute(1, 2, 0).clamp(0, 1).numpy())
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0:
+                ax.set_title(title, fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    return path
+
+
+def _figure_rows(split: Split, k: int) -> torch.Tensor:
+    """``k`` evenly spaced rows of the held-out episodes (training rows if none held out)."""
+    lo, hi = (split.boundary, split.n) if split.val_episodes else (0, split.n)
+    return torch.linspace(lo, hi - 1, k).round().long().unique()
+
+
+# ------------------------------------------------------------------------------ VQ-VAE
+def run_train_vqvae(
+    dataset_dir: str | Path, out_dir: str | Path, cfg: VQTrainConfig, *, val_fraction: float,
+    logger: str = "csv", progress: bool = True,
+) -> dict[str, Any]:
+    """Train (or resume) the VQ-VAE on the training episodes; write the reconstruction PNG."""
+    out_dir = Path(out_dir)
+    _, info, frames = open_dataset(dataset_dir)
+    split = split_episodes(frames, val_fraction)
+    val = frames[split.boundary :] if split.val_episodes else None
+    model = train_vqvae(frames[: split.boundary], cfg, out_dir, val_buffer=val, logger=logger,
+                        progress=progress)
+    ckpt = torch.load(out_dir / "vqvae.pt", map_location="cpu", weights_only=True)
+    rows = _figure_rows(split, 8)
+    png = save_reconstructions(model, frames.get("pixels")[rows].clone(), out_dir / "reconstructions.png")
+    last = ckpt["history"][-1] if ckpt["history"] else {}
+    return {"checkpoint": str(out_dir / "vqvae.pt"), "steps": ckpt["step"], "split": split.to_dict(),
+            "val": ckpt.get("val"), "reconstructions": str(png),
+            "last": {k: last[k] for k in ("recon_loss", "perplexity", "code_usage") if k in last}}
+
+
+# ------------------------------------------------------------------------------ latents
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def encode_cached(dataset_dir: str | Path, vqvae_path: str | Path, cache_dir: str | Path) -> TensorDictBase:
+    """Latents of every dataset frame (memmap), encoded once per (dataset, VQ-VAE)."""
+    cache_dir = Path(cache_dir)
+    _, info, frames = open_dataset(dataset_dir)
+    key = {"dataset": str(Path(dataset_dir).resolve()), "frames": info.frames,
+           "vqvae_sha256": _sha256(Path(vqvae_path))}
+    meta = cache_dir / "cache.json"
+    if meta.exists() and json.loads(meta.read_text()) == key:
+        return TensorDict.load_memmap(cache_dir / "storage")
+    tmp = cache_dir.with_name(cache_dir.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    vqvae = load_vqvae(vqvae_path)
+    encode_frames_once(frames, vqvae, path=str(tmp / "storage"))
+    (tmp / "cache.json").write_text(json.dumps(key))
+    shutil.rmtree(cache_dir, ignore_errors=True)
+    os.replace(tmp, cache_dir)
+    return TensorDict.load_memmap(cache_dir / "storage")
+
+
+# ------------------------------------------------------------------------------ policy
+def run_train_policy(
+    dataset_dir: str | Path,
+    out_dir: str | Path,
+    node: Any,
+    *,
+    method: str,
+    n_s: int,
+    seed: int,
+    vqvae_path: str | Path | None,
+    val_fraction: float,
+    undersample: dict | None,
+    latents_dir: str | Path | None = None,
+    logger: str = "csv",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train (or resume) one BC policy; write its figures. Returns a JSON-able summary."""
+    check_method(method)
+    out_dir = Path(out_dir)
+    _, info, frames = open_dataset(dataset_dir)
+    vqvae = None
+    if method != "cnn" or vqvae_path is not None:
+        if vqvae_path is None or not Path(vqvae_path).is_file():
+            raise ConfigError(f"method {method!r} needs a VQ-VAE checkpoint; vqvae={vqvae_path!r} "
+                              "is not a file")
+        try:
+            vqvae = load_vqvae(vqvae_path)
+        except ValueError as err:
+            raise ConfigError(f"vqvae: {err}") from None
+    image_size = tuple(frames.get("pixels").shape[-2:])
+    cfg = policy_train_config(node, method=method, n_s=n_s, seed=seed, vqvae=vqvae, image_size=image_size)
+    if method == "cnn":
+        source = frames
+    else:
+        source = encode_cached(dataset_dir, vqvae_path, latents_dir or out_dir / "latents")
+    split = split_episodes(frames, val_fraction)
+    ends = end_frames(frames, split, undersample)
+    train_src = make_sampler(source, method, n_s, ends)
+    val_src = make_sampler(source, method, n_s, split.val_rows) if split.val_episodes else None
+    policy, history = train_policy(train_src, cfg, out_dir, val_source=val_src, logger=logger,
+                                   progress=progress)
+    ckpt = out_dir / f"policy_{method}.pt"
+    result = {"checkpoint": str(ckpt), "method": method, "steps": len(history), "split": split.to_dict(),
+              "end_frames": int(ends.numel()), "val": val_summary(history),
+              "last_train_loss": history[-1]["loss"] if history else None, "figures": {}}
+    if vqvae is not None and method != "cnn":
+        result["figures"] = _policy_figures(load_policy(ckpt, method), vqvae, frames, split, cfg, out_dir)
+    return result
+
+
+def _policy_figures(policy, vqvae: VQVAE, frames: TensorDictBase, split: Split,
+                    cfg: PolicyTrainConfig, out_dir: Path) -> dict[str, str]:
+    """Masked reconstructions of one held-out sequence and the saliency overlay on its frame."""
+    n_s = 1 if cfg.method in SINGLE_FRAME else int(cfg.policy.get("n_s", 4))
+    raw = SequenceSampler(frames, max(n_s, 4), seq_keys=("pixels",), last_keys=())
+    end = _figure_rows(split, 3)[1:2]  # the middle of the held-out rows
+    pixels = raw.gather(end).get("pixels")[0].clone()
+    masked = save_masked_reconstructions(vqvae, pixels, out_dir / "masked_reconstructions.png",
+                                         num_masks=cfg.num_masks, mask_prob=cfg.mask_prob,
+                                         generator=cfg.seed)
+    saliency = save_saliency_overlay(policy, pixels[-1], out_dir / "saliency.png")
+    return {"masked_reconstructions": str(masked), "saliency": str(saliency)}
