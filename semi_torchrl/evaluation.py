@@ -171,9 +171,7 @@ def _check_shapes(policy: Any, method: str, env: TransformedEnv) -> None:
                              "set bev_size to the training size")
     elif method in LATENT_METHODS and hasattr(net, "in_shape"):
         want = tuple(net.in_shape)
-        got = tuple(spec["latent"].shape[-len(want):])  # spec may carry batch dims
-        if len(spec["latent"].shape) - env.batch_dims != len(want):
-            got = tuple(spec["latent"].shape[env.batch_dims:])
+        got = tuple(spec["latent"].shape[env.batch_dims:])  # a ParallelEnv spec has a batch dim
         if got != want:
             raise ValueError(f"the {method} policy expects latent {want}, the env gives {got}: "
                              "check bev_size, the VQ-VAE and n_s")
