@@ -1,0 +1,287 @@
+"""Demonstration datasets: content, nothing lost on interruption, determinism, undersampling."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from semi_torchrl import dataset as ds
+from semi_torchrl.driving_env import DrivingEnv
+from semi_torchrl.sequences import frames_view, sequence_indices
+from semi_torchrl.towns import EVAL_SEED_BASE, is_eval_seed
+
+OPTS = {"bev_size": 32, "max_steps": 8}
+
+
+def tiny(path, frames=30, seed=3, **kw):
+    kw.setdefault("env_options", OPTS)
+    return ds.collect(path, frames=frames, seed=seed, progress=False, **kw)
+
+
+def rows(path) -> TensorDict:
+    rb, _ = ds.load_dataset(path)
+    return frames_view(rb).select(*ds.FRAME_KEYS).to_tensordict()
+
+
+def assert_same(a, b):
+    ta, tb = rows(a), rows(b)
+    assert ta.shape == tb.shape
+    for k in ds.FRAME_KEYS:
+        assert torch.equal(ta[k], tb[k]), k
+    ma, mb = ds.read_metadata(a), ds.read_metadata(b)
+    for k in ("frames", "episodes", "episode_seeds", "complete"):
+        assert ma[k] == mb[k], k
+
+
+def test_round_trip_content_matches_a_direct_rollout(tmp_path):
+    info = tiny(tmp_path / "d", frames=20)
+    assert info.complete and info.frames >= 20 and info.episodes == 3  # 8-step episodes, never cut
+    rb, info2 = ds.load_dataset(tmp_path / "d")
+    assert len(rb) == info.frames == info2.frames
+    f = frames_view(rb)
+    assert f["pixels"].dtype == torch.uint8 and f["pixels"].shape[1:] == (3, 32, 32)
+    assert f["episode"].dtype == torch.int64 and f["episode"].shape == (info.frames,)
+    assert f["done"].shape == (info.frames, 1) and f["town"].dtype == torch.int64
+    assert f["episode"].tolist() == sum([[e] * 8 for e in range(3)], [])
+    assert f["step"].tolist() == list(range(8)) * 3
+    done = f["done"].reshape(-1)
+    assert done.tolist() == ([False] * 7 + [True]) * 3
+    sequence_indices(f["episode"], f["step"])  # the layout the SEMI sequences need
+    # Episode 1 replayed outside TorchRL with its recorded seed: same frames, same labels.
+    meta = ds.read_metadata(tmp_path / "d")
+    assert meta["episode_seeds"][1] == ds.episode_seed(3, 1)
+    env = DrivingEnv("roundabout", expert=True, **OPTS)
+    obs, _ = env.reset(seed=meta["episode_seeds"][1])
+    for t in range(8):
+        row = f[8 + t]
+        assert np.array_equal(row["pixels"].numpy(), obs["pixels"])
+        assert np.array_equal(row["action"].numpy(), obs["expert_action"])
+        assert row["speed"].item() == pytest.approx(float(obs["speed"][0]))
+        obs, _, term, trunc, _ = env.step(obs["expert_action"])
+        assert row["collision"].item() == bool(obs["collision"][0])
+    assert trunc or term
+    batch = rb.sample(5)
+    assert batch.shape == (5,) and "action" in batch.keys()
+
+
+def test_same_seed_same_bits_other_seed_differs(tmp_path):
+    tiny(tmp_path / "a")
+    tiny(tmp_path / "b")
+    assert_same(tmp_path / "a", tmp_path / "b")
+    tiny(tmp_path / "c", seed=4)
+    assert not torch.equal(rows(tmp_path / "a")["pixels"], rows(tmp_path / "c")["pixels"][: rows(tmp_path / "a").shape[0]])
+
+
+def test_resume_after_interruption_drops_half_written_episode(tmp_path):
+    tiny(tmp_path / "full", frames=40)
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_two(info):
+        if info.episodes == 2:
+            raise Stop
+
+    with pytest.raises(Stop):
+        tiny(tmp_path / "cut", frames=40, on_episode=stop_after_two)
+    meta = ds.read_metadata(tmp_path / "cut")
+    assert (meta["episodes"], meta["frames"], meta["complete"]) == (2, 16, False)
+    # A kill in the middle of the next write leaves rows past the committed count: garbage.
+    data = TensorDict.load_memmap(tmp_path / "cut" / ds.STORAGE_DIR)
+    data[16:21].apply_(lambda t: t.fill_(1))
+    rb, info = ds.load_dataset(tmp_path / "cut")  # an interrupted dataset loads: whole episodes only
+    assert len(rb) == 16 and not info.complete
+    info = tiny(tmp_path / "cut", frames=40)
+    assert info.complete
+    assert_same(tmp_path / "full", tmp_path / "cut")
+    # Rerunning a finished collection is a no-op.
+    assert tiny(tmp_path / "cut", frames=40).frames == info.frames
+
+
+_CHILD = """
+import sys
+from semi_torchrl.dataset import collect
+collect(sys.argv[1], frames=240, seed=3, env_options={"bev_size": 32, "max_steps": 8}, progress=False)
+"""
+
+
+@pytest.mark.slow
+def test_resume_after_sigkill_equals_uninterrupted_run(tmp_path):
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen([sys.executable, "-c", _CHILD, str(cut)], env={**os.environ, "OMP_NUM_THREADS": "1"})
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            try:
+                if json.loads((cut / ds.METADATA_FILE).read_text())["episodes"] >= 2:
+                    break
+            except (FileNotFoundError, json.JSONDecodeError, KeyError):
+                pass
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait()
+    meta = ds.read_metadata(cut)
+    assert 2 <= meta["episodes"] < 30 and not meta["complete"]  # killed mid-collection
+    tiny(cut, frames=240)
+    tiny(tmp_path / "full", frames=240)
+    assert_same(tmp_path / "full", cut)
+
+
+def test_refuses_different_config_and_foreign_dirs(tmp_path):
+    tiny(tmp_path / "d")
+    with pytest.raises(ValueError, match="different config.*seed"):
+        tiny(tmp_path / "d", seed=5)
+    with pytest.raises(ValueError, match="different config.*env_options"):
+        tiny(tmp_path / "d", env_options={"bev_size": 64, "max_steps": 8})
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="not a dataset"):
+        tiny(tmp_path / "foreign")
+    with pytest.raises(ValueError, match="'expert'"):
+        tiny(tmp_path / "e", env_options={"expert": False})
+
+
+def test_bad_dataset_paths_fail_clearly(tmp_path):
+    with pytest.raises(ValueError, match=r"missing.*not a dataset.*does not exist"):
+        ds.load_dataset(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match=r"empty is not a dataset.*dataset.json"):
+        ds.load_dataset(tmp_path / "empty")
+    tiny(tmp_path / "d", frames=5)
+    meta_file = tmp_path / "d" / ds.METADATA_FILE
+    meta = json.loads(meta_file.read_text())
+    meta_file.write_text(json.dumps({**meta, "format_version": 99}))
+    with pytest.raises(ValueError, match=r"d was written with dataset format version 99.*reads version 1"):
+        ds.load_dataset(tmp_path / "d")
+    meta_file.write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        ds.load_dataset(tmp_path / "d")
+
+
+def test_eval_seeds_are_refused_and_never_derived(tmp_path):
+    with pytest.raises(ValueError, match="reserved for evaluation"):
+        tiny(tmp_path / "a", seed=EVAL_SEED_BASE)
+    with pytest.raises(ValueError, match="reserved for evaluation"):  # worker 1's seed
+        tiny(tmp_path / "b", seed=EVAL_SEED_BASE - 1, num_workers=2)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    seeds = [ds.episode_seed(s, e) for s in (0, 1, 7) for e in range(2000)]
+    assert not any(is_eval_seed(s) for s in seeds)
+    assert len(set(seeds)) == len(seeds)  # datasets of neighbouring seeds share no route
+
+
+def synthetic_actions(n_rare=1000, n_abundant=9000, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    ab = torch.stack([torch.rand(n_abundant, generator=g), torch.zeros(n_abundant),
+                      (torch.rand(n_abundant, generator=g) - 0.5) * 0.19], -1)  # fmt: skip
+    brake = torch.stack([torch.zeros(n_rare // 2), 0.2 + 0.8 * torch.rand(n_rare // 2, generator=g),
+                         torch.zeros(n_rare // 2)], -1)  # fmt: skip
+    steer = torch.stack([torch.rand(n_rare // 2, generator=g), torch.zeros(n_rare // 2),
+                         torch.where(torch.rand(n_rare // 2, generator=g) < 0.5, -0.5, 0.5)], -1)  # fmt: skip
+    a = torch.cat([ab, brake, steer])
+    return a[torch.randperm(a.shape[0], generator=g)]
+
+
+def test_undersampler_keeps_all_rare_and_hits_the_ratio():
+    a = synthetic_actions()
+    rare = ds.rare_mask(a)
+    assert int(rare.sum()) == 1000
+    assert ds.achieved_ratio(a) == pytest.approx(9.0)
+    idx = ds.undersample_indices(a, generator=1)
+    assert torch.equal(idx, idx.unique())  # sorted, no duplicates
+    assert rare[idx].sum() == 1000  # every rare frame kept
+    assert ds.achieved_ratio(a, idx) == pytest.approx(3.0, abs=0.01)
+    assert ds.achieved_ratio(a, ds.undersample_indices(a, abundant_per_rare=1.5)) == pytest.approx(1.5, abs=0.01)
+    assert torch.equal(idx, ds.undersample_indices(a, generator=1))  # reproducible
+    assert not torch.equal(idx, ds.undersample_indices(a, generator=2))
+    # Few abundant frames: all kept, the ratio is what the data allows.
+    few = torch.cat([a[rare][:100], a[~rare][:50]])
+    assert ds.undersample_indices(few).numel() == 150
+    # Thresholds are configurable: nothing counts as rare above every value.
+    with pytest.warns(UserWarning, match="no rare"):
+        assert ds.undersample_indices(a, brake_threshold=2.0, steer_threshold=2.0).numel() == a.shape[0]
+
+
+def test_undersampler_respects_candidates_and_accepts_frames():
+    a = synthetic_actions()
+    cand = torch.arange(0, a.shape[0], 2)
+    idx = ds.undersample_indices(TensorDict(action=a, batch_size=[a.shape[0]]), candidates=cand)
+    assert torch.isin(idx, cand).all()
+    rare = ds.rare_mask(a)
+    assert rare[idx].sum() == rare[cand].sum()
+    assert ds.achieved_ratio(a, idx) == pytest.approx(3.0, abs=0.02)
+    with pytest.raises(ValueError, match="candidates must lie"):
+        ds.undersample_indices(a, candidates=torch.tensor([a.shape[0]]))
+    with pytest.raises(ValueError, match=r"\[N, 3\]"):
+        ds.undersample_indices(a[:, :2])
+
+
+def test_index_sampler_draws_only_kept_rows(tmp_path):
+    tiny(tmp_path / "d", frames=20)
+    keep = torch.tensor([1, 5, 17])
+    rb, _ = ds.load_dataset(tmp_path / "d", sampler=ds.IndexSampler(keep), batch_size=64)
+    batch = rb.sample()
+    assert batch.shape == (64,) and torch.isin(batch["index"], keep).all()
+    assert set(batch["index"].tolist()) == set(keep.tolist())
+    assert torch.equal(batch["action"], frames_view(rb)["action"][batch["index"]])
+
+
+def test_summary_and_contact_sheet(tmp_path):
+    info = tiny(tmp_path / "d", frames=20)
+    s = ds.summarize(tmp_path / "d")
+    for key in ("frames", "episodes", "towns", "frames_per_town", "collision_frames", "collision_rate",
+                "action_histograms", "rare", "mean_speed"):  # fmt: skip
+        assert key in s, key
+    assert s["frames"] == info.frames and sum(s["frames_per_town"].values()) == info.frames
+    for name, h in s["action_histograms"].items():
+        assert sum(h["counts"]) == info.frames, name
+        assert len(h["edges"]) == len(h["counts"]) + 1
+    assert s["rare"]["rare_frames"] == int(ds.rare_mask(rows(tmp_path / "d")["action"]).sum())
+    assert "frames per town" in ds.format_summary(s)
+    png = ds.contact_sheet(tmp_path / "d", tmp_path / "d" / "sheet.png", n=6, seed=1)
+    import imageio.v3 as iio
+
+    img = iio.imread(png)
+    assert img.ndim == 3 and img.shape[0] > 100 and img.std() > 0
+
+
+def test_dart_noise_changes_the_executed_action_not_the_label(tmp_path):
+    pol = ds._DartNoise(0.3, seed=0)
+    clean = torch.tensor([[0.5, 0.0, 0.0], [0.0, 1.0, -1.0]])
+    ep, st = torch.tensor([[4], [4]]), torch.tensor([[0], [1]])
+    noisy = pol(clean, ep, st)
+    assert not torch.equal(noisy, clean)
+    assert (noisy >= torch.tensor([0.0, 0.0, -1.0])).all() and (noisy <= 1).all()
+    assert torch.equal(noisy, pol(clean, ep, st))  # a function of (seed, episode, step) only
+    tiny(tmp_path / "clean", frames=8)
+    tiny(tmp_path / "dart", frames=8, noise=0.3)
+    tiny(tmp_path / "dart2", frames=8, noise=0.3)
+    assert_same(tmp_path / "dart", tmp_path / "dart2")
+    c, d = rows(tmp_path / "clean"), rows(tmp_path / "dart")
+    assert torch.equal(c["pixels"][0], d["pixels"][0])  # same start ...
+    assert not torch.equal(c["pixels"], d["pixels"])  # ... then the noise moves the car
+    # The label is the expert's clean action for the state reached, replayed here.
+    env = DrivingEnv("roundabout", expert=True, **OPTS)
+    obs, _ = env.reset(seed=ds.episode_seed(3, 0))
+    for t in range(8):
+        assert np.array_equal(d["action"][t].numpy(), obs["expert_action"])
+        executed = pol.__class__(0.3, 3)(torch.as_tensor(obs["expert_action"])[None], torch.tensor([[0]]), torch.tensor([[t]]))
+        obs, *_ = env.step(executed[0].numpy())
+
+
+@pytest.mark.slow
+def test_two_workers_give_the_one_worker_dataset(tmp_path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tiny(tmp_path / "one", frames=40)
+        tiny(tmp_path / "two", frames=40, num_workers=2)
+    assert_same(tmp_path / "one", tmp_path / "two")
+    assert ds.read_metadata(tmp_path / "two")["num_workers"] == 2
