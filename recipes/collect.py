@@ -1,0 +1,66 @@
+"""Collect expert demonstrations into a dataset directory (paper §4.2), resumable.
+
+    python recipes/collect.py                                  # default: 20k frames, roundabout
+    python recipes/collect.py --config-name smoke out_dir=/tmp/smoke
+    python recipes/collect.py --config-name paper num_workers=2  # ~100k frames
+
+Interrupt it at any time (Ctrl-C, kill -9): rerunning the same command continues from the
+last committed episode and gives the same dataset as an uninterrupted run. A different
+config on an existing ``out_dir`` is refused. At the end it prints the dataset summary and
+writes ``contact_sheet.png`` into ``out_dir``. Hydra neither changes directory nor writes an
+output folder: relative paths are the cwd's.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from semi_torchrl import dataset as ds
+
+
+def run(cfg: DictConfig) -> ds.DatasetInfo | None:
+    torch.set_num_threads(int(cfg.threads))
+    out = Path(cfg.out_dir)
+    env_options = OmegaConf.to_container(cfg.env_options, resolve=True) or {}
+    before = ds.read_metadata(out)["frames"] if (out / ds.METADATA_FILE).exists() else 0
+    t0 = time.perf_counter()
+    try:
+        info = ds.collect(
+            out, towns=list(cfg.towns), frames=int(cfg.frames), seed=int(cfg.seed),
+            num_workers=int(cfg.num_workers), env_options=env_options, noise=float(cfg.noise),
+            progress=bool(cfg.progress),
+        )  # fmt: skip
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except KeyboardInterrupt:
+        meta = ds.read_metadata(out)
+        print(f"\ninterrupted: {meta['frames']} frames ({meta['episodes']} episodes) committed in {out}; "
+              "rerun the same command to resume", file=sys.stderr)  # fmt: skip
+        raise SystemExit(130) from None
+    dt = time.perf_counter() - t0
+    if info.frames > before:
+        print(f"[collect] {info.frames - before} frames in {dt:.1f} s ({(info.frames - before) / dt:.1f} frames/s, "
+              f"{cfg.num_workers} worker(s), including start-up)")  # fmt: skip
+    else:
+        print(f"[collect] {out} was already complete")
+    print(ds.format_summary(ds.summarize(out)))
+    if int(cfg.contact_sheet) > 0:
+        png = ds.contact_sheet(out, out / "contact_sheet.png", n=int(cfg.contact_sheet), seed=int(cfg.seed))
+        print(f"[collect] contact sheet: {png}")
+    return info
+
+
+@hydra.main(version_base=None, config_path="configs/collect", config_name="default")
+def main(cfg: DictConfig) -> None:
+    run(cfg)
+
+
+if __name__ == "__main__":
+    main()

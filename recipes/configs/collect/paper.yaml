@@ -1,0 +1,7 @@
+# The paper's dataset size: ~100k frames in the training town (§4.2).
+defaults:
+  - default
+  - _self_
+
+out_dir: data/roundabout_100k
+frames: 100000

@@ -1,0 +1,11 @@
+# Seconds: a tiny dataset to check the pipeline end to end.
+defaults:
+  - default
+  - _self_
+
+out_dir: outputs/collect_smoke
+frames: 200
+env_options:
+  bev_size: 32
+  max_steps: 50
+contact_sheet: 9
