@@ -156,9 +156,11 @@ def test_seeded_first_episode_is_reproduced_by_rollout_reset():
 def test_episode_cap_truncates():
     env = DrivingEnv("two_way", bev_size=32, max_steps=5, expert=True)
     obs, _ = env.reset(seed=0)
-    for i in range(5):
+    flags = []
+    for _ in range(5):
         obs, _, term, trunc, _ = env.step(obs["expert_action"])
-    assert trunc and not term and i == 4
+        flags.append((term, trunc))
+    assert flags[-1] == (False, True) and not any(t or u for t, u in flags[:-1])
 
 
 def test_traffic_density_option():
