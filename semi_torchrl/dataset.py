@@ -340,14 +340,18 @@ def collect(
     noise: float = 0.0,
     progress: bool = True,
     on_episode: Callable[[DatasetInfo], None] | None = None,
-    frames_per_batch: int = 32,
+    frames_per_batch: int = 128,
 ) -> DatasetInfo:
     """Collect (or resume collecting) at least ``frames`` expert frames into ``out_dir``.
 
     Stops after the first committed episode that reaches ``frames`` (episodes are never cut,
     so up to one episode more is stored). ``noise`` is the DART std of the executed action.
-    ``on_episode`` is called after each commit (a hook for progress or tests). Returns the
+    ``on_episode`` is called after each commit (a hook for progress or tests).
+    ``frames_per_batch`` is the collector's polling granularity: larger is cheaper per step
+    but steps up to that many frames more past the end (never stored). Returns the
     final :class:`DatasetInfo`; running it again on a complete dataset returns at once.
+    With ``num_workers > 1`` the workers are spawned processes: call it from a script under
+    ``if __name__ == "__main__":``.
     """
     from tqdm.auto import tqdm
 
@@ -551,10 +555,10 @@ class IndexSampler(Sampler):
 
 # ---------------------------------------------------------------------------------- inspection
 def _frames(path: str | os.PathLike) -> tuple[TensorDictBase, DatasetInfo]:
+    from semi_torchrl.sequences import frames_view
+
     rb, info = load_dataset(path)
-    storage = rb.storage
-    data = storage._storage[: len(storage)] if info.frames else TensorDict({}, [0])
-    return data, info
+    return (frames_view(rb) if info.frames else TensorDict({}, [0])), info
 
 
 def summarize(path: str | os.PathLike, *, brake_threshold: float = 0.1, steer_threshold: float = 0.1) -> dict[str, Any]:

@@ -23,6 +23,7 @@ OPTS = {"bev_size": 32, "max_steps": 8}
 
 def tiny(path, frames=30, seed=3, **kw):
     kw.setdefault("env_options", OPTS)
+    kw.setdefault("frames_per_batch", 16)  # tiny episodes: poll often, step little past the end
     return ds.collect(path, frames=frames, seed=seed, progress=False, **kw)
 
 
@@ -109,7 +110,8 @@ def test_resume_after_interruption_drops_half_written_episode(tmp_path):
 _CHILD = """
 import sys
 from semi_torchrl.dataset import collect
-collect(sys.argv[1], frames=240, seed=3, env_options={"bev_size": 32, "max_steps": 8}, progress=False)
+collect(sys.argv[1], frames=240, seed=3, env_options={"bev_size": 32, "max_steps": 8}, progress=False,
+        frames_per_batch=16)
 """
 
 

@@ -4,7 +4,7 @@ out_dir: data/roundabout_20k   # the dataset directory (dataset.json + storage/ 
 towns: [roundabout]            # training town(s); episode g drives towns[g % len(towns)]
 frames: 20000                  # at least this many frames (whole episodes); a few minutes on 2 cores
 seed: 0                        # collection seed (evaluation seeds are refused)
-num_workers: 1                 # collector processes; the data do not depend on it
+num_workers: 1                 # collector processes; the data do not depend on it (2: see paper.yaml)
 noise: 0.0                     # DART std on the executed action (labels stay the expert's)
 env_options:                   # DrivingEnv options (expert is always on)
   bev_size: 64

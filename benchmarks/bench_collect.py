@@ -1,0 +1,156 @@
+"""Demonstration collection throughput in the training town, side by side in one run.
+
+Variants (each drives ``--frames`` policy steps of the roundabout, 5 Hz policy / 15 Hz sim):
+
+* ``raw``: highway-env's ``roundabout-v0`` scenario alone, stepped with its own ``step`` and
+  ``ContinuousAction`` + its default Kinematics observation (only the discrete-action
+  reward/info code is neutralised, via ``driving_env._scenario_class``, so it can run at all);
+  an open-loop action (gentle throttle, small random steer), a seeded reset every
+  ``--episode`` steps. No BEV, no expert, no TorchRL, nothing stored.
+* ``gym+expert``: our ``DrivingEnv(expert=True)`` in a plain Python loop executing the expert's
+  action, one seeded reset per episode: the simulator + BEV + expert, no TorchRL, nothing stored.
+* ``collect xN``: ``semi_torchrl.dataset.collect`` with N worker processes (TorchRL collector,
+  memmap storage, fsync + atomic metadata per episode). ``steady`` is the committed frames/s
+  between the first and the last committed episode; ``wall`` includes process start-up and
+  the frames collected but not committed (the episodes in flight at the end).
+
+The raw and expert variants visit different states (open-loop vs closed-loop driving), so
+``collect/raw`` compares the cost of a recorded expert step with a bare simulator step.
+
+    python benchmarks/bench_collect.py            # writes benchmarks/results/bench_collect.*
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torchrl  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from semi_torchrl import dataset as ds  # noqa: E402
+from semi_torchrl.driving_env import STEER_MAX, DrivingEnv, _scenario_class, action_to_controls  # noqa: E402
+from semi_torchrl.towns import TOWNS  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+TOWN = "roundabout"
+
+
+def bench_raw(n: int, episode: int) -> float:
+    t = TOWNS[TOWN]
+    cfg = {"action": {"type": "ContinuousAction"}, "simulation_frequency": 15, "policy_frequency": 5,
+           "duration": 1e9, **dict(t.config)}  # fmt: skip
+    sim = _scenario_class(t.env_id)(config=cfg)
+    rng = np.random.default_rng(0)
+    acts = np.stack([np.full(n, 0.3), np.zeros(n), rng.uniform(-0.05, 0.05, n)], -1)
+    sim.reset(seed=0)
+    start = time.perf_counter()
+    for i in range(n):
+        if i and i % episode == 0:
+            sim.reset(seed=i)
+        acc, steer = action_to_controls(acts[i])
+        sim.step(np.array([acc / 5.0, steer / STEER_MAX], np.float32))  # its ±5 m/s², ±π/4 rad
+    return n / (time.perf_counter() - start)
+
+
+def bench_gym_expert(n: int, bev_size: int) -> float:
+    env = DrivingEnv(TOWN, expert=True, bev_size=bev_size)
+    g = 0
+    obs, _ = env.reset(seed=ds.episode_seed(0, g))
+    start = time.perf_counter()
+    for _ in range(n):
+        obs, _, term, trunc, _ = env.step(obs["expert_action"])
+        if term or trunc:
+            g += 1
+            obs, _ = env.reset(seed=ds.episode_seed(0, g))
+    return n / (time.perf_counter() - start)
+
+
+def bench_collect(n: int, workers: int, bev_size: int) -> dict:
+    stamps: list[tuple[float, int]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        info = ds.collect(Path(tmp) / "d", frames=n, seed=0, num_workers=workers, progress=False,
+                          env_options={"bev_size": bev_size},
+                          on_episode=lambda i: stamps.append((time.perf_counter(), i.frames)))  # fmt: skip
+        wall = time.perf_counter() - start
+        s = ds.summarize(Path(tmp) / "d")
+    (t0, f0), (t1, f1) = stamps[0], stamps[-1]
+    return {"wall": info.frames / wall, "steady": (f1 - f0) / (t1 - t0) if t1 > t0 else float("nan"),
+            "frames": info.frames, "episodes": info.episodes, "collision_episodes": s["collision_episodes"]}  # fmt: skip
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--frames", type=int, default=3000)
+    p.add_argument("--episode", type=int, default=150, help="raw: steps between resets (≈ expert episodes)")
+    p.add_argument("--reps", type=int, default=2, help="repetitions (interleaved); medians reported")
+    p.add_argument("--bev-size", type=int, default=64)
+    p.add_argument("--out", type=Path, default=RESULTS)
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    load0 = os.getloadavg()
+    runs: dict[str, list] = {"raw": [], "gym+expert": [], "collect x1": [], "collect x2": []}
+    for _ in range(args.reps):
+        runs["raw"].append(bench_raw(args.frames, args.episode))
+        runs["gym+expert"].append(bench_gym_expert(args.frames, args.bev_size))
+        runs["collect x1"].append(bench_collect(args.frames, 1, args.bev_size))
+        runs["collect x2"].append(bench_collect(args.frames, 2, args.bev_size))
+        print({k: v[-1] for k, v in runs.items()}, flush=True)
+    load1 = os.getloadavg()
+    med = {k: statistics.median(v) for k, v in runs.items() if k in ("raw", "gym+expert")}
+    for k in ("collect x1", "collect x2"):
+        med[k] = statistics.median(r["steady"] for r in runs[k])
+        med[k + " wall"] = statistics.median(r["wall"] for r in runs[k])
+    # Every collect run records the same episodes (seed 0; the data do not depend on workers).
+    eps, coll = runs["collect x1"][0]["episodes"], runs["collect x1"][0]["collision_episodes"]
+    ratios = {
+        "collect x1 / raw": med["collect x1"] / med["raw"],
+        "collect x1 / gym+expert": med["collect x1"] / med["gym+expert"],
+        "collect x2 / collect x1": med["collect x2"] / med["collect x1"],
+        "collect x2 / collect x1 (wall)": med["collect x2 wall"] / med["collect x1 wall"],
+    }
+    cmd = "python benchmarks/bench_collect.py " + " ".join(sys.argv[1:])
+    machine = (f"{platform.platform()} | {platform.machine()} | {os.cpu_count()} CPUs, torch {torch.__version__}, "
+               f"torchrl {torchrl.__version__}, load avg before/after {load0[0]:.2f}/{load1[0]:.2f}")  # fmt: skip
+    result = {"command": cmd.strip(), "machine": machine, "town": TOWN, "frames": args.frames, "reps": args.reps,
+              "bev_size": args.bev_size, "runs": runs, "median_frames_per_s": med, "ratios": ratios,
+              "expert_collision_episodes": [coll, eps]}  # fmt: skip
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "bench_collect.json").write_text(json.dumps(result, indent=1))
+    rows = [
+        ("raw highway-env step (open-loop action, Kinematics obs)", med["raw"], ""),
+        ("DrivingEnv + BEV + expert, Python loop", med["gym+expert"], ""),
+        ("collect(), 1 worker, steady", med["collect x1"], f"{ratios['collect x1 / raw']:.2f}× raw (target ≥ 0.85×)"),
+        ("collect(), 1 worker, wall incl. start-up", med["collect x1 wall"], ""),
+        ("collect(), 2 workers, steady", med["collect x2"], f"{ratios['collect x2 / collect x1']:.2f}× 1 worker (target ≥ 1.8×)"),
+        ("collect(), 2 workers, wall incl. start-up", med["collect x2 wall"], f"{ratios['collect x2 / collect x1 (wall)']:.2f}× 1 worker"),
+    ]  # fmt: skip
+    md = [f"# bench_collect\n\nCommand: `{cmd.strip()}`  \nMachine: {machine}\n",
+          f"Town {TOWN}, {args.frames} frames per variant, BEV {args.bev_size}², medians of {args.reps} interleaved runs.\n",
+          "| variant | frames/s | vs |", "|---|---|---|"]  # fmt: skip
+    md += [f"| {name} | {v:.1f} | {vs} |" for name, v, vs in rows]
+    md += [f"\ncollect() / DrivingEnv+expert loop (TorchRL collector + storage overhead): "
+           f"{ratios['collect x1 / gym+expert']:.2f}×  ",
+           f"Expert collisions: {coll}/{eps} episodes (the same seed-0 episodes in every collect run).\n",
+           "What \"raw\" is: highway-env 1.12.1 `roundabout-v0` with `ContinuousAction`, its own `step()` at "
+           "15 Hz simulation / 5 Hz policy and its default Kinematics observation; reward/info code neutralised "
+           "(`_scenario_class`); open-loop action; no BEV, no expert, no TorchRL, nothing stored."]  # fmt: skip
+    (args.out / "bench_collect.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
