@@ -23,12 +23,12 @@ from semi_torchrl.recipe_config import compose_config, run_recipe
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
 
-def main(argv: Sequence[str]) -> None:
+def main(argv: Sequence[str]) -> dict | None:
     cfg, print_only = compose_config(CONFIGS, "semi_bc", argv)
     if print_only:
         print(OmegaConf.to_yaml(cfg))
         return
-    run_semi_bc(cfg)
+    return run_semi_bc(cfg)
 
 
 if __name__ == "__main__":

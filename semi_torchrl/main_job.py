@@ -36,6 +36,7 @@ from semi_torchrl.pipeline import (
     check_method,
     encode_cached,
     open_dataset,
+    policy_train_config,
     run_train_policy,
     run_train_vqvae,
     vqvae_train_config,
@@ -45,8 +46,9 @@ from semi_torchrl.report import load_results, write_report
 from semi_torchrl.stages import Stages
 from semi_torchrl.towns import eval_route_seeds, eval_towns, get_town
 from semi_torchrl.training import load_policy, load_vqvae
+from semi_torchrl.vqvae import VQVAE, VQVAEConfig
 
-__all__ = ["stage_configs", "run_semi_bc", "summarize"]
+__all__ = ["stage_configs", "validate", "run_semi_bc", "summarize"]
 
 
 def _towns(node: Any) -> list[str]:
@@ -193,10 +195,34 @@ def _report(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     return {"markdown": str(paths["markdown"]), "json": str(paths["json"]), "videos": videos}
 
 
+def validate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
+    """Every config error the stages would hit, raised before any of them runs."""
+    configs = stage_configs(cfg)  # method, eval towns
+    if cfg.dataset_dir:
+        _, _, frames = open_dataset(cfg.dataset_dir)
+        bev = int(frames.get("pixels").shape[-1])
+    else:
+        bev = int(cfg.bev_size)
+        for t in cfg.collect.towns:
+            try:
+                get_town(t)
+            except ValueError as err:
+                raise ConfigError(f"collect.towns: {err}") from None
+    vq_cfg = vqvae_train_config(cfg.vqvae, int(cfg.seed))
+    vqvae = VQVAE(VQVAEConfig(**vq_cfg.vqvae))
+    try:
+        vqvae.latent_shape((bev, bev))
+    except ValueError as err:
+        raise ConfigError(f"bev_size {bev} does not fit the VQ-VAE: {err}") from None
+    policy_train_config(cfg.policy, method=str(cfg.method), n_s=int(cfg.n_s), seed=int(cfg.seed),
+                        vqvae=vqvae, image_size=(bev, bev))
+    return configs
+
+
 def run_semi_bc(cfg: DictConfig) -> dict[str, Any]:
     """Run (or resume) every stage of the main job; returns the stage results."""
     out = Path(cfg.out_dir)
-    configs = stage_configs(cfg)
+    configs = validate(cfg)
     stages = Stages(out)
     for name, sc in configs.items():  # fail fast on a finished stage with other settings
         stages.check(name, sc)

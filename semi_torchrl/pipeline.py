@@ -53,6 +53,7 @@ from semi_torchrl.vqvae import VQVAE, VQVAEConfig
 
 __all__ = [
     "Split",
+    "require",
     "open_dataset",
     "split_episodes",
     "end_frames",
@@ -67,6 +68,15 @@ __all__ = [
 ]
 
 SINGLE_FRAME = ("cnn", "oreo")
+
+
+def require(cfg: Any, *keys: str) -> None:
+    """ConfigError for a mandatory (``???``) or empty key, e.g. ``dataset_dir``."""
+    from omegaconf import OmegaConf
+
+    for key in keys:
+        if OmegaConf.is_missing(cfg, key) or cfg.get(key) in (None, ""):
+            raise ConfigError(f"{key} is required: add {key}=... to the command line")
 
 
 def check_method(method: str) -> str:

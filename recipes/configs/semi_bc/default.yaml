@@ -2,8 +2,8 @@
 # The main job: python recipes/semi_bc.py [--config-name smoke|paper] [key=value ...] out_dir=DIR
 # Stages: collect -> vqvae -> encode -> policy -> evaluate -> report (each reused when finished).
 defaults:
-  - /vqvae: default
-  - /policy: default
+  - /shared/vqvae@vqvae: default
+  - /shared/policy@policy: default
   - _self_
 
 out_dir: runs/semi_bc   # one directory per run: config.yaml, stages.jsonl, timings.md, report/
@@ -12,7 +12,7 @@ method: semi            # cnn | oreo | sw | semi | dropout
 n_s: 4                  # frames per sequence (Table 1 Sequence_length); oreo/cnn use 1
 seed: 0                 # training seed (VQ-VAE and policy); also the evaluation seed label
 bev_size: 64            # BEV pixels (collection and evaluation)
-threads: 2              # torch threads while training / encoding
+threads: 1              # torch threads (2 threads on a 2-core box run ~6x slower here: oversubscription)
 progress: true          # tqdm bars
 logger: csv             # csv | tensorboard | none (training scalars under <stage>/logs/)
 

@@ -2,8 +2,8 @@
 # Paper scale: 100k frames, Table 1 hyper-parameters, 10 routes per town, 2500-frame cap.
 defaults:
   - default
-  - override /vqvae: paper
-  - override /policy: paper
+  - override /shared/vqvae@vqvae: paper
+  - override /shared/policy@policy: paper
   - _self_
 
 out_dir: runs/semi_bc_paper

@@ -1,4 +1,4 @@
-# BC policy settings shared by recipes/train_policy.py and recipes/semi_bc.py (group "policy").
+# BC policy settings shared by recipes/train_policy.py and recipes/semi_bc.py (group "shared/policy", placed at key "policy").
 net:                   # SEMIPolicy kwargs (latent methods); latent_shape and n_s come from the data
   compressor: [512, 256]
   head_hidden: [64]

@@ -1,0 +1,49 @@
+"""Train one BC policy (cnn | oreo | sw | semi | dropout) on a demonstration dataset.
+
+    python recipes/train_policy.py dataset_dir=runs/semi_bc/dataset vqvae=runs/vqvae/vqvae.pt \
+        method=semi out_dir=runs/semi
+    python recipes/train_policy.py --config-name paper dataset_dir=... vqvae=...   # Table 1
+    python recipes/train_policy.py method=cnn dataset_dir=... out_dir=runs/cnn      # no VQ-VAE
+
+Latent methods encode the dataset once with the frozen VQ-VAE (cached in
+``<out_dir>/latents``, reused while dataset and VQ-VAE are unchanged). Trains on the
+(optionally undersampled) end frames of all but the last ``data.val_fraction`` of the
+episodes, reports the validation loss on the held-out ones, and writes
+``<out_dir>/policy_<method>.pt`` (resumable) plus ``masked_reconstructions.png`` and
+``saliency.png`` (latent methods).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+from semi_torchrl.pipeline import require, run_train_policy
+from semi_torchrl.recipe_config import compose_config, run_recipe, to_plain
+
+CONFIGS = Path(__file__).resolve().parent / "configs"
+
+
+def main(argv: Sequence[str]) -> dict | None:
+    cfg, print_only = compose_config(CONFIGS, "train_policy", argv)
+    if print_only:
+        print(OmegaConf.to_yaml(cfg))
+        return
+    require(cfg, "dataset_dir")
+    torch.set_num_threads(int(cfg.threads))
+    result = run_train_policy(
+        cfg.dataset_dir, cfg.out_dir, cfg.policy, method=str(cfg.method), n_s=int(cfg.n_s),
+        seed=int(cfg.seed), vqvae_path=cfg.vqvae, val_fraction=float(cfg.data.val_fraction),
+        undersample=to_plain(cfg.data.undersample), latents_dir=cfg.latents_dir,
+        logger=str(cfg.logger), progress=bool(cfg.progress),
+    )
+    print(json.dumps(result, indent=1))
+    return result
+
+
+if __name__ == "__main__":
+    run_recipe(main)

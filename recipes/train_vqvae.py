@@ -1,0 +1,41 @@
+"""Train the VQ-VAE (paper §3.1, Eq. 1) on a demonstration dataset.
+
+    python recipes/train_vqvae.py dataset_dir=runs/semi_bc/dataset out_dir=runs/vqvae
+    python recipes/train_vqvae.py --config-name paper dataset_dir=... vqvae.train.steps=20000
+
+Trains on all but the last ``val_fraction`` of the episodes, logs held-out reconstruction
+loss / perplexity / code usage, and writes ``<out_dir>/vqvae.pt`` (resumable: re-run the
+same command) and ``<out_dir>/reconstructions.png`` (held-out inputs vs reconstructions).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+from semi_torchrl.pipeline import require, run_train_vqvae, vqvae_train_config
+from semi_torchrl.recipe_config import compose_config, run_recipe
+
+CONFIGS = Path(__file__).resolve().parent / "configs"
+
+
+def main(argv: Sequence[str]) -> dict | None:
+    cfg, print_only = compose_config(CONFIGS, "train_vqvae", argv)
+    if print_only:
+        print(OmegaConf.to_yaml(cfg))
+        return
+    require(cfg, "dataset_dir")
+    torch.set_num_threads(int(cfg.threads))
+    result = run_train_vqvae(cfg.dataset_dir, cfg.out_dir, vqvae_train_config(cfg.vqvae, int(cfg.seed)),
+                             val_fraction=float(cfg.val_fraction), logger=str(cfg.logger),
+                             progress=bool(cfg.progress))
+    print(json.dumps(result, indent=1))
+    return result
+
+
+if __name__ == "__main__":
+    run_recipe(main)

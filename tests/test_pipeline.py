@@ -1,0 +1,94 @@
+"""Pipeline building blocks: episode split, undersampled end frames, configs from YAML sections."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from semi_torchrl import dataset as ds
+from semi_torchrl.pipeline import (
+    end_frames,
+    make_sampler,
+    policy_train_config,
+    save_reconstructions,
+    split_episodes,
+    vqvae_train_config,
+)
+from semi_torchrl.recipe_config import ConfigError
+from semi_torchrl.vqvae import VQVAE
+
+
+def frames(lengths=(5, 3, 4, 6), h=16):
+    ep = torch.cat([torch.full((n,), i) for i, n in enumerate(lengths)])
+    st = torch.cat([torch.arange(n) for n in lengths])
+    n = ep.numel()
+    return TensorDict({"episode": ep, "step": st, "pixels": torch.zeros(n, 3, h, h, dtype=torch.uint8),
+                       "latent": torch.randn(n, 4, 4, 4), "codes": torch.zeros(n, 4, 4, dtype=torch.long),
+                       "speed": torch.rand(n, 1), "action": torch.rand(n, 3)}, [n])
+
+
+def test_split_holds_out_the_last_episodes():
+    f = frames()
+    s = split_episodes(f, 0.25)
+    assert (s.boundary, s.n, s.train_episodes, s.val_episodes) == (12, 18, 3, 1)
+    assert torch.equal(s.val_rows, torch.arange(12, 18))
+    assert split_episodes(f, 0.5).boundary == 8  # two episodes held out
+    assert split_episodes(f, 0.01).val_episodes == 1  # at least one
+    assert split_episodes(f, 0.0).val_episodes == 0
+    one = split_episodes(frames((7,)), 0.1)
+    assert (one.boundary, one.val_episodes) == (7, 0)  # a single episode stays for training
+    with pytest.raises(ConfigError, match=r"val_fraction must be in \[0, 1\)"):
+        split_episodes(f, 1.0)
+
+
+def test_end_frames_undersampled_and_restricted_to_training_rows(monkeypatch):
+    f = frames()
+    s = split_episodes(f, 0.25)
+    assert torch.equal(end_frames(f, s, None), torch.arange(12))
+    seen = {}
+
+    def fake_undersample(fr, **kw):
+        seen.update(kw)
+        return torch.arange(0, fr.shape[0], 2)  # every other frame, train and val
+
+    monkeypatch.setattr(ds, "undersample_indices", fake_undersample, raising=False)
+    got = end_frames(f, s, {"keep": 0.5})
+    assert torch.equal(got, torch.arange(0, 12, 2)) and seen == {"keep": 0.5}
+    monkeypatch.setattr(ds, "undersample_indices", lambda fr, **kw: torch.tensor([13, 15]), raising=False)
+    with pytest.raises(ConfigError, match="kept no training frame"):
+        end_frames(f, s, {"keep": 0.0})
+    monkeypatch.delattr(ds, "undersample_indices", raising=False)
+    with pytest.raises(ConfigError, match="no undersample_indices"):
+        end_frames(f, s, {"keep": 0.5})
+
+
+@pytest.mark.parametrize("method,n_s,key", [("semi", 4, "latent"), ("oreo", 1, "latent"), ("cnn", 1, "pixels")])
+def test_make_sampler_per_method(method, n_s, key):
+    smp = make_sampler(frames(), method, 4, torch.arange(10))
+    b = smp.sample(3)
+    assert smp.n_s == n_s and b.get(key).shape[1] == n_s and "action" in b.keys()
+
+
+def test_configs_from_sections():
+    vq = vqvae_train_config({"model": {"num_codes": 8, "embedding_dim": 4}, "train": {"steps": 3}}, seed=7)
+    assert (vq.steps, vq.seed, vq.vqvae["num_codes"], vq.vqvae["hidden_channels"]) == (3, 7, 8, 64)
+    model = VQVAE(num_codes=8, embedding_dim=4, hidden_channels=8, num_res_blocks=0)
+    node = {"net": {"compressor": [16]}, "cnn": {"channels": [4]}, "train": {"steps": 2, "lr": 1e-3}}
+    semi = policy_train_config(node, method="semi", n_s=3, seed=1, vqvae=model, image_size=(32, 32))
+    assert semi.policy == {"compressor": [16], "latent_shape": [4, 8, 8], "n_s": 3}
+    assert (semi.num_codes, semi.method, semi.steps) == (8, "semi", 2)
+    oreo = policy_train_config(node, method="oreo", n_s=3, seed=1, vqvae=model, image_size=(32, 32))
+    assert "n_s" not in oreo.policy
+    cnn = policy_train_config(node, method="cnn", n_s=3, seed=1, vqvae=None, image_size=(32, 32))
+    assert cnn.policy == {"channels": [4], "image_size": [32, 32]}
+    with pytest.raises(ConfigError, match="needs|reads VQ-VAE latents"):
+        policy_train_config(node, method="sw", n_s=4, seed=1, vqvae=None, image_size=(32, 32))
+    with pytest.raises(ConfigError, match="vqvae.train.stepz"):
+        vqvae_train_config({"model": {}, "train": {"stepz": 3}}, seed=0)
+    with pytest.raises(ConfigError, match="n_s must be an int >= 1"):
+        policy_train_config(node, method="semi", n_s=0, seed=1, vqvae=model, image_size=(32, 32))
+
+
+def test_save_reconstructions_png(tmp_path):
+    model = VQVAE(num_codes=8, embedding_dim=4, hidden_channels=8, num_res_blocks=0)
+    p = save_reconstructions(model, torch.randint(0, 256, (3, 3, 16, 16), dtype=torch.uint8), tmp_path / "r.png")
+    assert p.read_bytes()[:4] == b"\x89PNG"
