@@ -276,15 +276,15 @@ def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
     if not meta_file.is_file():
         what = "does not exist" if not path.exists() else "has no " + METADATA_FILE
         raise ValueError(
-            f"{path} is not a dataset: it {what} (expected a directory written by "
-            f"semi_torchrl.dataset.collect, holding {METADATA_FILE} and {STORAGE_DIR}/)"
+            f"{path} is not a semi-torchrl dataset: it {what}, so it is not a dataset directory "
+            f"written by semi_torchrl.dataset.collect (expected {METADATA_FILE} and {STORAGE_DIR}/)"
         )
     try:
         meta = json.loads(meta_file.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path} is not a dataset: {meta_file} is not valid JSON ({e})") from None
+        raise ValueError(f"{path} is not a semi-torchrl dataset: {meta_file} is not valid JSON ({e})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a dataset: {meta_file} lacks format {FORMAT!r}")
+        raise ValueError(f"{path} is not a semi-torchrl dataset: {meta_file} lacks format {FORMAT!r}")
     if meta.get("format_version") != FORMAT_VERSION:
         raise ValueError(
             f"{path} was written with dataset format version {meta.get('format_version')!r} "

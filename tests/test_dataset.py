@@ -153,10 +153,10 @@ def test_refuses_different_config_and_foreign_dirs(tmp_path):
 
 
 def test_bad_dataset_paths_fail_clearly(tmp_path):
-    with pytest.raises(ValueError, match=r"missing.*not a dataset.*does not exist"):
+    with pytest.raises(ValueError, match=r"missing is not a semi-torchrl dataset: it does not exist"):
         ds.load_dataset(tmp_path / "missing")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(ValueError, match=r"empty is not a dataset.*dataset.json"):
+    with pytest.raises(ValueError, match=r"empty is not a semi-torchrl dataset: it has no dataset.json"):
         ds.load_dataset(tmp_path / "empty")
     tiny(tmp_path / "d", frames=5)
     meta_file = tmp_path / "d" / ds.METADATA_FILE
