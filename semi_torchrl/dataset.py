@@ -238,7 +238,7 @@ def _open_buffer(storage_dir: Path, capacity: int, length: int, *, clear_beyond:
     return TensorDictReplayBuffer(storage=storage, writer=writer)
 
 
-def _episode_frames(td: TensorDictBase, num_towns: int) -> TensorDict:
+def _episode_frames(td: TensorDictBase) -> TensorDict:
     """One complete trajectory from the collector → the dataset's per-frame rows."""
     nxt = td.get("next")
     ep = td.get("episode").reshape(-1)
@@ -383,7 +383,9 @@ def collect(
     if (path / METADATA_FILE).exists():
         meta = read_metadata(path)
         _check_config(path, meta, config)
-        if meta.get("code") != code_fingerprint():
+        if meta["frames"] == 0:
+            meta["code"] = code_fingerprint()  # nothing committed yet: nothing to mix
+        elif meta["frames"] < frames and meta.get("code") != code_fingerprint():
             raise ValueError(
                 f"{path} was collected with a different config of the code: env/expert sources "
                 f"hash {meta.get('code')}, now {code_fingerprint()}; resuming would mix two experts "
@@ -427,7 +429,7 @@ def collect(
     bar = tqdm(total=frames, initial=committed, unit="frame", desc=f"collect {path.name}", disable=not progress)
     try:
         for traj in collector:
-            ep = _episode_frames(traj, len(towns))
+            ep = _episode_frames(traj)
             pending[int(ep["episode"][0])] = ep
             while g in pending and committed < frames:  # commit in episode order
                 ep = pending.pop(g)

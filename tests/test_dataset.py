@@ -107,6 +107,17 @@ def test_resume_after_interruption_drops_half_written_episode(tmp_path):
     assert tiny(tmp_path / "cut", frames=40).frames == info.frames
 
 
+def test_resume_refuses_changed_code(tmp_path, monkeypatch):
+    def stop(info):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        tiny(tmp_path / "d", on_episode=stop)
+    monkeypatch.setattr(ds, "code_fingerprint", lambda: "0000")
+    with pytest.raises(ValueError, match="different config of the code.*mix two experts"):
+        tiny(tmp_path / "d")
+
+
 _CHILD = """
 import sys
 from semi_torchrl.dataset import collect
