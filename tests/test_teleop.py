@@ -59,3 +59,31 @@ def test_manual_policy_drives_a_torchrl_env_from_posted_events():
     assert throttle[0] > 0 and (throttle[1:] >= throttle[:-1]).all()  # ramping up, key held
     assert td["next", "speed"][-1] > td["speed"][0]
     pygame.quit()
+
+
+def test_record_teleop_writes_a_loadable_dataset(tmp_path):
+    from semi_torchrl.dataset import load_dataset
+    from semi_torchrl.teleop import record_teleop
+
+    pygame.init()
+    c = ManualController()
+    pygame.event.post(key(pygame.KEYDOWN, pygame.K_UP))
+    info = record_teleop(tmp_path / "tele", town="two_way", frames=12, seed=0, controller=c,
+                         env_options={"bev_size": 32, "max_steps": 6}, max_episodes=2)
+    assert info.frames == 12 and info.episodes == 2
+    rb, info2 = load_dataset(tmp_path / "tele")
+    frames = rb[:12]
+    assert frames["step"].tolist() == list(range(6)) * 2
+    assert frames["episode"].tolist() == [0] * 6 + [1] * 6
+    assert (frames["action"][:, 0] > 0).all()  # the human's throttle is the label
+    assert frames["truncated"][5].item() and frames["truncated"][11].item()
+    assert info2.complete
+    pygame.quit()
+
+
+def test_teleop_recipe_rejects_bad_arguments():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "recipes/teleop.py", "speed=3"], capture_output=True, text=True)
+    assert r.returncode != 0 and "bad argument" in r.stderr
