@@ -11,13 +11,14 @@ screen" confounder), this script
 4. evaluates each policy, the expert (upper bound) and the zero-action policy (floor) on every
    evaluation town (``evaluation.evaluate_policy``), and
 5. writes the Table-2-style report per suite (``report.write_report``) and a combined
-   ``benchmarks/results/table2.md`` + ``table2.json`` with the command, the machine, the wall
+   ``benchmarks/results/table2_<preset>.md`` + ``.json`` with the command, the machine, the wall
    time of each stage and the paper's own Table 2 beside ours.
 
 Every stage is resumable (collection resumes, training resumes from its checkpoint, evaluation
 skips the routes already in its JSONL), so an interrupted run is continued by re-running it.
 
     python benchmarks/table2.py                      # the reduced preset (~45 min on 2 cores)
+    python benchmarks/table2.py --preset quick       # ~12 min, a first look
     python benchmarks/table2.py --preset full        # paper scale (hours)
 """
 
@@ -48,9 +49,8 @@ from semi_torchrl.training import load_policy, load_vqvae  # noqa: E402
 RESULTS = Path(__file__).parent / "results"
 
 PRESETS: dict[str, dict] = {
-    # Sized so that the whole comparison (2 suites × 5 methods × 3 seeds + expert + zero rows)
-    # ends in about 45 minutes on a 2-core laptop; the numbers are real but small-sample.
-    "reduced": {
+    # ~12 minutes on 2 cores: 500 BC steps per policy; a first look, not a conclusion.
+    "quick": {
         "frames": 6000, "num_workers": 2, "seeds": [0, 1, 2], "num_routes": 2, "max_steps": 100,
         "vqvae": {"model": {"num_codes": 128, "embedding_dim": 16, "hidden_channels": 32,
                             "num_res_blocks": 1, "reseed_dead_codes": True},
@@ -62,6 +62,22 @@ PRESETS: dict[str, dict] = {
                    "train": {"steps": 500, "batch_size": 32, "lr": 1e-4, "num_masks": 4,
                              "mask_prob": 0.6, "ckpt_every": 250, "log_every": 50,
                              "val_every": 250, "val_size": 256}},
+        "undersample": {"brake_threshold": 0.1, "steer_threshold": 0.3, "abundant_per_rare": 3.0},
+    },
+    # Sized so that the whole comparison (2 suites × 5 methods × 3 seeds + expert + zero rows)
+    # ends in about 45 minutes on a 2-core machine; the numbers are real but small-sample.
+    "reduced": {
+        "frames": 12000, "num_workers": 2, "seeds": [0, 1, 2], "num_routes": 3, "max_steps": 150,
+        "vqvae": {"model": {"num_codes": 128, "embedding_dim": 16, "hidden_channels": 32,
+                            "num_res_blocks": 1, "reseed_dead_codes": True},
+                  "train": {"steps": 1000, "batch_size": 32, "lr": 1e-3, "ckpt_every": 250,
+                            "log_every": 50, "val_every": 250, "val_size": 256}},
+        "policy": {"net": {"compressor": [256, 128], "head_hidden": [64], "use_speed": True},
+                   "cnn": {"channels": [16, 32, 32], "compressor": [128], "head_hidden": [64],
+                           "use_speed": True},
+                   "train": {"steps": 1500, "batch_size": 32, "lr": 1e-4, "num_masks": 4,
+                             "mask_prob": 0.6, "ckpt_every": 500, "log_every": 50,
+                             "val_every": 500, "val_size": 256}},
         "undersample": {"brake_threshold": 0.1, "steer_threshold": 0.3, "abundant_per_rare": 3.0},
     },
     # A code-path check (seconds to a few minutes): tiny data, nets, routes.
@@ -169,9 +185,10 @@ def main() -> None:
     res_dir = Path(args.results)
     res_dir.mkdir(parents=True, exist_ok=True)
     summary = {"meta": meta, "suites": {s: _compact(r) for s, r in reports.items()}}
-    tmp = res_dir / "table2.json.tmp"
+    stem = f"table2_{args.preset}"
+    tmp = res_dir / f"{stem}.json.tmp"
     tmp.write_text(json.dumps(summary, indent=1))
-    os.replace(tmp, res_dir / "table2.json")
+    os.replace(tmp, res_dir / f"{stem}.json")
     md = [f"# Table 2 on highway-env ({args.preset} preset)", "",
           f"Command: `{meta['command']}`  ", f"Machine: {meta['machine']}; torch {meta['torch']}, "
           f"torchrl {meta['torchrl']}  ", f"Wall time: {wall / 60:.1f} min", "",
@@ -181,9 +198,9 @@ def main() -> None:
     md += ["## The paper's own Table 2 (CARLA), for reference", "", paper_table2_markdown(), ""]
     md += ["## Stage wall times (s)", "", "| stage | s |", "|---|---|"]
     md += [f"| {k} | {v:.0f} |" for k, v in meta["stage_seconds"].items()]
-    tmp = res_dir / "table2.md.tmp"
+    tmp = res_dir / f"{stem}.md.tmp"
     tmp.write_text("\n".join(md) + "\n")
-    os.replace(tmp, res_dir / "table2.md")
+    os.replace(tmp, res_dir / f"{stem}.md")
     print("\n".join(md))
 
 
