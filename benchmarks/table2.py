@@ -43,7 +43,7 @@ from semi_torchrl.dataset import collect  # noqa: E402
 from semi_torchrl.evaluation import evaluate_policy  # noqa: E402
 from semi_torchrl.metrics import aggregate_all  # noqa: E402
 from semi_torchrl.policy import METHODS  # noqa: E402
-from semi_torchrl.report import load_results, paper_table2_markdown, report_markdown, write_report  # noqa: E402
+from semi_torchrl.report import load_results, report_markdown, write_report  # noqa: E402
 from semi_torchrl.training import load_policy, load_vqvae  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
@@ -195,7 +195,6 @@ def main() -> None:
           f"Preset: {json.dumps({k: v for k, v in p.items() if k not in ('vqvae', 'policy')})}", ""]
     for suite, results in reports.items():
         md += [report_markdown(results, title=f"{suite} suite"), ""]
-    md += ["## The paper's own Table 2 (CARLA), for reference", "", paper_table2_markdown(), ""]
     md += ["## Stage wall times (s)", "", "| stage | s |", "|---|---|"]
     md += [f"| {k} | {v:.0f} |" for k, v in meta["stage_seconds"].items()]
     tmp = res_dir / f"{stem}.md.tmp"
