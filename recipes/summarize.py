@@ -10,14 +10,15 @@ import json
 import sys
 
 from semi_torchrl import dataset as ds
+from semi_torchrl.undersampling import BRAKE_THRESHOLD, STEER_THRESHOLD
 
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("path", help="dataset directory (written by recipes/collect.py)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    p.add_argument("--brake-threshold", type=float, default=0.1)
-    p.add_argument("--steer-threshold", type=float, default=0.1)
+    p.add_argument("--brake-threshold", type=float, default=BRAKE_THRESHOLD)
+    p.add_argument("--steer-threshold", type=float, default=STEER_THRESHOLD)
     p.add_argument("--contact-sheet", metavar="PNG", help="also write a grid of random frames")
     p.add_argument("-n", type=int, default=16, help="frames in the contact sheet")
     args = p.parse_args(argv)
