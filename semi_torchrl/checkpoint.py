@@ -46,7 +46,13 @@ def atomic_save(obj: dict, path: Path) -> None:
 
 
 def load_checkpoint(path: Path, kind: str) -> dict:
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise ValueError(f"{path} does not exist (expected a {kind} checkpoint)") from None
+    except Exception as err:  # not a torch file at all (unpickling/zip errors vary by input)
+        raise ValueError(f"{path} is not a {kind} checkpoint: torch.load failed "
+                         f"({type(err).__name__}: {str(err).splitlines()[0][:200]})") from None
     if not isinstance(ckpt, dict) or ckpt.get("kind") != kind:
         got = ckpt.get("kind") if isinstance(ckpt, dict) else type(ckpt).__name__
         raise ValueError(f"{path} is not a {kind} checkpoint (kind={got!r})")

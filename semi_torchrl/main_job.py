@@ -123,7 +123,8 @@ def summarize(results: list) -> dict[str, dict[str, float]]:
     return out
 
 
-def _rows(cfg: DictConfig, policy_ckpt: str, vqvae_path: str | None) -> list[tuple[str, Any]]:
+def _rows(cfg: DictConfig, policy_ckpt: str) -> list[tuple[str, Any]]:
+    """The trained policy, then the expert (upper bound) and zero-action (floor) rows."""
     rows: list[tuple[str, Any]] = [(str(cfg.method), load_policy(policy_ckpt, str(cfg.method)))]
     if cfg.eval.expert:
         rows.append(("expert", None))
@@ -141,7 +142,7 @@ def _evaluate(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]
     vqvae = load_vqvae(vqvae_path) if vqvae_path else None
     e = cfg.eval
     results = []
-    for method, policy in _rows(cfg, res["policy"]["checkpoint"], vqvae_path):
+    for method, policy in _rows(cfg, res["policy"]["checkpoint"]):
         print(f"[evaluate] {method} on {_towns(e.towns)}, {e.num_routes} route(s) each", flush=True)
         results += evaluate_policy(
             policy, method=method, towns=_towns(e.towns), num_routes=int(e.num_routes),

@@ -138,10 +138,10 @@ def end_frames(frames: TensorDictBase, split: Split, undersample: dict | None) -
         raise ConfigError("data.undersample is set, but semi_torchrl.dataset has no "
                           "undersample_indices; set data.undersample=null")
     try:
-        idx = torch.as_tensor(fn(frames, **undersample)).long().reshape(-1)
-    except TypeError as err:
+        idx = torch.as_tensor(fn(frames, candidates=rows, **undersample)).long().reshape(-1)
+    except (TypeError, ValueError) as err:
         raise ConfigError(f"data.undersample: {err}") from None
-    idx = idx[idx < split.boundary]
+    idx = idx[idx < split.boundary]  # candidates already are; a guard, not a filter
     if idx.numel() == 0:
         raise ConfigError("undersampling kept no training frame; loosen data.undersample")
     return idx

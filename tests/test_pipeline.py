@@ -46,19 +46,25 @@ def test_end_frames_undersampled_and_restricted_to_training_rows(monkeypatch):
     assert torch.equal(end_frames(f, s, None), torch.arange(12))
     seen = {}
 
-    def fake_undersample(fr, **kw):
-        seen.update(kw)
+    def fake_undersample(fr, candidates, **kw):
+        seen.update(kw, candidates=candidates)
         return torch.arange(0, fr.shape[0], 2)  # every other frame, train and val
 
     monkeypatch.setattr(ds, "undersample_indices", fake_undersample, raising=False)
     got = end_frames(f, s, {"keep": 0.5})
-    assert torch.equal(got, torch.arange(0, 12, 2)) and seen == {"keep": 0.5}
-    monkeypatch.setattr(ds, "undersample_indices", lambda fr, **kw: torch.tensor([13, 15]), raising=False)
+    assert torch.equal(got, torch.arange(0, 12, 2))
+    assert seen["keep"] == 0.5 and torch.equal(seen["candidates"], torch.arange(12))
+    monkeypatch.setattr(ds, "undersample_indices", lambda fr, candidates, **kw: torch.tensor([13, 15]), raising=False)
     with pytest.raises(ConfigError, match="kept no training frame"):
         end_frames(f, s, {"keep": 0.0})
     monkeypatch.delattr(ds, "undersample_indices", raising=False)
     with pytest.raises(ConfigError, match="no undersample_indices"):
         end_frames(f, s, {"keep": 0.5})
+    monkeypatch.undo()
+    real = end_frames(f, s, {"abundant_per_rare": 1.0})  # the dataset's own undersampler
+    assert real.numel() <= 12 and int(real.max()) < 12
+    with pytest.raises(ConfigError, match="data.undersample: .*unexpected keyword"):
+        end_frames(f, s, {"bogus": 1})
 
 
 @pytest.mark.parametrize("method,n_s,key", [("semi", 4, "latent"), ("oreo", 1, "latent"), ("cnn", 1, "pixels")])

@@ -17,20 +17,24 @@ progress: true          # tqdm bars
 logger: csv             # csv | tensorboard | none (training scalars under <stage>/logs/)
 
 collect:                # semi_torchrl.dataset.collect
-  frames: 16000
+  frames: 20000         # ~3.5 min with 2 workers
   towns: [roundabout]   # training town(s)
   seed: 0
   num_workers: 2
-  noise: 0.0            # DART std of the executed action (labels stay the expert's)
+  noise: 0.1            # DART std of the executed action (labels stay the expert's): recovery
+                        # data; 16k frames, 3 routes/town: SEMI avg timesteps 42 (noise 0) -> 85
   env_options: {}       # more make_env options (density, confounded, ...)
 
 data:
   val_fraction: 0.1     # last 10 % of the episodes held out for validation
-  undersample: null     # kwargs of dataset.undersample_indices (rare-event undersampling); null: off
+  undersample:          # dataset.undersample_indices kwargs (§3.3 rare-event undersampling); null: off
+    brake_threshold: 0.1
+    steer_threshold: 0.3    # at 0.1, 60 % of roundabout frames count as rare and nothing is dropped
+    abundant_per_rare: 3.0  # paper: rare : abundant = 1 : 3
 
 eval:                   # semi_torchrl.evaluation.evaluate_policy
   towns: null           # null: every evaluation town
-  num_routes: 3
+  num_routes: 10        # paper: 10 pre-computed routes per town
   max_steps: 300        # episode cap per route (null: each town's own cap)
   expert: true          # the privileged expert row (upper bound)
   zero: true            # the zero-action row (the floor a policy must beat)

@@ -12,3 +12,5 @@ collect:
 eval:
   num_routes: 10
   max_steps: 2500
+report:
+  video_max_steps: 500  # a 2500-frame GIF per town would hold ~0.5 GB of frames in memory

@@ -9,7 +9,7 @@ cnn:                   # CNNPolicy kwargs (method=cnn); image_size comes from th
   head_hidden: [64]
   use_speed: true
 train:                 # semi_torchrl.training.PolicyTrainConfig (method, seed, num_codes filled in)
-  steps: 3000
+  steps: 2500           # val loss plateaus after ~1k steps on 16-20k frames
   batch_size: 32       # Table 1 (sequences per batch, before x num_masks)
   lr: 1.0e-4           # Table 1 says 1e-7; with Adam that barely moves the weights (see paper preset)
   num_masks: 4         # Table 1

@@ -1,0 +1,220 @@
+"""Recipes: the smoke main job end to end, stage reuse, train_* recipes per method, config errors."""
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from semi_torchrl.dataset import collect
+from semi_torchrl.policy import METHODS
+from semi_torchrl.recipe_config import ConfigError
+from semi_torchrl.towns import eval_towns
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY_VQ = ["vqvae.model.hidden_channels=8", "vqvae.model.num_res_blocks=0", "vqvae.model.num_codes=16",
+           "vqvae.model.embedding_dim=4", "vqvae.train.steps=4", "vqvae.train.batch_size=8",
+           "vqvae.train.val_size=16", "progress=false", "logger=none"]
+TINY_POLICY = ["policy.net.compressor=[16]", "policy.net.head_hidden=[4]", "policy.cnn.channels=[4,4]",
+               "policy.cnn.compressor=[8]", "policy.cnn.head_hidden=[4]", "policy.train.steps=3",
+               "policy.train.batch_size=4", "policy.train.val_every=2", "policy.train.val_size=16",
+               "progress=false"]
+
+
+def recipe(name: str):
+    """Import ``recipes/<name>.py`` (not a package) to call its ``main(argv)`` in-process."""
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def run_main_job(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, str(ROOT / "recipes" / "semi_bc.py"), *args], cwd=ROOT,
+                          env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def stage_log(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "stages.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A 3-episode, 32×32 dataset and a 4-step VQ-VAE trained on it by the recipe."""
+    root = tmp_path_factory.mktemp("tiny")
+    collect(root / "data", frames=100, seed=0, num_workers=1, progress=False,
+            env_options={"bev_size": 32, "max_steps": 40})
+    result = recipe("train_vqvae").main([f"dataset_dir={root / 'data'}", f"out_dir={root / 'vq'}",
+                                         "val_fraction=0.34", *TINY_VQ])
+    return root, result
+
+
+# ---------------------------------------------------------------------- train_* recipes
+def test_train_vqvae_recipe_writes_checkpoint_val_and_png(tiny):
+    root, result = tiny
+    assert Path(result["checkpoint"]).is_file() and Path(result["reconstructions"]).is_file()
+    assert result["split"]["val_episodes"] == 1 and result["split"]["train_episodes"] == 2
+    assert result["val"]["last_val_step"] == 4 and result["val"]["last_val_loss"] > 0
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_train_policy_recipe_every_method(tiny, tmp_path, method):
+    root, vq = tiny
+    out = tmp_path / method
+    args = [f"dataset_dir={root / 'data'}", f"method={method}", f"out_dir={out}",
+            "data.val_fraction=0.34", f"latents_dir={root / 'latents'}", *TINY_POLICY]
+    if method != "cnn":
+        args.append(f"vqvae={vq['checkpoint']}")
+    res = recipe("train_policy").main(args)
+    ck = torch.load(out / f"policy_{method}.pt", weights_only=True)
+    assert ck["step"] == 3 and ck["config"]["method"] == method
+    assert res["val"]["last_val_step"] == 3 and res["val"]["best_val_loss"] > 0
+    assert res["end_frames"] == res["split"]["boundary"]  # no undersampling: every training row
+    if method == "cnn":
+        assert res["figures"] == {}
+    else:
+        assert all(Path(p).is_file() for p in res["figures"].values())
+        assert set(res["figures"]) == {"masked_reconstructions", "saliency"}
+        assert (root / "latents" / "cache.json").is_file()  # encoded once, shared by the methods
+
+
+def test_train_recipes_bad_values_fail_clearly(tiny, tmp_path):
+    root, vq = tiny
+    tp = recipe("train_policy").main
+    data = f"dataset_dir={root / 'data'}"
+    cases = [
+        ([data, "method=bc"], "unknown method 'bc'; valid methods: cnn, oreo, sw, semi, dropout"),
+        (["method=semi"], "dataset_dir is required"),
+        (["dataset_dir=/does/not/exist"], "/does/not/exist is not a semi-torchrl dataset"),
+        ([data, "vqvae=/no/vqvae.pt"], "needs a VQ-VAE checkpoint; vqvae='/no/vqvae.pt' is not a file"),
+        ([data, f"vqvae={root / 'data' / 'dataset.json'}"], "vqvae: "),
+        ([data, f"vqvae={vq['checkpoint']}", "policy.train.steps=abc"], "policy.train.steps: Value 'abc'"),
+        ([data, "policy.train.stepz=1"], "Could not override 'policy.train.stepz'"),
+        (["--config-name", "nope"], "unknown preset 'nope' for train_policy; presets: default, paper"),
+        (["--bogus"], "unknown option '--bogus'"),
+    ]
+    for argv, msg in cases:
+        with pytest.raises(ConfigError, match=msg.replace("(", r"\(").replace("[", r"\[")):
+            tp([*argv, f"out_dir={tmp_path}"])
+    with pytest.raises(ConfigError, match="vqvae.model.num_codes: Value 'many'"):
+        recipe("train_vqvae").main([data, "vqvae.model.num_codes=many", f"out_dir={tmp_path}"])
+
+
+def test_cli_prints_config_errors_without_traceback():
+    r = subprocess.run([sys.executable, str(ROOT / "recipes" / "semi_bc.py"), "method=bc"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines()[-1].startswith("error: unknown method 'bc'")
+    assert "Traceback" not in r.stderr
+
+
+def test_presets_compose_table1():
+    from semi_torchrl.recipe_config import compose_config
+
+    cfg, _ = compose_config(ROOT / "recipes" / "configs", "semi_bc", ["--config-name", "paper"])
+    p, v = cfg.policy.train, cfg.vqvae.model
+    assert (p.lr, p.batch_size, p.num_masks, p.mask_prob, cfg.n_s) == (1e-7, 32, 4, 0.6, 4)
+    assert (v.embedding_dim, v.num_codes) == (16, 128)
+    assert (cfg.collect.frames, cfg.eval.num_routes, cfg.eval.max_steps) == (100_000, 10, 2500)
+    default, _ = compose_config(ROOT / "recipes" / "configs", "semi_bc", [])
+    assert default.policy.train.lr == 1e-4 and default.method == "semi"
+    tp, _ = compose_config(ROOT / "recipes" / "configs", "train_policy", ["-cn", "paper"])
+    assert tp.policy.train.lr == 1e-7 and tp.n_s == 4
+
+
+def test_main_job_checks_config_before_running(tmp_path):
+    job = recipe("semi_bc").main
+    with pytest.raises(ConfigError, match="eval.towns: unknown town 'nowhere'"):
+        job([f"out_dir={tmp_path / 'a'}", "eval.towns=[nowhere]"])
+    with pytest.raises(ConfigError, match="dataset_dir: /missing is not a semi-torchrl dataset"):
+        job([f"out_dir={tmp_path / 'b'}", "dataset_dir=/missing"])
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()  # failed before any work
+
+
+# ---------------------------------------------------------------------- main job (smoke)
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("smoke") / "run"
+    r = run_main_job("--config-name", "smoke", f"out_dir={out}")
+    assert r.returncode == 0, r.stderr[-3000:]
+    return out, r
+
+
+@pytest.mark.slow
+def test_smoke_main_job_end_to_end(smoke):
+    out, r = smoke
+    rep = out / "report"
+    assert f"Report: {rep / 'report.md'}" in r.stdout
+    data = json.loads((rep / "results.json").read_text())
+    towns = set(eval_towns())
+    assert set(data["aggregates"]) == {"semi", "expert", "zero"}
+    for method, per_town in data["aggregates"].items():
+        assert set(per_town) == towns | {"Total"}, method
+    assert {(x["method"], x["town"]) for x in data["routes"]} == {
+        (m, t) for m in ("semi", "expert", "zero") for t in towns}
+    assert "Average Timesteps" in (rep / "report.md").read_text()
+    for town in towns:
+        gif = rep / f"semi_{town}.gif"
+        assert gif.is_file() and gif.read_bytes()[:3] == b"GIF"
+    for png in ("vqvae/reconstructions.png", "policy/masked_reconstructions.png", "policy/saliency.png"):
+        assert (out / png).read_bytes()[:4] == b"\x89PNG"
+    assert "method: semi" in (out / "config.yaml").read_text()
+    done = [e["stage"] for e in stage_log(out) if e["status"] == "done"]
+    assert done == ["collect", "vqvae", "encode", "policy", "evaluate", "report"]
+    assert all(e["wall_s"] >= 0 for e in stage_log(out) if e["status"] == "done")
+    assert "| total |" in (out / "timings.md").read_text()
+
+
+@pytest.mark.slow
+def test_smoke_rerun_reuses_every_stage_and_refuses_other_settings(smoke):
+    out, _ = smoke
+    before = len(stage_log(out))
+    r = run_main_job("--config-name", "smoke", f"out_dir={out}")
+    assert r.returncode == 0, r.stderr[-3000:]
+    new = stage_log(out)[before:]
+    assert [(e["stage"], e["status"]) for e in new] == [
+        (s, "reused") for s in ("collect", "vqvae", "encode", "policy", "evaluate", "report")]
+    r = run_main_job("--config-name", "smoke", f"out_dir={out}", "policy.train.lr=0.5")
+    assert r.returncode == 2
+    assert "stage 'policy'" in r.stderr and "policy.train.lr: 0.0001 -> 0.5" in r.stderr
+    assert len(stage_log(out)) == before + len(new)  # refused before running anything
+
+
+@pytest.mark.slow
+def test_smoke_interrupted_stages_restart_from_their_checkpoints(smoke):
+    """As if killed after the policy checkpoint was written: the policy stage resumes from
+    it (no step retrained), evaluation resumes from routes.jsonl (no route re-driven)."""
+    out, _ = smoke
+    for name in ("policy", "evaluate", "report"):
+        (out / "stages" / f"{name}.json").unlink()
+    routes = (out / "eval" / "routes.jsonl").read_text()
+    before = len(stage_log(out))
+    r = run_main_job("--config-name", "smoke", f"out_dir={out}")
+    assert r.returncode == 0, r.stderr[-3000:]
+    new = [(e["stage"], e["status"]) for e in stage_log(out)[before:] if e["status"] != "started"]
+    assert new == [("collect", "reused"), ("vqvae", "reused"), ("encode", "reused"),
+                   ("policy", "done"), ("evaluate", "done"), ("report", "done")]
+    assert (out / "eval" / "routes.jsonl").read_text() == routes
+    ck = torch.load(out / "policy" / "policy_semi.pt", weights_only=True)
+    assert ck["step"] == len(ck["history"]) == 40
+
+
+def test_encoded_latents_are_cached_per_vqvae(tiny, tmp_path):
+    from semi_torchrl.pipeline import encode_cached
+
+    root, vq = tiny
+    lat = encode_cached(root / "data", vq["checkpoint"], tmp_path / "lat")
+    stamp = (tmp_path / "lat" / "cache.json").stat().st_mtime_ns
+    again = encode_cached(root / "data", vq["checkpoint"], tmp_path / "lat")
+    assert (tmp_path / "lat" / "cache.json").stat().st_mtime_ns == stamp  # reused, not re-encoded
+    assert torch.equal(lat["latent"], again["latent"]) and lat.shape[0] == 120
+    other = tmp_path / "vq2"
+    recipe("train_vqvae").main([f"dataset_dir={root / 'data'}", f"out_dir={other}", "seed=1", *TINY_VQ])
+    changed = encode_cached(root / "data", other / "vqvae.pt", tmp_path / "lat")
+    assert not torch.equal(changed["latent"], lat["latent"])  # a new VQ-VAE re-encodes
+    assert not (tmp_path / "lat.tmp").exists()
