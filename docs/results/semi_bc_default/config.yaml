@@ -1,0 +1,84 @@
+vqvae:
+  model:
+    num_codes: 128
+    embedding_dim: 16
+    hidden_channels: 64
+    num_downsamples: 2
+    num_res_blocks: 2
+    beta: 0.25
+    ema: false
+    reseed_dead_codes: true
+  train:
+    steps: 1500
+    batch_size: 32
+    lr: 0.001
+    ckpt_every: 250
+    log_every: 50
+    val_every: 250
+    val_size: 512
+policy:
+  net:
+    compressor:
+    - 512
+    - 256
+    head_hidden:
+    - 64
+    use_speed: true
+  cnn:
+    channels:
+    - 32
+    - 64
+    - 64
+    - 64
+    compressor:
+    - 256
+    head_hidden:
+    - 64
+    use_speed: true
+  train:
+    steps: 2500
+    batch_size: 32
+    lr: 0.0001
+    num_masks: 4
+    mask_prob: 0.6
+    ckpt_every: 500
+    log_every: 50
+    val_every: 250
+    val_size: 1024
+out_dir: /tmp/runs/default_final
+dataset_dir: null
+method: semi
+n_s: 4
+seed: 0
+bev_size: 64
+threads: 1
+progress: false
+logger: csv
+collect:
+  frames: 20000
+  towns:
+  - roundabout
+  seed: 0
+  num_workers: 2
+  noise: 0.1
+  env_options: {}
+data:
+  val_fraction: 0.1
+  undersample:
+    brake_threshold: 0.1
+    steer_threshold: 0.1
+    abundant_per_rare: 3.0
+eval:
+  towns: null
+  num_routes: 10
+  max_steps: 300
+  expert: true
+  zero: true
+  parallel: false
+  num_workers: 2
+  threads: 1
+  env_options: {}
+report:
+  title: SEMI behaviour cloning on highway-env towns (paper Table 2 layout)
+  video: true
+  video_max_steps: null
