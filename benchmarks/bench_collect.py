@@ -34,35 +34,23 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torchrl  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import bench_env  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+
 from semi_torchrl import dataset as ds  # noqa: E402
-from semi_torchrl.driving_env import STEER_MAX, DrivingEnv, _scenario_class, action_to_controls  # noqa: E402
-from semi_torchrl.towns import TOWNS  # noqa: E402
+from semi_torchrl.driving_env import DrivingEnv  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 TOWN = "roundabout"
 
 
 def bench_raw(n: int, episode: int) -> float:
-    t = TOWNS[TOWN]
-    cfg = {"action": {"type": "ContinuousAction"}, "simulation_frequency": 15, "policy_frequency": 5,
-           "duration": 1e9, **dict(t.config)}  # fmt: skip
-    sim = _scenario_class(t.env_id)(config=cfg)
-    rng = np.random.default_rng(0)
-    acts = np.stack([np.full(n, 0.3), np.zeros(n), rng.uniform(-0.05, 0.05, n)], -1)
-    sim.reset(seed=0)
-    start = time.perf_counter()
-    for i in range(n):
-        if i and i % episode == 0:
-            sim.reset(seed=i)
-        acc, steer = action_to_controls(acts[i])
-        sim.step(np.array([acc / 5.0, steer / STEER_MAX], np.float32))  # its ±5 m/s², ±π/4 rad
-    return n / (time.perf_counter() - start)
+    """The same "raw" as bench_env (one definition): highway-env's own step, open-loop actions."""
+    return bench_env.bench_raw(TOWN, n, episode)
 
 
 def bench_gym_expert(n: int, bev_size: int) -> float:
