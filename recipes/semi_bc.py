@@ -1,7 +1,7 @@
 """The main job, end to end: collect → VQ-VAE → encode → SEMI policy → evaluate → report.
 
-    python recipes/semi_bc.py                              # default: a first run, ~30 min on 2 cores
-    python recipes/semi_bc.py --config-name smoke out_dir=/tmp/smoke   # CI (< 3 min)
+    python recipes/semi_bc.py                              # default: a first run, ~20 min on 2 idle cores
+    python recipes/semi_bc.py --config-name smoke out_dir=/tmp/smoke   # CI, ~1 min
     python recipes/semi_bc.py --config-name paper          # paper scale (100k frames, Table 1)
     python recipes/semi_bc.py method=sw dataset_dir=runs/semi_bc/dataset out_dir=runs/sw
 

@@ -123,6 +123,10 @@ def summarize(results: list) -> dict[str, dict[str, float]]:
     return out
 
 
+def _fmt(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.1f}"
+
+
 def _rows(cfg: DictConfig, policy_ckpt: str) -> list[tuple[str, Any]]:
     """The trained policy, then the expert (upper bound) and zero-action (floor) rows."""
     rows: list[tuple[str, Any]] = [(str(cfg.method), load_policy(policy_ckpt, str(cfg.method)))]
@@ -170,10 +174,11 @@ def _notes(cfg: DictConfig, res: dict[str, Any]) -> str:
         lines.append(f"VQ-VAE: {v['steps']} steps, last val recon loss "
                      f"{v['val']['last_val_loss']:.5f}; last train perplexity "
                      f"{v['last'].get('perplexity', float('nan')):.1f}.")
-    lines += ["", "Average timesteps (frames before the first collision; mean over routes):", ""]
-    lines += [f"- {m}: {v['timesteps']:.1f} (completion {v['completion'] or 0:.1f} %, "
-              f"{v['collided_routes']}/{v['routes']} routes collided, {v['failed']} failed)"
-              for m, v in s.items() if v["timesteps"] is not None]
+    lines += ["", "Average timesteps (frames before the first collision; mean over routes). A policy "
+              "that brakes to a halt also scores high here, so read it with completion and speed:", ""]
+    lines += [f"- {m}: {v['timesteps']:.1f} (completion {v['completion'] or 0:.1f} %, speed "
+              f"{v['avg_speed_kmh'] or 0:.1f} km/h, {v['collided_routes']}/{v['routes']} routes "
+              f"collided, {v['failed']} failed)" for m, v in s.items() if v["timesteps"] is not None]
     return "\n".join(lines)
 
 
@@ -261,6 +266,7 @@ def run_semi_bc(cfg: DictConfig) -> dict[str, Any]:
     (out / "timings.md").write_text(f"# Stage timings ({out})\n\n{table}\n")
     print("\n" + table)
     for m, v in res["evaluate"]["summary"].items():
-        print(f"[result] {m}: average timesteps {v['timesteps']}, completion {v['completion']}")
+        ts, comp, kmh = (_fmt(v[k]) for k in ("timesteps", "completion", "avg_speed_kmh"))
+        print(f"[result] {m}: average timesteps {ts}, completion {comp} %, speed {kmh} km/h")
     print(f"\nReport: {res['report']['markdown']}")
     return res

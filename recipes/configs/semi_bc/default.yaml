@@ -29,7 +29,8 @@ data:
   val_fraction: 0.1     # last 10 % of the episodes held out for validation
   undersample:          # dataset.undersample_indices kwargs (§3.3 rare-event undersampling); null: off
     brake_threshold: 0.1
-    steer_threshold: 0.3    # at 0.1, 60 % of roundabout frames count as rare and nothing is dropped
+    steer_threshold: 0.3    # rare = brake > 0.1 or |steer| > 0.3. On the default 20k DART dataset
+                            # 28 % of frames are rare (1 : 2.6), so 1 : 3 still keeps every frame
     abundant_per_rare: 3.0  # paper: rare : abundant = 1 : 3
 
 eval:                   # semi_torchrl.evaluation.evaluate_policy
