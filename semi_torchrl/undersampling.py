@@ -7,7 +7,9 @@ index set (and a TorchRL :class:`IndexSampler` over it), never a copy of the dat
 Thresholds: a frame is rare when ``brake > 0.1`` or ``|steer| > 0.3``. Evidence for 0.3: in the
 roundabout training town the route curves almost everywhere, so with ``|steer| > 0.1`` about
 60 % of the expert's frames were "rare" (rare : abundant 1 : 0.67, undersampling did nothing);
-at 0.3 steering means a real turn (entries, exits, the circle's tighter parts).
+at 0.3 steering means a real turn (entries, exits, the circle's tighter parts) and 18 % of
+noise-free expert frames are rare. With DART noise 0.1 (the main job) 28 % are rare at 0.3, so a
+1 : 3 target keeps every frame; it drops frames there only from a threshold of about 0.5.
 """
 
 from __future__ import annotations
