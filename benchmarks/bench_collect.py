@@ -41,8 +41,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import bench_env  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
-from semi_torchrl import dataset as ds  # noqa: E402
-from semi_torchrl.driving_env import DrivingEnv  # noqa: E402
+from semi_torchrl import data as ds  # noqa: E402
+from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 TOWN = "roundabout"

@@ -37,12 +37,8 @@ from tensordict import TensorDict  # noqa: E402
 from torchrl.envs import ParallelEnv  # noqa: E402
 
 from semi_torchrl import TOWNS, make_env  # noqa: E402
-from semi_torchrl.driving_env import (  # noqa: E402
-    STEER_MAX,  # noqa: E402
-    DrivingEnv,
-    _scenario_class,
-    action_to_controls,
-)
+from semi_torchrl.envs.action import STEER_MAX, action_to_controls  # noqa: E402
+from semi_torchrl.envs.driving_env import DrivingEnv, _scenario_class  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 

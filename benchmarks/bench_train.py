@@ -31,11 +31,12 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from semi_torchrl.loss import SEMIBCLoss  # noqa: E402
-from semi_torchrl.policy import make_policy  # noqa: E402
-from semi_torchrl.sequences import SequenceSampler, encode_frames_once  # noqa: E402
-from semi_torchrl.transforms import SemanticMaskTransform, VQEncode  # noqa: E402
-from semi_torchrl.vqvae import VQVAE  # noqa: E402
+from semi_torchrl.data.sequences import SequenceSampler  # noqa: E402
+from semi_torchrl.modules.policy import make_policy  # noqa: E402
+from semi_torchrl.modules.transforms import SemanticMaskTransform, VQEncode  # noqa: E402
+from semi_torchrl.modules.vqvae import VQVAE  # noqa: E402
+from semi_torchrl.objectives.bc import SEMIBCLoss  # noqa: E402
+from semi_torchrl.trainers.latents import encode_frames_once  # noqa: E402
 
 B, M, NS, K, P = 32, 4, 4, 128, 0.6  # Table 1
 RESULTS = Path(__file__).resolve().parent / "results"

@@ -38,13 +38,13 @@ import torch  # noqa: E402
 import torchrl  # noqa: E402
 
 from semi_torchrl import eval_towns  # noqa: E402
-from semi_torchrl import pipeline as pl  # noqa: E402
-from semi_torchrl.dataset import collect  # noqa: E402
-from semi_torchrl.evaluation import evaluate_policy  # noqa: E402
-from semi_torchrl.metrics import aggregate_all  # noqa: E402
-from semi_torchrl.policy import METHODS  # noqa: E402
-from semi_torchrl.report import load_results, report_markdown, write_report  # noqa: E402
-from semi_torchrl.training import load_policy, load_vqvae  # noqa: E402
+from semi_torchrl.data import collect  # noqa: E402
+from semi_torchrl.evaluation.metrics import aggregate_all  # noqa: E402
+from semi_torchrl.evaluation.report import load_results, report_markdown, write_report  # noqa: E402
+from semi_torchrl.evaluation.rollout import evaluate_policy  # noqa: E402
+from semi_torchrl.modules.policy import METHODS  # noqa: E402
+from semi_torchrl.pipeline.steps import steps as pl  # noqa: E402
+from semi_torchrl.trainers.training import load_policy, load_vqvae  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 

@@ -21,7 +21,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from semi_torchrl import dataset as ds
+from semi_torchrl import data as ds
 
 
 def run(cfg: DictConfig) -> ds.DatasetInfo | None:

@@ -23,10 +23,10 @@ import hydra
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from semi_torchrl.evaluation import LATENT_METHODS, evaluate_policy, record_video
-from semi_torchrl.report import write_report
-from semi_torchrl.towns import eval_route_seeds, eval_towns
-from semi_torchrl.training import load_policy, load_vqvae
+from semi_torchrl.envs.towns import eval_route_seeds, eval_towns
+from semi_torchrl.evaluation.report import write_report
+from semi_torchrl.evaluation.rollout import LATENT_METHODS, evaluate_policy, record_video
+from semi_torchrl.trainers.training import load_policy, load_vqvae
 
 
 @dataclass

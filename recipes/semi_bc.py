@@ -17,8 +17,8 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from semi_torchrl.main_job import run_semi_bc
-from semi_torchrl.recipe_config import compose_config, run_recipe
+from semi_torchrl._utils.config import compose_config, run_recipe
+from semi_torchrl.pipeline.main_job import run_semi_bc
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 

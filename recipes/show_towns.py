@@ -15,7 +15,7 @@ import imageio.v3 as iio
 import numpy as np
 
 from semi_torchrl import TOWNS
-from semi_torchrl.driving_env import DrivingEnv
+from semi_torchrl.envs.driving_env import DrivingEnv
 
 
 def strip(town: str, *, seed: int = 0, frames: int = 5, every: int = 12, confounded: bool = False) -> np.ndarray:

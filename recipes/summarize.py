@@ -9,8 +9,8 @@ import argparse
 import json
 import sys
 
-from semi_torchrl import dataset as ds
-from semi_torchrl.undersampling import BRAKE_THRESHOLD, STEER_THRESHOLD
+from semi_torchrl import data as ds
+from semi_torchrl.data.undersampling import BRAKE_THRESHOLD, STEER_THRESHOLD
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -32,7 +32,8 @@ def parse(argv: list[str]) -> dict:
 def main(argv: list[str]) -> None:
     import pygame
 
-    from semi_torchrl.teleop import ManualController, record_teleop
+    from semi_torchrl.data.teleop import record_teleop
+    from semi_torchrl.envs.teleop import ManualController
 
     o = parse(argv)
     pygame.init()

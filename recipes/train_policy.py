@@ -22,8 +22,8 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
-from semi_torchrl.pipeline import require, run_train_policy
-from semi_torchrl.recipe_config import compose_config, run_recipe, to_plain
+from semi_torchrl._utils.config import compose_config, run_recipe, to_plain
+from semi_torchrl.pipeline.steps import require, run_train_policy
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 

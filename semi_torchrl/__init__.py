@@ -1,7 +1,7 @@
 """semi-torchrl: Sequential Masking Imitation Learning (SEMI) for driving, on TorchRL."""
 
 from semi_torchrl.envs import make_env
-from semi_torchrl.towns import TOWNS, Town, eval_route_seeds, eval_towns, train_towns
+from semi_torchrl.envs.towns import TOWNS, Town, eval_route_seeds, eval_towns, train_towns
 
 __version__ = "0.1.0"
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from highway_env.road.lane import StraightLane
 
-from semi_torchrl.bev import (
+from semi_torchrl.envs.bev import (
     BRAKE_LIGHT,
     COLOURS,
     EGO,
@@ -14,7 +14,7 @@ from semi_torchrl.bev import (
     BEVRasteriser,
     VehicleBox,
 )
-from semi_torchrl.driving_env import DrivingEnv
+from semi_torchrl.envs.driving_env import DrivingEnv
 
 SIZE, MPP = 64, 0.75
 

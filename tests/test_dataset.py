@@ -13,10 +13,11 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from semi_torchrl import dataset as ds
-from semi_torchrl.driving_env import DrivingEnv
-from semi_torchrl.sequences import frames_view, sequence_indices
-from semi_torchrl.towns import EVAL_SEED_BASE, is_eval_seed
+from semi_torchrl import data as ds
+from semi_torchrl.data import storage
+from semi_torchrl.data.sequences import frames_view, sequence_indices
+from semi_torchrl.envs.driving_env import DrivingEnv
+from semi_torchrl.envs.towns import EVAL_SEED_BASE, is_eval_seed
 
 OPTS = {"bev_size": 32, "max_steps": 8}
 
@@ -113,14 +114,14 @@ def test_resume_refuses_changed_code(tmp_path, monkeypatch):
 
     with pytest.raises(KeyboardInterrupt):
         tiny(tmp_path / "d", on_episode=stop)
-    monkeypatch.setattr(ds, "code_fingerprint", lambda: "0000")
+    monkeypatch.setattr(storage, "code_fingerprint", lambda: "0000")
     with pytest.raises(ValueError, match="different config of the code.*mix two experts"):
         tiny(tmp_path / "d")
 
 
 _CHILD = """
 import sys
-from semi_torchrl.dataset import collect
+from semi_torchrl.data import collect
 collect(sys.argv[1], frames=240, seed=3, env_options={"bev_size": 32, "max_steps": 8}, progress=False,
         frames_per_batch=16)
 """
@@ -267,7 +268,7 @@ def test_summary_and_contact_sheet(tmp_path):
 
 
 def test_dart_noise_changes_the_executed_action_not_the_label(tmp_path):
-    pol = ds._DartNoise(0.3, seed=0)
+    pol = storage._DartNoise(0.3, seed=0)
     clean = torch.tensor([[0.5, 0.0, 0.0], [0.0, 1.0, -1.0]])
     ep, st = torch.tensor([[4], [4]]), torch.tensor([[0], [1]])
     noisy = pol(clean, ep, st)

@@ -12,18 +12,18 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs import CatFrames, Compose
 
-from semi_torchrl.evaluation import (
+from semi_torchrl.envs.towns import eval_route_seeds
+from semi_torchrl.evaluation.report import load_results
+from semi_torchrl.evaluation.rollout import (
     evaluate_policy,
     make_eval_env,
     policy_n_s,
     record_video,
     zero_policy,
 )
-from semi_torchrl.policy import METHODS, make_policy
-from semi_torchrl.report import load_results
-from semi_torchrl.towns import eval_route_seeds
-from semi_torchrl.transforms import RandomDropoutTransform, SemanticMaskTransform, VQEncode
-from semi_torchrl.vqvae import VQVAE
+from semi_torchrl.modules.policy import METHODS, make_policy
+from semi_torchrl.modules.transforms import RandomDropoutTransform, SemanticMaskTransform, VQEncode
+from semi_torchrl.modules.vqvae import VQVAE
 
 BEV = 32
 ENV = dict(bev_size=BEV)
@@ -201,7 +201,7 @@ def _fake_sampler(method, n_s):
     from tensordict import TensorDict
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-    from semi_torchrl.sequences import SequenceSampler
+    from semi_torchrl.data.sequences import SequenceSampler
 
     n = 8
     td = TensorDict({
@@ -218,7 +218,7 @@ def _fake_sampler(method, n_s):
 
 @pytest.mark.slow
 def test_evaluate_recipe_end_to_end(tmp_path):
-    from semi_torchrl.training import train_policy, train_vqvae
+    from semi_torchrl.trainers.training import train_policy, train_vqvae
 
     _, rb = _fake_sampler("semi", 3)
     train_vqvae(rb, dict(steps=1, batch_size=2, vqvae=VQ), tmp_path / "vq")

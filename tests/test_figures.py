@@ -3,14 +3,14 @@
 import pytest
 import torch
 
-from semi_torchrl.figures import (
+from semi_torchrl.evaluation.figures import (
     first_layer_saliency,
     masked_reconstructions,
     save_masked_reconstructions,
     save_saliency_overlay,
 )
-from semi_torchrl.policy import CNNPolicy, SEMIPolicy
-from semi_torchrl.vqvae import VQVAE
+from semi_torchrl.modules.policy import CNNPolicy, SEMIPolicy
+from semi_torchrl.modules.vqvae import VQVAE
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

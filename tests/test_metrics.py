@@ -8,7 +8,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from semi_torchrl.metrics import (
+from semi_torchrl.evaluation.metrics import (
     RouteResult,
     aggregate_all,
     aggregate_total,

@@ -4,8 +4,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from semi_torchrl import dataset as ds
-from semi_torchrl.pipeline import (
+from semi_torchrl import data as ds
+from semi_torchrl._utils.config import ConfigError
+from semi_torchrl.modules.vqvae import VQVAE
+from semi_torchrl.pipeline.steps import (
     end_frames,
     make_sampler,
     policy_train_config,
@@ -13,8 +15,6 @@ from semi_torchrl.pipeline import (
     split_episodes,
     vqvae_train_config,
 )
-from semi_torchrl.recipe_config import ConfigError
-from semi_torchrl.vqvae import VQVAE
 
 
 def frames(lengths=(5, 3, 4, 6), h=16):

@@ -5,9 +5,9 @@ import torch
 from tensordict import TensorDict
 from torchrl.objectives import BCLoss
 
-from semi_torchrl.loss import SEMIBCLoss
-from semi_torchrl.policy import METHODS, CNNPolicy, SEMIPolicy, make_policy
-from semi_torchrl.transforms import SemanticMaskTransform
+from semi_torchrl.modules.policy import METHODS, CNNPolicy, SEMIPolicy, make_policy
+from semi_torchrl.modules.transforms import SemanticMaskTransform
+from semi_torchrl.objectives.bc import SEMIBCLoss
 
 LAT = (4, 4, 4)  # small (D, h, w) keeps the tests fast
 SMALL = dict(latent_shape=LAT, compressor=(32,), head_hidden=(8,))

@@ -10,12 +10,13 @@ from pathlib import Path
 import pytest
 import torch
 
-from semi_torchrl.dataset import collect
-from semi_torchrl.policy import METHODS
-from semi_torchrl.recipe_config import ConfigError
-from semi_torchrl.towns import eval_towns
+from semi_torchrl._utils.config import ConfigError
+from semi_torchrl.data import collect
+from semi_torchrl.envs.towns import eval_towns
+from semi_torchrl.modules.policy import METHODS
 
 ROOT = Path(__file__).resolve().parents[1]
+GOLDEN = ROOT / "tests" / "golden"
 TINY_VQ = ["vqvae.model.hidden_channels=8", "vqvae.model.num_res_blocks=0", "vqvae.model.num_codes=16",
            "vqvae.model.embedding_dim=4", "vqvae.train.steps=4", "vqvae.train.batch_size=8",
            "vqvae.train.val_size=16", "progress=false", "logger=none"]
@@ -114,7 +115,7 @@ def test_cli_prints_config_errors_without_traceback():
 
 
 def test_presets_compose_table1():
-    from semi_torchrl.recipe_config import compose_config
+    from semi_torchrl._utils.config import compose_config
 
     cfg, _ = compose_config(ROOT / "recipes" / "configs", "semi_bc", ["--config-name", "paper"])
     p, v = cfg.policy.train, cfg.vqvae.model
@@ -171,6 +172,26 @@ def test_smoke_main_job_end_to_end(smoke):
 
 
 @pytest.mark.slow
+def test_smoke_run_matches_the_golden_summary(smoke):
+    """Same seed, same dataset bits, same trained weights, same routes as the run recorded
+    before the architecture moves of issue #8 (tests/golden/smoke_golden.json)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("smoke_summary", GOLDEN / "smoke_summary.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    got = json.loads(json.dumps(mod.summarize(smoke[0])))  # tuples -> lists, as in the file
+    want = json.loads((GOLDEN / "smoke_golden.json").read_text())
+    assert got["dataset"] == want["dataset"]
+    for part in ("vqvae", "policy"):
+        assert got[part]["step"] == want[part]["step"]
+        assert got[part]["params"] == pytest.approx(want[part]["params"], rel=1e-6), part
+    assert got["vqvae"]["last_recon_loss"] == pytest.approx(want["vqvae"]["last_recon_loss"], rel=1e-6)
+    assert got["policy"]["last_loss"] == pytest.approx(want["policy"]["last_loss"], rel=1e-6)
+    assert got["routes"] == want["routes"]
+
+
+@pytest.mark.slow
 def test_smoke_rerun_reuses_every_stage_and_refuses_other_settings(smoke):
     out, _ = smoke
     before = len(stage_log(out))
@@ -205,7 +226,7 @@ def test_smoke_interrupted_stages_restart_from_their_checkpoints(smoke):
 
 
 def test_encoded_latents_are_cached_per_vqvae(tiny, tmp_path):
-    from semi_torchrl.pipeline import encode_cached
+    from semi_torchrl.trainers.latents import encode_cached
 
     root, vq = tiny
     lat = encode_cached(root / "data", vq["checkpoint"], tmp_path / "lat")

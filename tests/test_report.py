@@ -5,8 +5,8 @@ import math
 
 import pytest
 
-from semi_torchrl.metrics import RouteResult, aggregate_total
-from semi_torchrl.report import (
+from semi_torchrl.evaluation.metrics import RouteResult, aggregate_total
+from semi_torchrl.evaluation.report import (
     PAPER_TABLE2,
     PAPER_TABLE2_COLUMNS,
     append_route_result,

@@ -5,14 +5,14 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 
-from semi_torchrl.sequences import (
+from semi_torchrl.data.sequences import (
     SequenceSampler,
-    encode_frames_once,
     frames_view,
     gather_sequences,
     sequence_indices,
 )
-from semi_torchrl.vqvae import VQVAE
+from semi_torchrl.modules.vqvae import VQVAE
+from semi_torchrl.trainers.latents import encode_frames_once
 
 LENGTHS = [5, 2, 7, 1]
 

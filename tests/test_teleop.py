@@ -9,7 +9,7 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 pygame = pytest.importorskip("pygame")
 
 from semi_torchrl import make_env  # noqa: E402
-from semi_torchrl.teleop import ManualController, ManualPolicy  # noqa: E402
+from semi_torchrl.envs.teleop import ManualController, ManualPolicy  # noqa: E402
 
 
 def key(kind, k):
@@ -62,8 +62,8 @@ def test_manual_policy_drives_a_torchrl_env_from_posted_events():
 
 
 def test_record_teleop_writes_a_loadable_dataset(tmp_path):
-    from semi_torchrl.dataset import load_dataset
-    from semi_torchrl.teleop import record_teleop
+    from semi_torchrl.data import load_dataset
+    from semi_torchrl.data.teleop import record_teleop
 
     pygame.init()
     c = ManualController()

@@ -6,15 +6,15 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from semi_torchrl import TOWNS, eval_route_seeds, eval_towns, make_env, train_towns
-from semi_torchrl.driving_env import (
+from semi_torchrl.envs.action import (
     ACCEL_MAX,
     BRAKE_MAX,
     STEER_MAX,
-    DrivingEnv,
     action_to_controls,
     controls_to_action,
 )
-from semi_torchrl.towns import EVAL_SEED_BASE, check_collection_seed, get_town
+from semi_torchrl.envs.driving_env import DrivingEnv
+from semi_torchrl.envs.towns import EVAL_SEED_BASE, check_collection_seed, get_town
 
 
 def test_registry_has_train_and_five_eval_towns_with_descriptions():
@@ -181,7 +181,7 @@ def test_parallel_env_and_collector():
     from torchrl.collectors import Collector
     from torchrl.envs import ParallelEnv
 
-    from semi_torchrl.expert import make_expert
+    from semi_torchrl.envs.expert import make_expert
 
     penv = ParallelEnv(2, [partial(make_env, "roundabout", seed=s, bev_size=32, expert=True) for s in (0, 1)])
     try:

@@ -7,8 +7,8 @@ from torchrl.data import Bounded, Composite, LazyTensorStorage, TensorDictReplay
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from semi_torchrl.transforms import RandomDropoutTransform, SemanticMaskTransform, VQEncode
-from semi_torchrl.vqvae import VQVAE
+from semi_torchrl.modules.transforms import RandomDropoutTransform, SemanticMaskTransform, VQEncode
+from semi_torchrl.modules.vqvae import VQVAE
 
 
 def seq_td(b=3, t=4, d=5, h=6, w=6, k=8, seed=0) -> TensorDict:

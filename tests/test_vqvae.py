@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from semi_torchrl.vqvae import VQVAE, VectorQuantizer, VQVAEConfig
+from semi_torchrl.modules.vqvae import VQVAE, VectorQuantizer, VQVAEConfig
 
 
 def small_model(**kw) -> VQVAE:

@@ -12,8 +12,8 @@ from typing import Any, Literal
 
 from torchrl.envs import GymWrapper, StepCounter, TransformedEnv
 
-from semi_torchrl.driving_env import DrivingEnv
-from semi_torchrl.towns import check_collection_seed, check_seed, get_town, is_eval_seed
+from semi_torchrl.envs.driving_env import DrivingEnv
+from semi_torchrl.envs.towns import check_collection_seed, check_seed, get_town, is_eval_seed
 
 
 def make_env(

@@ -1,6 +1,6 @@
 """What a training loop shows and records besides the weights: progress bar, logger, validation.
 
-Why a separate module: the loops in `semi_torchrl.training` stay about optimisation and
+Why a separate module: the loops in `semi_torchrl.trainers.training` stay about optimisation and
 exact resumption; everything here is observation only and draws from no RNG the loops use,
 so turning the bar, the logger or validation on or off never changes the trained weights.
 

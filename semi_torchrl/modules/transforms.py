@@ -19,7 +19,7 @@ Time-dim detection (masks): the tensordict's batch dims are the sample dims; the
 frame (OREO); `[T, D, h, w]` (codes `[T, h, w]`) is a sequence (SEMI, the DESIGN.md
 layout). `time_dim=None` infers this, `True`/`False` enforce it. A time dim that is a
 *batch* dim of the tensordict is not supported (it would split a sequence across
-samples); gather sequences with `semi_torchrl.sequences` instead.
+samples); gather sequences with `semi_torchrl.data.sequences` instead.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 from torchrl.envs.transforms.utils import _set_missing_tolerance
 
-from semi_torchrl.vqvae import VQVAE
+from semi_torchrl.modules.vqvae import VQVAE
 
 __all__ = ["VQEncode", "SemanticMaskTransform", "RandomDropoutTransform"]
 

@@ -24,7 +24,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from semi_torchrl.recipe_config import ConfigError
+from semi_torchrl._utils.config import ConfigError
 
 __all__ = ["StageConfigError", "Stages", "write_json_atomic"]
 

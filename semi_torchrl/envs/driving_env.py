@@ -28,31 +28,14 @@ from gymnasium.envs.registration import load_env_creator
 from highway_env.utils import wrap_to_pi
 from highway_env.vehicle.kinematics import Vehicle
 
-from semi_torchrl.bev import BEVRasteriser, VehicleBox
-from semi_torchrl.towns import Town, check_seed, get_town
+from semi_torchrl.envs.action import ACTION_HIGH, ACTION_LOW, action_to_controls
+from semi_torchrl.envs.bev import BEVRasteriser, VehicleBox
+from semi_torchrl.envs.expert import ExpertDriver
+from semi_torchrl.envs.towns import Town, check_seed, get_town
 
-ACCEL_MAX = 4.0  # m/s² at full throttle
-BRAKE_MAX = 8.0  # m/s² at full brake
-STEER_MAX = np.pi / 4  # rad at |steer| = 1
-ACTION_LOW = np.array([0.0, 0.0, -1.0], np.float32)
-ACTION_HIGH = np.array([1.0, 1.0, 1.0], np.float32)
 BRAKE_LIGHT_THRESHOLD = 0.05  # previous brake above this lights the confounder
 MAX_SPEED = 40.0
 OFFROAD_MARGIN = 1.0  # m beyond the nearest lane's edge (the whole car has left the road)
-
-
-def action_to_controls(action: np.ndarray) -> tuple[float, float]:
-    """``[throttle, brake, steer]`` (already in range) → (acceleration m/s², steering rad)."""
-    throttle, brake, steer = (float(x) for x in action)
-    return throttle * ACCEL_MAX - brake * BRAKE_MAX, steer * STEER_MAX
-
-
-def controls_to_action(acceleration: float, steering: float) -> np.ndarray:
-    """Inverse of :func:`action_to_controls` (throttle and brake never both on), clipped."""
-    throttle = max(acceleration, 0.0) / ACCEL_MAX
-    brake = max(-acceleration, 0.0) / BRAKE_MAX
-    a = np.array([throttle, brake, steering / STEER_MAX], np.float32)
-    return np.clip(a, ACTION_LOW, ACTION_HIGH)
 
 
 class EgoVehicle(Vehicle):
@@ -148,8 +131,6 @@ class DrivingEnv(gym.Env):
         self.bev = BEVRasteriser(lanes, size=bev_size, meters_per_pixel=meters_per_pixel)
         self.expert = None
         if expert:
-            from semi_torchrl.expert import ExpertDriver
-
             self.expert = ExpertDriver(self)
         self.num_clipped_actions = 0
         self._fresh_seed: int | None = None

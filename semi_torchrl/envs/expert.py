@@ -28,10 +28,11 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from semi_torchrl.bev import lane_points
+from semi_torchrl.envs.action import controls_to_action
+from semi_torchrl.envs.bev import lane_points
 
 if TYPE_CHECKING:
-    from semi_torchrl.driving_env import DrivingEnv
+    from semi_torchrl.envs.driving_env import DrivingEnv
 
 A_MAX, B_COMFORT = 2.5, 4.0  # IDM: max acceleration, comfortable deceleration (m/s²)
 TIME_HEADWAY, GAP_MIN, DELTA = 1.5, 4.0, 4.0
@@ -198,8 +199,6 @@ class ExpertDriver:
     # -------------------------------------------------------------- command
     def act(self) -> np.ndarray:
         """The expert's ``[throttle, brake, steer]`` for the current state."""
-        from semi_torchrl.driving_env import controls_to_action
-
         env, ego = self.env, self.env.ego
         others = [v for v in env.sim.road.vehicles if v is not ego]
         if env.town.multi_lane:

@@ -1,6 +1,6 @@
 """Checkpoint plumbing of the training loops: atomic `weights_only` files, clear mismatch errors.
 
-Kept apart from `semi_torchrl.training` so the loops read as optimisation only. A checkpoint
+Kept apart from `semi_torchrl.trainers.training` so the loops read as optimisation only. A checkpoint
 is a dict of plain data (state dicts, config dicts, RNG states, the history) with a
 `"kind"` tag, so loading it with `torch.load(weights_only=True)` is safe and a VQ-VAE file
 passed where a policy is expected fails with a message instead of a shape error.

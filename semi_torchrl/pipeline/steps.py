@@ -12,7 +12,7 @@ Data handling decisions:
   are a view of the memmap, never a copy.
 * Rare-event undersampling (§3.3) picks which *end frames* the BC sampler draws: the
   dataset's ``undersample_indices`` restricted to the training episodes. Every frame is a
-  valid end frame (``semi_torchrl.sequences`` pads episode starts), so the restriction is
+  valid end frame (``semi_torchrl.data.sequences`` pads episode starts), so the restriction is
   to the training rows only. Validation uses every held-out frame: it measures the
   distribution the policy will drive in, not the rebalanced one.
 * Latents are encoded once (``encode_frames_once``) into ``<out>/latents`` and reused while
@@ -23,25 +23,24 @@ Data handling decisions:
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
-import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from matplotlib.figure import Figure
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 
-from semi_torchrl import dataset as ds
-from semi_torchrl.figures import save_masked_reconstructions, save_saliency_overlay
-from semi_torchrl.policy import METHODS
-from semi_torchrl.recipe_config import ConfigError, to_dataclass, to_plain
-from semi_torchrl.sequences import SequenceSampler, encode_frames_once, frames_view
-from semi_torchrl.train_monitor import val_summary
-from semi_torchrl.training import (
+from semi_torchrl import data as ds
+from semi_torchrl._utils.config import ConfigError, to_dataclass, to_plain
+from semi_torchrl.data.sequences import SequenceSampler, frames_view
+from semi_torchrl.evaluation.figures import save_masked_reconstructions, save_saliency_overlay
+from semi_torchrl.modules.policy import METHODS
+from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
+from semi_torchrl.trainers.latents import encode_cached
+from semi_torchrl.trainers.monitor import val_summary
+from semi_torchrl.trainers.training import (
     PolicyTrainConfig,
     VQTrainConfig,
     load_policy,
@@ -49,7 +48,6 @@ from semi_torchrl.training import (
     train_policy,
     train_vqvae,
 )
-from semi_torchrl.vqvae import VQVAE, VQVAEConfig
 
 __all__ = [
     "Split",
@@ -135,7 +133,7 @@ def end_frames(frames: TensorDictBase, split: Split, undersample: dict | None) -
         return rows
     fn = getattr(ds, "undersample_indices", None)
     if fn is None:
-        raise ConfigError("data.undersample is set, but semi_torchrl.dataset has no "
+        raise ConfigError("data.undersample is set, but semi_torchrl.data has no "
                           "undersample_indices; set data.undersample=null")
     try:
         idx = torch.as_tensor(fn(frames, candidates=rows, **undersample)).long().reshape(-1)
@@ -234,34 +232,6 @@ def run_train_vqvae(
     return {"checkpoint": str(out_dir / "vqvae.pt"), "steps": ckpt["step"], "split": split.to_dict(),
             "val": ckpt.get("val"), "reconstructions": str(png),
             "last": {k: last[k] for k in ("recon_loss", "perplexity", "code_usage") if k in last}}
-
-
-# ------------------------------------------------------------------------------ latents
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def encode_cached(dataset_dir: str | Path, vqvae_path: str | Path, cache_dir: str | Path) -> TensorDictBase:
-    """Latents of every dataset frame (memmap), encoded once per (dataset, VQ-VAE)."""
-    cache_dir = Path(cache_dir)
-    _, info, frames = open_dataset(dataset_dir)
-    key = {"dataset": str(Path(dataset_dir).resolve()), "frames": info.frames,
-           "vqvae_sha256": _sha256(Path(vqvae_path))}
-    meta = cache_dir / "cache.json"
-    if meta.exists() and json.loads(meta.read_text()) == key:
-        return TensorDict.load_memmap(cache_dir / "storage")
-    tmp = cache_dir.with_name(cache_dir.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    vqvae = load_vqvae(vqvae_path)
-    encode_frames_once(frames, vqvae, path=str(tmp / "storage"))
-    (tmp / "cache.json").write_text(json.dumps(key))
-    shutil.rmtree(cache_dir, ignore_errors=True)
-    os.replace(tmp, cache_dir)
-    return TensorDict.load_memmap(cache_dir / "storage")
 
 
 # ------------------------------------------------------------------------------ policy

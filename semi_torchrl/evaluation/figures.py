@@ -14,9 +14,9 @@ from matplotlib.figure import Figure
 from tensordict import TensorDict
 from torch import Tensor, nn
 
-from semi_torchrl.policy import SEMINet
-from semi_torchrl.transforms import SemanticMaskTransform
-from semi_torchrl.vqvae import VQVAE
+from semi_torchrl.modules.policy import SEMINet
+from semi_torchrl.modules.transforms import SemanticMaskTransform
+from semi_torchrl.modules.vqvae import VQVAE
 
 __all__ = [
     "masked_reconstructions",

@@ -44,9 +44,7 @@ from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.writers import RoundRobinWriter
 from torchrl.envs import GymWrapper, StepCounter, TransformedEnv
 
-from semi_torchrl.driving_env import ACTION_HIGH, ACTION_LOW, DrivingEnv
-from semi_torchrl.towns import check_collection_seed, get_town, is_eval_seed
-from semi_torchrl.undersampling import (  # noqa: F401  (re-exported: part of the dataset API)
+from semi_torchrl.data.undersampling import (  # noqa: F401  (re-exported: part of the dataset API)
     BRAKE_THRESHOLD,
     STEER_THRESHOLD,
     IndexSampler,
@@ -54,6 +52,9 @@ from semi_torchrl.undersampling import (  # noqa: F401  (re-exported: part of th
     rare_mask,
     undersample_indices,
 )
+from semi_torchrl.envs.action import ACTION_HIGH, ACTION_LOW
+from semi_torchrl.envs.driving_env import DrivingEnv
+from semi_torchrl.envs.towns import check_collection_seed, get_town, is_eval_seed
 
 FORMAT = "semi-torchrl-demonstrations"
 FORMAT_VERSION = 1
@@ -67,6 +68,11 @@ _M64 = (1 << 64) - 1
 _NOISE_SALT = 0x5EED_DA27
 
 
+# The sources that decide what a frame holds (paths relative to the package).
+_RECORDING_SOURCES = ("envs/driving_env.py", "envs/action.py", "envs/bev.py", "envs/expert.py",
+                      "envs/towns.py", "data/storage.py")
+
+
 def code_fingerprint() -> str:
     """Hash of the sources that decide what is recorded (env, BEV, expert, towns, this file).
 
@@ -75,8 +81,9 @@ def code_fingerprint() -> str:
     import hashlib
 
     h = hashlib.sha256()
-    for name in ("driving_env.py", "bev.py", "expert.py", "towns.py", "dataset.py"):
-        h.update((Path(__file__).with_name(name)).read_bytes())
+    pkg = Path(__file__).resolve().parents[1]
+    for name in _RECORDING_SOURCES:
+        h.update((pkg / name).read_bytes())
     return h.hexdigest()[:16]
 
 
@@ -191,7 +198,7 @@ class _DartNoise(nn.Module):
 def make_collect_policy(noise: float = 0.0, seed: int = 0) -> TensorDictModule:
     """The expert policy: ``expert_action`` → ``action``, plus DART noise when ``noise > 0``."""
     if noise == 0:
-        from semi_torchrl.expert import make_expert
+        from semi_torchrl.envs.expert import make_expert
 
         return make_expert()
     return TensorDictModule(
@@ -462,7 +469,7 @@ def collect(
 
 # ---------------------------------------------------------------------------------- inspection
 def _frames(path: str | os.PathLike) -> tuple[TensorDictBase, DatasetInfo]:
-    from semi_torchrl.sequences import frames_view
+    from semi_torchrl.data.sequences import frames_view
 
     rb, info = load_dataset(path)
     return (frames_view(rb) if info.frames else TensorDict({}, [0])), info

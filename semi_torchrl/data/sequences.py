@@ -13,9 +13,8 @@ sees the same kind of input at train and test time, and every frame is a valid e
 Layout assumption (checked): episodes are stored contiguously and in step order, i.e.
 each row has step 0 or continues the previous row's episode with step + 1.
 
-Fast path: `encode_frames_once` runs the frozen VQ-VAE encoder over the frame buffer once
-and writes `latent`/`codes` (+ speed, action, episode, step) to a new buffer, so BC
-training gathers cached latents instead of re-encoding n_s images per sample every step.
+The latent fast path (encode every frame once with the frozen VQ-VAE, then gather cached
+latents) is `semi_torchrl.trainers.latents`: it needs the VQ-VAE, a layer above this one.
 """
 
 from __future__ import annotations
@@ -25,18 +24,14 @@ from collections.abc import Iterator, Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
-from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
+from torchrl.data import ReplayBuffer
 from torchrl.data.replay_buffers.storages import Storage
-
-from semi_torchrl.transforms import VQEncode
-from semi_torchrl.vqvae import VQVAE
 
 __all__ = [
     "sequence_indices",
     "frames_view",
     "gather_sequences",
     "SequenceSampler",
-    "encode_frames_once",
 ]
 
 FrameSource = TensorDictBase | ReplayBuffer | Storage
@@ -208,39 +203,3 @@ class SequenceSampler:
             if drop_last and chunk.numel() < batch_size:
                 return
             yield self.gather(chunk)
-
-
-@torch.no_grad()
-def encode_frames_once(
-    source: FrameSource,
-    vqvae: VQVAE,
-    *,
-    path: str | None = None,
-    batch_size: int = 512,
-    keys: Sequence[str] = ("speed", "action", "episode", "step"),
-    device: torch.device | str | None = None,
-) -> TensorDictReplayBuffer:
-    """Encode every frame's `pixels` once with the frozen `vqvae` into a new buffer.
-
-    The new buffer holds `latent` float32 `[D, h, w]`, `codes` int64 `[h, w]` and `keys`,
-    row for row in the same order (so `SequenceSampler` works on it unchanged). With
-    `path` it is a `LazyMemmapStorage` there (latents of 100k frames are ~1.6 GB at
-    D=16, 16×16), otherwise an in-memory `LazyTensorStorage`.
-    """
-    frames = frames_view(source)
-    n = frames.shape[0]
-    if n == 0:
-        raise ValueError("the frame buffer is empty")
-    cols = _select(frames, ["pixels", *keys])
-    storage = (
-        LazyMemmapStorage(n, scratch_dir=path, existsok=True) if path else LazyTensorStorage(n)
-    )
-    out = TensorDictReplayBuffer(storage=storage)
-    device = torch.device(device) if device is not None else next(vqvae.parameters()).device
-    enc = VQEncode(vqvae)
-    for start in range(0, n, batch_size):
-        # to_tensordict(): a plain in-memory copy, never writing into the source storage.
-        chunk = cols[start : start + batch_size].to_tensordict().to(device)
-        chunk = enc(chunk).exclude("pixels")
-        out.extend(chunk.cpu())
-    return out

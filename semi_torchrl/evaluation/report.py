@@ -4,7 +4,7 @@ Why this shape: the paper reports one survival-weighted number per method, town 
 metric (Table 2) with no spread, so we print that table in the same layout (and the
 paper's own numbers beside it), then a mean ± 95 % CI table over routes and seeds so a
 reader can see whether differences are beyond noise.  Definitions live in
-``semi_torchrl.metrics``.
+``semi_torchrl.evaluation.metrics``.
 
 Every file is written atomically (temporary file in the same folder, fsync, then
 ``os.replace``) so an interrupted evaluation never leaves a half-written report;
@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from semi_torchrl.metrics import (
+from semi_torchrl.evaluation.metrics import (
     HIGHER_IS_BETTER,
     METRICS,
     Aggregate,
@@ -342,7 +342,7 @@ def write_report(
     payload = {
         "title": title,
         "notes": notes,
-        "definitions": "see semi_torchrl.metrics module docstring",
+        "definitions": "see semi_torchrl.evaluation.metrics module docstring",
         "columns": columns,
         "routes": [r.to_dict() for r in results],
         "aggregates": {meth: {c: a.to_dict() for c, a in per.items()} for meth, per in aggs.items()},

@@ -8,7 +8,7 @@ Why this shape:
   (``sw``/``semi``/``dropout``) also get ``UnsqueezeTransform(-4)`` + ``CatFrames(N=n_s,
   dim=-4, padding="same")``, so ``latent`` is ``[n_s, D, h, w]`` = the last n_s frames,
   oldest first, with frame 0 repeated at an episode start (the training padding of
-  :mod:`semi_torchrl.sequences`). Masking is training-only: no mask transform is built here.
+  :mod:`semi_torchrl.data.sequences`). Masking is training-only: no mask transform is built here.
 * One test = ``env.rollout(max_steps, policy, break_when_any_done=True)`` on a fresh env of
   the route's seed, under ``torch.no_grad()`` and deterministic exploration.
 * A route on which the policy (or the env, e.g. ``ValueError`` on NaN actions) raises becomes
@@ -39,13 +39,13 @@ from torchrl.envs.transforms import Compose, Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from semi_torchrl.envs import make_env
-from semi_torchrl.expert import make_expert
-from semi_torchrl.metrics import RouteResult, route_metrics
-from semi_torchrl.policy import METHODS
-from semi_torchrl.report import append_route_result, load_results
-from semi_torchrl.towns import eval_route_seeds, get_town
-from semi_torchrl.transforms import VQEncode
-from semi_torchrl.vqvae import VQVAE
+from semi_torchrl.envs.expert import make_expert
+from semi_torchrl.envs.towns import eval_route_seeds, get_town
+from semi_torchrl.evaluation.metrics import RouteResult, route_metrics
+from semi_torchrl.evaluation.report import append_route_result, load_results
+from semi_torchrl.modules.policy import METHODS
+from semi_torchrl.modules.transforms import VQEncode
+from semi_torchrl.modules.vqvae import VQVAE
 
 __all__ = [
     "SEQUENCE_METHODS",

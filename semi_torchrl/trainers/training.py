@@ -11,7 +11,7 @@ as an uninterrupted one with the same seed (on the same machine / thread count).
 A non-finite loss stops training *before* the optimiser step, with a message naming the
 step and the last good checkpoint, which is left untouched.
 
-Monitoring (`semi_torchrl.train_monitor`): a tqdm bar, a TorchRL logger (CSV by default,
+Monitoring (`semi_torchrl.trainers.monitor`): a tqdm bar, a TorchRL logger (CSV by default,
 under `out_dir/logs/<name>/scalars/`) and, when a held-out source is given, a validation
 loss every `val_every` steps on a fixed subset of it. Validation draws from no RNG of the
 loop, so it never changes the weights; its values go into the history entry of their step
@@ -28,7 +28,12 @@ from typing import Any, Protocol
 import torch
 from tensordict import TensorDictBase
 
-from semi_torchrl.checkpoint import (
+from semi_torchrl.data.sequences import FrameSource, frames_view
+from semi_torchrl.modules.policy import METHODS, make_policy
+from semi_torchrl.modules.transforms import RandomDropoutTransform, SemanticMaskTransform
+from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
+from semi_torchrl.objectives.bc import SEMIBCLoss
+from semi_torchrl.trainers.checkpoint import (
     as_config,
     atomic_save,
     check_compatible,
@@ -36,12 +41,7 @@ from semi_torchrl.checkpoint import (
     load_checkpoint,
     load_weights,
 )
-from semi_torchrl.loss import SEMIBCLoss
-from semi_torchrl.policy import METHODS, make_policy
-from semi_torchrl.sequences import FrameSource, frames_view
-from semi_torchrl.train_monitor import TrainMonitor, make_logger, val_subset, val_summary
-from semi_torchrl.transforms import RandomDropoutTransform, SemanticMaskTransform
-from semi_torchrl.vqvae import VQVAE, VQVAEConfig
+from semi_torchrl.trainers.monitor import TrainMonitor, make_logger, val_subset, val_summary
 
 __all__ = [
     "VQTrainConfig",

@@ -30,23 +30,23 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from semi_torchrl import dataset as ds
-from semi_torchrl.evaluation import evaluate_policy, record_video
-from semi_torchrl.pipeline import (
+from semi_torchrl import data as ds
+from semi_torchrl._utils.config import ConfigError, to_plain
+from semi_torchrl._utils.stages import Stages
+from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, get_town
+from semi_torchrl.evaluation.report import load_results, write_report
+from semi_torchrl.evaluation.rollout import evaluate_policy, record_video
+from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
+from semi_torchrl.pipeline.steps import (
     check_method,
-    encode_cached,
     open_dataset,
     policy_train_config,
     run_train_policy,
     run_train_vqvae,
     vqvae_train_config,
 )
-from semi_torchrl.recipe_config import ConfigError, to_plain
-from semi_torchrl.report import load_results, write_report
-from semi_torchrl.stages import Stages
-from semi_torchrl.towns import eval_route_seeds, eval_towns, get_town
-from semi_torchrl.training import load_policy, load_vqvae
-from semi_torchrl.vqvae import VQVAE, VQVAEConfig
+from semi_torchrl.trainers.latents import encode_cached
+from semi_torchrl.trainers.training import load_policy, load_vqvae
 
 __all__ = ["stage_configs", "validate", "run_semi_bc", "summarize"]
 
