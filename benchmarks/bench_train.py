@@ -32,7 +32,7 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from semi_torchrl.data.sequences import SequenceSampler  # noqa: E402
-from semi_torchrl.modules.policy import make_policy  # noqa: E402
+from semi_torchrl.methods import make_policy  # noqa: E402
 from semi_torchrl.modules.transforms import SemanticMaskTransform, VQEncode  # noqa: E402
 from semi_torchrl.modules.vqvae import VQVAE  # noqa: E402
 from semi_torchrl.objectives.bc import SEMIBCLoss  # noqa: E402

@@ -42,9 +42,9 @@ from semi_torchrl.data import collect  # noqa: E402
 from semi_torchrl.evaluation.metrics import aggregate_all  # noqa: E402
 from semi_torchrl.evaluation.report import load_results, report_markdown, write_report  # noqa: E402
 from semi_torchrl.evaluation.rollout import evaluate_policy  # noqa: E402
-from semi_torchrl.modules.policy import METHODS  # noqa: E402
+from semi_torchrl.methods import METHODS  # noqa: E402
 from semi_torchrl.pipeline.steps import steps as pl  # noqa: E402
-from semi_torchrl.trainers.training import load_policy, load_vqvae  # noqa: E402
+from semi_torchrl.trainers import load_policy, load_vqvae  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 

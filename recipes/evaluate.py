@@ -25,8 +25,9 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns
 from semi_torchrl.evaluation.report import write_report
-from semi_torchrl.evaluation.rollout import LATENT_METHODS, evaluate_policy, record_video
-from semi_torchrl.trainers.training import load_policy, load_vqvae
+from semi_torchrl.evaluation.rollout import evaluate_policy, record_video
+from semi_torchrl.methods import get_method
+from semi_torchrl.trainers import load_policy, load_vqvae
 
 
 @dataclass
@@ -52,11 +53,9 @@ def _as_list(x: Any) -> list:
 def _bev_size(policy: Any, method: str, vqvae: Any) -> int | None:
     """The BEV size the policy was trained on, read off its input layer."""
     net = getattr(policy, "module", policy)
-    if method == "cnn":
+    if not get_method(method).needs_vqvae:
         return int(net.image_size[0])
-    if method in LATENT_METHODS:
-        return int(net.in_shape[-1]) * int(vqvae.downsample)
-    return None
+    return int(net.in_shape[-1]) * int(vqvae.downsample)
 
 
 def load_rows(cfg: DictConfig) -> list[Row]:
@@ -75,7 +74,7 @@ def load_rows(cfg: DictConfig) -> list[Row]:
         method, seed = meta["method"], int(meta["seed"])
         policy = load_policy(path)
         vq = None
-        if method in LATENT_METHODS:
+        if get_method(method).needs_vqvae:
             if not vq_paths:
                 raise ValueError(f"{path} is a {method!r} policy: pass vqvae=<vqvae.pt>")
             vp = str(vq_paths[k] if len(vq_paths) > 1 else vq_paths[0])

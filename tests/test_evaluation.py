@@ -21,7 +21,7 @@ from semi_torchrl.evaluation.rollout import (
     record_video,
     zero_policy,
 )
-from semi_torchrl.modules.policy import METHODS, make_policy
+from semi_torchrl.methods import METHODS, make_policy
 from semi_torchrl.modules.transforms import RandomDropoutTransform, SemanticMaskTransform, VQEncode
 from semi_torchrl.modules.vqvae import VQVAE
 
@@ -218,7 +218,7 @@ def _fake_sampler(method, n_s):
 
 @pytest.mark.slow
 def test_evaluate_recipe_end_to_end(tmp_path):
-    from semi_torchrl.trainers.training import train_policy, train_vqvae
+    from semi_torchrl.trainers import train_policy, train_vqvae
 
     _, rb = _fake_sampler("semi", 3)
     train_vqvae(rb, dict(steps=1, batch_size=2, vqvae=VQ), tmp_path / "vq")

@@ -13,7 +13,7 @@ import torch
 from semi_torchrl._utils.config import ConfigError
 from semi_torchrl.data import collect
 from semi_torchrl.envs.towns import eval_towns
-from semi_torchrl.modules.policy import METHODS
+from semi_torchrl.methods import METHODS
 
 ROOT = Path(__file__).resolve().parents[1]
 GOLDEN = ROOT / "tests" / "golden"

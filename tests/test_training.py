@@ -8,8 +8,8 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from semi_torchrl.data.sequences import SequenceSampler
-from semi_torchrl.modules.policy import METHODS
-from semi_torchrl.trainers.training import load_policy, load_vqvae, train_policy, train_vqvae
+from semi_torchrl.methods import METHODS
+from semi_torchrl.trainers import load_policy, load_vqvae, train_policy, train_vqvae
 
 LAT = (4, 4, 4)
 POLICY = dict(latent_shape=LAT, compressor=(16,), head_hidden=(8,))
@@ -170,7 +170,7 @@ def test_validation_is_unmasked(tmp_path):
     """Val loss is Eq. 2 on the plain (unmasked) latents, chunk-size independent."""
     src = val_sampler()
     from semi_torchrl.objectives.bc import SEMIBCLoss
-    from semi_torchrl.trainers.training import _policy_val
+    from semi_torchrl.trainers.bc import _policy_val
 
     policy, _ = train_policy(sampler(), cfg(), tmp_path, logger=None)
     idx = torch.arange(20, 40)

@@ -25,9 +25,11 @@ from __future__ import annotations
 import contextlib
 import os
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -43,13 +45,12 @@ from semi_torchrl.envs.expert import make_expert
 from semi_torchrl.envs.towns import eval_route_seeds, get_town
 from semi_torchrl.evaluation.metrics import RouteResult, route_metrics
 from semi_torchrl.evaluation.report import append_route_result, load_results
-from semi_torchrl.modules.policy import METHODS
+from semi_torchrl.methods import DEFAULT_N_S, METHODS, Method, get_method
 from semi_torchrl.modules.transforms import VQEncode
 from semi_torchrl.modules.vqvae import VQVAE
 
 __all__ = [
-    "SEQUENCE_METHODS",
-    "LATENT_METHODS",
+    "Baseline",
     "BASELINES",
     "EVAL_METHODS",
     "eval_transforms",
@@ -60,28 +61,62 @@ __all__ = [
     "record_video",
 ]
 
-SEQUENCE_METHODS = ("sw", "semi", "dropout")
-LATENT_METHODS = ("oreo", *SEQUENCE_METHODS)
-BASELINES = ("expert", "zero")
+class _Zero(nn.Module):
+    def forward(self, speed: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(*speed.shape[:-1], 3, dtype=torch.float32, device=speed.device)
+
+
+def zero_policy() -> TensorDictModule:
+    """Always ``[throttle, brake, steer] = [0, 0, 0]`` (the ego coasts straight on)."""
+    return TensorDictModule(_Zero(), in_keys=["speed"], out_keys=["action"])
+
+
+@dataclass(frozen=True)
+class Baseline:
+    """A reference row that is not trained: its policy is built from the env."""
+
+    name: str
+    description: str
+    make: Callable[[TransformedEnv], TensorDictModule]
+    env_options: Mapping[str, Any] = field(default_factory=dict)
+
+
+BASELINES: Mapping[str, Baseline] = MappingProxyType({
+    "expert": Baseline("expert", "the privileged scripted expert (upper bound)", make_expert,
+                       {"expert": True}),
+    "zero": Baseline("zero", "always [0, 0, 0]: the floor a policy must clearly beat",
+                     lambda env: zero_policy()),
+})
 EVAL_METHODS = (*METHODS, *BASELINES)
-DEFAULT_N_S = 4
 
 
-def _check_method(method: str) -> str:
-    if method not in EVAL_METHODS:
-        raise ValueError(f"unknown method {method!r}; valid: {', '.join(EVAL_METHODS)}")
-    return method
+def _row(method: str) -> Method | Baseline:
+    """The registry record of a learned method, or a baseline row."""
+    if method in BASELINES:
+        return BASELINES[method]
+    if method in METHODS:
+        return get_method(method)
+    raise ValueError(f"unknown method {method!r}; valid: {', '.join(EVAL_METHODS)}")
+
+
+def _reads_latent(method: str) -> bool:
+    r = _row(method)
+    return isinstance(r, Method) and r.needs_vqvae
+
+
+def _is_sequence(method: str) -> bool:
+    r = _row(method)
+    return isinstance(r, Method) and r.needs_vqvae and r.sequence
 
 
 def eval_transforms(method: str, vqvae: VQVAE | None = None, n_s: int = DEFAULT_N_S) -> list[Transform]:
     """The observation transforms ``method`` needs on top of ``make_env`` (no masking)."""
-    _check_method(method)
-    if method not in LATENT_METHODS:
+    if not _reads_latent(method):
         return []
     if not isinstance(vqvae, VQVAE):
         raise ValueError(f"method {method!r} reads VQ-VAE latents: pass vqvae=<a trained VQVAE>")
     ts: list[Transform] = [VQEncode(vqvae.eval(), finetune=False)]  # frozen at test time
-    if method in SEQUENCE_METHODS:
+    if _is_sequence(method):
         if isinstance(n_s, bool) or not isinstance(n_s, int) or n_s < 1:
             raise ValueError(f"n_s must be an int >= 1, got {n_s!r}")
         # CatFrames concatenates along an existing dim: add the time dim first so the result
@@ -107,24 +142,14 @@ def make_eval_env(
     ``seed`` must be an evaluation route seed (see ``eval_route_seeds``); ``method="expert"``
     turns on the env's privileged expert (``expert=True``).
     """
-    _check_method(method)
+    row = _row(method)
     transforms = eval_transforms(method, vqvae, n_s)
-    if method == "expert":
-        env_options = {**env_options, "expert": True}
+    if isinstance(row, Baseline):
+        env_options = {**env_options, **row.env_options}
     env = make_env(town, seed=seed, split="eval", **env_options)
     for t in transforms:
         env.append_transform(t)
     return env
-
-
-class _Zero(nn.Module):
-    def forward(self, speed: torch.Tensor) -> torch.Tensor:
-        return torch.zeros(*speed.shape[:-1], 3, dtype=torch.float32, device=speed.device)
-
-
-def zero_policy() -> TensorDictModule:
-    """Always ``[throttle, brake, steer] = [0, 0, 0]`` (the ego coasts straight on)."""
-    return TensorDictModule(_Zero(), in_keys=["speed"], out_keys=["action"])
 
 
 def _net(policy: Any) -> Any:
@@ -138,7 +163,7 @@ def policy_n_s(policy: Any) -> int | None:
 
 
 def _resolve_n_s(policy: Any, method: str, n_s: int | None) -> int:
-    built = policy_n_s(policy) if method in SEQUENCE_METHODS else None
+    built = policy_n_s(policy) if _is_sequence(method) else None
     if n_s is None:
         return built or DEFAULT_N_S
     if built is not None and built != n_s:
@@ -148,13 +173,12 @@ def _resolve_n_s(policy: Any, method: str, n_s: int | None) -> int:
 
 def _prepare_policy(policy: Any, method: str, env: TransformedEnv) -> Any:
     """The module to roll out: baselines are built here; latent methods read ``latent``."""
-    if method == "expert":
-        return make_expert(env)
-    if method == "zero":
-        return zero_policy()
+    row = _row(method)
+    if isinstance(row, Baseline):
+        return row.make(env)
     if policy is None:
         raise ValueError(f"method {method!r} needs a policy")
-    if method in LATENT_METHODS and hasattr(policy, "with_latent_key"):
+    if row.needs_vqvae and hasattr(policy, "with_latent_key"):
         policy = policy.with_latent_key("latent")
     _check_shapes(policy, method, env)
     return policy
@@ -164,12 +188,12 @@ def _check_shapes(policy: Any, method: str, env: TransformedEnv) -> None:
     """A policy/env size mismatch is a configuration error, not 50 failed routes."""
     net = _net(policy)
     spec = env.observation_spec
-    if method == "cnn" and hasattr(net, "image_size"):
+    if not _reads_latent(method) and hasattr(net, "image_size"):
         got = tuple(spec["pixels"].shape[-2:])
         if got != tuple(net.image_size):
             raise ValueError(f"the cnn policy expects {net.image_size} images, the env gives {got}: "
                              "set bev_size to the training size")
-    elif method in LATENT_METHODS and hasattr(net, "in_shape"):
+    elif _reads_latent(method) and hasattr(net, "in_shape"):
         want = tuple(net.in_shape)
         got = tuple(spec["latent"].shape[env.batch_dims:])  # a ParallelEnv spec has a batch dim
         if got != want:
@@ -230,9 +254,9 @@ def _run_parallel(
     """Several routes of a town in one ``ParallelEnv`` (workers simulate, the parent runs the
     policy batched). Returns None when the batch raised: the caller re-runs its routes one by
     one so each failure is attributed to its own route."""
-    opts = {**env_options, "max_steps": max_steps}
-    if method == "expert":
-        opts["expert"] = True
+    row = _row(method)
+    opts = {**env_options, "max_steps": max_steps,
+            **(row.env_options if isinstance(row, Baseline) else {})}
     fns = [partial(make_env, town, seed=s, split="eval", **opts) for _, s in routes]
     penv = ParallelEnv(len(fns), fns)
     env = TransformedEnv(penv, Compose(*eval_transforms(method, vqvae, n_s)))
@@ -296,7 +320,7 @@ def evaluate_policy(
         parallel: run up to ``num_workers`` routes of a town at once in a ``ParallelEnv``.
         label: the name in the results (default ``method``).
     """
-    _check_method(method)
+    _row(method)  # a clear error for an unknown method, before any env is built
     label = label or method
     env_options = dict(env_options or {})
     if "max_steps" in env_options:
@@ -332,7 +356,7 @@ def evaluate_policy(
         cap = max_steps if max_steps is not None else get_town(town).max_steps
         route_seeds = eval_route_seeds(town, num_routes)
         for seed, pol in zip(seeds, policies, strict=True):
-            k_ns = _resolve_n_s(pol, method, n_s) if method in SEQUENCE_METHODS else DEFAULT_N_S
+            k_ns = _resolve_n_s(pol, method, n_s) if _is_sequence(method) else DEFAULT_N_S
             kw = dict(method=method, label=label, town=town, seed=seed, max_steps=cap,
                       vqvae=vqvae, n_s=k_ns, env_options=env_options)
             todo = []
@@ -389,7 +413,7 @@ def record_video(
     if path.suffix.lower() not in (".gif", ".mp4"):
         raise ValueError(f"video path must end in .gif or .mp4, got {path.name}")
     cap = max_steps if max_steps is not None else get_town(town).max_steps
-    k_ns = _resolve_n_s(policy, method, n_s) if method in SEQUENCE_METHODS else DEFAULT_N_S
+    k_ns = _resolve_n_s(policy, method, n_s) if _is_sequence(method) else DEFAULT_N_S
     env = make_eval_env(town, seed, method=method, vqvae=vqvae, n_s=k_ns, max_steps=cap,
                         **(env_options or {}))
     try:

@@ -37,6 +37,7 @@ from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, get_town
 from semi_torchrl.evaluation.report import load_results, write_report
 from semi_torchrl.evaluation.rollout import evaluate_policy, record_video
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
+from semi_torchrl.methods import get_method
 from semi_torchrl.pipeline.steps import (
     check_method,
     open_dataset,
@@ -46,7 +47,7 @@ from semi_torchrl.pipeline.steps import (
     vqvae_train_config,
 )
 from semi_torchrl.trainers.latents import encode_cached
-from semi_torchrl.trainers.training import load_policy, load_vqvae
+from semi_torchrl.trainers import load_policy, load_vqvae
 
 __all__ = ["stage_configs", "validate", "run_semi_bc", "summarize"]
 
@@ -69,11 +70,12 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
         data["collect"] = to_plain(cfg.collect) | {"bev_size": cfg.bev_size}
     split = {**data, "val_fraction": cfg.data.val_fraction}
     vq = {**split, "seed": cfg.seed, "vqvae": to_plain(cfg.vqvae)}
-    pol = {**(split if method == "cnn" else vq), "method": method, "n_s": cfg.n_s,
+    m = get_method(method)
+    pol = {**(vq if m.needs_vqvae else split), "method": method, "n_s": cfg.n_s,
            "undersample": to_plain(cfg.data.undersample), "policy": to_plain(cfg.policy)}
     ev = {**pol, "eval": to_plain(cfg.eval) | {"towns": _towns(cfg.eval.towns)}}
     out = {"collect": data}
-    if method != "cnn":
+    if m.needs_vqvae:
         out |= {"vqvae": vq, "encode": vq}
     return out | {"policy": pol, "evaluate": ev, "report": {**ev, "report": to_plain(cfg.report)}}
 

@@ -36,11 +36,11 @@ from semi_torchrl import data as ds
 from semi_torchrl._utils.config import ConfigError, to_dataclass, to_plain
 from semi_torchrl.data.sequences import SequenceSampler, frames_view
 from semi_torchrl.evaluation.figures import save_masked_reconstructions, save_saliency_overlay
-from semi_torchrl.modules.policy import METHODS
+from semi_torchrl.methods import METHODS, get_method
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
 from semi_torchrl.trainers.latents import encode_cached
 from semi_torchrl.trainers.monitor import val_summary
-from semi_torchrl.trainers.training import (
+from semi_torchrl.trainers import (
     PolicyTrainConfig,
     VQTrainConfig,
     load_policy,
@@ -64,9 +64,6 @@ __all__ = [
     "run_train_policy",
     "save_reconstructions",
 ]
-
-SINGLE_FRAME = ("cnn", "oreo")
-
 
 def require(cfg: Any, *keys: str) -> None:
     """ConfigError for a mandatory (``???``) or empty key, e.g. ``dataset_dir``."""
@@ -146,9 +143,9 @@ def end_frames(frames: TensorDictBase, split: Split, undersample: dict | None) -
 
 
 def make_sampler(frames: TensorDictBase, method: str, n_s: int, ends: torch.Tensor) -> SequenceSampler:
-    """The BC batch source of ``method``: pixels (cnn) or latents, n_s=1 for single-frame."""
-    keys = ("pixels",) if method == "cnn" else ("latent", "codes")
-    return SequenceSampler(frames, 1 if method in SINGLE_FRAME else n_s, end_indices=ends, seq_keys=keys)
+    """The BC batch source of ``method``: its frame keys, n_s frames (1 for single-frame)."""
+    m = get_method(method)
+    return SequenceSampler(frames, m.n_s(n_s), end_indices=ends, seq_keys=m.frame_keys)
 
 
 # ------------------------------------------------------------------------------ configs
@@ -164,18 +161,18 @@ def policy_train_config(
     node: Any, *, method: str, n_s: int, seed: int, vqvae: VQVAE | None, image_size: tuple[int, int]
 ) -> PolicyTrainConfig:
     """``PolicyTrainConfig`` from a ``policy`` section; input shapes come from the data."""
-    check_method(method)
+    m = get_method(check_method(method))
     node = to_plain(node)
     if isinstance(n_s, bool) or not isinstance(n_s, int) or n_s < 1:
         raise ConfigError(f"n_s must be an int >= 1, got {n_s!r}")
-    if method == "cnn":
+    if not m.needs_vqvae:
         net = {**(node.get("cnn") or {}), "image_size": list(image_size)}
         num_codes = vqvae.cfg.num_codes if vqvae is not None else 128
     else:
         if vqvae is None:
             raise ConfigError(f"method {method!r} reads VQ-VAE latents: give a VQ-VAE checkpoint")
         net = {**(node.get("net") or {}), "latent_shape": list(vqvae.latent_shape(image_size))}
-        if method not in SINGLE_FRAME:
+        if m.sequence:
             net["n_s"] = n_s
         num_codes = vqvae.cfg.num_codes
     train = {**(node.get("train") or {}), "method": method, "seed": seed, "num_codes": num_codes,
@@ -251,11 +248,11 @@ def run_train_policy(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Train (or resume) one BC policy; write its figures. Returns a JSON-able summary."""
-    check_method(method)
+    m = get_method(check_method(method))
     out_dir = Path(out_dir)
     _, info, frames = open_dataset(dataset_dir)
     vqvae = None
-    if method != "cnn" or vqvae_path is not None:
+    if m.needs_vqvae or vqvae_path is not None:
         if vqvae_path is None or not Path(vqvae_path).is_file():
             raise ConfigError(f"method {method!r} needs a VQ-VAE checkpoint; vqvae={vqvae_path!r} "
                               "is not a file")
@@ -265,7 +262,7 @@ def run_train_policy(
             raise ConfigError(f"vqvae: {err}") from None
     image_size = tuple(frames.get("pixels").shape[-2:])
     cfg = policy_train_config(node, method=method, n_s=n_s, seed=seed, vqvae=vqvae, image_size=image_size)
-    if method == "cnn":
+    if not m.needs_vqvae:
         source = frames
     else:
         source = encode_cached(dataset_dir, vqvae_path, latents_dir or out_dir / "latents")
@@ -279,7 +276,7 @@ def run_train_policy(
     result = {"checkpoint": str(ckpt), "method": method, "steps": len(history), "split": split.to_dict(),
               "end_frames": int(ends.numel()), "val": val_summary(history),
               "last_train_loss": history[-1]["loss"] if history else None, "figures": {}}
-    if vqvae is not None and method != "cnn":
+    if vqvae is not None and m.needs_vqvae:
         result["figures"] = _policy_figures(load_policy(ckpt, method), vqvae, frames, split, cfg, out_dir)
     return result
 
@@ -287,7 +284,7 @@ def run_train_policy(
 def _policy_figures(policy, vqvae: VQVAE, frames: TensorDictBase, split: Split,
                     cfg: PolicyTrainConfig, out_dir: Path) -> dict[str, str]:
     """Masked reconstructions of one held-out sequence and the saliency overlay on its frame."""
-    n_s = 1 if cfg.method in SINGLE_FRAME else int(cfg.policy.get("n_s", 4))
+    n_s = get_method(cfg.method).n_s(int(cfg.policy.get("n_s", 4)))
     raw = SequenceSampler(frames, max(n_s, 4), seq_keys=("pixels",), last_keys=())
     end = _figure_rows(split, 3)[1:2]  # the middle of the held-out rows
     pixels = raw.gather(end).get("pixels")[0].clone()

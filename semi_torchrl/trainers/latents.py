@@ -27,7 +27,7 @@ from semi_torchrl.data.sequences import FrameSource, _select, frames_view
 from semi_torchrl.data.storage import load_dataset
 from semi_torchrl.modules.transforms import VQEncode
 from semi_torchrl.modules.vqvae import VQVAE
-from semi_torchrl.trainers.training import load_vqvae
+from semi_torchrl.trainers.vqvae import load_vqvae
 
 __all__ = ["encode_frames_once", "encode_cached"]
 

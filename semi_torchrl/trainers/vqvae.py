@@ -1,0 +1,165 @@
+"""VQ-VAE training (paper Eq. 1, Algorithm 1 first loop), with resumable checkpoints.
+
+Checkpoints are `torch.save` of plain data only (state dicts, config dicts, RNG states,
+the loss history), so they load with `torch.load(weights_only=True)`. They are written
+atomically (temporary file + `os.replace`), so a crash never leaves a torn file.
+
+Resuming restores model, optimiser, step count and every RNG the loop draws from (batch
+sampling, masks, the global torch RNG), so an interrupted run ends with the same weights
+as an uninterrupted one with the same seed (on the same machine / thread count).
+
+A non-finite loss stops training *before* the optimiser step, with a message naming the
+step and the last good checkpoint, which is left untouched.
+
+Monitoring (`semi_torchrl.trainers.monitor`): a tqdm bar, a TorchRL logger (CSV by default,
+under `out_dir/logs/<name>/scalars/`) and, when a held-out source is given, a validation
+loss every `val_every` steps on a fixed subset of it. Validation draws from no RNG of the
+loop, so it never changes the weights; its values go into the history entry of their step
+(`val_loss`, ...) and the checkpoint keeps the best/last summary under `"val"`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from semi_torchrl.data.sequences import FrameSource, frames_view
+from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
+from semi_torchrl.trainers._loop import _check_every, _due, _record
+from semi_torchrl.trainers.checkpoint import (
+    as_config,
+    atomic_save,
+    check_compatible,
+    check_finite,
+    load_checkpoint,
+    load_weights,
+)
+from semi_torchrl.trainers.monitor import TrainMonitor, make_logger, val_subset, val_summary
+
+__all__ = ["VQTrainConfig", "train_vqvae", "load_vqvae"]
+
+
+@dataclass
+class VQTrainConfig:
+    """VQ-VAE training settings; these defaults are the recipes' defaults (YAML presets
+    only override them)."""
+
+    steps: int = 1500
+    batch_size: int = 32
+    lr: float = 1e-3
+    seed: int = 0
+    ckpt_every: int = 250
+    resume: bool = True
+    log_every: int = 50  # logger: windowed means every N steps
+    val_every: int = 250  # validation every N steps (and at the last), when a val buffer is given
+    val_size: int = 512  # held-out frames scored (a fixed subset)
+    vqvae: dict = field(default_factory=dict)  # VQVAEConfig overrides
+
+
+_VQ_KEYS = ("loss", "recon_loss", "codebook_loss", "commitment_loss", "perplexity", "code_usage")
+
+
+@torch.no_grad()
+def _vqvae_val(model: VQVAE, pixels: torch.Tensor, chunk: int = 256) -> dict[str, float]:
+    """Held-out loss terms (frame-weighted means) and the code statistics of all val frames."""
+    was = model.training
+    model.eval()
+    sums: dict[str, float] = {"loss": 0.0, "recon_loss": 0.0}
+    counts = torch.zeros(model.cfg.num_codes)
+    for start in range(0, pixels.shape[0], chunk):
+        out = model(pixels[start : start + chunk])
+        n = out["codes"].shape[0]
+        for k in sums:
+            sums[k] += float(out[k]) * n
+        counts += torch.bincount(out["codes"].flatten(), minlength=model.cfg.num_codes).float()
+    model.train(was)
+    probs = counts / counts.sum()
+    rec = {f"val_{k}": v / pixels.shape[0] for k, v in sums.items()}
+    rec["val_perplexity"] = float(torch.exp(-(probs * torch.log(probs + 1e-10)).sum()))
+    rec["val_code_usage"] = float((probs > 0).float().mean())
+    return rec
+
+
+def train_vqvae(
+    buffer: FrameSource,
+    cfg: VQTrainConfig | dict,
+    out_dir: str | Path,
+    *,
+    val_buffer: FrameSource | None = None,
+    logger: str | Any | None = "csv",
+    progress: bool = True,
+) -> VQVAE:
+    """Train a VQ-VAE on the `pixels` of a frame buffer; checkpoint at `out_dir/vqvae.pt`.
+
+    `val_buffer` (held-out frames) adds `val_recon_loss`, `val_perplexity`, ... to the
+    history every `val_every` steps. `logger`: "csv", "tensorboard", "none"/None or a
+    TorchRL `Logger`.
+    """
+    cfg = as_config(VQTrainConfig, cfg)
+    _check_every(cfg)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out_dir / "vqvae.pt"
+    pixels = frames_view(buffer).get("pixels", default=None)
+    if pixels is None or pixels.shape[0] == 0:
+        raise ValueError("the buffer must hold at least one frame with a 'pixels' entry")
+    val_pixels = None
+    if val_buffer is not None:
+        vp = frames_view(val_buffer).get("pixels", default=None)
+        if vp is None or vp.shape[0] == 0:
+            raise ValueError("val_buffer must hold at least one frame with a 'pixels' entry")
+        val_pixels = vp[val_subset(vp.shape[0], cfg.val_size, cfg.seed + 3)].clone()
+    torch.manual_seed(cfg.seed)
+    model = VQVAE(VQVAEConfig(**cfg.vqvae)).train()
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    step, history = 0, []
+    stored_cfg = asdict(cfg)
+    if cfg.resume and ckpt_path.exists():
+        ck = load_checkpoint(ckpt_path, "vqvae")
+        check_compatible(ckpt_path, {**ck["config"], "method": "vqvae"}, {**stored_cfg, "method": "vqvae"})
+        load_weights(model, ck["model"], ckpt_path)
+        opt.load_state_dict(ck["optim"])
+        gen.set_state(ck["rng"]["sample"])
+        torch.set_rng_state(ck["rng"]["torch"])
+        step, history = ck["step"], ck["history"]
+
+    def save() -> None:
+        atomic_save(
+            {"kind": "vqvae", "config": stored_cfg, "model_cfg": asdict(model.cfg), "step": step,
+             "model": model.state_dict(), "optim": opt.state_dict(), "history": history,
+             "val": val_summary(history),
+             "rng": {"sample": gen.get_state(), "torch": torch.get_rng_state()}},
+            ckpt_path,
+        )
+
+    log = make_logger(logger, out_dir / "logs", "vqvae")
+    with TrainMonitor("vqvae", cfg.steps, step, progress=progress, logger=log,
+                      log_every=cfg.log_every) as mon:
+        while step < cfg.steps:
+            idx = torch.randint(0, pixels.shape[0], (cfg.batch_size,), generator=gen)
+            out = model(pixels[idx])
+            check_finite(out["loss"], step, ckpt_path)
+            opt.zero_grad()
+            out["loss"].backward()
+            opt.step()
+            step += 1
+            history.append({"step": step, **_record(out, _VQ_KEYS)})
+            mon.step(step, history[-1])
+            if val_pixels is not None and _due(step, cfg.val_every, cfg.steps):
+                history[-1].update(_vqvae_val(model, val_pixels))
+                mon.validation(step, {k: v for k, v in history[-1].items() if k.startswith("val_")})
+            if _due(step, cfg.ckpt_every, cfg.steps):
+                save()
+    return model.eval()
+
+
+def load_vqvae(path: str | Path) -> VQVAE:
+    path = Path(path)
+    ck = load_checkpoint(path, "vqvae")
+    model = VQVAE(VQVAEConfig(**ck["model_cfg"]))
+    load_weights(model, ck["model"], path)
+    return model.eval()
