@@ -99,6 +99,24 @@ def test_oreo_single_frame_and_cnn():
         cnn.module(torch.zeros(4, 3, 64, 64, dtype=torch.uint8), torch.ones(4, 1))
 
 
+
+def test_nets_are_torchrl_blocks_in_the_original_layer_order():
+    """TorchRL MLP/ConvNet with the layer order (and so the seeded init) of the old hand-built nets."""
+    from torch import nn
+    from torchrl.modules import MLP, ConvNet
+
+    net = CNNPolicy(image_size=(16, 16), channels=(4, 6), compressor=(8,), head_hidden=(5,)).module
+    assert isinstance(net.conv, ConvNet) and isinstance(net.compressor, MLP)
+    convs = [m for m in net.conv if isinstance(m, nn.Conv2d)]
+    assert [(c.out_channels, c.kernel_size, c.stride, c.padding) for c in convs] == [
+        (4, (4, 4), (2, 2), (1, 1)), (6, (4, 4), (2, 2), (1, 1))]
+    assert net.conv(torch.zeros(2, 3, 16, 16)).shape == (2, 6 * 4 * 4)  # flattened [C, h, w]
+    assert [type(m) for m in net.compressor] == [nn.Linear, nn.ReLU]  # last layer activated too
+    head = net.tail.heads.heads["steer"]
+    assert [type(m) for m in head] == [nn.Linear, nn.ReLU, nn.Linear] and head[-1].out_features == 1
+    with pytest.raises(ValueError, match="at least one conv layer"):
+        CNNPolicy(channels=())
+
 def test_make_policy_methods():
     keys = {m: make_policy(m, **({} if m == "cnn" else SMALL)).in_keys[0] for m in METHODS}
     assert keys == {"cnn": "pixels", "oreo": "masked_latent", "sw": "latent",

@@ -25,19 +25,26 @@ import torch
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
+from torchrl.modules import MLP, ConvNet
 
 __all__ = ["METHODS", "ActionHeads", "SEMINet", "CNNNet", "SEMIPolicy", "CNNPolicy", "make_policy"]
 
 METHODS = ("cnn", "oreo", "sw", "semi", "dropout")
 
 
-def mlp(in_dim: int, hidden: Sequence[int]) -> tuple[nn.Sequential, int]:
-    """Linear+ReLU stack; returns it and its output width."""
-    layers: list[nn.Module] = []
-    for h in hidden:
-        layers += [nn.Linear(in_dim, int(h)), nn.ReLU()]
-        in_dim = int(h)
-    return nn.Sequential(*layers), in_dim
+def mlp(in_dim: int, hidden: Sequence[int]) -> tuple[nn.Module, int]:
+    """Linear+ReLU stack (every layer activated, the last too); returns it and its width.
+
+    TorchRL's `MLP` builds the same `Linear, ReLU, ...` sequence with default `nn.Linear`
+    init in the same order, so seeded weights are unchanged. `MLP` needs an output layer,
+    hence `Identity` for no hidden widths (a pass-through, as an empty stack was).
+    """
+    widths = [int(h) for h in hidden]
+    if not widths:
+        return nn.Identity(), in_dim
+    net = MLP(in_features=in_dim, out_features=widths[-1], num_cells=widths[:-1],
+              activation_class=nn.ReLU, activate_last_layer=True)
+    return net, widths[-1]
 
 
 class ActionHeads(nn.Module):
@@ -48,9 +55,9 @@ class ActionHeads(nn.Module):
     def __init__(self, in_dim: int, hidden: Sequence[int] = (64,)) -> None:
         super().__init__()
         self.heads = nn.ModuleDict()
-        for name in self.names:
-            body, out = mlp(in_dim, hidden)
-            self.heads[name] = nn.Sequential(body, nn.Linear(out, 1))
+        for name in self.names:  # Linear+ReLU per hidden width, then a plain Linear to 1
+            self.heads[name] = MLP(in_features=in_dim, out_features=1,
+                                   num_cells=[int(h) for h in hidden], activation_class=nn.ReLU)
 
     def forward(self, features: Tensor) -> Tensor:
         throttle = torch.sigmoid(self.heads["throttle"](features))
@@ -132,12 +139,11 @@ class CNNNet(nn.Module):
         head_hidden: Sequence[int] = (64,),
     ) -> None:
         super().__init__()
-        layers: list[nn.Module] = []
-        c = 3
-        for out in channels:
-            layers += [nn.Conv2d(c, int(out), 4, stride=2, padding=1), nn.ReLU()]
-            c = int(out)
-        self.conv = nn.Sequential(*layers)
+        if not channels:
+            raise ValueError("channels needs at least one conv layer width")
+        # Conv(4, stride 2, pad 1)+ReLU per width, then SquashDims: the flatten of [C, h, w].
+        self.conv = ConvNet(in_features=3, num_cells=[int(c) for c in channels], kernel_sizes=4,
+                            strides=2, paddings=1, activation_class=nn.ReLU)
         self.image_size = tuple(int(s) for s in image_size)
         with torch.no_grad():
             n = self.conv(torch.zeros(1, 3, *self.image_size)).numel()
@@ -151,7 +157,7 @@ class CNNNet(nn.Module):
             )
         x = pixels.float() / 255.0 if pixels.dtype == torch.uint8 else pixels.float()
         lead = x.shape[:-3]
-        feat = self.conv(x.reshape(-1, *x.shape[-3:])).flatten(1)
+        feat = self.conv(x.reshape(-1, *x.shape[-3:]))  # [N, C*h*w]
         feat = self.compressor(feat).reshape(*lead, -1)
         return self.tail(feat, speed)
 

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torchrl.record.loggers import CSVLogger, Logger
+from torchrl.record.loggers import Logger, get_logger
 
 __all__ = ["LOGGERS", "make_logger", "TrainMonitor", "val_subset", "val_summary"]
 
@@ -34,22 +34,24 @@ LOGGERS = ("csv", "tensorboard", "none")
 
 
 def make_logger(kind: str | Logger | None, log_dir: str | Path, exp_name: str) -> Logger | None:
-    """A TorchRL logger writing under `log_dir/exp_name` (None or "none": no logger)."""
+    """A TorchRL logger writing under `log_dir/exp_name` (None or "none": no logger).
+
+    Built by TorchRL's `get_logger`; the checks before it stay because `get_logger` accepts
+    other kinds (wandb, mlflow: not dependencies here) with a NotImplementedError for typos,
+    knows no "none", and fails deep inside `TensorboardLogger` when tensorboard is missing.
+    """
     if kind is None or isinstance(kind, Logger):
         return kind
     if kind not in LOGGERS:
         raise ValueError(f"unknown logger {kind!r}; valid loggers: {', '.join(LOGGERS)}")
     if kind == "none":
         return None
-    if kind == "csv":
-        return CSVLogger(exp_name=exp_name, log_dir=str(log_dir))
-    try:
-        import tensorboard  # noqa: F401
-    except ImportError:
-        raise ValueError("logger 'tensorboard' needs the tensorboard package; use logger=csv") from None
-    from torchrl.record.loggers import TensorboardLogger
-
-    return TensorboardLogger(exp_name=exp_name, log_dir=str(log_dir))
+    if kind == "tensorboard":
+        try:
+            import tensorboard  # noqa: F401
+        except ImportError:
+            raise ValueError("logger 'tensorboard' needs the tensorboard package; use logger=csv") from None
+    return get_logger(kind, logger_name=str(log_dir), experiment_name=exp_name)
 
 
 def val_subset(n: int, size: int, seed: int) -> torch.Tensor:
