@@ -5,7 +5,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.objectives import BCLoss
 
-from semi_torchrl.modules.policy import METHODS, CNNPolicy, SEMIPolicy, make_policy
+from semi_torchrl.methods import METHODS, make_policy
+from semi_torchrl.modules.policy import CNNPolicy, SEMIPolicy
 from semi_torchrl.modules.transforms import SemanticMaskTransform
 from semi_torchrl.objectives.bc import SEMIBCLoss
 

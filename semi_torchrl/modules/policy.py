@@ -27,10 +27,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.modules import MLP, ConvNet
 
-__all__ = ["METHODS", "ActionHeads", "SEMINet", "CNNNet", "SEMIPolicy", "CNNPolicy", "make_policy"]
-
-METHODS = ("cnn", "oreo", "sw", "semi", "dropout")
-
+__all__ = ["ActionHeads", "SEMINet", "CNNNet", "SEMIPolicy", "CNNPolicy"]
 
 def mlp(in_dim: int, hidden: Sequence[int]) -> tuple[nn.Module, int]:
     """Linear+ReLU stack (every layer activated, the last too); returns it and its width.
@@ -204,23 +201,3 @@ class CNNPolicy(_KeyedPolicy):
         **net_kwargs,
     ) -> None:
         super().__init__(CNNNet(image_size, **net_kwargs), pixels_key, speed_key, action_key)
-
-
-def make_policy(method: str, **cfg) -> _KeyedPolicy:
-    """Policy for one of `METHODS`.
-
-    `oreo`: single-frame latents; `sw`: n_s-frame latents read from `latent` (no mask);
-    `semi`, `dropout`: n_s-frame latents read from `masked_latent`; `cnn`: raw pixels.
-    `cfg` goes to the policy class (e.g. `latent_shape`, `n_s`, `use_speed`, `compressor`,
-    `latent_key` to override the default key).
-    """
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
-    if method == "cnn":
-        return CNNPolicy(**cfg)
-    if method == "oreo":
-        if cfg.pop("n_s", None) not in (None, 1):
-            raise ValueError("method 'oreo' is single-frame: n_s must be None or 1")
-        return SEMIPolicy(n_s=None, **{"latent_key": "masked_latent", **cfg})
-    default_key = "latent" if method == "sw" else "masked_latent"
-    return SEMIPolicy(**{"n_s": 4, "latent_key": default_key, **cfg})
