@@ -165,6 +165,21 @@ def test_mean_ci_matches_hand_t_interval():
         mean_ci([1.0, math.nan])
 
 
+def test_stats_module_and_metrics_reexports_are_the_same():
+    """The t statistics live in stats.py; the old import path from metrics.py still works."""
+    from semi_torchrl.evaluation import metrics, stats
+
+    for name in ("MetricSummary", "mean_ci", "t_cdf", "t_quantile", "_betacf", "_betainc"):
+        assert getattr(metrics, name) is getattr(stats, name)
+    # t_cdf: symmetric, 1/2 at 0, inverse of t_quantile; df=1 is Cauchy (closed form).
+    assert stats.t_cdf(0.0, 7) == pytest.approx(0.5)
+    assert stats.t_cdf(-1.3, 4) == pytest.approx(1 - stats.t_cdf(1.3, 4), rel=1e-12)
+    assert stats.t_cdf(stats.t_quantile(0.9, 5), 5) == pytest.approx(0.9, rel=1e-10)
+    assert stats.t_cdf(2.0, 1) == pytest.approx(0.5 + math.atan(2.0) / math.pi, rel=1e-10)
+    with pytest.raises(ValueError, match="0 < p < 1"):
+        stats.t_quantile(1.0, 3)
+
+
 def test_failed_routes_excluded_but_counted():
     bad = RouteResult.failure(town="TownA", route=2, seed=0, method="SEMI",
                               reason="policy produced NaN action")

@@ -4,7 +4,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded, Composite, LazyTensorStorage, TensorDictReplayBuffer, Unbounded
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import Compose, EnvBase, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from semi_torchrl.modules.transforms import RandomDropoutTransform, SemanticMaskTransform, VQEncode
@@ -285,3 +285,54 @@ def test_vqencode_in_transformed_env(vqvae):
     check_env_specs(env)
     roll = env.rollout(3)
     assert roll["latent"].shape == (3, 16, 4, 4) and roll["next", "codes"].shape == (3, 4, 4)
+
+
+# ------------------------------------------------------- masks refuse to sit in an env
+MASKS = [
+    pytest.param(lambda: SemanticMaskTransform(128, 0.5, 2), id="semantic"),
+    pytest.param(lambda: RandomDropoutTransform(0.5, 2), id="dropout"),
+]
+ENV_MSG = r"cannot be used in an env .*training-only augmentation for replay-buffer samples"
+
+
+@pytest.mark.parametrize("make_mask", MASKS)
+def test_masks_refuse_env_at_once(vqvae, make_mask):
+    """Attaching is refused right away with our message, not TorchRL's 'unaccounted for'."""
+    name = type(make_mask()).__name__
+    with pytest.raises(RuntimeError, match=f"^{name} {ENV_MSG}") as err:
+        TransformedEnv(_PixelEnv(), Compose(VQEncode(vqvae), make_mask()))
+    assert "rb.append_transform" in str(err.value) and "unaccounted" not in str(err.value)
+    with pytest.raises(RuntimeError, match=ENV_MSG):
+        TransformedEnv(_PixelEnv(), make_mask())
+    compose = Compose(VQEncode(vqvae))
+    env = TransformedEnv(_PixelEnv(), compose)
+    with pytest.raises(RuntimeError, match=ENV_MSG):
+        compose.append(make_mask())  # a Compose already inside an env
+    with pytest.raises(RuntimeError, match=ENV_MSG):
+        env.insert_transform(0, make_mask())
+
+
+@pytest.mark.parametrize("make_mask", MASKS)
+def test_masks_refuse_env_on_reset_and_step(vqvae, make_mask):
+    """Even if the append error is swallowed, reset and step keep refusing with our message."""
+    env = TransformedEnv(_PixelEnv(), VQEncode(vqvae))
+    with pytest.raises(RuntimeError, match=ENV_MSG):
+        env.append_transform(make_mask())
+    with pytest.raises(RuntimeError, match=ENV_MSG):
+        env.reset()
+    with pytest.raises(RuntimeError, match=ENV_MSG):
+        env.step(TensorDict({"action": torch.zeros(3)}))
+    with pytest.raises(RuntimeError, match=ENV_MSG):
+        env.rollout(2)
+    # The env hooks themselves, independent of how the transform got there.
+    mask, td = make_mask(), seq_td()
+    with pytest.raises(RuntimeError, match=ENV_MSG):
+        mask._reset(td.empty(), td)
+    with pytest.raises(RuntimeError, match=ENV_MSG):
+        mask._step(td, td)
+    with pytest.raises(RuntimeError, match=ENV_MSG):
+        mask.transform_observation_spec(Composite())
+    # ... while replay buffers (a Compose not attached to an env) stay allowed.
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(4), transform=Compose(make_mask()))
+    rb.extend(seq_td(b=4))
+    assert rb.sample(2).batch_size == (2, 2)

@@ -11,6 +11,9 @@
 * `RandomDropoutTransform` is the `dropout` baseline (element-wise dropout at the same
   rate) with the identical output layout, so the training code does not branch.
 
+Both masks are training-only augmentations for replay-buffer samples and refuse, with
+their own message, to be attached to an env (see `_MaskBase._refuse_env`).
+
 Masking never looks at `self.training`: TorchRL puts replay-buffer transforms in eval
 mode, and masking there is exactly the intended use.
 
@@ -26,15 +29,15 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Iterator, Sequence
-from typing import Literal
+from typing import Literal, NoReturn
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
+from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
-from torchrl.envs.transforms.utils import _set_missing_tolerance
 
 from semi_torchrl.modules.vqvae import VQVAE
 
@@ -94,7 +97,13 @@ class VQEncode(Transform):
         return iter(self.vqvae.encoder.parameters()) if self.finetune else iter(())
 
     def encode(self, pixels: Tensor) -> tuple[Tensor, Tensor]:
-        """(latent, codes) for a pixel tensor, following the frozen/finetune rule."""
+        """(latent, codes) for a pixel tensor, following the frozen/finetune rule.
+
+        Pixels are moved to the VQ-VAE's device first: a replay buffer's storage usually
+        lives on the CPU while the encoder runs on the accelerator (in a `TransformedEnv`
+        TorchRL already moved the transform to the env's device, so this is a no-op).
+        """
+        pixels = pixels.to(next(self.vqvae.parameters()).device)
         if self.finetune:
             latent = self.vqvae.encode(pixels)
             with torch.no_grad():
@@ -106,25 +115,37 @@ class VQEncode(Transform):
             codes = self.vqvae.quantizer.nearest(flat)
         return latent, codes.reshape(*latent.shape[:-3], *latent.shape[-2:])
 
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        pixels = next_tensordict.get(self.in_keys[0], default=None)
+    def _encode_into(self, td: TensorDictBase, *, tolerant: bool) -> TensorDictBase:
+        pixels = td.get(self.in_keys[0], default=None)
         if pixels is None:
-            if self.missing_tolerance:
-                return next_tensordict
+            if tolerant:
+                return td
             raise KeyError(f"VQEncode: key {self.in_keys[0]!r} not found in the tensordict")
         latent, codes = self.encode(pixels)
-        next_tensordict.set(self.out_keys[0], latent)
-        next_tensordict.set(self.out_keys[1], codes)
-        return next_tensordict
+        td.set(self.out_keys[0], latent)
+        td.set(self.out_keys[1], codes)
+        return td
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._call(tensordict)
+        """Replay buffer / module path: with `finetune=True` the latent carries gradients."""
+        return self._encode_into(tensordict, tolerant=False)
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        # Env step path. Always without gradients, even with finetune=True: nothing
+        # backpropagates through an env's observations, and a rollout would otherwise
+        # keep one autograd graph per frame alive.
+        with torch.no_grad():
+            return self._encode_into(next_tensordict, tolerant=self.missing_tolerance)
 
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
-        with _set_missing_tolerance(self, True):
-            return self._call(tensordict_reset)
+        # The base `Transform._reset` does nothing, so the reset frame must be encoded
+        # here. Tolerant of a missing `pixels` entry like TorchRL's own observation
+        # transforms on reset; done with an argument rather than by flipping
+        # `missing_tolerance` through TorchRL's private `_set_missing_tolerance`.
+        with torch.no_grad():
+            return self._encode_into(tensordict_reset, tolerant=True)
 
     def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
         if not isinstance(observation_spec, Composite):
@@ -207,12 +228,48 @@ class _MaskBase(Transform):
         out.set(self.out_keys[0], masked)
         return out
 
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+    # ------------------------------------------------------------ refusing env use
+    # A mask turns one sample into `num_masks`: a new trailing batch dim that no env
+    # spec can describe, and evaluation must see unmasked latents anyway. TorchRL only
+    # notices at the first reset, deep in `transform_output_spec` ("The key
+    # 'masked_latent' is unaccounted for"), because the base `Transform._reset` never
+    # calls `_call` and specs are built lazily. So refuse as soon as the transform is
+    # attached to an env (`set_container`, which TorchRL calls on `TransformedEnv(...,
+    # t)`, `env.append_transform(t)`, `env.transform = t` and, through `Compose`, on a
+    # Compose that reaches an env later), and again on every env hook in case it got
+    # there anyway (e.g. the error of `append_transform` was caught).
+    def _refuse_env(self) -> NoReturn:
+        name = type(self).__name__
         raise RuntimeError(
-            f"{type(self).__name__} multiplies the batch by num_masks; it is meant for "
-            "replay buffers / training batches (call it or use ReplayBuffer.append_transform), "
-            "not for a TransformedEnv"
+            f"{name} cannot be used in an env (TransformedEnv / append_transform): it is "
+            "a training-only augmentation for replay-buffer samples, which turns each "
+            "sample into num_masks masked copies (a new batch dim no env spec can hold). "
+            "Put only VQEncode in the env (the policy reads 'latent') and apply "
+            f"{name} to training batches instead: ReplayBuffer(..., transform=...), "
+            "rb.append_transform(...), or call it on a sampled tensordict. It is not for "
+            "a TransformedEnv."
         )
+
+    def set_container(self, container: Transform | EnvBase) -> None:
+        # A Compose resolves (through nested Composes) to the env holding it, or None.
+        env = container if isinstance(container, EnvBase) else getattr(container, "container", None)
+        if env is not None:
+            self._refuse_env()
+        super().set_container(container)
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        self._refuse_env()
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        self._refuse_env()
+
+    def transform_output_spec(self, output_spec: Composite) -> Composite:
+        self._refuse_env()
+
+    def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
+        self._refuse_env()
 
 
 class SemanticMaskTransform(_MaskBase):
