@@ -1,34 +1,77 @@
-"""The main job, end to end: collect → VQ-VAE → encode → SEMI policy → evaluate → report.
+"""The main job, end to end: the boxes of the paper's Fig. 2, top to bottom.
 
     python recipes/semi_bc.py                              # default: a first run, ~20 min on 2 idle cores
     python recipes/semi_bc.py --config-name smoke out_dir=/tmp/smoke   # CI, ~1 min
     python recipes/semi_bc.py --config-name paper          # paper scale (100k frames, Table 1)
     python recipes/semi_bc.py method=sw dataset_dir=runs/semi_bc/dataset out_dir=runs/sw
+    python recipes/semi_bc.py --help                       # every key, its default and meaning
 
 Re-running the same command resumes: finished stages are reused (see ``<out_dir>/stages.jsonl``),
-an interrupted one restarts (collection and training from where they stopped). The run's
-layout and stage rules are in ``semi_torchrl/main_job.py``; presets in ``configs/semi_bc/``.
+an interrupted one restarts (collection and training from where they stopped); a finished
+stage with other settings is refused, naming the keys. The stage functions are
+``semi_torchrl/pipeline/stages.py``; the keys and defaults ``semi_torchrl/pipeline/config.py``
+(``SemiBCConfig``); presets ``configs/semi_bc/``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
-from omegaconf import OmegaConf
+import torch
+from omegaconf import DictConfig, OmegaConf
 
 from semi_torchrl._utils.config import compose_config, run_recipe
-from semi_torchrl.pipeline.main_job import run_semi_bc
+from semi_torchrl._utils.io import atomic_write
+from semi_torchrl._utils.stages import Stages
+from semi_torchrl.methods import get_method
+from semi_torchrl.pipeline import stages as st
+from semi_torchrl.pipeline.config import SemiBCConfig
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
 
+def run(cfg: DictConfig) -> dict[str, Any]:
+    out = Path(cfg.out_dir)
+    configs = st.validate(cfg)  # every config error, before any stage runs
+    stages = Stages(out)
+    for name, stage_cfg in configs.items():  # a finished stage with other settings: refuse now
+        stages.check(name, stage_cfg)
+    atomic_write(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    torch.set_num_threads(int(cfg.threads))
+
+    def stage(name: str, fn) -> None:
+        res[name] = stages.run(name, lambda: fn(cfg, out, res), config=configs[name])
+
+    res: dict[str, Any] = {}
+    # Expert demonstrations in the training town (§4.2): BEV frames, speed, the expert's action.
+    stage("collect", st.collect)
+    if get_method(cfg.method).needs_vqvae:
+        # Green arrow: the VQ-VAE (Eq. 1); then every frame encoded once by its frozen encoder.
+        stage("vqvae", st.train_vqvae)
+        stage("encode", st.encode)
+    # Red arrow (masks from each sequence's first frame) and blue arrow (BC policy, Eq. 2).
+    stage("policy", st.train_policy)
+    # §5.1: every test route of every town, the expert and zero-action rows beside the policy.
+    torch.set_num_threads(int(cfg.eval.threads))
+    stage("evaluate", st.evaluate)
+    # Table 2 layout, plots, one GIF per town.
+    stage("report", st.report)
+
+    table = stages.timing_table()
+    atomic_write(out / "timings.md", f"# Stage timings ({out})\n\n{table}\n")
+    print("\n" + table)
+    st.print_results(res)
+    return res
+
+
 def main(argv: Sequence[str]) -> dict | None:
-    cfg, print_only = compose_config(CONFIGS, "semi_bc", argv)
+    cfg, print_only = compose_config(CONFIGS, "semi_bc", argv, schema=SemiBCConfig)
     if print_only:
         print(OmegaConf.to_yaml(cfg))
-        return
-    return run_semi_bc(cfg)
+        return None
+    return run(cfg)
 
 
 if __name__ == "__main__":

@@ -23,13 +23,14 @@ import torch
 from omegaconf import OmegaConf
 
 from semi_torchrl._utils.config import compose_config, run_recipe, to_plain
-from semi_torchrl.pipeline.steps import require, run_train_policy
+from semi_torchrl.pipeline.config import TrainPolicyConfig
+from semi_torchrl.pipeline.training import require, run_train_policy
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
 
 def main(argv: Sequence[str]) -> dict | None:
-    cfg, print_only = compose_config(CONFIGS, "train_policy", argv)
+    cfg, print_only = compose_config(CONFIGS, "train_policy", argv, schema=TrainPolicyConfig)
     if print_only:
         print(OmegaConf.to_yaml(cfg))
         return

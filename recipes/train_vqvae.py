@@ -18,13 +18,14 @@ import torch
 from omegaconf import OmegaConf
 
 from semi_torchrl._utils.config import compose_config, run_recipe
-from semi_torchrl.pipeline.steps import require, run_train_vqvae, vqvae_train_config
+from semi_torchrl.pipeline.config import TrainVQVAEConfig
+from semi_torchrl.pipeline.training import require, run_train_vqvae, vqvae_train_config
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
 
 def main(argv: Sequence[str]) -> dict | None:
-    cfg, print_only = compose_config(CONFIGS, "train_vqvae", argv)
+    cfg, print_only = compose_config(CONFIGS, "train_vqvae", argv, schema=TrainVQVAEConfig)
     if print_only:
         print(OmegaConf.to_yaml(cfg))
         return

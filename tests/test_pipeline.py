@@ -4,15 +4,14 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from semi_torchrl import data as ds
 from semi_torchrl._utils.config import ConfigError
+from semi_torchrl.data import splits
+from semi_torchrl.data.splits import end_frames, split_episodes
+from semi_torchrl.evaluation.figures import save_reconstructions
 from semi_torchrl.modules.vqvae import VQVAE
-from semi_torchrl.pipeline.steps import (
-    end_frames,
+from semi_torchrl.pipeline.training import (
     make_sampler,
     policy_train_config,
-    save_reconstructions,
-    split_episodes,
     vqvae_train_config,
 )
 
@@ -50,16 +49,13 @@ def test_end_frames_undersampled_and_restricted_to_training_rows(monkeypatch):
         seen.update(kw, candidates=candidates)
         return torch.arange(0, fr.shape[0], 2)  # every other frame, train and val
 
-    monkeypatch.setattr(ds, "undersample_indices", fake_undersample, raising=False)
+    monkeypatch.setattr(splits, "undersample_indices", fake_undersample, raising=False)
     got = end_frames(f, s, {"keep": 0.5})
     assert torch.equal(got, torch.arange(0, 12, 2))
     assert seen["keep"] == 0.5 and torch.equal(seen["candidates"], torch.arange(12))
-    monkeypatch.setattr(ds, "undersample_indices", lambda fr, candidates, **kw: torch.tensor([13, 15]), raising=False)
+    monkeypatch.setattr(splits, "undersample_indices", lambda fr, candidates, **kw: torch.tensor([13, 15]), raising=False)
     with pytest.raises(ConfigError, match="kept no training frame"):
         end_frames(f, s, {"keep": 0.0})
-    monkeypatch.delattr(ds, "undersample_indices", raising=False)
-    with pytest.raises(ConfigError, match="no undersample_indices"):
-        end_frames(f, s, {"keep": 0.5})
     monkeypatch.undo()
     real = end_frames(f, s, {"abundant_per_rare": 1.0})  # the dataset's own undersampler
     assert real.numel() <= 12 and int(real.max()) < 12

@@ -95,7 +95,7 @@ def test_train_recipes_bad_values_fail_clearly(tiny, tmp_path):
         ([data, "vqvae=/no/vqvae.pt"], "needs a VQ-VAE checkpoint; vqvae='/no/vqvae.pt' is not a file"),
         ([data, f"vqvae={root / 'data' / 'dataset.json'}"], "vqvae: "),
         ([data, f"vqvae={vq['checkpoint']}", "policy.train.steps=abc"], "policy.train.steps: Value 'abc'"),
-        ([data, "policy.train.stepz=1"], "Could not override 'policy.train.stepz'"),
+        ([data, "policy.train.stepz=1"], "policy.train.stepz: Key 'stepz' not in 'PolicyTrainSection'; allowed: steps, batch_size"),
         (["--config-name", "nope"], "unknown preset 'nope' for train_policy; presets: default, paper"),
         (["--bogus"], "unknown option '--bogus'"),
     ]
@@ -116,15 +116,18 @@ def test_cli_prints_config_errors_without_traceback():
 
 def test_presets_compose_table1():
     from semi_torchrl._utils.config import compose_config
+    from semi_torchrl.pipeline.config import SemiBCConfig, TrainPolicyConfig
 
-    cfg, _ = compose_config(ROOT / "recipes" / "configs", "semi_bc", ["--config-name", "paper"])
+    cfg, _ = compose_config(ROOT / "recipes" / "configs", "semi_bc", ["--config-name", "paper"],
+                            schema=SemiBCConfig)
     p, v = cfg.policy.train, cfg.vqvae.model
     assert (p.lr, p.batch_size, p.num_masks, p.mask_prob, cfg.n_s) == (1e-7, 32, 4, 0.6, 4)
     assert (v.embedding_dim, v.num_codes) == (16, 128)
     assert (cfg.collect.frames, cfg.eval.num_routes, cfg.eval.max_steps) == (100_000, 10, 2500)
-    default, _ = compose_config(ROOT / "recipes" / "configs", "semi_bc", [])
+    default, _ = compose_config(ROOT / "recipes" / "configs", "semi_bc", [], schema=SemiBCConfig)
     assert default.policy.train.lr == 1e-4 and default.method == "semi"
-    tp, _ = compose_config(ROOT / "recipes" / "configs", "train_policy", ["-cn", "paper"])
+    tp, _ = compose_config(ROOT / "recipes" / "configs", "train_policy", ["-cn", "paper"],
+                           schema=TrainPolicyConfig)
     assert tp.policy.train.lr == 1e-7 and tp.n_s == 4
 
 

@@ -32,7 +32,7 @@ class ConfigError(ValueError):
 USAGE = """usage: python {script} [--config-name PRESET] [key=value ...] [--cfg] [--help]
 
   --config-name, -cn PRESET   one of: {presets} (default: {default})
-  key=value                   hydra override, e.g. out_dir=runs/x policy.train.steps=100
+  key=value                   hydra override, e.g. out_dir=runs/x
   --cfg                       print the composed config and exit
 """
 
@@ -41,15 +41,72 @@ def _presets(config_dir: Path, recipe: str) -> list[str]:
     return sorted(p.stem for p in (config_dir / recipe).glob("*.yaml"))
 
 
+def _field_comments(cls: type) -> dict[str, str]:
+    """``{field: comment}`` from the ``name: type = default  # comment`` lines of a dataclass."""
+    import inspect
+    import re
+
+    out: dict[str, str] = {}
+    for klass in reversed(getattr(cls, "__mro__", (cls,))):
+        try:
+            src = inspect.getsource(klass)
+        except (OSError, TypeError):
+            continue
+        for m in re.finditer(r"^\s+(\w+): [^\n]*?#\s*(.+)$", src, re.M):
+            out[m.group(1)] = m.group(2).strip()
+    return out
+
+
+def describe(cfg: DictConfig, schema: type | None = None, prefix: str = "") -> list[str]:
+    """One ``key = default  # comment`` line per leaf key of ``cfg`` (comments from ``schema``)."""
+    from dataclasses import MISSING, is_dataclass
+
+    notes = _field_comments(schema) if schema is not None else {}
+    sections = getattr(schema, "__dataclass_fields__", {})
+    lines: list[str] = []
+    for key in cfg:
+        node = cfg._get_node(key)
+        if OmegaConf.is_dict(node) and len(node):
+            factory = getattr(sections.get(key), "default_factory", MISSING)
+            child = type(factory()) if factory is not MISSING else None
+            lines += describe(node, child if is_dataclass(child) else None, f"{prefix}{key}.")
+            continue
+        value = OmegaConf.to_container(node, resolve=False) if OmegaConf.is_config(node) else node._value()
+        note = notes.get(key, "")
+        lines.append(f"  {prefix}{key} = {value!r}" + (f"   # {note}" if note else ""))
+    return lines
+
+
+def _config_error(err: BaseException) -> str:
+    """``key: what is wrong`` from hydra's error (the typed schema's check is its cause)."""
+    cause = err.__cause__ or err.__context__
+    if isinstance(cause, OmegaConfBaseException) and getattr(cause, "full_key", None):
+        msg = f"{cause.full_key}: {str(cause).splitlines()[0]}"
+        kind = getattr(cause, "object_type", None)
+        if "not in" in msg and hasattr(kind, "__dataclass_fields__"):
+            msg += f"; allowed: {', '.join(kind.__dataclass_fields__)}"
+        return msg
+    return f"config error: {str(err).splitlines()[0] if str(err) else type(err).__name__}"
+
+
 def compose_config(
-    config_dir: str | Path, recipe: str, argv: Sequence[str], default: str = "default"
+    config_dir: str | Path, recipe: str, argv: Sequence[str], default: str = "default",
+    schema: type | None = None,
 ) -> tuple[DictConfig, bool]:
-    """``(config, print_only)`` from command-line arguments; ConfigError on any config error."""
+    """``(config, print_only)`` from command-line arguments; ConfigError on any config error.
+
+    ``schema`` (a dataclass) is stored as ``schema/<recipe>`` in hydra's ConfigStore; the
+    presets start from it (``defaults: [/schema/<recipe>@_global_, _self_]``), so it is the
+    one source of the defaults and of the allowed keys and their types.
+    """
     from hydra import compose, initialize_config_dir
+    from hydra.core.config_store import ConfigStore
     from hydra.errors import HydraException
 
     config_dir = Path(config_dir).resolve()
-    name, overrides, print_only = default, [], False
+    if schema is not None:
+        ConfigStore.instance().store(group="schema", name=recipe, node=schema)
+    name, overrides, print_only, want_help = default, [], False, False
     it = iter(argv)
     for arg in it:
         if arg in ("--config-name", "-cn"):
@@ -61,9 +118,7 @@ def compose_config(
         elif arg == "--cfg":
             print_only = True
         elif arg in ("-h", "--help"):
-            presets = ", ".join(_presets(config_dir, recipe))
-            print(USAGE.format(script=sys.argv[0], presets=presets, default=default))
-            raise SystemExit(0)
+            want_help = True
         elif arg.startswith("-"):
             raise ConfigError(f"unknown option {arg!r} (see --help)")
         else:
@@ -75,7 +130,12 @@ def compose_config(
         with initialize_config_dir(config_dir=str(config_dir), version_base="1.3"):
             cfg = compose(config_name=f"{recipe}/{name}", overrides=overrides)
     except (HydraException, OmegaConfBaseException) as err:
-        raise ConfigError(f"config error: {err}") from None
+        raise ConfigError(_config_error(err)) from None
+    if want_help:
+        print(USAGE.format(script=sys.argv[0], presets=", ".join(presets), default=default))
+        print(f"keys (preset {name!r}{' with your overrides' if overrides else ''}):")
+        print("\n".join(describe(cfg, schema)))
+        raise SystemExit(0)
     return cfg, print_only
 
 

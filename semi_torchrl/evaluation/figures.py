@@ -19,6 +19,7 @@ from semi_torchrl.modules.transforms import SemanticMaskTransform
 from semi_torchrl.modules.vqvae import VQVAE
 
 __all__ = [
+    "save_reconstructions",
     "masked_reconstructions",
     "save_masked_reconstructions",
     "first_layer_saliency",
@@ -127,6 +128,29 @@ def save_saliency_overlay(
         ax = axes[0, t]
         _show(ax, img, f"frame t-{up.shape[0] - 1 - t}")
         ax.imshow(up[t].numpy(), cmap="inferno", alpha=alpha, vmin=0, vmax=1)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    return path
+
+
+@torch.no_grad()
+def save_reconstructions(vqvae: VQVAE, pixels: torch.Tensor, path: str | Path) -> Path:
+    """PNG: inputs (top row) vs their VQ-VAE reconstructions from the codes (bottom row)."""
+    recon = vqvae.eval().decode_codes(vqvae.codes(pixels))
+    x = pixels.float() / 255 if pixels.dtype == torch.uint8 else pixels.float()
+    n = x.shape[0]
+    fig = Figure(figsize=(1.6 * n, 3.4))
+    axes = fig.subplots(2, n, squeeze=False)
+    for i in range(n):
+        for row, img, title in ((0, x[i], "input"), (1, recon[i], "recon")):
+            ax = axes[row, i]
+            ax.imshow(img.permute(1, 2, 0).clamp(0, 1).numpy())
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0:
+                ax.set_title(title, fontsize=8)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

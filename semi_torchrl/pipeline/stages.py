@@ -1,4 +1,10 @@
-"""The main job (``recipes/semi_bc.py``): collect → VQ-VAE → encode → policy → evaluate → report.
+"""The stages of the paper's Fig. 2 as functions of the main-job config, for the recipes.
+
+``recipes/semi_bc.py`` calls them top to bottom inside ``semi_torchrl._utils.stages.Stages``
+(resume: a finished stage is reused; a different config is refused); ``benchmarks/table2.py``
+calls the same functions to share one dataset and one VQ-VAE across its runs. Each takes
+``(cfg, out, res)``: the main-job config (``SemiBCConfig``), the run directory and the
+results of the stages before it, and returns a JSON-able result.
 
 One output directory per run::
 
@@ -8,37 +14,33 @@ One output directory per run::
       stages/         one marker per finished stage (config + result)
       timings.md      this invocation's stage times
       dataset/        demonstrations (unless dataset_dir= reuses another one)
-      vqvae/          vqvae.pt, reconstructions.png, logs/
-      latents/        the dataset encoded once by the VQ-VAE (memmap)
+      vqvae/          vqvae.pt, reconstructions.png, logs/, latents/ (the dataset encoded once)
       policy/         policy_<method>.pt, masked_reconstructions.png, saliency.png, logs/
       eval/           routes.jsonl (one line per finished route; a re-run resumes)
       report/         report.md, results.json, <metric>.png, <method>_<town>.gif
 
-Stage reuse and restarts are `semi_torchrl.stages.Stages`. Each stage's config is its own
-settings *plus those of every stage it depends on*, so changing, say, the VQ-VAE settings of
-a finished run is reported against the VQ-VAE stage and everything after it. All stage
-configs are checked before anything runs, so a mismatch fails at once, not after an hour.
+Each stage's config (``stage_configs``) is its own settings *plus those of every stage it
+depends on*, so changing, say, the VQ-VAE settings of a finished run is reported against the
+VQ-VAE stage and everything after it; ``validate`` raises every config error before any
+stage runs, so a mistake fails at once, not after an hour.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 from typing import Any
 
-import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from semi_torchrl import data as ds
 from semi_torchrl._utils.config import ConfigError, to_plain
-from semi_torchrl._utils.stages import Stages
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, get_town
 from semi_torchrl.evaluation.report import load_results, write_report
 from semi_torchrl.evaluation.rollout import evaluate_policy, record_video
-from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
 from semi_torchrl.methods import get_method
-from semi_torchrl.pipeline.steps import (
+from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
+from semi_torchrl.pipeline.training import (
     check_method,
     open_dataset,
     policy_train_config,
@@ -46,10 +48,11 @@ from semi_torchrl.pipeline.steps import (
     run_train_vqvae,
     vqvae_train_config,
 )
-from semi_torchrl.trainers.latents import encode_cached
 from semi_torchrl.trainers import load_policy, load_vqvae
+from semi_torchrl.trainers.latents import encode_cached
 
-__all__ = ["stage_configs", "validate", "run_semi_bc", "summarize"]
+__all__ = ["stage_configs", "validate", "collect", "train_vqvae", "encode", "train_policy",
+           "evaluate", "report", "summarize", "print_results"]
 
 
 def _towns(node: Any) -> list[str]:
@@ -62,16 +65,22 @@ def _towns(node: Any) -> list[str]:
     return towns
 
 
+def _resolved(path: Any) -> str | None:
+    return str(Path(path).resolve()) if path else None
+
+
 def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     """The config each stage depends on (its own keys + its upstream stages'), in order."""
-    method = check_method(str(cfg.method))
-    data = {"dataset_dir": str(Path(cfg.dataset_dir).resolve()) if cfg.dataset_dir else None}
+    m = get_method(check_method(str(cfg.method)))
+    data = {"dataset_dir": _resolved(cfg.dataset_dir)}
     if cfg.dataset_dir is None:
         data["collect"] = to_plain(cfg.collect) | {"bev_size": cfg.bev_size}
     split = {**data, "val_fraction": cfg.data.val_fraction}
-    vq = {**split, "seed": cfg.seed, "vqvae": to_plain(cfg.vqvae)}
-    m = get_method(method)
-    pol = {**(vq if m.needs_vqvae else split), "method": method, "n_s": cfg.n_s,
+    if cfg.vqvae_checkpoint:
+        vq = {**split, "vqvae_checkpoint": _resolved(cfg.vqvae_checkpoint)}
+    else:
+        vq = {**split, "seed": cfg.seed, "vqvae": to_plain(cfg.vqvae)}
+    pol = {**(vq if m.needs_vqvae else split), "method": m.name, "n_s": cfg.n_s,
            "undersample": to_plain(cfg.data.undersample), "policy": to_plain(cfg.policy)}
     ev = {**pol, "eval": to_plain(cfg.eval) | {"towns": _towns(cfg.eval.towns)}}
     out = {"collect": data}
@@ -80,25 +89,87 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     return out | {"policy": pol, "evaluate": ev, "report": {**ev, "report": to_plain(cfg.report)}}
 
 
-def _collect(cfg: DictConfig, out: Path) -> dict[str, Any]:
+def validate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
+    """Every config error the stages would hit, raised before any of them runs."""
+    configs = stage_configs(cfg)  # method, eval towns
     if cfg.dataset_dir:
-        _, info, frames = open_dataset(cfg.dataset_dir)
+        _, _, frames = open_dataset(cfg.dataset_dir)
+        bev = int(frames.get("pixels").shape[-1])
+    else:
+        bev = int(cfg.bev_size)
+        for t in cfg.collect.towns:
+            try:
+                get_town(t)
+            except ValueError as err:
+                raise ConfigError(f"collect.towns: {err}") from None
+    if cfg.vqvae_checkpoint:
+        try:
+            vqvae = load_vqvae(cfg.vqvae_checkpoint)
+        except (OSError, ValueError) as err:
+            raise ConfigError(f"vqvae_checkpoint: {err}") from None
+    else:
+        vqvae = VQVAE(VQVAEConfig(**vqvae_train_config(cfg.vqvae, int(cfg.seed)).vqvae))
+    try:
+        vqvae.latent_shape((bev, bev))
+    except ValueError as err:
+        raise ConfigError(f"bev_size {bev} does not fit the VQ-VAE: {err}") from None
+    policy_train_config(cfg.policy, method=str(cfg.method), n_s=int(cfg.n_s), seed=int(cfg.seed),
+                        vqvae=vqvae, image_size=(bev, bev))
+    return configs
+
+
+# ------------------------------------------------------------------------ the stages
+def collect(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
+    """Expert demonstrations in the training town (§4.2), or a check of ``dataset_dir``."""
+    if cfg.dataset_dir:
         path = Path(cfg.dataset_dir)
     else:
-        c = cfg.collect
+        c, path = cfg.collect, out / "dataset"
         env_options = {"bev_size": int(cfg.bev_size), **to_plain(c.env_options)}
         try:
-            ds.collect(out / "dataset", towns=list(c.towns), frames=int(c.frames), seed=int(c.seed),
+            ds.collect(path, towns=list(c.towns), frames=int(c.frames), seed=int(c.seed),
                        num_workers=int(c.num_workers), env_options=env_options,
                        noise=float(c.noise), progress=bool(cfg.progress))
         except ValueError as err:
             if "different config" in str(err) or "not a dataset" in str(err):
                 raise ConfigError(f"collect: {err}") from None
             raise
-        path = out / "dataset"
-        _, info, frames = open_dataset(path)
+    _, info, frames = open_dataset(path)
     return {"dataset_dir": str(path), "frames": info.frames, "episodes": info.episodes,
             "bev_size": int(frames.get("pixels").shape[-1])}
+
+
+def train_vqvae(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
+    """The VQ-VAE of Eq. 1 (Fig. 2, green arrow), or a check of ``vqvae_checkpoint``."""
+    if cfg.vqvae_checkpoint:
+        load_vqvae(cfg.vqvae_checkpoint)
+        return {"checkpoint": str(cfg.vqvae_checkpoint), "reused": True}
+    return run_train_vqvae(res["collect"]["dataset_dir"], out / "vqvae",
+                           vqvae_train_config(cfg.vqvae, int(cfg.seed)),
+                           val_fraction=float(cfg.data.val_fraction), logger=str(cfg.logger),
+                           progress=bool(cfg.progress))
+
+
+def _latents_dir(res: dict[str, Any]) -> Path:
+    """Beside the VQ-VAE: runs that share a VQ-VAE share its encoded dataset."""
+    return Path(res["vqvae"]["checkpoint"]).parent / "latents"
+
+
+def encode(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
+    """Every frame encoded once by the frozen encoder (z_e and its codes; cached)."""
+    lat = encode_cached(res["collect"]["dataset_dir"], res["vqvae"]["checkpoint"], _latents_dir(res))
+    return {"latents": str(_latents_dir(res)), "frames": int(lat.shape[0])}
+
+
+def train_policy(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
+    """Masks from the first frame (red arrow) + the BC policy of Eq. 2 (blue arrow)."""
+    vq = res.get("vqvae")
+    return run_train_policy(
+        res["collect"]["dataset_dir"], out / "policy", cfg.policy, method=str(cfg.method),
+        n_s=int(cfg.n_s), seed=int(cfg.seed), vqvae_path=vq["checkpoint"] if vq else None,
+        val_fraction=float(cfg.data.val_fraction), undersample=to_plain(cfg.data.undersample),
+        latents_dir=_latents_dir(res) if vq else None, logger=str(cfg.logger),
+        progress=bool(cfg.progress))
 
 
 def summarize(results: list) -> dict[str, dict[str, float]]:
@@ -143,7 +214,8 @@ def _env_options(cfg: DictConfig, bev_size: int) -> dict[str, Any]:
     return {"bev_size": bev_size, **to_plain(cfg.eval.env_options)}
 
 
-def _evaluate(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
+def evaluate(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
+    """Closed-loop tests (§5.1): the trained policy, then the expert and zero-action rows."""
     vqvae_path = res.get("vqvae", {}).get("checkpoint")
     vqvae = load_vqvae(vqvae_path) if vqvae_path else None
     e = cfg.eval
@@ -184,7 +256,8 @@ def _notes(cfg: DictConfig, res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _report(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
+def report(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
+    """Table 2 layout (Markdown + JSON + plots) and one GIF per town."""
     rep = out / "report"
     results = load_results(res["evaluate"]["routes_jsonl"])
     paths = write_report(results, rep, title=str(cfg.report.title), notes=_notes(cfg, res))
@@ -203,72 +276,10 @@ def _report(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     return {"markdown": str(paths["markdown"]), "json": str(paths["json"]), "videos": videos}
 
 
-def validate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
-    """Every config error the stages would hit, raised before any of them runs."""
-    configs = stage_configs(cfg)  # method, eval towns
-    if cfg.dataset_dir:
-        _, _, frames = open_dataset(cfg.dataset_dir)
-        bev = int(frames.get("pixels").shape[-1])
-    else:
-        bev = int(cfg.bev_size)
-        for t in cfg.collect.towns:
-            try:
-                get_town(t)
-            except ValueError as err:
-                raise ConfigError(f"collect.towns: {err}") from None
-    vq_cfg = vqvae_train_config(cfg.vqvae, int(cfg.seed))
-    vqvae = VQVAE(VQVAEConfig(**vq_cfg.vqvae))
-    try:
-        vqvae.latent_shape((bev, bev))
-    except ValueError as err:
-        raise ConfigError(f"bev_size {bev} does not fit the VQ-VAE: {err}") from None
-    policy_train_config(cfg.policy, method=str(cfg.method), n_s=int(cfg.n_s), seed=int(cfg.seed),
-                        vqvae=vqvae, image_size=(bev, bev))
-    return configs
 
-
-def run_semi_bc(cfg: DictConfig) -> dict[str, Any]:
-    """Run (or resume) every stage of the main job; returns the stage results."""
-    out = Path(cfg.out_dir)
-    configs = validate(cfg)
-    stages = Stages(out)
-    for name, sc in configs.items():  # fail fast on a finished stage with other settings
-        stages.check(name, sc)
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = out / ".config.yaml.tmp"
-    tmp.write_text(OmegaConf.to_yaml(cfg, resolve=True))
-    os.replace(tmp, out / "config.yaml")
-    torch.set_num_threads(int(cfg.threads))
-    log, prog = str(cfg.logger), bool(cfg.progress)
-    res: dict[str, Any] = {}
-    res["collect"] = stages.run("collect", lambda: _collect(cfg, out), config=configs["collect"])
-    data_dir = res["collect"]["dataset_dir"]
-    vqvae_path = None
-    if "vqvae" in configs:
-        vq_cfg = vqvae_train_config(cfg.vqvae, int(cfg.seed))
-        res["vqvae"] = stages.run("vqvae", lambda: run_train_vqvae(
-            data_dir, out / "vqvae", vq_cfg, val_fraction=float(cfg.data.val_fraction),
-            logger=log, progress=prog), config=configs["vqvae"])
-        vqvae_path = res["vqvae"]["checkpoint"]
-
-        def encode() -> dict[str, Any]:
-            lat = encode_cached(data_dir, vqvae_path, out / "latents")
-            return {"latents": str(out / "latents"), "frames": int(lat.shape[0])}
-
-        res["encode"] = stages.run("encode", encode, config=configs["encode"])
-    res["policy"] = stages.run("policy", lambda: run_train_policy(
-        data_dir, out / "policy", cfg.policy, method=str(cfg.method), n_s=int(cfg.n_s),
-        seed=int(cfg.seed), vqvae_path=vqvae_path, val_fraction=float(cfg.data.val_fraction),
-        undersample=to_plain(cfg.data.undersample), latents_dir=out / "latents", logger=log,
-        progress=prog), config=configs["policy"])
-    torch.set_num_threads(int(cfg.eval.threads))
-    res["evaluate"] = stages.run("evaluate", lambda: _evaluate(cfg, out, res), config=configs["evaluate"])
-    res["report"] = stages.run("report", lambda: _report(cfg, out, res), config=configs["report"])
-    table = stages.timing_table()
-    (out / "timings.md").write_text(f"# Stage timings ({out})\n\n{table}\n")
-    print("\n" + table)
+def print_results(res: dict[str, Any]) -> None:
+    """One ``[result]`` line per evaluated row, then the report's path."""
     for m, v in res["evaluate"]["summary"].items():
         ts, comp, kmh = (_fmt(v[k]) for k in ("timesteps", "completion", "avg_speed_kmh"))
         print(f"[result] {m}: average timesteps {ts}, completion {comp} %, speed {kmh} km/h")
     print(f"\nReport: {res['report']['markdown']}")
-    return res

@@ -4,42 +4,32 @@ Why here and not in the recipes: ``recipes/train_vqvae.py``, ``recipes/train_pol
 the main job ``recipes/semi_bc.py`` do the same steps with different presets, so the steps
 live in the library once and the recipes only parse a config and call them.
 
-Data handling decisions:
-
-* Held-out episodes: the last ``val_fraction`` of the episodes (at least one when there
-  are two or more) are for validation only, for the VQ-VAE and the policy. Episodes are
-  stored contiguously in order, so the split is one row boundary and the training frames
-  are a view of the memmap, never a copy.
-* Rare-event undersampling (§3.3) picks which *end frames* the BC sampler draws: the
-  dataset's ``undersample_indices`` restricted to the training episodes. Every frame is a
-  valid end frame (``semi_torchrl.data.sequences`` pads episode starts), so the restriction is
-  to the training rows only. Validation uses every held-out frame: it measures the
-  distribution the policy will drive in, not the rebalanced one.
-* Latents are encoded once (``encode_frames_once``) into ``<out>/latents`` and reused while
-  the VQ-VAE checkpoint and the dataset are unchanged (``latents/cache.json`` holds their
-  fingerprints). Encoding writes into a temporary folder renamed at the end, so an
-  interrupted encode is redone, never half-reused.
+The episode split and the undersampled end frames are ``semi_torchrl.data.splits``; the
+latent cache is ``semi_torchrl.trainers.latents``; the figures ``semi_torchrl.evaluation.figures``.
+Errors a user can fix (a bad path, a missing checkpoint, a bad value) are ``ConfigError``.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import torch
-from matplotlib.figure import Figure
 from tensordict import TensorDictBase
 
 from semi_torchrl import data as ds
 from semi_torchrl._utils.config import ConfigError, to_dataclass, to_plain
 from semi_torchrl.data.sequences import SequenceSampler, frames_view
-from semi_torchrl.evaluation.figures import save_masked_reconstructions, save_saliency_overlay
+from semi_torchrl.data.splits import Split, end_frames, split_episodes
+from semi_torchrl.evaluation.figures import (
+    save_masked_reconstructions,
+    save_reconstructions,
+    save_saliency_overlay,
+)
 from semi_torchrl.methods import METHODS, get_method
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
-from semi_torchrl.trainers.latents import encode_cached
-from semi_torchrl.trainers.monitor import val_summary
 from semi_torchrl.trainers import (
     PolicyTrainConfig,
     VQTrainConfig,
@@ -48,21 +38,18 @@ from semi_torchrl.trainers import (
     train_policy,
     train_vqvae,
 )
+from semi_torchrl.trainers.latents import encode_cached
+from semi_torchrl.trainers.monitor import val_summary
 
 __all__ = [
-    "Split",
     "require",
     "open_dataset",
-    "split_episodes",
-    "end_frames",
     "make_sampler",
     "check_method",
     "vqvae_train_config",
     "policy_train_config",
     "run_train_vqvae",
-    "encode_cached",
     "run_train_policy",
-    "save_reconstructions",
 ]
 
 def require(cfg: Any, *keys: str) -> None:
@@ -89,57 +76,6 @@ def open_dataset(path: str | os.PathLike) -> tuple[Any, Any, TensorDictBase]:
     if info.frames == 0:
         raise ConfigError(f"dataset_dir: {path} holds no frames yet")
     return rb, info, frames_view(rb)
-
-
-# ------------------------------------------------------------------------------ split
-@dataclass(frozen=True)
-class Split:
-    """Rows ``[0, boundary)`` are training episodes, ``[boundary, n)`` held-out ones."""
-
-    boundary: int
-    n: int
-    train_episodes: int
-    val_episodes: int
-
-    @property
-    def val_rows(self) -> torch.Tensor:
-        return torch.arange(self.boundary, self.n)
-
-    def to_dict(self) -> dict[str, int]:
-        return asdict(self)
-
-
-def split_episodes(frames: TensorDictBase, val_fraction: float) -> Split:
-    """Hold out the last ``val_fraction`` of the episodes (≥ 1 of them if there are ≥ 2)."""
-    if not 0.0 <= float(val_fraction) < 1.0:
-        raise ConfigError(f"val_fraction must be in [0, 1), got {val_fraction!r}")
-    ep = torch.as_tensor(frames.get("episode")).reshape(-1)
-    uniq, counts = torch.unique_consecutive(ep, return_counts=True)
-    n_ep = uniq.numel()
-    n_val = 0
-    if val_fraction > 0 and n_ep >= 2:
-        n_val = min(max(1, round(val_fraction * n_ep)), n_ep - 1)
-    boundary = int(counts[: n_ep - n_val].sum())
-    return Split(boundary, int(ep.numel()), n_ep - n_val, n_val)
-
-
-def end_frames(frames: TensorDictBase, split: Split, undersample: dict | None) -> torch.Tensor:
-    """Training end frames: ``undersample_indices`` (§3.3) restricted to training rows."""
-    rows = torch.arange(split.boundary)
-    if not undersample:
-        return rows
-    fn = getattr(ds, "undersample_indices", None)
-    if fn is None:
-        raise ConfigError("data.undersample is set, but semi_torchrl.data has no "
-                          "undersample_indices; set data.undersample=null")
-    try:
-        idx = torch.as_tensor(fn(frames, candidates=rows, **undersample)).long().reshape(-1)
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"data.undersample: {err}") from None
-    idx = idx[idx < split.boundary]  # candidates already are; a guard, not a filter
-    if idx.numel() == 0:
-        raise ConfigError("undersampling kept no training frame; loosen data.undersample")
-    return idx
 
 
 def make_sampler(frames: TensorDictBase, method: str, n_s: int, ends: torch.Tensor) -> SequenceSampler:
@@ -178,30 +114,6 @@ def policy_train_config(
     train = {**(node.get("train") or {}), "method": method, "seed": seed, "num_codes": num_codes,
              "policy": net}
     return to_dataclass(PolicyTrainConfig, train, "policy.train")
-
-
-# ------------------------------------------------------------------------------ figures
-@torch.no_grad()
-def save_reconstructions(vqvae: VQVAE, pixels: torch.Tensor, path: str | Path) -> Path:
-    """PNG: inputs (top row) vs their VQ-VAE reconstructions from the codes (bottom row)."""
-    recon = vqvae.eval().decode_codes(vqvae.codes(pixels))
-    x = pixels.float() / 255 if pixels.dtype == torch.uint8 else pixels.float()
-    n = x.shape[0]
-    fig = Figure(figsize=(1.6 * n, 3.4))
-    axes = fig.subplots(2, n, squeeze=False)
-    for i in range(n):
-        for row, img, title in ((0, x[i], "input"), (1, recon[i], "recon")):
-            ax = axes[row, i]
-            ax.imshow(img.permute(1, 2, 0).clamp(0, 1).numpy())
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if i == 0:
-                ax.set_title(title, fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    return path
 
 
 def _figure_rows(split: Split, k: int) -> torch.Tensor:

@@ -1,3 +1,4 @@
+# @package _global_
 # The paper's dataset size: ~100k frames in the training town (§4.2).
 defaults:
   - default
@@ -5,4 +6,3 @@ defaults:
 
 out_dir: data/roundabout_100k
 frames: 100000
-num_workers: 2   # ~1.45x the steady frames/s of one worker here (bench_collect), worth its ~15 s start-up

@@ -1,3 +1,4 @@
+# @package _global_
 # Seconds: a tiny dataset to check the pipeline end to end.
 defaults:
   - default
@@ -5,6 +6,7 @@ defaults:
 
 out_dir: outputs/collect_smoke
 frames: 200
+num_workers: 1
 env_options:
   bev_size: 32
   max_steps: 50

@@ -1,14 +1,25 @@
 # @package _global_
-# Paper scale: 100k frames, Table 1 hyper-parameters, 10 routes per town, 2500-frame cap.
+# Paper scale: 100k frames, Table 1 hyper-parameters (lr 1e-7 literally), 10 routes per town,
+# 2500-frame cap. Table 1 gives D and K of the VQ-VAE but no learning rate or step count.
 defaults:
   - default
-  - override /shared/vqvae@vqvae: paper
-  - override /shared/policy@policy: paper
   - _self_
 
 out_dir: runs/semi_bc_paper
 collect:
   frames: 100000
+vqvae:
+  train:
+    steps: 50000
+    lr: 2.0e-4
+    ckpt_every: 1000
+    val_every: 2000
+policy:
+  train:
+    steps: 100000
+    lr: 1.0e-7          # Table 1; with Adam it barely moves the weights (DESIGN.md, "lr")
+    ckpt_every: 2000
+    val_every: 2000
 eval:
   num_routes: 10
   max_steps: 2500

@@ -1,7 +1,12 @@
 # @package _global_
-# Table 1: lr 1e-7, batch 32, 4 masks, mask prob 0.6, n_s 4 (D 16, K 128 come from the VQ-VAE).
+# Table 1 literally: lr 1e-7, batch 32, 4 masks, mask prob 0.6 (n_s 4, D 16, K 128 elsewhere).
 defaults:
   - default
-  - override /shared/policy@policy: paper
   - _self_
-n_s: 4
+
+policy:
+  train:
+    steps: 100000
+    lr: 1.0e-7
+    ckpt_every: 2000
+    val_every: 2000

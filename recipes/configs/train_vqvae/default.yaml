@@ -1,13 +1,6 @@
 # @package _global_
 # python recipes/train_vqvae.py dataset_dir=DIR out_dir=DIR [--config-name paper] [key=value ...]
+# Every key and its default: semi_torchrl/pipeline/config.py (TrainVQVAEConfig), or --help.
 defaults:
-  - /shared/vqvae@vqvae: default
+  - /schema/train_vqvae@_global_
   - _self_
-
-dataset_dir: ???        # required: a dataset written by semi_torchrl.dataset.collect
-out_dir: runs/vqvae     # vqvae.pt, reconstructions.png, logs/
-seed: 0
-threads: 1
-progress: true
-logger: csv             # csv | tensorboard | none
-val_fraction: 0.1       # last 10 % of the episodes held out (validation loss, figures)

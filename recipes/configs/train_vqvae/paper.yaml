@@ -1,5 +1,12 @@
 # @package _global_
+# Paper scale (Table 1 gives D and K; it gives no VQ-VAE learning rate or step count).
 defaults:
   - default
-  - override /shared/vqvae@vqvae: paper
   - _self_
+
+vqvae:
+  train:
+    steps: 50000
+    lr: 2.0e-4
+    ckpt_every: 1000
+    val_every: 2000

@@ -1,0 +1,107 @@
+"""Atomic, durable file writes: a reader (or a restarted run) sees the old file or the new one.
+
+Why one helper: the package resumes from what it finds on disk (dataset metadata, stage
+markers, checkpoints, reports), so a file torn by a crash or a power cut would be read as
+truth. Every such file is written the same way:
+
+1. into a temporary file in the *same directory* (so the rename below stays on one
+   filesystem and is atomic), created with ``O_EXCL`` and the usual umask permissions;
+2. flushed and ``fsync``'d, so the bytes are on disk before the name points at them;
+3. ``os.replace``'d over the target (atomic on POSIX and Windows);
+4. the directory ``fsync``'d, so the rename itself survives a power cut.
+
+If anything fails before the rename, the temporary file is removed and the old file is
+left untouched. Appending (e.g. a JSONL log) is not a replace and does not belong here.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Any
+
+__all__ = ["atomic_write", "atomic_write_with", "fsync_dir", "fsync_tree", "write_json_atomic"]
+
+
+def fsync_dir(path: str | os.PathLike) -> None:
+    """Make the entries of directory ``path`` (a rename, a new file) durable.
+
+    Best effort: some platforms and filesystems (Windows, some FUSE or network mounts)
+    cannot fsync a directory; there the file contents are still fsync'd by the callers.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def fsync_tree(root: str | os.PathLike) -> None:
+    """fsync every file under ``root`` and the directories themselves.
+
+    For data written in place (memmap files) that a metadata file written next will
+    declare valid: the data must reach the disk before the metadata that points at it.
+    """
+    root = Path(root)
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            fd = os.open(p, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+    for d in [root, *(p for p in root.rglob("*") if p.is_dir())]:
+        fsync_dir(d)
+
+
+def atomic_write_with(path: str | os.PathLike, write: Callable[[IO[Any]], object], *, binary: bool = True) -> Path:
+    """Create or replace ``path`` atomically with what ``write(fileobj)`` writes.
+
+    For writers that want a file object: ``torch.save(obj, f)``, ``fig.savefig(f, format=...)``,
+    ``json.dump(obj, f)``. ``binary=False`` opens the temporary file as UTF-8 text. An
+    exception raised by ``write`` leaves the old ``path`` (if any) intact and no temporary file.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    # O_EXCL: never write into another writer's temporary; 0o666 lets the umask decide the
+    # final permissions, as a plain open() would (mkstemp would force 0600).
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
+    try:
+        with os.fdopen(fd, "wb") if binary else os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+    return path
+
+
+def atomic_write(path: str | os.PathLike, data: bytes | str) -> Path:
+    """Create or replace ``path`` atomically with ``data`` (``str`` is written as UTF-8)."""
+    if isinstance(data, str):
+        return atomic_write_with(path, lambda f: f.write(data), binary=False)
+    if isinstance(data, bytes | bytearray | memoryview):
+        return atomic_write_with(path, lambda f: f.write(data))
+    raise TypeError(f"data must be bytes or str, got {type(data).__name__}")
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any, *, indent: int | None = 1) -> Path:
+    """``obj`` as strict JSON (no NaN/inf: other readers reject them) to ``path``, atomically.
+
+    The text is built before the file is touched, so an object that cannot be encoded
+    raises without creating or changing anything.
+    """
+    text = json.dumps(obj, indent=indent, allow_nan=False) + "\n"
+    return atomic_write(path, text)

@@ -1,0 +1,286 @@
+"""Typed configs of every recipe and benchmark: the one source of defaults.
+
+Why dataclasses registered in hydra's ConfigStore: a YAML preset then only *overrides*
+(``recipes/configs/<recipe>/<preset>.yaml`` starts from ``/schema/<recipe>``), so a default
+lives in exactly one place, an unknown key or a wrong type is refused by hydra before
+anything runs, and ``--help`` lists every key with its default. Where a section configures a
+library object, its fields and defaults are read off that object (``VQVAEConfig``,
+``VQTrainConfig``, ``PolicyTrainConfig``, the policy nets' keyword defaults), so the library
+and the recipes cannot disagree; the fields a stage fills in from the data (the input
+shapes, the method, the seed, the codebook size) are left out of the YAML sections.
+"""
+
+from __future__ import annotations
+
+import inspect
+import typing
+from dataclasses import MISSING, dataclass, field, fields, make_dataclass
+from typing import Any
+
+from semi_torchrl.data.undersampling import BRAKE_THRESHOLD, STEER_THRESHOLD
+from semi_torchrl.modules.policy import CNNNet, SEMINet
+from semi_torchrl.modules.vqvae import VQVAEConfig
+from semi_torchrl.trainers.bc import PolicyTrainConfig
+from semi_torchrl.trainers.vqvae import VQTrainConfig
+
+__all__ = [
+    "CollectSection", "DataSection", "UndersampleSection", "VQVAESection", "PolicySection",
+    "EvalSection", "ReportSection", "SemiBCConfig", "CollectConfig", "TrainVQVAEConfig",
+    "TrainPolicyConfig", "EvaluateConfig", "SummarizeConfig", "ShowTownsConfig", "TeleopConfig",
+    "Table2Config", "SCHEMAS", "register_configs",
+]
+
+
+def _subset(cls: type, name: str, drop: tuple[str, ...]) -> type:
+    """A dataclass with ``cls``'s fields and defaults minus ``drop`` (filled in by a stage)."""
+    hints = typing.get_type_hints(cls)
+    spec = []
+    for f in fields(cls):
+        if f.name in drop:
+            continue
+        default = (field(default_factory=f.default_factory) if f.default_factory is not MISSING
+                   else field(default=f.default))
+        spec.append((f.name, hints[f.name], default))
+    cls_ = make_dataclass(name, spec)
+    cls_.__module__ = __name__  # for pickling and hydra's error messages
+    return cls_
+
+
+def _kw(fn: Any, name: str) -> Any:
+    """A keyword default of a library callable (lists for sequences: OmegaConf's type)."""
+    d = inspect.signature(fn).parameters[name].default
+    return list(d) if isinstance(d, tuple) else d
+
+
+# ----------------------------------------------------------------------- shared sections
+VQVAEModelSection = _subset(VQVAEConfig, "VQVAEModelSection", ())
+VQTrainSection = _subset(VQTrainConfig, "VQTrainSection", ("seed", "vqvae"))
+PolicyTrainSection = _subset(PolicyTrainConfig, "PolicyTrainSection",
+                             ("method", "seed", "num_codes", "policy"))
+
+
+@dataclass
+class VQVAESection:
+    """``vqvae``: the model (Eq. 1 network) and its training loop."""
+
+    model: VQVAEModelSection = field(default_factory=VQVAEModelSection)  # type: ignore[valid-type]
+    train: VQTrainSection = field(default_factory=VQTrainSection)  # type: ignore[valid-type]
+
+
+@dataclass
+class SEMINetSection:
+    """SEMIPolicy kwargs (latent methods); latent_shape and n_s come from the data."""
+
+    compressor: list[int] = field(default_factory=lambda: _kw(SEMINet, "compressor"))
+    head_hidden: list[int] = field(default_factory=lambda: _kw(SEMINet, "head_hidden"))
+    use_speed: bool = _kw(SEMINet, "use_speed")
+    speed_scale: float = _kw(SEMINet, "speed_scale")
+
+
+@dataclass
+class CNNNetSection:
+    """CNNPolicy kwargs (method=cnn); image_size comes from the data."""
+
+    channels: list[int] = field(default_factory=lambda: _kw(CNNNet, "channels"))
+    compressor: list[int] = field(default_factory=lambda: _kw(CNNNet, "compressor"))
+    head_hidden: list[int] = field(default_factory=lambda: _kw(CNNNet, "head_hidden"))
+    use_speed: bool = _kw(CNNNet, "use_speed")
+    speed_scale: float = _kw(CNNNet, "speed_scale")
+
+
+@dataclass
+class PolicySection:
+    """``policy``: the nets of the latent methods and of the CNN baseline, and BC training."""
+
+    net: SEMINetSection = field(default_factory=SEMINetSection)
+    cnn: CNNNetSection = field(default_factory=CNNNetSection)
+    train: PolicyTrainSection = field(default_factory=PolicyTrainSection)  # type: ignore[valid-type]
+
+
+@dataclass
+class CollectSection:
+    """Expert demonstrations (``semi_torchrl.data.collect``)."""
+
+    frames: int = 20_000  # at least this many frames (whole episodes); ~3.5 min with 2 workers
+    towns: list[str] = field(default_factory=lambda: ["roundabout"])  # training town(s)
+    seed: int = 0  # collection seed (evaluation seeds are refused)
+    num_workers: int = 2  # collector processes; the data do not depend on it
+    # DART std of the executed action (labels stay the expert's): recovery data. Measured:
+    # 16k frames, 3 routes/town, SEMI avg timesteps 42 (noise 0) -> 85 (noise 0.1).
+    noise: float = 0.1
+    env_options: dict[str, Any] = field(default_factory=dict)  # more make_env options
+
+
+@dataclass
+class UndersampleSection:
+    """Rare-event undersampling (§3.3): rare = brake > brake_threshold or |steer| > steer_threshold."""
+
+    brake_threshold: float = 0.1
+    steer_threshold: float = 0.3
+    abundant_per_rare: float = 3.0  # paper: rare : abundant = 1 : 3
+
+
+@dataclass
+class DataSection:
+    val_fraction: float = 0.1  # the last 10 % of the episodes are held out for validation
+    undersample: UndersampleSection | None = field(default_factory=UndersampleSection)  # null: off
+
+
+@dataclass
+class EvalSection:
+    """Closed-loop evaluation (``semi_torchrl.evaluation.evaluate_policy``)."""
+
+    towns: list[str] | None = None  # null: every evaluation town
+    num_routes: int = 10  # paper: 10 pre-computed routes per town
+    max_steps: int | None = 300  # episode cap per route (null: each town's own cap)
+    expert: bool = True  # the privileged expert row (upper bound)
+    zero: bool = True  # the zero-action row (the floor a policy must beat)
+    parallel: bool = False  # ParallelEnv per batch of routes (slower on 2 cores)
+    num_workers: int = 2
+    threads: int = 1  # torch threads while evaluating (the env is the bottleneck)
+    env_options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class ReportSection:
+    title: str = "SEMI behaviour cloning on highway-env towns (paper Table 2 layout)"
+    video: bool = True  # one GIF per town of the trained policy (route 0)
+    video_max_steps: int | None = None  # null: eval.max_steps
+
+
+@dataclass
+class _Run:
+    """Keys every training recipe has."""
+
+    seed: int = 0  # training seed (VQ-VAE and policy); also the evaluation seed label
+    # torch threads: 2 threads on this 2-core box ran ~6x slower (oversubscription)
+    threads: int = 1
+    progress: bool = True  # tqdm bars
+    logger: str = "csv"  # csv | tensorboard | none (training scalars under <stage>/logs/)
+
+
+# ----------------------------------------------------------------------- recipes
+@dataclass
+class SemiBCConfig(_Run):
+    """The main job: collect -> vqvae -> encode -> policy -> evaluate -> report."""
+
+    out_dir: str = "runs/semi_bc"  # one directory per run
+    dataset_dir: str | None = None  # an existing dataset to reuse (collect then only checks it)
+    vqvae_checkpoint: str | None = None  # an existing vqvae.pt to reuse (the vqvae stage then only checks it)
+    method: str = "semi"  # a key of semi_torchrl.methods.METHODS
+    n_s: int = 4  # frames per sequence (Table 1 Sequence_length); single-frame methods use 1
+    bev_size: int = 64  # BEV pixels (collection and evaluation)
+    collect: CollectSection = field(default_factory=CollectSection)
+    data: DataSection = field(default_factory=DataSection)
+    vqvae: VQVAESection = field(default_factory=VQVAESection)
+    policy: PolicySection = field(default_factory=PolicySection)
+    eval: EvalSection = field(default_factory=EvalSection)
+    report: ReportSection = field(default_factory=ReportSection)
+
+
+@dataclass
+class CollectConfig(CollectSection):
+    """recipes/collect.py: the collect section at the top level, plus its outputs."""
+
+    out_dir: str = "data/roundabout_20k"  # dataset.json + storage/ + contact_sheet.png
+    progress: bool = True
+    contact_sheet: int = 16  # frames in contact_sheet.png (0: none)
+    threads: int = 1
+
+
+@dataclass
+class TrainVQVAEConfig(_Run):
+    dataset_dir: str = "???"  # required: a dataset written by semi_torchrl.data.collect
+    out_dir: str = "runs/vqvae"  # vqvae.pt, reconstructions.png, logs/
+    val_fraction: float = 0.1  # the last 10 % of the episodes held out (validation, figures)
+    vqvae: VQVAESection = field(default_factory=VQVAESection)
+
+
+@dataclass
+class TrainPolicyConfig(_Run):
+    dataset_dir: str = "???"  # required: a dataset written by semi_torchrl.data.collect
+    vqvae: str | None = None  # VQ-VAE checkpoint (train_vqvae's vqvae.pt); not for pixel methods
+    method: str = "semi"
+    n_s: int = 4
+    out_dir: str = "runs/policy"  # policy_<method>.pt, figures, logs/, latents/
+    latents_dir: str | None = None  # the encoded-dataset cache (null: <out_dir>/latents)
+    data: DataSection = field(default_factory=DataSection)
+    policy: PolicySection = field(default_factory=PolicySection)
+
+
+@dataclass
+class EvaluateConfig:
+    checkpoints: list[str] = field(default_factory=list)  # policy_<method>.pt files
+    labels: list[str] | None = None  # row names, one per checkpoint (default: the method)
+    vqvae: Any | None = None  # one VQ-VAE path, or a list aligned with checkpoints
+    towns: list[str] | None = None  # null: every evaluation town
+    num_routes: int = 10  # routes per town (paper: 10)
+    max_steps: int | None = None  # episode cap; null: each town's own cap (paper: 2500)
+    expert: bool = False  # add the privileged expert row (upper bound)
+    zero: bool = False  # add the zero-action row (the floor a policy must beat)
+    confounded: bool = False  # brake-light confounder in the BEV
+    density: float = 1.0  # traffic density multiplier
+    bev_size: int | None = None  # null: inferred from each policy
+    env_options: dict[str, Any] = field(default_factory=dict)
+    parallel: bool = False
+    num_workers: int = 2
+    retry_failed: bool = False  # re-run routes recorded as failed in routes.jsonl
+    video: bool = True  # one GIF per town of the first row's policy (route 0)
+    video_max_steps: int | None = None  # null: max_steps
+    threads: int = 1
+    out_dir: str = "outputs/evaluate"
+    title: str = "Closed-loop evaluation (paper Table 2 layout)"
+
+
+@dataclass
+class SummarizeConfig:
+    dataset_dir: str = "???"  # required: a dataset written by recipes/collect.py
+    json: bool = False  # print the summary as JSON
+    brake_threshold: float = field(default_factory=lambda: BRAKE_THRESHOLD)  # rare: brake above
+    steer_threshold: float = field(default_factory=lambda: STEER_THRESHOLD)  # rare: |steer| above
+    contact_sheet: str | None = None  # also write a grid of random frames to this PNG
+    n: int = 16  # frames in the contact sheet
+
+
+@dataclass
+class ShowTownsConfig:
+    out_dir: str = "docs/images"  # bev_<town>.png per town and bev_confounded.png
+
+
+@dataclass
+class TeleopConfig:
+    town: str = "roundabout"
+    out_dir: str = "data/teleop"  # same dataset format as recipes/collect.py
+    frames: int = 2000
+    seed: int = 0  # collection seed (evaluation seeds are refused)
+    scale: int = 8  # window pixels per BEV pixel
+    bev_size: int = 64
+
+
+@dataclass
+class Table2Config:
+    """benchmarks/table2.py: every method x seed on the clean and confounded suites."""
+
+    out_dir: str = "runs/table2"  # one main-job run directory per (suite, method, seed)
+    suites: list[str] = field(default_factory=lambda: ["clean", "confounded"])
+    methods: list[str] | None = None  # null: every registered method
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    results: str = "benchmarks/results"  # where table2_<preset>.md/.json go
+    preset: str = "reduced"  # the name in the results files (set by each preset)
+    job: SemiBCConfig = field(default_factory=SemiBCConfig)  # every run's main-job settings
+
+
+SCHEMAS: dict[str, type] = {
+    "semi_bc": SemiBCConfig, "collect": CollectConfig, "train_vqvae": TrainVQVAEConfig,
+    "train_policy": TrainPolicyConfig, "evaluate": EvaluateConfig, "summarize": SummarizeConfig,
+    "show_towns": ShowTownsConfig, "teleop": TeleopConfig, "table2": Table2Config,
+}
+
+
+def register_configs() -> None:
+    """Store every schema as ``schema/<recipe>`` in hydra's ConfigStore (idempotent)."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    for name, node in SCHEMAS.items():
+        cs.store(group="schema", name=name, node=node)
