@@ -14,7 +14,7 @@ import torch
 from tensordict import TensorDict
 
 from semi_torchrl import data as ds
-from semi_torchrl.data import storage
+from semi_torchrl.data import collection, storage
 from semi_torchrl.data.sequences import frames_view, sequence_indices
 from semi_torchrl.envs.driving_env import DrivingEnv
 from semi_torchrl.envs.towns import EVAL_SEED_BASE, is_eval_seed
@@ -192,6 +192,101 @@ def test_eval_seeds_are_refused_and_never_derived(tmp_path):
     assert len(set(seeds)) == len(seeds)  # datasets of neighbouring seeds share no route
 
 
+# ---------------------------------------------------------------- DatasetWriter, no env
+WCFG = {"towns": ["roundabout"], "frames": 10, "seed": 0, "noise": 0.0, "env_options": {}}
+
+
+def episode_rows(episode: int, n: int) -> TensorDict:
+    """``n`` synthetic frames of one episode, every key of the format."""
+    done = torch.zeros(n, 1, dtype=torch.bool)
+    done[-1] = True
+    cols = {
+        "pixels": torch.full((n, 3, 4, 4), episode + 1, dtype=torch.uint8), "speed": torch.rand(n, 1),
+        "action": torch.rand(n, 3), "episode": torch.full((n,), episode), "step": torch.arange(n),
+        "done": done, "terminated": torch.zeros(n, 1, dtype=torch.bool), "truncated": done.clone(),
+        "collision": torch.zeros(n, 1, dtype=torch.bool), "route_heading_error": torch.zeros(n, 1),
+        "route_lateral_offset": torch.zeros(n, 1), "town": torch.zeros(n, dtype=torch.long),
+    }  # fmt: skip
+    return TensorDict(cols, [n])
+
+
+def test_writer_opens_commits_and_loads(tmp_path):
+    w = ds.DatasetWriter(tmp_path / "w", WCFG, max_episode_len=4, resume={"how": "test"})
+    meta = ds.read_metadata(tmp_path / "w")
+    assert (meta["frames"], meta["episodes"], meta["capacity"], meta["complete"]) == (0, 0, 13, False)
+    assert meta["resume"] == {"next_episode": 0, "how": "test"} and meta["code"] == ds.code_fingerprint()
+    eps = [episode_rows(0, 4), episode_rows(1, 3), episode_rows(2, 4)]
+    for g, ep in enumerate(eps):
+        info = w.commit_episode(ep, episode_seed=100 + g, num_workers=1)
+    assert (info.frames, info.episodes, info.complete, w.next_episode) == (11, 3, True, 3)
+    meta = ds.read_metadata(tmp_path / "w")
+    assert meta["episode_seeds"] == [100, 101, 102] and meta["num_workers"] == 1
+    rb, info2 = ds.load_dataset(tmp_path / "w")
+    assert len(rb) == 11 == info2.frames
+    f = frames_view(rb)
+    assert torch.equal(f["pixels"], torch.cat([e["pixels"] for e in eps]))
+    assert isinstance(f["pixels"], type(TensorDict.load_memmap(tmp_path / "w" / ds.STORAGE_DIR)["pixels"]))
+    assert [x.name for x in (tmp_path / "w").iterdir() if x.name.endswith(".tmp")] == []
+    with pytest.raises(ValueError, match="1..2 rows"):  # the capacity never cuts an episode
+        w.commit_episode(episode_rows(3, 4), episode_seed=0)
+    with pytest.raises(ValueError, match="keys"):
+        ds.DatasetWriter(tmp_path / "x", WCFG, max_episode_len=4).commit_episode(
+            episode_rows(0, 2).exclude("town"), episode_seed=0)
+
+
+def test_writer_resume_truncates_uncommitted_rows(tmp_path):
+    w = ds.DatasetWriter(tmp_path / "w", WCFG, max_episode_len=4)
+    w.commit_episode(episode_rows(0, 4), episode_seed=7)
+    # A crash in the middle of the next commit: rows written, metadata not replaced.
+    data = TensorDict.load_memmap(tmp_path / "w" / ds.STORAGE_DIR)
+    data[4:7].update_(episode_rows(1, 3))
+    del data
+    w = ds.DatasetWriter(tmp_path / "w", WCFG, max_episode_len=4)
+    assert (w.frames, w.episodes, w.next_episode) == (4, 1, 1)
+    raw = TensorDict.load_memmap(tmp_path / "w" / ds.STORAGE_DIR)
+    assert not raw["pixels"][4:8].any() and raw["pixels"][:4].all()  # garbage zeroed, commit kept
+    assert len(ds.load_dataset(tmp_path / "w")[0]) == 4
+    w.set_next_episode(3)  # e.g. two teleop episodes discarded
+    assert ds.read_metadata(tmp_path / "w")["resume"]["next_episode"] == 3
+    info = w.commit_episode(episode_rows(1, 3), episode_seed=8, next_episode=4)
+    assert (info.frames, info.episodes, info.metadata["resume"]["next_episode"]) == (7, 2, 4)
+
+
+def test_writer_refuses_other_config_code_and_foreign_dirs(tmp_path, monkeypatch):
+    w = ds.DatasetWriter(tmp_path / "w", WCFG, max_episode_len=4)
+    w.commit_episode(episode_rows(0, 4), episode_seed=7)
+    with pytest.raises(ValueError, match=r"different config.*'seed': \(0, 1\)"):
+        ds.DatasetWriter(tmp_path / "w", {**WCFG, "seed": 1}, max_episode_len=4)
+    monkeypatch.setattr(storage, "code_fingerprint", lambda: "0000")
+    with pytest.raises(ValueError, match="different config of the code.*mix two experts"):
+        ds.DatasetWriter(tmp_path / "w", WCFG, max_episode_len=4)
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="not a dataset"):
+        ds.DatasetWriter(tmp_path / "foreign", WCFG, max_episode_len=4)
+    with pytest.raises(ValueError, match="needs the keys"):
+        ds.DatasetWriter(tmp_path / "y", {"towns": ["roundabout"]}, max_episode_len=4)
+
+
+def test_datasets_of_the_old_writer_load_unchanged(tmp_path):
+    """The storage is the TensorDict memmap layout TorchRL's LazyMemmapStorage wrote before."""
+    from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+    from torchrl.data.replay_buffers.writers import RoundRobinWriter
+
+    eps = [episode_rows(0, 4), episode_rows(1, 3)]
+    w = ds.DatasetWriter(tmp_path / "new", WCFG, max_episode_len=4)
+    for g, ep in enumerate(eps):
+        w.commit_episode(ep, episode_seed=g)
+    rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(13, scratch_dir=tmp_path / "old", existsok=True),
+                                writer=RoundRobinWriter())  # as the old collect did
+    for ep in eps:
+        rb.extend(ep)
+    new, old = tmp_path / "new" / ds.STORAGE_DIR, tmp_path / "old"
+    assert sorted(p.name for p in new.iterdir()) == sorted(p.name for p in old.iterdir())
+    for p in old.iterdir():
+        assert p.read_bytes() == (new / p.name).read_bytes(), p.name
+
+
 def synthetic_actions(n_rare=1000, n_abundant=9000, seed=0):
     g = torch.Generator().manual_seed(seed)
     ab = torch.stack([torch.rand(n_abundant, generator=g), torch.zeros(n_abundant),
@@ -268,7 +363,7 @@ def test_summary_and_contact_sheet(tmp_path):
 
 
 def test_dart_noise_changes_the_executed_action_not_the_label(tmp_path):
-    pol = storage._DartNoise(0.3, seed=0)
+    pol = collection._DartNoise(0.3, seed=0)
     clean = torch.tensor([[0.5, 0.0, 0.0], [0.0, 1.0, -1.0]])
     ep, st = torch.tensor([[4], [4]]), torch.tensor([[0], [1]])
     noisy = pol(clean, ep, st)

@@ -4,8 +4,9 @@ Why: the main job runs for half an hour to days; a crash or Ctrl-C must not cost
 that already finished, and a re-run must not silently reuse results made with other
 settings. So:
 
-* A finished stage writes ``<run>/stages/<name>.json`` (atomically: temporary file,
-  fsync, ``os.replace``) holding the config it ran with, its JSON result and its wall time.
+* A finished stage writes ``<run>/stages/<name>.json`` (atomically, see
+  ``semi_torchrl._utils.io``) holding the config it ran with, its JSON result and its
+  wall time.
   A re-run with the same config reuses the result without calling the stage; with a
   different config it stops with the differing keys (reusing would mix settings).
 * An unfinished stage has no marker and simply runs again. The stage functions are
@@ -25,26 +26,13 @@ from pathlib import Path
 from typing import Any
 
 from semi_torchrl._utils.config import ConfigError
+from semi_torchrl._utils.io import write_json_atomic  # re-exported (stage markers use it)
 
 __all__ = ["StageConfigError", "Stages", "write_json_atomic"]
 
 
 class StageConfigError(ConfigError):
     """A finished stage of this run directory was made with a different config."""
-
-
-def write_json_atomic(path: str | os.PathLike, obj: Any) -> Path:
-    """JSON to ``path`` via a fsync'd temporary file and ``os.replace`` (never torn)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f, indent=1, allow_nan=False)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    return path
 
 
 def _plain(x: Any) -> Any:

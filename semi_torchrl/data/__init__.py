@@ -1,8 +1,18 @@
 """Demonstrations on disk (paper §4.2), sequences (§3.2), rare-event undersampling (§3.3).
 
 Depends on ``semi_torchrl.envs`` (collection drives the env) and TorchRL's replay buffers.
+``storage`` is the on-disk format (read it with ``load_dataset``, write it with
+``DatasetWriter``), ``collection`` fills it with the expert, ``inspection`` summarises it.
 """
 
+from semi_torchrl.data.collection import (
+    EpisodeScheduleEnv,
+    collect,
+    episode_seed,
+    make_collect_env,
+    make_collect_policy,
+)
+from semi_torchrl.data.inspection import contact_sheet, format_summary, summarize
 from semi_torchrl.data.sequences import (
     SequenceSampler,
     frames_view,
@@ -16,16 +26,10 @@ from semi_torchrl.data.storage import (
     METADATA_FILE,
     STORAGE_DIR,
     DatasetInfo,
+    DatasetWriter,
     code_fingerprint,
-    collect,
-    contact_sheet,
-    episode_seed,
-    format_summary,
     load_dataset,
-    make_collect_env,
-    make_collect_policy,
     read_metadata,
-    summarize,
 )
 from semi_torchrl.data.undersampling import (
     BRAKE_THRESHOLD,
@@ -38,8 +42,8 @@ from semi_torchrl.data.undersampling import (
 
 __all__ = [
     "BRAKE_THRESHOLD", "FORMAT", "FORMAT_VERSION", "FRAME_KEYS", "METADATA_FILE", "STORAGE_DIR", "STEER_THRESHOLD",
-    "DatasetInfo", "IndexSampler", "SequenceSampler", "achieved_ratio", "code_fingerprint", "collect",
-    "contact_sheet", "episode_seed", "format_summary", "frames_view", "gather_sequences",
-    "load_dataset", "make_collect_env", "make_collect_policy", "rare_mask", "read_metadata",
+    "DatasetInfo", "DatasetWriter", "EpisodeScheduleEnv", "IndexSampler", "SequenceSampler", "achieved_ratio",
+    "code_fingerprint", "collect", "contact_sheet", "episode_seed", "format_summary", "frames_view",
+    "gather_sequences", "load_dataset", "make_collect_env", "make_collect_policy", "rare_mask", "read_metadata",
     "sequence_indices", "summarize", "undersample_indices",
 ]

@@ -80,9 +80,11 @@ def sequence_indices(episode: Tensor, step: Tensor, n_s: int = 4) -> Tensor:
 def frames_view(source: FrameSource) -> TensorDictBase:
     """The stored frames as one TensorDict of length len(source), without copying.
 
-    For TorchRL tensor storages (LazyTensorStorage / LazyMemmapStorage) this is a view of
-    the storage's TensorDict (memmap-backed for memmap storages), so selecting keys and
-    indexing rows only reads what is asked for.
+    For TorchRL tensor storages (TensorStorage / LazyTensorStorage / LazyMemmapStorage)
+    this is a view of the storage's TensorDict (memmap-backed for memmap storages), so
+    selecting keys and indexing rows only reads what is asked for. Public APIs only:
+    ``storage[:]`` (``Storage.get``) returns the filled rows, a slice of the storage's
+    TensorDict, i.e. a view.
     """
     if isinstance(source, TensorDictBase):
         return source
@@ -91,11 +93,9 @@ def frames_view(source: FrameSource) -> TensorDictBase:
         raise TypeError(
             f"source must be a TensorDict, a ReplayBuffer or a Storage, got {type(source).__name__}"
         )
-    n = len(storage)
-    inner = getattr(storage, "_storage", None)
-    if isinstance(inner, TensorDictBase) and inner.batch_dims >= 1:
-        return inner[:n]
-    data = storage.get(torch.arange(n))
+    data = storage[:]
+    if not isinstance(data, TensorDictBase):  # e.g. a ListStorage: rows gathered (a copy)
+        data = storage.get(torch.arange(len(storage)))
     if not isinstance(data, TensorDictBase):
         raise TypeError(f"storage {type(storage).__name__} does not hold TensorDicts")
     return data

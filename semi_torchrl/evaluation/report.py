@@ -6,8 +6,8 @@ paper's own numbers beside it), then a mean ± 95 % CI table over routes and see
 reader can see whether differences are beyond noise.  Definitions live in
 ``semi_torchrl.evaluation.metrics``.
 
-Every file is written atomically (temporary file in the same folder, fsync, then
-``os.replace``) so an interrupted evaluation never leaves a half-written report;
+Every file is written atomically (``semi_torchrl._utils.io``: temporary file in the same
+folder, fsync, ``os.replace``) so an interrupted evaluation never leaves a half-written report;
 ``append_route_result`` streams results as routes finish, one JSON line each.
 """
 
@@ -17,7 +17,6 @@ import json
 import math
 import os
 import re
-import tempfile
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -25,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from semi_torchrl._utils.io import atomic_write, atomic_write_with
 from semi_torchrl.evaluation.metrics import (
     HIGHER_IS_BETTER,
     METRICS,
@@ -88,25 +88,7 @@ PAPER_TABLE2: dict[str, dict[str, tuple[float, ...]]] = {
 }
 
 
-# ---------------------------------------------------------------- atomic I/O
-
-
-def _atomic_write(path: Path, write: Callable[[Any], None], binary: bool = False) -> Path:
-    """Write via ``write(fileobj)`` to a temp file beside ``path``, fsync, then replace."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+# ---------------------------------------------------------------- streamed results
 
 
 def append_route_result(path_jsonl: str | os.PathLike, result: RouteResult) -> None:
@@ -313,7 +295,7 @@ def plot_metric(aggs: Mapping[str, Mapping[str, Aggregate]], columns: Sequence[s
     ax.set_title(f"{LABELS[metric]}: mean ± 95% CI over routes and seeds")
     ax.legend(fontsize="small")
     fig.tight_layout()
-    return _atomic_write(Path(path), lambda f: fig.savefig(f, format="png", dpi=100), binary=True)
+    return atomic_write_with(path, lambda f: fig.savefig(f, format="png", dpi=100))
 
 
 # ---------------------------------------------------------------- entry point
@@ -350,9 +332,9 @@ def write_report(
     }
     md = report_markdown(results, title=title, notes=notes)
     paths = {
-        "markdown": _atomic_write(out / "report.md", lambda f: f.write(md)),
-        "json": _atomic_write(out / "results.json",
-                              lambda f: json.dump(payload, f, indent=1, allow_nan=False)),
+        "markdown": atomic_write(out / "report.md", md),
+        "json": atomic_write_with(out / "results.json", binary=False,
+                                  write=lambda f: json.dump(payload, f, indent=1, allow_nan=False)),
     }
     for m in metrics:
         paths[f"plot_{m}"] = plot_metric(aggs, columns, m, out / f"{m}.png")

@@ -9,7 +9,6 @@ passed where a policy is expected fails with a message instead of a shape error.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,8 @@ __all__ = ["RESUMABLE", "as_config", "atomic_save", "load_checkpoint", "check_co
            "load_weights", "check_finite"]
 
 import torch
+
+from semi_torchrl._utils.io import atomic_write_with
 
 # Keys that may change between a run and its resumption (they do not change the weights).
 RESUMABLE = {"steps", "ckpt_every", "resume", "log_every", "val_every", "val_size"}
@@ -40,9 +41,9 @@ def plain(x: Any) -> Any:
 
 
 def atomic_save(obj: dict, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    """``torch.save`` that never leaves a torn checkpoint: a resume reads either the previous
+    file or the new one (temporary file, fsync, ``os.replace``, directory fsync)."""
+    atomic_write_with(path, lambda f: torch.save(obj, f))
 
 
 def load_checkpoint(path: Path, kind: str) -> dict:

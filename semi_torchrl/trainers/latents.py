@@ -23,6 +23,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 
+from semi_torchrl._utils.io import fsync_dir, fsync_tree, write_json_atomic
 from semi_torchrl.data.sequences import FrameSource, _select, frames_view
 from semi_torchrl.data.storage import load_dataset
 from semi_torchrl.modules.transforms import VQEncode
@@ -90,7 +91,11 @@ def encode_cached(dataset_dir: str | Path, vqvae_path: str | Path, cache_dir: st
     shutil.rmtree(tmp, ignore_errors=True)
     vqvae = load_vqvae(vqvae_path)
     encode_frames_once(frames, vqvae, path=str(tmp / "storage"))
-    (tmp / "cache.json").write_text(json.dumps(key))
+    # Latents on disk before the key that declares them valid; then swap the whole folder
+    # (a directory rename: the one atomic step that replaces storage and key together).
+    fsync_tree(tmp / "storage")
+    write_json_atomic(tmp / "cache.json", key)
     shutil.rmtree(cache_dir, ignore_errors=True)
     os.replace(tmp, cache_dir)
+    fsync_dir(cache_dir.parent)
     return TensorDict.load_memmap(cache_dir / "storage")

@@ -1,0 +1,279 @@
+"""Collecting expert demonstrations (paper §4.2) with TorchRL collectors.
+
+Nothing lost, nothing mixed: a TorchRL collector yields *complete* episodes only
+(``trajs_per_batch=1``: the episode in flight is held back by the collector), and each one is
+committed through :class:`~semi_torchrl.data.storage.DatasetWriter` (rows, fsync, then the
+metadata), so an interruption loses at most the episodes in flight.
+
+Determinism: global episode ``g`` uses town ``towns[g % len(towns)]`` and reset seed
+:func:`episode_seed` ``(seed, g)``; worker ``w`` of ``W`` drives episodes ``g ≡ w (mod W)`` and
+the parent commits them in order ``g = 0, 1, 2, ...``. So the dataset depends on
+``(towns, frames, seed, noise, env_options)`` only, not on the number of workers or on
+interruptions. DART noise is a hash of ``(seed, episode, step)`` for the same reason.
+
+This file decides what a frame holds, so it is part of
+:func:`~semi_torchrl.data.storage.code_fingerprint`: editing it refuses to resume old datasets.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import warnings
+from collections.abc import Callable, Sequence
+from functools import partial
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import Tensor, nn
+from torchrl.envs import GymWrapper, StepCounter, TransformedEnv
+
+from semi_torchrl.data.storage import DatasetInfo, DatasetWriter
+from semi_torchrl.envs.action import ACTION_HIGH, ACTION_LOW
+from semi_torchrl.envs.driving_env import DrivingEnv
+from semi_torchrl.envs.towns import check_collection_seed, get_town, is_eval_seed
+
+__all__ = ["EpisodeScheduleEnv", "collect", "episode_seed", "make_collect_env", "make_collect_policy"]
+
+_M64 = (1 << 64) - 1
+_NOISE_SALT = 0x5EED_DA27
+
+
+def _mix(x: int) -> int:
+    """splitmix64 finaliser: a fixed, platform-independent integer hash."""
+    x = (x + 0x9E3779B97F4A7C15) & _M64
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _M64
+    return x ^ (x >> 31)
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """Reset seed (route) of global episode ``episode``: a hash of both, never an eval seed.
+
+    A hash rather than ``seed + episode``, so datasets of seeds 0 and 1 share no routes.
+    """
+    h = _mix(_mix(int(seed)) ^ int(episode))
+    while is_eval_seed(h % 2**31):
+        h = _mix(h)
+    return check_collection_seed(h % 2**31)
+
+
+# ---------------------------------------------------------------------------------- env side
+class EpisodeScheduleEnv(gym.Env):
+    """Drives the episodes ``start, start + stride, ...``, each a freshly seeded reset.
+
+    Each episode's town and seed come from its global index, so a worker can start at any
+    episode (resume) and any number of workers produce the same episodes. A reset that follows
+    no step replays the same episode (TorchRL and collectors may reset twice before stepping).
+    Adds ``episode`` and ``town`` (int64 ``[1]``) to the observation.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, towns: Sequence[str], *, seed: int, start: int, stride: int, **options: Any):
+        self.towns, self.seed, self.stride = tuple(towns), seed, stride
+        self.envs = [DrivingEnv(t, expert=True, **options) for t in self.towns]
+        obs = dict(self.envs[0].observation_space.spaces)
+        obs["episode"] = spaces.Box(0, 2**62, (1,), np.int64)
+        obs["town"] = spaces.Box(0, len(self.towns) - 1, (1,), np.int64)
+        self.observation_space = spaces.Dict(obs)
+        self.action_space = self.envs[0].action_space
+        self.episode, self._stepped = start, False
+
+    def _tag(self, obs: dict) -> dict:
+        obs["episode"] = np.array([self.episode], np.int64)
+        obs["town"] = np.array([self.episode % len(self.towns)], np.int64)
+        return obs
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if self._stepped:
+            self.episode += self.stride
+        self._stepped = False
+        env = self.envs[self.episode % len(self.towns)]
+        obs, info = env.reset(seed=episode_seed(self.seed, self.episode))
+        return self._tag(obs), info
+
+    def step(self, action):
+        self._stepped = True
+        obs, reward, terminated, truncated, info = self.envs[self.episode % len(self.towns)].step(action)
+        return self._tag(obs), reward, terminated, truncated, info
+
+
+def make_collect_env(
+    towns: Sequence[str], *, seed: int, start: int, stride: int, single_thread: bool = False, **options: Any
+) -> TransformedEnv:
+    """The TorchRL env of one collection worker (module-level: picklable for worker processes)."""
+    if single_thread:  # one worker per core: no intra-op threads competing with the others
+        os.environ["OMP_NUM_THREADS"] = "1"
+        torch.set_num_threads(1)
+    base = GymWrapper(EpisodeScheduleEnv(towns, seed=seed, start=start, stride=stride, **options))
+    return TransformedEnv(base, StepCounter())
+
+
+class _DartNoise(nn.Module):
+    """Executed action = clean expert action + N(0, std²), clipped; the label stays clean."""
+
+    def __init__(self, std: float, seed: int) -> None:
+        super().__init__()
+        self.std, self.seed = float(std), int(seed)
+        self.register_buffer("low", torch.as_tensor(ACTION_LOW), persistent=False)
+        self.register_buffer("high", torch.as_tensor(ACTION_HIGH), persistent=False)
+
+    def forward(self, expert_action: Tensor, episode: Tensor, step: Tensor) -> Tensor:
+        # One generator per (episode, step): the noise does not depend on the process or on
+        # where a collection was interrupted.
+        lead = expert_action.shape[:-1]
+        ep, st = episode.reshape(-1).tolist(), step.reshape(-1).tolist()
+        noise = torch.stack([
+            torch.randn(3, generator=torch.Generator().manual_seed(
+                _mix(_mix(_mix(self.seed ^ _NOISE_SALT) ^ int(e)) ^ int(s)) >> 1))
+            for e, s in zip(ep, st, strict=True)
+        ]).reshape(*lead, 3)  # fmt: skip
+        noisy = expert_action + self.std * noise.to(expert_action)
+        return torch.maximum(torch.minimum(noisy, self.high), self.low)
+
+
+def make_collect_policy(noise: float = 0.0, seed: int = 0) -> TensorDictModule:
+    """The expert policy: ``expert_action`` → ``action``, plus DART noise when ``noise > 0``."""
+    if noise == 0:
+        from semi_torchrl.envs.expert import make_expert
+
+        return make_expert()
+    return TensorDictModule(
+        _DartNoise(noise, seed), in_keys=["expert_action", "episode", "step_count"], out_keys=["action"]
+    )
+
+
+# ---------------------------------------------------------------------------------- collect
+def _episode_frames(td: TensorDictBase) -> TensorDict:
+    """One complete trajectory from the collector → the dataset's per-frame rows."""
+    nxt = td.get("next")
+    ep = td.get("episode").reshape(-1)
+    step = td.get("step_count").reshape(-1)
+    done = nxt.get("done").reshape(-1)
+    n = ep.numel()
+    if not ((ep == ep[0]).all() and torch.equal(step, torch.arange(n)) and done[-1] and not done[:-1].any()):
+        raise RuntimeError(
+            f"the collector yielded an incomplete or mixed trajectory (episodes {ep.unique().tolist()}, "
+            f"steps {step[:3].tolist()}..., done at {done.nonzero().flatten().tolist()})"
+        )
+    return TensorDict(
+        {
+            "pixels": td.get("pixels"),
+            "speed": td.get("speed"),
+            "action": td.get("expert_action"),
+            "episode": ep.long(),
+            "step": step.long(),
+            "done": nxt.get("done"),
+            "terminated": nxt.get("terminated"),
+            "truncated": nxt.get("truncated"),
+            "collision": nxt.get("collision"),
+            "route_heading_error": td.get("route_heading_error"),
+            "route_lateral_offset": td.get("route_lateral_offset"),
+            "town": td.get("town").reshape(-1).long(),
+        },
+        batch_size=[n],
+    ).clone()
+
+
+def _check_args(towns: tuple[str, ...], frames: int, seed: int, num_workers: int, noise: float,
+                env_options: dict[str, Any]) -> None:  # fmt: skip
+    if not towns:
+        raise ValueError("towns must name at least one town")
+    for t in towns:
+        if not get_town(t).train:
+            warnings.warn(f"collecting in {t!r}, which is not a training town", stacklevel=3)
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+        raise ValueError(f"frames must be a positive int, got {frames!r}")
+    if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 1:
+        raise ValueError(f"num_workers must be a positive int, got {num_workers!r}")
+    if not (isinstance(noise, int | float) and math.isfinite(noise) and noise >= 0):
+        raise ValueError(f"noise must be a finite number ≥ 0, got {noise!r}")
+    for w in range(num_workers):
+        check_collection_seed(seed + w)  # every worker seed must be a collection seed
+    if {"expert", "render_mode"} & set(env_options):
+        raise ValueError("env_options may not set 'expert' (always on) or 'render_mode'")
+
+
+def collect(
+    out_dir: str | os.PathLike,
+    *,
+    towns: Sequence[str] = ("roundabout",),
+    frames: int,
+    seed: int,
+    num_workers: int = 1,
+    env_options: dict[str, Any] | None = None,
+    noise: float = 0.0,
+    progress: bool = True,
+    on_episode: Callable[[DatasetInfo], None] | None = None,
+    frames_per_batch: int = 128,
+) -> DatasetInfo:
+    """Collect (or resume collecting) at least ``frames`` expert frames into ``out_dir``.
+
+    Stops after the first committed episode that reaches ``frames`` (episodes are never cut,
+    so up to one episode more is stored). ``noise`` is the DART std of the executed action.
+    ``on_episode`` is called after each commit (a hook for progress or tests).
+    ``frames_per_batch`` is the collector's polling granularity: larger is cheaper per step
+    but steps up to that many frames more past the end (never stored). Returns the
+    final :class:`DatasetInfo`; running it again on a complete dataset returns at once.
+    With ``num_workers > 1`` the workers are spawned processes: call it from a script under
+    ``if __name__ == "__main__":``.
+    """
+    from tqdm.auto import tqdm
+
+    towns = tuple(towns)
+    env_options = dict(env_options or {})
+    _check_args(towns, frames, seed, num_workers, noise, env_options)
+    max_len = env_options.get("max_steps") or max(get_town(t).max_steps for t in towns)
+    config = json.loads(json.dumps(
+        {"towns": list(towns), "frames": frames, "seed": seed, "noise": float(noise), "env_options": env_options}
+    ))  # fmt: skip
+    writer = DatasetWriter(out_dir, config, max_episode_len=max_len,
+                           resume={"episode_seed": "splitmix64(seed, episode) v1"})  # fmt: skip
+    if writer.frames >= frames:
+        return writer.info
+
+    g = writer.episodes  # collection commits every episode it drives, in order
+    options = {**env_options, "single_thread": num_workers > 1}
+    env_fns = [
+        partial(make_collect_env, towns, seed=seed, start=g + (w - g) % num_workers, stride=num_workers, **options)
+        for w in range(num_workers)
+    ]
+    policy = make_collect_policy(noise, seed)
+    kwargs = dict(frames_per_batch=frames_per_batch, total_frames=-1, trajs_per_batch=1, traj_format="cat",
+                  auto_register_policy_transforms=False)  # fmt: skip
+    if num_workers == 1:
+        from torchrl.collectors import Collector
+
+        collector = Collector(env_fns[0], policy, **kwargs)
+    else:
+        from torchrl.collectors import MultiAsyncCollector
+
+        collector = MultiAsyncCollector(env_fns, policy, **kwargs)
+    pending: dict[int, TensorDict] = {}
+    bar = tqdm(total=frames, initial=writer.frames, unit="frame", desc=f"collect {writer.path.name}",
+               disable=not progress)  # fmt: skip
+    try:
+        for traj in collector:
+            ep = _episode_frames(traj)
+            pending[int(ep["episode"][0])] = ep
+            while g in pending and writer.frames < frames:  # commit in episode order
+                ep = pending.pop(g)
+                info = writer.commit_episode(ep, episode_seed=episode_seed(seed, g), num_workers=num_workers)
+                g += 1
+                bar.update(ep.shape[0])
+                bar.set_postfix(episodes=g)
+                if on_episode is not None:
+                    on_episode(info)
+            if writer.frames >= frames:
+                break
+    finally:
+        bar.close()
+        collector.shutdown()
+    return writer.info
