@@ -2,154 +2,118 @@
 
 For each suite (``clean``; ``confounded``: the ego's previous brake command is drawn into the
 BEV as a brake light, at collection *and* evaluation, the de Haan / OREO "previous action on
-screen" confounder), this script
+screen" confounder), this script runs the main job's own stages
+(``semi_torchrl.pipeline.stages``, the functions ``recipes/semi_bc.py`` runs):
 
-1. collects expert demonstrations in the training town (``semi_torchrl.dataset.collect``),
-2. trains one VQ-VAE on them (``pipeline.run_train_vqvae``),
-3. trains every method (cnn, oreo, sw, semi, dropout) with every seed
-   (``pipeline.run_train_policy``),
-4. evaluates each policy, the expert (upper bound) and the zero-action policy (floor) on every
-   evaluation town (``evaluation.evaluate_policy``), and
-5. writes the Table-2-style report per suite (``report.write_report``) and a combined
-   ``benchmarks/results/table2_<preset>.md`` + ``.json`` with the command, the machine, the wall
-   time of each stage and the paper's own Table 2 beside ours.
+1. ``collect`` and ``vqvae`` + ``encode`` once per suite, in ``<out_dir>/<preset>/<suite>/``;
+2. for every method and seed, one main-job run directory ``<suite>/<method>_s<seed>/`` that
+   reuses that dataset and VQ-VAE (``dataset_dir=``, ``vqvae_checkpoint=``) and runs
+   ``policy`` → ``evaluate`` → ``report``;
+3. the expert (upper bound) and zero-action (floor) rows once per suite;
+4. a report per suite and a combined ``benchmarks/results/table2_<preset>.md`` + ``.json`` with
+   the command, the machine and the wall time of each stage.
 
-Every stage is resumable (collection resumes, training resumes from its checkpoint, evaluation
-skips the routes already in its JSONL), so an interrupted run is continued by re-running it.
+Every stage is resumable the main job's way (markers under ``stages/``; collection and
+training resume from their checkpoints, evaluation skips finished routes), so an interrupted
+run is continued by re-running the same command, and a finished stage with other settings is
+refused.
 
-    python benchmarks/table2.py                      # the reduced preset (~45 min on 2 cores)
-    python benchmarks/table2.py --preset quick       # ~12 min, a first look
-    python benchmarks/table2.py --preset full        # paper scale (hours)
+    python benchmarks/table2.py                          # the reduced preset (~45 min on 2 cores)
+    python benchmarks/table2.py --config-name quick      # ~12 min, a first look
+    python benchmarks/table2.py --config-name full       # paper scale (hours)
+    python benchmarks/table2.py --help                   # every key (job.* = the main job's)
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import platform
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch  # noqa: E402
 import torchrl  # noqa: E402
+from omegaconf import DictConfig, OmegaConf, open_dict  # noqa: E402
 
-from semi_torchrl import eval_towns  # noqa: E402
-from semi_torchrl.data import collect  # noqa: E402
+from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
+from semi_torchrl._utils.io import atomic_write, write_json_atomic  # noqa: E402
+from semi_torchrl._utils.stages import Stages  # noqa: E402
+from semi_torchrl.envs.towns import eval_towns  # noqa: E402
 from semi_torchrl.evaluation.metrics import aggregate_all  # noqa: E402
 from semi_torchrl.evaluation.report import load_results, report_markdown, write_report  # noqa: E402
-from semi_torchrl.evaluation.rollout import evaluate_policy  # noqa: E402
-from semi_torchrl.methods import METHODS  # noqa: E402
-from semi_torchrl.pipeline.steps import steps as pl  # noqa: E402
-from semi_torchrl.trainers import load_policy, load_vqvae  # noqa: E402
+from semi_torchrl.evaluation.rollout import BASELINES, evaluate_policy  # noqa: E402
+from semi_torchrl.methods import METHODS, get_method  # noqa: E402
+from semi_torchrl.pipeline import stages as st  # noqa: E402
+from semi_torchrl.pipeline.config import Table2Config  # noqa: E402
 
-RESULTS = Path(__file__).parent / "results"
-
-PRESETS: dict[str, dict] = {
-    # ~12 minutes on 2 cores: 500 BC steps per policy; a first look, not a conclusion.
-    "quick": {
-        "frames": 6000, "num_workers": 2, "seeds": [0, 1, 2], "num_routes": 2, "max_steps": 100,
-        "vqvae": {"model": {"num_codes": 128, "embedding_dim": 16, "hidden_channels": 32,
-                            "num_res_blocks": 1, "reseed_dead_codes": True},
-                  "train": {"steps": 600, "batch_size": 32, "lr": 1e-3, "ckpt_every": 200,
-                            "log_every": 50, "val_every": 200, "val_size": 256}},
-        "policy": {"net": {"compressor": [256, 128], "head_hidden": [64], "use_speed": True},
-                   "cnn": {"channels": [16, 32, 32], "compressor": [128], "head_hidden": [64],
-                           "use_speed": True},
-                   "train": {"steps": 500, "batch_size": 32, "lr": 1e-4, "num_masks": 4,
-                             "mask_prob": 0.6, "ckpt_every": 250, "log_every": 50,
-                             "val_every": 250, "val_size": 256}},
-        "undersample": {"brake_threshold": 0.1, "steer_threshold": 0.3, "abundant_per_rare": 3.0},
-    },
-    # Sized so that the whole comparison (2 suites × 5 methods × 3 seeds + expert + zero rows)
-    # ends in about 45 minutes on a 2-core machine; the numbers are real but small-sample.
-    "reduced": {
-        "frames": 12000, "num_workers": 2, "seeds": [0, 1, 2], "num_routes": 3, "max_steps": 150,
-        "vqvae": {"model": {"num_codes": 128, "embedding_dim": 16, "hidden_channels": 32,
-                            "num_res_blocks": 1, "reseed_dead_codes": True},
-                  "train": {"steps": 1000, "batch_size": 32, "lr": 1e-3, "ckpt_every": 250,
-                            "log_every": 50, "val_every": 250, "val_size": 256}},
-        "policy": {"net": {"compressor": [256, 128], "head_hidden": [64], "use_speed": True},
-                   "cnn": {"channels": [16, 32, 32], "compressor": [128], "head_hidden": [64],
-                           "use_speed": True},
-                   "train": {"steps": 1500, "batch_size": 32, "lr": 1e-4, "num_masks": 4,
-                             "mask_prob": 0.6, "ckpt_every": 500, "log_every": 50,
-                             "val_every": 500, "val_size": 256}},
-        "undersample": {"brake_threshold": 0.1, "steer_threshold": 0.3, "abundant_per_rare": 3.0},
-    },
-    # A code-path check (seconds to a few minutes): tiny data, nets, routes.
-    "smoke": {
-        "frames": 300, "num_workers": 1, "seeds": [0, 1], "num_routes": 1, "max_steps": 20, "bev_size": 32,
-        "vqvae": {"model": {"hidden_channels": 16, "num_res_blocks": 1},
-                  "train": {"steps": 20, "ckpt_every": 10, "log_every": 10, "val_every": 10, "val_size": 32}},
-        "policy": {"net": {"compressor": [32], "head_hidden": [16]},
-                   "cnn": {"channels": [8, 8], "compressor": [16], "head_hidden": [16]},
-                   "train": {"steps": 10, "ckpt_every": 10, "log_every": 5, "val_every": 10, "val_size": 32}},
-        "undersample": {"brake_threshold": 0.1, "steer_threshold": 0.3, "abundant_per_rare": 3.0},
-    },
-    # Paper scale: 100k frames, Table 1 (lr 1e-7 is kept in recipes' paper preset; here the
-    # working lr), 10 routes per town, 2500-frame cap. Hours on 2 cores.
-    "full": {
-        "frames": 100_000, "num_workers": 2, "seeds": [0, 1, 2, 3, 4], "num_routes": 10,
-        "max_steps": 2500,
-        "vqvae": {"model": {"num_codes": 128, "embedding_dim": 16, "reseed_dead_codes": True},
-                  "train": {"steps": 10_000, "batch_size": 32, "lr": 1e-3, "ckpt_every": 500,
-                            "log_every": 100, "val_every": 1000, "val_size": 1024}},
-        "policy": {"net": {"compressor": [512, 256], "head_hidden": [64], "use_speed": True},
-                   "cnn": {"channels": [32, 64, 64, 64], "compressor": [256], "head_hidden": [64],
-                           "use_speed": True},
-                   "train": {"steps": 20_000, "batch_size": 32, "lr": 1e-4, "num_masks": 4,
-                             "mask_prob": 0.6, "ckpt_every": 1000, "log_every": 100,
-                             "val_every": 1000, "val_size": 2048}},
-        "undersample": {"brake_threshold": 0.1, "steer_threshold": 0.3, "abundant_per_rare": 3.0},
-    },
-}
+CONFIGS = Path(__file__).resolve().parent / "configs"
 SUITES = {"clean": False, "confounded": True}
 
 
-def _timed(log: dict, name: str, fn, *args, **kwargs):
-    start = time.perf_counter()
-    out = fn(*args, **kwargs)
-    log[name] = log.get(name, 0.0) + time.perf_counter() - start
-    print(f"[table2] {name}: {time.perf_counter() - start:.0f} s", flush=True)
-    return out
+def _suite_job(cfg: DictConfig, suite: str, root: Path) -> DictConfig:
+    """The main-job config of a suite: the brake-light confounder at collection and test."""
+    if suite not in SUITES:
+        raise ConfigError(f"suites: unknown suite {suite!r}; valid: {', '.join(SUITES)}")
+    job = OmegaConf.merge(cfg.job, {"out_dir": str(root), "progress": False})
+    with open_dict(job):  # env_options is an open dict of make_env options
+        for section in ("collect", "eval"):
+            job[section].env_options["confounded"] = SUITES[suite]
+    return job
 
 
-def run_suite(name: str, confounded: bool, p: dict, out: Path, methods: list[str], timings: dict) -> Path:
-    """One suite end to end; returns its routes JSONL."""
-    root = out / name
-    env_options = {"bev_size": p.get("bev_size", 64), "confounded": confounded}
-    ds_dir = root / "dataset"
-    _timed(timings, f"{name}/collect", collect, ds_dir, towns=("roundabout",), frames=p["frames"],
-           seed=0, num_workers=p["num_workers"], env_options=env_options, progress=False)
-    vq_cfg = pl.vqvae_train_config(p["vqvae"], seed=0)
-    vq = _timed(timings, f"{name}/vqvae", pl.run_train_vqvae, ds_dir, root / "vqvae", vq_cfg,
-                val_fraction=0.1, logger="none", progress=False)
-    vqvae = load_vqvae(vq["checkpoint"])
-    jsonl = root / "routes.jsonl"
-    towns = eval_towns()
-    for method in methods:
-        for seed in p["seeds"]:
-            r = _timed(timings, f"{name}/train/{method}", pl.run_train_policy, ds_dir,
-                       root / f"{method}_s{seed}", p["policy"], method=method, n_s=4, seed=seed,
-                       vqvae_path=vq["checkpoint"], val_fraction=0.1, undersample=p["undersample"],
-                       latents_dir=root / "latents", logger="none", progress=False)
-            policy = load_policy(r["checkpoint"], method)
-            _timed(timings, f"{name}/eval/{method}", evaluate_policy, policy, method=method,
-                   towns=towns, num_routes=p["num_routes"], max_steps=p["max_steps"], vqvae=vqvae,
-                   seeds=(seed,), env_options=env_options, jsonl_path=jsonl)
-    for method in ("expert", "zero"):
-        _timed(timings, f"{name}/eval/{method}", evaluate_policy, None, method=method, towns=towns,
-               num_routes=p["num_routes"], max_steps=p["max_steps"], seeds=(0,),
-               env_options=env_options, jsonl_path=jsonl)
-    write_report(load_results(jsonl), root / "report", title=f"Table 2 ({name} suite)")
-    return jsonl
+def _run(job: DictConfig, names: Sequence[str], timings: dict[str, float], tag: str) -> dict:
+    """The named main-job stages of ``job.out_dir``, resumable, timed under ``tag``."""
+    out = Path(job.out_dir)
+    configs = st.validate(job)
+    stages = Stages(out, echo=False)
+    res: dict[str, Any] = {}
+    fns = {"collect": st.collect, "vqvae": st.train_vqvae, "encode": st.encode,
+           "policy": st.train_policy, "evaluate": st.evaluate, "report": st.report}
+    for name in names:
+        if name not in configs:  # e.g. a pixel method has no VQ-VAE stages
+            continue
+        t0 = time.perf_counter()
+        res[name] = stages.run(name, lambda n=name: fns[n](job, out, res), config=configs[name])
+        timings[f"{tag}/{name}"] = timings.get(f"{tag}/{name}", 0.0) + time.perf_counter() - t0
+    return res
 
 
-def _compact(results) -> dict:
+def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]) -> list:
+    """One suite end to end; returns every route result of it."""
+    job = _suite_job(cfg, suite, root)
+    job.method = "semi"  # any latent method: the shared stages do not depend on it
+    shared = _run(job, ("collect", "vqvae", "encode"), timings, f"{suite}/shared")
+    results = []
+    for method in cfg.methods or list(METHODS):
+        get_method(method)
+        for seed in cfg.seeds:
+            run = OmegaConf.merge(job, {
+                "out_dir": str(root / f"{method}_s{seed}"), "method": method, "seed": int(seed),
+                "dataset_dir": shared["collect"]["dataset_dir"],
+                "vqvae_checkpoint": shared["vqvae"]["checkpoint"],
+                "eval": {"expert": False, "zero": False}, "report": {"video": False}})
+            print(f"[table2] {suite}: {method} seed {seed}", flush=True)
+            res = _run(run, ("collect", "vqvae", "encode", "policy", "evaluate", "report"),
+                       timings, f"{suite}/{method}")
+            results += load_results(res["evaluate"]["routes_jsonl"])
+    jsonl = root / "baselines.jsonl"
+    env_options = {"bev_size": shared["collect"]["bev_size"], **OmegaConf.to_container(job.eval.env_options)}
+    for name in BASELINES:
+        t0 = time.perf_counter()
+        results += evaluate_policy(None, method=name, towns=eval_towns(), num_routes=int(job.eval.num_routes),
+                                   max_steps=job.eval.max_steps, seeds=(0,), env_options=env_options,
+                                   jsonl_path=jsonl)
+        timings[f"{suite}/eval/{name}"] = time.perf_counter() - t0
+    write_report(results, root / "report", title=f"Table 2 ({suite} suite)")
+    return results
+
+
+def _compact(results: list) -> dict:
     """{method: {town|Total: {metric: value}}} survival-weighted, as in the paper."""
     out = {}
     for method, towns in aggregate_all(results).items():
@@ -158,50 +122,48 @@ def _compact(results) -> dict:
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--preset", choices=sorted(PRESETS), default="reduced")
-    ap.add_argument("--out-dir", default="runs/table2", help="work directory (datasets, checkpoints)")
-    ap.add_argument("--methods", nargs="*", default=list(METHODS))
-    ap.add_argument("--suites", nargs="*", default=list(SUITES), choices=list(SUITES))
-    ap.add_argument("--results", default=str(RESULTS), help="where table2.md/json go")
-    args = ap.parse_args()
-    torch.set_num_threads(1)
-    p = PRESETS[args.preset]
-    out = Path(args.out_dir) / args.preset
+def run(cfg: DictConfig) -> dict[str, Any]:
+    torch.set_num_threads(int(cfg.job.threads))
+    out = Path(cfg.out_dir) / str(cfg.preset)
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    reports = {}
-    for suite in args.suites:
-        jsonl = run_suite(suite, SUITES[suite], p, out, args.methods, timings)
-        reports[suite] = load_results(jsonl)
+    reports = {suite: run_suite(cfg, suite, out / suite, timings) for suite in cfg.suites}
     wall = time.perf_counter() - start
     meta = {
-        "command": "python " + " ".join(sys.argv), "preset": args.preset, "preset_config": p,
+        "command": "python " + " ".join(sys.argv), "preset": str(cfg.preset),
+        "config": OmegaConf.to_container(cfg, resolve=True),
         "machine": f"{platform.platform()} | {platform.machine()} | {os.cpu_count()} CPUs",
         "torch": torch.__version__, "torchrl": torchrl.__version__, "wall_time_s": round(wall, 1),
         "stage_seconds": {k: round(v, 1) for k, v in timings.items()},
     }
-    res_dir = Path(args.results)
-    res_dir.mkdir(parents=True, exist_ok=True)
+    res_dir = Path(cfg.results)
+    stem = f"table2_{cfg.preset}"
     summary = {"meta": meta, "suites": {s: _compact(r) for s, r in reports.items()}}
-    stem = f"table2_{args.preset}"
-    tmp = res_dir / f"{stem}.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=1))
-    os.replace(tmp, res_dir / f"{stem}.json")
-    md = [f"# Table 2 on highway-env ({args.preset} preset)", "",
+    write_json_atomic(res_dir / f"{stem}.json", summary)
+    j = cfg.job
+    md = [f"# Table 2 on highway-env ({cfg.preset} preset)", "",
           f"Command: `{meta['command']}`  ", f"Machine: {meta['machine']}; torch {meta['torch']}, "
           f"torchrl {meta['torchrl']}  ", f"Wall time: {wall / 60:.1f} min", "",
-          f"Preset: {json.dumps({k: v for k, v in p.items() if k not in ('vqvae', 'policy')})}", ""]
+          f"Preset: frames {j.collect.frames} (DART noise {j.collect.noise}), seeds "
+          f"{list(cfg.seeds)}, {j.eval.num_routes} routes/town, cap {j.eval.max_steps}, VQ-VAE "
+          f"{j.vqvae.train.steps} steps, BC {j.policy.train.steps} steps; full config in "
+          f"`{stem}.json`", ""]
     for suite, results in reports.items():
         md += [report_markdown(results, title=f"{suite} suite"), ""]
     md += ["## Stage wall times (s)", "", "| stage | s |", "|---|---|"]
     md += [f"| {k} | {v:.0f} |" for k, v in meta["stage_seconds"].items()]
-    tmp = res_dir / f"{stem}.md.tmp"
-    tmp.write_text("\n".join(md) + "\n")
-    os.replace(tmp, res_dir / f"{stem}.md")
+    atomic_write(res_dir / f"{stem}.md", "\n".join(md) + "\n")
     print("\n".join(md))
+    return summary
+
+
+def main(argv: Sequence[str]) -> dict | None:
+    cfg, print_only = compose_config(CONFIGS, "table2", argv, default="reduced", schema=Table2Config)
+    if print_only:
+        print(OmegaConf.to_yaml(cfg))
+        return None
+    return run(cfg)
 
 
 if __name__ == "__main__":
-    main()
+    run_recipe(main)

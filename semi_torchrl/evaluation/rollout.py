@@ -40,6 +40,7 @@ from torchrl.envs import CatFrames, ParallelEnv, TransformedEnv, UnsqueezeTransf
 from torchrl.envs.transforms import Compose, Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from semi_torchrl._utils.io import atomic_write
 from semi_torchrl.envs import make_env
 from semi_torchrl.envs.expert import make_expert
 from semi_torchrl.envs.towns import eval_route_seeds, get_town
@@ -282,9 +283,7 @@ def _repair_jsonl(path: Path) -> None:
     if data and not data.endswith(b"\n"):
         keep = data[: data.rfind(b"\n") + 1]
         warnings.warn(f"{path}: dropping a truncated last line", stacklevel=3)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(keep)
-        os.replace(tmp, path)
+        atomic_write(path, keep)
 
 
 def evaluate_policy(

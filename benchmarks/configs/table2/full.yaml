@@ -1,0 +1,17 @@
+# @package _global_
+# Paper scale: 100k frames, 10 routes per town, 2500-frame cap, 5 seeds (the working lr 1e-4;
+# Table 1's 1e-7 is the recipes' paper preset). Hours to days on 2 cores.
+defaults:
+  - /schema/table2@_global_
+  - _self_
+
+preset: full
+seeds: [0, 1, 2, 3, 4]
+job:
+  progress: false
+  logger: none
+  collect: {frames: 100000, noise: 0.0}
+  vqvae: {train: {steps: 10000, ckpt_every: 500, log_every: 100, val_every: 1000, val_size: 1024}}
+  policy: {train: {steps: 20000, ckpt_every: 1000, log_every: 100, val_every: 1000, val_size: 2048}}
+  eval: {num_routes: 10, max_steps: 2500}
+  report: {video: false}

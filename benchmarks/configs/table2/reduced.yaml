@@ -1,0 +1,28 @@
+# @package _global_
+# Sized so the whole comparison (2 suites x 5 methods x 3 seeds + expert and zero rows) ends in
+# about 45 minutes on a 2-core machine; the numbers are real but small-sample.
+# Every key: semi_torchrl/pipeline/config.py (Table2Config; job: SemiBCConfig), or --help.
+defaults:
+  - /schema/table2@_global_
+  - _self_
+
+preset: reduced
+seeds: [0, 1, 2]
+job:
+  progress: false
+  logger: none
+  collect:
+    frames: 12000
+    noise: 0.0          # as in the committed table2 results; issue #10 turns DART noise on
+  vqvae:
+    model: {hidden_channels: 32, num_res_blocks: 1}
+    train: {steps: 1000, ckpt_every: 250, val_every: 250, val_size: 256}
+  policy:
+    net: {compressor: [256, 128], head_hidden: [64]}
+    cnn: {channels: [16, 32, 32], compressor: [128], head_hidden: [64]}
+    train: {steps: 1500, ckpt_every: 500, val_every: 500, val_size: 256}
+  eval:
+    num_routes: 3
+    max_steps: 150
+  report:
+    video: false
