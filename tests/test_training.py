@@ -122,7 +122,7 @@ def test_mismatched_checkpoints_fail_clearly(tmp_path):
     shutil.copy(tmp_path / "policy_sw.pt", tmp_path / "policy_semi.pt")
     with pytest.raises(ValueError, match="trained with method 'sw'.*'semi'"):
         train_policy(sampler(), cfg(steps=2), tmp_path)
-    with pytest.raises(ValueError, match=r"different config for \['policy'\]"):
+    with pytest.raises(ValueError, match=r"different config for \['policy.compressor'\]: policy.compressor: checkpoint \[16\] vs config \[8\]"):
         train_policy(sampler("sw"), cfg("sw", steps=2, policy=POLICY | dict(compressor=(8,))), tmp_path)
     ck = torch.load(tmp_path / "policy_sw.pt", weights_only=True)
     ck["model"]["module.compressor.0.weight"] = torch.zeros(3, 3)

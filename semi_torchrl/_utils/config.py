@@ -14,14 +14,15 @@ a runtime failure, not a typo).
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-__all__ = ["ConfigError", "compose_config", "to_dataclass", "to_plain", "run_recipe"]
+__all__ = ["ConfigError", "compose_config", "config_diff", "describe", "to_dataclass", "to_plain",
+           "run_recipe"]
 
 T = TypeVar("T")
 
@@ -137,6 +138,23 @@ def compose_config(
         print("\n".join(describe(cfg, schema)))
         raise SystemExit(0)
     return cfg, print_only
+
+
+def config_diff(stored: Any, current: Any, *, ignore: Iterable[str] = (),
+                prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """``(dotted key, stored, current)`` for every leaf where two JSON-like configs differ.
+
+    The one comparison behind every "made with other settings" refusal (finished stages,
+    checkpoints, datasets). ``ignore``: top-level keys allowed to differ (e.g. ``steps``).
+    """
+    if isinstance(stored, dict) and isinstance(current, dict):
+        out: list[tuple[str, Any, Any]] = []
+        skip = set(ignore)
+        for k in sorted(set(stored) | set(current), key=str):
+            if k not in skip:
+                out += config_diff(stored.get(k), current.get(k), prefix=f"{prefix}{k}.")
+        return out
+    return [] if stored == current else [(prefix[:-1] or "<config>", stored, current)]
 
 
 def to_plain(node: Any) -> Any:

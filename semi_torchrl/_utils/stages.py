@@ -25,7 +25,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from semi_torchrl._utils.config import ConfigError
+from semi_torchrl._utils.config import ConfigError, config_diff
 from semi_torchrl._utils.io import write_json_atomic  # re-exported (stage markers use it)
 
 __all__ = ["StageConfigError", "Stages", "write_json_atomic"]
@@ -37,16 +37,6 @@ class StageConfigError(ConfigError):
 
 def _plain(x: Any) -> Any:
     return json.loads(json.dumps(x))
-
-
-def _diff(stored: Any, current: Any, prefix: str = "") -> list[str]:
-    """Dotted keys where two JSON-like configs differ."""
-    if isinstance(stored, dict) and isinstance(current, dict):
-        out: list[str] = []
-        for k in sorted(set(stored) | set(current)):
-            out += _diff(stored.get(k), current.get(k), f"{prefix}{k}.")
-        return out
-    return [] if stored == current else [f"{prefix[:-1] or '<config>'}: {stored!r} -> {current!r}"]
 
 
 class Stages:
@@ -85,7 +75,7 @@ class Stages:
         """The marker if ``name`` finished with ``config``; None if unfinished; else raise."""
         m = self.done(name)
         if m is not None and m.get("config") != _plain(config):
-            diff = "; ".join(_diff(m.get("config"), _plain(config)))
+            diff = "; ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in config_diff(m.get("config"), _plain(config)))
             raise StageConfigError(
                 f"stage {name!r} of {self.dir} already finished with a different config "
                 f"({diff}). Use a new out_dir, or delete {self.marker(name)} (and the markers "

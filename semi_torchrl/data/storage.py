@@ -34,6 +34,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.samplers import Sampler
 
+from semi_torchrl._utils.config import config_diff
 from semi_torchrl._utils.io import fsync_tree, write_json_atomic
 
 __all__ = [
@@ -166,7 +167,7 @@ class DatasetWriter:
         max_episode_len: int,
         resume: dict[str, Any] | None = None,
     ) -> None:
-        from semi_torchrl import __version__
+        from semi_torchrl._utils import __version__
 
         missing = {"towns", "frames", "seed"} - set(config)
         if missing:
@@ -207,8 +208,7 @@ class DatasetWriter:
     def _check_config(self, meta: dict[str, Any]) -> None:
         stored, config = meta.get("config", {}), self.config
         if stored != config:
-            diff = {k: (stored.get(k), config.get(k)) for k in sorted(set(stored) | set(config))
-                    if stored.get(k) != config.get(k)}  # fmt: skip
+            diff = {k: (a, b) for k, a, b in config_diff(stored, config)}
             raise ValueError(
                 f"{self.path} already holds a dataset collected with a different config "
                 f"(key: (stored, requested) = {diff}); resume with the same settings or use another out_dir"

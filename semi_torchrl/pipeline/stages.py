@@ -37,7 +37,8 @@ from semi_torchrl import data as ds
 from semi_torchrl._utils.config import ConfigError, to_plain
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, get_town
 from semi_torchrl.evaluation.report import load_results, write_report
-from semi_torchrl.evaluation.rollout import evaluate_policy, record_video
+from semi_torchrl.evaluation.rollout import evaluate_policy
+from semi_torchrl.evaluation.video import record_video
 from semi_torchrl.methods import get_method
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
 from semi_torchrl.pipeline.training import (

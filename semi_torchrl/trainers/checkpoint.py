@@ -18,6 +18,7 @@ __all__ = ["RESUMABLE", "as_config", "atomic_save", "load_checkpoint", "check_co
 
 import torch
 
+from semi_torchrl._utils.config import config_diff
 from semi_torchrl._utils.io import atomic_write_with
 
 # Keys that may change between a run and its resumption (they do not change the weights).
@@ -66,14 +67,11 @@ def check_compatible(path: Path, stored: dict, current: dict) -> None:
             f"checkpoint {path} was trained with method {stored.get('method')!r}, "
             f"but the config asks for {current.get('method')!r}"
         )
-    diff = sorted(
-        k for k in set(stored) | set(current)
-        if k not in RESUMABLE and plain(stored.get(k)) != plain(current.get(k))
-    )
+    diff = config_diff(plain(stored), plain(current), ignore=RESUMABLE)
     if diff:
         raise ValueError(
-            f"checkpoint {path} has a different config for {diff}: "
-            + "; ".join(f"{k}: checkpoint {stored.get(k)!r} vs config {current.get(k)!r}" for k in diff)
+            f"checkpoint {path} has a different config for {[k for k, _, _ in diff]}: "
+            + "; ".join(f"{k}: checkpoint {a!r} vs config {b!r}" for k, a, b in diff)
         )
 
 
