@@ -1,0 +1,2 @@
+"""Closed-loop evaluation (paper §5.1): rollouts, metrics and statistics, the Table 2 report,
+figures (Fig. 3, Fig. 5) and GIFs."""
