@@ -1,0 +1,40 @@
+"""benchmarks/table2.py runs on the main job's stages: shared dataset + VQ-VAE, resumable runs."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def table2(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "benchmarks/table2.py", "--config-name", "smoke", *args],
+                          cwd=ROOT, capture_output=True, text=True, timeout=900)
+
+
+@pytest.mark.slow
+def test_table2_smoke_shares_stages_and_resumes(tmp_path):
+    args = (f"out_dir={tmp_path / 'w'}", f"results={tmp_path / 'res'}", "suites=[clean]",
+            "methods=[cnn,semi]", "seeds=[0]")
+    r = table2(*args)
+    assert r.returncode == 0, r.stderr[-3000:]
+    suite = tmp_path / "w" / "smoke" / "clean"
+    summary = json.loads((tmp_path / "res" / "table2_smoke.json").read_text())
+    assert set(summary["suites"]["clean"]) == {"cnn", "semi", "expert", "zero"}
+    semi_stages = [json.loads(x) for x in (suite / "semi_s0" / "stages.jsonl").read_text().splitlines()]
+    assert [e["stage"] for e in semi_stages if e["status"] == "done"] == [
+        "collect", "vqvae", "encode", "policy", "evaluate", "report"]
+    # the run reused the suite's dataset and VQ-VAE instead of making its own
+    assert not (suite / "semi_s0" / "dataset").exists() and not (suite / "semi_s0" / "vqvae").exists()
+    marker = json.loads((suite / "semi_s0" / "stages" / "vqvae.json").read_text())
+    assert marker["result"]["checkpoint"] == str(suite / "vqvae" / "vqvae.pt")
+    assert not (suite / "cnn_s0" / "stages" / "vqvae.json").exists()  # pixels: no VQ-VAE stage
+    r = table2(*args)  # a re-run reuses every finished stage
+    assert r.returncode == 0, r.stderr[-3000:]
+    again = [json.loads(x) for x in (suite / "semi_s0" / "stages.jsonl").read_text().splitlines()]
+    assert {e["status"] for e in again[len(semi_stages):]} == {"reused"}
+    r = table2(*args, "suites=[nowhere]")
+    assert r.returncode == 2 and "unknown suite 'nowhere'" in r.stderr
