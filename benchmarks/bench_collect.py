@@ -1,12 +1,12 @@
 """Demonstration collection throughput in the training town, side by side in one run.
 
-Variants (each drives ``--frames`` policy steps of the roundabout, 5 Hz policy / 15 Hz sim):
+Variants (each drives ``frames`` policy steps of the roundabout, 5 Hz policy / 15 Hz sim):
 
 * ``raw``: highway-env's ``roundabout-v0`` scenario alone, stepped with its own ``step`` and
   ``ContinuousAction`` + its default Kinematics observation (only the discrete-action
   reward/info code is neutralised, via ``driving_env._scenario_class``, so it can run at all);
   an open-loop action (gentle throttle, small random steer), a seeded reset every
-  ``--episode`` steps. No BEV, no expert, no TorchRL, nothing stored.
+  ``episode`` steps. No BEV, no expert, no TorchRL, nothing stored.
 * ``gym+expert``: our ``DrivingEnv(expert=True)`` in a plain Python loop executing the expert's
   action, one seeded reset per episode: the simulator + BEV + expert, no TorchRL, nothing stored.
 * ``collect xN``: ``semi_torchrl.dataset.collect`` with N worker processes (TorchRL collector,
@@ -18,11 +18,14 @@ The raw and expert variants visit different states (open-loop vs closed-loop dri
 ``collect/raw`` compares the cost of a recorded expert step with a bare simulator step.
 
     python benchmarks/bench_collect.py            # writes benchmarks/results/bench_collect.*
+    python benchmarks/bench_collect.py frames=2500 reps=2 out=/tmp/bench
+    python benchmarks/bench_collect.py --help     # every key, its default and meaning
+
+Keys and defaults: ``BenchCollectConfig`` below; presets ``benchmarks/configs/bench_collect/``.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -30,22 +33,36 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch  # noqa: E402
 import torchrl  # noqa: E402
+from omegaconf import OmegaConf  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import bench_env  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 from semi_torchrl import data as ds  # noqa: E402
+from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
+CONFIGS = Path(__file__).resolve().parent / "configs"
 TOWN = "roundabout"
+
+
+@dataclass
+class BenchCollectConfig:
+    frames: int = 3000  # policy steps per variant
+    episode: int = 150  # raw: steps between resets (≈ expert episodes)
+    reps: int = 2  # repetitions (interleaved); medians reported
+    bev_size: int = 64
+    out: str | None = None  # results folder (null: benchmarks/results)
 
 
 def bench_raw(n: int, episode: int) -> float:
@@ -80,14 +97,13 @@ def bench_collect(n: int, workers: int, bev_size: int) -> dict:
             "frames": info.frames, "episodes": info.episodes, "collision_episodes": s["collision_episodes"]}  # fmt: skip
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--frames", type=int, default=3000)
-    p.add_argument("--episode", type=int, default=150, help="raw: steps between resets (≈ expert episodes)")
-    p.add_argument("--reps", type=int, default=2, help="repetitions (interleaved); medians reported")
-    p.add_argument("--bev-size", type=int, default=64)
-    p.add_argument("--out", type=Path, default=RESULTS)
-    args = p.parse_args()
+def main(argv: Sequence[str]) -> None:
+    cfg, print_only = compose_config(CONFIGS, "bench_collect", argv, schema=BenchCollectConfig)
+    if print_only:
+        print(OmegaConf.to_yaml(cfg))
+        return
+    args: BenchCollectConfig = OmegaConf.to_object(cfg)
+    out = Path(args.out) if args.out else RESULTS
     torch.set_num_threads(1)
     load0 = os.getloadavg()
     runs: dict[str, list] = {"raw": [], "gym+expert": [], "collect x1": [], "collect x2": []}
@@ -116,8 +132,8 @@ def main() -> None:
     result = {"command": cmd.strip(), "machine": machine, "town": TOWN, "frames": args.frames, "reps": args.reps,
               "bev_size": args.bev_size, "runs": runs, "median_frames_per_s": med, "ratios": ratios,
               "expert_collision_episodes": [coll, eps]}  # fmt: skip
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "bench_collect.json").write_text(json.dumps(result, indent=1))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_collect.json").write_text(json.dumps(result, indent=1))
     rows = [
         ("raw highway-env step (open-loop action, Kinematics obs)", med["raw"], ""),
         ("DrivingEnv + BEV + expert, Python loop", med["gym+expert"], ""),
@@ -136,9 +152,9 @@ def main() -> None:
            "What \"raw\" is: highway-env 1.12.1 `roundabout-v0` with `ContinuousAction`, its own `step()` at "
            "15 Hz simulation / 5 Hz policy and its default Kinematics observation; reward/info code neutralised "
            "(`_scenario_class`); open-loop action; no BEV, no expert, no TorchRL, nothing stored."]  # fmt: skip
-    (args.out / "bench_collect.md").write_text("\n".join(md) + "\n")
+    (out / "bench_collect.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 
 
 if __name__ == "__main__":
-    main()
+    run_recipe(main)

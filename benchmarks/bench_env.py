@@ -12,19 +12,24 @@ Measures, for every town:
 * ``parallel``: ``ParallelEnv(2)`` vs one env, default and with ``use_buffers=False``.
 
 Every variant drives the same open-loop action sequence (gentle throttle, small random steer)
-and restarts episodes every ``--episode`` steps, so all of them step comparable states.
+and restarts episodes every ``episode`` steps, so all of them step comparable states.
 
     python benchmarks/bench_env.py            # all towns, writes benchmarks/results/bench_env.*
+    python benchmarks/bench_env.py steps=200 towns=[roundabout,highway] parallel_towns=[roundabout]
+    python benchmarks/bench_env.py --help     # every key, its default and meaning
+
+Keys and defaults: ``BenchEnvConfig`` below; presets ``benchmarks/configs/bench_env/``.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
 import sys
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
@@ -33,14 +38,25 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torchrl  # noqa: E402
+from omegaconf import OmegaConf  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from torchrl.envs import ParallelEnv  # noqa: E402
 
 from semi_torchrl import TOWNS, make_env  # noqa: E402
+from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
 from semi_torchrl.envs.action import STEER_MAX, action_to_controls  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv, _scenario_class  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
+CONFIGS = Path(__file__).resolve().parent / "configs"
+
+
+@dataclass
+class BenchEnvConfig:
+    towns: list[str] = field(default_factory=lambda: sorted(TOWNS))  # towns to measure
+    steps: int = 300  # steps per measurement (highway, intersection: a third, at least 60)
+    episode: int = 50  # steps per episode before a reset
+    parallel_towns: list[str] = field(default_factory=lambda: ["roundabout", "highway"])  # + ParallelEnv
 
 
 def actions(n: int, seed: int = 0) -> np.ndarray:
@@ -118,13 +134,12 @@ def bench_parallel(town: str, n: int, episode: int, workers: int, use_buffers: b
         penv.close()
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--towns", nargs="*", default=sorted(TOWNS))
-    p.add_argument("--steps", type=int, default=300, help="steps per measurement")
-    p.add_argument("--episode", type=int, default=50, help="steps per episode before a reset")
-    p.add_argument("--parallel-towns", nargs="*", default=["roundabout", "highway"])
-    args = p.parse_args()
+def main(argv: Sequence[str]) -> None:
+    cfg, print_only = compose_config(CONFIGS, "bench_env", argv, schema=BenchEnvConfig)
+    if print_only:
+        print(OmegaConf.to_yaml(cfg))
+        return
+    args: BenchEnvConfig = OmegaConf.to_object(cfg)
     torch.set_num_threads(1)
     rows = []
     for town in args.towns:
@@ -173,4 +188,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_recipe(main)

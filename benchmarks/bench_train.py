@@ -9,13 +9,15 @@
    each sequence with the VQ-VAE encoder every step (target ≥ 2×).
 4. VQ-VAE training throughput (images/s, Eq. 1 step with Adam).
 
-Run: `python benchmarks/bench_train.py` (add `--quick` for a smoke run). Writes
-`benchmarks/results/bench_train.json` and `.md`.
+    python benchmarks/bench_train.py threads=1     # writes benchmarks/results/bench_train.*
+    python benchmarks/bench_train.py --config-name quick out=/tmp/bench   # smoke run
+    python benchmarks/bench_train.py --help        # every key, its default and meaning
+
+Keys and defaults: ``BenchTrainConfig`` below; presets ``benchmarks/configs/bench_train/``.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -23,14 +25,18 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
 from semi_torchrl.data.sequences import SequenceSampler  # noqa: E402
 from semi_torchrl.methods import make_policy  # noqa: E402
 from semi_torchrl.modules.transforms import SemanticMaskTransform, VQEncode  # noqa: E402
@@ -40,6 +46,15 @@ from semi_torchrl.trainers.latents import encode_frames_once  # noqa: E402
 
 B, M, NS, K, P = 32, 4, 4, 128, 0.6  # Table 1
 RESULTS = Path(__file__).resolve().parent / "results"
+CONFIGS = Path(__file__).resolve().parent / "configs"
+
+
+@dataclass
+class BenchTrainConfig:
+    threads: int | None = None  # torch threads (null: torch's default)
+    reps: int = 30  # timed repetitions per measurement (medians reported)
+    frames: int = 4000  # frames in the synthetic buffer (encode once, BC sampling)
+    out: str | None = None  # results folder (null: benchmarks/results)
 
 
 def timeit(fn, reps: int, warmup: int = 2) -> float:
@@ -84,18 +99,16 @@ def make_frames(n_frames: int, ep_len: int, path: str) -> TensorDictReplayBuffer
     return rb
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
-    ap.add_argument("--reps", type=int, default=30)
-    ap.add_argument("--frames", type=int, default=4000)
-    ap.add_argument("--quick", action="store_true", help="few reps, small buffer (smoke run)")
-    ap.add_argument("--out", type=Path, default=RESULTS)
-    args = ap.parse_args()
+def main(argv: Sequence[str]) -> None:
+    cfg, print_only = compose_config(CONFIGS, "bench_train", argv, schema=BenchTrainConfig)
+    if print_only:
+        print(OmegaConf.to_yaml(cfg))
+        return
+    args: BenchTrainConfig = OmegaConf.to_object(cfg)
+    out = Path(args.out) if args.out else RESULTS
     if args.threads:
         torch.set_num_threads(args.threads)
-    reps = 3 if args.quick else args.reps
-    n_frames = 400 if args.quick else args.frames
+    reps, n_frames = args.reps, args.frames
     torch.manual_seed(0)
     load_before = os.getloadavg()
     res: dict = {}
@@ -197,9 +210,9 @@ def main() -> None:
         "loadavg_before": load_before,
         "loadavg_after": os.getloadavg(),
     }
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "bench_train.json").write_text(json.dumps(res, indent=2) + "\n")
-    (args.out / "bench_train.md").write_text(markdown(res))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_train.json").write_text(json.dumps(res, indent=2) + "\n")
+    (out / "bench_train.md").write_text(markdown(res))
     print(markdown(res))
 
 
@@ -242,4 +255,4 @@ def markdown(r: dict) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    run_recipe(main)

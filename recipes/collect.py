@@ -2,26 +2,33 @@
 
     python recipes/collect.py                                  # default: 20k frames, roundabout
     python recipes/collect.py --config-name smoke out_dir=/tmp/smoke
-    python recipes/collect.py --config-name paper num_workers=2  # ~100k frames
+    python recipes/collect.py --config-name paper              # ~100k frames
+    python recipes/collect.py frames=5000 noise=0 out_dir=data/roundabout_5k_nonoise
+    python recipes/collect.py --help                           # every key, its default and meaning
 
 Interrupt it at any time (Ctrl-C, kill -9): rerunning the same command continues from the
 last committed episode and gives the same dataset as an uninterrupted run. A different
 config on an existing ``out_dir`` is refused. At the end it prints the dataset summary and
-writes ``contact_sheet.png`` into ``out_dir``. Hydra neither changes directory nor writes an
-output folder: relative paths are the cwd's.
+writes ``contact_sheet.png`` into ``out_dir``. Keys and defaults: ``CollectConfig`` in
+``semi_torchrl/pipeline/config.py``; presets ``configs/collect/``. Nothing changes directory
+or writes an output folder: relative paths are the cwd's.
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
-import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
 from semi_torchrl import data as ds
+from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe
+from semi_torchrl.pipeline.config import CollectConfig
+
+CONFIGS = Path(__file__).resolve().parent / "configs"
 
 
 def run(cfg: DictConfig) -> ds.DatasetInfo | None:
@@ -36,9 +43,8 @@ def run(cfg: DictConfig) -> ds.DatasetInfo | None:
             num_workers=int(cfg.num_workers), env_options=env_options, noise=float(cfg.noise),
             progress=bool(cfg.progress),
         )  # fmt: skip
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
+    except ValueError as err:  # a refused seed, another config on an existing out_dir, ...
+        raise ConfigError(str(err)) from None
     except KeyboardInterrupt:
         meta = ds.read_metadata(out)
         print(f"\ninterrupted: {meta['frames']} frames ({meta['episodes']} episodes) committed in {out}; "
@@ -57,10 +63,13 @@ def run(cfg: DictConfig) -> ds.DatasetInfo | None:
     return info
 
 
-@hydra.main(version_base=None, config_path="configs/collect", config_name="default")
-def main(cfg: DictConfig) -> None:
-    run(cfg)
+def main(argv: Sequence[str]) -> ds.DatasetInfo | None:
+    cfg, print_only = compose_config(CONFIGS, "collect", argv, schema=CollectConfig)
+    if print_only:
+        print(OmegaConf.to_yaml(cfg))
+        return None
+    return run(cfg)
 
 
 if __name__ == "__main__":
-    main()
+    run_recipe(main)

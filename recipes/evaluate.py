@@ -3,6 +3,8 @@
     python recipes/evaluate.py checkpoints=[runs/semi/policy_semi.pt,runs/cnn/policy_cnn.pt] \
         vqvae=runs/vqvae/vqvae.pt towns=[roundabout,highway] num_routes=10 expert=true \
         zero=true out_dir=runs/eval
+    python recipes/evaluate.py expert=true zero=true towns=[roundabout] out_dir=runs/eval_rows
+    python recipes/evaluate.py --help          # every key, its default and meaning
 
 Writes into ``out_dir``: ``routes.jsonl`` (one line per finished route; a re-run resumes),
 ``report.md`` / ``results.json`` / ``<metric>.png`` (``write_report``) and
@@ -10,24 +12,31 @@ Writes into ``out_dir``: ``routes.jsonl`` (one line per finished route; a re-run
 Each policy checkpoint carries its method, policy config and training seed; the VQ-VAE is a
 separate checkpoint (``train_vqvae``'s ``vqvae.pt``), passed as ``vqvae=``. Checkpoints of
 one method with different training seeds pool into one row (the seed dimension of the CIs).
-Hydra neither changes directory nor writes an output folder: relative paths are the cwd's.
+Keys and defaults: ``EvaluateConfig`` in ``semi_torchrl/pipeline/config.py``; presets
+``configs/evaluate/``. Nothing changes directory or writes an output folder: relative paths
+are the cwd's.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import hydra
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns
 from semi_torchrl.evaluation.report import write_report
-from semi_torchrl.evaluation.rollout import evaluate_policy, record_video
+from semi_torchrl.evaluation.rollout import evaluate_policy
+from semi_torchrl.evaluation.video import record_video
 from semi_torchrl.methods import get_method
+from semi_torchrl.pipeline.config import EvaluateConfig
 from semi_torchrl.trainers import load_policy, load_vqvae
+
+CONFIGS = Path(__file__).resolve().parent / "configs"
 
 
 @dataclass
@@ -64,11 +73,14 @@ def load_rows(cfg: DictConfig) -> list[Row]:
     labels = _as_list(cfg.labels)
     vq_paths = _as_list(cfg.vqvae)
     if labels and len(labels) != len(ckpts):
-        raise ValueError(f"labels has {len(labels)} entries for {len(ckpts)} checkpoints")
+        raise ConfigError(f"labels has {len(labels)} entries for {len(ckpts)} checkpoints")
     if len(vq_paths) > 1 and len(vq_paths) != len(ckpts):
-        raise ValueError(f"vqvae lists {len(vq_paths)} paths for {len(ckpts)} checkpoints")
+        raise ConfigError(f"vqvae lists {len(vq_paths)} paths for {len(ckpts)} checkpoints")
     cache: dict[str, Any] = {}
     rows: list[Row] = []
+    for path in [*ckpts, *map(str, vq_paths)]:
+        if not Path(path).is_file():
+            raise ConfigError(f"{'checkpoints' if path in ckpts else 'vqvae'}: no such file {path!r}")
     for k, path in enumerate(ckpts):
         meta = torch.load(path, map_location="cpu", weights_only=True)["config"]
         method, seed = meta["method"], int(meta["seed"])
@@ -76,7 +88,7 @@ def load_rows(cfg: DictConfig) -> list[Row]:
         vq = None
         if get_method(method).needs_vqvae:
             if not vq_paths:
-                raise ValueError(f"{path} is a {method!r} policy: pass vqvae=<vqvae.pt>")
+                raise ConfigError(f"{path} is a {method!r} policy: pass vqvae=<vqvae.pt>")
             vp = str(vq_paths[k] if len(vq_paths) > 1 else vq_paths[0])
             vq = cache.setdefault(vp, load_vqvae(vp))
         label = str(labels[k]) if labels else method
@@ -85,7 +97,7 @@ def load_rows(cfg: DictConfig) -> list[Row]:
     seen: dict[tuple[str, int], str] = {}
     for r, path in zip(rows, ckpts, strict=True):
         if (r.label, r.seed) in seen:
-            raise ValueError(f"{path} and {seen[r.label, r.seed]} are both {r.label!r} with training "
+            raise ConfigError(f"{path} and {seen[r.label, r.seed]} are both {r.label!r} with training "
                              f"seed {r.seed}: give them different labels=[...]")
         seen[r.label, r.seed] = path
     if cfg.expert:
@@ -93,7 +105,7 @@ def load_rows(cfg: DictConfig) -> list[Row]:
     if cfg.zero:
         rows.append(Row("zero", "zero", None, None, 0, cfg.bev_size))
     if not rows:
-        raise ValueError("nothing to evaluate: give checkpoints=[...] and/or expert=true / zero=true")
+        raise ConfigError("nothing to evaluate: give checkpoints=[...] and/or expert=true / zero=true")
     return rows
 
 
@@ -145,10 +157,13 @@ def run(cfg: DictConfig) -> dict[str, Path]:
     return paths
 
 
-@hydra.main(version_base=None, config_path="configs/evaluate", config_name="default")
-def main(cfg: DictConfig) -> None:
-    run(cfg)
+def main(argv: Sequence[str]) -> dict[str, Path] | None:
+    cfg, print_only = compose_config(CONFIGS, "evaluate", argv, schema=EvaluateConfig)
+    if print_only:
+        print(OmegaConf.to_yaml(cfg))
+        return None
+    return run(cfg)
 
 
 if __name__ == "__main__":
-    main()
+    run_recipe(main)

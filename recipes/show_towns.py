@@ -1,21 +1,28 @@
 """Render what each town looks like to the policy: the expert drives, BEV frames are saved.
 
     python recipes/show_towns.py out_dir=docs/images
+    python recipes/show_towns.py --help          # every key, its default and meaning
 
 Writes ``<out_dir>/bev_<town>.png`` (five frames of one route, 4× nearest upscaling) and
 ``<out_dir>/bev_confounded.png`` (the confounded variant: the brake light behind the ego).
+Keys and defaults: ``ShowTownsConfig`` in ``semi_torchrl/pipeline/config.py``.
 """
 
 from __future__ import annotations
 
-import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
+from omegaconf import OmegaConf
 
 from semi_torchrl import TOWNS
+from semi_torchrl._utils.config import compose_config, run_recipe
 from semi_torchrl.envs.driving_env import DrivingEnv
+from semi_torchrl.pipeline.config import ShowTownsConfig
+
+CONFIGS = Path(__file__).resolve().parent / "configs"
 
 
 def strip(town: str, *, seed: int = 0, frames: int = 5, every: int = 12, confounded: bool = False) -> np.ndarray:
@@ -35,11 +42,12 @@ def strip(town: str, *, seed: int = 0, frames: int = 5, every: int = 12, confoun
     return np.kron(row, np.ones((4, 4, 1), np.uint8))
 
 
-def main(argv: list[str]) -> None:
-    opts = dict(a.split("=", 1) for a in argv)
-    out = Path(opts.pop("out_dir", "docs/images"))
-    if opts:
-        raise SystemExit(f"unknown options {sorted(opts)}; allowed: out_dir")
+def main(argv: Sequence[str]) -> None:
+    cfg, print_only = compose_config(CONFIGS, "show_towns", argv, schema=ShowTownsConfig)
+    if print_only:
+        print(OmegaConf.to_yaml(cfg))
+        return
+    out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     for town in TOWNS:
         iio.imwrite(out / f"bev_{town}.png", strip(town))
@@ -49,4 +57,4 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_recipe(main)

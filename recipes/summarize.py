@@ -1,37 +1,47 @@
 """Print the summary of a demonstration dataset (frames, towns, collisions, action histograms).
 
-    python recipes/summarize.py data/roundabout_20k [--json] [--contact-sheet sheet.png [-n 16]]
+    python recipes/summarize.py dataset_dir=data/roundabout_20k
+    python recipes/summarize.py dataset_dir=data/roundabout_20k json=true
+    python recipes/summarize.py dataset_dir=data/roundabout_20k contact_sheet=sheet.png n=16
+    python recipes/summarize.py --help          # every key, its default and meaning
+
+Keys and defaults: ``SummarizeConfig`` in ``semi_torchrl/pipeline/config.py``; presets
+``configs/summarize/``.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from omegaconf import OmegaConf
 
 from semi_torchrl import data as ds
-from semi_torchrl.data.undersampling import BRAKE_THRESHOLD, STEER_THRESHOLD
+from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe
+from semi_torchrl.pipeline.config import SummarizeConfig
+from semi_torchrl.pipeline.training import require
+
+CONFIGS = Path(__file__).resolve().parent / "configs"
 
 
-def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("path", help="dataset directory (written by recipes/collect.py)")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    p.add_argument("--brake-threshold", type=float, default=BRAKE_THRESHOLD)
-    p.add_argument("--steer-threshold", type=float, default=STEER_THRESHOLD)
-    p.add_argument("--contact-sheet", metavar="PNG", help="also write a grid of random frames")
-    p.add_argument("-n", type=int, default=16, help="frames in the contact sheet")
-    args = p.parse_args(argv)
+def main(argv: Sequence[str]) -> dict | None:
+    cfg, print_only = compose_config(CONFIGS, "summarize", argv, schema=SummarizeConfig)
+    if print_only:
+        print(OmegaConf.to_yaml(cfg))
+        return None
+    require(cfg, "dataset_dir")
+    path = str(cfg.dataset_dir)
     try:
-        s = ds.summarize(args.path, brake_threshold=args.brake_threshold, steer_threshold=args.steer_threshold)
-        if args.contact_sheet:
-            ds.contact_sheet(args.path, args.contact_sheet, n=args.n)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
-    print(json.dumps(s, indent=1) if args.json else ds.format_summary(s))
+        s = ds.summarize(path, brake_threshold=float(cfg.brake_threshold),
+                         steer_threshold=float(cfg.steer_threshold))
+        if cfg.contact_sheet:
+            ds.contact_sheet(path, str(cfg.contact_sheet), n=int(cfg.n))
+    except ValueError as err:  # not a dataset, an empty one, ...
+        raise ConfigError(str(err)) from None
+    print(json.dumps(s, indent=1) if cfg.json else ds.format_summary(s))
     return s
 
 
 if __name__ == "__main__":
-    main()
+    run_recipe(main)

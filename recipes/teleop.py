@@ -2,40 +2,39 @@
 gamepad sessions. Same dataset format as ``recipes/collect.py``.
 
     python recipes/teleop.py town=roundabout out_dir=data/teleop frames=2000 seed=0
+    python recipes/teleop.py --help          # every key, its default and meaning
 
 Keys: ↑ throttle, ↓ brake, ←/→ steer, Backspace discard the episode, Esc quit.
-A joystick, if one is plugged in, is used instead (left stick).
+A joystick, if one is plugged in, is used instead (left stick). Config keys and defaults:
+``TeleopConfig`` in ``semi_torchrl/pipeline/config.py``; presets ``configs/teleop/``.
 """
 
 from __future__ import annotations
 
-import sys
+from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
+from omegaconf import OmegaConf
 
-ALLOWED = {"town": str, "out_dir": str, "frames": int, "seed": int, "scale": int, "bev_size": int}
+from semi_torchrl._utils.config import compose_config, run_recipe
+from semi_torchrl.pipeline.config import TeleopConfig
 
-
-def parse(argv: list[str]) -> dict:
-    opts = {"town": "roundabout", "out_dir": "data/teleop", "frames": 2000, "seed": 0, "scale": 8, "bev_size": 64}
-    for arg in argv:
-        key, sep, val = arg.partition("=")
-        if not sep or key not in ALLOWED:
-            raise SystemExit(f"bad argument {arg!r}; use key=value with key in {sorted(ALLOWED)}")
-        try:
-            opts[key] = ALLOWED[key](val)
-        except ValueError:
-            raise SystemExit(f"{key} must be a {ALLOWED[key].__name__}, got {val!r}") from None
-    return opts
+CONFIGS = Path(__file__).resolve().parent / "configs"
 
 
-def main(argv: list[str]) -> None:
+def main(argv: Sequence[str]) -> None:
+    cfg, print_only = compose_config(CONFIGS, "teleop", argv, schema=TeleopConfig)  # before pygame
+    if print_only:
+        print(OmegaConf.to_yaml(cfg))
+        return
+    o = OmegaConf.to_container(cfg, resolve=True)
+
     import pygame
 
     from semi_torchrl.data.teleop import record_teleop
     from semi_torchrl.envs.teleop import ManualController
 
-    o = parse(argv)
     pygame.init()
     pygame.joystick.init()
     if pygame.joystick.get_count():
@@ -60,4 +59,4 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_recipe(main)

@@ -18,9 +18,9 @@ from semi_torchrl.evaluation.rollout import (
     evaluate_policy,
     make_eval_env,
     policy_n_s,
-    record_video,
     zero_policy,
 )
+from semi_torchrl.evaluation.video import record_video
 from semi_torchrl.methods import METHODS, make_policy
 from semi_torchrl.modules.transforms import RandomDropoutTransform, SemanticMaskTransform, VQEncode
 from semi_torchrl.modules.vqvae import VQVAE

@@ -86,4 +86,7 @@ def test_teleop_recipe_rejects_bad_arguments():
     import sys
 
     r = subprocess.run([sys.executable, "recipes/teleop.py", "speed=3"], capture_output=True, text=True)
-    assert r.returncode != 0 and "bad argument" in r.stderr
+    assert r.returncode == 2, r.stderr
+    # one line naming the bad key and the allowed ones (no traceback), before pygame starts
+    assert r.stderr.strip().splitlines() == [
+        "error: speed: Key 'speed' not in 'TeleopConfig'; allowed: town, out_dir, frames, seed, scale, bev_size"]

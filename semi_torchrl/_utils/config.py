@@ -86,6 +86,8 @@ def _config_error(err: BaseException) -> str:
         kind = getattr(cause, "object_type", None)
         if "not in" in msg and hasattr(kind, "__dataclass_fields__"):
             msg += f"; allowed: {', '.join(kind.__dataclass_fields__)}"
+        elif "not in struct" in msg:  # a new key of an open dict such as env_options
+            msg += f"; to add a key to this dict, write +{cause.full_key}=..."
         return msg
     return f"config error: {str(err).splitlines()[0] if str(err) else type(err).__name__}"
 

@@ -105,9 +105,8 @@ class CollectSection:
     towns: list[str] = field(default_factory=lambda: ["roundabout"])  # training town(s)
     seed: int = 0  # collection seed (evaluation seeds are refused)
     num_workers: int = 2  # collector processes; the data do not depend on it
-    # DART std of the executed action (labels stay the expert's): recovery data. Measured:
-    # 16k frames, 3 routes/town, SEMI avg timesteps 42 (noise 0) -> 85 (noise 0.1).
-    noise: float = 0.1
+    # Measured (16k frames, 3 routes/town): SEMI avg timesteps 42 (noise 0) -> 85 (noise 0.1).
+    noise: float = 0.1  # DART std of the executed action (labels stay the expert's): recovery data
     env_options: dict[str, Any] = field(default_factory=dict)  # more make_env options
 
 

@@ -1,4 +1,5 @@
 # @package _global_
+# python recipes/summarize.py dataset_dir=DIR [json=true] [contact_sheet=PNG n=16]
 # Every key and its default: semi_torchrl/pipeline/config.py, or --help.
 defaults:
   - /schema/summarize@_global_
