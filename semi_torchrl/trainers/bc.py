@@ -1,21 +1,8 @@
-"""BC policy training (paper Eq. 2, Algorithm 1 second loop), with resumable checkpoints.
+"""BC policy training (paper Eq. 2, Algorithm 1 second loop): masked sequences, Adam, resumable.
 
-Checkpoints are `torch.save` of plain data only (state dicts, config dicts, RNG states,
-the loss history), so they load with `torch.load(weights_only=True)`. They are written
-atomically (temporary file + `os.replace`), so a crash never leaves a torn file.
-
-Resuming restores model, optimiser, step count and every RNG the loop draws from (batch
-sampling, masks, the global torch RNG), so an interrupted run ends with the same weights
-as an uninterrupted one with the same seed (on the same machine / thread count).
-
-A non-finite loss stops training *before* the optimiser step, with a message naming the
-step and the last good checkpoint, which is left untouched.
-
-Monitoring (`semi_torchrl.trainers.monitor`): a tqdm bar, a TorchRL logger (CSV by default,
-under `out_dir/logs/<name>/scalars/`) and, when a held-out source is given, a validation
-loss every `val_every` steps on a fixed subset of it. Validation draws from no RNG of the
-loop, so it never changes the weights; its values go into the history entry of their step
-(`val_loss`, ...) and the checkpoint keeps the best/last summary under `"val"`.
+Each batch is a set of sequences (``SequenceSampler``), masked by the method's transform (the
+method registry), scored by ``SEMIBCLoss``. What both loops guarantee (checkpoints, resume,
+NaN stop, monitoring) is in the package docstring of ``semi_torchrl.trainers``.
 """
 
 from __future__ import annotations
