@@ -98,10 +98,7 @@ def bench_collect(n: int, workers: int, bev_size: int) -> dict:
 
 
 def main(argv: Sequence[str]) -> None:
-    cfg, print_only = compose_config(CONFIGS, "bench_collect", argv, schema=BenchCollectConfig)
-    if print_only:
-        print(OmegaConf.to_yaml(cfg))
-        return
+    cfg = compose_config(CONFIGS, "bench_collect", argv, schema=BenchCollectConfig)
     args: BenchCollectConfig = OmegaConf.to_object(cfg)
     out = Path(args.out) if args.out else RESULTS
     torch.set_num_threads(1)

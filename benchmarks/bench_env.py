@@ -135,10 +135,7 @@ def bench_parallel(town: str, n: int, episode: int, workers: int, use_buffers: b
 
 
 def main(argv: Sequence[str]) -> None:
-    cfg, print_only = compose_config(CONFIGS, "bench_env", argv, schema=BenchEnvConfig)
-    if print_only:
-        print(OmegaConf.to_yaml(cfg))
-        return
+    cfg = compose_config(CONFIGS, "bench_env", argv, schema=BenchEnvConfig)
     args: BenchEnvConfig = OmegaConf.to_object(cfg)
     torch.set_num_threads(1)
     rows = []

@@ -100,10 +100,7 @@ def make_frames(n_frames: int, ep_len: int, path: str) -> TensorDictReplayBuffer
 
 
 def main(argv: Sequence[str]) -> None:
-    cfg, print_only = compose_config(CONFIGS, "bench_train", argv, schema=BenchTrainConfig)
-    if print_only:
-        print(OmegaConf.to_yaml(cfg))
-        return
+    cfg = compose_config(CONFIGS, "bench_train", argv, schema=BenchTrainConfig)
     args: BenchTrainConfig = OmegaConf.to_object(cfg)
     out = Path(args.out) if args.out else RESULTS
     if args.threads:

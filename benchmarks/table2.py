@@ -158,10 +158,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str]) -> dict | None:
-    cfg, print_only = compose_config(CONFIGS, "table2", argv, default="reduced", schema=Table2Config)
-    if print_only:
-        print(OmegaConf.to_yaml(cfg))
-        return None
+    cfg = compose_config(CONFIGS, "table2", argv, default="reduced", schema=Table2Config)
     return run(cfg)
 
 

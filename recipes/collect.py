@@ -64,10 +64,7 @@ def run(cfg: DictConfig) -> ds.DatasetInfo | None:
 
 
 def main(argv: Sequence[str]) -> ds.DatasetInfo | None:
-    cfg, print_only = compose_config(CONFIGS, "collect", argv, schema=CollectConfig)
-    if print_only:
-        print(OmegaConf.to_yaml(cfg))
-        return None
+    cfg = compose_config(CONFIGS, "collect", argv, schema=CollectConfig)
     return run(cfg)
 
 

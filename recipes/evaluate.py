@@ -158,10 +158,7 @@ def run(cfg: DictConfig) -> dict[str, Path]:
 
 
 def main(argv: Sequence[str]) -> dict[str, Path] | None:
-    cfg, print_only = compose_config(CONFIGS, "evaluate", argv, schema=EvaluateConfig)
-    if print_only:
-        print(OmegaConf.to_yaml(cfg))
-        return None
+    cfg = compose_config(CONFIGS, "evaluate", argv, schema=EvaluateConfig)
     return run(cfg)
 
 

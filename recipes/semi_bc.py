@@ -67,10 +67,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str]) -> dict | None:
-    cfg, print_only = compose_config(CONFIGS, "semi_bc", argv, schema=SemiBCConfig)
-    if print_only:
-        print(OmegaConf.to_yaml(cfg))
-        return None
+    cfg = compose_config(CONFIGS, "semi_bc", argv, schema=SemiBCConfig)
     return run(cfg)
 
 

@@ -15,7 +15,6 @@ from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
-from omegaconf import OmegaConf
 
 from semi_torchrl import TOWNS
 from semi_torchrl._utils.config import compose_config, run_recipe
@@ -43,10 +42,7 @@ def strip(town: str, *, seed: int = 0, frames: int = 5, every: int = 12, confoun
 
 
 def main(argv: Sequence[str]) -> None:
-    cfg, print_only = compose_config(CONFIGS, "show_towns", argv, schema=ShowTownsConfig)
-    if print_only:
-        print(OmegaConf.to_yaml(cfg))
-        return
+    cfg = compose_config(CONFIGS, "show_towns", argv, schema=ShowTownsConfig)
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     for town in TOWNS:

@@ -15,8 +15,6 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
-from omegaconf import OmegaConf
-
 from semi_torchrl import data as ds
 from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe
 from semi_torchrl.pipeline.config import SummarizeConfig
@@ -26,10 +24,7 @@ CONFIGS = Path(__file__).resolve().parent / "configs"
 
 
 def main(argv: Sequence[str]) -> dict | None:
-    cfg, print_only = compose_config(CONFIGS, "summarize", argv, schema=SummarizeConfig)
-    if print_only:
-        print(OmegaConf.to_yaml(cfg))
-        return None
+    cfg = compose_config(CONFIGS, "summarize", argv, schema=SummarizeConfig)
     require(cfg, "dataset_dir")
     path = str(cfg.dataset_dir)
     try:

@@ -24,10 +24,7 @@ CONFIGS = Path(__file__).resolve().parent / "configs"
 
 
 def main(argv: Sequence[str]) -> None:
-    cfg, print_only = compose_config(CONFIGS, "teleop", argv, schema=TeleopConfig)  # before pygame
-    if print_only:
-        print(OmegaConf.to_yaml(cfg))
-        return
+    cfg = compose_config(CONFIGS, "teleop", argv, schema=TeleopConfig)  # before pygame
     o = OmegaConf.to_container(cfg, resolve=True)
 
     import pygame

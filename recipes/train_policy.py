@@ -20,7 +20,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 
 from semi_torchrl._utils.config import compose_config, run_recipe, to_plain
 from semi_torchrl.pipeline.config import TrainPolicyConfig
@@ -30,10 +29,7 @@ CONFIGS = Path(__file__).resolve().parent / "configs"
 
 
 def main(argv: Sequence[str]) -> dict | None:
-    cfg, print_only = compose_config(CONFIGS, "train_policy", argv, schema=TrainPolicyConfig)
-    if print_only:
-        print(OmegaConf.to_yaml(cfg))
-        return
+    cfg = compose_config(CONFIGS, "train_policy", argv, schema=TrainPolicyConfig)
     require(cfg, "dataset_dir")
     torch.set_num_threads(int(cfg.threads))
     result = run_train_policy(

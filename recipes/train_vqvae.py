@@ -15,7 +15,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 
 from semi_torchrl._utils.config import compose_config, run_recipe
 from semi_torchrl.pipeline.config import TrainVQVAEConfig
@@ -25,10 +24,7 @@ CONFIGS = Path(__file__).resolve().parent / "configs"
 
 
 def main(argv: Sequence[str]) -> dict | None:
-    cfg, print_only = compose_config(CONFIGS, "train_vqvae", argv, schema=TrainVQVAEConfig)
-    if print_only:
-        print(OmegaConf.to_yaml(cfg))
-        return
+    cfg = compose_config(CONFIGS, "train_vqvae", argv, schema=TrainVQVAEConfig)
     require(cfg, "dataset_dir")
     torch.set_num_threads(int(cfg.threads))
     result = run_train_vqvae(cfg.dataset_dir, cfg.out_dir, vqvae_train_config(cfg.vqvae, int(cfg.seed)),

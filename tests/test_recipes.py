@@ -118,15 +118,15 @@ def test_presets_compose_table1():
     from semi_torchrl._utils.config import compose_config
     from semi_torchrl.pipeline.config import SemiBCConfig, TrainPolicyConfig
 
-    cfg, _ = compose_config(ROOT / "recipes" / "configs", "semi_bc", ["--config-name", "paper"],
+    cfg = compose_config(ROOT / "recipes" / "configs", "semi_bc", ["--config-name", "paper"],
                             schema=SemiBCConfig)
     p, v = cfg.policy.train, cfg.vqvae.model
     assert (p.lr, p.batch_size, p.num_masks, p.mask_prob, cfg.n_s) == (1e-7, 32, 4, 0.6, 4)
     assert (v.embedding_dim, v.num_codes) == (16, 128)
     assert (cfg.collect.frames, cfg.eval.num_routes, cfg.eval.max_steps) == (100_000, 10, 2500)
-    default, _ = compose_config(ROOT / "recipes" / "configs", "semi_bc", [], schema=SemiBCConfig)
+    default = compose_config(ROOT / "recipes" / "configs", "semi_bc", [], schema=SemiBCConfig)
     assert default.policy.train.lr == 1e-4 and default.method == "semi"
-    tp, _ = compose_config(ROOT / "recipes" / "configs", "train_policy", ["-cn", "paper"],
+    tp = compose_config(ROOT / "recipes" / "configs", "train_policy", ["-cn", "paper"],
                            schema=TrainPolicyConfig)
     assert tp.policy.train.lr == 1e-7 and tp.n_s == 4
 

@@ -95,8 +95,11 @@ def _config_error(err: BaseException) -> str:
 def compose_config(
     config_dir: str | Path, recipe: str, argv: Sequence[str], default: str = "default",
     schema: type | None = None,
-) -> tuple[DictConfig, bool]:
-    """``(config, print_only)`` from command-line arguments; ConfigError on any config error.
+) -> DictConfig:
+    """The composed config of the command line; ConfigError on any config error.
+
+    ``--help`` (usage, presets, every key) and ``--cfg`` (the composed config as YAML) print
+    and exit here, so every recipe handles them the same way.
 
     ``schema`` (a dataclass) is stored as ``schema/<recipe>`` in hydra's ConfigStore; the
     presets start from it (``defaults: [/schema/<recipe>@_global_, _self_]``), so it is the
@@ -139,7 +142,10 @@ def compose_config(
         print(f"keys (preset {name!r}{' with your overrides' if overrides else ''}):")
         print("\n".join(describe(cfg, schema)))
         raise SystemExit(0)
-    return cfg, print_only
+    if print_only:
+        print(OmegaConf.to_yaml(cfg))
+        raise SystemExit(0)
+    return cfg
 
 
 def config_diff(stored: Any, current: Any, *, ignore: Iterable[str] = (),
