@@ -9,7 +9,9 @@ screen" confounder), this script runs the main job's own stages
 2. for every method and seed, one main-job run directory ``<suite>/<method>_s<seed>/`` that
    reuses that dataset and VQ-VAE (``dataset_dir=``, ``vqvae_checkpoint=``) and runs
    ``policy`` → ``evaluate`` → ``report``;
-3. the expert (upper bound) and zero-action (floor) rows once per suite;
+3. the reference rows once per suite: expert (upper bound; its distances are the denominator
+   of route completion), zero action (floor) and stop (full brake: never crashes, never
+   arrives), every ``BASELINES`` entry;
 4. a report per suite and a combined ``benchmarks/results/table2_<preset>.md`` + ``.json`` with
    the command, the machine and the wall time of each stage.
 
@@ -46,7 +48,7 @@ from semi_torchrl._utils.stages import Stages  # noqa: E402
 from semi_torchrl.envs.towns import eval_towns  # noqa: E402
 from semi_torchrl.evaluation.metrics import aggregate_all  # noqa: E402
 from semi_torchrl.evaluation.report import load_results, report_markdown, write_report  # noqa: E402
-from semi_torchrl.evaluation.rollout import BASELINES, evaluate_policy  # noqa: E402
+from semi_torchrl.evaluation.rollout import BASELINES, evaluate_policy, reference_results  # noqa: E402
 from semi_torchrl.methods import METHODS, get_method  # noqa: E402
 from semi_torchrl.pipeline import stages as st  # noqa: E402
 from semi_torchrl.pipeline.config import Table2Config  # noqa: E402
@@ -96,7 +98,7 @@ def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]
                 "out_dir": str(root / f"{method}_s{seed}"), "method": method, "seed": int(seed),
                 "dataset_dir": shared["collect"]["dataset_dir"],
                 "vqvae_checkpoint": shared["vqvae"]["checkpoint"],
-                "eval": {"expert": False, "zero": False}, "report": {"video": False}})
+                "eval": dict.fromkeys(BASELINES, False), "report": {"video": False}})
             print(f"[table2] {suite}: {method} seed {seed}", flush=True)
             res = _run(run, ("collect", "vqvae", "encode", "policy", "evaluate", "report"),
                        timings, f"{suite}/{method}")
@@ -109,16 +111,20 @@ def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]
                                    max_steps=job.eval.max_steps, seeds=(0,), env_options=env_options,
                                    jsonl_path=jsonl)
         timings[f"{suite}/eval/{name}"] = time.perf_counter() - t0
-    write_report(results, root / "report", title=f"Table 2 ({suite} suite)")
+    write_report(results, root / "report", title=f"Table 2 ({suite} suite)",
+                 reference=reference_results(results))
     return results
 
 
 def _compact(results: list) -> dict:
-    """{method: {town|Total: {metric: value}}} survival-weighted, as in the paper."""
+    """{method: {town|Total: {metric: value}}}: the paper's four survival-weighted as in the
+    paper, driving score / route completion / distance plain means (completion against the
+    suite's expert rows), infraction totals."""
     out = {}
-    for method, towns in aggregate_all(results).items():
+    for method, towns in aggregate_all(results, reference=reference_results(results)).items():
         out[method] = {t: {k: (None if v != v else v) for k, v in agg.weighted.items()} | {
-            "n_tests": agg.n_tests, "n_failed": agg.n_failed} for t, agg in towns.items()}
+            "infractions": agg.infractions, "n_tests": agg.n_tests, "n_failed": agg.n_failed}
+            for t, agg in towns.items()}
     return out
 
 
@@ -149,7 +155,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
           f"{j.vqvae.train.steps} steps, BC {j.policy.train.steps} steps; full config in "
           f"`{stem}.json`", ""]
     for suite, results in reports.items():
-        md += [report_markdown(results, title=f"{suite} suite"), ""]
+        md += [report_markdown(results, title=f"{suite} suite",
+                               reference=reference_results(results)), ""]
     md += ["## Stage wall times (s)", "", "| stage | s |", "|---|---|"]
     md += [f"| {k} | {v:.0f} |" for k, v in meta["stage_seconds"].items()]
     atomic_write(res_dir / f"{stem}.md", "\n".join(md) + "\n")

@@ -1,14 +1,16 @@
-"""Evaluate policy checkpoints (plus expert / zero-action rows) on the town suite → Table 2.
+"""Evaluate policy checkpoints (plus the expert / zero / stop reference rows) → Table 2.
 
     python recipes/evaluate.py checkpoints=[runs/semi/policy_semi.pt,runs/cnn/policy_cnn.pt] \
         vqvae=runs/vqvae/vqvae.pt towns=[roundabout,highway] num_routes=10 expert=true \
-        zero=true out_dir=runs/eval
-    python recipes/evaluate.py expert=true zero=true towns=[roundabout] out_dir=runs/eval_rows
+        zero=true stop=true out_dir=runs/eval
+    python recipes/evaluate.py expert=true zero=true stop=true towns=[roundabout] out_dir=runs/eval_rows
     python recipes/evaluate.py --help          # every key, its default and meaning
 
 Writes into ``out_dir``: ``routes.jsonl`` (one line per finished route; a re-run resumes),
 ``report.md`` / ``results.json`` / ``<metric>.png`` (``write_report``) and
 ``videos/<label>_<town>.gif`` (route 0 of the first checkpoint, or of the first row).
+Route completion and the driving score need the expert's distances on the same routes:
+without ``expert=true`` the report leaves them out and says so.
 Each policy checkpoint carries its method, policy config and training seed; the VQ-VAE is a
 separate checkpoint (``train_vqvae``'s ``vqvae.pt``), passed as ``vqvae=``. Checkpoints of
 one method with different training seeds pool into one row (the seed dimension of the CIs).
@@ -30,7 +32,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns
 from semi_torchrl.evaluation.report import write_report
-from semi_torchrl.evaluation.rollout import evaluate_policy
+from semi_torchrl.evaluation.rollout import BASELINES, evaluate_policy, reference_results
 from semi_torchrl.evaluation.video import record_video
 from semi_torchrl.methods import get_method
 from semi_torchrl.pipeline.config import EvaluateConfig
@@ -74,6 +76,8 @@ def load_rows(cfg: DictConfig) -> list[Row]:
     vq_paths = _as_list(cfg.vqvae)
     if labels and len(labels) != len(ckpts):
         raise ConfigError(f"labels has {len(labels)} entries for {len(ckpts)} checkpoints")
+    if taken := sorted(set(map(str, labels)) & set(BASELINES)):
+        raise ConfigError(f"labels {taken} are reference rows' names: choose other labels")
     if len(vq_paths) > 1 and len(vq_paths) != len(ckpts):
         raise ConfigError(f"vqvae lists {len(vq_paths)} paths for {len(ckpts)} checkpoints")
     cache: dict[str, Any] = {}
@@ -100,12 +104,10 @@ def load_rows(cfg: DictConfig) -> list[Row]:
             raise ConfigError(f"{path} and {seen[r.label, r.seed]} are both {r.label!r} with training "
                              f"seed {r.seed}: give them different labels=[...]")
         seen[r.label, r.seed] = path
-    if cfg.expert:
-        rows.append(Row("expert", "expert", None, None, 0, cfg.bev_size))
-    if cfg.zero:
-        rows.append(Row("zero", "zero", None, None, 0, cfg.bev_size))
+    rows += [Row(name, name, None, None, 0, cfg.bev_size) for name in BASELINES if cfg[name]]
     if not rows:
-        raise ConfigError("nothing to evaluate: give checkpoints=[...] and/or expert=true / zero=true")
+        flags = " / ".join(f"{name}=true" for name in BASELINES)
+        raise ConfigError(f"nothing to evaluate: give checkpoints=[...] and/or {flags}")
     return rows
 
 
@@ -140,7 +142,8 @@ def run(cfg: DictConfig) -> dict[str, Path]:
         f"num_routes: {cfg.num_routes}; max_steps: {cfg.max_steps or 'town default'}; "
         f"confounded: {cfg.confounded}; density: {cfg.density}; failed routes: {len(failed)}"
     )
-    paths = write_report(results, out, title=str(cfg.title), notes=notes)
+    paths = write_report(results, out, title=str(cfg.title), notes=notes,
+                         reference=reference_results(results))
     if cfg.video:
         row = rows[0]
         vmax = cfg.video_max_steps if cfg.video_max_steps is not None else cfg.max_steps

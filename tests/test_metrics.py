@@ -27,7 +27,7 @@ ARRAYS = {
     "route_heading_error": [0.0, math.pi / 3, 0.0, math.pi, 0.0, 0.0],
     "route_lateral_offset": [0.0, 0.0, 1.0, 0.0, 5.0, 5.0],
     "done": [0, 0, 0, 1, 0, 0],
-    "route_progress": [0.1, 0.2, 0.3, 0.4, 0.0, 0.0],
+    "route_distance": [1.0, 2.0, 3.0, 4.0, 0.0, 0.0],
 }
 
 
@@ -48,7 +48,9 @@ def _check_hand_values(r):
     # s = [1, cos(60°)=0.5, 1·(1-1/2)=0.5, max(0,cos 180°)=0] -> mean 0.5
     assert r.similarity == pytest.approx(50.0, abs=1e-4)
     assert r.avg_speed_kmh == pytest.approx(15.0 * 3.6)  # mean(10,10,20,20) m/s
-    assert r.completion == pytest.approx(40.0)
+    assert r.distance_m == pytest.approx(4.0)  # route_distance at the done frame
+    assert r.route_completion is None and r.driving_score is None  # needs a reference
+    assert r.vehicle_collision is None and r.min_speed is None  # keys absent from this env
     assert not r.failed
 
 
@@ -60,12 +62,13 @@ def test_route_metrics_from_arrays_and_rollout_agree():
     assert a.key == ("Town1", 2, 7, "SEMI")
 
 
-def test_route_without_collision_or_progress():
-    arr = {k: v for k, v in ARRAYS.items() if k not in ("done", "route_progress")}
+def test_route_without_collision_or_distance():
+    arr = {k: v for k, v in ARRAYS.items() if k not in ("done", "route_distance")}
     arr["collision"] = [0] * 6
+    arr["route_progress"] = [0.5] * 6  # the old env's key is ignored
     r = route_metrics(arr, town="T", route=0, method="m")
     assert (r.frames, r.timesteps, r.collision_frames, r.collided) == (6, 6, 0, False)
-    assert r.collision_rate == 0.0 and r.completion is None
+    assert r.collision_rate == 0.0 and r.distance_m is None
 
 
 def test_frame_similarity_tolerance_and_bounds():
@@ -100,15 +103,15 @@ def test_route_metrics_empty_and_wrong_shape():
         route_metrics(ARRAYS, town="T", route=0, method="m", lateral_tolerance_m=0.0)
 
 
-def _rr(town, route, ts, col, sim, spd, seed=0, method="SEMI", completion=None):
+def _rr(town, route, ts, col, sim, spd, seed=0, method="SEMI", distance=None):
     return RouteResult(town=town, route=route, seed=seed, method=method, frames=ts + 1,
                        collision_frames=int(col > 0), collided=col > 0, timesteps=ts,
                        similarity=sim, avg_speed_kmh=spd, collision_rate=col,
-                       completion=completion)
+                       distance_m=distance)
 
 
-A = [_rr("TownA", 0, 100, 2.0, 80.0, 20.0, completion=50.0),
-     _rr("TownA", 1, 300, 0.0, 90.0, 30.0, completion=100.0)]
+A = [_rr("TownA", 0, 100, 2.0, 80.0, 20.0, distance=50.0),
+     _rr("TownA", 1, 300, 0.0, 90.0, 30.0, distance=100.0)]
 B = [_rr("TownB", 0, 600, 1.0, 60.0, 10.0)]
 
 
@@ -119,7 +122,7 @@ def test_town_survival_weighting():
     assert a.weighted["similarity"] == pytest.approx(0.25 * 80 + 0.75 * 90)
     assert a.weighted["avg_speed_kmh"] == pytest.approx(0.25 * 20 + 0.75 * 30)
     assert a.weighted["timesteps"] == pytest.approx(200.0)  # plain mean
-    assert a.weighted["completion"] == pytest.approx(75.0)
+    assert a.weighted["distance_m"] == pytest.approx(75.0) == a.distance_m  # plain mean
     assert (a.scope, a.n_tests, a.n_failed, a.surviving_frames) == ("TownA", 2, 0, 400)
     assert a.plain["similarity"].mean == pytest.approx(85.0)
 
@@ -132,8 +135,8 @@ def test_total_weights_towns_by_surviving_frames():
     assert t.weighted["avg_speed_kmh"] == pytest.approx(0.4 * 27.5 + 0.6 * 10.0)
     assert t.weighted["timesteps"] == pytest.approx(1000 / 3)
     assert t.scope == "Total" and t.surviving_frames == 1000
-    # completion only where present
-    assert t.plain["completion"].n == 2 and t.weighted["completion"] == pytest.approx(75.0)
+    # distance only where present
+    assert t.plain["distance_m"].n == 2 and t.weighted["distance_m"] == pytest.approx(75.0)
     allagg = aggregate_all(A + B)
     assert set(allagg["SEMI"]) == {"TownA", "TownB", "Total"}
     assert allagg["SEMI"]["Total"].weighted == t.weighted

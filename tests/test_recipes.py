@@ -156,11 +156,12 @@ def test_smoke_main_job_end_to_end(smoke):
     assert f"Report: {rep / 'report.md'}" in r.stdout
     data = json.loads((rep / "results.json").read_text())
     towns = set(eval_towns())
-    assert set(data["aggregates"]) == {"semi", "expert", "zero"}
+    assert set(data["aggregates"]) == {"semi", "expert", "zero", "stop"}
     for method, per_town in data["aggregates"].items():
         assert set(per_town) == towns | {"Total"}, method
+        assert {"driving_score", "route_completion", "distance_m"} <= set(per_town["Total"])
     assert {(x["method"], x["town"]) for x in data["routes"]} == {
-        (m, t) for m in ("semi", "expert", "zero") for t in towns}
+        (m, t) for m in ("semi", "expert", "zero", "stop") for t in towns}
     assert "Average Timesteps" in (rep / "report.md").read_text()
     for town in towns:
         gif = rep / f"semi_{town}.gif"
@@ -191,7 +192,8 @@ def test_smoke_run_matches_the_golden_summary(smoke):
         assert got[part]["params"] == pytest.approx(want[part]["params"], rel=1e-6), part
     assert got["vqvae"]["last_recon_loss"] == pytest.approx(want["vqvae"]["last_recon_loss"], rel=1e-6)
     assert got["policy"]["last_loss"] == pytest.approx(want["policy"]["last_loss"], rel=1e-6)
-    assert got["routes"] == want["routes"]
+    recorded = {r[0] for r in want["routes"]}  # the stop row (issue #9) came after the golden run
+    assert [r for r in got["routes"] if r[0] in recorded] == want["routes"]
 
 
 @pytest.mark.slow

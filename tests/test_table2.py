@@ -23,7 +23,9 @@ def test_table2_smoke_shares_stages_and_resumes(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     suite = tmp_path / "w" / "smoke" / "clean"
     summary = json.loads((tmp_path / "res" / "table2_smoke.json").read_text())
-    assert set(summary["suites"]["clean"]) == {"cnn", "semi", "expert", "zero"}
+    assert set(summary["suites"]["clean"]) == {"cnn", "semi", "expert", "zero", "stop"}
+    assert {"driving_score", "route_completion", "distance_m", "infractions"} <= set(
+        summary["suites"]["clean"]["semi"]["Total"])
     semi_stages = [json.loads(x) for x in (suite / "semi_s0" / "stages.jsonl").read_text().splitlines()]
     assert [e["stage"] for e in semi_stages if e["status"] == "done"] == [
         "collect", "vqvae", "encode", "policy", "evaluate", "report"]

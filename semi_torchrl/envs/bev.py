@@ -134,6 +134,11 @@ def rasterise_route(template: WorldGrid, route_lanes: Sequence[AbstractLane]) ->
     return grid
 
 
+def static_resolution(meters_per_pixel: float) -> float:
+    """World-grid resolution for a BEV at ``meters_per_pixel``: finer, so markings survive the lookup."""
+    return min(0.5, float(meters_per_pixel) / 1.5)
+
+
 @dataclass
 class VehicleBox:
     """Pose and size of a vehicle, in world coordinates (m, rad)."""
@@ -162,6 +167,7 @@ class BEVRasteriser:
         size: int = 64,
         meters_per_pixel: float = 0.75,
         ego_row_fraction: float = 0.75,
+        static: WorldGrid | None = None,
     ) -> None:
         if not isinstance(size, int | np.integer) or not 16 <= size <= 512:
             raise ValueError(f"bev size must be an int in [16, 512], got {size!r}")
@@ -172,7 +178,10 @@ class BEVRasteriser:
         self.size, self.mpp = int(size), float(meters_per_pixel)
         self.ego_row = ego_row_fraction * size
         # World grid a bit finer than the image so markings survive the lookup.
-        self.static = rasterise_map(lanes, resolution=min(0.5, self.mpp / 1.5))
+        res = static_resolution(self.mpp)
+        if static is not None and abs(static.resolution - res) > 1e-9:
+            raise ValueError(f"static grid at {static.resolution} m/cell, expected {res} for {self.mpp} m/px")
+        self.static = static if static is not None else rasterise_map(lanes, resolution=res)
         self.route: WorldGrid | None = None
         rows = np.arange(size) + 0.5
         cols = np.arange(size) + 0.5
@@ -182,8 +191,26 @@ class BEVRasteriser:
         self.view_radius = float(np.hypot(self.forward, self.right).max()) + 6.0
 
     def set_route(self, route_lanes: Sequence[AbstractLane]) -> None:
-        """Rasterise the planned route (call on reset and whenever the route changes)."""
-        self.route = rasterise_route(self.static, route_lanes)
+        """Rasterise the planned route (call on reset and whenever the route changes).
+
+        Only the lanes passed are drawn, so a caller with a long route passes the stretch
+        around the ego (a road visited again later must not show blue now).
+        """
+        if self.route is None:
+            self.route = rasterise_route(self.static, route_lanes)
+            self._route_box = self._box_of(route_lanes)
+            return
+        self.route.cells[self._route_box] = 0  # clear the previous stretch only
+        for lane in route_lanes:
+            self.route.paint(_lane_surface_points(lane, self.route.resolution / 2), ROUTE)
+        self._route_box = self._box_of(route_lanes)
+
+    def _box_of(self, route_lanes: Sequence[AbstractLane]) -> tuple[slice, slice]:
+        pts = np.concatenate([_lane_surface_points(lane, 2.0).reshape(-1, 2) for lane in route_lanes])
+        lo = np.floor((pts.min(0) - 4.0 - self.route.origin) / self.route.resolution).astype(int)
+        hi = np.ceil((pts.max(0) + 4.0 - self.route.origin) / self.route.resolution).astype(int)
+        lo = np.maximum(lo, 0)
+        return slice(lo[0], max(lo[0], hi[0])), slice(lo[1], max(lo[1], hi[1]))
 
     def world_points(self, x: float, y: float, heading: float) -> np.ndarray:
         """World position of every pixel centre for an ego pose, ``[H, W, 2]``."""

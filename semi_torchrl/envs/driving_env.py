@@ -1,14 +1,17 @@
-"""A gymnasium driving env over highway-env: continuous [throttle, brake, steer], a planned
-route, the semantic BEV, and the per-step signals the paper's metrics need.
+"""A gymnasium driving env on the town maps: continuous [throttle, brake, steer], a route of
+random destinations, the semantic BEV, and the per-step signals the metrics need.
 
-Why not call highway-env's ``step``/``reset``: with continuous actions several of its
-scenarios break (measured on highway-env 1.12.1): merge/roundabout/two-way raise in ``reset``
-because their ``_rewards`` assume discrete actions; the ego becomes a plain ``Vehicle`` with no
-route (the roundabout/intersection ``plan_route_to`` failure is swallowed silently); braking
-drives the ego backwards (``Vehicle.MIN_SPEED = -40``); merge/two-way never truncate; and
-intersection spends most of a step deep-copying the ego to predict its trajectory. So this
-module keeps highway-env's roads and traffic, and owns the ego, its route, the stepping loop,
-termination and observations.
+The world is highway-env's own parts (``RoadNetwork`` of blocks, ``RegulatedRoad``, IDM/MOBIL
+traffic and its collision checks, see ``envs/town_map.py`` and ``envs/traffic.py``); this module
+owns the ego, its route, the stepping loop, termination and observations. highway-env's
+``AbstractEnv`` is not used: its ``step``/``reward``/``info`` assume discrete actions and its
+scenarios build their own roads.
+
+A test (paper §5.1) runs until the frame cap (``max_steps``, 2500 by default) or a termination:
+a collision (with a vehicle, or leaving the road when ``offroad_is_collision``) or *agent
+blocked* (no progress along the route for ``blocked_after_s`` seconds while nothing is ahead,
+which ends a test in the CARLA Leaderboard). Routes never run out: the route is a chain of
+random destinations, extended as the ego advances.
 
 Action mapping (documented in the README): ``acceleration = throttle·ACCEL_MAX −
 brake·BRAKE_MAX`` (m/s²), ``steering angle = steer·STEER_MAX`` (rad, front wheel). Actions
@@ -18,52 +21,67 @@ outside ``[0,1]×[0,1]×[-1,1]`` are clipped and counted (``num_clipped_actions`
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Any
 
 import gymnasium as gym
-import highway_env  # noqa: F401  (registers the scenarios)
 import numpy as np
 from gymnasium import spaces
-from gymnasium.envs.registration import load_env_creator
 from highway_env.utils import wrap_to_pi
 from highway_env.vehicle.kinematics import Vehicle
 
 from semi_torchrl.envs.action import ACTION_HIGH, ACTION_LOW, action_to_controls
-from semi_torchrl.envs.bev import BEVRasteriser, VehicleBox
+from semi_torchrl.envs.bev import BEVRasteriser, VehicleBox, WorldGrid, rasterise_map, static_resolution
 from semi_torchrl.envs.expert import ExpertDriver
+from semi_torchrl.envs.town_map import TownMap, get_map
 from semi_torchrl.envs.towns import Town, check_seed, get_town
+from semi_torchrl.envs.traffic import LaneLocator, TownRoad, TrafficManager, _LocalLane
 
 BRAKE_LIGHT_THRESHOLD = 0.05  # previous brake above this lights the confounder
 MAX_SPEED = 40.0
 OFFROAD_MARGIN = 1.0  # m beyond the nearest lane's edge (the whole car has left the road)
+ROUTE_LOOKAHEAD = 250.0  # m of planned route kept ahead of the ego
+ROUTE_VIEW = (20.0, 90.0)  # m of route drawn behind/ahead of the ego in the BEV
+BLOCKED_SPEED, BLOCKED_CLEAR = 0.5, 15.0  # m/s "not moving"; m of free path that makes it "blocked"
+TRAFFIC_RADIUS = 40.0  # m, the surrounding traffic of the min-speed infraction
 
 
-class EgoVehicle(Vehicle):
-    """The controlled car: speed clamped to [0, MAX_SPEED] and a cheap trajectory prediction."""
+@lru_cache(maxsize=None)
+def _locator(map_name: str) -> LaneLocator:
+    return LaneLocator(get_map(map_name))
+
+
+@lru_cache(maxsize=8)
+def _static_grid(map_name: str, resolution: float) -> WorldGrid:
+    return rasterise_map(get_map(map_name).lanes, resolution)
+
+
+class EgoVehicle(_LocalLane, Vehicle):
+    """The controlled car: speed clamped to [0, MAX_SPEED], local lane search, a cheap prediction."""
 
     MIN_SPEED = 0.0
     MAX_SPEED = MAX_SPEED
+
+    def __init__(self, road, position, heading, speed, locator: LaneLocator) -> None:
+        self.locator = locator
+        super().__init__(road, position, heading, speed)
 
     def step(self, dt: float) -> None:
         super().step(dt)
         self.speed = float(np.clip(self.speed, 0.0, self.MAX_SPEED))
 
     def predict_trajectory_constant_speed(self, times: np.ndarray):
-        # Straight-line prediction: highway-env deep-copies the vehicle and integrates it, which
-        # dominated intersection steps; only conflict checks of other vehicles use it.
+        # Straight-line prediction (highway-env deep-copies and integrates the vehicle).
         times = np.asarray(times, float)
         pos = self.position[None] + self.speed * times[:, None] * self.direction[None]
         return list(pos), [self.heading] * len(times)
 
 
-def _scenario_class(env_id: str) -> type:
-    base = load_env_creator(gym.spec(env_id).entry_point)
-    # Neutralise the reward/info code that assumes discrete actions; rewards are not used here.
-    return type(
-        f"Continuous{base.__name__}",
-        (base,),
-        {"_info": lambda self, obs, action=None: {}, "_reward": lambda self, action: 0.0},
-    )
+class _Sim:
+    """The simulator state the expert and the env share: the road, its map and the clock."""
+
+    def __init__(self, tmap: TownMap, road: TownRoad) -> None:
+        self.tmap, self.road, self.time, self.steps = tmap, road, 0.0, 0
 
 
 class DrivingEnv(gym.Env):
@@ -76,7 +94,8 @@ class DrivingEnv(gym.Env):
         town: str,
         *,
         bev_size: int = 64,
-        meters_per_pixel: float = 0.75,
+        meters_per_pixel: float = 0.85,
+        ego_row_fraction: float = 0.78,
         policy_frequency: int = 5,
         simulation_frequency: int = 15,
         max_steps: int | None = None,
@@ -84,6 +103,7 @@ class DrivingEnv(gym.Env):
         confounded: bool = False,
         expert: bool = False,
         offroad_is_collision: bool = True,
+        blocked_after_s: float = 30.0,
         render_mode: str | None = None,
     ) -> None:
         self.town: Town = get_town(town)
@@ -101,51 +121,46 @@ class DrivingEnv(gym.Env):
             raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
         if not isinstance(density, int | float) or not 0.0 <= density <= 4.0:
             raise ValueError(f"density must be a number in [0, 4], got {density!r}")
-        if not self.town.density_keys and density > 1.0:
-            raise ValueError(
-                f"town {self.town.name!r} has hard-coded traffic: density can only thin it "
-                f"(0 ≤ density ≤ 1), got {density}"
-            )
+        if not isinstance(blocked_after_s, int | float) or blocked_after_s <= 0:
+            raise ValueError(f"blocked_after_s must be a positive number of seconds, got {blocked_after_s!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
         self.policy_frequency, self.simulation_frequency = policy_frequency, simulation_frequency
         self.max_steps, self.density = max_steps, float(density)
         self.confounded, self.offroad_is_collision = bool(confounded), bool(offroad_is_collision)
+        self.blocked_after_s = float(blocked_after_s)
         self.metadata = {**self.metadata, "render_fps": policy_frequency}
-
-        config: dict[str, Any] = {
-            "action": {"type": "ContinuousAction"},
-            "observation": {"type": "Kinematics"},
-            "simulation_frequency": simulation_frequency,
-            "policy_frequency": policy_frequency,
-            "duration": 1e9,  # episodes end here, not in highway-env
-            "offscreen_rendering": True,
-            **dict(self.town.config),
-        }
-        for key in self.town.density_keys:
-            val = config.get(key, _scenario_class(self.town.env_id).default_config()[key])
-            config[key] = type(val)(val * density) if key != "spawn_probability" else min(1.0, val * density)
-        self.sim = _scenario_class(self.town.env_id)(config=config)
-        lanes = [lane for f in self.sim.road.network.graph.values() for ls in f.values() for lane in ls]
-        self.bev = BEVRasteriser(lanes, size=bev_size, meters_per_pixel=meters_per_pixel)
-        self.expert = None
-        if expert:
-            self.expert = ExpertDriver(self)
+        self.tmap = get_map(self.town.map_name)
+        self.locator = _locator(self.town.map_name)
+        static = _static_grid(self.town.map_name, static_resolution(meters_per_pixel))
+        self.bev = BEVRasteriser(
+            self.tmap.lanes, size=bev_size, meters_per_pixel=meters_per_pixel,
+            ego_row_fraction=ego_row_fraction, static=static,
+        )
+        self.traffic_count = int(round(self.town.traffic * self.density))
+        self.sim: _Sim | None = None
+        self.expert = ExpertDriver(self) if expert else None
         self.num_clipped_actions = 0
         self._fresh_seed: int | None = None
         self.ego: EgoVehicle | None = None
         self.route: list[tuple[str, str, int]] = []
 
         H = W = self.bev.size
+        f1 = {"shape": (1,), "dtype": np.float32}
         obs = {
             "pixels": spaces.Box(0, 255, (3, H, W), np.uint8),
-            "speed": spaces.Box(0.0, MAX_SPEED, (1,), np.float32),
+            "speed": spaces.Box(0.0, MAX_SPEED, **f1),
             "collision": spaces.Box(0, 1, (1,), np.bool_),
+            "crashed": spaces.Box(0, 1, (1,), np.bool_),
+            "offroad": spaces.Box(0, 1, (1,), np.bool_),
+            "blocked": spaces.Box(0, 1, (1,), np.bool_),
             "action_clipped": spaces.Box(0, 1, (1,), np.bool_),
-            "route_heading_error": spaces.Box(-np.pi, np.pi, (1,), np.float32),
-            "route_lateral_offset": spaces.Box(-np.inf, np.inf, (1,), np.float32),
-            "route_progress": spaces.Box(0.0, 1.0, (1,), np.float32),
+            "route_heading_error": spaces.Box(-np.pi, np.pi, **f1),
+            "route_lateral_offset": spaces.Box(-np.inf, np.inf, **f1),
+            "route_distance": spaces.Box(0.0, np.inf, **f1),
+            "speed_limit": spaces.Box(0.0, MAX_SPEED, **f1),
+            "traffic_speed": spaces.Box(0.0, MAX_SPEED, **f1),
         }
         if self.expert is not None:
             obs["expert_action"] = spaces.Box(ACTION_LOW, ACTION_HIGH, (3,), np.float32)
@@ -153,59 +168,74 @@ class DrivingEnv(gym.Env):
         self.action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, (3,), np.float32)
 
     # ------------------------------------------------------------------ route
-    def _plan_route(self) -> list[tuple[str, str, int]]:
-        net = self.sim.road.network
-        start_lane = self.ego.lane_index
-        dest = self.town.destinations[int(self.np_random.integers(len(self.town.destinations)))]
-        if self.town.laps > 1 or dest == self.town.start:  # closed circuit
-            loop = [start_lane[:2]]
+    def _continue_lanes(self, prev: tuple[str, str, int] | None, roads, first_lane: int = 0):
+        """Pick, for each road of ``roads``, the lane continuing the previous one."""
+        g = self.tmap.network.graph
+        out = []
+        for a, b in roads:
+            if prev is None:
+                out.append((a, b, first_lane))
+            else:
+                lane = g[prev[0]][prev[1]][prev[2]]
+                end = lane.position(lane.length, 0)
+                n = len(g[a][b])
+                best = min(range(n), key=lambda i: float(np.linalg.norm(g[a][b][i].position(0, 0) - end)))
+                out.append((a, b, best))
+            prev = out[-1]
+        return out
+
+    def _extend_route(self) -> None:
+        """Append random destinations until ``ROUTE_LOOKAHEAD`` m of route lie ahead."""
+        rng = self.np_random
+        edges = self.tmap.road_edges
+        while self.route_length - self._distance_along() < ROUTE_LOOKAHEAD:
+            last = self.route[-1]
             while True:
-                nxt = next(iter(net.graph[loop[-1][1]]))
-                if (loop[-1][1], nxt) == loop[0]:
+                goal = edges[int(rng.integers(len(edges)))]
+                if goal != last[:2]:
                     break
-                loop.append((loop[-1][1], nxt))
-            roads = loop * self.town.laps
-        elif start_lane[1] == dest:
-            roads = [start_lane[:2]]
-        else:
-            path = net.shortest_path(start_lane[1], dest)
-            if not path:
-                raise RuntimeError(f"no path from {start_lane} to {dest!r} in {self.town.name}")
-            roads = [start_lane[:2]] + list(zip(path[:-1], path[1:], strict=True))
-        return self._assign_lanes(roads, start_lane[2])
+            path = self.tmap.shortest_path(last[1], goal[0])
+            roads = list(zip(path[:-1], path[1:], strict=True)) + [goal]
+            new = self._continue_lanes(last, roads)
+            self._append_lanes(new)
 
-    def _assign_lanes(self, roads, first_lane: int) -> list[tuple[str, str, int]]:
-        """Pick, for each road of the route, the lane continuing the previous one."""
-        net = self.sim.road.network
-        route = [(roads[0][0], roads[0][1], first_lane)]
-        for a, b in roads[1:]:
-            prev = net.get_lane(route[-1])
-            end = prev.position(prev.length, 0)
-            n = len(net.graph[a][b])
-            best = min(range(n), key=lambda i: np.linalg.norm(net.get_lane((a, b, i)).position(0, 0) - end))
-            route.append((a, b, best))
-        return route
+    def _append_lanes(self, new) -> None:
+        g = self.tmap.network.graph
+        for idx in new:
+            lane = g[idx[0]][idx[1]][idx[2]]
+            self.route.append(idx)
+            self.route_lanes.append(lane)
+            self.route_start_s.append(self.route_length)
+            self.route_length += float(lane.length)
 
-    def _set_route(self, route: list[tuple[str, str, int]]) -> None:
-        net = self.sim.road.network
-        self.route = route
-        self.route_lanes = [net.get_lane(i) for i in route]
-        lengths = np.array([lane.length for lane in self.route_lanes])
-        self.route_start_s = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
-        self.route_length = float(lengths.sum())
-        self.bev.set_route(self.route_lanes)
+    def _replan_from(self, k: int, lane_id: int) -> None:
+        """The ego moved to lane ``lane_id`` of route road ``k``: re-pick the lanes from there."""
+        roads = [r[:2] for r in self.route[k:]]
+        del self.route[k:], self.route_lanes[k:], self.route_start_s[k:]
+        self.route_length = self.route_start_s[-1] + self.route_lanes[-1].length if self.route else 0.0
+        self._append_lanes(self._continue_lanes(None, roads[:1], lane_id) + self._continue_lanes(
+            (roads[0][0], roads[0][1], lane_id), roads[1:]))
+        self._view_k = -1
+
+    def _draw_route(self) -> None:
+        """Rasterise the stretch of route around the ego (re-drawn when the ego reaches a new lane)."""
+        if self._view_k == self.route_k:
+            return
+        self._view_k = self.route_k
+        here = self.route_start_s[self.route_k]
+        lo, hi = here - ROUTE_VIEW[0], here + ROUTE_VIEW[1] + self.route_lanes[self.route_k].length
+        lanes = [ln for ln, s0 in zip(self.route_lanes, self.route_start_s, strict=True)
+                 if s0 + ln.length >= lo and s0 <= hi]
+        self.bev.set_route(lanes)
 
     def _update_route(self) -> None:
         """Advance along the route; follow the ego onto another lane of the same road."""
         ego_lane = self.ego.lane_index
         for k in range(self.route_k, min(self.route_k + 3, len(self.route))):
             if self.route[k][:2] == ego_lane[:2]:
-                if k > self.route_k:
-                    self.route_k = k
+                self.route_k = k
                 if self.route[k][2] != ego_lane[2]:
-                    roads = [r[:2] for r in self.route[k:]]
-                    new = self.route[:k] + self._assign_lanes(roads, ego_lane[2])
-                    self._set_route(new)
+                    self._replan_from(k, ego_lane[2])
                 break
         # Junction lanes need not touch: hand over to the next route lane as soon as it is the
         # closer one (lane distance counts both lateral offset and overshoot of the lane ends).
@@ -215,14 +245,30 @@ class DrivingEnv(gym.Env):
             and self.route_lanes[self.route_k + 1].distance(pos) < self.route_lanes[self.route_k].distance(pos)
         ):
             self.route_k += 1
+        self._extend_route()
+        self._draw_route()
+
+    def _distance_along(self) -> float:
+        lane = self.route_lanes[self.route_k]
+        s = float(np.clip(lane.local_coordinates(self.ego.position)[0], 0.0, lane.length))
+        return self.route_start_s[self.route_k] + s
 
     def route_signals(self) -> tuple[float, float, float]:
-        """(heading error rad, lateral offset m, progress) w.r.t. the current route lane."""
+        """(heading error rad, lateral offset m, distance along the route m) w.r.t. the current route lane."""
         lane = self.route_lanes[self.route_k]
         s, lat = lane.local_coordinates(self.ego.position)
         err = float(wrap_to_pi(self.ego.heading - lane.heading_at(float(np.clip(s, 0, lane.length)))))
-        prog = (self.route_start_s[self.route_k] + float(np.clip(s, 0, lane.length))) / self.route_length
-        return err, float(lat), float(np.clip(prog, 0.0, 1.0))
+        return err, float(lat), self._distance_along()
+
+    def speed_limit_ahead(self, horizon: float = 30.0) -> float:
+        """The lowest speed limit of the route within ``horizon`` m ahead (what a driver obeys)."""
+        here = self._distance_along()
+        lim = self.route_lanes[self.route_k].speed_limit
+        for k in range(self.route_k + 1, len(self.route)):
+            if self.route_start_s[k] > here + horizon:
+                break
+            lim = min(lim, self.route_lanes[k].speed_limit)
+        return float(lim)
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -234,28 +280,43 @@ class DrivingEnv(gym.Env):
             seed = self._fresh_seed
         self._fresh_seed = seed
         super().reset(seed=seed)
-        sim = self.sim
-        gym.Env.reset(sim, seed=int(self.np_random.integers(2**31)))
-        sim.time = sim.steps = 0
-        sim.done = False
-        sim._reset()
-        old = sim.vehicle
-        ego = EgoVehicle(sim.road, old.position.copy(), old.heading, old.speed)
-        sim.road.vehicles[sim.road.vehicles.index(old)] = ego
-        sim.controlled_vehicles = [ego]
+        rng = self.np_random
+        road = TownRoad(self.tmap.network, np.random.default_rng(int(rng.integers(2**31))), self.locator)
+        self.sim = _Sim(self.tmap, road)
+        k = int(rng.integers(len(self.tmap.spawn_index)))
+        a, b, i, s = self.tmap.spawn_index[k]
+        lane = self.tmap.network.graph[a][b][i]
+        ego = EgoVehicle(road, lane.position(s, 0.0), lane.heading_at(s), 0.0, self.locator)
+        ego.lane_index, ego.lane = (a, b, i), lane
+        road.vehicles.append(ego)
         self.ego = ego
-        if self.density < 1.0 and not self.town.density_keys:
-            others = [v for v in sim.road.vehicles if v is not ego]
-            keep = self.np_random.random(len(others)) < self.density
-            sim.road.vehicles = [ego] + [v for v, k in zip(others, keep, strict=True) if k]
-        self.route_k = 0
-        self._set_route(self._plan_route())
+        self.traffic = TrafficManager(self.tmap, road, self.traffic_count)
+        self.traffic.populate(ego, rng)
+        self.route, self.route_lanes, self.route_start_s, self.route_length = [], [], [], 0.0
+        self.route_k, self._view_k = 0, -1
+        self._append_lanes([(a, b, i)])
+        self._extend_route()
+        self._draw_route()
         self.steps = 0
         self.prev_brake = 0.0
         self.last_action = np.zeros(3, np.float32)
+        self._still_since, self._still_at = 0.0, 0.0
         if self.expert is not None:
             self.expert.reset()
-        return self._observe(collision=False, clipped=False), {"route": list(self.route)}
+        obs = self._observe(crashed=False, offroad=False, blocked=False, clipped=False)
+        return obs, {"route": list(self.route)}
+
+    def _path_free(self) -> bool:
+        """Nothing within ``BLOCKED_CLEAR`` m in front of the ego (so standing still is the ego's choice)."""
+        ego = self.ego
+        for v in self.sim.road.vehicles:
+            if v is ego:
+                continue
+            rel = v.position - ego.position
+            ahead = float(rel @ ego.direction)
+            if 0.0 < ahead < BLOCKED_CLEAR + ego.LENGTH and abs(float(rel @ np.array([-ego.direction[1], ego.direction[0]]))) < 4.0:
+                return False
+        return True
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float32).reshape(-1)
@@ -269,33 +330,28 @@ class DrivingEnv(gym.Env):
         accel, steering = action_to_controls(clipped_a)
         self.ego.action = {"acceleration": accel, "steering": steering}
         sim = self.sim
-        frames = self.simulation_frequency // self.policy_frequency
-        for _ in range(frames):
+        for _ in range(self.simulation_frequency // self.policy_frequency):
             sim.road.act()
             sim.road.step(1.0 / self.simulation_frequency)
             sim.steps += 1
         sim.time += 1.0 / self.policy_frequency
-        if hasattr(sim, "_spawn_vehicle"):  # intersection keeps traffic flowing
-            sim._clear_vehicles()
-            sim._spawn_vehicle(spawn_probability=sim.config["spawn_probability"])
+        self.traffic.maintain(self.ego, self.np_random)
         self.steps += 1
         self._fresh_seed = None
         self.prev_brake = float(clipped_a[1])
         self.last_action = clipped_a
         self._update_route()
-        offroad = self.offroad_is_collision and not self.ego.lane.on_lane(
-            self.ego.position, margin=OFFROAD_MARGIN
-        )
-        collision = bool(self.ego.crashed or offroad)
-        obs = self._observe(collision=collision, clipped=clipped)
-        progress = float(obs["route_progress"][0])
-        completed = progress >= 1.0 - 1e-6 or (
-            self.route_k == len(self.route) - 1
-            and self.route_lanes[-1].local_coordinates(self.ego.position)[0] >= self.route_lanes[-1].length - 1.0
-        )
-        terminated = collision
-        truncated = (self.steps >= self.max_steps or completed) and not terminated
-        info = {"crashed": bool(self.ego.crashed), "offroad": bool(offroad), "route_completed": bool(completed)}
+        offroad = self.offroad_is_collision and not self.ego.lane.on_lane(self.ego.position, margin=OFFROAD_MARGIN)
+        crashed = bool(self.ego.crashed)
+        dist = self._distance_along()
+        if dist - self._still_at > 1.0 or not self._path_free():
+            self._still_since, self._still_at = sim.time, dist
+        blocked = sim.time - self._still_since >= self.blocked_after_s
+        obs = self._observe(crashed=crashed, offroad=offroad, blocked=blocked, clipped=clipped)
+        terminated = bool(crashed or offroad or blocked)
+        truncated = self.steps >= self.max_steps and not terminated
+        info = {"crashed": crashed, "offroad": bool(offroad), "blocked": bool(blocked),
+                "traffic_crashes": self.traffic.traffic_crashes}
         return obs, 0.0, terminated, truncated, info
 
     def vehicle_boxes(self) -> tuple[VehicleBox, list[VehicleBox]]:
@@ -304,18 +360,29 @@ class DrivingEnv(gym.Env):
 
         return box(self.ego), [box(v) for v in self.sim.road.vehicles if v is not self.ego]
 
-    def _observe(self, *, collision: bool, clipped: bool) -> dict[str, np.ndarray]:
+    def _traffic_speed(self) -> float:
+        ego = self.ego
+        sp = [v.speed for v in self.sim.road.vehicles
+              if v is not ego and np.linalg.norm(v.position - ego.position) < TRAFFIC_RADIUS]
+        return float(np.mean(sp)) if sp else float(self.route_lanes[self.route_k].speed_limit)
+
+    def _observe(self, *, crashed: bool, offroad: bool, blocked: bool, clipped: bool) -> dict[str, Any]:
         ego_box, others = self.vehicle_boxes()
         brake_light = self.confounded and self.prev_brake > BRAKE_LIGHT_THRESHOLD
-        err, lat, prog = self.route_signals()
+        err, lat, dist = self.route_signals()
         obs = {
             "pixels": self.bev.render(ego_box, others, brake_light=brake_light),
             "speed": np.array([self.ego.speed], np.float32),
-            "collision": np.array([collision]),
+            "collision": np.array([bool(crashed or offroad)]),
+            "crashed": np.array([bool(crashed)]),
+            "offroad": np.array([bool(offroad)]),
+            "blocked": np.array([bool(blocked)]),
             "action_clipped": np.array([clipped]),
             "route_heading_error": np.array([err], np.float32),
             "route_lateral_offset": np.array([lat], np.float32),
-            "route_progress": np.array([prog], np.float32),
+            "route_distance": np.array([dist], np.float32),
+            "speed_limit": np.array([self.route_lanes[self.route_k].speed_limit], np.float32),
+            "traffic_speed": np.array([min(self._traffic_speed(), MAX_SPEED)], np.float32),
         }
         if self.expert is not None:
             obs["expert_action"] = self.expert.act().astype(np.float32)

@@ -11,7 +11,8 @@ reproducibly. The expert combines:
 * **yielding**: constant-velocity predictions of nearby vehicles against the ego's predicted
   path; a predicted conflict within the horizon becomes a virtual stopped leader before the
   conflict point (highway-env's ``RegulatedRoad`` never makes a plain-``Vehicle`` ego yield);
-* **MOBIL lane changes** on multi-lane roads (highway): incentive and safety criteria with the
+* **speed limits**: the cruise speed is the lowest limit of the route within 30 m ahead;
+* **MOBIL lane changes** on multi-lane roads: incentive and safety criteria with the
   IDM accelerations of the ego and of the new follower.
 
 It runs *inside* the env (``DrivingEnv(expert=True)`` writes ``"expert_action"`` every step),
@@ -38,7 +39,7 @@ A_MAX, B_COMFORT = 2.5, 4.0  # IDM: max acceleration, comfortable deceleration (
 TIME_HEADWAY, GAP_MIN, DELTA = 1.5, 4.0, 4.0
 A_LAT_MAX = 2.5  # m/s², curve speed limit
 HORIZON, DT_PRED = 3.0, 0.25  # conflict prediction horizon and step (s)
-CONFLICT_RADIUS = 4.0  # m between centres
+CONFLICT_RADIUS = 2.8  # m between centres (oncoming traffic passes 3 m aside on narrow roads)
 PATH_HALF_WIDTH = 2.2  # m, a vehicle closer than this to the path is "in the path"
 MOBIL_GAIN, MOBIL_SAFE_BRAKE, LANE_CHANGE_COOLDOWN = 0.4, 2.0, 2.0
 
@@ -58,7 +59,7 @@ class ExpertDriver:
 
     def __init__(self, env: DrivingEnv) -> None:
         self.env = env
-        self.cruise = env.town.cruise_speed
+        self.cruise = 10.0  # m/s, re-read from the route's speed limits on every command
 
     def reset(self) -> None:
         self.target_lane_id: int | None = None
@@ -201,8 +202,8 @@ class ExpertDriver:
         """The expert's ``[throttle, brake, steer]`` for the current state."""
         env, ego = self.env, self.env.ego
         others = [v for v in env.sim.road.vehicles if v is not ego]
-        if env.town.multi_lane:
-            self._mobil(others)
+        self.cruise = env.speed_limit_ahead()
+        self._mobil(others)
         path = self._path()
         steering = self._steer(path)
         v0 = self._curve_speed(path)

@@ -1,124 +1,69 @@
-"""The scenario suite: "towns" built on highway-env scenarios, with fixed seeded routes.
+"""The town suite: connected urban maps in one driving regime, with fixed seeded routes.
 
-The paper collects demonstrations in one CARLA town and evaluates on five (four unseen), ten
-pre-computed routes each. Here a town is a highway-env scenario plus the ego's route goals,
-traffic knobs and an episode cap; a *route* is a reset seed (the seed fixes the traffic and
-draws the destination). Evaluation seeds live in a reserved range that collection refuses, so
-no demonstration is ever recorded on an evaluation route.
+The paper collects demonstrations in one CARLA town (Town03, its richest) and evaluates on
+towns with other layouts but the same urban regime, ten pre-set routes each, until 2500 frames
+or a collision. Here a town is one of the maps of ``envs/maps.py`` (built from highway-env
+blocks by ``envs/town_map.py``) plus a traffic count; a *route* is a reset seed: the seed fixes
+the start, the chain of random destinations and the traffic. Evaluation seeds live in a
+reserved range that collection refuses, so no demonstration is ever recorded on an evaluation
+route.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any
+
+from semi_torchrl.envs import maps as _maps  # noqa: F401  (registers the map specs)
 
 EVAL_SEED_BASE = 1_000_000
 """Evaluation routes use seeds ``EVAL_SEED_BASE + i``; collection seeds must stay below it."""
 MAX_EVAL_ROUTES = 10_000
+PAPER_MAX_STEPS = 2500  # the paper's frame cap per test (§5.1)
 
 
 @dataclass(frozen=True)
 class Town:
-    """One scenario of the suite.
+    """One town of the suite.
 
     Attributes:
-        name: registry key.
-        env_id: the highway-env scenario it is built on.
+        name: registry key (also the map's name in ``envs/maps.py``).
         description: one line, what makes the town distinct.
         train: demonstrations are collected here.
-        eval: it is part of the evaluation suite.
-        start: the route's start node (the ego spawns on a lane leaving it).
-        destinations: route goal nodes; each episode draws one from its seed.
-        laps: how many times a closed circuit is driven (racetrack), else 1.
-        config: highway-env config overrides for this town.
-        density_keys: config keys scaled by the ``density`` option (None: traffic is hard-coded
-            by the scenario, so ``density < 1`` thins it by removing vehicles at reset).
-        max_steps: default episode cap in policy steps.
-        cruise_speed: the expert's desired speed on a straight, free road (m/s).
-        multi_lane: the expert may change lanes (MOBIL) here.
+        eval: it is part of the evaluation suite (the training town too, on its own routes).
+        traffic: vehicles kept around the ego at density 1.
+        max_steps: default episode cap in policy steps (the paper's 2500).
     """
 
     name: str
-    env_id: str
     description: str
     train: bool
     eval: bool
-    start: str
-    destinations: tuple[str, ...]
-    laps: int = 1
-    config: Mapping[str, Any] = field(default_factory=dict)
-    density_keys: tuple[str, ...] = ()
-    max_steps: int = 300
-    cruise_speed: float = 10.0
-    multi_lane: bool = False
+    traffic: int
+    max_steps: int = PAPER_MAX_STEPS
+
+    @property
+    def map_name(self) -> str:
+        return self.name
 
 
 TOWNS: Mapping[str, Town] = MappingProxyType(
     {
         t.name: t
         for t in (
-            Town(
-                name="roundabout",
-                env_id="roundabout-v0",
-                description="Two-lane roundabout with sine-curved access roads and entering/circulating "
-                "traffic; the training town (curves + junction traffic, like the paper's Town03).",
-                train=True,
-                eval=True,
-                start="ser",
-                destinations=("exr", "nxr", "wxr", "sxr"),
-            ),
-            Town(
-                name="highway",
-                env_id="highway-fast-v0",
-                description="Straight four-lane highway in dense, fast traffic (lane changes, cut-ins).",
-                train=False,
-                eval=True,
-                start="0",
-                destinations=("1",),
-                config={"lanes_count": 4, "vehicles_count": 40, "vehicles_density": 1.5},
-                density_keys=("vehicles_count", "vehicles_density"),
-                cruise_speed=25.0,
-                multi_lane=True,
-            ),
-            Town(
-                name="intersection",
-                env_id="intersection-v0",
-                description="Four-way unsignalised intersection with crossing traffic; the ego turns "
-                "left, right or goes straight and must yield to the priority road.",
-                train=False,
-                eval=True,
-                start="o0",
-                destinations=("o1", "o2", "o3"),
-                config={"initial_vehicle_count": 10, "spawn_probability": 0.6},
-                density_keys=("spawn_probability", "initial_vehicle_count"),
-                cruise_speed=9.0,
-            ),
-            Town(
-                name="racetrack",
-                env_id="racetrack-v0",
-                description="Narrow two-lane winding circuit with tight bends (one lap), a few slower vehicles.",
-                train=False,
-                eval=True,
-                start="a",
-                destinations=("a",),
-                laps=1,
-                config={"other_vehicles": 3},
-                max_steps=500,
-                density_keys=("other_vehicles",),
-            ),
-            Town(
-                name="two_way",
-                env_id="two-way-v0",
-                description="Two-way rural road: slower vehicles ahead and oncoming traffic in the "
-                "adjacent lane.",
-                train=False,
-                eval=True,
-                start="a",
-                destinations=("b",),
-                cruise_speed=20.0,
-            ),
+            Town("central", "The training town, with every block: bends, T and 4-way junctions, a "
+                 "2-lane roundabout, 1-2 lane roads, a merge/diverge taper, a narrow rural loop.",
+                 train=True, eval=True, traffic=12),
+            Town("village", "Small and simple: one loop of single-lane 30 km/h roads, two T junctions.",
+                 train=False, eval=True, traffic=8),
+            Town("roundabouts", "Three roundabouts (two with 2-lane rings) and two large junctions.",
+                 train=False, eval=True, traffic=10),
+            Town("grid", "A multi-lane grid (2-3 lanes per direction, 50 km/h) of cross and T junctions.",
+                 train=False, eval=True, traffic=14),
+            Town("rural", "Long narrow (3 m) wiggling roads with two T junctions and little traffic.",
+                 train=False, eval=True, traffic=3),
         )
     }
 )

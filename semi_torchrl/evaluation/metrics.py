@@ -18,7 +18,18 @@ run test once"; stopped by the env at 2500 frames or at a collision):
   or that is perpendicular (or reversed) scores 0.  ("alignment between vehicle and
   planned road"; the paper gives no formula.)
 * ``avg_speed_kmh`` = mean over the F frames of speed (m/s) × 3.6.
-* ``completion`` (%) = final ``route_progress`` × 100, ``None`` when the env has none.
+
+Ours, not the paper's (issue #9; definitions and the Leaderboard coefficients in
+:mod:`semi_torchrl.evaluation.driving_score`), ``None`` when the env lacks their keys:
+
+* ``distance_m``: final ``route_distance`` (m along the planned route).
+* infractions: ``vehicle_collision`` (count of collisions with vehicles), ``offroad`` (count
+  of road departures), ``blocked`` (the env's agent-blocked rule ended the route),
+  ``min_speed`` (mean speed < half the mean ``traffic_speed``).
+* ``route_completion`` (%) = min(100, 100 · distance_m / the expert's distance_m on the same
+  town, route, route seed and frame budget); needs the expert's results
+  (``aggregate_all(results, reference=expert_results)``), else ``None``.
+* ``driving_score`` = route_completion × 0.60^collisions × 0.65^offroad × 0.70^min_speed.
 
 Town (paper: "weight of routes: model's surviving frames in one route divided by
 surviving frames in [all] routes"): collision rate, similarity and average speed are
@@ -27,8 +38,8 @@ surviving frames in [all] routes"): collision rate, similarity and average speed
 uniform (``Aggregate.uniform_fallback``).  Caveat of the paper's scheme: a test that
 crashes on its first frame has weight 0, so its 100 % collision rate does not count;
 the plain mean ± CI table exists to show that side.
-Average timesteps and completion are the plain mean over tests, not survival-weighted:
-weighting timesteps by themselves (Σt²/Σt) does not reproduce the paper, while the
+Average timesteps and our metrics (over the tests that have them) are plain means over
+tests: weighting timesteps by themselves (Σt²/Σt) does not reproduce the paper, while the
 plain mean does (the Total of Table 2 is the plain mean of the town columns, e.g.
 OREO (1216+534+840+1318+1010)/5 = 983.6 → 984).
 
@@ -43,8 +54,8 @@ columns when towns have equal test counts, as in the paper).
 
 Plain statistics: ``mean_ci`` gives mean ± Student-t 95 % CI over tests (routes and
 seeds pooled); it and the t distribution live in :mod:`semi_torchrl.evaluation.stats`
-(hand-written, no scipy dependency) and are re-exported here.  With n = 1 the CI is undefined and reported as NaN; with n = 0 the mean
-is NaN too.
+(hand-written, no scipy dependency) and are re-exported here.  With n = 1 the CI is
+undefined and reported as NaN; with n = 0 the mean is NaN too.
 
 Failed tests (policy raised, produced NaN, ...) are recorded as ``RouteResult`` with
 ``failed=True`` and a ``reason``; they are excluded from every metric mean and weight
@@ -60,6 +71,13 @@ from typing import Any
 
 import numpy as np
 
+from semi_torchrl.evaluation.driving_score import (
+    DRIVING_KEYS,
+    INFRACTIONS,
+    infraction_fields,
+    score_routes,
+)
+
 # Re-exported: the CI statistics moved to stats.py, existing imports from here keep working.
 from semi_torchrl.evaluation.stats import (  # noqa: F401
     MetricSummary,
@@ -72,19 +90,22 @@ from semi_torchrl.evaluation.stats import (  # noqa: F401
 
 DEFAULT_LATERAL_TOLERANCE_M = 2.0
 KMH_PER_MS = 3.6
-# Metrics a RouteResult carries, in Table 2 order (completion is ours, not the paper's).
-METRICS = ("collision_rate", "similarity", "avg_speed_kmh", "timesteps", "completion")
+# The paper's four metrics, in Table 2 order.
+PAPER_METRICS = ("collision_rate", "similarity", "avg_speed_kmh", "timesteps")
+# Ours (issue #9): None where the env or the expert reference lacks what they need.
+DRIVING_METRICS = ("driving_score", "route_completion", "distance_m")
+METRICS = (*PAPER_METRICS, *DRIVING_METRICS)
 # Direction of "best" used for bolding; speed follows the paper, which bolds the highest.
-HIGHER_IS_BETTER = {
-    "collision_rate": False,
-    "similarity": True,
-    "avg_speed_kmh": True,
-    "timesteps": True,
-    "completion": True,
-}
+HIGHER_IS_BETTER = {m: m != "collision_rate" for m in METRICS}
 # Metrics the paper survival-weights; the others are plain means (see module docstring).
 WEIGHTED_METRICS = ("collision_rate", "similarity", "avg_speed_kmh")
 _FLOAT_FIELDS = ("similarity", "avg_speed_kmh", "collision_rate")
+_CASTS = {"route": int, "seed": int, "frames": int, "collision_frames": int, "timesteps": int,
+          "route_seed": int, "max_steps": int, "distance_m": float, "vehicle_collision": int,
+          "offroad": int, "blocked": bool, "min_speed": bool, "route_completion": float,
+          "driving_score": float}  # None stays None
+# Read and dropped from older result files: the final route_progress (gone from the env).
+_LEGACY_FIELDS = ("completion",)
 
 
 def check_metric(metric: str) -> str:
@@ -109,7 +130,15 @@ class RouteResult:
     similarity: float = math.nan
     avg_speed_kmh: float = math.nan
     collision_rate: float = math.nan
-    completion: float | None = None
+    route_seed: int | None = None  # the env reset seed of the route
+    max_steps: int | None = None  # the frame budget it ran under
+    distance_m: float | None = None
+    vehicle_collision: int | None = None
+    offroad: int | None = None
+    blocked: bool | None = None
+    min_speed: bool | None = None
+    route_completion: float | None = None  # set against a reference (score_routes)
+    driving_score: float | None = None  # likewise
     failed: bool = False
     reason: str = ""
 
@@ -129,27 +158,22 @@ class RouteResult:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe dict: NaN becomes None (strict JSON has no NaN)."""
-        d = asdict(self)
-        for k, v in d.items():
-            if isinstance(v, float) and not math.isfinite(v):
-                d[k] = None
-        return d
+        return {k: None if isinstance(v, float) and not math.isfinite(v) else v
+                for k, v in asdict(self).items()}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> RouteResult:
         names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
+        unknown = set(d) - names - set(_LEGACY_FIELDS)
         if unknown:
             raise ValueError(f"unknown RouteResult fields: {sorted(unknown)}")
-        kw = dict(d)
+        kw = {k: v for k, v in d.items() if k in names}
         for k in _FLOAT_FIELDS:
             if k in kw:
                 kw[k] = math.nan if kw[k] is None else float(kw[k])
-        for k in ("route", "seed", "frames", "collision_frames", "timesteps"):
-            if k in kw:
-                kw[k] = int(kw[k])
-        if kw.get("completion") is not None:
-            kw["completion"] = float(kw["completion"])
+        for k, kind in _CASTS.items():
+            if kw.get(k) is not None:
+                kw[k] = kind(kw[k])
         return cls(**kw)
 
 
@@ -206,23 +230,27 @@ def route_metrics(
     method: str,
     seed: int = 0,
     lateral_tolerance_m: float = DEFAULT_LATERAL_TOLERANCE_M,
+    route_seed: int | None = None,
+    max_steps: int | None = None,
 ) -> RouteResult:
     """Score one test from a TorchRL rollout (shape [T]) or a mapping of arrays.
 
     ``source`` is a TensorDict as returned by ``env.rollout`` (keys read under "next"),
     or a mapping with keys ``collision``, ``speed``, ``route_heading_error``,
-    ``route_lateral_offset`` and optionally ``done``, ``route_progress``.
-    Raises ValueError on empty, mismatched or non-finite input; the caller decides
-    whether to record that as ``RouteResult.failure``.
+    ``route_lateral_offset`` and optionally ``done`` and the ``DRIVING_KEYS``
+    (``route_distance``, ``crashed``, ``offroad``, ``blocked``, ``traffic_speed``; each
+    missing one leaves its fields None).  ``route_seed`` and ``max_steps`` (the frame
+    budget) are recorded for the expert-reference join.  Raises ValueError on empty,
+    mismatched or non-finite input; the caller decides whether to record that as
+    ``RouteResult.failure``.
     """
     arrs = {k: _read(source, k, True) for k in _KEYS}
     done = _read(source, "done", False)
-    progress = _read(source, "route_progress", False)
+    extra = {k: _read(source, k, False) for k in DRIVING_KEYS}
     lengths = {k: a.size for k, a in arrs.items()}
     if done is not None:
         lengths["done"] = done.size
-    if progress is not None:
-        lengths["route_progress"] = progress.size
+    lengths |= {k: a.size for k, a in extra.items() if a is not None}
     if len(set(lengths.values())) != 1:
         raise ValueError(f"mismatched rollout lengths: {lengths}")
     n = next(iter(lengths.values()))
@@ -239,19 +267,16 @@ def route_metrics(
             raise ValueError(f"non-finite {name} in rollout")
     collided = bool(coll.any())
     timesteps = int(np.argmax(coll)) if collided else n
-    completion = None
-    if progress is not None:
-        p = float(progress[n - 1])
-        if not math.isfinite(p):
-            raise ValueError("non-finite route_progress in rollout")
-        completion = p * 100.0
+    driving = infraction_fields({k: None if a is None else a[:n] for k, a in extra.items()}, speed)
     return RouteResult(
         town=str(town), route=int(route), seed=int(seed), method=str(method),
         frames=n, collision_frames=int(coll.sum()), collided=collided, timesteps=timesteps,
         similarity=float(frame_similarity(he, lo, lateral_tolerance_m).mean() * 100.0),
         avg_speed_kmh=float(speed.mean() * KMH_PER_MS),
         collision_rate=float(coll.sum() / n * 100.0),
-        completion=completion,
+        route_seed=None if route_seed is None else int(route_seed),
+        max_steps=None if max_steps is None else int(max_steps),
+        **driving,
     )
 
 
@@ -259,21 +284,19 @@ def route_metrics(
 
 
 def metric_values(results: Iterable[RouteResult], metric: str) -> list[float]:
-    """Values of ``metric`` over the non-failed tests (completion: where present)."""
+    """Values of ``metric`` over the non-failed tests (optional metrics: where present)."""
     check_metric(metric)
-    out = []
-    for r in results:
-        if r.failed:
-            continue
-        v = getattr(r, metric)
-        if v is not None:
-            out.append(float(v))
-    return out
+    return [float(getattr(r, metric)) for r in results
+            if not r.failed and getattr(r, metric) is not None]
 
 
 @dataclass
 class Aggregate:
-    """One cell column of Table 2: a method in a town (or "Total")."""
+    """One cell column of Table 2: a method in a town (or "Total").
+
+    ``driving_score``/``route_completion``/``distance_m``: plain means (NaN: no test has one);
+    ``infractions``: totals over finished tests (None: key absent); ``n_unreferenced``:
+    finished tests with a distance but no expert reference."""
 
     scope: str
     method: str
@@ -285,6 +308,11 @@ class Aggregate:
     plain: dict[str, MetricSummary]
     uniform_fallback: bool = False
     failures: list[dict[str, Any]] = field(default_factory=list)
+    driving_score: float = math.nan
+    route_completion: float = math.nan
+    distance_m: float = math.nan
+    infractions: dict[str, int | None] = field(default_factory=dict)
+    n_unreferenced: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -321,14 +349,18 @@ def _aggregate(results: Sequence[RouteResult], scope: str) -> Aggregate:
     for m in WEIGHTED_METRICS:
         weighted[m] = float(np.dot(w, [getattr(r, m) for r in ok])) if ok else math.nan
     plain = {m: mean_ci(metric_values(ok, m)) for m in METRICS}
-    weighted["timesteps"] = plain["timesteps"].mean
-    weighted["completion"] = plain["completion"].mean
+    weighted |= {m: plain[m].mean for m in METRICS if m not in WEIGHTED_METRICS}
+    counts = {k: [int(getattr(r, k)) for r in ok if getattr(r, k) is not None] for k in INFRACTIONS}
+    infractions = {k: sum(v) if v else None for k, v in counts.items()}
     return Aggregate(
         scope=scope, method=results[0].method, n_tests=len(results),
         n_failed=len(results) - len(ok), frames=sum(r.frames for r in ok),
         surviving_frames=int(total), weighted=weighted, plain=plain, uniform_fallback=uniform,
         failures=[{"town": r.town, "route": r.route, "seed": r.seed, "reason": r.reason}
                   for r in results if r.failed],
+        driving_score=plain["driving_score"].mean, route_completion=plain["route_completion"].mean,
+        distance_m=plain["distance_m"].mean, infractions=infractions,
+        n_unreferenced=sum(r.distance_m is not None and r.route_completion is None for r in ok),
     )
 
 
@@ -345,10 +377,16 @@ def aggregate_total(results: Sequence[RouteResult]) -> Aggregate:
     return _aggregate(results, "Total")
 
 
-def aggregate_all(results: Iterable[RouteResult]) -> dict[str, dict[str, Aggregate]]:
-    """``{method: {town: Aggregate, ..., "Total": Aggregate}}`` for every method present."""
+def aggregate_all(
+    results: Iterable[RouteResult], reference: Iterable[RouteResult] | None = None
+) -> dict[str, dict[str, Aggregate]]:
+    """``{method: {town: Aggregate, ..., "Total": Aggregate}}`` for every method present.
+
+    ``reference``: the expert's results on the same routes, the denominator of route
+    completion (``score_routes``); None leaves route completion and driving score empty.
+    """
     by: dict[str, dict[str, list[RouteResult]]] = {}
-    for r in results:
+    for r in score_routes(list(results), None if reference is None else list(reference)):
         if r.town == "Total":
             raise ValueError('"Total" is reserved for the all-town column; rename the town')
         by.setdefault(r.method, {}).setdefault(r.town, []).append(r)

@@ -25,9 +25,11 @@ from typing import Any
 import numpy as np
 
 from semi_torchrl._utils.io import atomic_write, atomic_write_with
+from semi_torchrl.evaluation.driving_score import INFRACTIONS, score_routes
 from semi_torchrl.evaluation.metrics import (
+    DRIVING_METRICS,
     HIGHER_IS_BETTER,
-    METRICS,
+    PAPER_METRICS,
     Aggregate,
     RouteResult,
     aggregate_all,
@@ -39,15 +41,15 @@ LABELS = {
     "similarity": "Similarity(%)",
     "avg_speed_kmh": "Average Speed(km/h)",
     "timesteps": "Average Timesteps",
-    "completion": "Route Completion(%)",
+    "driving_score": "Driving Score",
+    "route_completion": "Route Completion(%)",
+    "distance_m": "Distance(m)",
 }
-FORMATS = {
-    "collision_rate": "{:.2f}",
-    "similarity": "{:.1f}",
-    "avg_speed_kmh": "{:.1f}",
-    "timesteps": "{:.0f}",
-    "completion": "{:.1f}",
-}
+FORMATS = {"collision_rate": "{:.2f}", "similarity": "{:.1f}", "avg_speed_kmh": "{:.1f}",
+           "timesteps": "{:.0f}", "driving_score": "{:.1f}", "route_completion": "{:.1f}",
+           "distance_m": "{:.0f}"}
+INFRACTION_LABELS = {"vehicle_collision": "Vehicle collisions", "offroad": "Off-road",
+                     "blocked": "Blocked (routes)", "min_speed": "Min speed (routes)"}
 TOTAL = "Total"
 MISSING = "—"
 
@@ -201,11 +203,49 @@ def paper_table2_markdown() -> str:
     )
 
 
-def _layout(aggs: Mapping[str, Mapping[str, Aggregate]], results: Sequence[RouteResult]):
+def _layout(aggs: Mapping[str, Mapping[str, Aggregate]]):
+    """Columns (towns + Total) and metrics: the paper's four, then ours where any test has one."""
     towns = sorted({t for per in aggs.values() for t in per if t != TOTAL}, key=_natural_key)
-    metrics = [m for m in METRICS
-               if m != "completion" or any(r.completion is not None for r in results)]
-    return towns + [TOTAL], metrics
+    ours = [m for m in DRIVING_METRICS if any(a.plain[m].n for per in aggs.values() for a in per.values())]
+    return towns + [TOTAL], [*PAPER_METRICS, *ours]
+
+
+def _driving_section(aggs: Mapping[str, Mapping[str, Aggregate]], metrics: Sequence[str],
+                     referenced: bool) -> list[str]:
+    """Totals of the paper's four metrics next to ours, the infraction counts, and why a
+    column is missing (no expert reference, or an env without the keys)."""
+    out = ["## Driving score (CARLA Leaderboard style) and infractions", "",
+           "Driving score = route completion × 0.60 per vehicle collision × 0.65 per road "
+           "departure × 0.70 for min speed (mean speed below half the surrounding traffic's); "
+           "route completion = distance / the expert's distance on the same route and frame "
+           "budget, capped at 100 %. All towns pooled, plain means (paper's four: as Table 2's "
+           "Total); bold = best per column.", ""]
+    totals = {meth: per[TOTAL] for meth, per in aggs.items()}
+    if "distance_m" not in metrics:
+        out += ["> Distance, route completion, driving score and infractions: **not available**: "
+                "the environment emitted no `route_distance` (an env older than issue #9).", ""]
+    elif not referenced or "route_completion" not in metrics:
+        out += ["> Route completion and driving score: **not computed**: no expert results on "
+                "these routes (evaluate the `expert` row on the same routes and frame budget).", ""]
+    elif unref := sum(a.n_unreferenced for a in totals.values()):
+        out += [f"> {unref} finished test(s) have no expert reference (the expert failed or did "
+                "not run that route and frame budget): no completion or driving score for them.", ""]
+    bold = {m: best_methods({meth: a.weighted[m] for meth, a in totals.items()}, m) for m in metrics}
+    out += ["| Method | " + " | ".join(LABELS[m] for m in metrics) + " |",
+            "|" + "---|" * (len(metrics) + 1)]
+    for meth, a in totals.items():
+        cells = [_display(m, a.weighted[m]) for m in metrics]
+        cells = [f"**{c}**" if meth in bold[m] else c for m, c in zip(metrics, cells, strict=True)]
+        out.append(f"| {meth} | " + " | ".join(cells) + " |")
+    if "distance_m" in metrics:
+        out += ["", "| Method | Tests | " + " | ".join(INFRACTION_LABELS.values())
+                + " | No expert reference |", "|" + "---|" * (len(INFRACTIONS) + 3)]
+        for meth, a in totals.items():
+            counts = [MISSING if a.infractions.get(k) is None else str(a.infractions[k])
+                      for k in INFRACTIONS]
+            out.append(f"| {meth} | {a.n_tests - a.n_failed} | " + " | ".join(counts)
+                       + f" | {a.n_unreferenced} |")
+    return out + [""]
 
 
 def _cell(aggs, method, col, fn):
@@ -220,11 +260,14 @@ def _ci_text(metric: str, s: Any) -> str:
     return f"{FORMATS[metric].format(s.mean)} ± {hw}"
 
 
-def report_markdown(results: Sequence[RouteResult], *, title: str, notes: str = "") -> str:
-    """Whole Markdown report: survival-weighted table, mean ± CI table, failures, paper."""
+def report_markdown(results: Sequence[RouteResult], *, title: str, notes: str = "",
+                    reference: Sequence[RouteResult] | None = None) -> str:
+    """Whole Markdown report: survival-weighted table, driving score and infractions,
+    mean ± CI table, failures, paper.  ``reference``: the expert's results on the same
+    routes (route completion's denominator; None: no completion or driving score)."""
     results = list(results)
-    aggs = aggregate_all(results)
-    columns, metrics = _layout(aggs, results)
+    aggs = aggregate_all(results, reference=reference)
+    columns, metrics = _layout(aggs)
     methods = list(aggs)
     weighted = {m: {meth: [_cell(aggs, meth, c, lambda a, m=m: a.weighted[m]) for c in columns]
                     for meth in methods} for m in metrics}
@@ -238,10 +281,12 @@ def report_markdown(results: Sequence[RouteResult], *, title: str, notes: str = 
     out += [
         "## Table 2 (ours): survival-weighted, as paper §5.1", "",
         "Collision rate, similarity and speed: each test weighted by its surviving frames; "
-        "average timesteps and completion: plain mean over tests. Total pools all towns the "
-        "same way. Bold = best per column: lowest collision rate, highest otherwise "
-        "(highest speed is bolded as in the paper, though faster is not safer).", "",
+        "average timesteps and ours (driving score, route completion, distance): plain mean "
+        "over tests. Total pools all towns the same way. Bold = best per column: lowest "
+        "collision rate, highest otherwise (highest speed is bolded as in the paper, though "
+        "faster is not safer).", "",
         render_table(weighted, columns), "",
+        *_driving_section(aggs, metrics, reference is not None),
         "## Mean ± 95% CI over routes and seeds (Student-t; n/a when n = 1)", "",
         "| Metric | Method | " + " | ".join(columns) + " |", "|" + "---|" * (len(columns) + 2),
     ]
@@ -307,10 +352,15 @@ def write_report(
     *,
     title: str,
     notes: str = "",
+    reference: Sequence[RouteResult] | None = None,
 ) -> dict[str, Path]:
     """Write ``report.md``, ``results.json`` and ``<metric>.png`` into ``out_dir``.
 
-    ``results`` is a list of RouteResult or a path accepted by ``load_results``.
+    ``results`` is a list of RouteResult or a path accepted by ``load_results``;
+    ``reference`` the expert's results on the same routes (``rollout.reference_results``),
+    the denominator of route completion: without it, completion and driving score are null
+    and the report says so.  ``results.json``'s ``aggregates[method][town or "Total"]``
+    carries ``driving_score``, ``route_completion``, ``distance_m`` and ``infractions``.
     Returns ``{"markdown": ..., "json": ..., "plot_<metric>": ...}``.
     """
     if isinstance(results, (str, os.PathLike)):
@@ -319,18 +369,21 @@ def write_report(
     if not results:
         raise ValueError("write_report needs at least one route result")
     out = Path(out_dir)
-    aggs = aggregate_all(results)
-    columns, metrics = _layout(aggs, results)
+    reference = None if reference is None else list(reference)
+    aggs = aggregate_all(results, reference=reference)
+    columns, metrics = _layout(aggs)
     payload = {
         "title": title,
         "notes": notes,
         "definitions": "see semi_torchrl.evaluation.metrics module docstring",
         "columns": columns,
-        "routes": [r.to_dict() for r in results],
+        "reference": None if reference is None else {
+            "methods": sorted({r.method for r in reference}), "routes": len(reference)},
+        "routes": [r.to_dict() for r in score_routes(results, reference)],
         "aggregates": {meth: {c: a.to_dict() for c, a in per.items()} for meth, per in aggs.items()},
         "paper_table2": {"columns": list(PAPER_TABLE2_COLUMNS), "values": PAPER_TABLE2},
     }
-    md = report_markdown(results, title=title, notes=notes)
+    md = report_markdown(results, title=title, notes=notes, reference=reference)
     paths = {
         "markdown": atomic_write(out / "report.md", md),
         "json": atomic_write_with(out / "results.json", binary=False,

@@ -16,8 +16,11 @@ Why this shape:
   lose hours of finished ones. ``KeyboardInterrupt`` still stops it.
 * Each finished route is appended to a JSONL file at once (fsync); a re-run skips the
   routes already there (key: town, route, seed, method), so an interrupted evaluation resumes.
-* ``method="expert"`` (upper bound, privileged) and ``method="zero"`` (always ``[0, 0, 0]``,
-  the floor a trained policy must clearly beat) are rows like any other.
+* ``BASELINES``: ``expert`` (upper bound, privileged; its distances are the route-completion
+  reference, ``reference_results``), ``zero`` (always ``[0, 0, 0]``, the floor a trained
+  policy must clearly beat) and ``stop`` (always full brake ``[0, 1, 0]``: it never crashes
+  and survives every frame, so it shows what the paper's metrics reward and the driving score
+  does not) are rows like any other.
 """
 
 from __future__ import annotations
@@ -50,24 +53,33 @@ from semi_torchrl.modules.transforms import VQEncode
 from semi_torchrl.modules.vqvae import VQVAE
 
 __all__ = [
-    "Baseline",
-    "BASELINES",
-    "EVAL_METHODS",
-    "eval_transforms",
-    "make_eval_env",
-    "zero_policy",
-    "policy_n_s",
-    "evaluate_policy",
+    "Baseline", "BASELINES", "EVAL_METHODS", "eval_transforms", "make_eval_env", "zero_policy",
+    "stop_policy", "constant_policy", "reference_results", "policy_n_s", "evaluate_policy",
 ]
 
-class _Zero(nn.Module):
+
+class _Constant(nn.Module):
+    def __init__(self, action: Sequence[float]):
+        super().__init__()
+        self.register_buffer("action", torch.as_tensor(action, dtype=torch.float32).reshape(3))
+
     def forward(self, speed: torch.Tensor) -> torch.Tensor:
-        return torch.zeros(*speed.shape[:-1], 3, dtype=torch.float32, device=speed.device)
+        return self.action.to(speed.device).expand(*speed.shape[:-1], 3).clone()
+
+
+def constant_policy(action: Sequence[float]) -> TensorDictModule:
+    """Always the same ``[throttle, brake, steer]``, whatever it sees."""
+    return TensorDictModule(_Constant(action), in_keys=["speed"], out_keys=["action"])
 
 
 def zero_policy() -> TensorDictModule:
     """Always ``[throttle, brake, steer] = [0, 0, 0]`` (the ego coasts straight on)."""
-    return TensorDictModule(_Zero(), in_keys=["speed"], out_keys=["action"])
+    return constant_policy((0.0, 0.0, 0.0))
+
+
+def stop_policy() -> TensorDictModule:
+    """Always full brake ``[0, 1, 0]``: the ego stops and stays put."""
+    return constant_policy((0.0, 1.0, 0.0))
 
 
 @dataclass(frozen=True)
@@ -78,15 +90,24 @@ class Baseline:
     description: str
     make: Callable[[TransformedEnv], TensorDictModule]
     env_options: Mapping[str, Any] = field(default_factory=dict)
+    reference: bool = False  # its distance_m is every route's completion denominator
 
 
 BASELINES: Mapping[str, Baseline] = MappingProxyType({
     "expert": Baseline("expert", "the privileged scripted expert (upper bound)", make_expert,
-                       {"expert": True}),
+                       {"expert": True}, reference=True),
     "zero": Baseline("zero", "always [0, 0, 0]: the floor a policy must clearly beat",
                      lambda env: zero_policy()),
+    "stop": Baseline("stop", "always full brake [0, 1, 0]: never crashes, never arrives",
+                     lambda env: stop_policy()),
 })
 EVAL_METHODS = (*METHODS, *BASELINES)
+
+
+def reference_results(results: Sequence[RouteResult]) -> list[RouteResult] | None:
+    """The expert's rows among ``results`` (``reference=`` of the report); None if absent."""
+    ref = [r for r in results if r.method in BASELINES and BASELINES[r.method].reference]
+    return ref or None
 
 
 def _row(method: str) -> Method | Baseline:
@@ -99,13 +120,11 @@ def _row(method: str) -> Method | Baseline:
 
 
 def _reads_latent(method: str) -> bool:
-    r = _row(method)
-    return isinstance(r, Method) and r.needs_vqvae
+    return isinstance(r := _row(method), Method) and r.needs_vqvae
 
 
 def _is_sequence(method: str) -> bool:
-    r = _row(method)
-    return isinstance(r, Method) and r.needs_vqvae and r.sequence
+    return isinstance(r := _row(method), Method) and r.needs_vqvae and r.sequence
 
 
 def eval_transforms(method: str, vqvae: VQVAE | None = None, n_s: int = DEFAULT_N_S) -> list[Transform]:
@@ -239,7 +258,8 @@ def _run_route(
         try:
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
                 td = env.rollout(max_steps, actor, break_when_any_done=True)
-            return route_metrics(td, town=town, route=route, method=label, seed=seed)
+            return route_metrics(td, town=town, route=route, method=label, seed=seed,
+                                 route_seed=route_seed, max_steps=max_steps)
         except Exception as err:  # noqa: BLE001  (any policy bug is a failed route)
             return _failure(town, route, seed, label, err, _frames_done(env))
     finally:
@@ -265,8 +285,9 @@ def _run_parallel(
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
                 # Partial steps: a finished route stops stepping while the others go on.
                 td = env.rollout(max_steps, actor, break_when_any_done=False, break_when_all_done=True)
-            return [route_metrics(td[k], town=town, route=i, method=label, seed=seed)
-                    for k, (i, _) in enumerate(routes)]
+            return [route_metrics(td[k], town=town, route=i, method=label, seed=seed,
+                                  route_seed=rs, max_steps=max_steps)
+                    for k, (i, rs) in enumerate(routes)]
         except Exception:  # noqa: BLE001
             return None
     finally:
@@ -305,7 +326,7 @@ def evaluate_policy(
 
     Args:
         policy: a TensorDict policy (``make_policy``/``load_policy``), or a sequence of them,
-            one per entry of ``seeds`` (training seeds). Ignored for ``expert``/``zero``.
+            one per entry of ``seeds`` (training seeds). Ignored for the ``BASELINES``.
         method: one of ``EVAL_METHODS``; decides the env transforms.
         max_steps: episode cap (None: each town's own ``max_steps``).
         n_s: frames per sequence (None: the policy's own n_s, else 4).

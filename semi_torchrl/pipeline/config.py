@@ -132,8 +132,9 @@ class EvalSection:
     towns: list[str] | None = None  # null: every evaluation town
     num_routes: int = 10  # paper: 10 pre-computed routes per town
     max_steps: int | None = 300  # episode cap per route (null: each town's own cap)
-    expert: bool = True  # the privileged expert row (upper bound)
+    expert: bool = True  # the privileged expert row (upper bound; route completion's reference)
     zero: bool = True  # the zero-action row (the floor a policy must beat)
+    stop: bool = True  # the full-brake row (never crashes: what the paper's metrics reward)
     parallel: bool = False  # ParallelEnv per batch of routes (slower on 2 cores)
     num_workers: int = 2
     threads: int = 1  # torch threads while evaluating (the env is the bottleneck)
@@ -215,8 +216,9 @@ class EvaluateConfig:
     towns: list[str] | None = None  # null: every evaluation town
     num_routes: int = 10  # routes per town (paper: 10)
     max_steps: int | None = None  # episode cap; null: each town's own cap (paper: 2500)
-    expert: bool = False  # add the privileged expert row (upper bound)
+    expert: bool = False  # add the privileged expert row (upper bound; route completion's reference)
     zero: bool = False  # add the zero-action row (the floor a policy must beat)
+    stop: bool = False  # add the full-brake row (never crashes: what the paper's metrics reward)
     confounded: bool = False  # brake-light confounder in the BEV
     density: float = 1.0  # traffic density multiplier
     bev_size: int | None = None  # null: inferred from each policy

@@ -36,8 +36,9 @@ from omegaconf import DictConfig
 from semi_torchrl import data as ds
 from semi_torchrl._utils.config import ConfigError, to_plain
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, get_town
+from semi_torchrl.evaluation.driving_score import INFRACTIONS, score_routes
 from semi_torchrl.evaluation.report import load_results, write_report
-from semi_torchrl.evaluation.rollout import evaluate_policy
+from semi_torchrl.evaluation.rollout import BASELINES, evaluate_policy, reference_results
 from semi_torchrl.evaluation.video import record_video
 from semi_torchrl.methods import get_method
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
@@ -174,8 +175,10 @@ def train_policy(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, A
 
 
 def summarize(results: list) -> dict[str, dict[str, float]]:
-    """Per method: mean timesteps / completion / collision rate over its finished routes."""
+    """Per method: mean timesteps / driving score / completion / distance / collision rate over
+    its finished routes and its infraction totals (completion against the expert's rows)."""
     out: dict[str, dict[str, float]] = {}
+    results = score_routes(results, reference_results(results))
     for method in dict.fromkeys(r.method for r in results):
         ok = [r for r in results if r.method == method and not r.failed]
 
@@ -183,15 +186,18 @@ def summarize(results: list) -> dict[str, dict[str, float]]:
             xs = [x for x in xs if x is not None and math.isfinite(x)]
             return sum(xs) / len(xs) if xs else math.nan
 
+        counts = {k: [int(getattr(r, k)) for r in ok if getattr(r, k) is not None] for k in INFRACTIONS}
         out[method] = {
             "routes": len(ok),
             "failed": sum(r.method == method and r.failed for r in results),
             "timesteps": mean([r.timesteps for r in ok]),
-            "completion": mean([r.completion for r in ok]),
+            "driving_score": mean([r.driving_score for r in ok]),
+            "route_completion": mean([r.route_completion for r in ok]),
+            "distance_m": mean([r.distance_m for r in ok]),
             "collision_rate": mean([r.collision_rate for r in ok]),
             "collided_routes": sum(r.collided for r in ok),
             "avg_speed_kmh": mean([r.avg_speed_kmh for r in ok]),
-        }
+        } | {k: sum(v) if v else None for k, v in counts.items()}  # infraction totals
         out[method] = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
                        for k, v in out[method].items()}
     return out
@@ -202,13 +208,9 @@ def _fmt(x: float | None) -> str:
 
 
 def _rows(cfg: DictConfig, policy_ckpt: str) -> list[tuple[str, Any]]:
-    """The trained policy, then the expert (upper bound) and zero-action (floor) rows."""
+    """The trained policy, then the reference rows switched on in ``eval`` (expert, zero, stop)."""
     rows: list[tuple[str, Any]] = [(str(cfg.method), load_policy(policy_ckpt, str(cfg.method)))]
-    if cfg.eval.expert:
-        rows.append(("expert", None))
-    if cfg.eval.zero:
-        rows.append(("zero", None))
-    return rows
+    return rows + [(name, None) for name in BASELINES if cfg.eval[name]]
 
 
 def _env_options(cfg: DictConfig, bev_size: int) -> dict[str, Any]:
@@ -216,7 +218,7 @@ def _env_options(cfg: DictConfig, bev_size: int) -> dict[str, Any]:
 
 
 def evaluate(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
-    """Closed-loop tests (§5.1): the trained policy, then the expert and zero-action rows."""
+    """Closed-loop tests (§5.1): the trained policy, then the expert, zero and stop rows."""
     vqvae_path = res.get("vqvae", {}).get("checkpoint")
     vqvae = load_vqvae(vqvae_path) if vqvae_path else None
     e = cfg.eval
@@ -250,10 +252,13 @@ def _notes(cfg: DictConfig, res: dict[str, Any]) -> str:
                      f"{v['val']['last_val_loss']:.5f}; last train perplexity "
                      f"{v['last'].get('perplexity', float('nan')):.1f}.")
     lines += ["", "Average timesteps (frames before the first collision; mean over routes). A policy "
-              "that brakes to a halt also scores high here, so read it with completion and speed:", ""]
-    lines += [f"- {m}: {v['timesteps']:.1f} (completion {v['completion'] or 0:.1f} %, speed "
-              f"{v['avg_speed_kmh'] or 0:.1f} km/h, {v['collided_routes']}/{v['routes']} routes "
-              f"collided, {v['failed']} failed)" for m, v in s.items() if v["timesteps"] is not None]
+              "that brakes to a halt also scores high here (the `stop` row), so read it with the "
+              "driving score, route completion and speed:", ""]
+    lines += [f"- {m}: {v['timesteps']:.1f} (driving score {_fmt(v.get('driving_score'))}, "
+              f"completion {_fmt(v.get('route_completion'))} %, distance "
+              f"{_fmt(v.get('distance_m'))} m, speed {_fmt(v['avg_speed_kmh'])} km/h, "
+              f"{v['collided_routes']}/{v['routes']} routes collided, {v['failed']} failed)"
+              for m, v in s.items() if v["timesteps"] is not None]
     return "\n".join(lines)
 
 
@@ -261,7 +266,8 @@ def report(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     """Table 2 layout (Markdown + JSON + plots) and one GIF per town."""
     rep = out / "report"
     results = load_results(res["evaluate"]["routes_jsonl"])
-    paths = write_report(results, rep, title=str(cfg.report.title), notes=_notes(cfg, res))
+    paths = write_report(results, rep, title=str(cfg.report.title), notes=_notes(cfg, res),
+                         reference=reference_results(results))
     videos = {}
     if cfg.report.video:
         vqvae_path = res.get("vqvae", {}).get("checkpoint")
@@ -281,6 +287,8 @@ def report(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
 def print_results(res: dict[str, Any]) -> None:
     """One ``[result]`` line per evaluated row, then the report's path."""
     for m, v in res["evaluate"]["summary"].items():
-        ts, comp, kmh = (_fmt(v[k]) for k in ("timesteps", "completion", "avg_speed_kmh"))
-        print(f"[result] {m}: average timesteps {ts}, completion {comp} %, speed {kmh} km/h")
+        ts, ds, comp, kmh = (_fmt(v.get(k)) for k in ("timesteps", "driving_score",
+                                                      "route_completion", "avg_speed_kmh"))
+        print(f"[result] {m}: average timesteps {ts}, driving score {ds}, completion {comp} %, "
+              f"speed {kmh} km/h")
     print(f"\nReport: {res['report']['markdown']}")

@@ -1,0 +1,227 @@
+"""Traffic for the town maps: highway-env's IDM/MOBIL vehicles on a ``RegulatedRoad``, kept around the ego.
+
+highway-env's traffic is used as it is (IDM longitudinal control, MOBIL lane changes, random
+turns at junctions, ``RegulatedRoad`` priorities), with four changes that make a 2500-frame
+test on a city-sized map affordable and fair (measured on a 2×2 grid of highway-env's own
+4-way junctions, 80 lanes, 600 steps, before this module existed):
+
+* **Local lane search.** Every vehicle re-finds its lane on every simulation step with
+  ``RoadNetwork.get_closest_lane_index``, a scan over *every* lane of the map (58 % of a step
+  with 20 vehicles, growing with the map). :class:`LaneLocator` searches the lanes leaving the
+  vehicle's current from-node and to-node only, and falls back to the full scan when the
+  vehicle is off them (69 → 211 steps/s at 10 vehicles on the prototype).
+* **Cheap conflict checks.** ``RegulatedRoad.enforce_road_rules`` predicts every *pair* of
+  vehicles by deep-copying and integrating them. :class:`TownRoad` keeps its rules
+  (priorities, the vehicle behind yields) but pre-filters pairs by distance and predicts with
+  constant-velocity straight lines, vectorised.
+* **Crashed traffic is cleared.** IDM traffic at unsignalised junctions does crash into itself
+  (0/16/40 crashes in 120 s at 10/20/30 vehicles); a crash between two traffic vehicles removes
+  both at once, so it never blocks or counts against the ego.
+* **Traffic lives around the ego.** :class:`TrafficManager` keeps a constant number of
+  vehicles within a radius of the ego (spawned out of view, on road lanes, never overlapping
+  another vehicle, which makes highway-env's polygon test raise a ``TypeError``), so a step
+  costs the same at frame 2400 as at frame 100 on any map size.
+
+Vehicles also read their target speed from the lane's speed limit (urban 30–50 km/h), slowing
+for a lower limit ahead (junction connectors are limited by their curvature).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from highway_env.road.lane import AbstractLane
+from highway_env.road.regulation import RegulatedRoad
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import ControlledVehicle
+
+from semi_torchrl.envs.town_map import TownMap
+
+LaneIndex = tuple[str, str, int]
+
+
+class LaneLocator:
+    """Closest-lane queries restricted to a vehicle's neighbourhood of the lane graph."""
+
+    def __init__(self, tmap: TownMap) -> None:
+        g = tmap.network.graph
+        self.network = tmap.network
+        self._near: dict[tuple[str, str], list[tuple[LaneIndex, AbstractLane]]] = {}
+        for a, tos in g.items():
+            for b in tos:
+                cand = [((a, c, i), lane) for c, ls in g[a].items() for i, lane in enumerate(ls)]
+                cand += [((b, c, i), lane) for c, ls in g.get(b, {}).items() for i, lane in enumerate(ls)]
+                self._near[(a, b)] = cand
+        self.prev: dict[str, list[str]] = {}
+        for a, tos in g.items():
+            for b in tos:
+                self.prev.setdefault(a, [])
+                self.prev.setdefault(b, []).append(a)
+
+    def closest(self, position: np.ndarray, heading: float | None, current: LaneIndex | None) -> LaneIndex:
+        if current is not None and current[:2] in self._near:
+            best, best_d, best_lane = None, np.inf, None
+            for idx, lane in self._near[current[:2]]:
+                d = lane.distance_with_heading(position, heading)
+                if d < best_d:
+                    best, best_d, best_lane = idx, d, lane
+            if best_lane is not None and best_lane.distance(position) <= best_lane.width_at(0):
+                return best
+        return self.network.get_closest_lane_index(position, heading)
+
+
+class _LocalLane:
+    """Mixin: find the lane locally (see :class:`LaneLocator`)."""
+
+    locator: LaneLocator
+
+    def on_state_update(self) -> None:
+        if self.road:
+            current = getattr(self, "lane_index", None)
+            self.lane_index = self.locator.closest(self.position, self.heading, current)
+            self.lane = self.road.network.get_lane(self.lane_index)
+
+
+class TrafficVehicle(_LocalLane, IDMVehicle):
+    """highway-env's IDM/MOBIL vehicle with local lane search, speed limits and straight predictions."""
+
+    def __init__(self, road, position, heading=0.0, speed=0.0, locator: LaneLocator | None = None, **kw) -> None:
+        self.locator = locator
+        self.speed_factor = 1.0
+        super().__init__(road, position, heading, speed, **kw)
+
+    def act(self, action=None) -> None:
+        if not getattr(self, "is_yielding", False):
+            limit = self.lane.speed_limit
+            lane = self.road.network.get_lane(self.target_lane_index)
+            s = lane.local_coordinates(self.position)[0]
+            if lane.length - s < 20.0:  # slow down for the next lane's (lower) limit in time
+                nxt = self.road.network.graph.get(self.target_lane_index[1], {})
+                limit = min([limit] + [ls[0].speed_limit for ls in nxt.values()])
+            self.target_speed = self.speed_factor * min(limit, lane.speed_limit)
+        super().act(action)
+
+    def predict_trajectory_constant_speed(self, times: np.ndarray):
+        times = np.asarray(times, float)
+        pos = self.position[None] + self.speed * times[:, None] * self.direction[None]
+        return list(pos), [self.heading] * len(times)
+
+
+class TownRoad(RegulatedRoad):
+    """``RegulatedRoad`` with distance-filtered, vectorised straight-line conflict checks."""
+
+    CONFLICT_HORIZON, CONFLICT_STEP = 3.0, 0.25
+
+    def __init__(self, network, np_random, locator: LaneLocator) -> None:
+        super().__init__(network=network, vehicles=[], np_random=np_random, record_history=False)
+        self.locator = locator
+
+    def enforce_road_rules(self) -> None:
+        vs = self.vehicles
+        for v in vs:
+            if getattr(v, "is_yielding", False):
+                v.target_speed = v.lane.speed_limit * getattr(v, "speed_factor", 1.0)
+                v.is_yielding = False
+        if len(vs) < 2:
+            return
+        pos = np.array([v.position for v in vs])
+        vel = np.array([v.speed * v.direction for v in vs])
+        t = np.arange(self.CONFLICT_STEP, self.CONFLICT_HORIZON, self.CONFLICT_STEP)
+        reach = np.array([v.speed for v in vs]) * self.CONFLICT_HORIZON + 6.0
+        d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+        ii, jj = np.nonzero(np.triu(d < reach[:, None] + reach[None, :], 1))
+        if not len(ii):
+            return
+        p1 = pos[ii, None] + vel[ii, None] * t[None, :, None]
+        p2 = pos[jj, None] + vel[jj, None] * t[None, :, None]
+        hit = (np.linalg.norm(p1 - p2, axis=-1) < 4.5).any(1)
+        for i, j in zip(ii[hit], jj[hit], strict=True):
+            y = self.respect_priorities(vs[i], vs[j])
+            if isinstance(y, ControlledVehicle):
+                y.target_speed = 0.0
+                y.is_yielding = True
+
+    def neighbour_vehicles(self, vehicle, lane_index=None):
+        """Leader/follower on a lane *and* the lanes just before/after it (junction crossings)."""
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        net = self.network
+        lane = net.get_lane(lane_index)
+        s = lane.local_coordinates(vehicle.position)[0]
+        a, b, i = lane_index
+        offsets = [(lane, 0.0)]
+        for ls in net.graph.get(b, {}).values():
+            offsets.append((ls[min(i, len(ls) - 1)], lane.length))
+        for p in self.locator.prev.get(a, []):
+            ls = net.graph[p][a]
+            prev = ls[min(i, len(ls) - 1)]
+            offsets.append((prev, -prev.length))
+        s_front = s_rear = None
+        v_front = v_rear = None
+        for v in self.vehicles:
+            if v is vehicle or np.abs(v.position - vehicle.position).max() > 80.0:
+                continue
+            for search, off in offsets:
+                s_v, lat_v = search.local_coordinates(v.position)
+                if not search.on_lane(v.position, s_v, lat_v, margin=1):
+                    continue
+                s_v += off
+                if s <= s_v and (s_front is None or s_v <= s_front):
+                    s_front, v_front = s_v, v
+                if s_v < s and (s_rear is None or s_v > s_rear):
+                    s_rear, v_rear = s_v, v
+                break
+        return v_front, v_rear
+
+
+class TrafficManager:
+    """Keeps ``count`` traffic vehicles within ``radius`` of the ego; removes crashed traffic."""
+
+    def __init__(self, tmap: TownMap, road: TownRoad, count: int, radius: float = 110.0) -> None:
+        self.tmap, self.road, self.count, self.radius = tmap, road, int(count), float(radius)
+        self.spawn_min = 70.0  # out of the BEV's view
+        self.traffic_crashes = 0
+
+    def _free(self, p: np.ndarray, clearance: float) -> bool:
+        return all(np.linalg.norm(v.position - p) > clearance for v in self.road.vehicles)
+
+    def spawn(self, ego_pos: np.ndarray, rng: np.random.Generator, lo: float, hi: float, n: int) -> None:
+        d = np.linalg.norm(self.tmap.spawn_points - ego_pos, axis=1)
+        cand = np.nonzero((d >= lo) & (d <= hi))[0]
+        rng.shuffle(cand)
+        for k in cand:
+            if n <= 0:
+                break
+            p = self.tmap.spawn_points[k]
+            if not self._free(p, 12.0):
+                continue
+            a, b, i, s = self.tmap.spawn_index[k]
+            lane = self.tmap.network.graph[a][b][i]
+            factor = float(rng.uniform(0.75, 1.0))
+            v = TrafficVehicle(
+                self.road, lane.position(s, 0.0), lane.heading_at(s), factor * lane.speed_limit,
+                locator=self.road.locator, target_lane_index=(a, b, i),
+            )
+            v.speed_factor = factor
+            v.lane_index, v.lane = (a, b, i), lane
+            self.road.vehicles.append(v)
+            n -= 1
+
+    def populate(self, ego, rng: np.random.Generator) -> None:
+        """Initial traffic at reset, anywhere in the radius but not on top of the ego."""
+        self.spawn(ego.position, rng, 15.0, self.radius, self.count)
+
+    def maintain(self, ego, rng: np.random.Generator) -> None:
+        """After a step: clear crashed traffic and far vehicles, top up to ``count`` out of view."""
+        keep = []
+        for v in self.road.vehicles:
+            if v is ego:
+                keep.append(v)
+            elif v.crashed and not ego.crashed:
+                self.traffic_crashes += 1
+            elif np.linalg.norm(v.position - ego.position) <= self.radius + 20.0:
+                keep.append(v)
+        self.road.vehicles = keep
+        missing = self.count - (len(keep) - 1)
+        if missing > 0:
+            self.spawn(ego.position, rng, self.spawn_min, self.radius, missing)
