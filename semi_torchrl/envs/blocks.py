@@ -50,6 +50,11 @@ def in_node(b: str, a: str) -> str:
     return f"{b}<{a}"
 
 
+def is_road(index: tuple) -> bool:
+    """Whether a lane index lies on a road between blocks (not inside a junction or a ring)."""
+    return ">" in index[0]
+
+
 @dataclass(frozen=True)
 class Arm:
     """One arm of a node: the road leaving/entering it along ``direction``."""

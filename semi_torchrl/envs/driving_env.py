@@ -35,7 +35,7 @@ from semi_torchrl.envs.bev import BEVRasteriser, VehicleBox, WorldGrid, rasteris
 from semi_torchrl.envs.expert import ExpertDriver
 from semi_torchrl.envs.town_map import TownMap, get_map
 from semi_torchrl.envs.towns import Town, check_seed, get_town
-from semi_torchrl.envs.traffic import LaneLocator, TownRoad, TrafficManager, _LocalLane
+from semi_torchrl.envs.traffic import LaneLocator, TownRoad, TrafficManager, _LocalLane, _Predict
 
 BRAKE_LIGHT_THRESHOLD = 0.05  # previous brake above this lights the confounder
 MAX_SPEED = 40.0
@@ -56,8 +56,9 @@ def _static_grid(map_name: str, resolution: float) -> WorldGrid:
     return rasterise_map(get_map(map_name).lanes, resolution)
 
 
-class EgoVehicle(_LocalLane, Vehicle):
-    """The controlled car: speed clamped to [0, MAX_SPEED], local lane search, a cheap prediction."""
+class EgoVehicle(_Predict, _LocalLane, Vehicle):
+    """The controlled car: speed clamped to [0, MAX_SPEED], local lane search, a prediction along
+    its route (``planned``, set by the env) for the traffic's conflict checks."""
 
     MIN_SPEED = 0.0
     MAX_SPEED = MAX_SPEED
@@ -69,12 +70,6 @@ class EgoVehicle(_LocalLane, Vehicle):
     def step(self, dt: float) -> None:
         super().step(dt)
         self.speed = float(np.clip(self.speed, 0.0, self.MAX_SPEED))
-
-    def predict_trajectory_constant_speed(self, times: np.ndarray):
-        # Straight-line prediction (highway-env deep-copies and integrates the vehicle).
-        times = np.asarray(times, float)
-        pos = self.position[None] + self.speed * times[:, None] * self.direction[None]
-        return list(pos), [self.heading] * len(times)
 
 
 class _Sim:
@@ -188,7 +183,7 @@ class DrivingEnv(gym.Env):
         """Append random destinations until ``ROUTE_LOOKAHEAD`` m of route lie ahead."""
         rng = self.np_random
         edges = self.tmap.road_edges
-        while self.route_length - self._distance_along() < ROUTE_LOOKAHEAD:
+        while self.route_length - self._dist0 - self._distance_along() < ROUTE_LOOKAHEAD:
             last = self.route[-1]
             while True:
                 goal = edges[int(rng.integers(len(edges)))]
@@ -247,11 +242,12 @@ class DrivingEnv(gym.Env):
             self.route_k += 1
         self._extend_route()
         self._draw_route()
+        self.ego.planned = self.route_lanes[self.route_k:self.route_k + 3]
 
     def _distance_along(self) -> float:
         lane = self.route_lanes[self.route_k]
         s = float(np.clip(lane.local_coordinates(self.ego.position)[0], 0.0, lane.length))
-        return self.route_start_s[self.route_k] + s
+        return self.route_start_s[self.route_k] + s - self._dist0
 
     def route_signals(self) -> tuple[float, float, float]:
         """(heading error rad, lateral offset m, distance along the route m) w.r.t. the current route lane."""
@@ -262,7 +258,7 @@ class DrivingEnv(gym.Env):
 
     def speed_limit_ahead(self, horizon: float = 30.0) -> float:
         """The lowest speed limit of the route within ``horizon`` m ahead (what a driver obeys)."""
-        here = self._distance_along()
+        here = self._distance_along() + self._dist0
         lim = self.route_lanes[self.route_k].speed_limit
         for k in range(self.route_k + 1, len(self.route)):
             if self.route_start_s[k] > here + horizon:
@@ -293,10 +289,11 @@ class DrivingEnv(gym.Env):
         self.traffic = TrafficManager(self.tmap, road, self.traffic_count)
         self.traffic.populate(ego, rng)
         self.route, self.route_lanes, self.route_start_s, self.route_length = [], [], [], 0.0
-        self.route_k, self._view_k = 0, -1
+        self.route_k, self._view_k, self._dist0 = 0, -1, float(s)
         self._append_lanes([(a, b, i)])
         self._extend_route()
         self._draw_route()
+        ego.planned = self.route_lanes[:3]
         self.steps = 0
         self.prev_brake = 0.0
         self.last_action = np.zeros(3, np.float32)

@@ -8,7 +8,7 @@ reproducibly. The expert combines:
 * **longitudinal**: IDM towards a cruise speed limited by the route's curvature ahead; the
   leader is the nearest vehicle *in the planned path* (not only in the same lane), which covers
   vehicles merging in at junctions and roundabouts;
-* **yielding**: constant-velocity predictions of nearby vehicles against the ego's predicted
+* **yielding**: constant-speed predictions of nearby vehicles (along their lanes) against the ego's predicted
   path; a predicted conflict within the horizon becomes a virtual stopped leader before the
   conflict point (highway-env's ``RegulatedRoad`` never makes a plain-``Vehicle`` ego yield);
 * **speed limits**: the cruise speed is the lowest limit of the route within 30 m ahead;
@@ -31,6 +31,8 @@ from torch import nn
 
 from semi_torchrl.envs.action import controls_to_action
 from semi_torchrl.envs.bev import lane_points
+from semi_torchrl.envs.blocks import is_road
+from semi_torchrl.envs.traffic import BODY_RADIUS, bodies_conflict, body_discs, headings_of
 
 if TYPE_CHECKING:
     from semi_torchrl.envs.driving_env import DrivingEnv
@@ -38,9 +40,9 @@ if TYPE_CHECKING:
 A_MAX, B_COMFORT = 2.5, 4.0  # IDM: max acceleration, comfortable deceleration (m/s²)
 TIME_HEADWAY, GAP_MIN, DELTA = 1.5, 4.0, 4.0
 A_LAT_MAX = 2.5  # m/s², curve speed limit
-HORIZON, DT_PRED = 3.0, 0.25  # conflict prediction horizon and step (s)
-CONFLICT_RADIUS = 2.8  # m between centres (oncoming traffic passes 3 m aside on narrow roads)
-PATH_HALF_WIDTH = 2.2  # m, a vehicle closer than this to the path is "in the path"
+HORIZON, DT_PRED = 3.0, 0.1  # conflict prediction horizon and step (s)
+CONFLICT_MARGIN = 0.3  # m between the predicted car bodies (see traffic.bodies_conflict)
+PATH_HALF_WIDTH = 2.0  # m, a vehicle closer than this to the path is "in the path"
 MOBIL_GAIN, MOBIL_SAFE_BRAKE, LANE_CHANGE_COOLDOWN = 0.4, 2.0, 2.0
 
 
@@ -97,11 +99,21 @@ class ExpertDriver:
 
     def _steer(self, path: np.ndarray) -> float:
         ego = self.env.ego
-        ld = float(np.clip(0.4 * ego.speed + 3.0, 3.5, 12.0))
+        ld = float(np.clip(0.3 * ego.speed + 2.5, 3.0, 12.0))
         # Target chosen by arc length along the path, so it never jumps across a junction.
         arc = np.cumsum(np.linalg.norm(np.diff(path, axis=0, prepend=ego.position[None]), axis=1))
         idx = int(np.argmax(arc >= ld)) if (arc >= ld).any() else len(path) - 1
-        dx, dy = path[idx] - ego.position
+        # Pure pursuit cuts a bend of radius R by about ld²/2R (a metre in a tight junction turn,
+        # enough to touch the car turning beside us): shift the target outwards by that much.
+        j0, j1 = max(idx - 3, 0), min(idx + 3, len(path) - 1)
+        target = path[idx]
+        if j1 - j0 >= 2:
+            d0, d1 = path[j0 + 1] - path[j0], path[j1] - path[j1 - 1]
+            turn = (np.arctan2(d1[1], d1[0]) - np.arctan2(d0[1], d0[0]) + np.pi) % (2 * np.pi) - np.pi
+            kappa = turn / max(float(arc[j1] - arc[j0]), 1e-3)
+            h = np.arctan2(*(path[j1] - path[j0])[::-1])
+            target = target - 0.5 * ld**2 * kappa * np.array([-np.sin(h), np.cos(h)])
+        dx, dy = target - ego.position
         alpha = np.arctan2(dy, dx) - ego.heading
         alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
         kappa = 2.0 * np.sin(alpha) / max(float(np.hypot(dx, dy)), 1e-3)
@@ -133,10 +145,11 @@ class ExpertDriver:
             rel = v.position - ego.position
             if rel @ ego.direction < 0 or np.hypot(*rel) > 70:
                 continue
-            d = np.linalg.norm(path - v.position, axis=1)
+            discs = body_discs(v.position, np.asarray(v.heading))  # a crossing car's body, not its centre
+            d = np.linalg.norm(path[:, None] - discs[None], axis=-1).min(1)
             i = int(d.argmin())
             if d[i] < PATH_HALF_WIDTH:
-                gap = (i + 1) * 1.0 - (ego.LENGTH + v.LENGTH) / 2
+                gap = (i + 1) * 1.0 - ego.LENGTH / 2 - BODY_RADIUS
                 if best is None or gap < best:
                     best, lead_speed = gap, float(v.speed * np.cos(v.heading - ego.heading))
         return best, max(lead_speed, 0.0)
@@ -147,16 +160,23 @@ class ExpertDriver:
         times = np.arange(DT_PRED, HORIZON + 1e-9, DT_PRED)
         s_ego = np.clip(max(ego.speed, 4.0) * times, 0, len(path) - 1).astype(int)
         ego_pred = path[s_ego]
+        ego_h = headings_of(np.concatenate([ego.position[None], path]), ego.heading)[1:][s_ego]
         gap = None
         for v in others:
             rel = v.position - ego.position
             if np.hypot(*rel) > 45 or rel @ ego.direction < -ego.LENGTH:
                 continue  # far away or behind us
-            d_path = np.linalg.norm(path - v.position, axis=1).min()
+            d_path = np.linalg.norm(path[:, None] - body_discs(v.position, np.asarray(v.heading))[None], axis=-1).min()
             if d_path < PATH_HALF_WIDTH:
                 continue  # already in our path: the IDM leader handles it
-            pred = v.position[None] + v.speed * times[:, None] * v.direction[None]
-            hit = np.linalg.norm(pred - ego_pred, axis=1) < CONFLICT_RADIUS
+            if getattr(v, "is_yielding", False):
+                continue  # it gives way to us (RegulatedRoad); waiting for it would deadlock
+            if hasattr(v, "predict_poses"):
+                pred, pred_h = v.predict_poses(times)
+            else:
+                pred = v.position[None] + v.speed * times[:, None] * v.direction[None]
+                pred_h = np.full(len(times), v.heading)
+            hit = bodies_conflict(ego_pred, ego_h, pred, pred_h, margin=CONFLICT_MARGIN)
             if hit.any():
                 s_conflict = float(s_ego[int(hit.argmax())])
                 g = s_conflict - ego.LENGTH
@@ -167,16 +187,25 @@ class ExpertDriver:
         env, ego = self.env, self.env.ego
         net = env.sim.road.network
         a, b, cur = ego.lane_index
-        if env.sim.time - self.last_change_time < LANE_CHANGE_COOLDOWN or len(net.graph[a][b]) < 2:
+        if (env.sim.time - self.last_change_time < LANE_CHANGE_COOLDOWN or len(net.graph[a][b]) < 2
+                or not is_road(ego.lane_index)):
             return
         road = env.sim.road
         if self.target_lane_id is not None and self.target_lane_id != cur:
             return  # a change is in progress
+        k = env.route_k
+        n_next = len(net.graph[env.route[k + 1][0]][env.route[k + 1][1]]) if k + 1 < len(env.route) else 99
+        if cur >= n_next:  # the next turn leaves from fewer lanes: move towards lane 0 in time
+            front, rear = road.neighbour_vehicles(ego, (a, b, cur - 1))
+            if rear is None or self._idm_to(rear, ego) >= -MOBIL_SAFE_BRAKE:
+                if front is None or ego.lane_distance_to(front) >= ego.LENGTH + 2:
+                    self.target_lane_id, self.last_change_time = cur - 1, env.sim.time
+            return
         f_old, _ = road.neighbour_vehicles(ego, (a, b, cur))
         acc_old = self._idm_to(ego, f_old)
         best, best_gain = None, MOBIL_GAIN
         for lane_id in (cur - 1, cur + 1):
-            if not 0 <= lane_id < len(net.graph[a][b]):
+            if not 0 <= lane_id < min(len(net.graph[a][b]), n_next):
                 continue
             front, rear = road.neighbour_vehicles(ego, (a, b, lane_id))
             if rear is not None and self._idm_to(rear, ego) < -MOBIL_SAFE_BRAKE:

@@ -155,7 +155,7 @@ def _half_size(node: Node, arms: list[Arm]) -> float:
     if node.size > 0:
         return node.size
     n, w = max(a.lanes for a in arms), arms[0].width
-    return n * w + 5.0
+    return n * w + 9.0
 
 
 def _check_lengths(spec: MapSpec, half: dict[str, float]) -> None:

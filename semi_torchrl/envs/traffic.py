@@ -34,6 +34,8 @@ from highway_env.road.regulation import RegulatedRoad
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 
+from semi_torchrl.envs.bev import lane_points
+from semi_torchrl.envs.blocks import is_road
 from semi_torchrl.envs.town_map import TownMap
 
 LaneIndex = tuple[str, str, int]
@@ -69,6 +71,83 @@ class LaneLocator:
         return self.network.get_closest_lane_index(position, heading)
 
 
+def along_lanes(lanes: list[AbstractLane], s0: float, dist: np.ndarray) -> np.ndarray:
+    """World points ``dist`` metres ahead of ``s0`` on the first lane, continuing along ``lanes``
+    (and straight on past the last one), ``[T, 2]``."""
+    out = np.empty((len(dist), 2))
+    rem = np.asarray(dist, float) + s0
+    todo = np.ones(len(dist), bool)
+    for lane in lanes:
+        m = todo & (rem <= lane.length)
+        if m.any():
+            out[m] = lane_points(lane, rem[m], np.zeros(int(m.sum())))
+        todo &= ~m
+        rem = np.where(todo, rem - lane.length, rem)
+        if not todo.any():
+            return out
+    last = lanes[-1]
+    end, h = last.position(last.length, 0.0), last.heading_at(last.length)
+    out[todo] = end + rem[todo, None] * np.array([np.cos(h), np.sin(h)])
+    return out
+
+
+BODY_OFFSETS = np.array([-1.6, 0.0, 1.6])  # m along a 5 m car: three discs of radius BODY_RADIUS
+BODY_RADIUS = 1.1  # a 2 m wide car; oncoming cars on 3 m lanes pass 3 m apart
+
+
+def body_discs(pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """Centres of the three discs covering a car at ``pos [..., 2]`` / ``heading [...]``: ``[..., 3, 2]``."""
+    d = np.stack([np.cos(heading), np.sin(heading)], -1)
+    return pos[..., None, :] + BODY_OFFSETS[:, None] * d[..., None, :]
+
+
+def bodies_conflict(p1: np.ndarray, h1: np.ndarray, p2: np.ndarray, h2: np.ndarray, margin: float = 0.3) -> np.ndarray:
+    """Whether two cars' bodies come within ``margin`` m, per leading index (``[..., 2]`` poses).
+
+    Centre distances alone either miss a car crossing at right angles (centres 3.5 m apart
+    while the bodies overlap) or flag oncoming cars passing 3 m aside on a narrow road.
+    """
+    a, b = body_discs(p1, h1), body_discs(p2, h2)
+    d = np.linalg.norm(a[..., :, None, :] - b[..., None, :, :], axis=-1)
+    return (d < 2 * BODY_RADIUS + margin).any(axis=(-1, -2))
+
+
+def headings_of(points: np.ndarray, first: float) -> np.ndarray:
+    """Heading of each point of a path ``[T, 2]`` from its neighbours (``first`` at the start)."""
+    d = np.diff(points, axis=0, prepend=points[:1])
+    h = np.arctan2(d[:, 1], d[:, 0])
+    small = np.hypot(d[:, 0], d[:, 1]) < 1e-6
+    h[0] = first if small[0] else h[0]
+    for k in np.nonzero(small)[0]:
+        if k > 0:
+            h[k] = h[k - 1]
+    return h
+
+
+class _Predict:
+    """Mixin: constant-speed prediction *along the planned lanes* (``self.planned``).
+
+    highway-env predicts by deep-copying and integrating the vehicle; straight lines (the cheap
+    alternative) cross on every bend and roundabout and make oncoming cars "conflict".
+    """
+
+    planned: list[AbstractLane]
+
+    def predict_positions(self, times: np.ndarray) -> np.ndarray:
+        lanes = getattr(self, "planned", None) or [self.lane]
+        s0 = float(np.clip(lanes[0].local_coordinates(self.position)[0], 0.0, lanes[0].length))
+        return along_lanes(lanes, s0, max(self.speed, 0.0) * np.asarray(times, float))
+
+    def predict_poses(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(positions ``[T, 2]``, headings ``[T]``) at ``times`` along the planned lanes."""
+        pos = self.predict_positions(times)
+        return pos, headings_of(np.concatenate([self.position[None], pos]), self.heading)[1:]
+
+    def predict_trajectory_constant_speed(self, times: np.ndarray):
+        pos, h = self.predict_poses(times)
+        return list(pos), list(h)
+
+
 class _LocalLane:
     """Mixin: find the lane locally (see :class:`LaneLocator`)."""
 
@@ -81,15 +160,45 @@ class _LocalLane:
             self.lane = self.road.network.get_lane(self.lane_index)
 
 
-class TrafficVehicle(_LocalLane, IDMVehicle):
-    """highway-env's IDM/MOBIL vehicle with local lane search, speed limits and straight predictions."""
+class TrafficVehicle(_Predict, _LocalLane, IDMVehicle):
+    """highway-env's IDM/MOBIL vehicle with local lane search, speed limits, a next road chosen in
+    advance (so its prediction knows where it turns) and lane-following predictions."""
+
+    MIN_SPEED = 0.0  # IDM under a yield order would otherwise roll backwards
 
     def __init__(self, road, position, heading=0.0, speed=0.0, locator: LaneLocator | None = None, **kw) -> None:
         self.locator = locator
         self.speed_factor = 1.0
+        self.next_road: tuple[str, str] | None = None
         super().__init__(road, position, heading, speed, **kw)
 
+    def _plan(self) -> None:
+        g = self.road.network.graph
+        a, b, i = self.target_lane_index
+        valid = [c for c in g[b] if len(g[b][c]) > i] or list(g[b])  # turns our lane can take
+        if self.next_road is None or self.next_road[0] != b or self.next_road[1] not in valid:
+            self.next_road = (b, valid[int(self.road.np_random.integers(len(valid)))])
+        lanes = g[self.next_road[0]][self.next_road[1]]
+        self.planned = [g[a][b][i], lanes[min(i, len(lanes) - 1)]]
+
+    def follow_road(self) -> None:
+        net = self.road.network
+        if net.get_lane(self.target_lane_index).after_end(self.position):
+            lanes = net.graph[self.next_road[0]][self.next_road[1]]
+            self.target_lane_index = (*self.next_road, min(self.target_lane_index[2], len(lanes) - 1))
+        self._plan()
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        self.speed = max(self.speed, 0.0)
+
+    def change_lane_policy(self) -> None:
+        if is_road(self.lane_index):  # no lane changes inside junctions and rings
+            super().change_lane_policy()
+
     def act(self, action=None) -> None:
+        if self.next_road is None:
+            self._plan()
         if not getattr(self, "is_yielding", False):
             limit = self.lane.speed_limit
             lane = self.road.network.get_lane(self.target_lane_index)
@@ -100,16 +209,11 @@ class TrafficVehicle(_LocalLane, IDMVehicle):
             self.target_speed = self.speed_factor * min(limit, lane.speed_limit)
         super().act(action)
 
-    def predict_trajectory_constant_speed(self, times: np.ndarray):
-        times = np.asarray(times, float)
-        pos = self.position[None] + self.speed * times[:, None] * self.direction[None]
-        return list(pos), [self.heading] * len(times)
-
 
 class TownRoad(RegulatedRoad):
     """``RegulatedRoad`` with distance-filtered, vectorised straight-line conflict checks."""
 
-    CONFLICT_HORIZON, CONFLICT_STEP = 3.0, 0.25
+    CONFLICT_HORIZON, CONFLICT_STEP = 3.0, 0.1
 
     def __init__(self, network, np_random, locator: LaneLocator) -> None:
         super().__init__(network=network, vehicles=[], np_random=np_random, record_history=False)
@@ -124,24 +228,39 @@ class TownRoad(RegulatedRoad):
         if len(vs) < 2:
             return
         pos = np.array([v.position for v in vs])
-        vel = np.array([v.speed * v.direction for v in vs])
         t = np.arange(self.CONFLICT_STEP, self.CONFLICT_HORIZON, self.CONFLICT_STEP)
-        reach = np.array([v.speed for v in vs]) * self.CONFLICT_HORIZON + 6.0
+        reach = np.array([max(v.speed, 0.0) for v in vs]) * self.CONFLICT_HORIZON + 6.0
         d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
         ii, jj = np.nonzero(np.triu(d < reach[:, None] + reach[None, :], 1))
         if not len(ii):
             return
-        p1 = pos[ii, None] + vel[ii, None] * t[None, :, None]
-        p2 = pos[jj, None] + vel[jj, None] * t[None, :, None]
-        hit = (np.linalg.norm(p1 - p2, axis=-1) < 4.5).any(1)
+        preds: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for k in set(ii.tolist()) | set(jj.tolist()):
+            v = vs[k]
+            preds[k] = v.predict_poses(t) if hasattr(v, "predict_poses") else (
+                v.position[None] + max(v.speed, 0.0) * t[:, None] * v.direction[None], np.full(len(t), v.heading))
+        p1 = np.stack([preds[int(i)][0] for i in ii])
+        h1 = np.stack([preds[int(i)][1] for i in ii])
+        p2 = np.stack([preds[int(j)][0] for j in jj])
+        h2 = np.stack([preds[int(j)][1] for j in jj])
+        hit = bodies_conflict(p1, h1, p2, h2).any(1)
         for i, j in zip(ii[hit], jj[hit], strict=True):
             y = self.respect_priorities(vs[i], vs[j])
+            other = vs[j] if y is vs[i] else vs[i]
+            if not is_road(y.lane_index) and (y.speed < 1.0 or not isinstance(y, ControlledVehicle)):
+                # A car already inside the junction (and stopped, or the ego, which no rule can
+                # stop) is let out: nobody drives into a car standing in their path.
+                y = other
             if isinstance(y, ControlledVehicle):
                 y.target_speed = 0.0
                 y.is_yielding = True
 
     def neighbour_vehicles(self, vehicle, lane_index=None):
-        """Leader/follower on a lane *and* the lanes just before/after it (junction crossings)."""
+        """Leader/follower on a lane *and* the lanes just before/after it (junction crossings).
+
+        highway-env tests every vehicle geometrically against every searched lane; here only
+        vehicles whose current or target lane lies on one of the searched roads are tested.
+        """
         lane_index = lane_index or vehicle.lane_index
         if not lane_index:
             return None, None
@@ -149,19 +268,25 @@ class TownRoad(RegulatedRoad):
         lane = net.get_lane(lane_index)
         s = lane.local_coordinates(vehicle.position)[0]
         a, b, i = lane_index
-        offsets = [(lane, 0.0)]
-        for ls in net.graph.get(b, {}).values():
-            offsets.append((ls[min(i, len(ls) - 1)], lane.length))
+        # Roads sharing our start (diverging) or our end (merging) overlap our lane near there.
+        offsets = {(a, c): (lane, 0.0) for c in net.graph[a]}
+        offsets.update({(p, b): (lane, 0.0) for p in self.locator.prev.get(b, [])})
+        for c, ls in net.graph.get(b, {}).items():
+            offsets[(b, c)] = (ls[min(i, len(ls) - 1)], lane.length)
         for p in self.locator.prev.get(a, []):
             ls = net.graph[p][a]
             prev = ls[min(i, len(ls) - 1)]
-            offsets.append((prev, -prev.length))
+            offsets[(p, a)] = (prev, -prev.length)
         s_front = s_rear = None
         v_front = v_rear = None
         for v in self.vehicles:
-            if v is vehicle or np.abs(v.position - vehicle.position).max() > 80.0:
+            if v is vehicle:
                 continue
-            for search, off in offsets:
+            roads = {v.lane_index[:2], getattr(v, "target_lane_index", v.lane_index)[:2]}
+            for road in roads:
+                if road not in offsets:
+                    continue
+                search, off = offsets[road]
                 s_v, lat_v = search.local_coordinates(v.position)
                 if not search.on_lane(v.position, s_v, lat_v, margin=1):
                     continue

@@ -1,5 +1,5 @@
 # @package _global_
-# Sized so the whole comparison (2 suites x 5 methods x 3 seeds + expert and zero rows) ends in
+# Sized so the whole comparison (2 suites x 5 methods x 3 seeds + expert, zero and stop rows) ends in
 # about 45 minutes on a 2-core machine; the numbers are real but small-sample.
 # Every key: semi_torchrl/pipeline/config.py (Table2Config; job: SemiBCConfig), or --help.
 defaults:
