@@ -14,7 +14,8 @@ the centre line, as highway-env numbers lanes). A node's *arm* points from the n
 of the four axes; the arm boundary is ``half_size`` metres from the node centre. Lane-graph
 nodes are strings: ``"A>B"`` starts the road from node A towards B (A's outgoing arm) and
 ``"B<A"`` ends it (B's incoming arm), so the road A→B is the network edge ``("A>B", "B<A")``
-and a junction connector at B from A to C is ``("B<A", "B>C")``.
+and a junction connector at B from A to C is ``("B<A", "B>C")``. Lanes inside a junction or a
+roundabout carry ``lane.junction = True``; their ``priority`` decides who gives way there.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from highway_env.road.road import RoadNetwork
 N, C, S = LineType.NONE, LineType.CONTINUOUS, LineType.STRIPED
 ARM_HEADINGS = {"E": 0.0, "S": np.pi / 2, "W": np.pi, "N": -np.pi / 2}
 A_LAT_TRAFFIC = 2.0  # m/s², the lateral acceleration that sets a connector's speed limit
+JUNCTION_SPEED = 7.0  # m/s (25 km/h): crossing an unsignalised junction, even with priority
 
 # RegulatedRoad priorities (a lower one yields when predicted paths conflict).
 PRIO_MAIN, PRIO_MAIN_LEFT, PRIO_MINOR, PRIO_MINOR_LEFT = 3, 2, 1, 0
@@ -80,7 +82,8 @@ def _turn_lane(
     """The lane from ``p_in`` (heading ``h_in``) to ``p_out`` (heading ``h_out``): straight or a 90° arc."""
     dh = float(np.angle(np.exp(1j * (h_out - h_in))))
     if abs(dh) < 1e-6:
-        return StraightLane(p_in, p_out, width=width, line_types=[N, N], speed_limit=limit, priority=priority)
+        return StraightLane(p_in, p_out, width=width, line_types=[N, N], speed_limit=min(limit, JUNCTION_SPEED),
+                            priority=priority)
     if abs(abs(dh) - np.pi / 2) > 1e-6:
         raise ValueError(f"a junction turn must be straight or 90°, got {np.degrees(dh):.1f}°")
     cw = dh > 0  # a right turn increases the heading (y points down)
@@ -173,8 +176,11 @@ def add_junction(
                 p_out, h_out = arm_point(center, arm_out, half_size, False, j)
                 if abs(dh) < 1e-6 and i != j:  # taper: a diagonal lane change across the node
                     lane = StraightLane(p_in, p_out, width=width, line_types=[N, N], speed_limit=limit, priority=prio)
+                elif abs(dh) < 1e-6 and len(arms) == 2:  # a straight taper is no junction: keep the limit
+                    lane = StraightLane(p_in, p_out, width=width, line_types=[N, N], speed_limit=limit, priority=prio)
                 else:
                     lane = _turn_lane(p_in, h_in, p_out, h_out, width, limit, prio)
+                lane.junction = True
                 net.add_lane(in_node(name, arm_in.neighbour), out_node(name, arm_out.neighbour), lane)
 
 
@@ -231,6 +237,7 @@ def add_roundabout(
         exit_ = _arc(c_out, fillet, psi0, psi1, True, width=arm.width, speed_limit=min(speed_limit, arm.speed_limit),
                      priority=PRIO_RING)
         ring_out = float(np.arctan2(*(c_out - center)[::-1]))
+        entry.junction = exit_.junction = True
         e_node, x_node = f"{name}@e{arm.direction}", f"{name}@x{arm.direction}"
         net.add_lane(in_node(name, arm.neighbour), e_node, entry)
         net.add_lane(x_node, out_node(name, arm.neighbour), exit_)
@@ -246,5 +253,6 @@ def add_roundabout(
                 center, radius + j * ring_width, ang, ang - sweep, clockwise=False, width=ring_width,
                 line_types=lines, speed_limit=speed_limit, priority=PRIO_RING,
             )
+            lane.junction = True
             net.add_lane(node, node_next, lane)
     return half

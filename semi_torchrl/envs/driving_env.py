@@ -332,7 +332,7 @@ class DrivingEnv(gym.Env):
             sim.road.step(1.0 / self.simulation_frequency)
             sim.steps += 1
         sim.time += 1.0 / self.policy_frequency
-        self.traffic.maintain(self.ego, self.np_random)
+        self.traffic.maintain(self.ego, self.np_random, 1.0 / self.policy_frequency)
         self.steps += 1
         self._fresh_seed = None
         self.prev_brake = float(clipped_a[1])
@@ -348,7 +348,7 @@ class DrivingEnv(gym.Env):
         terminated = bool(crashed or offroad or blocked)
         truncated = self.steps >= self.max_steps and not terminated
         info = {"crashed": crashed, "offroad": bool(offroad), "blocked": bool(blocked),
-                "traffic_crashes": self.traffic.traffic_crashes}
+                "traffic_crashes": self.traffic.traffic_crashes, "traffic_stuck": self.traffic.traffic_stuck}
         return obs, 0.0, terminated, truncated, info
 
     def vehicle_boxes(self) -> tuple[VehicleBox, list[VehicleBox]]:

@@ -32,7 +32,7 @@ from torch import nn
 from semi_torchrl.envs.action import controls_to_action
 from semi_torchrl.envs.bev import lane_points
 from semi_torchrl.envs.blocks import is_road
-from semi_torchrl.envs.traffic import BODY_RADIUS, bodies_conflict, body_discs, headings_of
+from semi_torchrl.envs.traffic import BODY_RADIUS, bodies_conflict, body_discs, headings_of, junction_priority
 
 if TYPE_CHECKING:
     from semi_torchrl.envs.driving_env import DrivingEnv
@@ -161,6 +161,7 @@ class ExpertDriver:
         s_ego = np.clip(max(ego.speed, 4.0) * times, 0, len(path) - 1).astype(int)
         ego_pred = path[s_ego]
         ego_h = headings_of(np.concatenate([ego.position[None], path]), ego.heading)[1:][s_ego]
+        p_ego = junction_priority(ego)
         gap = None
         for v in others:
             rel = v.position - ego.position
@@ -169,7 +170,8 @@ class ExpertDriver:
             d_path = np.linalg.norm(path[:, None] - body_discs(v.position, np.asarray(v.heading))[None], axis=-1).min()
             if d_path < PATH_HALF_WIDTH:
                 continue  # already in our path: the IDM leader handles it
-            if getattr(v, "is_yielding", False):
+            inside = getattr(v.lane, "junction", False) and np.hypot(*rel) < 15.0
+            if (getattr(v, "is_yielding", False) or junction_priority(v) < p_ego) and not inside:
                 continue  # it gives way to us (RegulatedRoad); waiting for it would deadlock
             if hasattr(v, "predict_poses"):
                 pred, pred_h = v.predict_poses(times)

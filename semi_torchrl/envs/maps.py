@@ -91,7 +91,7 @@ ROUNDABOUTS = MapSpec(
         Node("C", 380, 0, "bend", size=18),
         Node("D", 0, 190, "junction", main_axis="NS", size=18),
         Node("E", 190, 190, "junction", main_axis="EW", size=20),
-        Node("F", 380, 190, "roundabout", radius=13),
+        Node("F", 380, 190, "roundabout", radius=16),
         Node("G", 0, 380, "junction", main_axis="NS", size=16),
         Node("H", 190, 380, "roundabout", radius=18, ring_lanes=2),
         Node("I", 380, 380, "bend", size=18),

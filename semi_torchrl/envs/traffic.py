@@ -124,6 +124,18 @@ def headings_of(points: np.ndarray, first: float) -> np.ndarray:
     return h
 
 
+def junction_priority(v) -> int:
+    """The priority of the next junction lane a vehicle will drive (its current one inside a junction).
+
+    highway-env's ``RegulatedRoad`` compares the *current* lanes' priorities, which says nothing
+    while both cars still approach on ordinary roads; the junction lane ahead is what counts.
+    """
+    for lane in getattr(v, "planned", None) or [v.lane]:
+        if getattr(lane, "junction", False):
+            return int(lane.priority)
+    return int(v.lane.priority)
+
+
 class _Predict:
     """Mixin: constant-speed prediction *along the planned lanes* (``self.planned``).
 
@@ -231,7 +243,11 @@ class TownRoad(RegulatedRoad):
         t = np.arange(self.CONFLICT_STEP, self.CONFLICT_HORIZON, self.CONFLICT_STEP)
         reach = np.array([max(v.speed, 0.0) for v in vs]) * self.CONFLICT_HORIZON + 6.0
         d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
-        ii, jj = np.nonzero(np.triu(d < reach[:, None] + reach[None, :], 1))
+        h = np.array([v.heading for v in vs])
+        dh = np.abs((h[:, None] - h[None] + np.pi) % (2 * np.pi) - np.pi)
+        # Cars heading the same way (following, side by side) are IDM's and MOBIL's business:
+        # a priority rule between them stops the leader for its follower.
+        ii, jj = np.nonzero(np.triu((d < reach[:, None] + reach[None, :]) & (dh > np.radians(20)), 1))
         if not len(ii):
             return
         preds: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -254,6 +270,14 @@ class TownRoad(RegulatedRoad):
             if isinstance(y, ControlledVehicle):
                 y.target_speed = 0.0
                 y.is_yielding = True
+
+    @staticmethod
+    def respect_priorities(v1, v2):
+        """The car to give way: lower junction priority, else the one further from the conflict."""
+        p1, p2 = junction_priority(v1), junction_priority(v2)
+        if p1 != p2:
+            return v2 if p1 > p2 else v1
+        return v1 if v1.front_distance_to(v2) > v2.front_distance_to(v1) else v2
 
     def neighbour_vehicles(self, vehicle, lane_index=None):
         """Leader/follower on a lane *and* the lanes just before/after it (junction crossings).
@@ -302,10 +326,12 @@ class TownRoad(RegulatedRoad):
 class TrafficManager:
     """Keeps ``count`` traffic vehicles within ``radius`` of the ego; removes crashed traffic."""
 
+    STUCK_AFTER_S = 20.0
+
     def __init__(self, tmap: TownMap, road: TownRoad, count: int, radius: float = 110.0) -> None:
         self.tmap, self.road, self.count, self.radius = tmap, road, int(count), float(radius)
         self.spawn_min = 70.0  # out of the BEV's view
-        self.traffic_crashes = 0
+        self.traffic_crashes = self.traffic_stuck = 0
 
     def _free(self, p: np.ndarray, clearance: float) -> bool:
         return all(np.linalg.norm(v.position - p) > clearance for v in self.road.vehicles)
@@ -336,14 +362,23 @@ class TrafficManager:
         """Initial traffic at reset, anywhere in the radius but not on top of the ego."""
         self.spawn(ego.position, rng, 15.0, self.radius, self.count)
 
-    def maintain(self, ego, rng: np.random.Generator) -> None:
-        """After a step: clear crashed traffic and far vehicles, top up to ``count`` out of view."""
+    def maintain(self, ego, rng: np.random.Generator, dt: float) -> None:
+        """After a step: clear crashed, gridlocked and far traffic, top up to ``count`` out of view.
+
+        IDM queues can lock up for good (a ring full of cars each waiting for the next, since
+        highway-env's IDM wants 10 m centre to centre); like CARLA's traffic manager, a traffic
+        vehicle standing still for ``STUCK_AFTER_S`` is removed.
+        """
         keep = []
         for v in self.road.vehicles:
+            if v is not ego:
+                v.still_for = getattr(v, "still_for", 0.0) + dt if v.speed < 0.3 else 0.0
             if v is ego:
                 keep.append(v)
             elif v.crashed and not ego.crashed:
                 self.traffic_crashes += 1
+            elif v.still_for >= self.STUCK_AFTER_S:
+                self.traffic_stuck += 1
             elif np.linalg.norm(v.position - ego.position) <= self.radius + 20.0:
                 keep.append(v)
         self.road.vehicles = keep
