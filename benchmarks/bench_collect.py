@@ -1,24 +1,28 @@
 """Demonstration collection throughput in the training town, side by side in one run.
 
-Variants (each drives ``frames`` policy steps of the roundabout, 5 Hz policy / 15 Hz sim):
+Variants (each drives ``frames`` policy steps, 5 Hz policy / 15 Hz sim):
 
-* ``raw``: highway-env's ``roundabout-v0`` scenario alone, stepped with its own ``step`` and
+* ``raw``: the reference of bench_env (one definition, :func:`bench_env.bench_raw`):
+  highway-env's own ``roundabout-v0`` scenario stepped with its own ``step`` and
   ``ContinuousAction`` + its default Kinematics observation (only the discrete-action
-  reward/info code is neutralised, via ``driving_env._scenario_class``, so it can run at all);
-  an open-loop action (gentle throttle, small random steer), a seeded reset every
-  ``episode`` steps. No BEV, no expert, no TorchRL, nothing stored.
-* ``gym+expert``: our ``DrivingEnv(expert=True)`` in a plain Python loop executing the expert's
-  action, one seeded reset per episode: the simulator + BEV + expert, no TorchRL, nothing stored.
-* ``collect xN``: ``semi_torchrl.dataset.collect`` with N worker processes (TorchRL collector,
+  reward/info code is replaced by constants, so it can run at all); an open-loop action
+  (gentle throttle, small random steer), a seeded reset every ``episode`` steps. No BEV, no
+  expert, no TorchRL, nothing stored.
+* ``gym+expert``: our ``DrivingEnv(expert=True)`` of the training town in a plain Python loop
+  executing the expert's action, a seeded reset per episode (at ``episode_len`` frames or a
+  termination, as in collection): the simulator + BEV + expert, no TorchRL, nothing stored.
+* ``collect xN``: ``semi_torchrl.data.collect`` with N worker processes (TorchRL collector,
   memmap storage, fsync + atomic metadata per episode). ``steady`` is the committed frames/s
   between the first and the last committed episode; ``wall`` includes process start-up and
   the frames collected but not committed (the episodes in flight at the end).
 
-The raw and expert variants visit different states (open-loop vs closed-loop driving), so
-``collect/raw`` compares the cost of a recorded expert step with a bare simulator step.
+The raw and expert variants visit different maps and states (highway-env's roundabout
+open-loop vs our town closed-loop), so ``collect/raw`` compares the cost of a recorded expert
+step with a bare highway-env step.
 
     python benchmarks/bench_collect.py            # writes benchmarks/results/bench_collect.*
     python benchmarks/bench_collect.py frames=2500 reps=2 out=/tmp/bench
+    python benchmarks/bench_collect.py frames=50 episode_len=20 reps=1 out=/tmp/bench   # a check
     python benchmarks/bench_collect.py --help     # every key, its default and meaning
 
 Keys and defaults: ``BenchCollectConfig`` below; presets ``benchmarks/configs/bench_collect/``.
@@ -50,16 +54,18 @@ import bench_env  # noqa: E402  (benchmarks/ is on sys.path when run as a script
 from semi_torchrl import data as ds  # noqa: E402
 from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
+from semi_torchrl.envs.towns import train_towns  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 CONFIGS = Path(__file__).resolve().parent / "configs"
-TOWN = "roundabout"
+TOWN = train_towns()[0]
 
 
 @dataclass
 class BenchCollectConfig:
     frames: int = 3000  # policy steps per variant
-    episode: int = 150  # raw: steps between resets (≈ expert episodes)
+    episode: int = 150  # raw: steps between resets
+    episode_len: int = ds.EPISODE_LEN  # collection episodes (gym+expert and collect), as collect()
     reps: int = 2  # repetitions (interleaved); medians reported
     bev_size: int = 64
     out: str | None = None  # results folder (null: benchmarks/results)
@@ -67,11 +73,11 @@ class BenchCollectConfig:
 
 def bench_raw(n: int, episode: int) -> float:
     """The same "raw" as bench_env (one definition): highway-env's own step, open-loop actions."""
-    return bench_env.bench_raw(TOWN, n, episode)
+    return bench_env.bench_raw(n, episode)
 
 
-def bench_gym_expert(n: int, bev_size: int) -> float:
-    env = DrivingEnv(TOWN, expert=True, bev_size=bev_size)
+def bench_gym_expert(n: int, bev_size: int, episode_len: int) -> float:
+    env = DrivingEnv(TOWN, expert=True, bev_size=bev_size, max_steps=episode_len)
     g = 0
     obs, _ = env.reset(seed=ds.episode_seed(0, g))
     start = time.perf_counter()
@@ -83,12 +89,12 @@ def bench_gym_expert(n: int, bev_size: int) -> float:
     return n / (time.perf_counter() - start)
 
 
-def bench_collect(n: int, workers: int, bev_size: int) -> dict:
+def bench_collect(n: int, workers: int, bev_size: int, episode_len: int) -> dict:
     stamps: list[tuple[float, int]] = []
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         info = ds.collect(Path(tmp) / "d", frames=n, seed=0, num_workers=workers, progress=False,
-                          env_options={"bev_size": bev_size},
+                          episode_len=episode_len, env_options={"bev_size": bev_size},
                           on_episode=lambda i: stamps.append((time.perf_counter(), i.frames)))  # fmt: skip
         wall = time.perf_counter() - start
         s = ds.summarize(Path(tmp) / "d")
@@ -106,9 +112,9 @@ def main(argv: Sequence[str]) -> None:
     runs: dict[str, list] = {"raw": [], "gym+expert": [], "collect x1": [], "collect x2": []}
     for _ in range(args.reps):
         runs["raw"].append(bench_raw(args.frames, args.episode))
-        runs["gym+expert"].append(bench_gym_expert(args.frames, args.bev_size))
-        runs["collect x1"].append(bench_collect(args.frames, 1, args.bev_size))
-        runs["collect x2"].append(bench_collect(args.frames, 2, args.bev_size))
+        runs["gym+expert"].append(bench_gym_expert(args.frames, args.bev_size, args.episode_len))
+        runs["collect x1"].append(bench_collect(args.frames, 1, args.bev_size, args.episode_len))
+        runs["collect x2"].append(bench_collect(args.frames, 2, args.bev_size, args.episode_len))
         print({k: v[-1] for k, v in runs.items()}, flush=True)
     load1 = os.getloadavg()
     med = {k: statistics.median(v) for k, v in runs.items() if k in ("raw", "gym+expert")}
@@ -126,13 +132,14 @@ def main(argv: Sequence[str]) -> None:
     cmd = "python benchmarks/bench_collect.py " + " ".join(sys.argv[1:])
     machine = (f"{platform.platform()} | {platform.machine()} | {os.cpu_count()} CPUs, torch {torch.__version__}, "
                f"torchrl {torchrl.__version__}, load avg before/after {load0[0]:.2f}/{load1[0]:.2f}")  # fmt: skip
-    result = {"command": cmd.strip(), "machine": machine, "town": TOWN, "frames": args.frames, "reps": args.reps,
+    result = {"command": cmd.strip(), "machine": machine, "town": TOWN, "raw": bench_env.RAW_ID,
+              "frames": args.frames, "reps": args.reps, "episode_len": args.episode_len,
               "bev_size": args.bev_size, "runs": runs, "median_frames_per_s": med, "ratios": ratios,
               "expert_collision_episodes": [coll, eps]}  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench_collect.json").write_text(json.dumps(result, indent=1))
     rows = [
-        ("raw highway-env step (open-loop action, Kinematics obs)", med["raw"], ""),
+        (f"raw highway-env {bench_env.RAW_ID} step (open-loop action, Kinematics obs)", med["raw"], ""),
         ("DrivingEnv + BEV + expert, Python loop", med["gym+expert"], ""),
         ("collect(), 1 worker, steady", med["collect x1"], f"{ratios['collect x1 / raw']:.2f}× raw (target ≥ 0.85×)"),
         ("collect(), 1 worker, wall incl. start-up", med["collect x1 wall"], ""),
@@ -140,15 +147,17 @@ def main(argv: Sequence[str]) -> None:
         ("collect(), 2 workers, wall incl. start-up", med["collect x2 wall"], f"{ratios['collect x2 / collect x1 (wall)']:.2f}× 1 worker"),
     ]  # fmt: skip
     md = [f"# bench_collect\n\nCommand: `{cmd.strip()}`  \nMachine: {machine}\n",
-          f"Town {TOWN}, {args.frames} frames per variant, BEV {args.bev_size}², medians of {args.reps} interleaved runs.\n",
+          f"Town {TOWN}, {args.frames} frames per variant, episodes of ≤ {args.episode_len} frames, "
+          f"BEV {args.bev_size}², medians of {args.reps} interleaved runs.\n",
           "| variant | frames/s | vs |", "|---|---|---|"]  # fmt: skip
     md += [f"| {name} | {v:.1f} | {vs} |" for name, v, vs in rows]
     md += [f"\ncollect() / DrivingEnv+expert loop (TorchRL collector + storage overhead): "
            f"{ratios['collect x1 / gym+expert']:.2f}×  ",
            f"Expert collisions: {coll}/{eps} episodes (the same seed-0 episodes in every collect run).\n",
-           "What \"raw\" is: highway-env 1.12.1 `roundabout-v0` with `ContinuousAction`, its own `step()` at "
-           "15 Hz simulation / 5 Hz policy and its default Kinematics observation; reward/info code neutralised "
-           "(`_scenario_class`); open-loop action; no BEV, no expert, no TorchRL, nothing stored."]  # fmt: skip
+           f"What \"raw\" is: highway-env 1.12.1 `{bench_env.RAW_ID}` with `ContinuousAction`, its own `step()` at "
+           "15 Hz simulation / 5 Hz policy and its default Kinematics observation; reward/info code replaced by "
+           "constants (`bench_env.raw_roundabout`); open-loop action; no BEV, no expert, no TorchRL, nothing "
+           "stored. It is a reference for the cost of a bare highway-env step, not the same map or states."]  # fmt: skip
     (out / "bench_collect.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 

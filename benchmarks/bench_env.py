@@ -1,22 +1,30 @@
-"""Environment throughput, side by side in one run, per town.
+"""Environment throughput, side by side in one run: a raw highway-env reference and every town.
 
-Measures, for every town:
+Measures:
 
-* ``raw``: the highway-env scenario alone (highway-env's own ``step`` with ``ContinuousAction``
-  and its default kinematics observation; only the discrete-action reward code is neutralised
-  so it can run at all), at the same simulation/policy frequencies;
-* ``gym``: our :class:`DrivingEnv` (same traffic, plus the semantic BEV, the route signals and
-  our stepping loop);
-* ``torchrl``: ``make_env`` (GymWrapper + StepCounter) driven by ``env.rollout``;
-* ``bev_ms``: the BEV rasteriser alone, per frame, on the states the env visited;
-* ``parallel``: ``ParallelEnv(2)`` vs one env, default and with ``use_buffers=False``.
+* ``raw`` (once, the reference): highway-env's own ``roundabout-v0`` scenario, stepped with its
+  own ``step()`` (``ContinuousAction``, its default Kinematics observation, 15 Hz simulation /
+  5 Hz policy) under an open-loop action (gentle throttle, small random steer), a seeded reset
+  every ``raw_episode`` steps. Only its reward/info code, which assumes discrete actions and
+  raises in ``reset()``, is replaced by constants (:func:`raw_roundabout`). No BEV, no route.
+* per town, on the expert's own drive of one route (``seed``), *replayed* open-loop on
+  ``DrivingEnv(expert=False)`` (same seed + same actions = the same states, without the
+  expert's cost):
 
-Every variant drives the same open-loop action sequence (gentle throttle, small random steer)
-and restarts episodes every ``episode`` steps, so all of them step comparable states.
+  * ``gym``: the :class:`DrivingEnv` step (town traffic, route, BEV, signals), timed per step;
+    ``early_ms`` = mean over steps ``[0, steps)``, ``late_ms`` = mean over ``[late_at,
+    late_at + steps)`` of the same route (the cost must stay flat along a long test; null when
+    the expert's test ended before);
+  * ``torchrl``: ``make_env`` (GymWrapper + StepCounter) driven by ``env.rollout`` with the same
+    actions, steps ``[0, steps)``;
+  * ``bev_ms``: the BEV rasteriser alone, on poses the drive visited; ``bev_share`` of an early step;
+  * ``reset_ms``: ``DrivingEnv.reset`` with ``resets`` different seeds;
+  * ``parallel`` (``parallel_towns``): ``ParallelEnv(2)`` vs ``ParallelEnv(1)`` driven by the
+    expert, default and ``use_buffers=False``.
 
-    python benchmarks/bench_env.py            # all towns, writes benchmarks/results/bench_env.*
-    python benchmarks/bench_env.py steps=200 towns=[roundabout,highway] parallel_towns=[roundabout]
-    python benchmarks/bench_env.py --help     # every key, its default and meaning
+    python benchmarks/bench_env.py                 # writes benchmarks/results/bench_env.*
+    python benchmarks/bench_env.py steps=50 late_at=100 towns=[village] parallel_towns=[] out=/tmp/b
+    python benchmarks/bench_env.py --help          # every key, its default and meaning
 
 Keys and defaults: ``BenchEnvConfig`` below; presets ``benchmarks/configs/bench_env/``.
 """
@@ -35,31 +43,54 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torchrl  # noqa: E402
+from gymnasium.envs.registration import load_env_creator  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
-from tensordict import TensorDict  # noqa: E402
+from tensordict.nn import TensorDictModule  # noqa: E402
+from torch import nn  # noqa: E402
 from torchrl.envs import ParallelEnv  # noqa: E402
 
-from semi_torchrl import TOWNS, make_env  # noqa: E402
+from semi_torchrl import make_env, make_expert  # noqa: E402
 from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
 from semi_torchrl.envs.action import STEER_MAX, action_to_controls  # noqa: E402
-from semi_torchrl.envs.driving_env import DrivingEnv, _scenario_class  # noqa: E402
+from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
+from semi_torchrl.envs.towns import eval_towns  # noqa: E402
 
-RESULTS = Path(__file__).parent / "results"
+RESULTS = Path(__file__).resolve().parent / "results"
 CONFIGS = Path(__file__).resolve().parent / "configs"
+RAW_ID = "roundabout-v0"
 
 
 @dataclass
 class BenchEnvConfig:
-    towns: list[str] = field(default_factory=lambda: sorted(TOWNS))  # towns to measure
-    steps: int = 300  # steps per measurement (highway, intersection: a third, at least 60)
-    episode: int = 50  # steps per episode before a reset
-    parallel_towns: list[str] = field(default_factory=lambda: ["roundabout", "highway"])  # + ParallelEnv
+    towns: list[str] = field(default_factory=eval_towns)  # towns to measure
+    steps: int = 300  # steps per measurement window
+    late_at: int = 1000  # start of the late window on the same route (flat cost along a route)
+    seed: int = 0  # the route the expert drives (a collection seed)
+    resets: int = 10  # seeds timed for reset_ms
+    raw_episode: int = 150  # raw: steps between resets
+    parallel_towns: list[str] = field(default_factory=lambda: ["central"])  # + ParallelEnv(2) vs (1)
+    out: str | None = None  # results folder (null: benchmarks/results)
 
 
-def actions(n: int, seed: int = 0) -> np.ndarray:
+def raw_roundabout() -> gym.Env:
+    """highway-env's ``roundabout-v0`` with continuous actions: its class, its ``step``.
+
+    ``gym.make("roundabout-v0")`` with ``ContinuousAction`` raises in its own ``reset()``
+    (``_rewards`` tests ``action in [0, 2]``, a discrete-action assumption), so the reward and
+    info methods are replaced by constants; everything else is highway-env's.
+    """
+    base = load_env_creator(gym.spec(RAW_ID).entry_point)
+    cls = type(f"Continuous{base.__name__}", (base,),
+               {"_info": lambda self, obs, action=None: {}, "_reward": lambda self, action: 0.0})
+    return cls(config={"action": {"type": "ContinuousAction"}, "simulation_frequency": 15,
+                       "policy_frequency": 5, "duration": 1e9})
+
+
+def open_loop_actions(n: int, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     a = np.zeros((n, 3), np.float32)
     a[:, 0] = 0.3
@@ -67,14 +98,10 @@ def actions(n: int, seed: int = 0) -> np.ndarray:
     return a
 
 
-def bench_raw(town: str, n: int, episode: int) -> float:
-    t = TOWNS[town]
-    cfg = {"action": {"type": "ContinuousAction"}, "simulation_frequency": 15, "policy_frequency": 5,
-           "duration": 1e9, **dict(t.config)}
-    if t.env_id == "two-way-v0":
-        cfg["observation"] = {"type": "Kinematics"}  # its default TTC observation needs discrete actions
-    sim = _scenario_class(t.env_id)(config=cfg)
-    acts = actions(n)
+def bench_raw(n: int, episode: int) -> float:
+    """Steps/s of highway-env's own roundabout-v0 ``step`` (open-loop action)."""
+    sim = raw_roundabout()
+    acts = open_loop_actions(n)
     sim.reset(seed=0)
     start = time.perf_counter()
     for i in range(n):
@@ -86,101 +113,140 @@ def bench_raw(town: str, n: int, episode: int) -> float:
     return n / (time.perf_counter() - start)
 
 
-def bench_gym(town: str, n: int, episode: int) -> tuple[float, float]:
-    env = DrivingEnv(town, offroad_is_collision=False)
-    acts = actions(n)
-    env.reset(seed=0)
-    poses = []
-    start = time.perf_counter()
-    for i in range(n):
-        if i and i % episode == 0:
-            env.reset(seed=i)
-        env.step(acts[i])
+def expert_drive(town: str, seed: int, n: int) -> np.ndarray:
+    """The expert's actions on route ``seed``, up to ``n`` steps or the end of its test."""
+    env = DrivingEnv(town, expert=True, max_steps=max(n, 1))
+    obs, _ = env.reset(seed=seed)
+    acts = []
+    for _ in range(n):
+        acts.append(obs["expert_action"])
+        obs, _, term, trunc, _ = env.step(obs["expert_action"])
+        if term or trunc:
+            break
+    return np.asarray(acts, np.float32)
+
+
+def bench_gym(town: str, seed: int, acts: np.ndarray, steps: int, late_at: int) -> dict:
+    """Replay ``acts`` on DrivingEnv: per-step times, BEV ms on visited poses."""
+    env = DrivingEnv(town, max_steps=len(acts) + 1)
+    env.reset(seed=seed)
+    dts, poses = [], []
+    for i, a in enumerate(acts):
+        t0 = time.perf_counter()
+        env.step(a)
+        dts.append(time.perf_counter() - t0)
         if i % 10 == 0:
             poses.append(env.vehicle_boxes())
-    rate = n / (time.perf_counter() - start)
+    dts = np.asarray(dts)
     start = time.perf_counter()
-    reps = 0
     for ego, others in poses * 5:
         env.bev.render(ego, others)
-        reps += 1
-    bev_ms = 1000 * (time.perf_counter() - start) / reps
-    return rate, bev_ms
+    bev_ms = 1000 * (time.perf_counter() - start) / (5 * len(poses))
+    early = 1000 * float(dts[:steps].mean())
+    late = 1000 * float(dts[late_at:late_at + steps].mean()) if len(dts) >= late_at + steps else None
+    return {"early_ms": early, "late_ms": late, "late_vs_early": late / early if late else None,
+            "gym_steps_s": 1000 / early, "bev_ms": bev_ms, "bev_share": bev_ms / early,
+            "route_steps": len(acts)}  # fmt: skip
 
 
-def _policy(td: TensorDict) -> TensorDict:
-    shape = td.batch_size
-    return td.set("action", torch.tensor([0.3, 0.0, 0.0]).expand(*shape, 3).clone())
-
-
-def bench_torchrl(town: str, n: int, episode: int) -> float:
-    env = make_env(town, seed=0, max_steps=episode, offroad_is_collision=False)
-    env.rollout(5, _policy, break_when_any_done=False)
+def bench_reset(town: str, n: int) -> float:
+    env = DrivingEnv(town)
+    env.reset(seed=0)  # maps and rasters are cached per process: time the per-test reset
     start = time.perf_counter()
-    env.rollout(n, _policy, break_when_any_done=False)
-    return n / (time.perf_counter() - start)
+    for s in range(1, n + 1):
+        env.reset(seed=s)
+    return 1000 * (time.perf_counter() - start) / n
 
 
-def bench_parallel(town: str, n: int, episode: int, workers: int, use_buffers: bool) -> float:
-    fns = [partial(make_env, town, seed=s, max_steps=episode, offroad_is_collision=False) for s in range(workers)]
+class _Replay(nn.Module):
+    def __init__(self, acts: np.ndarray) -> None:
+        super().__init__()
+        self.acts = torch.as_tensor(acts)
+
+    def forward(self, step_count: torch.Tensor) -> torch.Tensor:
+        return self.acts[step_count.reshape(-1).clamp(max=len(self.acts) - 1)].reshape(*step_count.shape[:-1], 3)
+
+
+def bench_torchrl(town: str, seed: int, acts: np.ndarray, steps: int) -> float:
+    env = make_env(town, seed=seed, max_steps=len(acts) + 1)
+    policy = TensorDictModule(_Replay(acts), in_keys=["step_count"], out_keys=["action"])
+    td = env.reset()  # route `seed` (a reset before any step replays the seeded episode)
+    start = time.perf_counter()
+    env.rollout(steps, policy, auto_reset=False, tensordict=td, break_when_any_done=False)
+    return steps / (time.perf_counter() - start)
+
+
+def bench_parallel(town: str, n: int, workers: int, use_buffers: bool) -> float:
+    fns = [partial(make_env, town, seed=s, expert=True) for s in range(workers)]
     penv = ParallelEnv(workers, fns, use_buffers=use_buffers)
     try:
-        penv.rollout(3, _policy, break_when_any_done=False)
-        steps = n // workers
+        penv.rollout(3, make_expert(), break_when_any_done=False)
+        steps = max(1, n // workers)
         start = time.perf_counter()
-        penv.rollout(steps, _policy, break_when_any_done=False)
+        penv.rollout(steps, make_expert(), break_when_any_done=False)
         return steps * workers / (time.perf_counter() - start)
     finally:
         penv.close()
 
 
+def _f(x: float | None, fmt: str) -> str:
+    return "–" if x is None else format(x, fmt)
+
+
 def main(argv: Sequence[str]) -> None:
     cfg = compose_config(CONFIGS, "bench_env", argv, schema=BenchEnvConfig)
     args: BenchEnvConfig = OmegaConf.to_object(cfg)
+    out = Path(args.out) if args.out else RESULTS
     torch.set_num_threads(1)
+    raw = bench_raw(args.steps, args.raw_episode)
+    print(json.dumps({"raw": RAW_ID, "raw_steps_s": round(raw, 1)}), flush=True)
     rows = []
     for town in args.towns:
-        n = args.steps if town not in ("highway", "intersection") else max(args.steps // 3, 60)
-        raw = bench_raw(town, n, args.episode)
-        gym_rate, bev_ms = bench_gym(town, n, args.episode)
-        trl = bench_torchrl(town, n, args.episode)
-        row = {
-            "town": town, "steps": n, "raw_steps_s": raw, "gym_steps_s": gym_rate, "torchrl_steps_s": trl,
-            "bev_ms": bev_ms, "step_ms": 1000 / gym_rate, "bev_share": bev_ms / (1000 / gym_rate),
-            "torchrl_vs_raw": trl / raw, "gym_vs_raw": gym_rate / raw,
-        }
+        acts = expert_drive(town, args.seed, args.late_at + args.steps)
+        steps = min(args.steps, len(acts))
+        row = {"town": town, "steps": steps, **bench_gym(town, args.seed, acts, steps, args.late_at)}
+        row["torchrl_steps_s"] = bench_torchrl(town, args.seed, acts, steps)
+        row["torchrl_vs_gym"] = row["torchrl_steps_s"] / row["gym_steps_s"]
+        row["torchrl_vs_raw"] = row["torchrl_steps_s"] / raw
+        row["reset_ms"] = bench_reset(town, args.resets)
         if town in args.parallel_towns:
-            one = bench_parallel(town, n, args.episode, 1, True)
+            one = bench_parallel(town, args.steps, 1, True)
             row["parallel1_steps_s"] = one
-            row["parallel2_steps_s"] = bench_parallel(town, n, args.episode, 2, True)
-            row["parallel2_nobuf_steps_s"] = bench_parallel(town, n, args.episode, 2, False)
-            row["parallel2_vs_1"] = row["parallel2_steps_s"] / one
-            row["parallel2_nobuf_vs_1"] = row["parallel2_nobuf_steps_s"] / one
+            row["parallel2_vs_1"] = bench_parallel(town, args.steps, 2, True) / one
+            row["parallel2_nobuf_vs_1"] = bench_parallel(town, args.steps, 2, False) / one
         rows.append(row)
         print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
     meta = {
-        "command": "python " + " ".join(sys.argv),
+        "command": "python benchmarks/bench_env.py " + " ".join(sys.argv[1:]),
         "machine": f"{platform.platform()} | {platform.processor() or platform.machine()} | {os.cpu_count()} CPUs",
         "torch": torch.__version__, "torchrl": torchrl.__version__, "python": platform.python_version(),
-        "targets": {"bev_share": "<= 0.10", "torchrl_vs_raw": ">= 0.85", "parallel2_vs_1": ">= 1.8"},
-    }
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "bench_env.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+        "raw": RAW_ID, "raw_steps_s": raw, "config": OmegaConf.to_container(cfg),
+        "targets": {"bev_share": "<= 0.10", "late_vs_early": "~1 (flat)", "parallel2_vs_1": ">= 1.8"},
+    }  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_env.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     lines = [
-        "# bench_env", "", f"Command: `{meta['command']}`  ", f"Machine: {meta['machine']}, torch {meta['torch']}, "
-        f"torchrl {meta['torchrl']}", "",
-        "| town | raw steps/s | DrivingEnv steps/s | TorchRL env steps/s | TorchRL/raw | BEV ms | BEV share of step | ParallelEnv(2)/1 | (use_buffers=False) |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
+        "# bench_env", "", f"Command: `{meta['command'].strip()}`  ",
+        f"Machine: {meta['machine']}, torch {meta['torch']}, torchrl {meta['torchrl']}", "",
+        f"Reference: raw highway-env `{RAW_ID}` (its own `step()`, ContinuousAction, Kinematics obs, "
+        f"open-loop action): **{raw:.0f} steps/s**. Towns: the expert's drive of route seed {args.seed} "
+        f"replayed open-loop; early = steps [0, {args.steps}), late = [{args.late_at}, "
+        f"{args.late_at + args.steps}) of the same route.", "",
+        "| town | DrivingEnv steps/s | early ms | late ms | late/early | TorchRL env steps/s | TorchRL/gym "
+        "| TorchRL/raw | BEV ms | BEV share | reset ms | ParallelEnv(2)/1 | (use_buffers=False) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]  # fmt: skip
     for r in rows:
-        par = f"{r['parallel2_vs_1']:.2f}×" if "parallel2_vs_1" in r else "–"
-        parnb = f"{r['parallel2_nobuf_vs_1']:.2f}×" if "parallel2_nobuf_vs_1" in r else "–"
         lines.append(
-            f"| {r['town']} | {r['raw_steps_s']:.0f} | {r['gym_steps_s']:.0f} | {r['torchrl_steps_s']:.0f} | "
-            f"{r['torchrl_vs_raw']:.2f}× | {r['bev_ms']:.2f} | {100 * r['bev_share']:.1f} % | {par} | {parnb} |"
-        )
-    lines += ["", "Targets: BEV ≤ 10 % of a step; TorchRL env ≥ 0.85× raw; 2 workers ≥ 1.8× one."]
-    (RESULTS / "bench_env.md").write_text("\n".join(lines) + "\n")
+            f"| {r['town']} | {r['gym_steps_s']:.0f} | {r['early_ms']:.2f} | {_f(r['late_ms'], '.2f')} | "
+            f"{_f(r['late_vs_early'], '.2f')} | {r['torchrl_steps_s']:.0f} | {r['torchrl_vs_gym']:.2f}× | "
+            f"{r['torchrl_vs_raw']:.2f}× | {r['bev_ms']:.2f} | {100 * r['bev_share']:.1f} % | "
+            f"{r['reset_ms']:.1f} | {_f(r.get('parallel2_vs_1'), '.2f')} | {_f(r.get('parallel2_nobuf_vs_1'), '.2f')} |"
+        )  # fmt: skip
+    lines += ["", "Targets: BEV ≤ 10 % of a step; late/early ≈ 1 (flat cost along a route); "
+              "2 workers ≥ 1.8× one. A late cell is – when the expert's test ended before "
+              f"step {args.late_at + args.steps} (route_steps in the JSON)."]
+    (out / "bench_env.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -105,9 +105,10 @@ def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]
             results += load_results(res["evaluate"]["routes_jsonl"])
     jsonl = root / "baselines.jsonl"
     env_options = {"bev_size": shared["collect"]["bev_size"], **OmegaConf.to_container(job.eval.env_options)}
+    towns = list(job.eval.towns) if job.eval.towns else eval_towns()  # the methods' towns
     for name in BASELINES:
         t0 = time.perf_counter()
-        results += evaluate_policy(None, method=name, towns=eval_towns(), num_routes=int(job.eval.num_routes),
+        results += evaluate_policy(None, method=name, towns=towns, num_routes=int(job.eval.num_routes),
                                    max_steps=job.eval.max_steps, seeds=(0,), env_options=env_options,
                                    jsonl_path=jsonl)
         timings[f"{suite}/eval/{name}"] = time.perf_counter() - t0
@@ -147,10 +148,11 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     summary = {"meta": meta, "suites": {s: _compact(r) for s, r in reports.items()}}
     write_json_atomic(res_dir / f"{stem}.json", summary)
     j = cfg.job
-    md = [f"# Table 2 on highway-env ({cfg.preset} preset)", "",
+    md = [f"# Table 2 on the town suite ({cfg.preset} preset)", "",
           f"Command: `{meta['command']}`  ", f"Machine: {meta['machine']}; torch {meta['torch']}, "
           f"torchrl {meta['torchrl']}  ", f"Wall time: {wall / 60:.1f} min", "",
-          f"Preset: frames {j.collect.frames} (DART noise {j.collect.noise}), seeds "
+          f"Preset: frames {j.collect.frames} in {list(j.collect.towns)} (DART noise "
+          f"{j.collect.noise}, episodes ≤ {j.collect.episode_len or 'the town cap'} frames), seeds "
           f"{list(cfg.seeds)}, {j.eval.num_routes} routes/town, cap {j.eval.max_steps}, VQ-VAE "
           f"{j.vqvae.train.steps} steps, BC {j.policy.train.steps} steps; full config in "
           f"`{stem}.json`", ""]

@@ -1,9 +1,10 @@
 """Collect expert demonstrations into a dataset directory (paper §4.2), resumable.
 
-    python recipes/collect.py                                  # default: 20k frames, roundabout
+    python recipes/collect.py                                  # default: 20k frames, central
     python recipes/collect.py --config-name smoke out_dir=/tmp/smoke
     python recipes/collect.py --config-name paper              # ~100k frames
-    python recipes/collect.py frames=5000 noise=0 out_dir=data/roundabout_5k_nonoise
+    python recipes/collect.py frames=5000 noise=0 out_dir=data/central_5k_nonoise
+    python recipes/collect.py episode_len=2500                 # whole 2500-frame tests per episode
     python recipes/collect.py --help                           # every key, its default and meaning
 
 Interrupt it at any time (Ctrl-C, kill -9): rerunning the same command continues from the
@@ -41,6 +42,7 @@ def run(cfg: DictConfig) -> ds.DatasetInfo | None:
         info = ds.collect(
             out, towns=list(cfg.towns), frames=int(cfg.frames), seed=int(cfg.seed),
             num_workers=int(cfg.num_workers), env_options=env_options, noise=float(cfg.noise),
+            episode_len=None if cfg.episode_len is None else int(cfg.episode_len),
             progress=bool(cfg.progress),
         )  # fmt: skip
     except ValueError as err:  # a refused seed, another config on an existing out_dir, ...

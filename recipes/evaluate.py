@@ -1,9 +1,9 @@
 """Evaluate policy checkpoints (plus the expert / zero / stop reference rows) → Table 2.
 
     python recipes/evaluate.py checkpoints=[runs/semi/policy_semi.pt,runs/cnn/policy_cnn.pt] \
-        vqvae=runs/vqvae/vqvae.pt towns=[roundabout,highway] num_routes=10 expert=true \
+        vqvae=runs/vqvae/vqvae.pt towns=[central,village] num_routes=10 expert=true \
         zero=true stop=true out_dir=runs/eval
-    python recipes/evaluate.py expert=true zero=true stop=true towns=[roundabout] out_dir=runs/eval_rows
+    python recipes/evaluate.py expert=true zero=true stop=true towns=[village] out_dir=runs/eval_rows
     python recipes/evaluate.py --help          # every key, its default and meaning
 
 Writes into ``out_dir``: ``routes.jsonl`` (one line per finished route; a re-run resumes),

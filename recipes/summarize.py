@@ -1,8 +1,8 @@
 """Print the summary of a demonstration dataset (frames, towns, collisions, action histograms).
 
-    python recipes/summarize.py dataset_dir=data/roundabout_20k
-    python recipes/summarize.py dataset_dir=data/roundabout_20k json=true
-    python recipes/summarize.py dataset_dir=data/roundabout_20k contact_sheet=sheet.png n=16
+    python recipes/summarize.py dataset_dir=data/central_20k
+    python recipes/summarize.py dataset_dir=data/central_20k json=true
+    python recipes/summarize.py dataset_dir=data/central_20k contact_sheet=sheet.png n=16
     python recipes/summarize.py --help          # every key, its default and meaning
 
 Keys and defaults: ``SummarizeConfig`` in ``semi_torchrl/pipeline/config.py``; presets

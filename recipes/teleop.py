@@ -1,7 +1,7 @@
 """Drive a town by hand (keyboard or joystick) and record the demonstrations, like the paper's
 gamepad sessions. Same dataset format as ``recipes/collect.py``.
 
-    python recipes/teleop.py town=roundabout out_dir=data/teleop frames=2000 seed=0
+    python recipes/teleop.py town=central out_dir=data/teleop frames=2000 seed=0
     python recipes/teleop.py --help          # every key, its default and meaning
 
 Keys: ↑ throttle, ↓ brake, ←/→ steer, Backspace discard the episode, Esc quit.

@@ -80,7 +80,7 @@ def test_brake_light_only_when_confounded_and_braking():
     assert lit.sum() >= 4 and rows.min() > int(0.75 * SIZE)  # behind the ego
 
     def brake_pixels(confounded: bool, brake: float) -> int:
-        env = DrivingEnv("two_way", bev_size=SIZE, confounded=confounded)
+        env = DrivingEnv("rural", bev_size=SIZE, confounded=confounded)
         env.reset(seed=0)
         obs, *_ = env.step([0.0, brake, 0.0])
         return int((obs["pixels"].transpose(1, 2, 0) == COLOURS["brake_light"]).all(-1).sum())
@@ -91,7 +91,7 @@ def test_brake_light_only_when_confounded_and_braking():
 
 
 def test_env_bev_shows_route_ego_and_road():
-    env = DrivingEnv("roundabout", bev_size=SIZE)
+    env = DrivingEnv("central", bev_size=SIZE)
     obs, _ = env.reset(seed=0)
     img = obs["pixels"].transpose(1, 2, 0)
     for name in ("ego", "route", "road"):

@@ -19,11 +19,13 @@ from semi_torchrl.data.sequences import frames_view, sequence_indices
 from semi_torchrl.envs.driving_env import DrivingEnv
 from semi_torchrl.envs.towns import EVAL_SEED_BASE, is_eval_seed
 
-OPTS = {"bev_size": 32, "max_steps": 8}
+OPTS = {"bev_size": 32, "max_steps": 8}  # the env's options for an 8-frame collection episode
+COLLECT_OPTS = {"bev_size": 32}
 
 
 def tiny(path, frames=30, seed=3, **kw):
-    kw.setdefault("env_options", OPTS)
+    kw.setdefault("env_options", COLLECT_OPTS)
+    kw.setdefault("episode_len", 8)
     kw.setdefault("frames_per_batch", 16)  # tiny episodes: poll often, step little past the end
     return ds.collect(path, frames=frames, seed=seed, progress=False, **kw)
 
@@ -60,7 +62,7 @@ def test_round_trip_content_matches_a_direct_rollout(tmp_path):
     # Episode 1 replayed outside TorchRL with its recorded seed: same frames, same labels.
     meta = ds.read_metadata(tmp_path / "d")
     assert meta["episode_seeds"][1] == ds.episode_seed(3, 1)
-    env = DrivingEnv("roundabout", expert=True, **OPTS)
+    env = DrivingEnv("central", expert=True, **OPTS)
     obs, _ = env.reset(seed=meta["episode_seeds"][1])
     for t in range(8):
         row = f[8 + t]
@@ -122,7 +124,7 @@ def test_resume_refuses_changed_code(tmp_path, monkeypatch):
 _CHILD = """
 import sys
 from semi_torchrl.data import collect
-collect(sys.argv[1], frames=240, seed=3, env_options={"bev_size": 32, "max_steps": 8}, progress=False,
+collect(sys.argv[1], frames=240, seed=3, episode_len=8, env_options={"bev_size": 32}, progress=False,
         frames_per_batch=16)
 """
 
@@ -155,13 +157,19 @@ def test_refuses_different_config_and_foreign_dirs(tmp_path):
     with pytest.raises(ValueError, match="different config.*seed"):
         tiny(tmp_path / "d", seed=5)
     with pytest.raises(ValueError, match="different config.*env_options"):
-        tiny(tmp_path / "d", env_options={"bev_size": 64, "max_steps": 8})
+        tiny(tmp_path / "d", env_options={"bev_size": 64})
+    with pytest.raises(ValueError, match="different config.*episode_len"):
+        tiny(tmp_path / "d", episode_len=9)
     (tmp_path / "foreign").mkdir()
     (tmp_path / "foreign" / "notes.txt").write_text("mine")
     with pytest.raises(ValueError, match="not a dataset"):
         tiny(tmp_path / "foreign")
     with pytest.raises(ValueError, match="'expert'"):
         tiny(tmp_path / "e", env_options={"expert": False})
+    with pytest.raises(ValueError, match="'max_steps'.*episode_len"):  # one knob for the length
+        tiny(tmp_path / "e", env_options={"bev_size": 32, "max_steps": 8})
+    with pytest.raises(ValueError, match="episode_len must be"):
+        tiny(tmp_path / "e", episode_len=0)
 
 
 def test_bad_dataset_paths_fail_clearly(tmp_path):
@@ -193,7 +201,7 @@ def test_eval_seeds_are_refused_and_never_derived(tmp_path):
 
 
 # ---------------------------------------------------------------- DatasetWriter, no env
-WCFG = {"towns": ["roundabout"], "frames": 10, "seed": 0, "noise": 0.0, "env_options": {}}
+WCFG = {"towns": ["central"], "frames": 10, "seed": 0, "noise": 0.0, "env_options": {}}
 
 
 def episode_rows(episode: int, n: int) -> TensorDict:
@@ -265,7 +273,7 @@ def test_writer_refuses_other_config_code_and_foreign_dirs(tmp_path, monkeypatch
     with pytest.raises(ValueError, match="not a dataset"):
         ds.DatasetWriter(tmp_path / "foreign", WCFG, max_episode_len=4)
     with pytest.raises(ValueError, match="needs the keys"):
-        ds.DatasetWriter(tmp_path / "y", {"towns": ["roundabout"]}, max_episode_len=4)
+        ds.DatasetWriter(tmp_path / "y", {"towns": ["central"]}, max_episode_len=4)
 
 
 def test_datasets_of_the_old_writer_load_unchanged(tmp_path):
@@ -378,7 +386,7 @@ def test_dart_noise_changes_the_executed_action_not_the_label(tmp_path):
     assert torch.equal(c["pixels"][0], d["pixels"][0])  # same start ...
     assert not torch.equal(c["pixels"], d["pixels"])  # ... then the noise moves the car
     # The label is the expert's clean action for the state reached, replayed here.
-    env = DrivingEnv("roundabout", expert=True, **OPTS)
+    env = DrivingEnv("central", expert=True, **OPTS)
     obs, _ = env.reset(seed=ds.episode_seed(3, 0))
     for t in range(8):
         assert np.array_equal(d["action"][t].numpy(), obs["expert_action"])

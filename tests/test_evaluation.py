@@ -15,6 +15,7 @@ from torchrl.envs import CatFrames, Compose
 from semi_torchrl.envs.towns import eval_route_seeds
 from semi_torchrl.evaluation.report import load_results
 from semi_torchrl.evaluation.rollout import (
+    constant_policy,
     evaluate_policy,
     make_eval_env,
     policy_n_s,
@@ -29,7 +30,7 @@ BEV = 32
 ENV = dict(bev_size=BEV)
 VQ = dict(hidden_channels=8, num_res_blocks=1, num_codes=8, embedding_dim=4)
 LAT = (4, 8, 8)  # VQ above on 32×32 BEVs
-ROUTE0 = eval_route_seeds("roundabout", 1)[0]
+ROUTE0 = eval_route_seeds("central", 1)[0]
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -73,7 +74,7 @@ def all_transforms(t):
 
 def test_catframes_history_is_last_n_s_frames_padded_with_first_at_reset(vqvae):
     n_s, T = 3, 5
-    env = make_eval_env("roundabout", ROUTE0, method="semi", vqvae=vqvae, n_s=n_s, max_steps=20, **ENV)
+    env = make_eval_env("central", ROUTE0, method="semi", vqvae=vqvae, n_s=n_s, max_steps=20, **ENV)
     assert tuple(env.observation_spec["latent"].shape) == (n_s, *LAT)
     for _ in range(2):  # the second rollout checks the history is reset with the episode
         td = env.rollout(T, zero_policy(), break_when_any_done=True)
@@ -91,7 +92,7 @@ def test_catframes_history_is_last_n_s_frames_padded_with_first_at_reset(vqvae):
 
 @pytest.mark.parametrize("method", METHODS)
 def test_eval_pipeline_has_no_masking_and_the_right_latent(method, vqvae):
-    env = make_eval_env("roundabout", ROUTE0, method=method, vqvae=vqvae, n_s=3, **ENV)
+    env = make_eval_env("central", ROUTE0, method=method, vqvae=vqvae, n_s=3, **ENV)
     ts = all_transforms(env.transform)
     assert not any(isinstance(t, (SemanticMaskTransform, RandomDropoutTransform)) for t in ts)
     assert any(isinstance(t, VQEncode) for t in ts) == (method != "cnn")
@@ -108,7 +109,7 @@ def test_eval_pipeline_has_no_masking_and_the_right_latent(method, vqvae):
 
 @pytest.mark.parametrize("method", ["cnn", "oreo", "semi"])
 def test_every_kind_of_policy_drives_a_route(method, vqvae):
-    (r,) = evaluate_policy(tiny_policy(method), method=method, towns=["roundabout"], num_routes=1,
+    (r,) = evaluate_policy(tiny_policy(method), method=method, towns=["central"], num_routes=1,
                            max_steps=4, vqvae=vqvae, env_options=ENV)
     assert not r.failed, r.reason
     assert 1 <= r.frames <= 4 and r.method == method and r.seed == 0
@@ -116,13 +117,13 @@ def test_every_kind_of_policy_drives_a_route(method, vqvae):
 
 def test_latent_method_without_vqvae_or_with_wrong_shapes_fails_fast(vqvae):
     with pytest.raises(ValueError, match="vqvae"):
-        evaluate_policy(tiny_policy("semi"), method="semi", towns=["roundabout"], num_routes=1,
+        evaluate_policy(tiny_policy("semi"), method="semi", towns=["central"], num_routes=1,
                         max_steps=2, env_options=ENV)
     with pytest.raises(ValueError, match="n_s=3"):
-        evaluate_policy(tiny_policy("semi"), method="semi", towns=["roundabout"], num_routes=1,
+        evaluate_policy(tiny_policy("semi"), method="semi", towns=["central"], num_routes=1,
                         max_steps=2, vqvae=vqvae, n_s=4, env_options=ENV)
     with pytest.raises(ValueError, match="expects latent"):  # trained on 64×64, evaluated on 32
-        evaluate_policy(tiny_policy("oreo"), method="oreo", towns=["roundabout"], num_routes=1,
+        evaluate_policy(tiny_policy("oreo"), method="oreo", towns=["central"], num_routes=1,
                         max_steps=2, vqvae=vqvae, env_options=dict(bev_size=64))
     assert policy_n_s(tiny_policy("semi", n_s=5)) == 5 and policy_n_s(tiny_policy("oreo")) is None
 
@@ -130,12 +131,12 @@ def test_latent_method_without_vqvae_or_with_wrong_shapes_fails_fast(vqvae):
 def test_raising_and_nan_policies_are_recorded_failures_and_evaluation_goes_on(tmp_path):
     jsonl = tmp_path / "routes.jsonl"
     # call 3 raises (route 0, third frame); route 1 drives normally
-    res = evaluate_policy(scripted(fail_on={3}), method="cnn", towns=["roundabout"], num_routes=2,
+    res = evaluate_policy(scripted(fail_on={3}), method="cnn", towns=["central"], num_routes=2,
                           max_steps=5, env_options=ENV, jsonl_path=jsonl)
     assert [r.failed for r in res] == [True, False]
     assert res[0].reason == "RuntimeError: boom" and res[0].frames == 2
     assert res[1].frames == 5
-    (nan,) = evaluate_policy(scripted(nan_on={1}), method="cnn", towns=["roundabout"],
+    (nan,) = evaluate_policy(scripted(nan_on={1}), method="cnn", towns=["central"],
                              num_routes=1, max_steps=5, env_options=ENV, label="nan")
     assert nan.failed and "ValueError" in nan.reason and "finite" in nan.reason
     assert [r.failed for r in load_results(jsonl)] == [True, False]
@@ -143,12 +144,12 @@ def test_raising_and_nan_policies_are_recorded_failures_and_evaluation_goes_on(t
 
 def test_partial_jsonl_survives_interruption_and_resume_skips_finished_routes(tmp_path):
     jsonl = tmp_path / "routes.jsonl"
-    kw = dict(method="cnn", towns=["roundabout"], max_steps=3, env_options=ENV, jsonl_path=jsonl)
+    kw = dict(method="cnn", towns=["central"], max_steps=3, env_options=ENV, jsonl_path=jsonl)
     with pytest.raises(KeyboardInterrupt):  # interrupted on route 1's first frame
         evaluate_policy(scripted(interrupt_on={4}), num_routes=3, **kw)
     assert [r.route for r in load_results(jsonl)] == [0]
     with open(jsonl, "a") as f:
-        f.write('{"town": "roundabout", "rou')  # a write torn by the interruption
+        f.write('{"town": "central", "rou')  # a write torn by the interruption
     pol = scripted()
     with pytest.warns(UserWarning, match="truncated"):
         res = evaluate_policy(pol, num_routes=3, **kw)
@@ -162,39 +163,47 @@ def test_partial_jsonl_survives_interruption_and_resume_skips_finished_routes(tm
 
 
 def test_expert_row_outdrives_the_zero_action_row():
-    kw = dict(towns=["roundabout"], num_routes=1, max_steps=30, env_options=ENV)
+    kw = dict(towns=["central"], num_routes=1, max_steps=30, env_options=ENV)
     (expert,) = evaluate_policy(None, method="expert", **kw)
     (zero,) = evaluate_policy(None, method="zero", **kw)
     assert expert.method == "expert" and zero.method == "zero"
     assert not expert.failed and not expert.collided and expert.timesteps == 30
-    assert zero.timesteps < expert.timesteps  # coasting straight leaves the curved road
+    # The ego starts at rest: zero action never moves it, the expert drives off along the route.
+    assert zero.distance_m == pytest.approx(0.0, abs=0.5) and expert.distance_m > 10.0
 
 
 def test_zero_policy_outputs_zero_actions():
-    env = make_eval_env("roundabout", ROUTE0, method="zero", max_steps=10, **ENV)
+    env = make_eval_env("central", ROUTE0, method="zero", max_steps=10, **ENV)
     td = env.rollout(4, zero_policy())
     assert td["action"].shape == (4, 3) and (td["action"] == 0).all()
     env.close()
 
 
 def test_record_video_writes_an_upscaled_gif(tmp_path):
-    path = record_video(None, "roundabout", ROUTE0, tmp_path / "v.gif", method="expert",
+    path = record_video(None, "central", ROUTE0, tmp_path / "v.gif", method="expert",
                         max_steps=5, env_options=ENV)
     assert path.exists() and path.stat().st_size > 0
     frames = iio.imread(path)
     assert frames.shape == (6, 4 * BEV, 4 * BEV, 3)  # 5 steps + the last observation
     assert frames[0].std() > 0  # not a blank image
     with pytest.raises(ValueError, match=".gif"):
-        record_video(None, "roundabout", ROUTE0, tmp_path / "v.avi", method="zero")
+        record_video(None, "central", ROUTE0, tmp_path / "v.avi", method="zero")
 
 
 @pytest.mark.slow
 def test_parallel_env_gives_the_serial_results():
-    kw = dict(towns=["roundabout"], num_routes=2, max_steps=25, env_options=ENV)
-    for method in ("expert", "zero"):  # zero crashes early: partial steps keep the other route
+    kw = dict(towns=["central"], num_routes=2, max_steps=25, env_options=ENV)
+    for method in ("expert", "zero"):
         serial = evaluate_policy(None, method=method, **kw)
         par = evaluate_policy(None, method=method, parallel=True, **kw)
         assert [r.to_dict() for r in par] == [r.to_dict() for r in serial]
+    # Full throttle straight ahead ends the two routes at different frames (route 0 leaves the
+    # road first): the partial steps of the batch must keep the other route going.
+    policy = constant_policy([1.0, 0.0, 0.0])
+    serial = evaluate_policy(policy, method="cnn", label="throttle", **kw)
+    par = evaluate_policy(policy, method="cnn", label="throttle", parallel=True, **kw)
+    assert serial[0].frames != serial[1].frames and min(r.frames for r in serial) < 25
+    assert [r.to_dict() for r in par] == [r.to_dict() for r in serial]
 
 
 def _fake_sampler(method, n_s):
@@ -232,7 +241,7 @@ def test_evaluate_recipe_end_to_end(tmp_path):
         ckpts.append(str(tmp_path / method / f"policy_{method}.pt"))
     out = tmp_path / "eval"
     cmd = [sys.executable, str(REPO / "recipes" / "evaluate.py"), f"checkpoints=[{','.join(ckpts)}]",
-           f"vqvae={tmp_path / 'vq' / 'vqvae.pt'}", "towns=[roundabout,highway]", "num_routes=2",
+           f"vqvae={tmp_path / 'vq' / 'vqvae.pt'}", "towns=[central,village]", "num_routes=2",
            "max_steps=4", "expert=true", "zero=true", f"out_dir={out}", "video_max_steps=3"]
     proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -242,7 +251,7 @@ def test_evaluate_recipe_end_to_end(tmp_path):
     assert len(res) == 4 * 2 * 2 and not any(r.failed for r in res)
     for name in ("report.md", "results.json", "collision_rate.png"):
         assert (out / name).stat().st_size > 0
-    assert sorted(p.name for p in (out / "videos").iterdir()) == ["semi_highway.gif", "semi_roundabout.gif"]
+    assert sorted(p.name for p in (out / "videos").iterdir()) == ["semi_central.gif", "semi_village.gif"]
     assert not (tmp_path / "outputs").exists()  # hydra made no run dir
     rerun = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0 and len((out / "routes.jsonl").read_text().splitlines()) == 16

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from semi_torchrl._utils.config import ConfigError
-from semi_torchrl.data import collect
+from semi_torchrl.data import collect, frames_view, load_dataset, rare_mask
 from semi_torchrl.envs.towns import eval_towns
 from semi_torchrl.methods import METHODS
 
@@ -48,8 +48,8 @@ def stage_log(out: Path) -> list[dict]:
 def tiny(tmp_path_factory):
     """A 3-episode, 32×32 dataset and a 4-step VQ-VAE trained on it by the recipe."""
     root = tmp_path_factory.mktemp("tiny")
-    collect(root / "data", frames=100, seed=0, num_workers=1, progress=False,
-            env_options={"bev_size": 32, "max_steps": 40})
+    collect(root / "data", frames=100, seed=0, num_workers=1, progress=False, episode_len=40,
+            env_options={"bev_size": 32})
     result = recipe("train_vqvae").main([f"dataset_dir={root / 'data'}", f"out_dir={root / 'vq'}",
                                          "val_fraction=0.34", *TINY_VQ])
     return root, result
@@ -75,7 +75,9 @@ def test_train_policy_recipe_every_method(tiny, tmp_path, method):
     ck = torch.load(out / f"policy_{method}.pt", weights_only=True)
     assert ck["step"] == 3 and ck["config"]["method"] == method
     assert res["val"]["last_val_step"] == 3 and res["val"]["best_val_loss"] > 0
-    assert res["end_frames"] == res["split"]["boundary"]  # no undersampling: every training row
+    # Undersampling (on by default) keeps every rare training frame and drops only cruising ones.
+    n_rare = int(rare_mask(frames_view(load_dataset(root / "data")[0])["action"][:res["split"]["boundary"]]).sum())
+    assert n_rare <= res["end_frames"] <= res["split"]["boundary"]
     if method == "cnn":
         assert res["figures"] == {}
     else:
@@ -177,8 +179,9 @@ def test_smoke_main_job_end_to_end(smoke):
 
 @pytest.mark.slow
 def test_smoke_run_matches_the_golden_summary(smoke):
-    """Same seed, same dataset bits, same trained weights, same routes as the run recorded
-    before the architecture moves of issue #8 (tests/golden/smoke_golden.json)."""
+    """Same seed, same dataset bits, same trained weights, same routes as the recorded run
+    (tests/golden/smoke_golden.json: recorded before the architecture moves of issue #8,
+    re-recorded deliberately for the town suite of issue #9; procedure in smoke_summary.py)."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("smoke_summary", GOLDEN / "smoke_summary.py")
@@ -192,7 +195,7 @@ def test_smoke_run_matches_the_golden_summary(smoke):
         assert got[part]["params"] == pytest.approx(want[part]["params"], rel=1e-6), part
     assert got["vqvae"]["last_recon_loss"] == pytest.approx(want["vqvae"]["last_recon_loss"], rel=1e-6)
     assert got["policy"]["last_loss"] == pytest.approx(want["policy"]["last_loss"], rel=1e-6)
-    recorded = {r[0] for r in want["routes"]}  # the stop row (issue #9) came after the golden run
+    recorded = {r[0] for r in want["routes"]}  # rows added after a recording are not compared
     assert [r for r in got["routes"] if r[0] in recorded] == want["routes"]
 
 

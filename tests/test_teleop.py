@@ -52,7 +52,7 @@ def test_manual_policy_drives_a_torchrl_env_from_posted_events():
     frames = []
     policy = ManualPolicy(c, render=frames.append)
     pygame.event.post(key(pygame.KEYDOWN, pygame.K_UP))
-    env = make_env("two_way", seed=0, bev_size=32)
+    env = make_env("rural", seed=0, bev_size=32)
     td = env.rollout(6, policy, break_when_any_done=False)
     assert len(frames) == 6
     throttle = td["action"][:, 0]
@@ -68,7 +68,7 @@ def test_record_teleop_writes_a_loadable_dataset(tmp_path):
     pygame.init()
     c = ManualController()
     pygame.event.post(key(pygame.KEYDOWN, pygame.K_UP))
-    info = record_teleop(tmp_path / "tele", town="two_way", frames=12, seed=0, controller=c,
+    info = record_teleop(tmp_path / "tele", town="central", frames=12, seed=0, controller=c,
                          env_options={"bev_size": 32, "max_steps": 6}, max_episodes=2)
     assert info.frames == 12 and info.episodes == 2
     rb, info2 = load_dataset(tmp_path / "tele")

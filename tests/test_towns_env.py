@@ -1,4 +1,4 @@
-"""The scenario suite and the TorchRL env: registry, seeds, action mapping, specs, routes."""
+"""The town suite and the TorchRL env: registry, seeds, action mapping, specs, routes, infractions."""
 
 import numpy as np
 import pytest
@@ -23,11 +23,12 @@ def test_registry_has_train_and_five_eval_towns_with_descriptions():
     for name, town in TOWNS.items():
         assert town.name == name and town.description.strip()
         assert isinstance(town.train, bool) and isinstance(town.eval, bool)
-    assert get_town("roundabout").train  # curves + junction traffic, like Town03
+    assert train_towns() == ["central"]  # the richest town, like the paper's Town03
+    assert "central" in eval_towns()  # evaluated on its own routes too
 
 
 def test_unknown_town_lists_valid_towns():
-    with pytest.raises(ValueError, match="roundabout") as e:
+    with pytest.raises(ValueError, match="central") as e:
         get_town("town03")
     assert "town03" in str(e.value)
     with pytest.raises(ValueError, match="valid towns"):
@@ -43,9 +44,9 @@ def test_eval_routes_are_fixed_and_refused_for_collection():
                 check_collection_seed(s)
     assert check_collection_seed(0) == 0
     with pytest.raises(ValueError, match="reserved"):
-        make_env("roundabout", seed=EVAL_SEED_BASE + 3, split="collect")
+        make_env("central", seed=EVAL_SEED_BASE + 3, split="collect")
     with pytest.raises(ValueError, match="evaluation route seed"):
-        make_env("roundabout", seed=5, split="eval")
+        make_env("central", seed=5, split="eval")
 
 
 def test_action_mapping_and_inverse():
@@ -59,7 +60,7 @@ def test_action_mapping_and_inverse():
 
 
 def test_out_of_range_actions_are_clipped_and_counted_nan_raises():
-    env = DrivingEnv("two_way", bev_size=32)
+    env = DrivingEnv("rural", bev_size=32)
     env.reset(seed=1)
     obs, *_ = env.step([2.0, -1.0, 0.0])
     assert env.num_clipped_actions == 1 and bool(obs["action_clipped"][0])
@@ -72,7 +73,7 @@ def test_out_of_range_actions_are_clipped_and_counted_nan_raises():
 
 
 def test_braking_never_drives_backwards():
-    env = DrivingEnv("two_way", bev_size=32)
+    env = DrivingEnv("rural", bev_size=32)
     obs, _ = env.reset(seed=2)
     for _ in range(40):
         obs, _, term, trunc, _ = env.step([0.0, 1.0, 0.0])
@@ -89,19 +90,20 @@ def test_braking_never_drives_backwards():
         ({"policy_frequency": 0}, "positive int"),
         ({"max_steps": 0}, "max_steps"),
         ({"density": -1.0}, "density"),
-        ({"density": 2.0}, "hard-coded traffic"),
+        ({"density": 5.0}, "density"),
+        ({"blocked_after_s": 0}, "blocked_after_s"),
         ({"meters_per_pixel": 0.0}, "meters_per_pixel"),
     ],
 )
 def test_bad_options_raise_clear_errors(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        DrivingEnv("roundabout", **kwargs)
+        DrivingEnv("central", **kwargs)
 
 
 @pytest.mark.parametrize("seed", [-1, 2**31, "3", 1.5])
 def test_bad_seeds_raise(seed):
     with pytest.raises(ValueError, match="seed"):
-        make_env("roundabout", seed=seed)
+        make_env("central", seed=seed)
 
 
 @pytest.mark.parametrize("town", sorted(TOWNS))
@@ -110,31 +112,79 @@ def test_check_env_specs_and_route_for_every_town(town):
     check_env_specs(env)
     base = env.base_env._env
     assert base.route and base.ego.lane_index[:2] in [r[:2] for r in base.route]
-    assert base.route_length > 20.0
+    assert base.route_length > 200.0  # a chain of destinations, extended as the ego advances
     td = env.rollout(15, break_when_any_done=False)
-    for key in ("collision", "speed", "route_heading_error", "route_lateral_offset", "route_progress"):
+    for key in ("collision", "crashed", "offroad", "blocked", "speed", "route_heading_error",
+                "route_lateral_offset", "route_distance", "speed_limit", "traffic_speed"):
         assert key in td.keys() and ("next", key) in td.keys(True)
     assert td["next", "collision"].dtype == torch.bool
     assert td["pixels"].dtype == torch.uint8 and td["pixels"].shape[-3:] == (3, 32, 32)
+    assert float(td["route_distance"][0]) == 0.0
 
 
 @pytest.mark.parametrize("town", sorted(TOWNS))
 def test_expert_follows_the_route_in_every_town(town):
-    env = DrivingEnv(town, bev_size=32, expert=True, max_steps=60)
+    env = DrivingEnv(town, bev_size=32, expert=True, max_steps=80)
     obs, _ = env.reset(seed=11)
-    p0 = float(obs["route_progress"][0])
-    for _ in range(60):
+    limits = set()
+    for _ in range(80):
         obs, _, term, trunc, _ = env.step(obs["expert_action"])
         assert abs(obs["route_lateral_offset"][0]) < 3.0
+        limits.add(round(float(obs["speed_limit"][0]), 2))
         if term or trunc:
             break
     assert not term, f"expert collided in {town}"
-    assert obs["route_progress"][0] > p0
+    assert obs["route_distance"][0] > 30.0  # 16 s from rest, junctions included
+    assert max(limits) <= 13.9  # one urban regime: ≤ 50 km/h everywhere
+
+
+def test_route_is_extended_so_a_test_never_runs_out_of_road(monkeypatch):
+    import semi_torchrl.envs.driving_env as de
+
+    monkeypatch.setattr(de, "ROUTE_LOOKAHEAD", 60.0)  # extend often within a short test
+    env = DrivingEnv("village", bev_size=32, expert=True, max_steps=400)
+    obs, _ = env.reset(seed=EVAL_SEED_BASE + 1)
+    first_length = env.route_length
+    for _ in range(400):
+        obs, _, term, trunc, _ = env.step(obs["expert_action"])
+        assert env.route_length - env._distance_along() - env._dist0 >= 60.0
+        if term or trunc:
+            break
+    assert trunc and not term  # the cap ends the test, not the route
+    assert env.route_length >= first_length
+    monkeypatch.setattr(de, "ROUTE_LOOKAHEAD", 3000.0)  # a chain of several random destinations
+    env.reset(seed=EVAL_SEED_BASE + 1)
+    assert env.route_length >= 3000.0 and len({r[:2] for r in env.route}) > 10
+
+
+def test_standing_still_on_a_free_road_ends_the_test_as_agent_blocked():
+    env = DrivingEnv("rural", bev_size=32, density=0.0, blocked_after_s=4.0)
+    obs, _ = env.reset(seed=3)
+    frames = 0
+    for _ in range(40):
+        obs, _, term, trunc, info = env.step([0.0, 1.0, 0.0])
+        frames += 1
+        if term:
+            break
+    assert term and info["blocked"] and bool(obs["blocked"][0]) and not bool(obs["collision"][0])
+    assert frames == 20  # 4 s at 5 Hz
+    assert float(obs["route_distance"][0]) == 0.0
+
+
+def test_leaving_the_road_is_an_offroad_collision():
+    env = DrivingEnv("rural", bev_size=32, density=0.0)
+    obs, _ = env.reset(seed=4)
+    for _ in range(100):
+        obs, _, term, trunc, info = env.step([1.0, 0.0, 1.0])  # full throttle, full right
+        if term:
+            break
+    assert term and info["offroad"] and bool(obs["offroad"][0]) and bool(obs["collision"][0])
+    assert not info["crashed"]
 
 
 def test_same_seed_same_traffic_different_seed_differs():
     def run(seed):
-        env = make_env("roundabout", seed=seed, bev_size=32)
+        env = make_env("central", seed=seed, bev_size=32)
 
         def policy(td):
             return td.set("action", torch.tensor([0.3, 0.0, 0.0]))
@@ -147,14 +197,14 @@ def test_same_seed_same_traffic_different_seed_differs():
 
 
 def test_seeded_first_episode_is_reproduced_by_rollout_reset():
-    env = make_env("intersection", seed=EVAL_SEED_BASE, bev_size=32)
+    env = make_env("village", seed=EVAL_SEED_BASE, bev_size=32)
     first = env.rollout(3, break_when_any_done=False)["pixels"][0]
-    again = make_env("intersection", seed=EVAL_SEED_BASE, bev_size=32).reset()["pixels"]
+    again = make_env("village", seed=EVAL_SEED_BASE, bev_size=32).reset()["pixels"]
     assert torch.equal(first, again)
 
 
 def test_episode_cap_truncates():
-    env = DrivingEnv("two_way", bev_size=32, max_steps=5, expert=True)
+    env = DrivingEnv("rural", bev_size=32, max_steps=5, expert=True)
     obs, _ = env.reset(seed=0)
     flags = []
     for _ in range(5):
@@ -163,15 +213,18 @@ def test_episode_cap_truncates():
     assert flags[-1] == (False, True) and not any(t or u for t, u in flags[:-1])
 
 
-def test_traffic_density_option():
-    dense = DrivingEnv("highway", bev_size=32, density=1.0)
-    sparse = DrivingEnv("highway", bev_size=32, density=0.3)
+def test_traffic_density_option_keeps_a_count_around_the_ego():
+    dense = DrivingEnv("grid", bev_size=32, density=1.0)
+    sparse = DrivingEnv("grid", bev_size=32, density=0.3)
     dense.reset(seed=0)
     sparse.reset(seed=0)
-    assert len(sparse.sim.road.vehicles) < len(dense.sim.road.vehicles)
-    thin = DrivingEnv("roundabout", bev_size=32, density=0.0)
+    assert len(sparse.sim.road.vehicles) < len(dense.sim.road.vehicles) <= 1 + get_town("grid").traffic
+    thin = DrivingEnv("central", bev_size=32, density=0.0)
     thin.reset(seed=0)
     assert len(thin.sim.road.vehicles) == 1  # only the ego
+    for _ in range(30):  # traffic is topped up as vehicles leave the radius
+        dense.step([0.5, 0.0, 0.0])
+    assert len(dense.sim.road.vehicles) == 1 + dense.traffic_count
 
 
 @pytest.mark.slow
@@ -183,14 +236,14 @@ def test_parallel_env_and_collector():
 
     from semi_torchrl.envs.expert import make_expert
 
-    penv = ParallelEnv(2, [partial(make_env, "roundabout", seed=s, bev_size=32, expert=True) for s in (0, 1)])
+    penv = ParallelEnv(2, [partial(make_env, "central", seed=s, bev_size=32, expert=True) for s in (0, 1)])
     try:
         td = penv.rollout(5, make_expert(penv), break_when_any_done=False)
         assert td.batch_size == (2, 5)
         assert not torch.equal(td["pixels"][0], td["pixels"][1])
     finally:
         penv.close()
-    env = make_env("roundabout", seed=0, bev_size=32, expert=True)
+    env = make_env("central", seed=0, bev_size=32, expert=True)
     coll = Collector(env, make_expert(env), frames_per_batch=8, total_frames=16)
     n = sum(b.numel() for b in coll)
     coll.shutdown()

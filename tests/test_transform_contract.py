@@ -29,7 +29,7 @@ import semi_torchrl
 from semi_torchrl.modules.transforms import VQEncode
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
 
-TOWN = "highway"
+TOWN = "grid"  # multi-lane: random actions stay on the road for a few steps
 BEV = 32
 CFG = VQVAEConfig(num_codes=16, embedding_dim=8, hidden_channels=16, num_res_blocks=1)
 D, H, W = CFG.embedding_dim, BEV // 4, BEV // 4  # two stride-2 downsamples

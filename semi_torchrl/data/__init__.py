@@ -6,6 +6,7 @@ Depends on ``semi_torchrl.envs`` (collection drives the env) and TorchRL's repla
 """
 
 from semi_torchrl.data.collection import (
+    EPISODE_LEN,
     EpisodeScheduleEnv,
     collect,
     episode_seed,
@@ -41,7 +42,7 @@ from semi_torchrl.data.undersampling import (
 )
 
 __all__ = [
-    "BRAKE_THRESHOLD", "FORMAT", "FORMAT_VERSION", "FRAME_KEYS", "METADATA_FILE", "STORAGE_DIR", "STEER_THRESHOLD",
+    "BRAKE_THRESHOLD", "EPISODE_LEN", "FORMAT", "FORMAT_VERSION", "FRAME_KEYS", "METADATA_FILE", "STORAGE_DIR", "STEER_THRESHOLD",
     "DatasetInfo", "DatasetWriter", "EpisodeScheduleEnv", "IndexSampler", "SequenceSampler", "achieved_ratio",
     "code_fingerprint", "collect", "contact_sheet", "episode_seed", "format_summary", "frames_view",
     "gather_sequences", "load_dataset", "make_collect_env", "make_collect_policy", "rare_mask", "read_metadata",

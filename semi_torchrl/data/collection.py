@@ -8,8 +8,15 @@ metadata), so an interruption loses at most the episodes in flight.
 Determinism: global episode ``g`` uses town ``towns[g % len(towns)]`` and reset seed
 :func:`episode_seed` ``(seed, g)``; worker ``w`` of ``W`` drives episodes ``g ≡ w (mod W)`` and
 the parent commits them in order ``g = 0, 1, 2, ...``. So the dataset depends on
-``(towns, frames, seed, noise, env_options)`` only, not on the number of workers or on
-interruptions. DART noise is a hash of ``(seed, episode, step)`` for the same reason.
+``(towns, frames, seed, noise, episode_len, env_options)`` only, not on the number of workers or
+on interruptions. DART noise is a hash of ``(seed, episode, step)`` for the same reason.
+
+Episode length: a test (evaluation) runs up to the town's cap of 2500 frames, but routes never
+run out, so one collection episode could fill a small dataset with a single start and a single
+traffic draw. Collection therefore truncates its episodes at ``episode_len`` frames (default
+:data:`EPISODE_LEN` = 500, 100 s at 5 Hz): more episodes, hence more starts, routes and traffic
+seeds, per dataset. ``episode_len`` is the env's ``max_steps`` during collection (set it here,
+not in ``env_options``); ``None`` keeps the towns' own cap.
 
 This file decides what a frame holds, so it is part of
 :func:`~semi_torchrl.data.storage.code_fingerprint`: editing it refuses to resume old datasets.
@@ -39,7 +46,11 @@ from semi_torchrl.envs.action import ACTION_HIGH, ACTION_LOW
 from semi_torchrl.envs.driving_env import DrivingEnv
 from semi_torchrl.envs.towns import check_collection_seed, get_town, is_eval_seed
 
-__all__ = ["EpisodeScheduleEnv", "collect", "episode_seed", "make_collect_env", "make_collect_policy"]
+__all__ = ["EPISODE_LEN", "EpisodeScheduleEnv", "collect", "episode_seed", "make_collect_env",
+           "make_collect_policy"]
+
+EPISODE_LEN = 500
+"""Default frames per collection episode (100 s at 5 Hz; the towns' test cap is 2500)."""
 
 _M64 = (1 << 64) - 1
 _NOISE_SALT = 0x5EED_DA27
@@ -183,7 +194,7 @@ def _episode_frames(td: TensorDictBase) -> TensorDict:
 
 
 def _check_args(towns: tuple[str, ...], frames: int, seed: int, num_workers: int, noise: float,
-                env_options: dict[str, Any]) -> None:  # fmt: skip
+                episode_len: int | None, env_options: dict[str, Any]) -> None:  # fmt: skip
     if not towns:
         raise ValueError("towns must name at least one town")
     for t in towns:
@@ -197,17 +208,24 @@ def _check_args(towns: tuple[str, ...], frames: int, seed: int, num_workers: int
         raise ValueError(f"noise must be a finite number ≥ 0, got {noise!r}")
     for w in range(num_workers):
         check_collection_seed(seed + w)  # every worker seed must be a collection seed
+    if episode_len is not None and (isinstance(episode_len, bool) or not isinstance(episode_len, int)
+                                    or episode_len < 1):
+        raise ValueError(f"episode_len must be a positive int or None, got {episode_len!r}")
     if {"expert", "render_mode"} & set(env_options):
         raise ValueError("env_options may not set 'expert' (always on) or 'render_mode'")
+    if "max_steps" in env_options:
+        raise ValueError("env_options may not set 'max_steps': the episode length of a collection "
+                         "is episode_len")
 
 
 def collect(
     out_dir: str | os.PathLike,
     *,
-    towns: Sequence[str] = ("roundabout",),
+    towns: Sequence[str] = ("central",),
     frames: int,
     seed: int,
     num_workers: int = 1,
+    episode_len: int | None = EPISODE_LEN,
     env_options: dict[str, Any] | None = None,
     noise: float = 0.0,
     progress: bool = True,
@@ -218,6 +236,8 @@ def collect(
 
     Stops after the first committed episode that reaches ``frames`` (episodes are never cut,
     so up to one episode more is stored). ``noise`` is the DART std of the executed action.
+    ``episode_len`` caps each episode (the env's ``max_steps``; ``None``: the towns' own cap,
+    2500); an episode also ends at a collision, leaving the road or the ego blocked.
     ``on_episode`` is called after each commit (a hook for progress or tests).
     ``frames_per_batch`` is the collector's polling granularity: larger is cheaper per step
     but steps up to that many frames more past the end (never stored). Returns the
@@ -229,10 +249,11 @@ def collect(
 
     towns = tuple(towns)
     env_options = dict(env_options or {})
-    _check_args(towns, frames, seed, num_workers, noise, env_options)
-    max_len = env_options.get("max_steps") or max(get_town(t).max_steps for t in towns)
+    _check_args(towns, frames, seed, num_workers, noise, episode_len, env_options)
+    max_len = episode_len or max(get_town(t).max_steps for t in towns)
     config = json.loads(json.dumps(
-        {"towns": list(towns), "frames": frames, "seed": seed, "noise": float(noise), "env_options": env_options}
+        {"towns": list(towns), "frames": frames, "seed": seed, "noise": float(noise),
+         "episode_len": episode_len, "env_options": env_options}
     ))  # fmt: skip
     writer = DatasetWriter(out_dir, config, max_episode_len=max_len,
                            resume={"episode_seed": "splitmix64(seed, episode) v1"})  # fmt: skip
@@ -241,6 +262,8 @@ def collect(
 
     g = writer.episodes  # collection commits every episode it drives, in order
     options = {**env_options, "single_thread": num_workers > 1}
+    if episode_len is not None:
+        options["max_steps"] = episode_len
     env_fns = [
         partial(make_collect_env, towns, seed=seed, start=g + (w - g) % num_workers, stride=num_workers, **options)
         for w in range(num_workers)

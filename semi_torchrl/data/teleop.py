@@ -26,7 +26,7 @@ __all__ = ["record_teleop"]
 def record_teleop(
     out_dir: str | os.PathLike,
     *,
-    town: str = "roundabout",
+    town: str = "central",
     frames: int = 5000,
     seed: int = 0,
     controller: ManualController | None = None,
@@ -39,7 +39,8 @@ def record_teleop(
 
     The label of a frame is the *human* command executed there. Episodes use the collection
     seeds of :func:`semi_torchrl.data.episode_seed` (never an evaluation route); an episode
-    ends at a collision, the cap or route completion; Backspace discards it; Esc stops after
+    ends at a collision, leaving the road, the ego blocked or the cap (``env_options``'
+    ``max_steps``, default the town's 2500 frames); Backspace discards it; Esc stops after
     committing nothing more. Re-running with the same ``out_dir`` continues the dataset
     (same config and recording code, as for ``collect``: :class:`DatasetWriter` checks both).
     """

@@ -4,12 +4,14 @@
 rare frames and undersamples the abundant ones to rare : abundant ≈ 1 : 3. Implemented as an
 index set (and a TorchRL :class:`IndexSampler` over it), never a copy of the data.
 
-Thresholds: a frame is rare when ``brake > 0.1`` or ``|steer| > 0.3``. Evidence for 0.3: in the
-roundabout training town the route curves almost everywhere, so with ``|steer| > 0.1`` about
-60 % of the expert's frames were "rare" (rare : abundant 1 : 0.67, undersampling did nothing);
-at 0.3 steering means a real turn (entries, exits, the circle's tighter parts) and 18 % of
-noise-free expert frames are rare. With DART noise 0.1 (the main job) 28 % are rare at 0.3, so a
-1 : 3 target keeps every frame; it drops frames there only from a threshold of about 0.5.
+Thresholds: a frame is rare when ``brake > 0.1`` or ``|steer| > 0.3``. Evidence for 0.3 (measured
+in the former training town, highway-env's roundabout scenario, before the town suite of issue
+#9; not yet re-measured in ``central``): there the route curved almost everywhere, so with
+``|steer| > 0.1`` about 60 % of the expert's frames were "rare" (rare : abundant 1 : 0.67,
+undersampling did nothing); at 0.3 steering means a real turn (entries, exits, the circle's
+tighter parts) and 18 % of noise-free expert frames were rare. With DART noise 0.1 (the main
+job) 28 % were rare at 0.3, so a 1 : 3 target kept every frame; it dropped frames there only
+from a threshold of about 0.5. ``recipes/summarize.py`` prints the rare share of a dataset.
 """
 
 from __future__ import annotations

@@ -134,6 +134,16 @@ def rasterise_route(template: WorldGrid, route_lanes: Sequence[AbstractLane]) ->
     return grid
 
 
+def check_bev_options(size: int, meters_per_pixel: float, ego_row_fraction: float) -> None:
+    """Refuse a BEV geometry outside the supported range, naming the value."""
+    if not isinstance(size, int | np.integer) or not 16 <= size <= 512:
+        raise ValueError(f"bev size must be an int in [16, 512], got {size!r}")
+    if not isinstance(meters_per_pixel, int | float) or not 0.05 <= meters_per_pixel <= 5.0:
+        raise ValueError(f"meters_per_pixel must be in [0.05, 5], got {meters_per_pixel!r}")
+    if not isinstance(ego_row_fraction, int | float) or not 0.0 < ego_row_fraction < 1.0:
+        raise ValueError(f"ego_row_fraction must be in (0, 1), got {ego_row_fraction!r}")
+
+
 def static_resolution(meters_per_pixel: float) -> float:
     """World-grid resolution for a BEV at ``meters_per_pixel``: finer, so markings survive the lookup."""
     return min(0.5, float(meters_per_pixel) / 1.5)
@@ -169,12 +179,7 @@ class BEVRasteriser:
         ego_row_fraction: float = 0.75,
         static: WorldGrid | None = None,
     ) -> None:
-        if not isinstance(size, int | np.integer) or not 16 <= size <= 512:
-            raise ValueError(f"bev size must be an int in [16, 512], got {size!r}")
-        if not 0.05 <= meters_per_pixel <= 5.0:
-            raise ValueError(f"meters_per_pixel must be in [0.05, 5], got {meters_per_pixel!r}")
-        if not 0.0 < ego_row_fraction < 1.0:
-            raise ValueError(f"ego_row_fraction must be in (0, 1), got {ego_row_fraction!r}")
+        check_bev_options(size, meters_per_pixel, ego_row_fraction)
         self.size, self.mpp = int(size), float(meters_per_pixel)
         self.ego_row = ego_row_fraction * size
         # World grid a bit finer than the image so markings survive the lookup.

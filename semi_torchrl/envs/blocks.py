@@ -98,6 +98,27 @@ def _turn_lane(
     return _arc(center, radius, phi0, phi1, cw, width=width, speed_limit=lim, priority=priority)
 
 
+def _offset_turn(
+    p_in: np.ndarray, h_in: float, p_out: np.ndarray, h_out: float, width: float, limit: float, priority: int
+) -> list[AbstractLane]:
+    """A 90° turn whose ends sit at different offsets: a straight stub plus a quarter circle.
+
+    With more lanes coming in than going out, the stub comes first (along the approach);
+    otherwise it follows the arc (along the exit), so both ends meet their roads exactly.
+    """
+    d = p_out - p_in
+    fwd, lat = float(d @ unit(h_in)), float(abs(d @ right(h_in)))
+    if fwd > lat:  # stub first
+        mid = p_in + (fwd - lat) * unit(h_in)
+        stub = StraightLane(p_in, mid, width=width, line_types=[N, N], speed_limit=min(limit, JUNCTION_SPEED),
+                            priority=priority)
+        return [stub, _turn_lane(mid, h_in, p_out, h_out, width, limit, priority)]
+    mid = p_out - (lat - fwd) * unit(h_out)
+    stub = StraightLane(mid, p_out, width=width, line_types=[N, N], speed_limit=min(limit, JUNCTION_SPEED),
+                        priority=priority)
+    return [_turn_lane(p_in, h_in, mid, h_out, width, limit, priority), stub]
+
+
 def add_road(
     net: RoadNetwork,
     a: str,
@@ -151,9 +172,10 @@ def add_junction(
     """An unsignalised junction (4-way cross, T or a 2-arm bend/taper): every in-arm to every other arm.
 
     Roads along ``main_axis`` ("EW" or "NS") have priority; the others yield, and left turns yield
-    to straight and right-turning traffic. Lane ``i`` continues into lane ``i`` (concentric arcs
-    in turns); where the lane counts differ, the extra lanes merge into or fan out of the outermost
-    common lane (a bottleneck/ramp taper on a 2-arm straight node).
+    to straight and right-turning traffic. Straight on, lane ``i`` continues into lane ``i``;
+    left turns leave from the leftmost lane and right turns from the rightmost (so turning cars
+    from neighbouring lanes never cross); where the lane counts differ, the extra lanes merge into
+    or fan out of the outermost common lane (a bottleneck/ramp taper on a 2-arm straight node).
     """
     for arm_in in arms:
         main = arm_in.direction in main_axis
@@ -168,12 +190,22 @@ def add_junction(
             if abs(dh) < 1e-6:
                 pairs = [(i, min(i, arm_out.lanes - 1)) for i in range(arm_in.lanes)]
                 pairs += [(arm_in.lanes - 1, j) for j in range(arm_in.lanes, arm_out.lanes)]
-            else:
-                k = min(arm_in.lanes, arm_out.lanes)
-                pairs = [(i, i) for i in range(k)]
+            elif len(arms) == 2:  # a bend: every lane follows the curve (concentric arcs)
+                pairs = [(i, i) for i in range(min(arm_in.lanes, arm_out.lanes))]
+            elif left:  # left turns from the leftmost lane only (lane 0, next to the centre line)
+                pairs = [(0, 0)]
+            else:  # right turns from the rightmost lane into the rightmost lane
+                pairs = [(arm_in.lanes - 1, arm_out.lanes - 1)]
             for i, j in pairs:
                 p_in, h_in = arm_point(center, arm_in, half_size, True, i)
                 p_out, h_out = arm_point(center, arm_out, half_size, False, j)
+                src, dst = in_node(name, arm_in.neighbour), out_node(name, arm_out.neighbour)
+                if abs(dh) > 1e-6 and i != j:  # a right turn between roads of different widths
+                    for k, part in enumerate(_offset_turn(p_in, h_in, p_out, h_out, width, limit, prio)):
+                        part.junction = True
+                        mid = f"{name}<{arm_in.neighbour}~{arm_out.neighbour}"
+                        net.add_lane(src if k == 0 else mid, mid if k == 0 else dst, part)
+                    continue
                 if abs(dh) < 1e-6 and i != j:  # taper: a diagonal lane change across the node
                     lane = StraightLane(p_in, p_out, width=width, line_types=[N, N], speed_limit=limit, priority=prio)
                 elif abs(dh) < 1e-6 and len(arms) == 2:  # a straight taper is no junction: keep the limit
@@ -181,7 +213,7 @@ def add_junction(
                 else:
                     lane = _turn_lane(p_in, h_in, p_out, h_out, width, limit, prio)
                 lane.junction = True
-                net.add_lane(in_node(name, arm_in.neighbour), out_node(name, arm_out.neighbour), lane)
+                net.add_lane(src, dst, lane)
 
 
 def roundabout_half_size(radius: float, ring_lanes: int, ring_width: float, arm_width: float, fillet: float) -> float:
@@ -207,7 +239,6 @@ def add_roundabout(
     Each arm's first lane joins the outermost ring lane by a circular fillet tangent to both (so
     the lanes meet without a kink) and leaves it the same way. Returns the arm half-size.
     """
-    r_out = radius + (ring_lanes - 1) * ring_width
     half = 0.0
     ring_pts: list[tuple[float, str]] = []  # (angle on the ring, ring node), in driving order
     for arm in arms:

@@ -21,7 +21,7 @@ outside ``[0,1]×[0,1]×[-1,1]`` are clipped and counted (``num_clipped_actions`
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache, lru_cache
 from typing import Any
 
 import gymnasium as gym
@@ -31,11 +31,19 @@ from highway_env.utils import wrap_to_pi
 from highway_env.vehicle.kinematics import Vehicle
 
 from semi_torchrl.envs.action import ACTION_HIGH, ACTION_LOW, action_to_controls
-from semi_torchrl.envs.bev import BEVRasteriser, VehicleBox, WorldGrid, rasterise_map, static_resolution
+from semi_torchrl.envs.bev import (
+    BEVRasteriser,
+    VehicleBox,
+    WorldGrid,
+    check_bev_options,
+    rasterise_map,
+    static_resolution,
+)
 from semi_torchrl.envs.expert import ExpertDriver
+from semi_torchrl.envs.prediction import _Predict
 from semi_torchrl.envs.town_map import TownMap, get_map
 from semi_torchrl.envs.towns import Town, check_seed, get_town
-from semi_torchrl.envs.traffic import LaneLocator, TownRoad, TrafficManager, _LocalLane, _Predict
+from semi_torchrl.envs.traffic import LaneLocator, TownRoad, TrafficManager, _LocalLane
 
 BRAKE_LIGHT_THRESHOLD = 0.05  # previous brake above this lights the confounder
 MAX_SPEED = 40.0
@@ -46,7 +54,7 @@ BLOCKED_SPEED, BLOCKED_CLEAR = 0.5, 15.0  # m/s "not moving"; m of free path tha
 TRAFFIC_RADIUS = 40.0  # m, the surrounding traffic of the min-speed infraction
 
 
-@lru_cache(maxsize=None)
+@cache
 def _locator(map_name: str) -> LaneLocator:
     return LaneLocator(get_map(map_name))
 
@@ -126,6 +134,7 @@ class DrivingEnv(gym.Env):
         self.confounded, self.offroad_is_collision = bool(confounded), bool(offroad_is_collision)
         self.blocked_after_s = float(blocked_after_s)
         self.metadata = {**self.metadata, "render_fps": policy_frequency}
+        check_bev_options(bev_size, meters_per_pixel, ego_row_fraction)
         self.tmap = get_map(self.town.map_name)
         self.locator = _locator(self.town.map_name)
         static = _static_grid(self.town.map_name, static_resolution(meters_per_pixel))
@@ -305,15 +314,9 @@ class DrivingEnv(gym.Env):
 
     def _path_free(self) -> bool:
         """Nothing within ``BLOCKED_CLEAR`` m in front of the ego (so standing still is the ego's choice)."""
-        ego = self.ego
-        for v in self.sim.road.vehicles:
-            if v is ego:
-                continue
-            rel = v.position - ego.position
-            ahead = float(rel @ ego.direction)
-            if 0.0 < ahead < BLOCKED_CLEAR + ego.LENGTH and abs(float(rel @ np.array([-ego.direction[1], ego.direction[0]]))) < 4.0:
-                return False
-        return True
+        ego, side = self.ego, np.array([-self.ego.direction[1], self.ego.direction[0]])
+        rel = [v.position - ego.position for v in self.sim.road.vehicles if v is not ego]
+        return not any(0.0 < r @ ego.direction < BLOCKED_CLEAR + ego.LENGTH and abs(r @ side) < 4.0 for r in rel)
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float32).reshape(-1)

@@ -32,7 +32,14 @@ from torch import nn
 from semi_torchrl.envs.action import controls_to_action
 from semi_torchrl.envs.bev import lane_points
 from semi_torchrl.envs.blocks import is_road
-from semi_torchrl.envs.traffic import BODY_RADIUS, bodies_conflict, body_discs, headings_of, junction_priority
+from semi_torchrl.envs.prediction import (
+    BODY_RADIUS,
+    body_discs,
+    conflict_in_window,
+    headings_of,
+    in_junction,
+    junction_priority,
+)
 
 if TYPE_CHECKING:
     from semi_torchrl.envs.driving_env import DrivingEnv
@@ -40,9 +47,10 @@ if TYPE_CHECKING:
 A_MAX, B_COMFORT = 2.5, 4.0  # IDM: max acceleration, comfortable deceleration (m/s²)
 TIME_HEADWAY, GAP_MIN, DELTA = 1.5, 4.0, 4.0
 A_LAT_MAX = 2.5  # m/s², curve speed limit
-HORIZON, DT_PRED = 3.0, 0.1  # conflict prediction horizon and step (s)
+HORIZON, DT_PRED = 4.0, 0.2
+TIME_GAP = 1.5  # s: a car crossing our path this long before/after us is still a conflict  # conflict prediction horizon and step (s)
 CONFLICT_MARGIN = 0.3  # m between the predicted car bodies (see traffic.bodies_conflict)
-PATH_HALF_WIDTH = 2.0  # m, a vehicle closer than this to the path is "in the path"
+PATH_HALF_WIDTH = 2.4  # m, a vehicle closer than this to the path is "in the path"
 MOBIL_GAIN, MOBIL_SAFE_BRAKE, LANE_CHANGE_COOLDOWN = 0.4, 2.0, 2.0
 
 
@@ -155,8 +163,14 @@ class ExpertDriver:
         return best, max(lead_speed, 0.0)
 
     def _yield_gap(self, path: np.ndarray, others) -> float | None:
-        """Distance to stop before a predicted crossing conflict, or None."""
+        """Distance to stop before a predicted crossing conflict, or None.
+
+        Decided on the approach only: inside a junction the expert is committed and clears it
+        (stopping there blocks everyone; cars that are physically in the path are IDM leaders).
+        """
         ego = self.env.ego
+        if in_junction(ego):
+            return None
         times = np.arange(DT_PRED, HORIZON + 1e-9, DT_PRED)
         s_ego = np.clip(max(ego.speed, 4.0) * times, 0, len(path) - 1).astype(int)
         ego_pred = path[s_ego]
@@ -178,7 +192,7 @@ class ExpertDriver:
             else:
                 pred = v.position[None] + v.speed * times[:, None] * v.direction[None]
                 pred_h = np.full(len(times), v.heading)
-            hit = bodies_conflict(ego_pred, ego_h, pred, pred_h, margin=CONFLICT_MARGIN)
+            hit = conflict_in_window(ego_pred, ego_h, pred, pred_h, times, TIME_GAP, margin=CONFLICT_MARGIN)
             if hit.any():
                 s_conflict = float(s_ego[int(hit.argmax())])
                 g = s_conflict - ego.LENGTH
@@ -196,18 +210,24 @@ class ExpertDriver:
         if self.target_lane_id is not None and self.target_lane_id != cur:
             return  # a change is in progress
         k = env.route_k
-        n_next = len(net.graph[env.route[k + 1][0]][env.route[k + 1][1]]) if k + 1 < len(env.route) else 99
-        if cur >= n_next:  # the next turn leaves from fewer lanes: move towards lane 0 in time
-            front, rear = road.neighbour_vehicles(ego, (a, b, cur - 1))
+        need = cur
+        if k + 1 < len(env.route):  # the lane the next junction lane of the route leaves from
+            nxt = env.route_lanes[k + 1].position(0.0, 0.0)
+            lanes = net.graph[a][b]
+            need = int(np.argmin([np.linalg.norm(ln.position(ln.length, 0.0) - nxt) for ln in lanes]))
+        n_next = 99
+        if need != cur:  # move towards the lane our next turn leaves from, in time
+            step = cur - 1 if need < cur else cur + 1
+            front, rear = road.neighbour_vehicles(ego, (a, b, step))
             if rear is None or self._idm_to(rear, ego) >= -MOBIL_SAFE_BRAKE:
                 if front is None or ego.lane_distance_to(front) >= ego.LENGTH + 2:
-                    self.target_lane_id, self.last_change_time = cur - 1, env.sim.time
+                    self.target_lane_id, self.last_change_time = step, env.sim.time
             return
         f_old, _ = road.neighbour_vehicles(ego, (a, b, cur))
         acc_old = self._idm_to(ego, f_old)
         best, best_gain = None, MOBIL_GAIN
         for lane_id in (cur - 1, cur + 1):
-            if not 0 <= lane_id < min(len(net.graph[a][b]), n_next):
+            if lane_id != need or not 0 <= lane_id < min(len(net.graph[a][b]), n_next):
                 continue
             front, rear = road.neighbour_vehicles(ego, (a, b, lane_id))
             if rear is not None and self._idm_to(rear, ego) < -MOBIL_SAFE_BRAKE:

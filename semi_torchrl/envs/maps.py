@@ -7,7 +7,8 @@ One urban driving regime everywhere (speed limits 30–50 km/h), different layou
   (merge/diverge), sine-wiggling roads and a loop of narrow rural road.
 * ``village``   — small and simple: one loop with two T junctions, single-lane roads.
 * ``roundabouts`` — three roundabouts plus two large junctions, one with 2-lane roads.
-* ``grid``      — a multi-lane grid (2–3 lanes per direction) of cross and T junctions.
+* ``grid``      — a multi-lane grid (2 lanes per direction, 3 on the central avenue) of cross and
+  T junctions.
 * ``rural``     — long narrow (3 m) wiggling roads, two T junctions, little traffic.
 
 Coordinates are metres in highway-env's frame (x right, y down on screen).
@@ -25,7 +26,7 @@ CENTRAL = MapSpec(
         Node("C", 340, 0, "bend", size=18),
         Node("T1", 340, 85, "bend", size=20),  # taper: 1 lane north of it, 2 lanes south
         Node("D", 0, 170, "junction", main_axis="NS"),
-        Node("E", 170, 170, "roundabout", radius=15, ring_lanes=2),
+        Node("E", 170, 170, "roundabout", radius=15),
         Node("F", 340, 170, "junction", main_axis="NS", size=14),
         Node("K", 500, 170, "bend", size=16),
         Node("G", 0, 340, "junction", main_axis="NS"),
@@ -87,13 +88,13 @@ ROUNDABOUTS = MapSpec(
     "roundabouts",
     nodes=(
         Node("A", 0, 0, "bend", size=18),
-        Node("B", 190, 0, "roundabout", radius=16, ring_lanes=2),
+        Node("B", 190, 0, "roundabout", radius=16),
         Node("C", 380, 0, "bend", size=18),
         Node("D", 0, 190, "junction", main_axis="NS", size=18),
         Node("E", 190, 190, "junction", main_axis="EW", size=20),
         Node("F", 380, 190, "roundabout", radius=16),
         Node("G", 0, 380, "junction", main_axis="NS", size=16),
-        Node("H", 190, 380, "roundabout", radius=18, ring_lanes=2),
+        Node("H", 190, 380, "roundabout", radius=18),
         Node("I", 380, 380, "bend", size=18),
         Node("J", 190, 520, "bend", size=22),
         Node("M", 0, 520, "bend", size=22),
@@ -128,9 +129,13 @@ GRID = MapSpec(
         )
         for r in range(3)
         for c in range(3)
-    ),
+    )
+    # The middle avenue widens to 3 lanes per direction around the central cross junction.
+    + (Node("X1", 80, 160, "bend", size=20), Node("X2", 240, 160, "bend", size=20)),
     roads=tuple(
-        [Road(f"{r}{c}", f"{r}{c + 1}", 3 if r == 1 else 2, speed_kmh=50) for r in range(3) for c in range(2)]
+        [Road(f"{r}{c}", f"{r}{c + 1}", 2, speed_kmh=50) for r in (0, 2) for c in range(2)]
+        + [Road("10", "X1", 2, speed_kmh=50), Road("X1", "11", 3, speed_kmh=50),
+           Road("11", "X2", 3, speed_kmh=50), Road("X2", "12", 2, speed_kmh=50)]
         + [Road(f"{r}{c}", f"{r + 1}{c}", 2, speed_kmh=40 if c != 1 else 50) for r in range(2) for c in range(3)]
     ),
 )

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import heapq
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 from highway_env.road.lane import AbstractLane
@@ -249,7 +249,7 @@ def register_map(spec: MapSpec) -> None:
     _SPECS[spec.name] = spec
 
 
-@lru_cache(maxsize=None)
+@cache
 def get_map(name: str) -> TownMap:
     """The built map ``name`` (built once per process, then shared)."""
     if name not in _SPECS:

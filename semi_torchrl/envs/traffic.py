@@ -34,8 +34,16 @@ from highway_env.road.regulation import RegulatedRoad
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 
-from semi_torchrl.envs.bev import lane_points
 from semi_torchrl.envs.blocks import is_road
+from semi_torchrl.envs.prediction import (
+    BODY_RADIUS,
+    _Predict,
+    along_lanes,
+    body_discs,
+    conflict_in_window,
+    in_junction,
+    junction_priority,
+)
 from semi_torchrl.envs.town_map import TownMap
 
 LaneIndex = tuple[str, str, int]
@@ -53,6 +61,19 @@ class LaneLocator:
                 cand = [((a, c, i), lane) for c, ls in g[a].items() for i, lane in enumerate(ls)]
                 cand += [((b, c, i), lane) for c, ls in g.get(b, {}).items() for i, lane in enumerate(ls)]
                 self._near[(a, b)] = cand
+        # Which lane of each following road continues each lane (by where it starts).
+        self.serves: dict[LaneIndex, dict[tuple[str, str], int]] = {}
+        for a, tos in g.items():
+            for b, lanes in tos.items():
+                for i, lane in enumerate(lanes):
+                    end = lane.position(lane.length, 0.0)
+                    nxt = {}
+                    for c, ls in g.get(b, {}).items():
+                        gaps = [float(np.linalg.norm(n.position(0.0, 0.0) - end)) for n in ls]
+                        j = int(np.argmin(gaps))
+                        if gaps[j] < 1.0:
+                            nxt[(b, c)] = j
+                    self.serves[(a, b, i)] = nxt
         self.prev: dict[str, list[str]] = {}
         for a, tos in g.items():
             for b in tos:
@@ -69,95 +90,6 @@ class LaneLocator:
             if best_lane is not None and best_lane.distance(position) <= best_lane.width_at(0):
                 return best
         return self.network.get_closest_lane_index(position, heading)
-
-
-def along_lanes(lanes: list[AbstractLane], s0: float, dist: np.ndarray) -> np.ndarray:
-    """World points ``dist`` metres ahead of ``s0`` on the first lane, continuing along ``lanes``
-    (and straight on past the last one), ``[T, 2]``."""
-    out = np.empty((len(dist), 2))
-    rem = np.asarray(dist, float) + s0
-    todo = np.ones(len(dist), bool)
-    for lane in lanes:
-        m = todo & (rem <= lane.length)
-        if m.any():
-            out[m] = lane_points(lane, rem[m], np.zeros(int(m.sum())))
-        todo &= ~m
-        rem = np.where(todo, rem - lane.length, rem)
-        if not todo.any():
-            return out
-    last = lanes[-1]
-    end, h = last.position(last.length, 0.0), last.heading_at(last.length)
-    out[todo] = end + rem[todo, None] * np.array([np.cos(h), np.sin(h)])
-    return out
-
-
-BODY_OFFSETS = np.array([-1.6, 0.0, 1.6])  # m along a 5 m car: three discs of radius BODY_RADIUS
-BODY_RADIUS = 1.1  # a 2 m wide car; oncoming cars on 3 m lanes pass 3 m apart
-
-
-def body_discs(pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
-    """Centres of the three discs covering a car at ``pos [..., 2]`` / ``heading [...]``: ``[..., 3, 2]``."""
-    d = np.stack([np.cos(heading), np.sin(heading)], -1)
-    return pos[..., None, :] + BODY_OFFSETS[:, None] * d[..., None, :]
-
-
-def bodies_conflict(p1: np.ndarray, h1: np.ndarray, p2: np.ndarray, h2: np.ndarray, margin: float = 0.3) -> np.ndarray:
-    """Whether two cars' bodies come within ``margin`` m, per leading index (``[..., 2]`` poses).
-
-    Centre distances alone either miss a car crossing at right angles (centres 3.5 m apart
-    while the bodies overlap) or flag oncoming cars passing 3 m aside on a narrow road.
-    """
-    a, b = body_discs(p1, h1), body_discs(p2, h2)
-    d = np.linalg.norm(a[..., :, None, :] - b[..., None, :, :], axis=-1)
-    return (d < 2 * BODY_RADIUS + margin).any(axis=(-1, -2))
-
-
-def headings_of(points: np.ndarray, first: float) -> np.ndarray:
-    """Heading of each point of a path ``[T, 2]`` from its neighbours (``first`` at the start)."""
-    d = np.diff(points, axis=0, prepend=points[:1])
-    h = np.arctan2(d[:, 1], d[:, 0])
-    small = np.hypot(d[:, 0], d[:, 1]) < 1e-6
-    h[0] = first if small[0] else h[0]
-    for k in np.nonzero(small)[0]:
-        if k > 0:
-            h[k] = h[k - 1]
-    return h
-
-
-def junction_priority(v) -> int:
-    """The priority of the next junction lane a vehicle will drive (its current one inside a junction).
-
-    highway-env's ``RegulatedRoad`` compares the *current* lanes' priorities, which says nothing
-    while both cars still approach on ordinary roads; the junction lane ahead is what counts.
-    """
-    for lane in getattr(v, "planned", None) or [v.lane]:
-        if getattr(lane, "junction", False):
-            return int(lane.priority)
-    return int(v.lane.priority)
-
-
-class _Predict:
-    """Mixin: constant-speed prediction *along the planned lanes* (``self.planned``).
-
-    highway-env predicts by deep-copying and integrating the vehicle; straight lines (the cheap
-    alternative) cross on every bend and roundabout and make oncoming cars "conflict".
-    """
-
-    planned: list[AbstractLane]
-
-    def predict_positions(self, times: np.ndarray) -> np.ndarray:
-        lanes = getattr(self, "planned", None) or [self.lane]
-        s0 = float(np.clip(lanes[0].local_coordinates(self.position)[0], 0.0, lanes[0].length))
-        return along_lanes(lanes, s0, max(self.speed, 0.0) * np.asarray(times, float))
-
-    def predict_poses(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(positions ``[T, 2]``, headings ``[T]``) at ``times`` along the planned lanes."""
-        pos = self.predict_positions(times)
-        return pos, headings_of(np.concatenate([self.position[None], pos]), self.heading)[1:]
-
-    def predict_trajectory_constant_speed(self, times: np.ndarray):
-        pos, h = self.predict_poses(times)
-        return list(pos), list(h)
 
 
 class _LocalLane:
@@ -187,26 +119,33 @@ class TrafficVehicle(_Predict, _LocalLane, IDMVehicle):
     def _plan(self) -> None:
         g = self.road.network.graph
         a, b, i = self.target_lane_index
-        valid = [c for c in g[b] if len(g[b][c]) > i] or list(g[b])  # turns our lane can take
-        if self.next_road is None or self.next_road[0] != b or self.next_road[1] not in valid:
-            self.next_road = (b, valid[int(self.road.np_random.integers(len(valid)))])
+        serves = self.locator.serves[(a, b, i)]
+        valid = sorted(serves) or [(b, c) for c in g[b]]  # the turns our lane can take
+        if self.next_road is None or self.next_road not in valid:
+            self.next_road = valid[int(self.road.np_random.integers(len(valid)))]
         lanes = g[self.next_road[0]][self.next_road[1]]
-        self.planned = [g[a][b][i], lanes[min(i, len(lanes) - 1)]]
+        self.planned = [g[a][b][i], lanes[serves.get(self.next_road, min(i, len(lanes) - 1))]]
 
     def follow_road(self) -> None:
         net = self.road.network
         if net.get_lane(self.target_lane_index).after_end(self.position):
             lanes = net.graph[self.next_road[0]][self.next_road[1]]
-            self.target_lane_index = (*self.next_road, min(self.target_lane_index[2], len(lanes) - 1))
+            j = self.locator.serves[self.target_lane_index].get(self.next_road, min(self.target_lane_index[2], len(lanes) - 1))
+            self.target_lane_index = (*self.next_road, j)
         self._plan()
+
+    def change_lane_policy(self) -> None:
+        if not is_road(self.lane_index):  # no lane changes inside junctions and rings
+            return
+        super().change_lane_policy()
+        a, b, i = self.target_lane_index
+        if self.target_lane_index != self.lane_index and not self.locator.serves.get((a, b, i)):
+            self.target_lane_index = self.lane_index  # that lane turns nowhere we can go
 
     def step(self, dt: float) -> None:
         super().step(dt)
         self.speed = max(self.speed, 0.0)
 
-    def change_lane_policy(self) -> None:
-        if is_road(self.lane_index):  # no lane changes inside junctions and rings
-            super().change_lane_policy()
 
     def act(self, action=None) -> None:
         if self.next_road is None:
@@ -220,12 +159,42 @@ class TrafficVehicle(_Predict, _LocalLane, IDMVehicle):
                 limit = min([limit] + [ls[0].speed_limit for ls in nxt.values()])
             self.target_speed = self.speed_factor * min(limit, lane.speed_limit)
         super().act(action)
+        if self.crashed or not self.planned:
+            return
+        lane0 = self.planned[0]
+        s0 = float(np.clip(lane0.local_coordinates(self.position)[0], 0.0, lane0.length))
+        if getattr(lane0, "junction", False) or lane0.length - s0 < 15.0:
+            gap = self._gap_in_path(lane0, s0)
+            if gap is not None:  # brake for any car standing in our path through the junction
+                v = max(self.speed, 0.0)
+                s_star = 2.0 + v * 1.0
+                acc = 3.0 * (1.0 - (s_star / max(gap, 0.3)) ** 2)
+                self.action["acceleration"] = float(np.clip(min(self.action["acceleration"], acc), -self.ACC_MAX, self.ACC_MAX))
+
+    def _gap_in_path(self, lane0, s0: float) -> float | None:
+        """Gap (m) to the nearest body within ~2 m of our path over the next 15 m, or None.
+
+        highway-env's IDM only sees cars on our lane and the lanes just before/after it; in a
+        junction the car to avoid is often on a crossing lane, standing still.
+        """
+        near = [v for v in self.road.vehicles if v is not self and np.abs(v.position - self.position).max() < 20.0]
+        if not near:
+            return None
+        ahead = along_lanes(self.planned, s0, np.arange(1.0, 16.0))
+        best = None
+        for v in near:
+            d = np.linalg.norm(ahead[:, None] - body_discs(v.position, np.asarray(v.heading))[None], axis=-1).min(1)
+            hit = np.nonzero(d < 2.2)[0]
+            if len(hit):
+                g = float(hit[0] + 1.0) - self.LENGTH / 2 - BODY_RADIUS
+                best = g if best is None else min(best, g)
+        return best
 
 
 class TownRoad(RegulatedRoad):
     """``RegulatedRoad`` with distance-filtered, vectorised straight-line conflict checks."""
 
-    CONFLICT_HORIZON, CONFLICT_STEP = 3.0, 0.1
+    CONFLICT_HORIZON, CONFLICT_STEP, CONFLICT_WINDOW = 4.0, 0.2, 1.0
 
     def __init__(self, network, np_random, locator: LaneLocator) -> None:
         super().__init__(network=network, vehicles=[], np_random=np_random, record_history=False)
@@ -259,13 +228,14 @@ class TownRoad(RegulatedRoad):
         h1 = np.stack([preds[int(i)][1] for i in ii])
         p2 = np.stack([preds[int(j)][0] for j in jj])
         h2 = np.stack([preds[int(j)][1] for j in jj])
-        hit = bodies_conflict(p1, h1, p2, h2).any(1)
+        hit = conflict_in_window(p1, h1, p2, h2, t, self.CONFLICT_WINDOW).any(1)
         for i, j in zip(ii[hit], jj[hit], strict=True):
             y = self.respect_priorities(vs[i], vs[j])
             other = vs[j] if y is vs[i] else vs[i]
-            if not is_road(y.lane_index) and (y.speed < 1.0 or not isinstance(y, ControlledVehicle)):
-                # A car already inside the junction (and stopped, or the ego, which no rule can
-                # stop) is let out: nobody drives into a car standing in their path.
+            y_in, other_in = in_junction(y), in_junction(other)
+            if (y_in and not other_in) or (y_in and other_in and not isinstance(y, ControlledVehicle)):
+                # First in, first out: a car already inside the junction is let out by one still
+                # approaching; and nobody drives into the ego inside a junction (no rule stops it).
                 y = other
             if isinstance(y, ControlledVehicle):
                 y.target_speed = 0.0

@@ -17,6 +17,7 @@ import typing
 from dataclasses import MISSING, dataclass, field, fields, make_dataclass
 from typing import Any
 
+from semi_torchrl.data.collection import collect
 from semi_torchrl.data.undersampling import BRAKE_THRESHOLD, STEER_THRESHOLD
 from semi_torchrl.modules.policy import CNNNet, SEMINet
 from semi_torchrl.modules.vqvae import VQVAEConfig
@@ -102,12 +103,14 @@ class CollectSection:
     """Expert demonstrations (``semi_torchrl.data.collect``)."""
 
     frames: int = 20_000  # at least this many frames (whole episodes); ~3.5 min with 2 workers
-    towns: list[str] = field(default_factory=lambda: ["roundabout"])  # training town(s)
+    towns: list[str] = field(default_factory=lambda: ["central"])  # training town(s)
     seed: int = 0  # collection seed (evaluation seeds are refused)
     num_workers: int = 2  # collector processes; the data do not depend on it
     # Measured (16k frames, 3 routes/town): SEMI avg timesteps 42 (noise 0) -> 85 (noise 0.1).
     noise: float = 0.1  # DART std of the executed action (labels stay the expert's): recovery data
-    env_options: dict[str, Any] = field(default_factory=dict)  # more make_env options
+    # shorter episodes than a test's 2500 frames: more starts, routes and traffic draws per dataset
+    episode_len: int | None = _kw(collect, "episode_len")  # frames per episode at most (null: the town cap)
+    env_options: dict[str, Any] = field(default_factory=dict)  # more make_env options (not max_steps)
 
 
 @dataclass
@@ -143,7 +146,7 @@ class EvalSection:
 
 @dataclass
 class ReportSection:
-    title: str = "SEMI behaviour cloning on highway-env towns (paper Table 2 layout)"
+    title: str = "SEMI behaviour cloning on the town suite (paper Table 2 layout)"
     video: bool = True  # one GIF per town of the trained policy (route 0)
     video_max_steps: int | None = None  # null: eval.max_steps
 
@@ -182,7 +185,7 @@ class SemiBCConfig(_Run):
 class CollectConfig(CollectSection):
     """recipes/collect.py: the collect section at the top level, plus its outputs."""
 
-    out_dir: str = "data/roundabout_20k"  # dataset.json + storage/ + contact_sheet.png
+    out_dir: str = "data/central_20k"  # dataset.json + storage/ + contact_sheet.png
     progress: bool = True
     contact_sheet: int = 16  # frames in contact_sheet.png (0: none)
     threads: int = 1
@@ -245,12 +248,18 @@ class SummarizeConfig:
 
 @dataclass
 class ShowTownsConfig:
-    out_dir: str = "docs/images"  # bev_<town>.png per town and bev_confounded.png
+    out_dir: str = "docs/images"  # map_<town>.png and bev_<town>.png per town, bev_confounded.png
+    towns: list[str] | None = None  # null: every evaluation town
+    maps: bool = True  # the whole-map drawings (matplotlib) with the evaluation routes
+    num_routes: int = 10  # evaluation routes drawn per map
+    route_m: float = 400.0  # metres of each route drawn (routes chain destinations without end)
+    frames: int = 5  # BEV frames per strip
+    every: int = 12  # policy steps between two frames of a strip (12: 2.4 s at 5 Hz)
 
 
 @dataclass
 class TeleopConfig:
-    town: str = "roundabout"
+    town: str = "central"
     out_dir: str = "data/teleop"  # same dataset format as recipes/collect.py
     frames: int = 2000
     seed: int = 0  # collection seed (evaluation seeds are refused)

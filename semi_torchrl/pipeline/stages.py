@@ -131,6 +131,7 @@ def collect(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
         try:
             ds.collect(path, towns=list(c.towns), frames=int(c.frames), seed=int(c.seed),
                        num_workers=int(c.num_workers), env_options=env_options,
+                       episode_len=None if c.episode_len is None else int(c.episode_len),
                        noise=float(c.noise), progress=bool(cfg.progress))
         except ValueError as err:
             if "different config" in str(err) or "not a dataset" in str(err):

@@ -5,6 +5,10 @@ checkpoints and report as before for the same seed". This reads only files the r
 (memmap dataset, torch checkpoints, results.json) and no ``semi_torchrl`` code, so the same
 function summarised the run before the moves (``smoke_golden.json``) and after.
 
+Re-recorded deliberately when the data are meant to change (issue #9: the town suite replaced
+highway-env's scenarios), never to make a refactoring pass:
+
+    OMP_NUM_THREADS=1 python recipes/semi_bc.py --config-name smoke out_dir=RUN_DIR
     python tests/golden/smoke_summary.py RUN_DIR > tests/golden/smoke_golden.json
 """
 
@@ -38,8 +42,11 @@ def summarize(run: Path) -> dict:
     vq = torch.load(run / "vqvae" / "vqvae.pt", map_location="cpu", weights_only=True)
     pol = torch.load(run / "policy" / "policy_semi.pt", map_location="cpu", weights_only=True)
     res = json.loads((run / "report" / "results.json").read_text())
+    # distance_m (issue #9): every test starts at rest, so in a 30-frame smoke route nothing
+    # crashes and timesteps alone no longer tell a driving row from a standing one.
     routes = sorted((r["method"], r["town"], r["route"], r.get("timesteps"), r.get("frames"),
-                     round(float(r.get("collision_rate") or 0.0), 6)) for r in res["routes"])
+                     round(float(r.get("collision_rate") or 0.0), 6),
+                     round(float(r.get("distance_m") or 0.0), 2)) for r in res["routes"])
     return {
         "dataset": data,
         "vqvae": {"step": vq["step"], "params": _params(vq["model"]),

@@ -8,7 +8,7 @@ preset: smoke
 seeds: [0, 1]
 job:
   bev_size: 32
-  collect: {frames: 300, num_workers: 1}
+  collect: {frames: 300, num_workers: 1, episode_len: 100}
   vqvae:
     model: {hidden_channels: 16, num_res_blocks: 1}
     train: {steps: 20, ckpt_every: 10, log_every: 10, val_every: 10, val_size: 32}

@@ -4,5 +4,5 @@ defaults:
   - default
   - _self_
 
-out_dir: data/roundabout_100k
+out_dir: data/central_100k
 frames: 100000

@@ -7,7 +7,7 @@ defaults:
 out_dir: outputs/collect_smoke
 frames: 200
 num_workers: 1
+episode_len: 50
 env_options:
   bev_size: 32
-  max_steps: 50
 contact_sheet: 9

@@ -1,5 +1,5 @@
 # @package _global_
-# python recipes/evaluate.py checkpoints=[a.pt,b.pt] vqvae=vqvae.pt towns=[roundabout] out_dir=runs/eval
+# python recipes/evaluate.py checkpoints=[a.pt,b.pt] vqvae=vqvae.pt towns=[central,village] out_dir=runs/eval
 # Every key and its default: semi_torchrl/pipeline/config.py (EvaluateConfig), or --help.
 defaults:
   - /schema/evaluate@_global_

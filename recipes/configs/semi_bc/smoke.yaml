@@ -9,6 +9,7 @@ bev_size: 32
 progress: false
 collect:
   frames: 300
+  episode_len: 100  # 3 episodes (the validation split needs whole held-out episodes)
 data:
   val_fraction: 0.2
 vqvae:
