@@ -54,13 +54,13 @@ TOWNS: Mapping[str, Town] = MappingProxyType(
         t.name: t
         for t in (
             Town("central", "The training town, with every block: bends, T and 4-way junctions, a "
-                 "2-lane roundabout, 1-2 lane roads, a merge/diverge taper, a narrow rural loop.",
+                 "roundabout, 1-2 lane roads, a merge/diverge taper, a narrow rural loop.",
                  train=True, eval=True, traffic=12),
             Town("village", "Small and simple: one loop of single-lane 30 km/h roads, two T junctions.",
                  train=False, eval=True, traffic=8),
-            Town("roundabouts", "Three roundabouts (two with 2-lane rings) and two large junctions.",
+            Town("roundabouts", "Three roundabouts and two large junctions (one on a 2-lane road).",
                  train=False, eval=True, traffic=10),
-            Town("grid", "A multi-lane grid (2-3 lanes per direction, 50 km/h) of cross and T junctions.",
+            Town("grid", "A multi-lane grid (2 lanes per direction, 3 on the central avenue) of cross and T junctions.",
                  train=False, eval=True, traffic=14),
             Town("rural", "Long narrow (3 m) wiggling roads with two T junctions and little traffic.",
                  train=False, eval=True, traffic=3),
