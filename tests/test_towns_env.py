@@ -228,7 +228,8 @@ def test_traffic_density_option_keeps_a_count_around_the_ego():
 
 
 @pytest.mark.slow
-def test_parallel_env_and_collector():
+@pytest.mark.parametrize("town", sorted(TOWNS))
+def test_parallel_env_and_collector(town):
     from functools import partial
 
     from torchrl.collectors import Collector
@@ -236,14 +237,14 @@ def test_parallel_env_and_collector():
 
     from semi_torchrl.envs.expert import make_expert
 
-    penv = ParallelEnv(2, [partial(make_env, "central", seed=s, bev_size=32, expert=True) for s in (0, 1)])
+    penv = ParallelEnv(2, [partial(make_env, town, seed=s, bev_size=32, expert=True) for s in (0, 1)])
     try:
         td = penv.rollout(5, make_expert(penv), break_when_any_done=False)
         assert td.batch_size == (2, 5)
         assert not torch.equal(td["pixels"][0], td["pixels"][1])
     finally:
         penv.close()
-    env = make_env("central", seed=0, bev_size=32, expert=True)
+    env = make_env(town, seed=0, bev_size=32, expert=True)
     coll = Collector(env, make_expert(env), frames_per_batch=8, total_frames=16)
     n = sum(b.numel() for b in coll)
     coll.shutdown()

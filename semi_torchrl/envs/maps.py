@@ -35,8 +35,8 @@ CENTRAL = MapSpec(
         Node("L", 500, 340, "bend", size=16),
         Node("P", 340, 420, "bend", size=20),  # taper: urban 3.5 m lane to rural 3.0 m lane
         Node("S1", 0, 420, "bend", size=20),
-        Node("Q", 340, 600, "bend", size=20),
-        Node("R", 0, 600, "bend", size=20),
+        Node("Q", 340, 760, "bend", size=20),  # a long rural loop: the 50 km/h regime of the test towns
+        Node("R", 0, 760, "bend", size=20),
     ),
     roads=(
         Road("A", "B", 1, speed_kmh=40),
@@ -59,7 +59,7 @@ CENTRAL = MapSpec(
         Road("G", "S1", 1, speed_kmh=40),
         Road("P", "Q", 1, width=3.0, speed_kmh=50, wiggle=6.0, waves=2),
         Road("Q", "R", 1, width=3.0, speed_kmh=50, wiggle=5.0, waves=2),
-        Road("R", "S1", 1, width=3.0, speed_kmh=50, wiggle=4.0),
+        Road("R", "S1", 1, width=3.0, speed_kmh=50, wiggle=4.0, waves=2),
     ),
 )
 

@@ -58,8 +58,10 @@ class LaneLocator:
         self._near: dict[tuple[str, str], list[tuple[LaneIndex, AbstractLane]]] = {}
         for a, tos in g.items():
             for b in tos:
-                cand = [((a, c, i), lane) for c, ls in g[a].items() for i, lane in enumerate(ls)]
-                cand += [((b, c, i), lane) for c, ls in g.get(b, {}).items() for i, lane in enumerate(ls)]
+                # the lanes leaving our from-node, our to-node, and every node one step past our
+                # from-node (a turn's arc after its straight stub starts at such a mid node)
+                froms = {a, b} | set(g[a])
+                cand = [((f, c, i), lane) for f in froms for c, ls in g.get(f, {}).items() for i, lane in enumerate(ls)]
                 self._near[(a, b)] = cand
         # Which lane of each following road continues each lane (by where it starts).
         self.serves: dict[LaneIndex, dict[tuple[str, str], int]] = {}
