@@ -313,10 +313,10 @@ class DrivingEnv(gym.Env):
         return obs, {"route": list(self.route)}
 
     def _path_free(self) -> bool:
-        """Nothing within ``BLOCKED_CLEAR`` m in front of the ego (so standing still is the ego's choice)."""
+        """Nothing within ``BLOCKED_CLEAR`` m ahead in the ego's lane (oncoming cars 3 m aside don't count)."""
         ego, side = self.ego, np.array([-self.ego.direction[1], self.ego.direction[0]])
         rel = [v.position - ego.position for v in self.sim.road.vehicles if v is not ego]
-        return not any(0.0 < r @ ego.direction < BLOCKED_CLEAR + ego.LENGTH and abs(r @ side) < 4.0 for r in rel)
+        return not any(0.0 < r @ ego.direction < BLOCKED_CLEAR + ego.LENGTH and abs(r @ side) < 2.0 for r in rel)
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float32).reshape(-1)

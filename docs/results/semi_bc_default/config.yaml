@@ -1,18 +1,47 @@
+seed: 0
+threads: 1
+progress: true
+logger: csv
+out_dir: /tmp/runs/default_s3
+dataset_dir: null
+vqvae_checkpoint: null
+method: semi
+n_s: 4
+bev_size: 64
+collect:
+  frames: 20000
+  towns:
+  - central
+  seed: 0
+  num_workers: 2
+  noise: 0.1
+  episode_len: 500
+  env_options: {}
+data:
+  val_fraction: 0.1
+  undersample:
+    brake_threshold: 0.1
+    steer_threshold: 0.3
+    abundant_per_rare: 3.0
 vqvae:
   model:
     num_codes: 128
     embedding_dim: 16
+    in_channels: 3
     hidden_channels: 64
     num_downsamples: 2
     num_res_blocks: 2
     beta: 0.25
     ema: false
+    ema_decay: 0.99
     reseed_dead_codes: true
+    dead_code_threshold: 0.001
   train:
     steps: 1500
     batch_size: 32
     lr: 0.001
     ckpt_every: 250
+    resume: true
     log_every: 50
     val_every: 250
     val_size: 512
@@ -24,6 +53,7 @@ policy:
     head_hidden:
     - 64
     use_speed: true
+    speed_scale: 0.1
   cnn:
     channels:
     - 32
@@ -35,6 +65,7 @@ policy:
     head_hidden:
     - 64
     use_speed: true
+    speed_scale: 0.1
   train:
     steps: 2500
     batch_size: 32
@@ -42,43 +73,22 @@ policy:
     num_masks: 4
     mask_prob: 0.6
     ckpt_every: 500
+    resume: true
     log_every: 50
     val_every: 250
     val_size: 1024
-out_dir: /tmp/runs/default_final
-dataset_dir: null
-method: semi
-n_s: 4
-seed: 0
-bev_size: 64
-threads: 1
-progress: false
-logger: csv
-collect:
-  frames: 20000
-  towns:
-  - roundabout
-  seed: 0
-  num_workers: 2
-  noise: 0.1
-  env_options: {}
-data:
-  val_fraction: 0.1
-  undersample:
-    brake_threshold: 0.1
-    steer_threshold: 0.1
-    abundant_per_rare: 3.0
 eval:
   towns: null
   num_routes: 10
   max_steps: 300
   expert: true
   zero: true
+  stop: true
   parallel: false
   num_workers: 2
   threads: 1
   env_options: {}
 report:
-  title: SEMI behaviour cloning on highway-env towns (paper Table 2 layout)
+  title: SEMI behaviour cloning on the town suite (paper Table 2 layout)
   video: true
   video_max_steps: null
