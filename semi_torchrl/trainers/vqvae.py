@@ -12,7 +12,10 @@ from typing import Any
 
 import torch
 
+from semi_torchrl._utils.io import write_json_atomic
 from semi_torchrl.data.sequences import FrameSource, frames_view
+from semi_torchrl.envs.bev import CLASS_NAMES
+from semi_torchrl.modules.semantics import palette_classes
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
 from semi_torchrl.trainers._loop import _check_every, _due, _record
 from semi_torchrl.trainers.checkpoint import (
@@ -55,18 +58,45 @@ def _vqvae_val(model: VQVAE, pixels: torch.Tensor, chunk: int = 256) -> dict[str
     model.eval()
     sums: dict[str, float] = {"loss": 0.0, "recon_loss": 0.0}
     counts = torch.zeros(model.cfg.num_codes)
-    for start in range(0, pixels.shape[0], chunk):
-        out = model(pixels[start : start + chunk])
-        n = out["codes"].shape[0]
-        for k in sums:
-            sums[k] += float(out[k]) * n
-        counts += torch.bincount(out["codes"].flatten(), minlength=model.cfg.num_codes).float()
+    hits: dict[str, list[float]] = {}
+    with torch.no_grad():
+        for start in range(0, pixels.shape[0], chunk):
+            batch = pixels[start : start + chunk]
+            out = model(batch)
+            n = out["codes"].shape[0]
+            for k in sums:
+                sums[k] += float(out[k]) * n
+            counts += torch.bincount(out["codes"].flatten(), minlength=model.cfg.num_codes).float()
+            if batch.dtype == torch.uint8:  # palette images: score each semantic class
+                t, r = palette_classes(batch), palette_classes(out["recon"].clamp(0, 1))
+                for k, name in enumerate(CLASS_NAMES):
+                    m = t == k
+                    h = hits.setdefault(name, [0.0, 0.0])
+                    h[0] += float((r[m] == k).sum())
+                    h[1] += float(m.sum())
     model.train(was)
     probs = counts / counts.sum()
     rec = {f"val_{k}": v / pixels.shape[0] for k, v in sums.items()}
     rec["val_perplexity"] = float(torch.exp(-(probs * torch.log(probs + 1e-10)).sum()))
     rec["val_code_usage"] = float((probs > 0).float().mean())
+    rec.update({f"val_recall_{k}": h[0] / h[1] for k, h in hits.items() if h[1] > 0})
     return rec
+
+
+def write_vqvae_metrics(out_dir: Path, history: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """``metrics.json`` next to ``vqvae.pt``: the last validation's per-class recall and losses.
+
+    ``{"step": …, "recall": {"vehicle": …, "ego": …, "route": …, …}, "val_recon_loss": …}``;
+    None (nothing written) when the run had no validation.
+    """
+    last = next((h for h in reversed(history) if "val_recon_loss" in h), None)
+    if last is None:
+        return None
+    metrics = {"step": last["step"], "val_recon_loss": last["val_recon_loss"],
+               "val_perplexity": last.get("val_perplexity"),
+               "recall": {k[len("val_recall_"):]: v for k, v in last.items() if k.startswith("val_recall_")}}
+    write_json_atomic(out_dir / "metrics.json", metrics)
+    return metrics
 
 
 def train_vqvae(
@@ -140,6 +170,7 @@ def train_vqvae(
                 mon.validation(step, {k: v for k, v in history[-1].items() if k.startswith("val_")})
             if _due(step, cfg.ckpt_every, cfg.steps):
                 save()
+    write_vqvae_metrics(out_dir, history)
     return model.eval()
 
 

@@ -1,0 +1,54 @@
+"""Per-class recall of reconstructions: the measurement issue #10 starts from."""
+
+import json
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from semi_torchrl.envs.bev import CLASS_NAMES, EGO, PALETTE, ROAD, VEHICLE
+from semi_torchrl.modules.semantics import class_recall, palette_classes
+from semi_torchrl.trainers import train_vqvae
+
+
+def _image(classes: np.ndarray) -> torch.Tensor:
+    return torch.as_tensor(PALETTE[classes].transpose(2, 0, 1).copy())  # uint8 [3, H, W]
+
+
+def test_palette_classes_round_trip_and_nearest_colour():
+    cls = np.random.default_rng(0).integers(0, len(CLASS_NAMES), (8, 8))
+    img = _image(cls)
+    assert torch.equal(palette_classes(img), torch.as_tensor(cls))
+    noisy = (img.float() / 255 + 0.05).clamp(0, 1)  # a decoder's float output, slightly off
+    assert torch.equal(palette_classes(noisy), torch.as_tensor(cls))
+
+
+def test_recall_sees_a_reconstruction_that_erases_vehicles():
+    cls = np.full((16, 16), ROAD)
+    cls[4:6, 4:5] = VEHICLE  # a few pixels, as on a real BEV
+    cls[10:12, 8:9] = EGO
+    target = _image(cls)
+    erased = cls.copy()
+    erased[cls == VEHICLE] = ROAD
+    r = class_recall(target, _image(erased).float() / 255)
+    assert r["vehicle"] == 0.0 and r["road"] == 1.0 and r["ego"] == 1.0
+    assert "route" not in r  # absent classes are not scored
+    mse = float(((target.float() - _image(erased).float()) / 255).pow(2).mean())
+    assert mse < 0.01  # what a plain MSE sees
+
+
+def test_train_vqvae_writes_per_class_recall_next_to_the_checkpoint(tmp_path):
+    cls = np.full((32, 32), ROAD)
+    cls[8:12, 8:10] = VEHICLE
+    cls[20:24, 14:16] = EGO
+    px = _image(cls).expand(24, 3, 32, 32).clone()
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(24))
+    rb.extend(TensorDict({"pixels": px}, batch_size=[24]))
+    val = TensorDictReplayBuffer(storage=LazyTensorStorage(8))
+    val.extend(TensorDict({"pixels": px[:8]}, batch_size=[8]))
+    vq = dict(hidden_channels=8, num_res_blocks=1, num_codes=8, embedding_dim=4)
+    train_vqvae(rb, dict(steps=2, batch_size=4, val_every=2, vqvae=vq), tmp_path / "vq", val_buffer=val)
+    m = json.loads((tmp_path / "vq" / "metrics.json").read_text())
+    assert m["step"] == 2 and set(m["recall"]) == {"road", "vehicle", "ego"}
+    assert all(0.0 <= v <= 1.0 for v in m["recall"].values())
