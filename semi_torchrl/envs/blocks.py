@@ -29,6 +29,7 @@ from highway_env.road.road import RoadNetwork
 N, C, S = LineType.NONE, LineType.CONTINUOUS, LineType.STRIPED
 ARM_HEADINGS = {"E": 0.0, "S": np.pi / 2, "W": np.pi, "N": -np.pi / 2}
 A_LAT_TRAFFIC = 2.0  # m/s², the lateral acceleration that sets a connector's speed limit
+ROUNDABOUT_FILLET = 8.0  # m, radius of the entry/exit arcs tangent to approach and ring
 JUNCTION_SPEED = 7.0  # m/s (25 km/h): crossing an unsignalised junction, even with priority
 
 # RegulatedRoad priorities (a lower one yields when predicted paths conflict).

@@ -41,7 +41,7 @@ from semi_torchrl.envs.bev import (
 )
 from semi_torchrl.envs.expert import ExpertDriver
 from semi_torchrl.envs.prediction import _Predict
-from semi_torchrl.envs.town_map import TownMap, get_map
+from semi_torchrl.envs.town_map import get_map
 from semi_torchrl.envs.towns import Town, check_seed, get_town
 from semi_torchrl.envs.traffic import LaneLocator, TownRoad, TrafficManager, _LocalLane
 
@@ -81,10 +81,10 @@ class EgoVehicle(_Predict, _LocalLane, Vehicle):
 
 
 class _Sim:
-    """The simulator state the expert and the env share: the road, its map and the clock."""
+    """The simulator state the expert and the env share: the road and the clock."""
 
-    def __init__(self, tmap: TownMap, road: TownRoad) -> None:
-        self.tmap, self.road, self.time, self.steps = tmap, road, 0.0, 0
+    def __init__(self, road: TownRoad) -> None:
+        self.road, self.time, self.steps = road, 0.0, 0
 
 
 class DrivingEnv(gym.Env):
@@ -287,7 +287,7 @@ class DrivingEnv(gym.Env):
         super().reset(seed=seed)
         rng = self.np_random
         road = TownRoad(self.tmap.network, np.random.default_rng(int(rng.integers(2**31))), self.locator)
-        self.sim = _Sim(self.tmap, road)
+        self.sim = _Sim(road)
         k = int(rng.integers(len(self.tmap.spawn_index)))
         a, b, i, s = self.tmap.spawn_index[k]
         lane = self.tmap.network.graph[a][b][i]

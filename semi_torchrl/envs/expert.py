@@ -12,8 +12,10 @@ reproducibly. The expert combines:
   path; a predicted conflict within the horizon becomes a virtual stopped leader before the
   conflict point (highway-env's ``RegulatedRoad`` never makes a plain-``Vehicle`` ego yield);
 * **speed limits**: the cruise speed is the lowest limit of the route within 30 m ahead;
-* **MOBIL lane changes** on multi-lane roads: incentive and safety criteria with the
-  IDM accelerations of the ego and of the new follower.
+* **lane changes** on multi-lane roads: only to reach the lane its next turn leaves from, with
+  MOBIL's safety criterion (the new follower's IDM braking) and a free gap ahead. (Discretionary
+  MOBIL changes for speed gain are not made: the turn rules of issue #9 left that branch unable
+  to pick any lane; re-enabling it changes the expert's data and is left to a later issue.)
 
 It runs *inside* the env (``DrivingEnv(expert=True)`` writes ``"expert_action"`` every step),
 because the simulator state lives in each worker of a ``ParallelEnv``/collector while policies
@@ -49,9 +51,9 @@ TIME_HEADWAY, GAP_MIN, DELTA = 1.5, 4.0, 4.0
 A_LAT_MAX = 2.5  # m/s², curve speed limit
 HORIZON, DT_PRED = 4.0, 0.2
 TIME_GAP = 1.5  # s: a car crossing our path this long before/after us is still a conflict  # conflict prediction horizon and step (s)
-CONFLICT_MARGIN = 0.3  # m between the predicted car bodies (see traffic.bodies_conflict)
+CONFLICT_MARGIN = 0.3  # m between the predicted car bodies (see prediction.conflict_in_window)
 PATH_HALF_WIDTH = 2.4  # m, a vehicle closer than this to the path is "in the path"
-MOBIL_GAIN, MOBIL_SAFE_BRAKE, LANE_CHANGE_COOLDOWN = 0.4, 2.0, 2.0
+MOBIL_SAFE_BRAKE, LANE_CHANGE_COOLDOWN = 2.0, 2.0
 
 
 def idm_acceleration(speed: float, v0: float, gap: float | None, lead_speed: float) -> float:
@@ -199,7 +201,8 @@ class ExpertDriver:
                 gap = g if gap is None else min(gap, g)
         return gap
 
-    def _mobil(self, others) -> None:
+    def _change_lane(self) -> None:
+        """Start a change towards the lane the route's next turn leaves from, when it is safe."""
         env, ego = self.env, self.env.ego
         net = env.sim.road.network
         a, b, cur = ego.lane_index
@@ -215,31 +218,12 @@ class ExpertDriver:
             nxt = env.route_lanes[k + 1].position(0.0, 0.0)
             lanes = net.graph[a][b]
             need = int(np.argmin([np.linalg.norm(ln.position(ln.length, 0.0) - nxt) for ln in lanes]))
-        n_next = 99
         if need != cur:  # move towards the lane our next turn leaves from, in time
             step = cur - 1 if need < cur else cur + 1
             front, rear = road.neighbour_vehicles(ego, (a, b, step))
             if rear is None or self._idm_to(rear, ego) >= -MOBIL_SAFE_BRAKE:
                 if front is None or ego.lane_distance_to(front) >= ego.LENGTH + 2:
                     self.target_lane_id, self.last_change_time = step, env.sim.time
-            return
-        f_old, _ = road.neighbour_vehicles(ego, (a, b, cur))
-        acc_old = self._idm_to(ego, f_old)
-        best, best_gain = None, MOBIL_GAIN
-        for lane_id in (cur - 1, cur + 1):
-            if lane_id != need or not 0 <= lane_id < min(len(net.graph[a][b]), n_next):
-                continue
-            front, rear = road.neighbour_vehicles(ego, (a, b, lane_id))
-            if rear is not None and self._idm_to(rear, ego) < -MOBIL_SAFE_BRAKE:
-                continue
-            if front is not None and ego.lane_distance_to(front) < ego.LENGTH + 2:
-                continue
-            gain = self._idm_to(ego, front) - acc_old
-            if gain > best_gain:
-                best, best_gain = lane_id, gain
-        if best is not None:
-            self.target_lane_id = best
-            self.last_change_time = env.sim.time
 
     def _idm_to(self, follower, leader) -> float:
         v0 = self.cruise if follower is self.env.ego else max(getattr(follower, "target_speed", follower.speed), 1.0)
@@ -254,7 +238,7 @@ class ExpertDriver:
         env, ego = self.env, self.env.ego
         others = [v for v in env.sim.road.vehicles if v is not ego]
         self.cruise = env.speed_limit_ahead()
-        self._mobil(others)
+        self._change_lane()
         path = self._path()
         steering = self._steer(path)
         v0 = self._curve_speed(path)

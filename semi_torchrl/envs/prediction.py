@@ -46,23 +46,14 @@ def body_discs(pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
     return pos[..., None, :] + BODY_OFFSETS[:, None] * d[..., None, :]
 
 
-def bodies_conflict(p1: np.ndarray, h1: np.ndarray, p2: np.ndarray, h2: np.ndarray, margin: float = 0.3) -> np.ndarray:
-    """Whether two cars' bodies come within ``margin`` m, per leading index (``[..., 2]`` poses).
-
-    Centre distances alone either miss a car crossing at right angles (centres 3.5 m apart
-    while the bodies overlap) or flag oncoming cars passing 3 m aside on a narrow road.
-    """
-    a, b = body_discs(p1, h1), body_discs(p2, h2)
-    d = np.linalg.norm(a[..., :, None, :] - b[..., None, :, :], axis=-1)
-    return (d < 2 * BODY_RADIUS + margin).any(axis=(-1, -2))
-
-
 def conflict_in_window(
     p1: np.ndarray, h1: np.ndarray, p2: np.ndarray, h2: np.ndarray, times: np.ndarray, window: float, margin: float = 0.3
 ) -> np.ndarray:
     """Per time of car 1 (``[..., T]``): do the bodies come within ``margin`` m with car 2 at any
     time within ±``window`` s? Same-time checks miss the car that passes the crossing a moment
-    after us; a time buffer is what gap acceptance means."""
+    after us; a time buffer is what gap acceptance means. Bodies, not centres: centre distances
+    either miss a car crossing at right angles (centres 3.5 m apart while the bodies overlap) or
+    flag oncoming cars passing 3 m aside on a narrow road."""
     a, b = body_discs(p1, h1), body_discs(p2, h2)  # [..., T, 3, 2]
     d = np.linalg.norm(a[..., :, None, :, None, :] - b[..., None, :, None, :, :], axis=-1)  # [..., T, T, 3, 3]
     close = (d < 2 * BODY_RADIUS + margin).any(axis=(-1, -2))

@@ -151,7 +151,7 @@ def _arms(spec: MapSpec) -> dict[str, list[Arm]]:
 def _half_size(node: Node, arms: list[Arm]) -> float:
     if node.kind == "roundabout":
         w = arms[0].width
-        return blocks.roundabout_half_size(node.radius, node.ring_lanes, w, w, fillet=8.0)
+        return blocks.roundabout_half_size(node.radius, node.ring_lanes, w, w, fillet=blocks.ROUNDABOUT_FILLET)
     if node.size > 0:
         return node.size
     n, w = max(a.lanes for a in arms), arms[0].width
@@ -223,7 +223,7 @@ def build_map(spec: MapSpec) -> TownMap:
             limit = min(a.speed_limit for a in arms[n.name])
             blocks.add_roundabout(
                 net, n.name, center, arms[n.name], n.radius, n.ring_lanes, arms[n.name][0].width,
-                min(limit, float(np.sqrt(blocks.A_LAT_TRAFFIC * n.radius))), fillet=8.0,
+                min(limit, float(np.sqrt(blocks.A_LAT_TRAFFIC * n.radius))), fillet=blocks.ROUNDABOUT_FILLET,
             )
         else:
             blocks.add_junction(net, n.name, center, arms[n.name], half[n.name], n.main_axis)
