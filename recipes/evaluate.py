@@ -11,8 +11,11 @@ Writes into ``out_dir``: ``routes.jsonl`` (one line per finished route; a re-run
 ``videos/<label>_<town>.gif`` (route 0 of the first checkpoint, or of the first row).
 Route completion and the driving score need the expert's distances on the same routes:
 without ``expert=true`` the report leaves them out and says so.
-Each policy checkpoint carries its method, policy config and training seed; the VQ-VAE is a
-separate checkpoint (``train_vqvae``'s ``vqvae.pt``), passed as ``vqvae=``. Checkpoints of
+Each policy checkpoint carries its method, policy config and training seed, and
+``load_policy`` gives its *best* weights (lowest held-out validation loss). The VQ-VAE is a
+separate checkpoint (``train_vqvae``'s ``vqvae.pt``), passed as ``vqvae=``, except for a
+method that fine-tunes its encoder (``oreo``): its checkpoint holds the fine-tuned VQ-VAE,
+which is used (a ``vqvae=`` given for it is ignored, with a printed note). Checkpoints of
 one method with different training seeds pool into one row (the seed dimension of the CIs).
 Keys and defaults: ``EvaluateConfig`` in ``semi_torchrl/pipeline/config.py``; presets
 ``configs/evaluate/``. Nothing changes directory or writes an output folder: relative paths
@@ -36,7 +39,7 @@ from semi_torchrl.evaluation.rollout import BASELINES, evaluate_policy, referenc
 from semi_torchrl.evaluation.video import record_video
 from semi_torchrl.methods import get_method
 from semi_torchrl.pipeline.config import EvaluateConfig
-from semi_torchrl.trainers import load_policy, load_vqvae
+from semi_torchrl.trainers import load_policy, load_policy_vqvae, load_vqvae
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
@@ -89,8 +92,12 @@ def load_rows(cfg: DictConfig) -> list[Row]:
         meta = torch.load(path, map_location="cpu", weights_only=True)["config"]
         method, seed = meta["method"], int(meta["seed"])
         policy = load_policy(path)
-        vq = None
-        if get_method(method).needs_vqvae:
+        vq = load_policy_vqvae(path)  # a fine-tuning method's own encoder wins over vqvae=
+        if vq is not None:
+            if vq_paths:
+                print(f"[evaluate] note: {path} holds its fine-tuned VQ-VAE ({method!r} trains "
+                      "the encoder with the policy); using it, not the vqvae= given", flush=True)
+        elif get_method(method).needs_vqvae:
             if not vq_paths:
                 raise ConfigError(f"{path} is a {method!r} policy: pass vqvae=<vqvae.pt>")
             vp = str(vq_paths[k] if len(vq_paths) > 1 else vq_paths[0])

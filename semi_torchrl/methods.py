@@ -65,6 +65,10 @@ class Method:
     mask: MaskFactory | None = None
     finetune_encoder: bool = False
 
+    def __post_init__(self) -> None:
+        if self.finetune_encoder and self.input_key != "latent":
+            raise ValueError(f"method {self.name!r}: only a latent method can fine-tune the encoder")
+
     @property
     def needs_vqvae(self) -> bool:
         """Latent methods read the VQ-VAE encoder's output (the mask needs its codes too)."""
@@ -77,7 +81,14 @@ class Method:
 
     @property
     def frame_keys(self) -> tuple[str, ...]:
-        """The per-frame entries a training sample gathers (codes feed the mask)."""
+        """The per-frame entries a training sample gathers (codes feed the mask).
+
+        A fine-tuning method gathers ``pixels`` (the trainable encoder computes ``latent``
+        in the loop) and the *frozen* pretrained quantiser's cached ``codes``, so its masks
+        stay those of the pretrained VQ-VAE while the encoder moves.
+        """
+        if self.finetune_encoder:
+            return ("pixels", "codes")
         return ("latent", "codes") if self.needs_vqvae else (self.input_key,)
 
     def n_s(self, n_s: int) -> int:
@@ -101,8 +112,8 @@ class Method:
 
 _REGISTRY = (
     Method("cnn", "CNN", "CNN behaviour cloning on BEV pixels [18]", "pixels", sequence=False),
-    Method("oreo", "OREO", "single-frame VQ latents, semantic masks (OREO [5])", "latent",
-           sequence=False, mask=_semantic_mask),
+    Method("oreo", "OREO", "single-frame VQ latents, semantic masks, encoder fine-tuned (OREO [5])",
+           "latent", sequence=False, mask=_semantic_mask, finetune_encoder=True),
     Method("sw", "SW", "n_s-frame VQ latents, no mask (sequence baseline)", "latent", sequence=True),
     Method("semi", "SEMI", "n_s-frame VQ latents, semantic masks from the first frame (SEMI)",
            "latent", sequence=True, mask=_semantic_mask),

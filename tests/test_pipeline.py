@@ -63,7 +63,7 @@ def test_end_frames_undersampled_and_restricted_to_training_rows(monkeypatch):
         end_frames(f, s, {"bogus": 1})
 
 
-@pytest.mark.parametrize("method,n_s,key", [("semi", 4, "latent"), ("oreo", 1, "latent"), ("cnn", 1, "pixels")])
+@pytest.mark.parametrize("method,n_s,key", [("semi", 4, "latent"), ("oreo", 1, "pixels"), ("cnn", 1, "pixels")])
 def test_make_sampler_per_method(method, n_s, key):
     smp = make_sampler(frames(), method, 4, torch.arange(10))
     b = smp.sample(3)

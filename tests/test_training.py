@@ -9,6 +9,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from semi_torchrl.data.sequences import SequenceSampler
 from semi_torchrl.methods import METHODS
+from semi_torchrl.modules.vqvae import VQVAE
 from semi_torchrl.trainers import load_policy, load_vqvae, train_policy, train_vqvae
 
 LAT = (4, 4, 4)
@@ -51,9 +52,18 @@ def cfg(method="semi", **kw):
 
 
 def sampler(method="semi"):
-    if method == "cnn":
-        return SequenceSampler(buffer(), 1, seq_keys=("pixels",))
-    return SequenceSampler(buffer(), 1 if method == "oreo" else 4)
+    m = METHODS[method]  # a fine-tuning method (oreo) reads pixels + the cached codes
+    return SequenceSampler(buffer(), m.n_s(4), seq_keys=m.frame_keys)
+
+
+def vq_kw(method):
+    """The pretrained VQ-VAE a fine-tuning method needs (16x16 pixels -> LAT latents), the
+    same one on every call."""
+    if not METHODS[method].finetune_encoder:
+        return {}
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        return {"vqvae": VQVAE(**VQ)}
 
 
 def same_weights(a, b):
@@ -63,7 +73,7 @@ def same_weights(a, b):
 
 @pytest.mark.parametrize("method", METHODS)
 def test_every_method_trains_and_reloads(tmp_path, method):
-    policy, hist = train_policy(sampler(method), cfg(method, steps=2), tmp_path)
+    policy, hist = train_policy(sampler(method), cfg(method, steps=2), tmp_path, **vq_kw(method))
     assert len(hist) == 2 and all(h["loss"] > 0 for h in hist)
     ck = torch.load(tmp_path / f"policy_{method}.pt", weights_only=True)
     assert ck["step"] == 2 and ck["config"]["method"] == method
@@ -134,22 +144,22 @@ def test_mismatched_checkpoints_fail_clearly(tmp_path):
     with pytest.raises(ValueError, match="valid methods"):
         train_policy(sampler(), cfg("bc"), tmp_path)
     with pytest.raises(ValueError, match="single-frame"):
-        train_policy(sampler("semi"), cfg("oreo"), tmp_path / "o")
+        train_policy(SequenceSampler(buffer(), 4, seq_keys=("pixels", "codes")), cfg("oreo"),
+                     tmp_path / "o", **vq_kw("oreo"))
 
 
 # ------------------------------------------------------------------ monitoring / validation
 def val_sampler(method="semi"):
     """Held-out source: the last two episodes of the toy buffer."""
-    n_s = 1 if method in ("oreo", "cnn") else 4
-    keys = ("pixels",) if method == "cnn" else ("latent", "codes")
-    return SequenceSampler(buffer(), n_s, end_indices=torch.arange(20, 40), seq_keys=keys)
+    m = METHODS[method]
+    return SequenceSampler(buffer(), m.n_s(4), end_indices=torch.arange(20, 40), seq_keys=m.frame_keys)
 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_validation_is_recorded_and_does_not_change_training(tmp_path, method):
-    plain, _ = train_policy(sampler(method), cfg(method), tmp_path / "a", logger=None)
+    plain, _ = train_policy(sampler(method), cfg(method), tmp_path / "a", logger=None, **vq_kw(method))
     with_val, hist = train_policy(sampler(method), cfg(method, val_every=4), tmp_path / "b",
-                                  val_source=val_sampler(method), logger=None)
+                                  val_source=val_sampler(method), logger=None, **vq_kw(method))
     assert same_weights(plain, with_val)
     assert [h["step"] for h in hist if "val_loss" in h] == [4, 6]  # every 4 and the last
     assert all(h["val_loss"] > 0 and "val_loss_steer" in h for h in hist if "val_loss" in h)

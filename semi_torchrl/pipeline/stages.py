@@ -50,7 +50,7 @@ from semi_torchrl.pipeline.training import (
     run_train_vqvae,
     vqvae_train_config,
 )
-from semi_torchrl.trainers import load_policy, load_vqvae
+from semi_torchrl.trainers import load_policy, load_policy_vqvae, load_vqvae
 from semi_torchrl.trainers.latents import encode_cached
 
 __all__ = ["stage_configs", "validate", "collect", "train_vqvae", "encode", "train_policy",
@@ -84,6 +84,8 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
         vq = {**split, "seed": cfg.seed, "vqvae": to_plain(cfg.vqvae)}
     pol = {**(vq if m.needs_vqvae else split), "method": m.name, "n_s": cfg.n_s,
            "undersample": to_plain(cfg.data.undersample), "policy": to_plain(cfg.policy)}
+    if m.finetune_encoder:  # a run from before oreo fine-tuned is not silently reused
+        pol["finetune_encoder"] = True
     ev = {**pol, "eval": to_plain(cfg.eval) | {"towns": _towns(cfg.eval.towns)}}
     out = {"collect": data}
     if m.needs_vqvae:
@@ -218,10 +220,19 @@ def _env_options(cfg: DictConfig, bev_size: int) -> dict[str, Any]:
     return {"bev_size": bev_size, **to_plain(cfg.eval.env_options)}
 
 
+def _eval_vqvae(res: dict[str, Any]) -> VQVAE | None:
+    """The VQ-VAE the policy drives with: the fine-tuned one its checkpoint holds (a
+    fine-tuning method), else the pretrained ``vqvae`` stage's (None for pixel methods)."""
+    fine_tuned = load_policy_vqvae(res["policy"]["checkpoint"])
+    if fine_tuned is not None:
+        return fine_tuned
+    vqvae_path = res.get("vqvae", {}).get("checkpoint")
+    return load_vqvae(vqvae_path) if vqvae_path else None
+
+
 def evaluate(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     """Closed-loop tests (§5.1): the trained policy, then the expert, zero and stop rows."""
-    vqvae_path = res.get("vqvae", {}).get("checkpoint")
-    vqvae = load_vqvae(vqvae_path) if vqvae_path else None
+    vqvae = _eval_vqvae(res)
     e = cfg.eval
     results = []
     for method, policy in _rows(cfg, res["policy"]["checkpoint"]):
@@ -271,8 +282,7 @@ def report(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
                          reference=reference_results(results))
     videos = {}
     if cfg.report.video:
-        vqvae_path = res.get("vqvae", {}).get("checkpoint")
-        vqvae = load_vqvae(vqvae_path) if vqvae_path else None
+        vqvae = _eval_vqvae(res)
         policy = load_policy(res["policy"]["checkpoint"], str(cfg.method))
         cap = cfg.report.video_max_steps or cfg.eval.max_steps
         for town in _towns(cfg.eval.towns):

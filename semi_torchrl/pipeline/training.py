@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 
 from semi_torchrl import data as ds
 from semi_torchrl._utils.config import ConfigError, to_dataclass, to_plain
@@ -50,6 +50,7 @@ __all__ = [
     "policy_train_config",
     "run_train_vqvae",
     "run_train_policy",
+    "join_codes",
 ]
 
 def require(cfg: Any, *keys: str) -> None:
@@ -159,7 +160,9 @@ def run_train_policy(
     logger: str = "csv",
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Train (or resume) one BC policy; write its figures. Returns a JSON-able summary."""
+    """Train (or resume) one BC policy; write its figures. Returns a JSON-able summary;
+    ``chosen`` is the step and val loss of the weights evaluation loads (the checkpoint's
+    ``best``: lowest held-out val loss, or the last step without held-out episodes)."""
     m = get_method(check_method(method))
     out_dir = Path(out_dir)
     _, info, frames = open_dataset(dataset_dir)
@@ -178,24 +181,45 @@ def run_train_policy(
         source = frames
     else:
         source = encode_cached(dataset_dir, vqvae_path, latents_dir or out_dir / "latents")
+        if m.finetune_encoder:  # pixels for the trainable encoder, frozen codes for the mask
+            source = join_codes(frames, source)
     split = split_episodes(frames, val_fraction)
     ends = end_frames(frames, split, undersample)
     train_src = make_sampler(source, method, n_s, ends)
     val_src = make_sampler(source, method, n_s, split.val_rows) if split.val_episodes else None
-    policy, history = train_policy(train_src, cfg, out_dir, val_source=val_src, logger=logger,
-                                   progress=progress)
+    policy, history = train_policy(train_src, cfg, out_dir, val_source=val_src, vqvae=vqvae,
+                                   logger=logger, progress=progress)
     ckpt = out_dir / f"policy_{method}.pt"
+    best = torch.load(ckpt, map_location="cpu", weights_only=True)["best"]
     result = {"checkpoint": str(ckpt), "method": method, "steps": len(history), "split": split.to_dict(),
               "end_frames": int(ends.numel()), "val": val_summary(history),
+              "chosen": {"step": best["step"], "val_loss": best["val_loss"]},
               "last_train_loss": history[-1]["loss"] if history else None, "figures": {}}
     if vqvae is not None and m.needs_vqvae:
         result["figures"] = _policy_figures(load_policy(ckpt, method), vqvae, frames, split, cfg, out_dir)
     return result
 
 
+def join_codes(frames: TensorDictBase, latents: TensorDictBase) -> TensorDict:
+    """The dataset's frames with the frozen VQ-VAE's cached ``codes``, row for row: the batch
+    source of a fine-tuning method (its encoder reads ``pixels``, its mask the pretrained codes).
+
+    One TensorDict of the two sources' tensors (memmap views, nothing copied); the cache must
+    hold the same episodes and steps in the same order (it does when built from this dataset).
+    """
+    keys = ("pixels", "speed", "action", "episode", "step")
+    if latents.shape[:1] != frames.shape[:1] or any(
+            not torch.equal(latents.get(k), frames.get(k)) for k in ("episode", "step")):
+        raise ConfigError(f"the latent cache ({latents.shape[0]} rows) is not row-aligned with the "
+                          f"dataset ({frames.shape[0]} frames): delete the cache and re-run")
+    cols = {k: frames.get(k) for k in keys}
+    return TensorDict({**cols, "codes": latents.get("codes")}, batch_size=frames.shape[:1])
+
+
 def _policy_figures(policy, vqvae: VQVAE, frames: TensorDictBase, split: Split,
                     cfg: PolicyTrainConfig, out_dir: Path) -> dict[str, str]:
-    """Masked reconstructions of one held-out sequence and the saliency overlay on its frame."""
+    """Masked reconstructions of one held-out sequence and the saliency overlay on its frame
+    (with the pretrained VQ-VAE, also for a fine-tuning method: its masks' source)."""
     n_s = get_method(cfg.method).n_s(int(cfg.policy.get("n_s", 4)))
     raw = SequenceSampler(frames, max(n_s, 4), seq_keys=("pixels",), last_keys=())
     end = _figure_rows(split, 3)[1:2]  # the middle of the held-out rows

@@ -19,16 +19,19 @@ Monitoring (`semi_torchrl.trainers.monitor`): a tqdm bar, a TorchRL logger (CSV 
 under `out_dir/logs/<name>/scalars/`) and, when a held-out source is given, a validation
 loss every `val_every` steps on a fixed subset of it. Validation draws from no RNG of the
 loop, so it never changes the weights; its values go into the history entry of their step
-(`val_loss`, ...) and the checkpoint keeps the best/last summary under `"val"`.
+(`val_loss`, ...) and the checkpoint keeps the best/last summary under `"val"`. The BC
+checkpoint also keeps the weights of the best validation step (`"best"`), which
+`load_policy` returns by default, so the evaluated policy is chosen on held-out data.
 """
 
 from semi_torchrl.trainers.bc import (
            PolicyTrainConfig,
            load_policy,
+           load_policy_vqvae,
            make_mask_transform,
            train_policy,
 )
 from semi_torchrl.trainers.vqvae import VQTrainConfig, load_vqvae, train_vqvae
 
-__all__ = ["PolicyTrainConfig", "VQTrainConfig", "load_policy", "load_vqvae", "make_mask_transform",
-           "train_policy", "train_vqvae"]
+__all__ = ["PolicyTrainConfig", "VQTrainConfig", "load_policy", "load_policy_vqvae", "load_vqvae",
+           "make_mask_transform", "train_policy", "train_vqvae"]

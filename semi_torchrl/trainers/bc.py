@@ -3,10 +3,24 @@
 Each batch is a set of sequences (``SequenceSampler``), masked by the method's transform (the
 method registry), scored by ``SEMIBCLoss``. What both loops guarantee (checkpoints, resume,
 NaN stop, monitoring) is in the package docstring of ``semi_torchrl.trainers``.
+
+Fine-tuning methods (``Method.finetune_encoder``, published OREO): the batch holds ``pixels``
+and the *frozen* pretrained quantiser's cached ``codes``; a trainable copy of the pretrained
+VQ-VAE computes ``latent`` with gradients, the mask uses the cached codes, and one optimiser
+steps policy + encoder. The checkpoint then holds that fine-tuned VQ-VAE (``"vqvae"``), so
+it alone is enough to evaluate (``load_policy_vqvae``).
+
+Checkpoint layout (``policy_<method>.pt``): the *last* state at the top level (``model``,
+``vqvae``, ``optim``, RNGs: what a resume restores) and ``"best"``: ``{"step", "val_loss",
+"model", ("vqvae")}``, the weights of the lowest held-out validation loss so far (= the last
+ones, ``val_loss`` None, without a val source). ``load_policy`` / ``load_policy_vqvae``
+return the best weights by default: the evaluation uses the checkpoint chosen on held-out
+validation loss, never on evaluation routes.
 """
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -15,7 +29,8 @@ from typing import Any, Protocol
 import torch
 from tensordict import TensorDictBase
 
-from semi_torchrl.methods import get_method, make_policy
+from semi_torchrl.methods import Method, get_method, make_policy
+from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
 from semi_torchrl.objectives.bc import SEMIBCLoss
 from semi_torchrl.trainers._loop import _check_every, _due, _record
 from semi_torchrl.trainers.checkpoint import (
@@ -25,10 +40,14 @@ from semi_torchrl.trainers.checkpoint import (
     check_finite,
     load_checkpoint,
     load_weights,
+    plain,
 )
 from semi_torchrl.trainers.monitor import TrainMonitor, make_logger, val_subset, val_summary
 
-__all__ = ["PolicyTrainConfig", "train_policy", "load_policy", "make_mask_transform"]
+__all__ = ["PolicyTrainConfig", "train_policy", "load_policy", "load_policy_vqvae",
+           "make_mask_transform"]
+
+WHICH = ("best", "last")
 
 
 @dataclass
@@ -51,10 +70,14 @@ class PolicyTrainConfig:
     log_every: int = 50  # logger: windowed means every N steps
     val_every: int = 250  # validation every N steps (and at the last), when a val source is given
     val_size: int = 1024  # held-out sequences scored (a fixed subset)
+    weight_decay: float = 0.0  # > 0: AdamW with this decoupled weight decay; 0: plain Adam
     policy: dict = field(default_factory=dict)  # make_policy kwargs
 
     def __post_init__(self) -> None:
         get_method(self.method)  # a clear error naming the valid methods
+        wd = self.weight_decay
+        if isinstance(wd, bool) or not isinstance(wd, (int, float)) or not math.isfinite(wd) or wd < 0:
+            raise ValueError(f"weight_decay must be a finite number >= 0, got {wd!r}")
 
 
 class SequenceSource(Protocol):
@@ -91,18 +114,76 @@ def _prepare(batch: TensorDictBase, method: str) -> TensorDictBase:
     return batch
 
 
+def _encode(batch: TensorDictBase, encoder: VQVAE | None) -> TensorDictBase:
+    """A fine-tuning method's ``latent``: the trainable encoder on the batch's pixels (with
+    gradients when enabled); the cached ``codes`` stay as they are (the masks' source)."""
+    if encoder is None:
+        return batch
+    pixels = batch.get("pixels").to(next(encoder.parameters()).device)
+    batch.set("latent", encoder.encode(pixels))
+    return batch.exclude("pixels")
+
+
+def _trainable_encoder(m: Method, vqvae: VQVAE | None) -> VQVAE | None:
+    """A CPU copy of the pretrained VQ-VAE for a fine-tuning method (the caller's is untouched)."""
+    if not m.finetune_encoder:
+        return None
+    if not isinstance(vqvae, VQVAE):
+        got = "none" if vqvae is None else type(vqvae).__name__
+        raise ValueError(f"method {m.name!r} fine-tunes the VQ-VAE encoder with the policy: pass "
+                         f"vqvae=<the pretrained VQVAE> to train_policy (got {got})")
+    enc = VQVAE(VQVAEConfig(**asdict(vqvae.cfg)))
+    enc.load_state_dict(vqvae.state_dict())
+    return enc
+
+
+def _optimizer(params: list[torch.nn.Parameter], cfg: PolicyTrainConfig) -> torch.optim.Optimizer:
+    """Plain Adam at ``weight_decay=0`` (earlier results unchanged), AdamW otherwise."""
+    if cfg.weight_decay > 0:
+        return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    return torch.optim.Adam(params, lr=cfg.lr)
+
+
+def _snapshot(step: int, val_loss: float | None, policy: torch.nn.Module,
+              encoder: VQVAE | None, *, copy: bool = True) -> dict:
+    """A ``{"step", "val_loss", "model", ("vqvae")}`` weight record (the checkpoint's best or
+    last); ``copy=False`` shares the live tensors (a tensor saved twice is stored once)."""
+    def sd(m: torch.nn.Module) -> dict:
+        return {k: v.detach().clone() for k, v in m.state_dict().items()} if copy else m.state_dict()
+
+    out = {"step": step, "val_loss": val_loss, "model": sd(policy)}
+    if encoder is not None:
+        out["vqvae"] = sd(encoder)
+    return out
+
+
+def _better(val_loss: float, best: dict | None) -> bool:
+    """First strict minimum wins, as in ``val_summary``; a non-finite best is always beaten."""
+    if best is None or best.get("val_loss") is None:
+        return True
+    old = best["val_loss"]
+    return math.isfinite(val_loss) and (not math.isfinite(old) or val_loss < old)
+
+
+def _with_defaults(stored: dict) -> dict:
+    """Fields a checkpoint predates (e.g. ``weight_decay``) take their defaults: those are the
+    settings it was trained with, so it still resumes."""
+    return {**asdict(PolicyTrainConfig()), **stored}
+
+
 @torch.no_grad()
 def _policy_val(loss_mod: SEMIBCLoss, policy, val_source: ValSource, end_idx: torch.Tensor,
-                method: str, chunk: int = 256) -> dict[str, float]:
+                method: str, chunk: int = 256, encoder: VQVAE | None = None) -> dict[str, float]:
     """Eq. 2 on held-out sequences, *unmasked* (what the policy sees when it drives).
 
     Masked methods read `masked_latent`; here it is the plain latent, as at evaluation.
+    A fine-tuning method's latent comes from its current fine-tuned ``encoder``.
     """
     was = loss_mod.training
     loss_mod.eval()
     sums: dict[str, float] = defaultdict(float)
     for start in range(0, end_idx.numel(), chunk):
-        batch = _prepare(val_source.gather(end_idx[start : start + chunk]), method)
+        batch = _encode(_prepare(val_source.gather(end_idx[start : start + chunk]), method), encoder)
         if policy.obs_key not in batch.keys() and "latent" in batch.keys():
             batch.set(policy.obs_key, batch.get("latent"))
         out = loss_mod(batch)
@@ -122,28 +203,34 @@ def train_policy(
     out_dir: str | Path,
     *,
     val_source: ValSource | None = None,
+    vqvae: VQVAE | None = None,
     logger: str | Any | None = "csv",
     progress: bool = True,
 ) -> tuple[torch.nn.Module, list[dict]]:
     """BC training for `cfg.method`; checkpoint at `out_dir/policy_<method>.pt`.
 
-    `seq_source.sample(batch_size)` must return a batch like `SequenceSampler`'s
-    (latent/codes sequences for latent methods, `pixels` with n_s=1 for `cnn`, plus
-    `speed` and `action`). If it has a `generator` attribute it is replaced by a seeded one
-    so that resuming reproduces the batches. `val_source` (a `SequenceSampler` over
-    held-out episodes) adds `val_loss`, `val_loss_<head>` to the history every `val_every`
-    steps (`train_monitor.val_summary(history)` gives best/last). `logger`: "csv",
-    "tensorboard", "none"/None or a TorchRL `Logger`.
+    `seq_source.sample(batch_size)` must return a batch like `SequenceSampler`'s with the
+    method's `frame_keys` (latent/codes sequences for latent methods, `pixels` + cached
+    `codes` for a fine-tuning method, `pixels` with n_s=1 for `cnn`), plus `speed` and
+    `action`. If it has a `generator` attribute it is replaced by a seeded one so that
+    resuming reproduces the batches. `val_source` (a `SequenceSampler` over held-out
+    episodes) adds `val_loss`, `val_loss_<head>` to the history every `val_every` steps
+    and picks the checkpoint's ``"best"`` weights. `vqvae`: the pretrained VQ-VAE, required
+    by a fine-tuning method (a copy of it is trained; ignored otherwise). `logger`: "csv",
+    "tensorboard", "none"/None or a TorchRL `Logger`. Returns the *last* policy and the
+    history; the fine-tuned VQ-VAE is `load_policy_vqvae(checkpoint, which="last")`.
     """
     cfg = as_config(PolicyTrainConfig, cfg)
     _check_every(cfg)
+    encoder = _trainable_encoder(get_method(cfg.method), vqvae)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = out_dir / f"policy_{cfg.method}.pt"
     torch.manual_seed(cfg.seed)
     policy = make_policy(cfg.method, **cfg.policy)
     loss_mod = SEMIBCLoss(policy)
-    opt = torch.optim.Adam(loss_mod.parameters(), lr=cfg.lr)
+    params = [*loss_mod.parameters(), *(encoder.encoder.parameters() if encoder is not None else ())]
+    opt = _optimizer(params, cfg)
     mask_gen = torch.Generator().manual_seed(cfg.seed + 1)
     mask = make_mask_transform(cfg, mask_gen)
     sample_gen = torch.Generator().manual_seed(cfg.seed + 2)
@@ -153,32 +240,38 @@ def train_policy(
     if val_source is not None:
         ends = torch.as_tensor(val_source.end_indices)
         val_idx = ends[val_subset(ends.numel(), cfg.val_size, cfg.seed + 3)]
-    step, history = 0, []
+    step, history, best = 0, [], None
     stored_cfg = asdict(cfg)
     if cfg.resume and ckpt_path.exists():
         ck = load_checkpoint(ckpt_path, "policy")
-        check_compatible(ckpt_path, ck["config"], stored_cfg)
+        check_compatible(ckpt_path, _with_defaults(ck["config"]), stored_cfg)
         load_weights(policy, ck["model"], ckpt_path)
+        if encoder is not None:
+            _resume_encoder(encoder, ck, ckpt_path)
         opt.load_state_dict(ck["optim"])
         mask_gen.set_state(ck["rng"]["mask"])
         sample_gen.set_state(ck["rng"]["sample"])
         torch.set_rng_state(ck["rng"]["torch"])
         step, history = ck["step"], ck["history"]
+        if (ck.get("best") or {}).get("val_loss") is not None:
+            best = ck["best"]
 
     def save() -> None:
-        atomic_save(
-            {"kind": "policy", "config": stored_cfg, "step": step, "model": policy.state_dict(),
-             "optim": opt.state_dict(), "history": history, "val": val_summary(history),
-             "rng": {"mask": mask_gen.get_state(), "sample": sample_gen.get_state(),
-                     "torch": torch.get_rng_state()}},
-            ckpt_path,
-        )
+        last = _snapshot(step, None, policy, encoder, copy=False)
+        ck = {"kind": "policy", "config": stored_cfg, "step": step, "model": last["model"],
+              "optim": opt.state_dict(), "history": history, "val": val_summary(history),
+              "best": best if best is not None else last,
+              "rng": {"mask": mask_gen.get_state(), "sample": sample_gen.get_state(),
+                      "torch": torch.get_rng_state()}}
+        if encoder is not None:
+            ck["vqvae"] = {"model_cfg": asdict(encoder.cfg), "model": last["vqvae"]}
+        atomic_save(ck, ckpt_path)
 
     log = make_logger(logger, out_dir / "logs", f"policy_{cfg.method}")
     with TrainMonitor(f"policy {cfg.method}", cfg.steps, step, progress=progress, logger=log,
                       log_every=cfg.log_every) as mon:
         while step < cfg.steps:
-            batch = _prepare(seq_source.sample(cfg.batch_size), cfg.method)
+            batch = _encode(_prepare(seq_source.sample(cfg.batch_size), cfg.method), encoder)
             if mask is not None:
                 batch = mask(batch)
             out = loss_mod(batch)
@@ -190,21 +283,64 @@ def train_policy(
             history.append({"step": step, **_record(out, _POLICY_KEYS)})
             mon.step(step, history[-1])
             if val_idx is not None and _due(step, cfg.val_every, cfg.steps):
-                rec = _policy_val(loss_mod, policy, val_source, val_idx, cfg.method)
+                rec = _policy_val(loss_mod, policy, val_source, val_idx, cfg.method, encoder=encoder)
                 history[-1].update(rec)
                 mon.validation(step, rec)
+                if _better(rec["val_loss"], best):
+                    best = _snapshot(step, rec["val_loss"], policy, encoder)
             if _due(step, cfg.ckpt_every, cfg.steps):
                 save()
     return policy, history
 
 
-def load_policy(path: str | Path, expected_method: str | None = None) -> torch.nn.Module:
-    """Rebuild a trained policy from its checkpoint (config + weights)."""
-    path = Path(path)
+def _resume_encoder(encoder: VQVAE, ck: dict, path: Path) -> None:
+    """Restore the fine-tuned VQ-VAE of a resumed run (its architecture must match)."""
+    vq = ck.get("vqvae")
+    if vq is None:
+        raise ValueError(f"checkpoint {path} holds no fine-tuned VQ-VAE (trained before "
+                         f"{ck['config']['method']!r} fine-tuned its encoder?): use a new out_dir")
+    if plain(vq["model_cfg"]) != plain(asdict(encoder.cfg)):
+        raise ValueError(f"checkpoint {path} fine-tuned a VQ-VAE with config {vq['model_cfg']}, "
+                         f"but the given vqvae has {asdict(encoder.cfg)}")
+    load_weights(encoder, vq["model"], path)
+
+
+def _weights(path: Path, which: str) -> tuple[dict, dict]:
+    """(checkpoint, the chosen ``{"model", ("vqvae")}``): best (when stored) or last."""
+    if which not in WHICH:
+        raise ValueError(f"which must be one of {WHICH}, got {which!r}")
     ck = load_checkpoint(path, "policy")
+    if which == "best" and ck.get("best"):
+        return ck, ck["best"]
+    vq = ck.get("vqvae")
+    return ck, {"model": ck["model"], **({"vqvae": vq["model"]} if vq else {})}
+
+
+def load_policy(path: str | Path, expected_method: str | None = None, *,
+                which: str = "best") -> torch.nn.Module:
+    """Rebuild a trained policy from its checkpoint (config + weights).
+
+    ``which="best"`` (default): the weights of the lowest held-out validation loss (the last
+    ones for a run without validation or an older checkpoint); ``"last"``: the final step's.
+    """
+    path = Path(path)
+    ck, chosen = _weights(path, which)
     method = ck["config"]["method"]
     if expected_method is not None and method != expected_method:
         raise ValueError(f"checkpoint {path} holds a {method!r} policy, expected {expected_method!r}")
     policy = make_policy(method, **ck["config"]["policy"])
-    load_weights(policy, ck["model"], path)
+    load_weights(policy, chosen["model"], path)
     return policy
+
+
+def load_policy_vqvae(path: str | Path, *, which: str = "best") -> VQVAE | None:
+    """The fine-tuned VQ-VAE a policy checkpoint holds (encoder trained with the policy,
+    quantiser/decoder as pretrained), matching ``load_policy(path, which=which)``; None
+    when its method does not fine-tune (evaluate it with the pretrained VQ-VAE)."""
+    path = Path(path)
+    ck, chosen = _weights(path, which)
+    if ck.get("vqvae") is None:
+        return None
+    model = VQVAE(VQVAEConfig(**ck["vqvae"]["model_cfg"]))
+    load_weights(model, chosen["vqvae"], path)
+    return model.eval()
