@@ -5,7 +5,10 @@
 
 Trains on all but the last ``val_fraction`` of the episodes, logs held-out reconstruction
 loss / perplexity / code usage, and writes ``<out_dir>/vqvae.pt`` (resumable: re-run the
-same command) and ``<out_dir>/reconstructions.png`` (held-out inputs vs reconstructions).
+same command), ``<out_dir>/reconstructions.png`` (held-out inputs vs reconstructions) and
+``<out_dir>/metrics.json``: the held-out pixel recall per BEV class (``recall``), how specific
+the codes are to vehicles and how often a semantic mask hides a vehicle (``semantics``), and
+the class weights of the loss.
 """
 
 from __future__ import annotations

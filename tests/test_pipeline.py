@@ -6,7 +6,7 @@ from tensordict import TensorDict
 
 from semi_torchrl._utils.config import ConfigError
 from semi_torchrl.data import splits
-from semi_torchrl.data.splits import end_frames, split_episodes
+from semi_torchrl.data.splits import end_frames, ratio_summary, split_episodes
 from semi_torchrl.evaluation.figures import save_reconstructions
 from semi_torchrl.modules.vqvae import VQVAE
 from semi_torchrl.pipeline.training import (
@@ -37,6 +37,20 @@ def test_split_holds_out_the_last_episodes():
     assert (one.boundary, one.val_episodes) == (7, 0)  # a single episode stays for training
     with pytest.raises(ConfigError, match=r"val_fraction must be in \[0, 1\)"):
         split_episodes(f, 1.0)
+
+
+def test_ratio_summary_reports_rare_to_abundant_before_and_after_undersampling():
+    f = frames((10, 10, 10, 10))
+    a = torch.zeros(40, 3)
+    a[:30:5, 1] = 1.0  # 6 braking frames among the 30 training rows: 1 : 4
+    f.set("action", a)
+    s = split_episodes(f, 0.25)
+    und = {"abundant_per_rare": 3.0}
+    r = ratio_summary(f, s, end_frames(f, s, und), und)
+    assert r["candidates"] == 30 and r["kept"] == 6 + 18 and r["target"] == 3.0
+    assert r["abundant_per_rare_before"] == 4.0 and r["abundant_per_rare_after"] == 3.0
+    off = ratio_summary(f, s, end_frames(f, s, None), None)
+    assert off["abundant_per_rare_after"] == off["abundant_per_rare_before"] and off["target"] is None
 
 
 def test_end_frames_undersampled_and_restricted_to_training_rows(monkeypatch):

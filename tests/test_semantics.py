@@ -52,3 +52,20 @@ def test_train_vqvae_writes_per_class_recall_next_to_the_checkpoint(tmp_path):
     m = json.loads((tmp_path / "vq" / "metrics.json").read_text())
     assert m["step"] == 2 and set(m["recall"]) == {"road", "vehicle", "ego"}
     assert all(0.0 <= v <= 1.0 for v in m["recall"].values())
+
+
+def test_code_semantics_measures_specificity_and_how_often_a_mask_hides_a_vehicle():
+    from semi_torchrl.modules.semantics import code_semantics
+
+    road, veh = PALETTE[CLASS_NAMES.index("road")], PALETTE[CLASS_NAMES.index("vehicle")]
+    px = torch.as_tensor(road, dtype=torch.uint8).view(3, 1, 1).repeat(200, 1, 16, 16)
+    px[:, :, 4:8, 0:8] = torch.as_tensor(veh, dtype=torch.uint8).view(3, 1, 1)  # a 2-cell car
+    codes = torch.zeros(200, 4, 4, dtype=torch.long)
+    codes[:, 1, 0:2] = 3  # both of its cells carry the vehicle code
+    s = code_semantics(codes, px, 8, mask_prob=0.6, draws=16, generator=torch.Generator().manual_seed(0))
+    assert s["specificity"] == 1.0 and s["objects"] == 200 and s["codes_specific"] == 1
+    assert abs(s["removal_semantic"] - 0.6) < 0.03  # one code: hidden with probability p
+    assert abs(s["removal_dropout"] - 0.84) < 0.03  # two cells, half suffices: 1 - 0.4²
+    codes[:, 1, 1] = 0  # half the car now wears the road's code
+    s = code_semantics(codes, px, 8, mask_prob=0.6, draws=16, generator=torch.Generator().manual_seed(0))
+    assert s["specificity"] == 0.5

@@ -7,8 +7,9 @@ from semi_torchrl.modules.vqvae import VQVAE, VectorQuantizer, VQVAEConfig
 
 
 def small_model(**kw) -> VQVAE:
+    """Plain Eq. 1 (gradient-trained codebook) unless a test asks for EMA."""
     torch.manual_seed(0)
-    return VQVAE(hidden_channels=8, num_res_blocks=1, **kw)
+    return VQVAE(**{"hidden_channels": 8, "num_res_blocks": 1, "ema": False, **kw})
 
 
 def pixels(*shape: int) -> torch.Tensor:
@@ -113,7 +114,7 @@ def test_ema_updates_move_codebook_without_gradient():
 
 def test_dead_codes_are_reseeded_with_encoder_outputs():
     torch.manual_seed(0)
-    q = VectorQuantizer(num_codes=16, dim=2, reseed_dead_codes=True, dead_code_threshold=0.05,
+    q = VectorQuantizer(num_codes=16, dim=2, reseed_dead_codes=True, dead_code_steps=2,
                         ema_decay=0.5)
     z = torch.randn(2, 2, 4, 4) + 10.0  # far from the tiny init, so one code wins all
     for _ in range(20):
@@ -151,3 +152,50 @@ def test_bad_codes_and_latents_and_config():
         VQVAEConfig(num_codes=0)
     with pytest.raises(ValueError, match="beta"):
         VQVAEConfig(beta=-1.0)
+
+
+def test_a_rarely_used_code_is_not_recycled_and_new_codes_go_to_heavy_cells():
+    """Issue #10: a code used in one batch out of 50 (a vehicle's) survives re-seeding, and a
+    dead code is re-seeded from the cells the class weights favour."""
+    torch.manual_seed(0)
+    q = VectorQuantizer(num_codes=4, dim=2, reseed_dead_codes=True, dead_code_steps=60)
+    q.codebook.data = torch.tensor([[0.0, 0.0], [5.0, 5.0], [-9.0, 9.0], [9.0, -9.0]])
+    common = torch.zeros(1, 2, 4, 4)
+    rare = common.clone()
+    rare[0, :, 0, 0] = 5.0  # one cell near code 1
+    for i in range(200):
+        q(rare if i % 50 == 0 else common)
+    assert torch.equal(q.codebook.data[1], torch.tensor([5.0, 5.0]))  # kept
+    # Codes 2 and 3 were never used: re-seeded, from the weighted cell only.
+    weights = torch.zeros(1, 4, 4)
+    weights[0, 3, 3] = 1.0
+    z = torch.randn(1, 2, 4, 4)
+    q.last_used[2:] = q.batches - 100
+    q(z, weights)
+    assert torch.allclose(q.codebook.data[2], z[0, :, 3, 3]) and torch.allclose(q.codebook.data[3], z[0, :, 3, 3])
+
+
+def test_palette_ce_weights_decodes_palette_colours_and_scores_cross_entropy():
+    from semi_torchrl.envs.bev import CLASS_NAMES, PALETTE
+    from semi_torchrl.modules.semantics import palette_classes
+
+    m = small_model()
+    assert m.cfg.recon_loss == "palette_ce"
+    freq = torch.tensor([0.8, 0.1, 0.05, 0.04, 0.007, 0.003, 0.0])
+    w = m.set_class_weights(freq)
+    assert torch.isclose((w * freq / freq.sum()).sum(), torch.tensor(1.0), atol=0.05)  # mean 1
+    assert w[4] > 5 * w[0] and w[6] == m.cfg.max_class_weight  # rare up, absent capped
+    x = pixels(2)
+    img = m.decode(m.quantize(m.encode(x))[0])
+    palette = torch.as_tensor(PALETTE, dtype=torch.float32) / 255
+    assert ((img.movedim(1, -1)[..., None, :] - palette).abs().sum(-1).min(-1).values < 1e-6).all()
+    out = m(x)
+    logits = m.decoder(out["z_e"] + (m.quantizer.lookup(out["codes"]) - out["z_e"]))
+    ce = torch.nn.functional.cross_entropy(logits, palette_classes(x), weight=w)
+    assert torch.allclose(out["recon_loss"], ce, atol=1e-5)
+    assert len(CLASS_NAMES) == m.decode_logits(out["z_e"]).shape[1]
+    with pytest.raises(ValueError, match="frequency must be 7"):
+        m.set_class_weights(torch.ones(3))
+    with pytest.raises(ValueError, match="recon_loss must be one of"):
+        VQVAEConfig(recon_loss="l1")
+    assert small_model(recon_loss="mse").decode_logits(out["z_e"]).shape[1] == 3

@@ -19,9 +19,9 @@ import torch
 from tensordict import TensorDictBase
 
 from semi_torchrl._utils.config import ConfigError
-from semi_torchrl.data.undersampling import undersample_indices
+from semi_torchrl.data.undersampling import achieved_ratio, undersample_indices
 
-__all__ = ["Split", "split_episodes", "end_frames"]
+__all__ = ["Split", "split_episodes", "end_frames", "ratio_summary"]
 
 
 @dataclass(frozen=True)
@@ -68,3 +68,16 @@ def end_frames(frames: TensorDictBase, split: Split, undersample: dict | None) -
     if idx.numel() == 0:
         raise ConfigError("undersampling kept no training frame; loosen data.undersample")
     return idx
+
+
+def ratio_summary(frames: TensorDictBase, split: Split, ends: torch.Tensor,
+                  undersample: dict | None) -> dict[str, float | int | None]:
+    """Rare : abundant of the training frames before and after undersampling (for the report:
+    a ratio that does not bind is visible). Rare uses ``undersample``'s thresholds (the
+    defaults without it)."""
+    th = {k: v for k, v in (undersample or {}).items() if k in ("brake_threshold", "steer_threshold")}
+    rows = torch.arange(split.boundary)
+    return {"candidates": int(rows.numel()), "kept": int(ends.numel()),
+            "abundant_per_rare_before": achieved_ratio(frames, rows, **th),
+            "abundant_per_rare_after": achieved_ratio(frames, ends, **th),
+            "target": None if not undersample else undersample.get("abundant_per_rare", 3.0)}

@@ -4,14 +4,14 @@
 rare frames and undersamples the abundant ones to rare : abundant ≈ 1 : 3. Implemented as an
 index set (and a TorchRL :class:`IndexSampler` over it), never a copy of the data.
 
-Thresholds: a frame is rare when ``brake > 0.1`` or ``|steer| > 0.3``. Evidence for 0.3 (measured
-in the former training town, highway-env's roundabout scenario, before the town suite of issue
-#9; not yet re-measured in ``central``): there the route curved almost everywhere, so with
-``|steer| > 0.1`` about 60 % of the expert's frames were "rare" (rare : abundant 1 : 0.67,
-undersampling did nothing); at 0.3 steering means a real turn (entries, exits, the circle's
-tighter parts) and 18 % of noise-free expert frames were rare. With DART noise 0.1 (the main
-job) 28 % were rare at 0.3, so a 1 : 3 target kept every frame; it dropped frames there only
-from a threshold of about 0.5. ``recipes/summarize.py`` prints the rare share of a dataset.
+Thresholds: a frame is rare when ``brake > 0.1`` or ``|steer| > 0.4``. The ratio only binds
+when fewer than 25 % of the candidates are rare. In the training town ``central`` with DART
+noise 0.1 (the main job's 20k-frame dataset, issue #10), the rare share is 48.9 % at
+``|steer| > 0.1``, 25.5 % at 0.3 (1 : 2.9, nothing dropped) and 20.5 % at 0.4 (1 : 3.9, so 1 : 3
+drops about a fifth of the frames, all cruising); brake > 0.1 alone is 13.6 %. 0.4 (18° of
+steering) is still a real turn: junctions, roundabouts, bends. Before the town suite the
+roundabout scenario gave 18 % at 0.3 without noise. ``recipes/summarize.py`` prints the rare
+share of a dataset; ``end_frames`` reports the ratio before and after.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from torch import Tensor
 from torchrl.data.replay_buffers.samplers import Sampler
 
 BRAKE_THRESHOLD = 0.1
-STEER_THRESHOLD = 0.3
+STEER_THRESHOLD = 0.4
 
 
 def _actions(actions: Tensor | TensorDictBase) -> Tensor:

@@ -14,9 +14,13 @@ from matplotlib.figure import Figure
 from tensordict import TensorDict
 from torch import Tensor, nn
 
+from semi_torchrl.envs.bev import CLASS_NAMES
 from semi_torchrl.modules.policy import SEMINet
+from semi_torchrl.modules.semantics import palette_classes
 from semi_torchrl.modules.transforms import SemanticMaskTransform
 from semi_torchrl.modules.vqvae import VQVAE
+
+VEHICLE = CLASS_NAMES.index("vehicle")
 
 __all__ = [
     "save_reconstructions",
@@ -56,11 +60,15 @@ def masked_reconstructions(
     out = mask(TensorDict({"latent": z1[None], "codes": codes[None]}, [1]))["masked_latent"][0]
     masked, keep = out[:, :, :-1], out[:, 0, -1] > 0
     x = pixels.float() / 255 if pixels.dtype == torch.uint8 else pixels.float()
+    dec = vqvae.decode(masked)
+    veh = palette_classes(x[0]) == VEHICLE  # the first frame's other vehicles
+    kept = (palette_classes(dec[:, 0]) == VEHICLE)[:, veh].float().mean(-1) if veh.any() else None
     return {
         "original": x,
         "recon": vqvae.decode(z),
-        "masked": vqvae.decode(masked),
+        "masked": dec,
         "keep": keep,
+        "vehicle_kept": kept,  # [M]: share of frame 0's vehicle pixels still drawn (None: none)
     }
 
 
@@ -82,7 +90,9 @@ def save_masked_reconstructions(vqvae: VQVAE, pixels: Tensor, path: str | Path, 
         _show(axes[0, t], r["original"][t], f"frame {t}")
         _show(axes[1, t], r["recon"][t], "recon" if t == 0 else None)
         for j in range(m):
-            _show(axes[2 + j, t], r["masked"][j, t], f"mask {j}" if t == 0 else None)
+            kept = r["vehicle_kept"]
+            title = f"mask {j}" + ("" if kept is None else f": vehicles {100 * kept[j]:.0f} % kept")
+            _show(axes[2 + j, t], r["masked"][j, t], title if t == 0 else None)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

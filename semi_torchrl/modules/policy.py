@@ -27,6 +27,9 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.modules import MLP, ConvNet
 
+# 1 / 14 m/s: the towns' top limit (50 km/h = 13.9 m/s) maps to ~1, like the other inputs
+SPEED_SCALE = 0.07
+
 __all__ = ["ActionHeads", "SEMINet", "CNNNet", "SEMIPolicy", "CNNPolicy"]
 
 def mlp(in_dim: int, hidden: Sequence[int]) -> tuple[nn.Module, int]:
@@ -96,7 +99,7 @@ class SEMINet(nn.Module):
         n_s: int | None = 4,
         *,
         use_speed: bool = True,
-        speed_scale: float = 0.1,
+        speed_scale: float = SPEED_SCALE,
         compressor: Sequence[int] = (512, 256),
         head_hidden: Sequence[int] = (64,),
     ) -> None:
@@ -131,7 +134,7 @@ class CNNNet(nn.Module):
         *,
         channels: Sequence[int] = (32, 64, 64, 64),
         use_speed: bool = True,
-        speed_scale: float = 0.1,
+        speed_scale: float = SPEED_SCALE,
         compressor: Sequence[int] = (256,),
         head_hidden: Sequence[int] = (64,),
     ) -> None:

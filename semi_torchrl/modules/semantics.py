@@ -37,3 +37,81 @@ def class_recall(target: Tensor, recon: Tensor) -> dict[str, float]:
         if n:
             out[name] = float((r[mask] == k).sum()) / n
     return out
+
+
+def _cell_share(mask: Tensor, f: int) -> Tensor:
+    """Share of each f×f cell's pixels where ``mask`` holds: ``[N, H, W]`` → ``[N, H/f, W/f]``."""
+    return torch.nn.functional.avg_pool2d(mask.float()[:, None], f)[:, 0]
+
+
+def _components(mask: Tensor, iters: int = 64) -> Tensor:
+    """4-connected components of a boolean ``[N, H, W]`` mask: a label per pixel (0 = none).
+
+    Label propagation by repeated 3×3 max-pooling (cross-shaped via two 1-D pools), enough for
+    the small blobs that vehicles are in a BEV; no scipy dependency for one measurement.
+    """
+    n, h, w = mask.shape
+    lab = torch.where(mask, torch.arange(1, n * h * w + 1, dtype=torch.float32).view(n, h, w), 0.0)
+    for _ in range(iters):
+        x = lab[:, None]
+        grown = torch.maximum(torch.nn.functional.max_pool2d(x, (3, 1), 1, (1, 0)),
+                              torch.nn.functional.max_pool2d(x, (1, 3), 1, (0, 1)))[:, 0]
+        new = torch.where(mask, grown, 0.0)
+        if torch.equal(new, lab):
+            break
+        lab = new
+    return lab.long()
+
+
+def code_semantics(
+    codes: Tensor, pixels: Tensor, num_codes: int, *, cls: str = "vehicle", mask_prob: float = 0.6,
+    draws: int = 64, cell_share: float = 0.0, generator: torch.Generator | None = None,
+) -> dict[str, float]:
+    """How well the codebook singles out one class (issue #10's second measurement).
+
+    ``codes`` ``[N, h, w]`` of frames ``pixels`` ``[N, 3, H, W]``. A cell *holds* ``cls`` when more
+    than ``cell_share`` of its pixels are of that class (default: any pixel).
+
+    * ``specificity``: the share of ``cls`` cells whose code is used mostly (> 50 %) on ``cls``
+      cells: 1.0 means each such cell carries a code of its own class, so dropping that code
+      drops the object and nothing else.
+    * ``removal_semantic``: over the ``cls`` objects (4-connected blobs) of the frames, how often a
+      semantic mask (each code dropped with ``mask_prob``, as ``SemanticMaskTransform``) hides at
+      least half of the object's pixels; ≈ ``mask_prob`` is the goal.
+    * ``removal_dropout``: the same for cell dropout at the same rate (``RandomDropoutTransform``),
+      for comparison.
+    """
+    k = CLASS_NAMES.index(cls)
+    target = palette_classes(pixels) == k  # [N, H, W]
+    n, h, w = codes.shape
+    f = target.shape[-1] // w
+    holds = _cell_share(target, f) > cell_share  # [N, h, w]
+    out: dict[str, float] = {"cells": float(holds.sum()), "cell_share": cell_share}
+    used = torch.bincount(codes.flatten(), minlength=num_codes).float()
+    on_cls = torch.bincount(codes[holds], minlength=num_codes).float()
+    specific = on_cls / used.clamp_min(1) > 0.5
+    out["specificity"] = float(specific[codes[holds]].float().mean()) if holds.any() else float("nan")
+    out["codes_specific"] = int(specific.sum())
+    lab = _components(target)
+    ids, inv = lab[target].unique(return_inverse=True)  # one entry per object
+    out["objects"] = int(ids.numel())
+    if not ids.numel():
+        return {**out, "removal_semantic": float("nan"), "removal_dropout": float("nan")}
+    frame = torch.arange(n)[:, None, None].expand(n, *target.shape[1:])[target]
+    cell = (torch.arange(h * w).view(h, w).repeat_interleave(f, 0).repeat_interleave(f, 1))
+    cell = cell.expand(n, -1, -1)[target]  # latent cell of every object pixel
+    code = codes.view(n, -1)[frame, cell]
+    size = torch.bincount(inv, minlength=ids.numel()).float()
+    for name in ("semantic", "dropout"):
+        hidden = torch.zeros(ids.numel())
+        for _ in range(draws):
+            if name == "semantic":
+                drop = torch.rand(n, num_codes, generator=generator) < mask_prob
+                gone = drop[frame, code]
+            else:
+                gone = (torch.rand(n, h * w, generator=generator) < mask_prob)[frame, cell]
+            share = torch.bincount(inv, weights=gone.float(), minlength=ids.numel()) / size
+            hidden += (share >= 0.5).float()
+        out[f"removal_{name}"] = float((hidden / draws).mean())
+    out["mask_prob"] = mask_prob
+    return out

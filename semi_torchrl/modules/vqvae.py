@@ -7,13 +7,24 @@ The encoder maps a BEV image to a grid of latent vectors z_e (default 16 channel
 `quantize`), and `decode` accepts any latent (e.g. a masked z_e) so figures like Fig. 3
 can be drawn.
 
-Loss (Eq. 1): reconstruction MSE (the Gaussian log-likelihood up to constants) +
-codebook ‖sg[z_e] − e‖² + β·commitment ‖z_e − sg[e]‖², β = 0.25. Gradients reach the
-encoder through the reconstruction term via the straight-through estimator.
+Loss (Eq. 1): reconstruction term + codebook ‖sg[z_e] − e‖² + β·commitment ‖z_e − sg[e]‖²,
+β = 0.25. Gradients reach the encoder through the reconstruction term via the
+straight-through estimator.
 
-Optional (off by default, as in the paper): EMA codebook updates (the codebook then gets
-no gradient and the codebook term is only logged) and re-seeding of dead codes with
-random encoder outputs, two common fixes for codebook collapse.
+Reconstruction term (`recon_loss`): the paper's Gaussian likelihood is an MSE, and with it
+the codebook *erased other vehicles* (issue #10: vehicle pixel recall 0.01; vehicles are
+0.2–0.7 % of the pixels and cost the MSE ~0.001). The BEV is a palette image, so the default
+`"palette_ce"` decodes per-pixel logits over the palette classes and scores them with a
+class-weighted cross-entropy (weights ∝ class frequency^-`class_weight_power`, set from the
+training frames by the trainer, `set_class_weights`); `decode` then returns each pixel's most
+likely class colour. `"mse"` keeps the plain Gaussian term for arbitrary RGB inputs.
+
+Codebook upkeep: EMA updates (on by default; the codebook then gets no gradient and the
+codebook term is only logged; `ema=False` is the paper's plain Eq. 1), and re-seeding of
+dead codes (on by default). A code is dead only when no cell of the last `dead_code_steps` training batches used it, so a code that stands for a
+rare class (a vehicle: ~1 % of the cells, absent from some batches) is never recycled; new
+codes are drawn from cells sampled by their class weight, so they go to rare content first
+(an unweighted draw picks background 75–80 % of the time).
 """
 
 from __future__ import annotations
@@ -23,6 +34,9 @@ from dataclasses import asdict, dataclass
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from semi_torchrl.envs.bev import CLASS_NAMES, PALETTE
+from semi_torchrl.modules.semantics import palette_classes
 
 __all__ = ["VQVAEConfig", "VectorQuantizer", "VQVAE"]
 
@@ -38,11 +52,19 @@ class VQVAEConfig:
     num_downsamples: int = 2  # 64×64 -> 16×16
     num_res_blocks: int = 2
     beta: float = 0.25
-    ema: bool = False
+    # EMA codebook: with palette_ce + cell decoder, vehicle recall 0.85 -> 0.86 and fewer codes
+    # wasted at 1500 steps; with 3000 steps and class_weight_power 0.75 vehicle recall 0.97 (#10)
+    ema: bool = True
     ema_decay: float = 0.99
     # re-seed unused codes from encoder outputs (perplexity ~5 -> ~80 of 128 in 600 steps)
     reseed_dead_codes: bool = True
-    dead_code_threshold: float = 1e-3  # EMA usage fraction below which a code is dead
+    dead_code_steps: int = 200  # a code unused in this many training batches is dead
+    recon_loss: str = "palette_ce"  # "palette_ce" (class-weighted CE over BEV classes) | "mse"
+    # "cell": each cell decoded alone (codes stay local; num_res_blocks then shapes the encoder
+    # only) | "conv": transposed convs with context across cells (vehicle codes not specific)
+    decoder: str = "cell"
+    class_weight_power: float = 0.75  # palette_ce: class weight = frequency ** -power (0: plain CE)
+    max_class_weight: float = 50.0  # cap, relative to a pixel-weighted mean weight of 1
 
     def __post_init__(self) -> None:
         for name in ("num_codes", "embedding_dim", "in_channels", "hidden_channels"):
@@ -56,6 +78,23 @@ class VQVAEConfig:
             raise ValueError(f"beta must be >= 0, got {self.beta}")
         if not 0.0 < self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in (0, 1), got {self.ema_decay}")
+        if self.dead_code_steps < 1:
+            raise ValueError(f"dead_code_steps must be >= 1, got {self.dead_code_steps}")
+        if self.decoder not in DECODERS:
+            raise ValueError(f"decoder must be one of {DECODERS}, got {self.decoder!r}")
+        if self.recon_loss not in RECON_LOSSES:
+            raise ValueError(f"recon_loss must be one of {RECON_LOSSES}, got {self.recon_loss!r}")
+        if self.recon_loss == "palette_ce" and self.in_channels != 3:
+            raise ValueError(f"recon_loss='palette_ce' needs RGB palette images (in_channels=3), "
+                             f"got in_channels={self.in_channels}")
+        if self.class_weight_power < 0 or self.max_class_weight < 1:
+            raise ValueError(f"class_weight_power must be >= 0 and max_class_weight >= 1, got "
+                             f"{self.class_weight_power} and {self.max_class_weight}")
+
+
+RECON_LOSSES = ("palette_ce", "mse")
+DECODERS = ("cell", "conv")
+_PALETTE = torch.as_tensor(PALETTE, dtype=torch.float32) / 255.0  # [K, 3]
 
 
 class _ResBlock(nn.Module):
@@ -89,14 +128,14 @@ class VectorQuantizer(nn.Module):
         ema: bool = False,
         ema_decay: float = 0.99,
         reseed_dead_codes: bool = False,
-        dead_code_threshold: float = 1e-3,
+        dead_code_steps: int = 200,
         eps: float = 1e-5,
     ) -> None:
         super().__init__()
         self.num_codes, self.dim, self.beta = int(num_codes), int(dim), float(beta)
         self.ema, self.ema_decay, self.eps = bool(ema), float(ema_decay), float(eps)
         self.reseed_dead_codes = bool(reseed_dead_codes)
-        self.dead_code_threshold = float(dead_code_threshold)
+        self.dead_code_steps = int(dead_code_steps)
         weight = torch.empty(self.num_codes, self.dim).uniform_(
             -1.0 / self.num_codes, 1.0 / self.num_codes
         )
@@ -104,6 +143,9 @@ class VectorQuantizer(nn.Module):
         # EMA statistics; also the usage tracker for dead-code re-seeding.
         self.register_buffer("ema_count", torch.full((self.num_codes,), 1.0 / self.num_codes))
         self.register_buffer("ema_sum", weight / self.num_codes)  # = codebook * count
+        # Dead-code tracking: training batches seen, and the batch each code was last used in.
+        self.register_buffer("batches", torch.zeros((), dtype=torch.long))
+        self.register_buffer("last_used", torch.zeros(self.num_codes, dtype=torch.long))
 
     def nearest(self, flat: Tensor) -> Tensor:
         """Index of the nearest codebook vector for each row of `flat` [N, D]."""
@@ -122,7 +164,11 @@ class VectorQuantizer(nn.Module):
             )
         return F.embedding(codes, self.codebook).movedim(-1, -3)
 
-    def forward(self, z_e: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+    def forward(
+        self, z_e: Tensor, cell_weights: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        """`cell_weights` `[N, h, w]` (optional): how strongly a re-seeded code should be drawn
+        from each cell (the VQ-VAE passes its class weights: rare content first)."""
         if z_e.ndim != 4 or z_e.shape[1] != self.dim:
             raise ValueError(
                 f"z_e must have shape [N, {self.dim}, h, w], got {tuple(z_e.shape)}"
@@ -132,7 +178,8 @@ class VectorQuantizer(nn.Module):
         codes = self.nearest(flat.detach())
         onehot = F.one_hot(codes, self.num_codes).to(flat.dtype)
         if self.training and (self.ema or self.reseed_dead_codes):
-            self._update_codebook(flat.detach(), onehot)
+            cw = None if cell_weights is None else cell_weights.reshape(-1).to(flat.dtype)
+            self._update_codebook(flat.detach(), onehot, cw)
         z_q_flat = F.embedding(codes, self.codebook)
         codebook_loss = F.mse_loss(z_q_flat, flat.detach())
         commitment_loss = F.mse_loss(flat, z_q_flat.detach())
@@ -151,7 +198,7 @@ class VectorQuantizer(nn.Module):
         return z_q, codes.view(n, h, w), stats
 
     @torch.no_grad()
-    def _update_codebook(self, flat: Tensor, onehot: Tensor) -> None:
+    def _update_codebook(self, flat: Tensor, onehot: Tensor, cell_weights: Tensor | None) -> None:
         count = onehot.sum(0)
         decay = self.ema_decay
         self.ema_count.mul_(decay).add_(count / max(flat.shape[0], 1), alpha=1 - decay)
@@ -161,9 +208,13 @@ class VectorQuantizer(nn.Module):
             smoothed = (self.ema_count + self.eps) / (total + self.num_codes * self.eps) * total
             self.codebook.data.copy_(self.ema_sum / smoothed[:, None])
         if self.reseed_dead_codes:
-            dead = (self.ema_count < self.dead_code_threshold).nonzero().flatten()
+            self.batches += 1
+            self.last_used[count > 0] = self.batches
+            dead = (self.batches - self.last_used >= self.dead_code_steps).nonzero().flatten()
             if dead.numel():
-                pick = torch.randint(0, flat.shape[0], (dead.numel(),), device=flat.device)
+                w = torch.ones(flat.shape[0], device=flat.device) if cell_weights is None else cell_weights
+                pick = torch.multinomial(w, dead.numel(), replacement=dead.numel() > int((w > 0).sum()))
+                self.last_used[dead] = self.batches  # a fresh code gets a full grace period
                 self.codebook.data[dead] = flat[pick]
                 self.ema_sum[dead] = flat[pick] / self.num_codes
                 self.ema_count[dead] = 1.0 / self.num_codes
@@ -201,21 +252,48 @@ class VQVAE(nn.Module):
             ema=cfg.ema,
             ema_decay=cfg.ema_decay,
             reseed_dead_codes=cfg.reseed_dead_codes,
-            dead_code_threshold=cfg.dead_code_threshold,
+            dead_code_steps=cfg.dead_code_steps,
         )
-        dec: list[nn.Module] = [nn.Conv2d(d, hid, 3, padding=1)]
-        dec += [_ResBlock(hid) for _ in range(cfg.num_res_blocks)]
-        dec += [nn.ReLU()]
-        ch = hid
-        for i in range(cfg.num_downsamples):
-            last = i == cfg.num_downsamples - 1
-            out = c if last else max(hid // 2, 1)
-            dec += [nn.ConvTranspose2d(ch, out, 4, stride=2, padding=1)]
-            dec += [] if last else [nn.ReLU()]
-            ch = out
-        # Sigmoid: targets are in [0, 1], and bounded outputs keep figures well-defined.
-        dec += [nn.Sigmoid()]
-        self.decoder = nn.Sequential(*dec)
+        self.palette = cfg.recon_loss == "palette_ce"
+        n_out = len(CLASS_NAMES) if self.palette else c  # class logits, or RGB
+        dec: list[nn.Module]
+        if cfg.decoder == "cell":
+            # 1×1 convs then a pixel shuffle: each cell's f×f patch comes from its own code
+            # alone, so what a code draws is where it sits, and dropping it drops exactly that.
+            f = 2**cfg.num_downsamples
+            dec = [nn.Conv2d(d, hid, 1), nn.ReLU(), nn.Conv2d(hid, hid, 1), nn.ReLU(),
+                   nn.Conv2d(hid, n_out * f * f, 1), nn.PixelShuffle(f)]
+        else:  # "conv": 3×3 convs and transposed convs, context across cells
+            dec = [nn.Conv2d(d, hid, 3, padding=1)]
+            dec += [_ResBlock(hid) for _ in range(cfg.num_res_blocks)]
+            dec += [nn.ReLU()]
+            ch = hid
+            for i in range(cfg.num_downsamples):
+                last = i == cfg.num_downsamples - 1
+                out = n_out if last else max(hid // 2, 1)
+                dec += [nn.ConvTranspose2d(ch, out, 4, stride=2, padding=1)]
+                dec += [] if last else [nn.ReLU()]
+                ch = out
+        # mse: a sigmoid, since targets are in [0, 1] and bounded outputs keep figures defined.
+        self.decoder = nn.Sequential(*dec) if self.palette else nn.Sequential(*dec, nn.Sigmoid())
+        # palette_ce class weights (1 until the trainer sets them from the training frames);
+        # a buffer, so a checkpoint carries the loss it was trained with.
+        self.register_buffer("class_weights", torch.ones(len(CLASS_NAMES)))
+
+    @torch.no_grad()
+    def set_class_weights(self, frequency: Tensor) -> Tensor:
+        """Class weights ∝ ``frequency ** -class_weight_power`` (pixel shares per class), scaled
+        so the pixel-weighted mean is 1 and capped at ``max_class_weight``; absent classes get
+        the cap. Returns the weights."""
+        f = torch.as_tensor(frequency, dtype=torch.float32).flatten()
+        if f.numel() != len(CLASS_NAMES) or (f < 0).any() or f.sum() <= 0:
+            raise ValueError(f"frequency must be {len(CLASS_NAMES)} non-negative pixel shares "
+                             f"({', '.join(CLASS_NAMES)}), got {f.tolist()}")
+        f = f / f.sum()
+        w = torch.where(f > 0, f.clamp_min(1e-12) ** -self.cfg.class_weight_power, torch.inf)
+        w = w / (f * torch.where(f > 0, w, 0.0)).sum()
+        self.class_weights.copy_(w.clamp(max=self.cfg.max_class_weight))
+        return self.class_weights.clone()
 
     # ----------------------------------------------------------------- shapes / checks
     @property
@@ -279,12 +357,21 @@ class VQVAE(nn.Module):
         flat = z.movedim(-3, -1).reshape(-1, z.shape[-3])
         return self.quantizer.nearest(flat).reshape(*z.shape[:-3], *z.shape[-2:])
 
-    def decode(self, z: Tensor) -> Tensor:
-        """Image `[*B, 3, H, W]` in [0, 1] from any latent (z_q, z_e or a masked z_e)."""
+    def decode_logits(self, z: Tensor) -> Tensor:
+        """The decoder's raw output `[*B, C, H, W]`: class logits (palette_ce) or RGB (mse)."""
         self._check_latent(z)
         lead = z.shape[:-3]
         x = self.decoder(z.reshape(-1, *z.shape[-3:]))
         return x.reshape(*lead, *x.shape[-3:])
+
+    def decode(self, z: Tensor) -> Tensor:
+        """Image `[*B, 3, H, W]` in [0, 1] from any latent (z_q, z_e or a masked z_e).
+
+        palette_ce: each pixel's most likely class, drawn in its palette colour."""
+        out = self.decode_logits(z)
+        if not self.palette:
+            return out
+        return _PALETTE.to(out.device)[out.argmax(-3)].movedim(-1, -3)
 
     def decode_codes(self, codes: Tensor) -> Tensor:
         """Image `[*B, 3, H, W]` from integer codes `[*B, h, w]`."""
@@ -295,10 +382,20 @@ class VQVAE(nn.Module):
     def forward(self, pixels: Tensor) -> dict[str, Tensor]:
         """Eq. 1 on a batch: returns `loss` plus its terms and codebook statistics."""
         x = self._prepare_pixels(pixels)
+        x = x.reshape(-1, *x.shape[-3:])  # the objective works on a flat batch of frames
         z_e = self.encode(x)
-        z_q, codes, stats = self.quantize(z_e)
-        recon = self.decode(z_q)
-        recon_loss = F.mse_loss(recon, x)
+        if not self.palette:
+            z_q, codes, stats = self.quantize(z_e)
+            recon = self.decode(z_q)
+            recon_loss = F.mse_loss(recon, x)
+        else:
+            target = palette_classes(x)  # [N, H, W]
+            f = self.downsample  # a cell's weight: its rarest pixel's, for re-seeding
+            cell_w = F.max_pool2d(self.class_weights[target][:, None], f)[:, 0]
+            z_q, codes, stats = self.quantizer(z_e, cell_w)
+            logits = self.decoder(z_q)
+            recon_loss = F.cross_entropy(logits, target, weight=self.class_weights)
+            recon = _PALETTE.to(x.device)[logits.argmax(1)].movedim(-1, 1)
         return {
             "loss": recon_loss + stats["vq_loss"],
             "recon_loss": recon_loss,

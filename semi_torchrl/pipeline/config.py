@@ -117,8 +117,8 @@ class CollectSection:
 class UndersampleSection:
     """Rare-event undersampling (§3.3): rare = brake > brake_threshold or |steer| > steer_threshold."""
 
-    brake_threshold: float = 0.1
-    steer_threshold: float = 0.3
+    brake_threshold: float = BRAKE_THRESHOLD
+    steer_threshold: float = STEER_THRESHOLD  # 0.4: binds at 1 : 3 in central (data/undersampling.py)
     abundant_per_rare: float = 3.0  # paper: rare : abundant = 1 : 3
 
 

@@ -247,22 +247,56 @@ def evaluate(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     return {"routes_jsonl": str(out / "eval" / "routes.jsonl"), "summary": summarize(results)}
 
 
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f} %"
+
+
+def _ratio(x: float | None) -> str:
+    return "n/a" if x is None or not math.isfinite(x) else f"1 : {x:.2f}"
+
+
+def _stage_summary(cfg: DictConfig, res: dict[str, Any]) -> list[str]:
+    """One line per stage: what the data, the VQ-VAE and the policy were, so a reader can see
+    why the policy drives as it does (issue #10)."""
+    c, p = res["collect"], res["policy"]
+    lines = [f"- **Data**: `{c['dataset_dir']}`: {c['frames']} frames, {c['episodes']} episodes "
+             f"(DART noise {cfg.collect.noise}); {p['split']['val_episodes']} held out for validation."]
+    u = p.get("undersample")
+    if u:
+        lines.append(f"- **Undersampling** (rare = braking or steering): rare : abundant "
+                     f"{_ratio(u['abundant_per_rare_before'])} before, {_ratio(u['abundant_per_rare_after'])} "
+                     f"after (target {_ratio(u['target'])}); {u['kept']} of {u['candidates']} training "
+                     "frames kept as sequence ends.")
+    v = res.get("vqvae") or {}
+    met = v.get("metrics") or {}
+    if met:
+        rec = ", ".join(f"{k} {x:.3f}" for k, x in met.get("recall", {}).items())
+        sem = met.get("semantics") or {}
+        lines.append(f"- **VQ-VAE** ({v.get('steps')} steps): held-out pixel recall per class: {rec}; "
+                     f"val perplexity {met.get('val_perplexity', float('nan')):.1f}.")
+        if sem:
+            lines.append(f"- **Code semantics** (held-out frames): {_pct(sem.get('specificity'))} of the "
+                         f"vehicle cells carry a vehicle-specific code ({sem.get('codes_specific')} such "
+                         f"codes); a semantic mask at p = {sem.get('mask_prob')} hides a given vehicle "
+                         f"{_pct(sem.get('removal_semantic'))} of the time (cell dropout at the same rate: "
+                         f"{_pct(sem.get('removal_dropout'))}).")
+    elif v.get("reused"):
+        lines.append(f"- **VQ-VAE**: reused `{v['checkpoint']}` (its `metrics.json` has the recalls).")
+    val, ch = p.get("val") or {}, p.get("chosen") or {}
+    tr = p.get("last_train_loss")
+    lines.append(
+        f"- **Policy** ({p['steps']} steps): last train loss {tr:.4f} (masked when the method masks)"
+        + (f"; held-out loss best {val['best_val_loss']:.4f}, last {val['last_val_loss']:.4f}" if val else "")
+        + (f"; evaluated checkpoint: step {ch['step']}"
+           + (f" (lowest held-out loss {ch['val_loss']:.4f})" if ch.get("val_loss") is not None else " (last)")
+           if ch else "") + ".")
+    return lines
+
+
 def _notes(cfg: DictConfig, res: dict[str, Any]) -> str:
-    c, p, s = res["collect"], res["policy"], res["evaluate"]["summary"]
-    lines = [
-        f"Run `{cfg.out_dir}` (method `{cfg.method}`, n_s {cfg.n_s}, seed {cfg.seed}). Dataset "
-        f"`{c['dataset_dir']}`: {c['frames']} frames, {c['episodes']} episodes; "
-        f"{p['split']['val_episodes']} held out for validation; {p['end_frames']} training end "
-        f"frames ({'undersampled' if cfg.data.undersample else 'no undersampling'}). Policy: {p['steps']} steps, last train loss "
-        f"{p['last_train_loss']:.4f}" + (
-            f", val loss best {p['val']['best_val_loss']:.4f} (step {p['val']['best_val_step']}), "
-            f"last {p['val']['last_val_loss']:.4f}." if p.get("val") else "."),
-    ]
-    if "vqvae" in res and res["vqvae"].get("val"):
-        v = res["vqvae"]
-        lines.append(f"VQ-VAE: {v['steps']} steps, last val recon loss "
-                     f"{v['val']['last_val_loss']:.5f}; last train perplexity "
-                     f"{v['last'].get('perplexity', float('nan')):.1f}.")
+    s = res["evaluate"]["summary"]
+    lines = [f"Run `{cfg.out_dir}` (method `{cfg.method}`, n_s {cfg.n_s}, seed {cfg.seed}).", ""]
+    lines += _stage_summary(cfg, res)
     lines += ["", "Average timesteps (frames before the first collision; mean over routes). A policy "
               "that brakes to a halt also scores high here (the `stop` row), so read it with the "
               "driving score, route completion and speed:", ""]

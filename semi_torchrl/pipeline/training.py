@@ -11,6 +11,7 @@ Errors a user can fix (a bad path, a missing checkpoint, a bad value) are ``Conf
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import asdict
 from pathlib import Path
@@ -22,7 +23,7 @@ from tensordict import TensorDict, TensorDictBase
 from semi_torchrl import data as ds
 from semi_torchrl._utils.config import ConfigError, to_dataclass, to_plain
 from semi_torchrl.data.sequences import SequenceSampler, frames_view
-from semi_torchrl.data.splits import Split, end_frames, split_episodes
+from semi_torchrl.data.splits import Split, end_frames, ratio_summary, split_episodes
 from semi_torchrl.evaluation.figures import (
     save_masked_reconstructions,
     save_reconstructions,
@@ -40,6 +41,7 @@ from semi_torchrl.trainers import (
 )
 from semi_torchrl.trainers.latents import encode_cached
 from semi_torchrl.trainers.monitor import val_summary
+from semi_torchrl.trainers.vqvae import class_shares
 
 __all__ = [
     "require",
@@ -139,8 +141,10 @@ def run_train_vqvae(
     rows = _figure_rows(split, 8)
     png = save_reconstructions(model, frames.get("pixels")[rows].clone(), out_dir / "reconstructions.png")
     last = ckpt["history"][-1] if ckpt["history"] else {}
+    metrics = out_dir / "metrics.json"
     return {"checkpoint": str(out_dir / "vqvae.pt"), "steps": ckpt["step"], "split": split.to_dict(),
             "val": ckpt.get("val"), "reconstructions": str(png),
+            "metrics": json.loads(metrics.read_text()) if metrics.is_file() else None,
             "last": {k: last[k] for k in ("recon_loss", "perplexity", "code_usage") if k in last}}
 
 
@@ -193,6 +197,7 @@ def run_train_policy(
     best = torch.load(ckpt, map_location="cpu", weights_only=True)["best"]
     result = {"checkpoint": str(ckpt), "method": method, "steps": len(history), "split": split.to_dict(),
               "end_frames": int(ends.numel()), "val": val_summary(history),
+              "undersample": ratio_summary(frames, split, ends, undersample),
               "chosen": {"step": best["step"], "val_loss": best["val_loss"]},
               "last_train_loss": history[-1]["loss"] if history else None, "figures": {}}
     if vqvae is not None and m.needs_vqvae:
@@ -216,13 +221,22 @@ def join_codes(frames: TensorDictBase, latents: TensorDictBase) -> TensorDict:
     return TensorDict({**cols, "codes": latents.get("codes")}, batch_size=frames.shape[:1])
 
 
+def _busiest_row(frames: TensorDictBase, split: Split, n_s: int, k: int = 64) -> torch.Tensor:
+    """Of ``k`` evenly spaced held-out rows, the one whose sequence's first frame shows the most
+    other-vehicle pixels (the middle row when none shows any)."""
+    rows = _figure_rows(split, k)
+    first = (rows - (n_s - 1)).clamp_min(0)  # within an episode's padding it is the row itself
+    _, obj = class_shares(frames.get("pixels")[first].clone())
+    return rows[int(obj.argmax())].view(1) if obj.max() > 0 else rows[rows.numel() // 2].view(1)
+
+
 def _policy_figures(policy, vqvae: VQVAE, frames: TensorDictBase, split: Split,
                     cfg: PolicyTrainConfig, out_dir: Path) -> dict[str, str]:
     """Masked reconstructions of one held-out sequence and the saliency overlay on its frame
     (with the pretrained VQ-VAE, also for a fine-tuning method: its masks' source)."""
     n_s = get_method(cfg.method).n_s(int(cfg.policy.get("n_s", 4)))
     raw = SequenceSampler(frames, max(n_s, 4), seq_keys=("pixels",), last_keys=())
-    end = _figure_rows(split, 3)[1:2]  # the middle of the held-out rows
+    end = _busiest_row(frames, split, max(n_s, 4))  # Fig. 3 should show masks hiding vehicles
     pixels = raw.gather(end).get("pixels")[0].clone()
     masked = save_masked_reconstructions(vqvae, pixels, out_dir / "masked_reconstructions.png",
                                          num_masks=cfg.num_masks, mask_prob=cfg.mask_prob,

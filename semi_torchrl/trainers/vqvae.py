@@ -15,7 +15,7 @@ import torch
 from semi_torchrl._utils.io import write_json_atomic
 from semi_torchrl.data.sequences import FrameSource, frames_view
 from semi_torchrl.envs.bev import CLASS_NAMES
-from semi_torchrl.modules.semantics import palette_classes
+from semi_torchrl.modules.semantics import code_semantics, palette_classes
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
 from semi_torchrl.trainers._loop import _check_every, _due, _record
 from semi_torchrl.trainers.checkpoint import (
@@ -36,7 +36,7 @@ class VQTrainConfig:
     """VQ-VAE training settings; these defaults are the recipes' defaults (YAML presets
     only override them)."""
 
-    steps: int = 1500
+    steps: int = 3000  # vehicle recall 0.88 at 1500 steps, 0.97 at 3000 (issue #10)
     batch_size: int = 32
     lr: float = 1e-3
     seed: int = 0
@@ -45,7 +45,16 @@ class VQTrainConfig:
     log_every: int = 50  # logger: windowed means every N steps
     val_every: int = 250  # validation every N steps (and at the last), when a val buffer is given
     val_size: int = 512  # held-out frames scored (a fixed subset)
+    # frames drawn with weight 1 + oversample * (their vehicle/brake-light pixel share / the mean)
+    oversample: float = 1.0
+    probe_mask_prob: float = 0.6  # mask rate of the removal measurement (the policy's, Table 1)
     vqvae: dict = field(default_factory=dict)  # VQVAEConfig overrides
+
+    def __post_init__(self) -> None:
+        if self.oversample < 0:
+            raise ValueError(f"oversample must be >= 0, got {self.oversample}")
+        if not 0.0 <= self.probe_mask_prob <= 1.0:
+            raise ValueError(f"probe_mask_prob must be in [0, 1], got {self.probe_mask_prob}")
 
 
 _VQ_KEYS = ("loss", "recon_loss", "codebook_loss", "commitment_loss", "perplexity", "code_usage")
@@ -83,7 +92,24 @@ def _vqvae_val(model: VQVAE, pixels: torch.Tensor, chunk: int = 256) -> dict[str
     return rec
 
 
-def write_vqvae_metrics(out_dir: Path, history: list[dict[str, Any]]) -> dict[str, Any] | None:
+OBJECT_CLASSES = ("vehicle", "brake_light")  # what oversampling favours: small, rare, moving
+
+
+@torch.no_grad()
+def class_shares(pixels: torch.Tensor, chunk: int = 512) -> tuple[torch.Tensor, torch.Tensor]:
+    """(pixel share of each class over all frames ``[K]``, each frame's object-pixel share ``[N]``)."""
+    counts = torch.zeros(len(CLASS_NAMES))
+    obj = torch.zeros(pixels.shape[0])
+    ids = torch.tensor([CLASS_NAMES.index(c) for c in OBJECT_CLASSES])
+    for start in range(0, pixels.shape[0], chunk):
+        c = palette_classes(pixels[start : start + chunk])
+        counts += torch.bincount(c.flatten(), minlength=len(CLASS_NAMES)).float()
+        obj[start : start + chunk] = torch.isin(c, ids).flatten(1).float().mean(1)
+    return counts / counts.sum(), obj
+
+
+def write_vqvae_metrics(out_dir: Path, history: list[dict[str, Any]],
+                        extra: dict[str, Any] | None = None) -> dict[str, Any] | None:
     """``metrics.json`` next to ``vqvae.pt``: the last validation's per-class recall and losses.
 
     ``{"step": …, "recall": {"vehicle": …, "ego": …, "route": …, …}, "val_recon_loss": …}``;
@@ -94,7 +120,8 @@ def write_vqvae_metrics(out_dir: Path, history: list[dict[str, Any]]) -> dict[st
         return None
     metrics = {"step": last["step"], "val_recon_loss": last["val_recon_loss"],
                "val_perplexity": last.get("val_perplexity"),
-               "recall": {k[len("val_recall_"):]: v for k, v in last.items() if k.startswith("val_recall_")}}
+               "recall": {k[len("val_recall_"):]: v for k, v in last.items() if k.startswith("val_recall_")},
+               **(extra or {})}
     write_json_atomic(out_dir / "metrics.json", metrics)
     return metrics
 
@@ -130,6 +157,13 @@ def train_vqvae(
         val_pixels = vp[val_subset(vp.shape[0], cfg.val_size, cfg.seed + 3)].clone()
     torch.manual_seed(cfg.seed)
     model = VQVAE(VQVAEConfig(**cfg.vqvae)).train()
+    frame_w = None
+    if pixels.dtype == torch.uint8:  # palette frames: class weights and object oversampling
+        share, obj = class_shares(pixels)
+        if model.palette:
+            model.set_class_weights(share)  # (a resumed run loads the same from its state)
+        if cfg.oversample > 0 and obj.sum() > 0:
+            frame_w = 1.0 + cfg.oversample * obj / obj.mean()
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     step, history = 0, []
@@ -156,7 +190,8 @@ def train_vqvae(
     with TrainMonitor("vqvae", cfg.steps, step, progress=progress, logger=log,
                       log_every=cfg.log_every) as mon:
         while step < cfg.steps:
-            idx = torch.randint(0, pixels.shape[0], (cfg.batch_size,), generator=gen)
+            idx = (torch.randint(0, pixels.shape[0], (cfg.batch_size,), generator=gen) if frame_w is None
+                   else torch.multinomial(frame_w, cfg.batch_size, replacement=True, generator=gen))
             out = model(pixels[idx])
             check_finite(out["loss"], step, ckpt_path)
             opt.zero_grad()
@@ -170,7 +205,14 @@ def train_vqvae(
                 mon.validation(step, {k: v for k, v in history[-1].items() if k.startswith("val_")})
             if _due(step, cfg.ckpt_every, cfg.steps):
                 save()
-    write_vqvae_metrics(out_dir, history)
+    extra = {}
+    if val_pixels is not None and val_pixels.dtype == torch.uint8:
+        model.eval()
+        extra["semantics"] = code_semantics(
+            model.codes(val_pixels), val_pixels, model.cfg.num_codes, mask_prob=cfg.probe_mask_prob,
+            generator=torch.Generator().manual_seed(cfg.seed + 5))
+        extra["class_weights"] = dict(zip(CLASS_NAMES, model.class_weights.tolist(), strict=True))
+    write_vqvae_metrics(out_dir, history, extra)
     return model.eval()
 
 

@@ -10,7 +10,7 @@ seeds: [0, 1, 2, 3, 4]
 job:
   progress: false
   logger: none
-  collect: {frames: 100000, noise: 0.0}
+  collect: {frames: 100000}  # DART noise 0.1, as every entry point (issue #10)
   vqvae: {train: {steps: 10000, ckpt_every: 500, log_every: 100, val_every: 1000, val_size: 1024}}
   policy: {train: {steps: 20000, ckpt_every: 1000, log_every: 100, val_every: 1000, val_size: 2048}}
   eval: {num_routes: 10, max_steps: 2500}

@@ -13,7 +13,6 @@ job:
   logger: none
   collect:
     frames: 12000
-    noise: 0.0          # as in the committed table2 results; issue #10 turns DART noise on
   vqvae:
     model: {hidden_channels: 32, num_res_blocks: 1}
     train: {steps: 1000, ckpt_every: 250, val_every: 250, val_size: 256}
