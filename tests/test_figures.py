@@ -51,3 +51,23 @@ def test_saliency_follows_first_layer_weights(tmp_path):
     assert save_saliency_overlay(pol, bev, tmp_path / "sal.png").read_bytes()[:8] == PNG
     with pytest.raises(ValueError, match="cnn baseline"):
         first_layer_saliency(CNNPolicy(image_size=(16, 16), channels=(4,), compressor=(4,)))
+
+
+def test_gradient_saliency_works_with_a_conv_stem_and_sees_only_cells_that_matter(tmp_path):
+    from semi_torchrl.evaluation.figures import gradient_saliency
+
+    torch.manual_seed(0)
+    pol = SEMIPolicy(latent_shape=(2, 8, 8), n_s=2, conv=(4,), compressor=(8,), head_hidden=(4,))
+    x = torch.randn(2, 2, 8, 8)
+    sal = gradient_saliency(pol, x, torch.tensor([3.0]))
+    assert sal.shape == (2, 8, 8) and float(sal.max()) == 1.0 and (sal >= 0).all()
+    # MLP case: a cell with zero first-layer weight gets no gradient either.
+    mlp = SEMIPolicy(latent_shape=(2, 4, 4), n_s=2, compressor=(8,), head_hidden=(4,))
+    with torch.no_grad():
+        mlp.module.compressor[0].weight.view(8, 2, 2, 4, 4)[:, 1, :, 2, 3] = 0.0
+    assert gradient_saliency(mlp, torch.randn(2, 2, 4, 4), torch.tensor([1.0]))[1, 2, 3] == 0
+    bev = torch.randint(0, 256, (3, 32, 32), dtype=torch.uint8)
+    out = save_saliency_overlay(pol, bev, tmp_path / "g.png", latent=x, speed=torch.tensor([1.0]))
+    assert out.read_bytes()[:8] == PNG
+    with pytest.raises(ValueError, match="conv stem"):
+        first_layer_saliency(pol)

@@ -27,6 +27,7 @@ __all__ = [
     "masked_reconstructions",
     "save_masked_reconstructions",
     "first_layer_saliency",
+    "gradient_saliency",
     "save_saliency_overlay",
 ]
 
@@ -117,16 +118,37 @@ def first_layer_saliency(policy: nn.Module) -> Tensor:
     grid cell of each frame feeds the policy at all.
     """
     net = _semi_net(policy)
+    if net.conv is not None:
+        raise ValueError("first-layer saliency needs an MLP compressor; with a conv stem use "
+                         "gradient_saliency (save_saliency_overlay(..., latent=...))")
     w = net.compressor[0].weight.detach().abs()  # [H1, prod(in_shape)]
     sal = w.sum(0).reshape(net.in_shape).sum(-3)  # drop D
     return sal / sal.max().clamp_min(1e-12)
 
 
+def gradient_saliency(policy: nn.Module, latent: Tensor, speed: Tensor | None = None) -> Tensor:
+    """|∂ actions / ∂ latent| per latent cell for one input: `[n_s, h, w]` (or `[h, w]`).
+
+    Summed over the D channels and the three actions, normalised to max 1. Works for every
+    compressor (the conv stem has no per-cell first layer to read weights from).
+    """
+    net = _semi_net(policy)
+    x = latent.detach().float().clone().requires_grad_(True)
+    sp = None if not net.tail.use_speed else (speed if speed is not None else torch.zeros(1)).float().view(1)
+    net(x, sp).abs().sum().backward()
+    sal = x.grad.abs().sum(-3)
+    return sal / sal.max().clamp_min(1e-12)
+
+
 def save_saliency_overlay(
-    policy: nn.Module, bev: Tensor, path: str | Path, *, alpha: float = 0.5
+    policy: nn.Module, bev: Tensor, path: str | Path, *, alpha: float = 0.5,
+    latent: Tensor | None = None, speed: Tensor | None = None,
 ) -> Path:
-    """PNG: the saliency map of each frame, upsampled and overlaid on a BEV `[3, H, W]`."""
-    sal = first_layer_saliency(policy)
+    """PNG: the saliency map of each frame, upsampled and overlaid on a BEV `[3, H, W]`.
+
+    With `latent` (the policy's input for `bev`): gradient saliency; without: first-layer
+    weights (MLP compressors only)."""
+    sal = first_layer_saliency(policy) if latent is None else gradient_saliency(policy, latent, speed)
     sal = sal[None] if sal.ndim == 2 else sal  # [n_s, h, w]
     if bev.ndim != 3 or bev.shape[0] != 3:
         raise ValueError(f"bev must be [3, H, W], got {tuple(bev.shape)}")

@@ -102,6 +102,7 @@ class SEMINet(nn.Module):
         speed_scale: float = SPEED_SCALE,
         compressor: Sequence[int] = (512, 256),
         head_hidden: Sequence[int] = (64,),
+        conv: Sequence[int] = (),
     ) -> None:
         super().__init__()
         if len(latent_shape) != 3 or min(latent_shape) < 1:
@@ -111,7 +112,16 @@ class SEMINet(nn.Module):
         if not compressor:
             raise ValueError("compressor needs at least one hidden layer width")
         self.in_shape = tuple(latent_shape) if n_s is None else (n_s, *latent_shape)
+        d, h, w = latent_shape
+        # Optional conv stem over the latent grid (frames stacked on channels), 3×3 stride 2
+        # per width: a spatial prior and far fewer weights than the MLP over 16k inputs.
+        self.conv = None
         in_dim = int(torch.tensor(self.in_shape).prod())
+        if conv:
+            self.conv = ConvNet(in_features=d * (n_s or 1), num_cells=[int(c) for c in conv],
+                                kernel_sizes=3, strides=2, paddings=1, activation_class=nn.ReLU)
+            with torch.no_grad():
+                in_dim = self.conv(torch.zeros(1, d * (n_s or 1), h, w)).numel()
         self.compressor, out = mlp(in_dim, compressor)
         self.tail = _SpeedHeads(out, use_speed, speed_scale, head_hidden)
 
@@ -121,8 +131,13 @@ class SEMINet(nn.Module):
             raise ValueError(
                 f"latent must end with shape {self.in_shape}, got {tuple(latent.shape)}"
             )
-        feat = self.compressor(latent.reshape(*latent.shape[:-k], -1))
-        return self.tail(feat, speed)
+        lead = latent.shape[:-k]
+        if self.conv is None:
+            x = latent.reshape(*lead, -1)
+        else:
+            x = self.conv(latent.reshape(-1, int(torch.tensor(self.in_shape[:-2]).prod()),
+                                         *self.in_shape[-2:])).reshape(*lead, -1)
+        return self.tail(self.compressor(x), speed)
 
 
 class CNNNet(nn.Module):

@@ -74,6 +74,7 @@ class SEMINetSection:
 
     compressor: list[int] = field(default_factory=lambda: _kw(SEMINet, "compressor"))
     head_hidden: list[int] = field(default_factory=lambda: _kw(SEMINet, "head_hidden"))
+    conv: list[int] = field(default_factory=lambda: list(_kw(SEMINet, "conv")))  # conv stem widths
     use_speed: bool = _kw(SEMINet, "use_speed")
     speed_scale: float = _kw(SEMINet, "speed_scale")
 

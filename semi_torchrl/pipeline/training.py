@@ -241,5 +241,11 @@ def _policy_figures(policy, vqvae: VQVAE, frames: TensorDictBase, split: Split,
     masked = save_masked_reconstructions(vqvae, pixels, out_dir / "masked_reconstructions.png",
                                          num_masks=cfg.num_masks, mask_prob=cfg.mask_prob,
                                          generator=cfg.seed)
-    saliency = save_saliency_overlay(policy, pixels[-1], out_dir / "saliency.png")
+    seq = raw.gather(end)
+    with torch.no_grad():
+        latent = vqvae.encode(seq.get("pixels")[0, -n_s:])  # the policy's input at that frame
+    latent = latent if get_method(cfg.method).sequence else latent[-1]
+    speed = frames.get("speed")[end][0]
+    saliency = save_saliency_overlay(policy, pixels[-1], out_dir / "saliency.png", latent=latent,
+                                     speed=speed)
     return {"masked_reconstructions": str(masked), "saliency": str(saliency)}
