@@ -13,9 +13,8 @@ job:
   logger: none
   collect:
     frames: 12000
-  vqvae:
-    model: {hidden_channels: 32, num_res_blocks: 1}
-    train: {steps: 1000, ckpt_every: 250, val_every: 250, val_size: 256}
+  vqvae:  # the main job's VQ-VAE (issue #10: a smaller one does not reach 0.9 vehicle recall)
+    train: {ckpt_every: 500, val_every: 500}
   policy:
     net: {compressor: [256, 128], head_hidden: [64]}
     cnn: {channels: [16, 32, 32], compressor: [128], head_hidden: [64]}
