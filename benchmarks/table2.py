@@ -79,9 +79,10 @@ def _run(job: DictConfig, names: Sequence[str], timings: dict[str, float], tag: 
     for name in names:
         if name not in configs:  # e.g. a pixel method has no VQ-VAE stages
             continue
-        t0 = time.perf_counter()
         res[name] = stages.run(name, lambda n=name: fns[n](job, out, res), config=configs[name])
-        timings[f"{tag}/{name}"] = timings.get(f"{tag}/{name}", 0.0) + time.perf_counter() - t0
+        # the stage's own wall time when it ran (its marker), so a re-run that reuses every
+        # stage still reports what the experiment cost
+        timings[f"{tag}/{name}"] = timings.get(f"{tag}/{name}", 0.0) + stages.done(name)["wall_s"]
     return res
 
 
@@ -90,7 +91,7 @@ def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]
     job = _suite_job(cfg, suite, root)
     job.method = "semi"  # any latent method: the shared stages do not depend on it
     shared = _run(job, ("collect", "vqvae", "encode"), timings, f"{suite}/shared")
-    results = []
+    results, summaries = [], {"vqvae": shared["vqvae"].get("metrics"), "policies": {}}
     for method in cfg.methods or list(METHODS):
         get_method(method)
         for seed in cfg.seeds:
@@ -103,18 +104,25 @@ def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]
             res = _run(run, ("collect", "vqvae", "encode", "policy", "evaluate", "report"),
                        timings, f"{suite}/{method}")
             results += load_results(res["evaluate"]["routes_jsonl"])
+            p = res["policy"]
+            summaries["policies"][f"{method}_s{seed}"] = {
+                k: p.get(k) for k in ("chosen", "last_train_loss", "undersample", "steps")}
     jsonl = root / "baselines.jsonl"
+    stages = Stages(root, echo=False)
     env_options = {"bev_size": shared["collect"]["bev_size"], **OmegaConf.to_container(job.eval.env_options)}
     towns = list(job.eval.towns) if job.eval.towns else eval_towns()  # the methods' towns
     for name in BASELINES:
-        t0 = time.perf_counter()
-        results += evaluate_policy(None, method=name, towns=towns, num_routes=int(job.eval.num_routes),
-                                   max_steps=job.eval.max_steps, seeds=(0,), env_options=env_options,
-                                   jsonl_path=jsonl)
-        timings[f"{suite}/eval/{name}"] = time.perf_counter() - t0
+        conf = {"towns": towns, "num_routes": int(job.eval.num_routes), "max_steps": job.eval.max_steps,
+                "env_options": env_options}
+        stages.run(f"baseline_{name}", lambda n=name: len(evaluate_policy(
+            None, method=n, towns=towns, num_routes=int(job.eval.num_routes),
+            max_steps=job.eval.max_steps, seeds=(0,), env_options=env_options, jsonl_path=jsonl)),
+            config=conf)
+        timings[f"{suite}/eval/{name}"] = stages.done(f"baseline_{name}")["wall_s"]
+    results += [r for r in load_results(jsonl) if r.method in BASELINES]
     write_report(results, root / "report", title=f"Table 2 ({suite} suite)",
                  reference=reference_results(results))
-    return results
+    return results, summaries
 
 
 def _compact(results: list) -> dict:
@@ -129,28 +137,55 @@ def _compact(results: list) -> dict:
     return out
 
 
+def _training_md(suite: str, sm: dict) -> list[str]:
+    """Why the rows drive as they do: the suite's VQ-VAE and each policy's chosen checkpoint."""
+    md = [f"### Training summary ({suite} suite)", ""]
+    v = sm.get("vqvae") or {}
+    if v:
+        fmt = lambda d: ", ".join(f"{k} {x:.3f}" for k, x in (d or {}).items())  # noqa: E731
+        sem = v.get("semantics") or {}
+        md += [f"VQ-VAE (held-out frames): recall {fmt(v.get('recall'))}; precision "
+               f"{fmt(v.get('precision'))}; vehicle-specific codes on {sem.get('specificity', float('nan')):.3f} "
+               f"of the vehicle cells; a semantic mask hides a vehicle {sem.get('removal_semantic', float('nan')):.3f} "
+               f"of the time at p = {sem.get('mask_prob')} (cell dropout {sem.get('removal_dropout', float('nan')):.3f}).", ""]
+    md += ["| run | steps | chosen step | held-out loss | last train loss | rare : abundant before → after |",
+           "|---|---|---|---|---|---|"]
+    for name, p in sm["policies"].items():
+        ch, u = p.get("chosen") or {}, p.get("undersample") or {}
+        vl = ch.get("val_loss")
+        md.append(f"| {name} | {p.get('steps')} | {ch.get('step')} | {'n/a' if vl is None else f'{vl:.4f}'} | "
+                  f"{p.get('last_train_loss') or float('nan'):.4f} | 1 : {u.get('abundant_per_rare_before', float('nan')):.2f}"
+                  f" → 1 : {u.get('abundant_per_rare_after', float('nan')):.2f} |")
+    return md + [""]
+
+
 def run(cfg: DictConfig) -> dict[str, Any]:
     torch.set_num_threads(int(cfg.job.threads))
     out = Path(cfg.out_dir) / str(cfg.preset)
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    reports = {suite: run_suite(cfg, suite, out / suite, timings) for suite in cfg.suites}
+    runs = {suite: run_suite(cfg, suite, out / suite, timings) for suite in cfg.suites}
+    reports = {suite: r for suite, (r, _) in runs.items()}
     wall = time.perf_counter() - start
     meta = {
         "command": "python " + " ".join(sys.argv), "preset": str(cfg.preset),
         "config": OmegaConf.to_container(cfg, resolve=True),
         "machine": f"{platform.platform()} | {platform.machine()} | {os.cpu_count()} CPUs",
-        "torch": torch.__version__, "torchrl": torchrl.__version__, "wall_time_s": round(wall, 1),
+        "torch": torch.__version__, "torchrl": torchrl.__version__,
+        "wall_time_s": round(wall, 1),  # this invocation (small when every stage was reused)
+        "compute_s": round(sum(timings.values()), 1),  # the stages' own wall times, when they ran
         "stage_seconds": {k: round(v, 1) for k, v in timings.items()},
     }
     res_dir = Path(cfg.results)
     stem = f"table2_{cfg.preset}"
-    summary = {"meta": meta, "suites": {s: _compact(r) for s, r in reports.items()}}
+    summary = {"meta": meta, "suites": {s: _compact(r) for s, r in reports.items()},
+               "training": {s: sm for s, (_, sm) in runs.items()}}
     write_json_atomic(res_dir / f"{stem}.json", summary)
     j = cfg.job
     md = [f"# Table 2 on the town suite ({cfg.preset} preset)", "",
           f"Command: `{meta['command']}`  ", f"Machine: {meta['machine']}; torch {meta['torch']}, "
-          f"torchrl {meta['torchrl']}  ", f"Wall time: {wall / 60:.1f} min", "",
+          f"torchrl {meta['torchrl']}  ", f"Compute time (every stage's own wall time, summed): "
+          f"{meta['compute_s'] / 60:.1f} min; this invocation: {wall / 60:.1f} min", "",
           f"Preset: frames {j.collect.frames} in {list(j.collect.towns)} (DART noise "
           f"{j.collect.noise}, episodes ≤ {j.collect.episode_len or 'the town cap'} frames), seeds "
           f"{list(cfg.seeds)}, {j.eval.num_routes} routes/town, cap {j.eval.max_steps}, VQ-VAE "
@@ -159,6 +194,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     for suite, results in reports.items():
         md += [report_markdown(results, title=f"{suite} suite",
                                reference=reference_results(results)), ""]
+        md += _training_md(suite, summary["training"][suite])
     md += ["## Stage wall times (s)", "", "| stage | s |", "|---|---|"]
     md += [f"| {k} | {v:.0f} |" for k, v in meta["stage_seconds"].items()]
     atomic_write(res_dir / f"{stem}.md", "\n".join(md) + "\n")

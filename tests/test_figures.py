@@ -30,9 +30,12 @@ def test_masked_reconstructions(vq, tmp_path):
     for j in range(2):
         for k in codes[0].unique():
             assert r["keep"][j][codes[0] == k].unique().numel() == 1
-    # Decoding: the masked copy is the decoder applied to z_q * keep (same for all frames).
-    z = vq.quantizer.lookup(codes) * r["keep"][0][None, None].float()
-    torch.testing.assert_close(r["masked"][0], vq.decode(z).detach())
+    # Decoding: the masked copy is the decoder applied to z_q * keep (same for all frames),
+    # with the dropped cells drawn black.
+    keep = r["keep"][0].float()
+    z = vq.quantizer.lookup(codes) * keep[None, None]
+    black = keep.repeat_interleave(4, 0).repeat_interleave(4, 1)
+    torch.testing.assert_close(r["masked"][0], vq.decode(z).detach() * black)
     path = save_masked_reconstructions(vq, px, tmp_path / "fig" / "masked.png", num_masks=2)
     assert path.read_bytes()[:8] == PNG
 

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -52,6 +53,37 @@ def test_train_vqvae_writes_per_class_recall_next_to_the_checkpoint(tmp_path):
     m = json.loads((tmp_path / "vq" / "metrics.json").read_text())
     assert m["step"] == 2 and set(m["recall"]) == {"road", "vehicle", "ego"}
     assert all(0.0 <= v <= 1.0 for v in m["recall"].values())
+    assert set(m["precision"]) <= set(m["recall"]) and "semantics" in m and "class_weights" in m
+
+
+def _scenes(n: int, seed: int) -> torch.Tensor:
+    """Road frames with one 2×4-pixel car at a random place: 0.8 % of the pixels."""
+    g = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        cls = np.full((32, 32), ROAD)
+        y, x = g.integers(0, 28), g.integers(0, 30)
+        cls[y : y + 4, x : x + 2] = VEHICLE
+        out.append(_image(cls))
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("recon_loss", ["palette_ce", pytest.param("mse", marks=pytest.mark.slow)])
+def test_the_default_objective_keeps_small_vehicles_that_mse_erases(tmp_path, recon_loss):
+    """Issue #10's finding in miniature: the MSE objective lets a 0.8 % class vanish."""
+    def buf(px):
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(px.shape[0]))
+        rb.extend(TensorDict({"pixels": px}, batch_size=[px.shape[0]]))
+        return rb
+
+    vq = dict(hidden_channels=16, num_res_blocks=1, num_codes=16, embedding_dim=4, recon_loss=recon_loss)
+    train_vqvae(buf(_scenes(64, 0)), dict(steps=300, batch_size=16, val_every=300, lr=3e-3, vqvae=vq),
+                tmp_path / recon_loss, val_buffer=buf(_scenes(16, 1)), logger="none", progress=False)
+    recall = json.loads((tmp_path / recon_loss / "metrics.json").read_text())["recall"]["vehicle"]
+    if recon_loss == "palette_ce":
+        assert recall > 0.9  # measured 0.98
+    else:
+        assert recall < 0.1  # measured 0.0
 
 
 def test_code_semantics_measures_specificity_and_how_often_a_mask_hides_a_vehicle():

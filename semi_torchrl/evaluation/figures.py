@@ -61,7 +61,9 @@ def masked_reconstructions(
     out = mask(TensorDict({"latent": z1[None], "codes": codes[None]}, [1]))["masked_latent"][0]
     masked, keep = out[:, :, :-1], out[:, 0, -1] > 0
     x = pixels.float() / 255 if pixels.dtype == torch.uint8 else pixels.float()
-    dec = vqvae.decode(masked)
+    # Dropped cells are drawn black: what a zero latent decodes to is not part of the image.
+    f = x.shape[-1] // keep.shape[-1]
+    dec = vqvae.decode(masked) * keep.repeat_interleave(f, -2).repeat_interleave(f, -1)[:, None, None]
     veh = palette_classes(x[0]) == VEHICLE  # the first frame's other vehicles
     kept = (palette_classes(dec[:, 0]) == VEHICLE)[:, veh].float().mean(-1) if veh.any() else None
     return {

@@ -272,7 +272,9 @@ def _stage_summary(cfg: DictConfig, res: dict[str, Any]) -> list[str]:
     if met:
         rec = ", ".join(f"{k} {x:.3f}" for k, x in met.get("recall", {}).items())
         sem = met.get("semantics") or {}
+        prec = ", ".join(f"{k} {x:.3f}" for k, x in met.get("precision", {}).items())
         lines.append(f"- **VQ-VAE** ({v.get('steps')} steps): held-out pixel recall per class: {rec}; "
+                     + (f"precision: {prec}; " if prec else "") +
                      f"val perplexity {met.get('val_perplexity', float('nan')):.1f}.")
         if sem:
             lines.append(f"- **Code semantics** (held-out frames): {_pct(sem.get('specificity'))} of the "

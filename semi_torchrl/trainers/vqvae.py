@@ -80,15 +80,17 @@ def _vqvae_val(model: VQVAE, pixels: torch.Tensor, chunk: int = 256) -> dict[str
                 t, r = palette_classes(batch), palette_classes(out["recon"].clamp(0, 1))
                 for k, name in enumerate(CLASS_NAMES):
                     m = t == k
-                    h = hits.setdefault(name, [0.0, 0.0])
+                    h = hits.setdefault(name, [0.0, 0.0, 0.0])
                     h[0] += float((r[m] == k).sum())
                     h[1] += float(m.sum())
+                    h[2] += float((r == k).sum())  # decoded as k: precision's denominator
     model.train(was)
     probs = counts / counts.sum()
     rec = {f"val_{k}": v / pixels.shape[0] for k, v in sums.items()}
     rec["val_perplexity"] = float(torch.exp(-(probs * torch.log(probs + 1e-10)).sum()))
     rec["val_code_usage"] = float((probs > 0).float().mean())
     rec.update({f"val_recall_{k}": h[0] / h[1] for k, h in hits.items() if h[1] > 0})
+    rec.update({f"val_precision_{k}": h[0] / h[2] for k, h in hits.items() if h[1] > 0 and h[2] > 0})
     return rec
 
 
@@ -121,6 +123,9 @@ def write_vqvae_metrics(out_dir: Path, history: list[dict[str, Any]],
     metrics = {"step": last["step"], "val_recon_loss": last["val_recon_loss"],
                "val_perplexity": last.get("val_perplexity"),
                "recall": {k[len("val_recall_"):]: v for k, v in last.items() if k.startswith("val_recall_")},
+               # share of the pixels decoded as a class that are of that class (false objects)
+               "precision": {k[len("val_precision_"):]: v for k, v in last.items()
+                             if k.startswith("val_precision_")},
                **(extra or {})}
     write_json_atomic(out_dir / "metrics.json", metrics)
     return metrics

@@ -1,8 +1,8 @@
 seed: 0
 threads: 1
-progress: true
+progress: false
 logger: csv
-out_dir: /tmp/runs/default_s3
+out_dir: /tmp/runs/default_s4
 dataset_dir: null
 vqvae_checkpoint: null
 method: semi
@@ -21,7 +21,7 @@ data:
   val_fraction: 0.1
   undersample:
     brake_threshold: 0.1
-    steer_threshold: 0.3
+    steer_threshold: 0.4
     abundant_per_rare: 3.0
 vqvae:
   model:
@@ -32,12 +32,16 @@ vqvae:
     num_downsamples: 2
     num_res_blocks: 2
     beta: 0.25
-    ema: false
+    ema: true
     ema_decay: 0.99
     reseed_dead_codes: true
-    dead_code_threshold: 0.001
+    dead_code_steps: 200
+    recon_loss: palette_ce
+    decoder: cell
+    class_weight_power: 0.75
+    max_class_weight: 50.0
   train:
-    steps: 1500
+    steps: 3000
     batch_size: 32
     lr: 0.001
     ckpt_every: 250
@@ -45,6 +49,8 @@ vqvae:
     log_every: 50
     val_every: 250
     val_size: 512
+    oversample: 1.0
+    probe_mask_prob: 0.6
 policy:
   net:
     compressor:
@@ -52,8 +58,9 @@ policy:
     - 256
     head_hidden:
     - 64
+    conv: []
     use_speed: true
-    speed_scale: 0.1
+    speed_scale: 0.07
   cnn:
     channels:
     - 32
@@ -65,7 +72,7 @@ policy:
     head_hidden:
     - 64
     use_speed: true
-    speed_scale: 0.1
+    speed_scale: 0.07
   train:
     steps: 2500
     batch_size: 32
@@ -77,6 +84,7 @@ policy:
     log_every: 50
     val_every: 250
     val_size: 1024
+    weight_decay: 0.0
 eval:
   towns: null
   num_routes: 10
