@@ -32,14 +32,6 @@ POLICY = dict(latent_shape=LAT, compressor=(16,), head_hidden=(8,))
 VQ = dict(hidden_channels=8, num_res_blocks=1, num_codes=8, embedding_dim=4)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def pretrained() -> VQVAE:
     torch.manual_seed(5)
     return VQVAE(**VQ).eval()

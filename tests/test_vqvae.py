@@ -199,3 +199,22 @@ def test_palette_ce_weights_decodes_palette_colours_and_scores_cross_entropy():
     with pytest.raises(ValueError, match="recon_loss must be one of"):
         VQVAEConfig(recon_loss="l1")
     assert small_model(recon_loss="mse").decode_logits(out["z_e"]).shape[1] == 3
+
+
+def test_a_checkpoint_from_before_issue_10_loads_as_it_was(tmp_path):
+    """Old vqvae.pt files (MSE objective, conv decoder, no dead-code buffers) still load."""
+    from dataclasses import asdict
+
+    from semi_torchrl.trainers import load_vqvae
+
+    old = small_model(recon_loss="mse", decoder="conv")
+    cfg = {k: v for k, v in asdict(old.cfg).items() if k not in ("recon_loss", "decoder", "dead_code_steps",
+                                                                   "class_weight_power", "max_class_weight")}
+    cfg["dead_code_threshold"] = 1e-3
+    state = {k: v for k, v in old.state_dict().items()
+             if k not in ("class_weights", "quantizer.batches", "quantizer.last_used")}
+    torch.save({"kind": "vqvae", "model_cfg": cfg, "model": state, "config": {}, "step": 1}, tmp_path / "v.pt")
+    got = load_vqvae(tmp_path / "v.pt")
+    assert got.cfg.recon_loss == "mse" and got.cfg.decoder == "conv"
+    x = pixels(2)
+    torch.testing.assert_close(got.decode(got.quantize(got.encode(x))[0]), old.eval().decode(old.quantize(old.encode(x))[0]))

@@ -221,9 +221,22 @@ def train_vqvae(
     return model.eval()
 
 
+# What a checkpoint from before issue #10 was (its config lacks these fields): the MSE objective
+# with the transposed-conv decoder; its dead-code rule is gone (training-only, not needed to load).
+_LEGACY = {"recon_loss": "mse", "decoder": "conv"}
+_NEW_BUFFERS = ("class_weights", "quantizer.batches", "quantizer.last_used")
+
+
 def load_vqvae(path: str | Path) -> VQVAE:
+    """The VQ-VAE of a ``vqvae.pt`` (checkpoints written before issue #10 load as they were)."""
     path = Path(path)
     ck = load_checkpoint(path, "vqvae")
-    model = VQVAE(VQVAEConfig(**ck["model_cfg"]))
-    load_weights(model, ck["model"], path)
+    cfg = dict(ck["model_cfg"])
+    state = dict(ck["model"])
+    if "recon_loss" not in cfg:
+        cfg = {**_LEGACY, **{k: v for k, v in cfg.items() if k != "dead_code_threshold"}}
+        fresh = VQVAE(VQVAEConfig(**cfg)).state_dict()
+        state |= {k: fresh[k] for k in _NEW_BUFFERS if k not in state}
+    model = VQVAE(VQVAEConfig(**cfg))
+    load_weights(model, state, path)
     return model.eval()
