@@ -38,5 +38,13 @@ def test_table2_smoke_shares_stages_and_resumes(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     again = [json.loads(x) for x in (suite / "semi_s0" / "stages.jsonl").read_text().splitlines()]
     assert {e["status"] for e in again[len(semi_stages):]} == {"reused"}
+    # the re-run reports what the experiment cost (the stages' own wall times), and why each
+    # row drives as it does (the VQ-VAE's metrics, each policy's chosen checkpoint)
+    rerun = json.loads((tmp_path / "res" / "table2_smoke.json").read_text())
+    assert rerun["meta"]["compute_s"] == summary["meta"]["compute_s"] > rerun["meta"]["wall_time_s"]
+    training = rerun["training"]["clean"]
+    assert "vehicle" in training["vqvae"]["recall"] and set(training["policies"]) == {"cnn_s0", "semi_s0"}
+    assert training["policies"]["semi_s0"]["chosen"]["step"] >= 1
+    assert "Training summary (clean suite)" in (tmp_path / "res" / "table2_smoke.md").read_text()
     r = table2(*args, "suites=[nowhere]")
     assert r.returncode == 2 and "unknown suite 'nowhere'" in r.stderr
