@@ -20,7 +20,8 @@ training resume from their checkpoints, evaluation skips finished routes), so an
 run is continued by re-running the same command, and a finished stage with other settings is
 refused.
 
-    python benchmarks/table2.py                          # the reduced preset (~45 min on 2 cores)
+    python benchmarks/table2.py                          # the reduced preset (~85 min on 2 cores)
+    python benchmarks/table2.py suites=[clean]           # its clean suite only (42 min)
     python benchmarks/table2.py --config-name quick      # ~12 min, a first look
     python benchmarks/table2.py --config-name full       # paper scale (hours)
     python benchmarks/table2.py --help                   # every key (job.* = the main job's)
@@ -144,8 +145,8 @@ def _training_md(suite: str, sm: dict) -> list[str]:
     if v:
         fmt = lambda d: ", ".join(f"{k} {x:.3f}" for k, x in (d or {}).items())  # noqa: E731
         sem = v.get("semantics") or {}
-        md += [f"VQ-VAE (held-out frames): recall {fmt(v.get('recall'))}; precision "
-               f"{fmt(v.get('precision'))}; vehicle-specific codes on {sem.get('specificity', float('nan')):.3f} "
+        prec = f"precision {fmt(v['precision'])}; " if v.get("precision") else ""
+        md += [f"VQ-VAE (held-out frames): recall {fmt(v.get('recall'))}; {prec}vehicle-specific codes on {sem.get('specificity', float('nan')):.3f} "
                f"of the vehicle cells; a semantic mask hides a vehicle {sem.get('removal_semantic', float('nan')):.3f} "
                f"of the time at p = {sem.get('mask_prob')} (cell dropout {sem.get('removal_dropout', float('nan')):.3f}).", ""]
     md += ["| run | steps | chosen step | held-out loss | last train loss | rare : abundant before → after |",

@@ -1,6 +1,7 @@
 # @package _global_
-# Sized so the whole comparison (2 suites x 5 methods x 3 seeds + expert, zero and stop rows) ends in
-# about 45 minutes on a 2-core machine; the numbers are real but small-sample.
+# The clean suite alone (suites=[clean]: 5 methods x 3 seeds + expert, zero and stop rows) took
+# 42 min on a 2-core machine (session 4, sharing it with a main job for 20 min); both suites
+# about twice that. The numbers are real but small-sample.
 # Every key: semi_torchrl/pipeline/config.py (Table2Config; job: SemiBCConfig), or --help.
 defaults:
   - /schema/table2@_global_
