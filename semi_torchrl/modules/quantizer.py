@@ -44,7 +44,7 @@ class VectorQuantizer(nn.Module):
             -1.0 / self.num_codes, 1.0 / self.num_codes
         )
         self.codebook = nn.Parameter(weight, requires_grad=not self.ema)
-        # EMA statistics; also the usage tracker for dead-code re-seeding.
+        # EMA statistics (used only with ema=True; re-seeding tracks usage in `last_used`).
         self.register_buffer("ema_count", torch.full((self.num_codes,), 1.0 / self.num_codes))
         self.register_buffer("ema_sum", weight / self.num_codes)  # = codebook * count
         # Dead-code tracking: training batches seen, and the batch each code was last used in.
@@ -104,9 +104,9 @@ class VectorQuantizer(nn.Module):
     @torch.no_grad()
     def _update_codebook(self, flat: Tensor, onehot: Tensor, cell_weights: Tensor | None) -> None:
         count = onehot.sum(0)
-        decay = self.ema_decay
-        self.ema_count.mul_(decay).add_(count / max(flat.shape[0], 1), alpha=1 - decay)
         if self.ema:
+            decay = self.ema_decay
+            self.ema_count.mul_(decay).add_(count / max(flat.shape[0], 1), alpha=1 - decay)
             self.ema_sum.mul_(decay).add_(onehot.t() @ flat / max(flat.shape[0], 1), alpha=1 - decay)
             total = self.ema_count.sum()
             smoothed = (self.ema_count + self.eps) / (total + self.num_codes * self.eps) * total

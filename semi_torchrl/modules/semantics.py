@@ -27,6 +27,12 @@ def palette_classes(pixels: Tensor) -> Tensor:
     return d.argmin(-1)
 
 
+def palette_image(classes: Tensor) -> Tensor:
+    """Palette colours of class indices: int ``[..., H, W]`` → float ``[..., 3, H, W]`` in [0, 1]
+    (the inverse of :func:`palette_classes`)."""
+    return _PALETTE.to(classes.device)[classes].movedim(-1, -3)
+
+
 def class_recall(target: Tensor, recon: Tensor) -> dict[str, float]:
     """Recall per class present in ``target`` (``{"vehicle": 0.0, "road": 0.95, ...}``)."""
     t, r = palette_classes(target), palette_classes(recon)

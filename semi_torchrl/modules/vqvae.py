@@ -21,8 +21,8 @@ likely class colour. `"mse"` keeps the plain Gaussian term for arbitrary RGB inp
 
 Codebook upkeep: EMA updates (on by default; the codebook then gets no gradient and the
 codebook term is only logged; `ema=False` is the paper's plain Eq. 1), and re-seeding of
-dead codes (on by default). A code is dead only when no cell of the last `dead_code_steps` training batches used it, so a code that stands for a
-rare class (a vehicle: ~1 % of the cells, absent from some batches) is never recycled; new
+dead codes (on by default). A code is dead only when no cell of the last `dead_code_steps`
+training batches used it, so a code that stands for a rare class (a vehicle: ~1 % of the cells, absent from some batches) is never recycled; new
 codes are drawn from cells sampled by their class weight, so they go to rare content first
 (an unweighted draw picks background 75–80 % of the time).
 """
@@ -35,9 +35,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from semi_torchrl.envs.bev import CLASS_NAMES, PALETTE
+from semi_torchrl.envs.bev import CLASS_NAMES
 from semi_torchrl.modules.quantizer import VectorQuantizer
-from semi_torchrl.modules.semantics import palette_classes
+from semi_torchrl.modules.semantics import palette_classes, palette_image
 
 __all__ = ["VQVAEConfig", "VectorQuantizer", "VQVAE"]
 
@@ -95,7 +95,6 @@ class VQVAEConfig:
 
 RECON_LOSSES = ("palette_ce", "mse")
 DECODERS = ("cell", "conv")
-_PALETTE = torch.as_tensor(PALETTE, dtype=torch.float32) / 255.0  # [K, 3]
 
 
 class _ResBlock(nn.Module):
@@ -263,7 +262,7 @@ class VQVAE(nn.Module):
         out = self.decode_logits(z)
         if not self.palette:
             return out
-        return _PALETTE.to(out.device)[out.argmax(-3)].movedim(-1, -3)
+        return palette_image(out.argmax(-3))
 
     def decode_codes(self, codes: Tensor) -> Tensor:
         """Image `[*B, 3, H, W]` from integer codes `[*B, h, w]`."""
@@ -287,7 +286,7 @@ class VQVAE(nn.Module):
             z_q, codes, stats = self.quantizer(z_e, cell_w)
             logits = self.decoder(z_q)
             recon_loss = F.cross_entropy(logits, target, weight=self.class_weights)
-            recon = _PALETTE.to(x.device)[logits.argmax(1)].movedim(-1, 1)
+            recon = palette_image(logits.argmax(1))
         return {
             "loss": recon_loss + stats["vq_loss"],
             "recon_loss": recon_loss,

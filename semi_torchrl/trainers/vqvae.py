@@ -231,12 +231,12 @@ def load_vqvae(path: str | Path) -> VQVAE:
     """The VQ-VAE of a ``vqvae.pt`` (checkpoints written before issue #10 load as they were)."""
     path = Path(path)
     ck = load_checkpoint(path, "vqvae")
-    cfg = dict(ck["model_cfg"])
-    state = dict(ck["model"])
-    if "recon_loss" not in cfg:
+    cfg, state = dict(ck["model_cfg"]), dict(ck["model"])
+    legacy = "recon_loss" not in cfg
+    if legacy:
         cfg = {**_LEGACY, **{k: v for k, v in cfg.items() if k != "dead_code_threshold"}}
-        fresh = VQVAE(VQVAEConfig(**cfg)).state_dict()
-        state |= {k: fresh[k] for k in _NEW_BUFFERS if k not in state}
     model = VQVAE(VQVAEConfig(**cfg))
+    if legacy:  # buffers it never had keep their initial values
+        state = {**{k: v for k, v in model.state_dict().items() if k in _NEW_BUFFERS}, **state}
     load_weights(model, state, path)
     return model.eval()
