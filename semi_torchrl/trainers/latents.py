@@ -3,7 +3,7 @@
 Why: a BC step on sequences would otherwise re-encode n_s images per sample every step.
 `encode_frames_once` runs the encoder over every frame once and writes `latent`/`codes`
 (+ speed, action, episode, step) row for row into a new buffer, so `SequenceSampler` works on
-it unchanged (bench_train: cached latents are 2.3x faster than re-encoding).
+it unchanged (bench_train: cached latents are 2.1x faster than re-encoding, session 4).
 `encode_cached` keeps that buffer in `<out>/latents` and reuses it while the VQ-VAE
 checkpoint and the dataset are unchanged (`cache.json` holds their fingerprints); encoding
 writes into a temporary folder renamed at the end, so an interrupted encode is redone,
