@@ -130,21 +130,23 @@ def test_latent_method_without_vqvae_or_with_wrong_shapes_fails_fast(vqvae):
 
 def test_raising_and_nan_policies_are_recorded_failures_and_evaluation_goes_on(tmp_path):
     jsonl = tmp_path / "routes.jsonl"
-    # call 3 raises (route 0, third frame); route 1 drives normally
+    # call 3 raises (route 0, third frame); route 1 drives normally (one route at a time, so
+    # calls count frames; tests/test_batched_eval.py covers failures inside a batch)
     res = evaluate_policy(scripted(fail_on={3}), method="cnn", towns=["central"], num_routes=2,
-                          max_steps=5, env_options=ENV, jsonl_path=jsonl)
+                          max_steps=5, env_options=ENV, jsonl_path=jsonl, batch=1)
     assert [r.failed for r in res] == [True, False]
     assert res[0].reason == "RuntimeError: boom" and res[0].frames == 2
     assert res[1].frames == 5
     (nan,) = evaluate_policy(scripted(nan_on={1}), method="cnn", towns=["central"],
-                             num_routes=1, max_steps=5, env_options=ENV, label="nan")
+                             num_routes=1, max_steps=5, env_options=ENV, label="nan", batch=1)
     assert nan.failed and "ValueError" in nan.reason and "finite" in nan.reason
     assert [r.failed for r in load_results(jsonl)] == [True, False]
 
 
 def test_partial_jsonl_survives_interruption_and_resume_skips_finished_routes(tmp_path):
     jsonl = tmp_path / "routes.jsonl"
-    kw = dict(method="cnn", towns=["central"], max_steps=3, env_options=ENV, jsonl_path=jsonl)
+    kw = dict(method="cnn", towns=["central"], max_steps=3, env_options=ENV, jsonl_path=jsonl,
+              batch=1)
     with pytest.raises(KeyboardInterrupt):  # interrupted on route 1's first frame
         evaluate_policy(scripted(interrupt_on={4}), num_routes=3, **kw)
     assert [r.route for r in load_results(jsonl)] == [0]

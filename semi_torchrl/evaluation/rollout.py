@@ -30,7 +30,6 @@ import os
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from functools import partial
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -38,16 +37,18 @@ from typing import Any
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.envs import CatFrames, ParallelEnv, TransformedEnv, UnsqueezeTransform
-from torchrl.envs.transforms import Compose, Transform
+from torchrl.envs import CatFrames, TransformedEnv, UnsqueezeTransform
+from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from semi_torchrl._utils.io import atomic_write
 from semi_torchrl.envs import make_env
 from semi_torchrl.envs.expert import make_expert
 from semi_torchrl.envs.towns import eval_route_seeds, get_town
+from semi_torchrl.evaluation.batched import run_routes_batched
 from semi_torchrl.evaluation.metrics import RouteResult, route_metrics
 from semi_torchrl.evaluation.report import append_route_result, load_results
+from semi_torchrl.evaluation.workers import run_shards
 from semi_torchrl.methods import DEFAULT_N_S, METHODS, Method, get_method
 from semi_torchrl.modules.transforms import VQEncode
 from semi_torchrl.modules.vqvae import VQVAE
@@ -102,6 +103,7 @@ BASELINES: Mapping[str, Baseline] = MappingProxyType({
                      lambda env: stop_policy()),
 })
 EVAL_METHODS = (*METHODS, *BASELINES)
+DEFAULT_BATCH = 8  # routes stepped together (benchmarks/results/bench_eval.md)
 
 
 def reference_results(results: Sequence[RouteResult]) -> list[RouteResult] | None:
@@ -266,32 +268,64 @@ def _run_route(
         env.close()
 
 
-def _run_parallel(
-    policy: Any, *, method: str, label: str, town: str, routes: Sequence[tuple[int, int]],
-    seed: int, max_steps: int, vqvae: VQVAE | None, n_s: int, env_options: dict,
-) -> list[RouteResult] | None:
-    """Several routes of a town in one ``ParallelEnv`` (workers simulate, the parent runs the
-    policy batched). Returns None when the batch raised: the caller re-runs its routes one by
-    one so each failure is attributed to its own route."""
+@dataclass(frozen=True)
+class _Shard:
+    """Routes of one (town, training seed) that still have to run, in route order."""
+
+    town: str
+    seed: int
+    routes: tuple[tuple[int, int], ...]  # (route index, route seed)
+    max_steps: int
+    n_s: int
+
+
+def _run_shard(shard: _Shard, policy: Any, *, method: str, label: str, vqvae: VQVAE | None,
+               env_options: dict, batch: int,
+               on_result: Callable[[RouteResult], None]) -> list[RouteResult]:
+    """A shard's routes, ``batch`` at a time; if the batch raises, the routes it had not
+    finished run one at a time, so each failure is recorded against its own route."""
     row = _row(method)
-    opts = {**env_options, "max_steps": max_steps,
-            **(row.env_options if isinstance(row, Baseline) else {})}
-    fns = [partial(make_env, town, seed=s, split="eval", **opts) for _, s in routes]
-    penv = ParallelEnv(len(fns), fns)
-    env = TransformedEnv(penv, Compose(*eval_transforms(method, vqvae, n_s)))
-    try:
-        actor = _prepare_policy(policy, method, env)
-        try:
-            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-                # Partial steps: a finished route stops stepping while the others go on.
-                td = env.rollout(max_steps, actor, break_when_any_done=False, break_when_all_done=True)
-            return [route_metrics(td[k], town=town, route=i, method=label, seed=seed,
-                                  route_seed=rs, max_steps=max_steps)
-                    for k, (i, rs) in enumerate(routes)]
-        except Exception:  # noqa: BLE001
-            return None
-    finally:
-        env.close(raise_if_closed=False)  # workers start lazily: may never have started
+    opts = {**env_options, **(row.env_options if isinstance(row, Baseline) else {})}
+    finished: dict[int, RouteResult] = {}
+
+    def keep(r: RouteResult) -> None:
+        finished[r.route] = r
+        on_result(r)
+
+    with _eval_mode(policy):
+        if batch > 1 and len(shard.routes) > 1:
+            try:
+                run_routes_batched(
+                    policy, prepare=lambda p, env: _prepare_policy(p, method, env),
+                    make_transforms=lambda: eval_transforms(method, vqvae, shard.n_s),
+                    town=shard.town, routes=shard.routes, method=method, label=label,
+                    seed=shard.seed, max_steps=shard.max_steps, env_options=opts, batch=batch,
+                    on_result=keep)
+            except Exception:  # noqa: BLE001  (re-run one by one below: per-route failures)
+                pass
+        for i, rs in shard.routes:
+            if i not in finished:
+                keep(_run_route(policy, method=method, label=label, town=shard.town, route=i,
+                                route_seed=rs, seed=shard.seed, max_steps=shard.max_steps,
+                                vqvae=vqvae, n_s=shard.n_s, env_options=env_options))
+    return [finished[i] for i, _ in shard.routes]
+
+
+def _worker_shard(payload: dict, shard: _Shard) -> list[RouteResult]:
+    """Worker-side entry of ``workers.run_shards``: the shard with this worker's policy copy."""
+    return _run_shard(shard, payload["policies"][shard.seed], method=payload["method"],
+                      label=payload["label"], vqvae=payload["vqvae"],
+                      env_options=payload["env_options"], batch=payload["batch"],
+                      on_result=lambda r: None)
+
+
+def _split(shards: list[_Shard], parts: int) -> list[_Shard]:
+    """Stripe each shard's routes over ``parts`` sub-shards (balanced across workers)."""
+    out = []
+    for s in shards:
+        for j in range(min(parts, len(s.routes))):
+            out.append(_Shard(s.town, s.seed, s.routes[j::parts], s.max_steps, s.n_s))
+    return out
 
 
 def _repair_jsonl(path: Path) -> None:
@@ -319,6 +353,7 @@ def evaluate_policy(
     jsonl_path: str | os.PathLike | None = None,
     parallel: bool = False,
     num_workers: int = 2,
+    batch: int = DEFAULT_BATCH,
     label: str | None = None,
     retry_failed: bool = False,
 ) -> list[RouteResult]:
@@ -335,14 +370,23 @@ def evaluate_policy(
         env_options: more ``make_env`` options (``bev_size``, ``confounded``, ``density``...).
         jsonl_path: stream results here; routes already in it are skipped (resume) and
             returned as loaded. ``retry_failed`` re-runs recorded failures.
-        parallel: run up to ``num_workers`` routes of a town at once in a ``ParallelEnv``.
+        parallel: shard the routes over ``num_workers`` spawned processes (each runs its
+            routes batched, see ``evaluation.workers``); results are the same as serial.
+        batch: routes of a town stepped together in one ``SerialEnv`` (one encoder and policy
+            call per step for all of them; ``evaluation.batched``); 1 = one route at a time.
         label: the name in the results (default ``method``).
+
+    Returns the results in (town, seed, route) order, whatever order they finished in.
     """
     _row(method)  # a clear error for an unknown method, before any env is built
     label = label or method
     env_options = dict(env_options or {})
     if "max_steps" in env_options:
         raise ValueError("pass max_steps as an argument, not in env_options")
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"batch must be an int >= 1, got {batch!r}")
+    if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 1:
+        raise ValueError(f"num_workers must be an int >= 1, got {num_workers!r}")
     seeds = [int(s) for s in seeds]
     if len(set(seeds)) != len(seeds) or not seeds:
         raise ValueError(f"seeds must be distinct training seeds, got {seeds}")
@@ -354,6 +398,7 @@ def evaluate_policy(
         policies = [policy]
     if len(policies) != len(seeds):
         raise ValueError(f"got {len(policies)} policies for {len(seeds)} seeds; give one per seed")
+    by_seed = dict(zip(seeds, policies, strict=True))
     towns = list(towns)
     for t in towns:
         get_town(t)
@@ -363,37 +408,42 @@ def evaluate_policy(
         _repair_jsonl(path)
         done = {r.key: r for r in load_results(path) if not (retry_failed and r.failed)}
 
-    results: list[RouteResult] = []
+    order: list[tuple] = []  # the (town, route, seed, label) keys in the returned order
+    shards: list[_Shard] = []
+    for town in towns:
+        cap = max_steps if max_steps is not None else get_town(town).max_steps
+        route_seeds = eval_route_seeds(town, num_routes)
+        for seed, pol in by_seed.items():
+            k_ns = _resolve_n_s(pol, method, n_s) if _is_sequence(method) else DEFAULT_N_S
+            order += [(town, i, seed, label) for i in range(len(route_seeds))]
+            todo = tuple((i, rs) for i, rs in enumerate(route_seeds) if (town, i, seed, label) not in done)
+            if todo:
+                shards.append(_Shard(town, seed, todo, cap, k_ns))
+
+    new: dict[tuple, RouteResult] = {}
 
     def finish(r: RouteResult) -> None:
         if path is not None:
             append_route_result(path, r)
-        results.append(r)
+        new[r.key] = r
 
-    for town in towns:
-        cap = max_steps if max_steps is not None else get_town(town).max_steps
-        route_seeds = eval_route_seeds(town, num_routes)
-        for seed, pol in zip(seeds, policies, strict=True):
-            k_ns = _resolve_n_s(pol, method, n_s) if _is_sequence(method) else DEFAULT_N_S
-            kw = dict(method=method, label=label, town=town, seed=seed, max_steps=cap,
-                      vqvae=vqvae, n_s=k_ns, env_options=env_options)
-            todo = []
-            for i, rs in enumerate(route_seeds):
-                key = (town, i, seed, label)
-                if key in done:
-                    results.append(done[key])
-                else:
-                    todo.append((i, rs))
-            with _eval_mode(pol):
-                if parallel and len(todo) > 1:
-                    for b in range(0, len(todo), max(1, num_workers)):
-                        batch = todo[b : b + max(1, num_workers)]
-                        out = _run_parallel(pol, routes=batch, **kw) if len(batch) > 1 else None
-                        if out is None:
-                            out = [_run_route(pol, route=i, route_seed=rs, **kw) for i, rs in batch]
-                        for r in out:
-                            finish(r)
-                else:
-                    for i, rs in todo:
-                        finish(_run_route(pol, route=i, route_seed=rs, **kw))
-    return results
+    kw = dict(method=method, label=label, vqvae=vqvae, env_options=env_options, batch=batch)
+    if parallel and num_workers > 1 and shards:
+        payload = {"policies": by_seed, **kw}
+
+        def lost(shard: _Shard, reason: str) -> None:
+            warnings.warn(f"evaluation of {label} in {shard.town} (seed {shard.seed}, routes "
+                          f"{[i for i, _ in shard.routes]}): {reason}; retrying", stacklevel=2)
+
+        gone = run_shards(_worker_shard, _split(shards, num_workers), payload=payload,
+                          num_workers=num_workers, on_lost=lost,
+                          on_done=lambda shard, rs: [finish(r) for r in rs])
+        for shard in gone:  # died twice: recorded as failures, the evaluation goes on
+            for i, _ in shard.routes:
+                finish(RouteResult.failure(town=shard.town, route=i, seed=shard.seed, method=label,
+                                           reason="worker process died twice on this shard",
+                                           frames=0))
+    else:
+        for shard in shards:
+            _run_shard(shard, by_seed[shard.seed], on_result=finish, **kw)
+    return [new[k] if k in new else done[k] for k in order]

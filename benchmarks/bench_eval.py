@@ -1,0 +1,189 @@
+"""Closed-loop evaluation throughput, side by side in one run, as ratios to the env's own rate.
+
+What is timed (the same frames everywhere, so the ratios are costs, not different drives):
+
+* ``env``: the gymnasium :class:`DrivingEnv` alone, driving every route of the measurement
+  with a constant gentle-throttle action (reset per route, stepped until its test ends). This
+  is the cost floor of closed-loop evaluation: simulation, traffic, BEV.
+* ``batch=B`` (B in ``batches``): ``evaluate_policy`` of a full-size SEMI policy (default
+  ``SEMINet``, n_s = 4) on a default-size VQ-VAE (``VQEncode`` + ``CatFrames`` on the env),
+  B routes stepped together in one ``SerialEnv``. The policy's output is replaced by the same
+  constant action after the network ran (``_ConstantAfterNet``), so every route drives exactly
+  the frames of ``env``, and the ratio is what the policy, the encoder, TorchRL and the
+  bookkeeping cost on top of the simulation (target: ≥ 0.8× the env's rate).
+* ``workers``: the same with routes sharded over ``workers`` spawned processes
+  (``parallel=true``) at batch ``worker_batch``, against one such process (target: 2 ≥ 1.8× 1).
+* ``ray`` (when ``ray=true`` and ray is installed): the same shards as Ray tasks on a local
+  instance of ``workers`` CPUs, against the local processes.
+
+    python benchmarks/bench_eval.py                      # writes benchmarks/results/bench_eval.*
+    python benchmarks/bench_eval.py routes=4 max_steps=30 batches=[1,2] out=/tmp/b   # quick
+    python benchmarks/bench_eval.py --help
+
+Keys and defaults: ``BenchEvalConfig`` below.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import torch  # noqa: E402
+import torchrl  # noqa: E402
+from omegaconf import OmegaConf  # noqa: E402
+from tensordict.nn import TensorDictModule  # noqa: E402
+from torch import nn  # noqa: E402
+
+from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
+from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
+from semi_torchrl.evaluation.rollout import evaluate_policy  # noqa: E402
+from semi_torchrl.modules.policy import SEMINet  # noqa: E402
+from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+CONFIGS = Path(__file__).resolve().parent / "configs"
+ACTION = (0.25, 0.0, 0.0)  # gentle throttle, straight: routes end at different frames
+
+
+@dataclass
+class BenchEvalConfig:
+    town: str = "central"  # the training town
+    routes: int = 16  # evaluation routes driven per measurement
+    max_steps: int = 300  # frame cap per route
+    batches: list[int] = field(default_factory=lambda: [1, 4, 16])  # routes stepped together
+    workers: int = 2  # processes of the sharded measurement (vs 1)
+    worker_batch: int = 8  # batch inside each worker
+    ray: bool = False  # also time the Ray path (needs `pip install -e .[ray]`)
+    out: str | None = None  # results folder (null: benchmarks/results)
+
+
+class _ConstantAfterNet(nn.Module):
+    """Runs the full SEMI network, then drives the constant action (same frames as ``env``)."""
+
+    def __init__(self, net: SEMINet) -> None:
+        super().__init__()
+        self.net = net
+        self.in_shape = net.in_shape  # evaluate_policy reads n_s and checks shapes from it
+        self.register_buffer("action", torch.tensor(ACTION))
+
+    def forward(self, latent: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+        out = self.net(latent, speed)
+        return self.action.expand_as(out) + 0.0 * out
+
+
+def make_bench_policy(vqvae: VQVAE, bev: int = 64) -> TensorDictModule:
+    with torch.no_grad():
+        d, h, w = vqvae.encode(torch.zeros(1, 3, bev, bev)).shape[1:]
+    net = SEMINet((d, h, w), n_s=4)
+    return TensorDictModule(_ConstantAfterNet(net).eval(), in_keys=["latent", "speed"],
+                            out_keys=["action"])
+
+
+def bench_env(town: str, seeds: Sequence[int], max_steps: int) -> tuple[int, float]:
+    """(frames, seconds) of DrivingEnv alone on every route, constant action."""
+    env = DrivingEnv(town, max_steps=max_steps)
+    frames, start = 0, time.perf_counter()
+    for s in seeds:
+        env.reset(seed=int(s))
+        while True:
+            _, _, term, trunc, _ = env.step(list(ACTION))
+            frames += 1
+            if term or trunc:
+                break
+    return frames, time.perf_counter() - start
+
+
+def _timed(**kw) -> tuple[int, float, list]:
+    start = time.perf_counter()
+    res = evaluate_policy(**kw)
+    sec = time.perf_counter() - start
+    if any(r.failed for r in res):
+        raise RuntimeError(f"a route failed: {[r.reason for r in res if r.failed][:3]}")
+    return sum(r.frames for r in res), sec, res
+
+
+def main(argv: Sequence[str]) -> None:
+    cfg = compose_config(CONFIGS, "bench_eval", argv, schema=BenchEvalConfig)
+    args: BenchEvalConfig = OmegaConf.to_object(cfg)
+    out = Path(args.out) if args.out else RESULTS
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    vqvae = VQVAE(VQVAEConfig()).eval()
+    policy = make_bench_policy(vqvae)
+    seeds = eval_route_seeds(args.town, args.routes)
+    kw = dict(policy=policy, method="semi", towns=[args.town], num_routes=args.routes,
+              max_steps=args.max_steps, vqvae=vqvae)
+    evaluate_policy(**{**kw, "num_routes": 1, "max_steps": 5})  # warm caches (maps, kernels)
+    frames, sec = bench_env(args.town, seeds, args.max_steps)
+    env_rate = frames / sec
+    rows = [{"run": "env (DrivingEnv alone)", "frames": frames, "seconds": sec, "frames_s": env_rate,
+             "vs_env": 1.0}]
+    print(json.dumps(rows[-1]), flush=True)
+    ref = None
+    for b in args.batches:
+        n, s, res = _timed(batch=int(b), **kw)
+        if n != frames:
+            raise RuntimeError(f"batch {b} drove {n} frames, the env alone {frames}")
+        ref = ref or [r.to_dict() for r in res]
+        if [r.to_dict() for r in res] != ref:
+            raise RuntimeError(f"batch {b} gave other per-route results than batch {args.batches[0]}")
+        rows.append({"run": f"evaluate_policy batch={b}", "frames": n, "seconds": s,
+                     "frames_s": n / s, "vs_env": n / s / env_rate})
+        print(json.dumps(rows[-1]), flush=True)
+    shard = {}
+    for w in (1, args.workers):
+        n, s, _ = _timed(batch=args.worker_batch, parallel=True, num_workers=w, **kw)
+        shard[w] = n / s
+        rows.append({"run": f"{w} worker process(es), batch={args.worker_batch}", "frames": n,
+                     "seconds": s, "frames_s": n / s, "vs_env": n / s / env_rate,
+                     "vs_1_worker": n / s / shard[1]})
+        print(json.dumps(rows[-1]), flush=True)
+    if args.ray:
+        from semi_torchrl.distributed import evaluate_ray  # optional extra
+
+        start = time.perf_counter()
+        res = evaluate_ray(batch=args.worker_batch, num_workers=args.workers, **kw)
+        s = time.perf_counter() - start
+        n = sum(r.frames for r in res)
+        rows.append({"run": f"ray, {args.workers} CPUs, batch={args.worker_batch}", "frames": n,
+                     "seconds": s, "frames_s": n / s, "vs_env": n / s / env_rate,
+                     "vs_local_workers": n / s / shard[args.workers]})
+        print(json.dumps(rows[-1]), flush=True)
+    meta = {
+        "command": "python benchmarks/bench_eval.py " + " ".join(sys.argv[1:]),
+        "machine": f"{platform.platform()} | {platform.processor() or platform.machine()} | {os.cpu_count()} CPUs",
+        "torch": torch.__version__, "torchrl": torchrl.__version__, "python": platform.python_version(),
+        "config": OmegaConf.to_container(cfg),
+        "targets": {"batched vs_env": ">= 0.8", f"{args.workers} workers vs 1": ">= 1.8"},
+    }  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_eval.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    lines = [
+        "# bench_eval", "", f"Command: `{meta['command'].strip()}`  ",
+        f"Machine: {meta['machine']}, torch {meta['torch']}, torchrl {meta['torchrl']}", "",
+        f"`{args.town}`, {args.routes} evaluation routes, cap {args.max_steps} frames, the same "
+        f"{frames} frames in every row (constant action after a full-size SEMI network + "
+        "VQ-VAE encoder: see the module docstring).", "",
+        "| run | frames/s | × env alone | × 1 worker |", "|---|---|---|---|",
+    ]
+    for r in rows:
+        rel = r.get("vs_1_worker", r.get("vs_local_workers"))
+        lines.append(f"| {r['run']} | {r['frames_s']:.0f} | {r['vs_env']:.2f} | "
+                     f"{'–' if rel is None else format(rel, '.2f')} |")
+    lines += ["", "Targets: batched evaluation ≥ 0.8× the env alone; 2 workers ≥ 1.8× one. The Ray "
+              "row's last column is against the local worker processes."]
+    (out / "bench_eval.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    run_recipe(main)

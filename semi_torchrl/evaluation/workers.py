@@ -1,0 +1,89 @@
+"""Route shards on worker processes: the cores simulate, nothing waits on a per-step exchange.
+
+Why processes with whole shards rather than a ``ParallelEnv``: on the 2-core machine a
+``ParallelEnv(2)`` stepped in lock-step with the parent's policy gave 0.9–1.1× one env (every
+step waits for the slowest worker, then the workers wait for the parent's encoder and policy).
+Routes are independent, so each worker process instead runs whole shards
+(:func:`semi_torchrl.evaluation.batched.run_routes_batched`, TorchRL rollouts on a
+``SerialEnv``) with its own copy of the policy, and only results travel back.
+
+Robustness: a worker that dies (killed, out of memory, a crash in native code) breaks the pool;
+the shards it lost are reported by name (``on_lost``) and retried once in a fresh pool, then
+returned as lost, so the caller records their routes as failures. Nothing waits forever on a
+dead process: ``concurrent.futures`` notices the death (``BrokenProcessPool``).
+
+Workers are spawned (fork is unsafe with torch threads), so the code that calls this must be
+importable: scripts need ``if __name__ == "__main__":``.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any
+
+__all__ = ["run_shards"]
+
+_STATE: dict[str, Any] = {}
+
+
+def _init(payload: Any, init: Callable[[Any], Any] | None) -> None:
+    # One torch thread per worker: the workers already use every core (measured fastest).
+    os.environ["OMP_NUM_THREADS"] = "1"
+    import torch
+
+    torch.set_num_threads(1)
+    _STATE["payload"] = init(payload) if init is not None else payload
+
+
+def _call(fn: Callable[[Any, Any], Any], shard: Any) -> Any:
+    return fn(_STATE["payload"], shard)
+
+
+def run_shards(
+    fn: Callable[[Any, Any], Any],
+    shards: Sequence[Any],
+    *,
+    payload: Any,
+    num_workers: int,
+    on_done: Callable[[Any, Any], None],
+    on_lost: Callable[[Any, str], None] | None = None,
+    init: Callable[[Any], Any] | None = None,
+    retries: int = 1,
+) -> list[Any]:
+    """Run ``fn(payload, shard)`` for every shard on ``num_workers`` spawned processes.
+
+    ``payload`` (the policies, the VQ-VAE) is sent once per worker, ``init(payload)`` runs there
+    first. ``on_done(shard, result)`` is called in this process as each shard finishes;
+    ``on_lost(shard, reason)`` when a worker died under it. Returns the shards still lost
+    after ``retries`` fresh pools. An exception raised *by* ``fn`` is not a lost worker: it
+    propagates (``fn`` should record its own per-route failures).
+    """
+    if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 1:
+        raise ValueError(f"num_workers must be an int >= 1, got {num_workers!r}")
+    todo = list(shards)
+    for _attempt in range(retries + 1):
+        if not todo:
+            return []
+        lost: list[Any] = []
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(min(num_workers, len(todo)), mp_context=ctx, initializer=_init,
+                                 initargs=(payload, init)) as pool:
+            futures = {pool.submit(_call, fn, s): s for s in todo}
+            while futures:
+                finished, _ = wait(futures, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    shard = futures.pop(fut)
+                    try:
+                        result = fut.result()
+                    except BrokenProcessPool as err:
+                        lost.append(shard)
+                        if on_lost is not None:
+                            on_lost(shard, f"worker process died ({err})")
+                        continue
+                    on_done(shard, result)
+        todo = lost
+    return todo

@@ -1,0 +1,107 @@
+"""Batched evaluation (routes stepped together, ended routes replaced) and route shards on
+worker processes give the one-at-a-time results; failures stay per route; a dead worker is
+reported and its routes recorded, never waited on."""
+
+import os
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from semi_torchrl.evaluation.rollout import constant_policy, evaluate_policy
+from semi_torchrl.methods import make_policy
+from semi_torchrl.modules.vqvae import VQVAE
+
+BEV = 32
+ENV = dict(bev_size=BEV)
+VQ = dict(hidden_channels=8, num_res_blocks=1, num_codes=8, embedding_dim=4)
+LAT = (4, 8, 8)
+
+
+def _dicts(results):
+    return [r.to_dict() for r in results]
+
+
+@pytest.fixture(scope="module")
+def vqvae():
+    torch.manual_seed(0)
+    return VQVAE(**VQ).eval()
+
+
+def test_batched_routes_equal_one_at_a_time_with_replacement():
+    # 3 routes in 2 slots: the slot whose route ends first takes route 2 (re-seeded, partial
+    # reset). Full throttle ends the routes at different frames (they leave the road).
+    kw = dict(towns=["central"], num_routes=3, max_steps=25, env_options=ENV)
+    for method in ("expert", "zero"):
+        one = evaluate_policy(None, method=method, batch=1, **kw)
+        assert _dicts(evaluate_policy(None, method=method, batch=2, **kw)) == _dicts(one)
+    throttle = constant_policy([1.0, 0.0, 0.0])
+    one = evaluate_policy(throttle, method="cnn", label="t", batch=1, **kw)
+    assert len({r.frames for r in one}) > 1  # routes end at different frames
+    assert _dicts(evaluate_policy(throttle, method="cnn", label="t", batch=2, **kw)) == _dicts(one)
+
+
+def test_batched_sequence_policy_equals_one_at_a_time(vqvae):
+    # The CatFrames history of a replaced slot restarts with its new route; a random (seeded)
+    # SEMI net on VQ latents drives the same frames batched as alone.
+    torch.manual_seed(1)
+    policy = make_policy("semi", n_s=3, latent_shape=LAT, compressor=(16,), head_hidden=(8,))
+    kw = dict(method="semi", towns=["village"], num_routes=3, max_steps=20, vqvae=vqvae,
+              env_options=ENV)
+    one = evaluate_policy(policy, batch=1, **kw)
+    assert _dicts(evaluate_policy(policy, batch=3, **kw)) == _dicts(one)
+    assert _dicts(evaluate_policy(policy, batch=2, **kw)) == _dicts(one)
+
+
+class _FailsBatched(nn.Module):
+    """Raises when it sees more than one route at once: a bug only the batch shows."""
+
+    def forward(self, speed):
+        if speed.reshape(-1, 1).shape[0] > 1:
+            raise RuntimeError("batch boom")
+        return torch.tensor([0.5, 0.0, 0.0]).expand(*speed.shape[:-1], 3).clone()
+
+
+def test_a_failing_batch_reruns_its_routes_one_at_a_time(tmp_path):
+    pol = TensorDictModule(_FailsBatched(), in_keys=["speed"], out_keys=["action"])
+    kw = dict(method="cnn", towns=["central"], num_routes=3, max_steps=10, env_options=ENV)
+    res = evaluate_policy(pol, batch=3, jsonl_path=tmp_path / "r.jsonl", **kw)
+    assert not any(r.failed for r in res) and [r.route for r in res] == [0, 1, 2]
+    assert _dicts(res) == _dicts(evaluate_policy(pol, batch=1, **kw))
+
+
+def test_bad_batch_and_workers_are_refused():
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="batch must be an int >= 1"):
+            evaluate_policy(None, method="zero", towns=["central"], batch=bad)
+        with pytest.raises(ValueError, match="num_workers must be an int >= 1"):
+            evaluate_policy(None, method="zero", towns=["central"], num_workers=bad)
+
+
+class _DiesInWorker(nn.Module):
+    """Kills its own process when it runs in a spawned worker (not in the test process)."""
+
+    def __init__(self, parent: int) -> None:
+        super().__init__()
+        self.parent = parent
+
+    def forward(self, speed):
+        if os.getpid() != self.parent:
+            os._exit(3)
+        return torch.zeros(*speed.shape[:-1], 3)
+
+
+@pytest.mark.slow
+def test_worker_shards_equal_serial_and_a_dead_worker_is_reported(tmp_path):
+    kw = dict(towns=["central", "village"], num_routes=2, max_steps=15, env_options=ENV)
+    serial = evaluate_policy(None, method="expert", **kw)
+    par = evaluate_policy(None, method="expert", parallel=True, num_workers=2, **kw)
+    assert _dicts(par) == _dicts(serial)
+    pol = TensorDictModule(_DiesInWorker(os.getpid()), in_keys=["speed"], out_keys=["action"])
+    jsonl = tmp_path / "r.jsonl"
+    with pytest.warns(UserWarning, match="worker process died"):
+        res = evaluate_policy(pol, method="cnn", parallel=True, num_workers=2, jsonl_path=jsonl,
+                              **kw)
+    assert len(res) == 4 and all(r.failed and "died twice" in r.reason for r in res)
+    assert len(jsonl.read_text().splitlines()) == 4  # recorded: a re-run can retry_failed
