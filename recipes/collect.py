@@ -27,6 +27,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from semi_torchrl import data as ds
 from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe
+from semi_torchrl.distributed import RayOptions, collect_with
 from semi_torchrl.pipeline.config import CollectConfig
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
@@ -39,13 +40,14 @@ def run(cfg: DictConfig) -> ds.DatasetInfo | None:
     before = ds.read_metadata(out)["frames"] if (out / ds.METADATA_FILE).exists() else 0
     t0 = time.perf_counter()
     try:
-        info = ds.collect(
-            out, towns=list(cfg.towns), frames=int(cfg.frames), seed=int(cfg.seed),
+        info = collect_with(
+            str(cfg.backend), out, ray=RayOptions.of(cfg.ray), towns=list(cfg.towns),
+            frames=int(cfg.frames), seed=int(cfg.seed),
             num_workers=int(cfg.num_workers), env_options=env_options, noise=float(cfg.noise),
             episode_len=None if cfg.episode_len is None else int(cfg.episode_len),
             progress=bool(cfg.progress),
         )  # fmt: skip
-    except ValueError as err:  # a refused seed, another config on an existing out_dir, ...
+    except (ValueError, ImportError) as err:  # a refused seed, another config, no ray, ...
         raise ConfigError(str(err)) from None
     except KeyboardInterrupt:
         meta = ds.read_metadata(out)

@@ -33,9 +33,10 @@ import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe
+from semi_torchrl.distributed import RayOptions, evaluate_rows
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns
 from semi_torchrl.evaluation.report import write_report
-from semi_torchrl.evaluation.rollout import BASELINES, evaluate_policy, reference_results
+from semi_torchrl.evaluation.rollout import BASELINES, reference_results
 from semi_torchrl.evaluation.video import record_video
 from semi_torchrl.methods import get_method
 from semi_torchrl.pipeline.config import EvaluateConfig
@@ -134,15 +135,20 @@ def run(cfg: DictConfig) -> dict[str, Path]:
     towns = [str(t) for t in _as_list(cfg.towns)] or eval_towns()
     rows = load_rows(cfg)
     jsonl = out / "routes.jsonl"
-    results = []
+    jobs = []
     for row in rows:
         print(f"[evaluate] {row.label} (method {row.method}, seed {row.seed}) on {towns}", flush=True)
-        results += evaluate_policy(
-            row.policy, method=row.method, towns=towns, num_routes=int(cfg.num_routes),
+        jobs.append(dict(
+            policy=row.policy, method=row.method, towns=towns, num_routes=int(cfg.num_routes),
             max_steps=cfg.max_steps, vqvae=row.vqvae, seeds=(row.seed,), label=row.label,
-            env_options=_env_options(cfg, row), jsonl_path=jsonl, parallel=bool(cfg.parallel),
-            num_workers=int(cfg.num_workers), retry_failed=bool(cfg.retry_failed),
-        )
+            env_options=_env_options(cfg, row), parallel=bool(cfg.parallel),
+            num_workers=int(cfg.num_workers), batch=int(cfg.batch),
+        ))
+    try:
+        results = evaluate_rows(jobs, backend=str(cfg.backend), ray=RayOptions.of(cfg.ray),
+                                jsonl_path=jsonl, retry_failed=bool(cfg.retry_failed))
+    except ImportError as err:  # backend=ray without the extra
+        raise ConfigError(str(err)) from None
     failed = [r for r in results if r.failed]
     notes = (
         f"checkpoints: {list(_as_list(cfg.checkpoints))}; vqvae: {cfg.vqvae}; towns: {towns}; "

@@ -31,14 +31,15 @@ MaskFactory = Callable[..., Transform]
 
 
 def _semantic_mask(num_codes: int, mask_prob: float, num_masks: int,
-                   generator: torch.Generator | None = None) -> Transform:
-    return SemanticMaskTransform(num_codes, mask_prob, num_masks, generator=generator)
+                   generator: torch.Generator | None = None, rescale: bool = False) -> Transform:
+    return SemanticMaskTransform(num_codes, mask_prob, num_masks, generator=generator,
+                                 rescale=rescale)
 
 
 def _random_dropout(num_codes: int, mask_prob: float, num_masks: int,
-                    generator: torch.Generator | None = None) -> Transform:
+                    generator: torch.Generator | None = None, rescale: bool = False) -> Transform:
     del num_codes  # dropout hides latent cells, not codebook entries
-    return RandomDropoutTransform(mask_prob, num_masks, generator=generator)
+    return RandomDropoutTransform(mask_prob, num_masks, generator=generator, rescale=rescale)
 
 
 @dataclass(frozen=True)
@@ -52,7 +53,7 @@ class Method:
         input_key: the observation the policy reads: ``"pixels"`` or ``"latent"``.
         sequence: reads ``n_s`` frames (True) or a single frame (False).
         mask: builds the training-time mask transform ``(num_codes, mask_prob, num_masks,
-            generator)``; ``None``: the policy trains on the clean input.
+            generator, rescale)``; ``None``: the policy trains on the clean input.
         finetune_encoder: trains the VQ-VAE encoder with the policy (published OREO does);
             ``False``: the frozen encoder's latents are cached once.
     """
@@ -96,8 +97,13 @@ class Method:
         return int(n_s) if self.sequence else 1
 
     def make_mask(self, num_codes: int, mask_prob: float, num_masks: int,
-                  generator: torch.Generator | None = None) -> Transform | None:
-        return None if self.mask is None else self.mask(num_codes, mask_prob, num_masks, generator)
+                  generator: torch.Generator | None = None, rescale: bool = False
+                  ) -> Transform | None:
+        """The training mask; ``rescale`` divides kept latents by 1 - p (dropout's
+        convention; ``PolicyTrainConfig.mask_rescale`` chooses)."""
+        if self.mask is None:
+            return None
+        return self.mask(num_codes, mask_prob, num_masks, generator, rescale)
 
     def make_policy(self, **cfg: Any) -> SEMIPolicy | CNNPolicy:
         """The policy net, keyed for training (``cfg``: the net's kwargs and input shape)."""

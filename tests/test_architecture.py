@@ -17,7 +17,7 @@ PKG = ROOT / "semi_torchrl"
 
 # Each layer may import the layers listed before it (and itself); `_utils` is a leaf for all.
 LAYERS = ["_utils", "envs", "data", "modules", "objectives", "methods", "trainers", "evaluation",
-          "pipeline"]
+          "distributed", "pipeline"]
 PEERS = {("trainers", "evaluation"), ("evaluation", "trainers")}  # not allowed either way
 MAX_LINES = 400
 

@@ -23,7 +23,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["atomic_write", "atomic_write_with", "fsync_dir", "fsync_tree", "write_json_atomic"]
+__all__ = ["atomic_write", "atomic_write_with", "fsync_dir", "fsync_tree", "repair_jsonl",
+           "write_json_atomic"]
 
 
 def fsync_dir(path: str | os.PathLike) -> None:
@@ -105,3 +106,16 @@ def write_json_atomic(path: str | os.PathLike, obj: Any, *, indent: int | None =
     """
     text = json.dumps(obj, indent=indent, allow_nan=False) + "\n"
     return atomic_write(path, text)
+
+
+def repair_jsonl(path: str | os.PathLike) -> bool:
+    """Drop a torn last line (an append interrupted mid-write), so appending keeps the file
+    valid JSONL and a resume reads every complete record; True when a line was dropped."""
+    path = Path(path)
+    if not path.exists():
+        return False
+    data = path.read_bytes()
+    if not data or data.endswith(b"\n"):
+        return False
+    atomic_write(path, data[: data.rfind(b"\n") + 1])
+    return True

@@ -28,7 +28,7 @@ import json
 import math
 import os
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from functools import partial
 from typing import Any
 
@@ -218,6 +218,67 @@ def _check_args(towns: tuple[str, ...], frames: int, seed: int, num_workers: int
                          "is episode_len")
 
 
+def _open_writer(
+    out_dir: str | os.PathLike, towns: tuple[str, ...], frames: int, seed: int, num_workers: int,
+    episode_len: int | None, env_options: dict[str, Any], noise: float,
+) -> tuple[DatasetWriter, dict[str, Any]]:
+    """Check the arguments, open (or resume) the dataset; returns the writer and the options of
+    every worker's ``make_collect_env`` (shared with ``semi_torchrl.distributed``)."""
+    _check_args(towns, frames, seed, num_workers, noise, episode_len, env_options)
+    max_len = episode_len or max(get_town(t).max_steps for t in towns)
+    config = json.loads(json.dumps(
+        {"towns": list(towns), "frames": frames, "seed": seed, "noise": float(noise),
+         "episode_len": episode_len, "env_options": env_options}
+    ))  # fmt: skip
+    writer = DatasetWriter(out_dir, config, max_episode_len=max_len,
+                           resume={"episode_seed": "splitmix64(seed, episode) v1"})  # fmt: skip
+    options = {**env_options, "single_thread": num_workers > 1}
+    if episode_len is not None:
+        options["max_steps"] = episode_len
+    return writer, options
+
+
+def _worker_starts(first: int, num_workers: int) -> list[int]:
+    """Worker ``w``'s first episode at or after ``first`` (resume): the one ``≡ w (mod W)``."""
+    return [first + (w - first) % num_workers for w in range(num_workers)]
+
+
+def _collector_kwargs(frames_per_batch: int) -> dict[str, Any]:
+    """The collector settings of every backend: endless, one *complete* episode per batch."""
+    return dict(frames_per_batch=frames_per_batch, total_frames=-1, trajs_per_batch=1, traj_format="cat",
+                auto_register_policy_transforms=False)  # fmt: skip
+
+
+def _commit_in_order(
+    writer: DatasetWriter, episodes: Iterable[TensorDict], *, frames: int, seed: int, num_workers: int,
+    progress: bool, on_episode: Callable[[DatasetInfo], None] | None,
+) -> None:
+    """Commit episodes (rows of ``_episode_frames``, arriving in any order) in episode order
+    ``g = writer.episodes, g + 1, ...`` until ``frames`` are stored. Shared by the local and the
+    Ray backends, so both write the same dataset."""
+    from tqdm.auto import tqdm
+
+    g = writer.episodes  # collection commits every episode it drives, in order
+    pending: dict[int, TensorDict] = {}
+    bar = tqdm(total=frames, initial=writer.frames, unit="frame", desc=f"collect {writer.path.name}",
+               disable=not progress)  # fmt: skip
+    try:
+        for ep in episodes:
+            pending[int(ep["episode"][0])] = ep
+            while g in pending and writer.frames < frames:  # commit in episode order
+                ep = pending.pop(g)
+                info = writer.commit_episode(ep, episode_seed=episode_seed(seed, g), num_workers=num_workers)
+                g += 1
+                bar.update(ep.shape[0])
+                bar.set_postfix(episodes=g)
+                if on_episode is not None:
+                    on_episode(info)
+            if writer.frames >= frames:
+                break
+    finally:
+        bar.close()
+
+
 def collect(
     out_dir: str | os.PathLike,
     *,
@@ -243,34 +304,19 @@ def collect(
     but steps up to that many frames more past the end (never stored). Returns the
     final :class:`DatasetInfo`; running it again on a complete dataset returns at once.
     With ``num_workers > 1`` the workers are spawned processes: call it from a script under
-    ``if __name__ == "__main__":``.
+    ``if __name__ == "__main__":``. ``semi_torchrl.distributed.collect_ray`` is the same on a
+    Ray cluster (same dataset, bit for bit).
     """
-    from tqdm.auto import tqdm
-
     towns = tuple(towns)
     env_options = dict(env_options or {})
-    _check_args(towns, frames, seed, num_workers, noise, episode_len, env_options)
-    max_len = episode_len or max(get_town(t).max_steps for t in towns)
-    config = json.loads(json.dumps(
-        {"towns": list(towns), "frames": frames, "seed": seed, "noise": float(noise),
-         "episode_len": episode_len, "env_options": env_options}
-    ))  # fmt: skip
-    writer = DatasetWriter(out_dir, config, max_episode_len=max_len,
-                           resume={"episode_seed": "splitmix64(seed, episode) v1"})  # fmt: skip
+    writer, options = _open_writer(out_dir, towns, frames, seed, num_workers, episode_len, env_options, noise)
     if writer.frames >= frames:
         return writer.info
 
-    g = writer.episodes  # collection commits every episode it drives, in order
-    options = {**env_options, "single_thread": num_workers > 1}
-    if episode_len is not None:
-        options["max_steps"] = episode_len
-    env_fns = [
-        partial(make_collect_env, towns, seed=seed, start=g + (w - g) % num_workers, stride=num_workers, **options)
-        for w in range(num_workers)
-    ]
+    env_fns = [partial(make_collect_env, towns, seed=seed, start=start, stride=num_workers, **options)
+               for start in _worker_starts(writer.episodes, num_workers)]  # fmt: skip
     policy = make_collect_policy(noise, seed)
-    kwargs = dict(frames_per_batch=frames_per_batch, total_frames=-1, trajs_per_batch=1, traj_format="cat",
-                  auto_register_policy_transforms=False)  # fmt: skip
+    kwargs = _collector_kwargs(frames_per_batch)
     if num_workers == 1:
         from torchrl.collectors import Collector
 
@@ -279,24 +325,9 @@ def collect(
         from torchrl.collectors import MultiAsyncCollector
 
         collector = MultiAsyncCollector(env_fns, policy, **kwargs)
-    pending: dict[int, TensorDict] = {}
-    bar = tqdm(total=frames, initial=writer.frames, unit="frame", desc=f"collect {writer.path.name}",
-               disable=not progress)  # fmt: skip
     try:
-        for traj in collector:
-            ep = _episode_frames(traj)
-            pending[int(ep["episode"][0])] = ep
-            while g in pending and writer.frames < frames:  # commit in episode order
-                ep = pending.pop(g)
-                info = writer.commit_episode(ep, episode_seed=episode_seed(seed, g), num_workers=num_workers)
-                g += 1
-                bar.update(ep.shape[0])
-                bar.set_postfix(episodes=g)
-                if on_episode is not None:
-                    on_episode(info)
-            if writer.frames >= frames:
-                break
+        _commit_in_order(writer, map(_episode_frames, collector), frames=frames, seed=seed,
+                         num_workers=num_workers, progress=progress, on_episode=on_episode)
     finally:
-        bar.close()
         collector.shutdown()
     return writer.info

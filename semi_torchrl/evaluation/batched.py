@@ -28,6 +28,7 @@ Why this shape (issue #11, measured in ``benchmarks/bench_eval.py``):
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from functools import partial
 from typing import Any
 
@@ -40,11 +41,31 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from semi_torchrl.envs import make_env
 from semi_torchrl.evaluation.metrics import DRIVING_KEYS, RouteResult, route_metrics
 
-__all__ = ["run_routes_batched", "RECORDED_KEYS"]
+__all__ = ["RECORDED_KEYS", "RouteShard", "run_routes_batched", "split_shards"]
 
 # What route_metrics reads from "next", per frame (scalars: cheap to keep for long routes)
 RECORDED_KEYS = ("collision", "speed", "route_heading_error", "route_lateral_offset", "done",
                  *DRIVING_KEYS)
+
+
+@dataclass(frozen=True)
+class RouteShard:
+    """Routes of one (town, training seed) that still have to run, in route order."""
+
+    town: str
+    seed: int
+    routes: tuple[tuple[int, int], ...]  # (route index, route seed)
+    max_steps: int
+    n_s: int
+
+
+def split_shards(shards: list[RouteShard], parts: int) -> list[RouteShard]:
+    """Stripe each shard's routes over ``parts`` sub-shards (balanced across workers)."""
+    out = []
+    for s in shards:
+        for j in range(min(parts, len(s.routes))):
+            out.append(RouteShard(s.town, s.seed, s.routes[j::parts], s.max_steps, s.n_s))
+    return out
 
 
 class _Route:

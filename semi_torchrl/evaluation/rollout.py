@@ -9,18 +9,20 @@ Why this shape:
   dim=-4, padding="same")``, so ``latent`` is ``[n_s, D, h, w]`` = the last n_s frames,
   oldest first, with frame 0 repeated at an episode start (the training padding of
   :mod:`semi_torchrl.data.sequences`). Masking is training-only: no mask transform is built here.
-* One test = ``env.rollout(max_steps, policy, break_when_any_done=True)`` on a fresh env of
-  the route's seed, under ``torch.no_grad()`` and deterministic exploration.
+* One test = one route seed driven from its reset until done or ``max_steps``, under
+  ``torch.no_grad()`` and deterministic exploration. By default ``batch`` routes of a town run
+  together in one ``SerialEnv`` (:mod:`semi_torchrl.evaluation.batched`: one encoder and policy
+  call per step; an ended route's slot takes the next one), with the same per-route results as
+  ``batch=1`` (``env.rollout(max_steps, policy, break_when_any_done=True)`` on a fresh env);
+  ``parallel=True`` shards the routes over worker processes
+  (:mod:`semi_torchrl.evaluation.workers`).
 * A route on which the policy (or the env, e.g. ``ValueError`` on NaN actions) raises becomes
   ``RouteResult.failure(reason=...)`` and the evaluation goes on: one bad route must not
   lose hours of finished ones. ``KeyboardInterrupt`` still stops it.
 * Each finished route is appended to a JSONL file at once (fsync); a re-run skips the
   routes already there (key: town, route, seed, method), so an interrupted evaluation resumes.
-* ``BASELINES``: ``expert`` (upper bound, privileged; its distances are the route-completion
-  reference, ``reference_results``), ``zero`` (always ``[0, 0, 0]``, the floor a trained
-  policy must clearly beat) and ``stop`` (always full brake ``[0, 1, 0]``: it never crashes
-  and survives every frame, so it shows what the paper's metrics reward and the driving score
-  does not) are rows like any other.
+* ``BASELINES`` (:mod:`semi_torchrl.evaluation.baselines`: expert, zero, stop) are rows like
+  any other.
 """
 
 from __future__ import annotations
@@ -28,24 +30,27 @@ from __future__ import annotations
 import contextlib
 import os
 import warnings
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from types import MappingProxyType
 from typing import Any
 
 import torch
-from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs import CatFrames, TransformedEnv, UnsqueezeTransform
 from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from semi_torchrl._utils.io import atomic_write
+from semi_torchrl._utils.io import repair_jsonl
 from semi_torchrl.envs import make_env
-from semi_torchrl.envs.expert import make_expert
 from semi_torchrl.envs.towns import eval_route_seeds, get_town
-from semi_torchrl.evaluation.batched import run_routes_batched
+from semi_torchrl.evaluation.baselines import (
+    BASELINES,
+    Baseline,
+    constant_policy,
+    stop_policy,
+    zero_policy,
+)
+from semi_torchrl.evaluation.batched import RouteShard, run_routes_batched, split_shards
 from semi_torchrl.evaluation.metrics import RouteResult, route_metrics
 from semi_torchrl.evaluation.report import append_route_result, load_results
 from semi_torchrl.evaluation.workers import run_shards
@@ -59,49 +64,6 @@ __all__ = [
 ]
 
 
-class _Constant(nn.Module):
-    def __init__(self, action: Sequence[float]):
-        super().__init__()
-        self.register_buffer("action", torch.as_tensor(action, dtype=torch.float32).reshape(3))
-
-    def forward(self, speed: torch.Tensor) -> torch.Tensor:
-        return self.action.to(speed.device).expand(*speed.shape[:-1], 3).clone()
-
-
-def constant_policy(action: Sequence[float]) -> TensorDictModule:
-    """Always the same ``[throttle, brake, steer]``, whatever it sees."""
-    return TensorDictModule(_Constant(action), in_keys=["speed"], out_keys=["action"])
-
-
-def zero_policy() -> TensorDictModule:
-    """Always ``[throttle, brake, steer] = [0, 0, 0]`` (the ego coasts straight on)."""
-    return constant_policy((0.0, 0.0, 0.0))
-
-
-def stop_policy() -> TensorDictModule:
-    """Always full brake ``[0, 1, 0]``: the ego stops and stays put."""
-    return constant_policy((0.0, 1.0, 0.0))
-
-
-@dataclass(frozen=True)
-class Baseline:
-    """A reference row that is not trained: its policy is built from the env."""
-
-    name: str
-    description: str
-    make: Callable[[TransformedEnv], TensorDictModule]
-    env_options: Mapping[str, Any] = field(default_factory=dict)
-    reference: bool = False  # its distance_m is every route's completion denominator
-
-
-BASELINES: Mapping[str, Baseline] = MappingProxyType({
-    "expert": Baseline("expert", "the privileged scripted expert (upper bound)", make_expert,
-                       {"expert": True}, reference=True),
-    "zero": Baseline("zero", "always [0, 0, 0]: the floor a policy must clearly beat",
-                     lambda env: zero_policy()),
-    "stop": Baseline("stop", "always full brake [0, 1, 0]: never crashes, never arrives",
-                     lambda env: stop_policy()),
-})
 EVAL_METHODS = (*METHODS, *BASELINES)
 DEFAULT_BATCH = 8  # routes stepped together (benchmarks/results/bench_eval.md)
 
@@ -268,18 +230,7 @@ def _run_route(
         env.close()
 
 
-@dataclass(frozen=True)
-class _Shard:
-    """Routes of one (town, training seed) that still have to run, in route order."""
-
-    town: str
-    seed: int
-    routes: tuple[tuple[int, int], ...]  # (route index, route seed)
-    max_steps: int
-    n_s: int
-
-
-def _run_shard(shard: _Shard, policy: Any, *, method: str, label: str, vqvae: VQVAE | None,
+def _run_shard(shard: RouteShard, policy: Any, *, method: str, label: str, vqvae: VQVAE | None,
                env_options: dict, batch: int,
                on_result: Callable[[RouteResult], None]) -> list[RouteResult]:
     """A shard's routes, ``batch`` at a time; if the batch raises, the routes it had not
@@ -311,32 +262,12 @@ def _run_shard(shard: _Shard, policy: Any, *, method: str, label: str, vqvae: VQ
     return [finished[i] for i, _ in shard.routes]
 
 
-def _worker_shard(payload: dict, shard: _Shard) -> list[RouteResult]:
+def _worker_shard(payload: dict, shard: RouteShard) -> list[RouteResult]:
     """Worker-side entry of ``workers.run_shards``: the shard with this worker's policy copy."""
     return _run_shard(shard, payload["policies"][shard.seed], method=payload["method"],
                       label=payload["label"], vqvae=payload["vqvae"],
                       env_options=payload["env_options"], batch=payload["batch"],
                       on_result=lambda r: None)
-
-
-def _split(shards: list[_Shard], parts: int) -> list[_Shard]:
-    """Stripe each shard's routes over ``parts`` sub-shards (balanced across workers)."""
-    out = []
-    for s in shards:
-        for j in range(min(parts, len(s.routes))):
-            out.append(_Shard(s.town, s.seed, s.routes[j::parts], s.max_steps, s.n_s))
-    return out
-
-
-def _repair_jsonl(path: Path) -> None:
-    """Drop a torn last line (interrupted write) so appending keeps the file valid JSONL."""
-    if not path.exists():
-        return
-    data = path.read_bytes()
-    if data and not data.endswith(b"\n"):
-        keep = data[: data.rfind(b"\n") + 1]
-        warnings.warn(f"{path}: dropping a truncated last line", stacklevel=3)
-        atomic_write(path, keep)
 
 
 def evaluate_policy(
@@ -356,6 +287,7 @@ def evaluate_policy(
     batch: int = DEFAULT_BATCH,
     label: str | None = None,
     retry_failed: bool = False,
+    routes: Sequence[int] | None = None,
 ) -> list[RouteResult]:
     """Evaluate one method on ``num_routes`` routes of each town; one ``RouteResult`` per test.
 
@@ -375,6 +307,8 @@ def evaluate_policy(
         batch: routes of a town stepped together in one ``SerialEnv`` (one encoder and policy
             call per step for all of them; ``evaluation.batched``); 1 = one route at a time.
         label: the name in the results (default ``method``).
+        routes: only these route indices (each in ``[0, num_routes)``) of every town, e.g. one
+            task's share of a distributed evaluation; None: all ``num_routes``.
 
     Returns the results in (town, seed, route) order, whatever order they finished in.
     """
@@ -402,23 +336,31 @@ def evaluate_policy(
     towns = list(towns)
     for t in towns:
         get_town(t)
+    if routes is not None:
+        routes = sorted({int(i) for i in routes})
+        bad = [i for i in routes if not 0 <= i < num_routes]
+        if bad:
+            raise ValueError(f"routes {bad} outside [0, num_routes={num_routes})")
     path = Path(jsonl_path) if jsonl_path is not None else None
     done: dict[tuple, RouteResult] = {}
     if path is not None and path.exists():
-        _repair_jsonl(path)
+        if repair_jsonl(path):
+            warnings.warn(f"{path}: dropping a truncated last line", stacklevel=2)
         done = {r.key: r for r in load_results(path) if not (retry_failed and r.failed)}
 
     order: list[tuple] = []  # the (town, route, seed, label) keys in the returned order
-    shards: list[_Shard] = []
+    shards: list[RouteShard] = []
     for town in towns:
         cap = max_steps if max_steps is not None else get_town(town).max_steps
-        route_seeds = eval_route_seeds(town, num_routes)
+        route_seeds = list(enumerate(eval_route_seeds(town, num_routes)))
+        if routes is not None:
+            route_seeds = [route_seeds[i] for i in routes]
         for seed, pol in by_seed.items():
             k_ns = _resolve_n_s(pol, method, n_s) if _is_sequence(method) else DEFAULT_N_S
-            order += [(town, i, seed, label) for i in range(len(route_seeds))]
-            todo = tuple((i, rs) for i, rs in enumerate(route_seeds) if (town, i, seed, label) not in done)
+            order += [(town, i, seed, label) for i, _ in route_seeds]
+            todo = tuple((i, rs) for i, rs in route_seeds if (town, i, seed, label) not in done)
             if todo:
-                shards.append(_Shard(town, seed, todo, cap, k_ns))
+                shards.append(RouteShard(town, seed, todo, cap, k_ns))
 
     new: dict[tuple, RouteResult] = {}
 
@@ -431,11 +373,11 @@ def evaluate_policy(
     if parallel and num_workers > 1 and shards:
         payload = {"policies": by_seed, **kw}
 
-        def lost(shard: _Shard, reason: str) -> None:
+        def lost(shard: RouteShard, reason: str) -> None:
             warnings.warn(f"evaluation of {label} in {shard.town} (seed {shard.seed}, routes "
                           f"{[i for i, _ in shard.routes]}): {reason}; retrying", stacklevel=2)
 
-        gone = run_shards(_worker_shard, _split(shards, num_workers), payload=payload,
+        gone = run_shards(_worker_shard, split_shards(shards, num_workers), payload=payload,
                           num_workers=num_workers, on_lost=lost,
                           on_done=lambda shard, rs: [finish(r) for r in rs])
         for shard in gone:  # died twice: recorded as failures, the evaluation goes on

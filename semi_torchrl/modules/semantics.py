@@ -23,7 +23,7 @@ def palette_classes(pixels: Tensor) -> Tensor:
     ``pixels``: uint8 in [0, 255] or float in [0, 1] (a decoder's output).
     """
     x = pixels.float() / 255.0 if pixels.dtype == torch.uint8 else pixels.float()
-    d = ((x.movedim(-3, -1)[..., None, :] - _PALETTE) ** 2).sum(-1)  # [..., H, W, K]
+    d = ((x.movedim(-3, -1)[..., None, :] - _PALETTE.to(x.device)) ** 2).sum(-1)  # [..., H, W, K]
     return d.argmin(-1)
 
 

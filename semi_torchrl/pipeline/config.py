@@ -19,13 +19,14 @@ from typing import Any
 
 from semi_torchrl.data.collection import collect
 from semi_torchrl.data.undersampling import BRAKE_THRESHOLD, STEER_THRESHOLD
+from semi_torchrl.distributed.ray import RayOptions
 from semi_torchrl.modules.policy import CNNNet, SEMINet
 from semi_torchrl.modules.vqvae import VQVAEConfig
 from semi_torchrl.trainers.bc import PolicyTrainConfig
 from semi_torchrl.trainers.vqvae import VQTrainConfig
 
 __all__ = [
-    "CollectSection", "DataSection", "UndersampleSection", "VQVAESection", "PolicySection",
+    "CollectSection", "DataSection", "RaySection", "UndersampleSection", "VQVAESection", "PolicySection",
     "EvalSection", "ReportSection", "SemiBCConfig", "CollectConfig", "TrainVQVAEConfig",
     "TrainPolicyConfig", "EvaluateConfig", "SummarizeConfig", "ShowTownsConfig", "TeleopConfig",
     "Table2Config", "SCHEMAS", "register_configs",
@@ -58,6 +59,9 @@ VQVAEModelSection = _subset(VQVAEConfig, "VQVAEModelSection", ())
 VQTrainSection = _subset(VQTrainConfig, "VQTrainSection", ("seed", "vqvae"))
 PolicyTrainSection = _subset(PolicyTrainConfig, "PolicyTrainSection",
                              ("method", "seed", "num_codes", "policy"))
+# ``ray``: where backend=ray runs (semi_torchrl.distributed.RayOptions: address, num_workers,
+# num_cpus_per_worker, route_batch, max_retries, start_timeout_s)
+RaySection = _subset(RayOptions, "RaySection", ())
 
 
 @dataclass
@@ -139,7 +143,8 @@ class EvalSection:
     expert: bool = True  # the privileged expert row (upper bound; route completion's reference)
     zero: bool = True  # the zero-action row (the floor a policy must beat)
     stop: bool = True  # the full-brake row (never crashes: what the paper's metrics reward)
-    parallel: bool = False  # ParallelEnv per batch of routes (slower on 2 cores)
+    batch: int = 8  # routes stepped together in one SerialEnv (one encoder + policy call per step)
+    parallel: bool = False  # shard the routes over num_workers processes (each batched)
     num_workers: int = 2
     threads: int = 1  # torch threads while evaluating (the env is the bottleneck)
     env_options: dict[str, Any] = field(default_factory=dict)
@@ -174,6 +179,8 @@ class SemiBCConfig(_Run):
     method: str = "semi"  # a key of semi_torchrl.methods.METHODS
     n_s: int = 4  # frames per sequence (Table 1 Sequence_length); single-frame methods use 1
     bev_size: int = 64  # BEV pixels (collection and evaluation)
+    backend: str = "local"  # local | ray: collect and evaluate on a Ray cluster (pip install -e .[ray]); same results
+    ray: RaySection = field(default_factory=RaySection)  # type: ignore[valid-type]
     collect: CollectSection = field(default_factory=CollectSection)
     data: DataSection = field(default_factory=DataSection)
     vqvae: VQVAESection = field(default_factory=VQVAESection)
@@ -190,6 +197,8 @@ class CollectConfig(CollectSection):
     progress: bool = True
     contact_sheet: int = 16  # frames in contact_sheet.png (0: none)
     threads: int = 1
+    backend: str = "local"  # local | ray: collect on a Ray cluster (pip install -e .[ray]); same dataset
+    ray: RaySection = field(default_factory=RaySection)  # type: ignore[valid-type]
 
 
 @dataclass
@@ -227,8 +236,11 @@ class EvaluateConfig:
     density: float = 1.0  # traffic density multiplier
     bev_size: int | None = None  # null: inferred from each policy
     env_options: dict[str, Any] = field(default_factory=dict)
-    parallel: bool = False
+    batch: int = 8  # routes stepped together in one SerialEnv
+    parallel: bool = False  # shard the routes over num_workers processes (each batched)
     num_workers: int = 2
+    backend: str = "local"  # local | ray: evaluate on a Ray cluster (pip install -e .[ray]); same results
+    ray: RaySection = field(default_factory=RaySection)  # type: ignore[valid-type]
     retry_failed: bool = False  # re-run routes recorded as failed in routes.jsonl
     video: bool = True  # one GIF per town of the first row's policy (route 0)
     video_max_steps: int | None = None  # null: max_steps

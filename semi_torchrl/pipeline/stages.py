@@ -33,12 +33,12 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from semi_torchrl import data as ds
 from semi_torchrl._utils.config import ConfigError, to_plain
+from semi_torchrl.distributed import RayOptions, check_backend, collect_with, evaluate_rows
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, get_town
 from semi_torchrl.evaluation.driving_score import INFRACTIONS, score_routes
 from semi_torchrl.evaluation.report import load_results, write_report
-from semi_torchrl.evaluation.rollout import BASELINES, evaluate_policy, reference_results
+from semi_torchrl.evaluation.rollout import BASELINES, reference_results
 from semi_torchrl.evaluation.video import record_video
 from semi_torchrl.methods import get_method
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
@@ -71,22 +71,38 @@ def _resolved(path: Any) -> str | None:
     return str(Path(path).resolve()) if path else None
 
 
+# Keys that say where or how fast a stage runs, not what it computes (the results are the same,
+# tested): left out of the stage identity, so changing them reuses finished stages.
+_EXECUTION_KEYS = {"collect": ("num_workers",), "eval": ("batch", "parallel", "num_workers", "threads"),
+                   "train": ("device",)}
+
+
+def _what(node: Any, section: str) -> dict[str, Any]:
+    return {k: v for k, v in to_plain(node).items() if k not in _EXECUTION_KEYS[section]}
+
+
+def _trained(node: Any) -> dict[str, Any]:
+    """A vqvae/policy section without its execution keys (``train.device``)."""
+    d = to_plain(node)
+    return d | {"train": _what(d["train"], "train")} if "train" in d else d
+
+
 def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     """The config each stage depends on (its own keys + its upstream stages'), in order."""
     m = get_method(check_method(str(cfg.method)))
     data = {"dataset_dir": _resolved(cfg.dataset_dir)}
     if cfg.dataset_dir is None:
-        data["collect"] = to_plain(cfg.collect) | {"bev_size": cfg.bev_size}
+        data["collect"] = _what(cfg.collect, "collect") | {"bev_size": cfg.bev_size}
     split = {**data, "val_fraction": cfg.data.val_fraction}
     if cfg.vqvae_checkpoint:
         vq = {**split, "vqvae_checkpoint": _resolved(cfg.vqvae_checkpoint)}
     else:
-        vq = {**split, "seed": cfg.seed, "vqvae": to_plain(cfg.vqvae)}
+        vq = {**split, "seed": cfg.seed, "vqvae": _trained(cfg.vqvae)}
     pol = {**(vq if m.needs_vqvae else split), "method": m.name, "n_s": cfg.n_s,
-           "undersample": to_plain(cfg.data.undersample), "policy": to_plain(cfg.policy)}
+           "undersample": to_plain(cfg.data.undersample), "policy": _trained(cfg.policy)}
     if m.finetune_encoder:  # a run from before oreo fine-tuned is not silently reused
         pol["finetune_encoder"] = True
-    ev = {**pol, "eval": to_plain(cfg.eval) | {"towns": _towns(cfg.eval.towns)}}
+    ev = {**pol, "eval": _what(cfg.eval, "eval") | {"towns": _towns(cfg.eval.towns)}}
     out = {"collect": data}
     if m.needs_vqvae:
         out |= {"vqvae": vq, "encode": vq}
@@ -96,6 +112,7 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
 def validate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     """Every config error the stages would hit, raised before any of them runs."""
     configs = stage_configs(cfg)  # method, eval towns
+    _backend(cfg)
     if cfg.dataset_dir:
         _, _, frames = open_dataset(cfg.dataset_dir)
         bev = int(frames.get("pixels").shape[-1])
@@ -122,6 +139,15 @@ def validate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     return configs
 
 
+def _backend(cfg: DictConfig) -> tuple[str, RayOptions]:
+    """``backend`` and the ``ray`` section (where collection and evaluation run); the
+    results do not depend on them, so they are in no stage's config."""
+    try:
+        return check_backend(str(cfg.get("backend", "local"))), RayOptions.of(cfg.get("ray"))
+    except (ValueError, ImportError) as err:
+        raise ConfigError(f"backend: {err}") from None
+
+
 # ------------------------------------------------------------------------ the stages
 def collect(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     """Expert demonstrations in the training town (§4.2), or a check of ``dataset_dir``."""
@@ -130,11 +156,12 @@ def collect(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     else:
         c, path = cfg.collect, out / "dataset"
         env_options = {"bev_size": int(cfg.bev_size), **to_plain(c.env_options)}
+        backend, ray = _backend(cfg)
         try:
-            ds.collect(path, towns=list(c.towns), frames=int(c.frames), seed=int(c.seed),
-                       num_workers=int(c.num_workers), env_options=env_options,
-                       episode_len=None if c.episode_len is None else int(c.episode_len),
-                       noise=float(c.noise), progress=bool(cfg.progress))
+            collect_with(backend, path, ray=ray, towns=list(c.towns), frames=int(c.frames),
+                         seed=int(c.seed), num_workers=int(c.num_workers), env_options=env_options,
+                         episode_len=None if c.episode_len is None else int(c.episode_len),
+                         noise=float(c.noise), progress=bool(cfg.progress))
         except ValueError as err:
             if "different config" in str(err) or "not a dataset" in str(err):
                 raise ConfigError(f"collect: {err}") from None
@@ -162,7 +189,8 @@ def _latents_dir(res: dict[str, Any]) -> Path:
 
 def encode(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     """Every frame encoded once by the frozen encoder (z_e and its codes; cached)."""
-    lat = encode_cached(res["collect"]["dataset_dir"], res["vqvae"]["checkpoint"], _latents_dir(res))
+    lat = encode_cached(res["collect"]["dataset_dir"], res["vqvae"]["checkpoint"], _latents_dir(res),
+                        device=str(cfg.vqvae.train.device))
     return {"latents": str(_latents_dir(res)), "frames": int(lat.shape[0])}
 
 
@@ -234,16 +262,17 @@ def evaluate(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     """Closed-loop tests (§5.1): the trained policy, then the expert, zero and stop rows."""
     vqvae = _eval_vqvae(res)
     e = cfg.eval
-    results = []
+    backend, ray = _backend(cfg)
+    rows = []
     for method, policy in _rows(cfg, res["policy"]["checkpoint"]):
-        print(f"[evaluate] {method} on {_towns(e.towns)}, {e.num_routes} route(s) each", flush=True)
-        results += evaluate_policy(
-            policy, method=method, towns=_towns(e.towns), num_routes=int(e.num_routes),
+        print(f"[evaluate] {method} on {_towns(e.towns)}, {e.num_routes} route(s) each"
+              + (f" (Ray, {ray.num_workers} workers)" if backend == "ray" else ""), flush=True)
+        rows.append(dict(
+            policy=policy, method=method, towns=_towns(e.towns), num_routes=int(e.num_routes),
             max_steps=e.max_steps, vqvae=vqvae, seeds=(int(cfg.seed),),
-            env_options=_env_options(cfg, res["collect"]["bev_size"]),
-            jsonl_path=out / "eval" / "routes.jsonl", parallel=bool(e.parallel),
-            num_workers=int(e.num_workers),
-        )
+            env_options=_env_options(cfg, res["collect"]["bev_size"]), parallel=bool(e.parallel),
+            num_workers=int(e.num_workers), batch=int(e.batch)))
+    results = evaluate_rows(rows, backend=backend, ray=ray, jsonl_path=out / "eval" / "routes.jsonl")
     return {"routes_jsonl": str(out / "eval" / "routes.jsonl"), "summary": summarize(results)}
 
 

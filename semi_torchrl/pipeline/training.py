@@ -184,7 +184,8 @@ def run_train_policy(
     if not m.needs_vqvae:
         source = frames
     else:
-        source = encode_cached(dataset_dir, vqvae_path, latents_dir or out_dir / "latents")
+        source = encode_cached(dataset_dir, vqvae_path, latents_dir or out_dir / "latents",
+                               device=cfg.device)
         if m.finetune_encoder:  # pixels for the trainable encoder, frozen codes for the mask
             source = join_codes(frames, source)
     split = split_episodes(frames, val_fraction)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import torch
+
 
 def _check_every(cfg) -> None:
     for name in ("steps", "batch_size", "ckpt_every", "log_every", "val_every", "val_size"):
@@ -15,4 +17,7 @@ def _due(step: int, every: int, last: int) -> bool:
 
 
 def _record(out: dict, keys) -> dict:
-    return {k: float(out[k].detach()) for k in keys}
+    """The step's scalars as floats, read in one transfer (one sync per step on an accelerator,
+    not one per term; on the CPU the same values as ``float()`` of each)."""
+    vals = torch.stack([out[k].detach() for k in keys]).tolist()
+    return dict(zip(keys, vals, strict=True))

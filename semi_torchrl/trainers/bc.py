@@ -32,6 +32,13 @@ from tensordict import TensorDictBase
 from semi_torchrl.methods import Method, get_method, make_policy
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
 from semi_torchrl.objectives.bc import SEMIBCLoss
+from semi_torchrl.trainers._device import (
+    check_device,
+    cpu_state,
+    device_rng_state,
+    set_device_rng_state,
+    to_device,
+)
 from semi_torchrl.trainers._loop import _check_every, _due, _record
 from semi_torchrl.trainers.checkpoint import (
     as_config,
@@ -48,6 +55,7 @@ __all__ = ["PolicyTrainConfig", "train_policy", "load_policy", "load_policy_vqva
            "make_mask_transform"]
 
 WHICH = ("best", "last")
+CPU = torch.device("cpu")
 
 
 @dataclass
@@ -63,6 +71,10 @@ class PolicyTrainConfig:
     lr: float = 1e-4
     num_masks: int = 4  # Table 1
     mask_prob: float = 0.6  # Table 1
+    # Kept latents x 1/(1 - p) under a mask (dropout's and OREO's code's convention)? Off: a
+    # semantic mask drops whole regions coherently, so the masked inputs never show the test
+    # input's scale; with it on, SEMI crawled (11.6 vs 23.9 km/h, DESIGN.md session 5).
+    mask_rescale: bool = False
     num_codes: int = 128  # Table 1 Num_embeddings; must match the VQ-VAE
     seed: int = 0
     ckpt_every: int = 500
@@ -71,10 +83,12 @@ class PolicyTrainConfig:
     val_every: int = 250  # validation every N steps (and at the last), when a val source is given
     val_size: int = 1024  # held-out sequences scored (a fixed subset)
     weight_decay: float = 0.0  # > 0: AdamW with this decoupled weight decay; 0: plain Adam
+    device: str = "cpu"  # cpu, cuda or cuda:N: where the policy (+ encoder), batches, loss run
     policy: dict = field(default_factory=dict)  # make_policy kwargs
 
     def __post_init__(self) -> None:
         get_method(self.method)  # a clear error naming the valid methods
+        check_device(self.device)
         wd = self.weight_decay
         if isinstance(wd, bool) or not isinstance(wd, (int, float)) or not math.isfinite(wd) or wd < 0:
             raise ValueError(f"weight_decay must be a finite number >= 0, got {wd!r}")
@@ -94,7 +108,8 @@ class ValSource(Protocol):
 
 def make_mask_transform(cfg: PolicyTrainConfig, generator: torch.Generator | None = None):
     """The method's training mask (semantic, dropout, or None: see the method registry)."""
-    return get_method(cfg.method).make_mask(cfg.num_codes, cfg.mask_prob, cfg.num_masks, generator)
+    return get_method(cfg.method).make_mask(cfg.num_codes, cfg.mask_prob, cfg.num_masks, generator,
+                                            rescale=cfg.mask_rescale)
 
 
 def _prepare(batch: TensorDictBase, method: str) -> TensorDictBase:
@@ -125,7 +140,8 @@ def _encode(batch: TensorDictBase, encoder: VQVAE | None) -> TensorDictBase:
 
 
 def _trainable_encoder(m: Method, vqvae: VQVAE | None) -> VQVAE | None:
-    """A CPU copy of the pretrained VQ-VAE for a fine-tuning method (the caller's is untouched)."""
+    """A CPU copy of the pretrained VQ-VAE for a fine-tuning method (the caller's is untouched;
+    the loop moves the copy to its device)."""
     if not m.finetune_encoder:
         return None
     if not isinstance(vqvae, VQVAE):
@@ -147,9 +163,13 @@ def _optimizer(params: list[torch.nn.Parameter], cfg: PolicyTrainConfig) -> torc
 def _snapshot(step: int, val_loss: float | None, policy: torch.nn.Module,
               encoder: VQVAE | None, *, copy: bool = True) -> dict:
     """A ``{"step", "val_loss", "model", ("vqvae")}`` weight record (the checkpoint's best or
-    last); ``copy=False`` shares the live tensors (a tensor saved twice is stored once)."""
+    last) with CPU tensors; ``copy=False`` shares the live tensors when they are on the CPU
+    (a tensor saved twice is stored once)."""
     def sd(m: torch.nn.Module) -> dict:
-        return {k: v.detach().clone() for k, v in m.state_dict().items()} if copy else m.state_dict()
+        state = m.state_dict()
+        if copy:  # a CPU copy: a best snapshot never holds accelerator memory
+            return {k: v.detach().to("cpu", copy=True) for k, v in state.items()}
+        return cpu_state(state, next(m.parameters()).device)
 
     out = {"step": step, "val_loss": val_loss, "model": sd(policy)}
     if encoder is not None:
@@ -173,17 +193,20 @@ def _with_defaults(stored: dict) -> dict:
 
 @torch.no_grad()
 def _policy_val(loss_mod: SEMIBCLoss, policy, val_source: ValSource, end_idx: torch.Tensor,
-                method: str, chunk: int = 256, encoder: VQVAE | None = None) -> dict[str, float]:
+                method: str, chunk: int = 256, encoder: VQVAE | None = None,
+                device: torch.device = CPU) -> dict[str, float]:
     """Eq. 2 on held-out sequences, *unmasked* (what the policy sees when it drives).
 
     Masked methods read `masked_latent`; here it is the plain latent, as at evaluation.
-    A fine-tuning method's latent comes from its current fine-tuned ``encoder``.
+    A fine-tuning method's latent comes from its current fine-tuned ``encoder``. Batches are
+    gathered on the CPU and scored on ``device``.
     """
     was = loss_mod.training
     loss_mod.eval()
     sums: dict[str, float] = defaultdict(float)
     for start in range(0, end_idx.numel(), chunk):
-        batch = _encode(_prepare(val_source.gather(end_idx[start : start + chunk]), method), encoder)
+        batch = _prepare(val_source.gather(end_idx[start : start + chunk]), method)
+        batch = _encode(to_device(batch, device), encoder)
         if policy.obs_key not in batch.keys() and "latent" in batch.keys():
             batch.set(policy.obs_key, batch.get("latent"))
         out = loss_mod(batch)
@@ -217,17 +240,23 @@ def train_policy(
     episodes) adds `val_loss`, `val_loss_<head>` to the history every `val_every` steps
     and picks the checkpoint's ``"best"`` weights. `vqvae`: the pretrained VQ-VAE, required
     by a fine-tuning method (a copy of it is trained; ignored otherwise). `logger`: "csv",
-    "tensorboard", "none"/None or a TorchRL `Logger`. Returns the *last* policy and the
-    history; the fine-tuned VQ-VAE is `load_policy_vqvae(checkpoint, which="last")`.
+    "tensorboard", "none"/None or a TorchRL `Logger`. Returns the *last* policy (on the CPU,
+    as `load_policy` gives it, whatever `cfg.device` trained it) and the history; the
+    fine-tuned VQ-VAE is `load_policy_vqvae(checkpoint, which="last")`.
     """
     cfg = as_config(PolicyTrainConfig, cfg)
     _check_every(cfg)
+    device = check_device(cfg.device)
     encoder = _trainable_encoder(get_method(cfg.method), vqvae)
+    if encoder is not None:
+        encoder.to(device)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = out_dir / f"policy_{cfg.method}.pt"
     torch.manual_seed(cfg.seed)
-    policy = make_policy(cfg.method, **cfg.policy)
+    # Built on the CPU (the same initial weights on every device), moved before the loss
+    # wraps its parameters, so the optimiser and the returned policy share them.
+    policy = make_policy(cfg.method, **cfg.policy).to(device)
     loss_mod = SEMIBCLoss(policy)
     params = [*loss_mod.parameters(), *(encoder.encoder.parameters() if encoder is not None else ())]
     opt = _optimizer(params, cfg)
@@ -252,6 +281,7 @@ def train_policy(
         mask_gen.set_state(ck["rng"]["mask"])
         sample_gen.set_state(ck["rng"]["sample"])
         torch.set_rng_state(ck["rng"]["torch"])
+        set_device_rng_state(ck["rng"], device)
         step, history = ck["step"], ck["history"]
         if (ck.get("best") or {}).get("val_loss") is not None:
             best = ck["best"]
@@ -259,10 +289,10 @@ def train_policy(
     def save() -> None:
         last = _snapshot(step, None, policy, encoder, copy=False)
         ck = {"kind": "policy", "config": stored_cfg, "step": step, "model": last["model"],
-              "optim": opt.state_dict(), "history": history, "val": val_summary(history),
-              "best": best if best is not None else last,
+              "optim": cpu_state(opt.state_dict(), device), "history": history,
+              "val": val_summary(history), "best": best if best is not None else last,
               "rng": {"mask": mask_gen.get_state(), "sample": sample_gen.get_state(),
-                      "torch": torch.get_rng_state()}}
+                      "torch": torch.get_rng_state(), **device_rng_state(device)}}
         if encoder is not None:
             ck["vqvae"] = {"model_cfg": asdict(encoder.cfg), "model": last["vqvae"]}
         atomic_save(ck, ckpt_path)
@@ -271,8 +301,9 @@ def train_policy(
     with TrainMonitor(f"policy {cfg.method}", cfg.steps, step, progress=progress, logger=log,
                       log_every=cfg.log_every) as mon:
         while step < cfg.steps:
-            batch = _encode(_prepare(seq_source.sample(cfg.batch_size), cfg.method), encoder)
-            if mask is not None:
+            batch = _prepare(seq_source.sample(cfg.batch_size), cfg.method)
+            batch = _encode(to_device(batch, device), encoder)
+            if mask is not None:  # its generator stays on the CPU: the same masks on every device
                 batch = mask(batch)
             out = loss_mod(batch)
             check_finite(out["loss"], step, ckpt_path)
@@ -283,14 +314,15 @@ def train_policy(
             history.append({"step": step, **_record(out, _POLICY_KEYS)})
             mon.step(step, history[-1])
             if val_idx is not None and _due(step, cfg.val_every, cfg.steps):
-                rec = _policy_val(loss_mod, policy, val_source, val_idx, cfg.method, encoder=encoder)
+                rec = _policy_val(loss_mod, policy, val_source, val_idx, cfg.method,
+                                  encoder=encoder, device=device)
                 history[-1].update(rec)
                 mon.validation(step, rec)
                 if _better(rec["val_loss"], best):
                     best = _snapshot(step, rec["val_loss"], policy, encoder)
             if _due(step, cfg.ckpt_every, cfg.steps):
                 save()
-    return policy, history
+    return policy.cpu(), history
 
 
 def _resume_encoder(encoder: VQVAE, ck: dict, path: Path) -> None:

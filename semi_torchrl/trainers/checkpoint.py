@@ -21,8 +21,9 @@ import torch
 from semi_torchrl._utils.config import config_diff
 from semi_torchrl._utils.io import atomic_write_with
 
-# Keys that may change between a run and its resumption (they do not change the weights).
-RESUMABLE = {"steps", "ckpt_every", "resume", "log_every", "val_every", "val_size"}
+# Keys that may change between a run and its resumption: they do not change the weights
+# (``device`` only within floating-point rounding: a run may go on on another device).
+RESUMABLE = {"steps", "ckpt_every", "resume", "log_every", "val_every", "val_size", "device"}
 
 
 def as_config(cls, cfg):

@@ -12,6 +12,7 @@ never half-reused.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import os
@@ -28,6 +29,7 @@ from semi_torchrl.data.sequences import FrameSource, _select, frames_view
 from semi_torchrl.data.storage import load_dataset
 from semi_torchrl.modules.transforms import VQEncode
 from semi_torchrl.modules.vqvae import VQVAE
+from semi_torchrl.trainers._device import check_device, to_device
 from semi_torchrl.trainers.vqvae import load_vqvae
 
 __all__ = ["encode_frames_once", "encode_cached"]
@@ -48,7 +50,9 @@ def encode_frames_once(
     The new buffer holds `latent` float32 `[D, h, w]`, `codes` int64 `[h, w]` and `keys`,
     row for row in the same order (so `SequenceSampler` works on it unchanged). With
     `path` it is a `LazyMemmapStorage` there (latents of 100k frames are ~1.6 GB at
-    D=16, 16×16), otherwise an in-memory `LazyTensorStorage`.
+    D=16, 16×16), otherwise an in-memory `LazyTensorStorage`. `device` (default: the
+    VQ-VAE's) is where the encoder runs; a VQ-VAE elsewhere is copied there (the caller's
+    model is not moved), and the rows come back to the CPU storage.
     """
     frames = frames_view(source)
     n = frames.shape[0]
@@ -59,11 +63,12 @@ def encode_frames_once(
         LazyMemmapStorage(n, scratch_dir=path, existsok=True) if path else LazyTensorStorage(n)
     )
     out = TensorDictReplayBuffer(storage=storage)
-    device = torch.device(device) if device is not None else next(vqvae.parameters()).device
-    enc = VQEncode(vqvae)
+    here = next(vqvae.parameters()).device
+    device = torch.device(device) if device is not None else here
+    enc = VQEncode(vqvae if device == here else copy.deepcopy(vqvae).to(device))
     for start in range(0, n, batch_size):
         # to_tensordict(): a plain in-memory copy, never writing into the source storage.
-        chunk = cols[start : start + batch_size].to_tensordict().to(device)
+        chunk = to_device(cols[start : start + batch_size].to_tensordict(), device)
         chunk = enc(chunk).exclude("pixels")
         out.extend(chunk.cpu())
     return out
@@ -77,8 +82,13 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def encode_cached(dataset_dir: str | Path, vqvae_path: str | Path, cache_dir: str | Path) -> TensorDictBase:
-    """Latents of every dataset frame (memmap), encoded once per (dataset, VQ-VAE)."""
+def encode_cached(dataset_dir: str | Path, vqvae_path: str | Path, cache_dir: str | Path,
+                  *, device: str = "cpu") -> TensorDictBase:
+    """Latents of every dataset frame (memmap), encoded once per (dataset, VQ-VAE).
+
+    ``device`` (``cpu``, ``cuda``, ``cuda:N``) runs the encoder; it is not part of the cache
+    key: latents encoded on either device are the same VQ-VAE's (equal within rounding)."""
+    dev = check_device(device)
     cache_dir = Path(cache_dir)
     rb, info = load_dataset(dataset_dir)
     frames = frames_view(rb)
@@ -90,7 +100,7 @@ def encode_cached(dataset_dir: str | Path, vqvae_path: str | Path, cache_dir: st
     tmp = cache_dir.with_name(cache_dir.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     vqvae = load_vqvae(vqvae_path)
-    encode_frames_once(frames, vqvae, path=str(tmp / "storage"))
+    encode_frames_once(frames, vqvae, path=str(tmp / "storage"), device=dev)
     # Latents on disk before the key that declares them valid; then swap the whole folder
     # (a directory rename: the one atomic step that replaces storage and key together).
     fsync_tree(tmp / "storage")

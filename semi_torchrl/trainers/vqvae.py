@@ -17,6 +17,13 @@ from semi_torchrl.data.sequences import FrameSource, frames_view
 from semi_torchrl.envs.bev import CLASS_NAMES
 from semi_torchrl.modules.semantics import code_semantics, palette_classes
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
+from semi_torchrl.trainers._device import (
+    check_device,
+    cpu_state,
+    device_rng_state,
+    set_device_rng_state,
+    to_device,
+)
 from semi_torchrl.trainers._loop import _check_every, _due, _record
 from semi_torchrl.trainers.checkpoint import (
     as_config,
@@ -48,9 +55,11 @@ class VQTrainConfig:
     # frames drawn with weight 1 + oversample * (their vehicle/brake-light pixel share / the mean)
     oversample: float = 1.0
     probe_mask_prob: float = 0.6  # mask rate of the removal measurement (the policy's, Table 1)
+    device: str = "cpu"  # cpu, cuda or cuda:N: where the model, batches and validation run
     vqvae: dict = field(default_factory=dict)  # VQVAEConfig overrides
 
     def __post_init__(self) -> None:
+        check_device(self.device)
         if self.oversample < 0:
             raise ValueError(f"oversample must be >= 0, got {self.oversample}")
         if not 0.0 <= self.probe_mask_prob <= 1.0:
@@ -66,7 +75,7 @@ def _vqvae_val(model: VQVAE, pixels: torch.Tensor, chunk: int = 256) -> dict[str
     was = model.training
     model.eval()
     sums: dict[str, float] = {"loss": 0.0, "recon_loss": 0.0}
-    counts = torch.zeros(model.cfg.num_codes)
+    counts = torch.zeros(model.cfg.num_codes, device=pixels.device)
     hits: dict[str, list[float]] = {}
     with torch.no_grad():
         for start in range(0, pixels.shape[0], chunk):
@@ -144,9 +153,11 @@ def train_vqvae(
 
     `val_buffer` (held-out frames) adds `val_recon_loss`, `val_perplexity`, ... to the
     history every `val_every` steps. `logger`: "csv", "tensorboard", "none"/None or a
-    TorchRL `Logger`.
+    TorchRL `Logger`. Steps and validation run on `cfg.device`; the frames stay where they
+    are (batches are moved), and the returned model is on the CPU, as `load_vqvae` gives it.
     """
     cfg = as_config(VQTrainConfig, cfg)
+    device = check_device(cfg.device)
     _check_every(cfg)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -160,6 +171,7 @@ def train_vqvae(
         if vp is None or vp.shape[0] == 0:
             raise ValueError("val_buffer must hold at least one frame with a 'pixels' entry")
         val_pixels = vp[val_subset(vp.shape[0], cfg.val_size, cfg.seed + 3)].clone()
+    val_on_device = to_device(val_pixels, device) if val_pixels is not None else None
     torch.manual_seed(cfg.seed)
     model = VQVAE(VQVAEConfig(**cfg.vqvae)).train()
     frame_w = None
@@ -169,6 +181,7 @@ def train_vqvae(
             model.set_class_weights(share)  # (a resumed run loads the same from its state)
         if cfg.oversample > 0 and obj.sum() > 0:
             frame_w = 1.0 + cfg.oversample * obj / obj.mean()
+    model.to(device)  # initialised on the CPU: the same initial weights on every device
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     step, history = 0, []
@@ -180,14 +193,17 @@ def train_vqvae(
         opt.load_state_dict(ck["optim"])
         gen.set_state(ck["rng"]["sample"])
         torch.set_rng_state(ck["rng"]["torch"])
+        set_device_rng_state(ck["rng"], device)
         step, history = ck["step"], ck["history"]
 
     def save() -> None:
         atomic_save(
             {"kind": "vqvae", "config": stored_cfg, "model_cfg": asdict(model.cfg), "step": step,
-             "model": model.state_dict(), "optim": opt.state_dict(), "history": history,
+             "model": cpu_state(model.state_dict(), device),
+             "optim": cpu_state(opt.state_dict(), device), "history": history,
              "val": val_summary(history),
-             "rng": {"sample": gen.get_state(), "torch": torch.get_rng_state()}},
+             "rng": {"sample": gen.get_state(), "torch": torch.get_rng_state(),
+                     **device_rng_state(device)}},
             ckpt_path,
         )
 
@@ -197,7 +213,7 @@ def train_vqvae(
         while step < cfg.steps:
             idx = (torch.randint(0, pixels.shape[0], (cfg.batch_size,), generator=gen) if frame_w is None
                    else torch.multinomial(frame_w, cfg.batch_size, replacement=True, generator=gen))
-            out = model(pixels[idx])
+            out = model(to_device(pixels[idx], device))
             check_finite(out["loss"], step, ckpt_path)
             opt.zero_grad()
             out["loss"].backward()
@@ -206,10 +222,11 @@ def train_vqvae(
             history.append({"step": step, **_record(out, _VQ_KEYS)})
             mon.step(step, history[-1])
             if val_pixels is not None and _due(step, cfg.val_every, cfg.steps):
-                history[-1].update(_vqvae_val(model, val_pixels))
+                history[-1].update(_vqvae_val(model, val_on_device))
                 mon.validation(step, {k: v for k, v in history[-1].items() if k.startswith("val_")})
             if _due(step, cfg.ckpt_every, cfg.steps):
                 save()
+    model.cpu()  # the code-semantics probe below and every caller work on the CPU
     extra = {}
     if val_pixels is not None and val_pixels.dtype == torch.uint8:
         model.eval()

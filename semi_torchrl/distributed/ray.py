@@ -1,0 +1,382 @@
+"""The Ray backend: collection actors and evaluation tasks whose rollouts stay TorchRL's.
+
+Why Ray actors and tasks of our own rather than ``torchrl.collectors.distributed.RayCollector``
+(torchrl 0.14): its iterator stops at once with ``total_frames=-1`` (our collections are
+endless until the dataset is full), its start-up waits on an untimed ``ray.get`` (a worker
+that cannot be scheduled hangs the run), and a batch or a failure does not say which
+collector it came from. Each actor here runs the local backend's own TorchRL ``Collector``
+over its own episode stripe instead, so TorchRL still does every rollout.
+
+Determinism, the same way as the local backend:
+
+* **Collection.** Actor ``w`` of ``W`` drives episodes ``g ≡ w (mod W)`` through
+  ``make_collect_env`` and ``make_collect_policy`` (the same env, policy and collector
+  settings as ``semi_torchrl.data.collect``) and returns each *complete* episode already as
+  dataset rows; the driver commits them in episode order with the local backend's own loop
+  (``collection._commit_in_order``). So the dataset is the local one, bit for bit, whatever
+  ``W``. An actor is asked for at most two episodes at a time and never for one more than
+  two rounds (``2 W`` episodes) ahead of the last committed episode, so a fast worker cannot
+  fill the driver's memory.
+* **Evaluation.** One Ray task per (row, town, training seed, batch of routes) calls
+  ``evaluate_policy`` itself (policy and VQ-VAE shipped once per row through the object
+  store); the driver appends the returned ``RouteResult`` s to ``routes.jsonl`` in the order
+  a local run writes them and skips routes already there (resume), so the file equals the
+  local one.
+
+Failures: a worker that dies (process killed, node lost, out of memory) is a
+:class:`RayWorkerError` naming the worker or task; an exception raised *inside* a worker is
+re-raised as itself (Ray's ``RayTaskError`` also is an instance of the original type), with a
+note naming where it ran. A collection worker that has not started within
+``start_timeout_s`` (no free CPU, a failing env) is an error too, never a hang.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import tempfile
+import uuid
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+
+from semi_torchrl._utils.io import repair_jsonl
+from semi_torchrl.data.collection import (
+    EPISODE_LEN,
+    _collector_kwargs,
+    _commit_in_order,
+    _episode_frames,
+    _open_writer,
+    _worker_starts,
+    make_collect_env,
+    make_collect_policy,
+)
+from semi_torchrl.data.storage import DatasetInfo
+from semi_torchrl.envs.towns import eval_route_seeds
+from semi_torchrl.evaluation.metrics import RouteResult
+from semi_torchrl.evaluation.report import append_route_result, load_results
+from semi_torchrl.evaluation.rollout import BASELINES, evaluate_policy
+
+__all__ = ["INSTALL_HINT", "RayOptions", "RayWorkerError", "collect_ray", "evaluate_ray", "init_ray",
+           "require_ray"]
+
+INSTALL_HINT = "backend=ray needs `pip install -e .[ray]` (Ray is not installed in this environment)"
+_AHEAD = 2  # rounds of W episodes a collection worker may run ahead of the last commit
+_IN_FLIGHT = 2  # episodes asked of one collection worker at a time (it never idles between calls)
+_LOCAL_ONLY = ("parallel", "num_workers")  # evaluate_policy keys of the local backend's own workers
+
+
+class RayWorkerError(RuntimeError):
+    """A Ray worker died or never started; the message names it."""
+
+
+@dataclass(frozen=True)
+class RayOptions:
+    """Where the Ray backend runs and how wide (the main job's ``ray:`` section)."""
+
+    address: str | None = None  # null: $RAY_ADDRESS (ray job submit), else a `ray start` instance here, else a new one
+    num_workers: int = 2  # collection actors; evaluation tasks in flight
+    num_cpus_per_worker: float = 1.0  # CPUs Ray reserves per worker (1: one env per core)
+    route_batch: int | None = None  # routes per evaluation task (null: a town's routes; 1: most parallel)
+    max_retries: int = 1  # an evaluation task whose worker died is re-run this often, then reported
+    start_timeout_s: float = 300.0  # a collection worker not started by then is an error, not a hang
+
+    def __post_init__(self) -> None:
+        for name in ("num_workers", "max_retries"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < (1 if name == "num_workers" else 0):
+                raise ValueError(f"ray.{name} must be an int ≥ {1 if name == 'num_workers' else 0}, got {v!r}")
+        if self.route_batch is not None and (isinstance(self.route_batch, bool) or
+                                             not isinstance(self.route_batch, int) or self.route_batch < 1):
+            raise ValueError(f"ray.route_batch must be a positive int or null, got {self.route_batch!r}")
+        if not self.num_cpus_per_worker > 0 or not self.start_timeout_s > 0:
+            raise ValueError("ray.num_cpus_per_worker and ray.start_timeout_s must be > 0")
+
+    @classmethod
+    def of(cls, x: RayOptions | Mapping[str, Any] | None) -> RayOptions:
+        """From a config section (a DictConfig or a dict), or the defaults for None."""
+        if x is None or isinstance(x, cls):
+            return x or cls()
+        from semi_torchrl._utils.config import to_plain
+
+        return cls(**dict(to_plain(x)))
+
+
+def require_ray() -> Any:
+    """The ``ray`` module, or an ImportError that says how to install it."""
+    try:
+        import ray
+    except ImportError as err:
+        raise ImportError(INSTALL_HINT) from err
+    return ray
+
+
+def init_ray(address: str | None = None) -> Any:
+    """Attach to (or start) the Ray instance once per process; an existing one is reused as is
+    (a test's ``ray.init(num_cpus=2)``, or the job's own under ``ray job submit``)."""
+    ray = require_ray()
+    if not ray.is_initialized():  # a new local instance needs no dashboard; a cluster keeps its own
+        ray.init(address=address, include_dashboard=False)
+    return ray
+
+
+def _check_cpus(ray: Any, opts: RayOptions) -> None:
+    cpus = float(ray.cluster_resources().get("CPU", 0))
+    if cpus < opts.num_cpus_per_worker:
+        raise RayWorkerError(f"the Ray cluster has {cpus:g} CPU(s); a worker needs "
+                             f"ray.num_cpus_per_worker={opts.num_cpus_per_worker:g}: no worker could start")
+
+
+def _get(ray: Any, ref: Any, what: str) -> Any:
+    """``ray.get`` with the worker named: its own exception re-raised, its death a RayWorkerError."""
+    try:
+        return ray.get(ref)
+    except ray.exceptions.RayTaskError as err:  # raised inside the worker: keep its type
+        if hasattr(err, "add_note"):
+            err.add_note(f"(raised in Ray {what})")
+        raise
+    except ray.exceptions.RayError as err:  # the worker process or its node is gone
+        raise RayWorkerError(f"Ray {what} died: {type(err).__name__}: {err}") from err
+
+
+# ------------------------------------------------------------------------------ collection
+class _CollectWorker:
+    """One Ray actor: the local backend's TorchRL ``Collector`` over one episode stripe."""
+
+    def __init__(self, towns: Sequence[str], *, seed: int, start: int, stride: int, noise: float,
+                 options: dict[str, Any], frames_per_batch: int, threads: int) -> None:
+        from torchrl.collectors import Collector
+
+        torch.set_num_threads(threads)
+        env_fn = partial(make_collect_env, tuple(towns), seed=seed, start=start, stride=stride, **options)
+        self._collector = Collector(env_fn, make_collect_policy(noise, seed), **_collector_kwargs(frames_per_batch))
+        self._episodes = iter(self._collector)
+
+    def ready(self) -> int:
+        return os.getpid()
+
+    def next_episode(self) -> TensorDict:
+        """The next complete episode of this stripe, as dataset rows."""
+        return _episode_frames(next(self._episodes))
+
+
+@functools.cache
+def _remote_worker(ray: Any) -> Any:
+    return ray.remote(_CollectWorker)
+
+
+def _worker_name(w: int, start: int, stride: int) -> str:
+    return f"collection worker {w} of {stride} (episodes {start}, {start + stride}, ...)"
+
+
+def _wait_started(ray: Any, actors: Sequence[Any], names: Sequence[str], timeout: float) -> None:
+    refs = {a.ready.remote(): w for w, a in enumerate(actors)}
+    ready, pending = ray.wait(list(refs), num_returns=len(refs), timeout=timeout)
+    for ref in ready:
+        _get(ray, ref, names[refs[ref]])
+    if pending:
+        late = ", ".join(names[refs[r]] for r in pending)
+        raise RayWorkerError(f"Ray {late} did not start within {timeout:g} s (ray.start_timeout_s); "
+                             f"free resources: {ray.available_resources()}")
+
+
+def _episodes(ray: Any, actors: Sequence[Any], starts: Sequence[int], names: Sequence[str],
+              committed: Callable[[], int]) -> Iterator[TensorDict]:
+    """Complete episodes from the actors as they finish (any order; the caller orders them)."""
+    stride = len(actors)
+    asked = list(starts)  # the next episode each actor will be asked for
+    inflight: dict[Any, tuple[int, int]] = {}  # ref -> (worker, episode)
+    busy = [0] * stride
+
+    def ask() -> None:
+        limit = committed() + _AHEAD * stride
+        for w, actor in enumerate(actors):
+            while busy[w] < _IN_FLIGHT and asked[w] < limit:
+                inflight[actor.next_episode.remote()] = (w, asked[w])
+                asked[w] += stride
+                busy[w] += 1
+
+    ask()
+    while inflight:  # never empty: the next episode to commit is always asked for
+        (ref,), _ = ray.wait(list(inflight), num_returns=1)
+        w, ep = inflight.pop(ref)
+        busy[w] -= 1
+        yield _get(ray, ref, f"{names[w]} on episode {ep}")
+        ask()
+
+
+def collect_ray(
+    out_dir: str | os.PathLike,
+    *,
+    towns: Sequence[str] = ("central",),
+    frames: int,
+    seed: int,
+    num_workers: int | None = None,
+    episode_len: int | None = EPISODE_LEN,
+    env_options: dict[str, Any] | None = None,
+    noise: float = 0.0,
+    progress: bool = True,
+    on_episode: Callable[[DatasetInfo], None] | None = None,
+    frames_per_batch: int = 128,
+    options: RayOptions | Mapping[str, Any] | None = None,
+) -> DatasetInfo:
+    """``semi_torchrl.data.collect`` on Ray: the same arguments, the same dataset, bit for bit.
+
+    ``num_workers`` Ray actors (default ``options.num_workers``) each run a TorchRL collector;
+    the driver (this process) writes the dataset, so ``out_dir`` is on the driver's disk and
+    resuming works as locally. Raises :class:`RayWorkerError` when a worker dies or does not
+    start in time.
+    """
+    opts = RayOptions.of(options)
+    workers = opts.num_workers if num_workers is None else num_workers
+    towns = tuple(towns)
+    writer, env_opts = _open_writer(out_dir, towns, frames, seed, workers, episode_len,
+                                    dict(env_options or {}), noise)
+    if writer.frames >= frames:
+        return writer.info
+    ray = init_ray(opts.address)
+    _check_cpus(ray, opts)
+    env_opts["single_thread"] = True  # one env per reserved CPU
+    threads = max(1, int(opts.num_cpus_per_worker))
+    tag = uuid.uuid4().hex[:8]
+    starts = _worker_starts(writer.episodes, workers)
+    names = [_worker_name(w, s, workers) for w, s in enumerate(starts)]
+    worker_cls = _remote_worker(ray)
+    actors = [
+        worker_cls.options(name=f"semi-collect-{tag}-w{w}", num_cpus=opts.num_cpus_per_worker,
+                           max_restarts=0, max_task_retries=0).remote(
+            towns, seed=seed, start=s, stride=workers, noise=noise, options=env_opts,
+            frames_per_batch=frames_per_batch, threads=threads)
+        for w, s in enumerate(starts)
+    ]  # fmt: skip
+    try:
+        _wait_started(ray, actors, names, opts.start_timeout_s)
+        episodes = _episodes(ray, actors, starts, names, lambda: writer.episodes)
+        try:
+            _commit_in_order(writer, episodes, frames=frames, seed=seed, num_workers=workers,
+                             progress=progress, on_episode=on_episode)
+        finally:
+            episodes.close()
+    finally:
+        for a in actors:
+            ray.kill(a)
+    return writer.info
+
+
+# ------------------------------------------------------------------------------ evaluation
+def _eval_task(kwargs: dict[str, Any], policy: Any, vqvae: Any, routes: list[int], threads: int) -> list[RouteResult]:
+    """``evaluate_policy`` on some routes of one (row, town, seed), inside a Ray worker.
+
+    Runs exactly ``routes`` (``evaluate_policy(routes=...)``: its batching, its rollouts, its
+    metrics) and returns them in the order it appended them to a private JSONL, which is the
+    order a local run writes (a batch streams routes as they finish)."""
+    torch.set_num_threads(threads)
+    with tempfile.TemporaryDirectory(prefix="semi-eval-") as tmp:
+        jsonl = Path(tmp) / "routes.jsonl"
+        out = {r.route: r for r in evaluate_policy(policy, vqvae=vqvae, jsonl_path=jsonl,
+                                                   routes=routes, **kwargs)}
+        appended = [r.route for r in load_results(jsonl)]
+    return [out[i] for i in appended]
+
+
+def evaluate_ray(
+    rows: Sequence[Mapping[str, Any]],
+    *,
+    jsonl_path: str | os.PathLike | None = None,
+    retry_failed: bool = False,
+    options: RayOptions | Mapping[str, Any] | None = None,
+) -> list[RouteResult]:
+    """``evaluate_policy(**row, jsonl_path=..., retry_failed=...)`` for each row in turn, on Ray.
+
+    Each row holds ``evaluate_policy``'s keyword arguments (``policy``, ``method``, ``towns``,
+    ``num_routes``, ``max_steps``, ``vqvae``, ``n_s``, ``seeds``, ``env_options``, ``label``;
+    its local-worker keys ``parallel``/``num_workers`` are dropped: a task is one worker).
+    Returns what the local calls return, in their order, and appends the same lines to
+    ``jsonl_path``; with ``options.route_batch`` null (a task per town and seed, batched as
+    locally) also in the same order, so the file is the local one byte for byte. A worker that
+    dies after ``options.max_retries`` re-runs is a RayWorkerError.
+    """
+    opts = RayOptions.of(options)
+    path = Path(jsonl_path) if jsonl_path is not None else None
+    done: dict[tuple, RouteResult] = {}
+    if path is not None and path.exists():
+        repair_jsonl(path)
+        done = {r.key: r for r in load_results(path) if not (retry_failed and r.failed)}
+
+    order: list[tuple] = []  # every (town, route, seed, label) key, in evaluate_policy's order
+    new: dict[tuple, RouteResult] = {}
+    tasks: list[tuple[str, dict[str, Any], Any, Any, list[int]]] = []  # (name, kwargs, policy, vqvae, routes)
+    for row in rows:
+        kw = {k: v for k, v in dict(row).items() if k not in _LOCAL_ONLY}
+        policy, vqvae = kw.pop("policy", None), kw.pop("vqvae", None)
+        kw["label"] = kw.get("label") or kw["method"]
+        seeds = [int(s) for s in kw.pop("seeds", (0,))]
+        if kw["method"] in BASELINES:  # evaluate_policy's rule: one policy per training seed
+            policies: list[Any] = [None] * len(seeds)
+        else:
+            policies = list(policy) if isinstance(policy, (list, tuple)) else [policy]
+        if len(policies) != len(seeds):
+            raise ValueError(f"got {len(policies)} policies for {len(seeds)} seeds; give one per seed")
+        num_routes = int(kw.setdefault("num_routes", 10))
+        for town in kw.pop("towns"):
+            eval_route_seeds(town, num_routes)  # an unknown town or route count fails here, at once
+            for seed, pol in zip(seeds, policies, strict=True):
+                keys = [(town, i, seed, kw["label"]) for i in range(num_routes)]
+                if set(keys) & set(order):
+                    raise ValueError(f"two rows evaluate {kw['label']!r} in {town} with seed {seed}: "
+                                     "give them different labels")
+                todo = [i for i, k in enumerate(keys) if k not in done]
+                order += keys
+                step = opts.route_batch or max(1, len(todo))
+                unit = {**kw, "towns": [town], "seeds": (seed,)}
+                what = f"evaluation task {kw['label']!r} {town} seed {seed}"
+                for b in range(0, len(todo), step):
+                    batch = todo[b : b + step]
+                    tasks.append((f"{what} routes {batch}", unit, pol, vqvae, batch))
+    if tasks:
+        _run_eval_tasks(tasks, new, path, opts)
+    return [new[k] if k in new else done[k] for k in order]  # (row, town, seed, route) order
+
+
+def _run_eval_tasks(tasks: list, new: dict[tuple, RouteResult], path: Path | None, opts: RayOptions) -> None:
+    """Run the tasks, ``num_workers`` at a time; commit their results in task order."""
+    ray = init_ray(opts.address)
+    _check_cpus(ray, opts)
+    remote = ray.remote(_eval_task).options(num_cpus=opts.num_cpus_per_worker, max_retries=opts.max_retries)
+    threads = max(1, int(opts.num_cpus_per_worker))
+    shipped: dict[int, Any] = {}  # id(object) -> its ObjectRef: each policy / VQ-VAE sent once
+
+    def ship(obj: Any) -> Any:
+        if obj is None:
+            return None
+        if id(obj) not in shipped:
+            shipped[id(obj)] = ray.put(obj)
+        return shipped[id(obj)]
+
+    inflight: dict[Any, int] = {}
+    finished: dict[int, list[RouteResult]] = {}
+    submitted = committed = 0
+    try:
+        while committed < len(tasks):
+            while len(inflight) < opts.num_workers and submitted < len(tasks):
+                _, unit, pol, vq, batch = tasks[submitted]
+                inflight[remote.remote(unit, ship(pol), ship(vq), batch, threads)] = submitted
+                submitted += 1
+            (ref,), _ = ray.wait(list(inflight), num_returns=1)
+            t = inflight.pop(ref)
+            finished[t] = _get(ray, ref, tasks[t][0])
+            while committed in finished:  # the local order: row, town, seed, then the task's own
+                for r in finished.pop(committed):
+                    if path is not None:
+                        append_route_result(path, r)
+                    new[r.key] = r
+                committed += 1
+    finally:
+        for ref in inflight:
+            ray.cancel(ref, force=True)
+
