@@ -42,14 +42,16 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import torch  # noqa: E402
 import torchrl  # noqa: E402
 from omegaconf import DictConfig, OmegaConf, open_dict  # noqa: E402
+from table2_stats import write_stats  # noqa: E402  (sibling script: paired statistics, issue #12)
 
 from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
 from semi_torchrl._utils.io import atomic_write, write_json_atomic  # noqa: E402
 from semi_torchrl._utils.stages import Stages  # noqa: E402
+from semi_torchrl.distributed import RayOptions, evaluate_rows  # noqa: E402
 from semi_torchrl.envs.towns import eval_towns  # noqa: E402
 from semi_torchrl.evaluation.metrics import aggregate_all  # noqa: E402
 from semi_torchrl.evaluation.report import load_results, report_markdown, write_report  # noqa: E402
-from semi_torchrl.evaluation.rollout import BASELINES, evaluate_policy, reference_results  # noqa: E402
+from semi_torchrl.evaluation.rollout import BASELINES, reference_results  # noqa: E402
 from semi_torchrl.methods import METHODS, get_method  # noqa: E402
 from semi_torchrl.pipeline import stages as st  # noqa: E402
 from semi_torchrl.pipeline.config import Table2Config  # noqa: E402
@@ -115,9 +117,11 @@ def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]
     for name in BASELINES:
         conf = {"towns": towns, "num_routes": int(job.eval.num_routes), "max_steps": job.eval.max_steps,
                 "env_options": env_options}
-        stages.run(f"baseline_{name}", lambda n=name: len(evaluate_policy(
-            None, method=n, towns=towns, num_routes=int(job.eval.num_routes),
-            max_steps=job.eval.max_steps, seeds=(0,), env_options=env_options, jsonl_path=jsonl)),
+        row = dict(policy=None, method=name, towns=towns, num_routes=int(job.eval.num_routes),
+                   max_steps=job.eval.max_steps, seeds=(0,), env_options=env_options,
+                   batch=int(job.eval.batch))
+        stages.run(f"baseline_{name}", lambda r=row: len(evaluate_rows(
+            [r], backend=str(job.backend), ray=RayOptions.of(job.ray), jsonl_path=jsonl)),
             config=conf)
         timings[f"{suite}/eval/{name}"] = stages.done(f"baseline_{name}")["wall_s"]
     results += [r for r in load_results(jsonl) if r.method in BASELINES]
@@ -199,6 +203,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     md += ["## Stage wall times (s)", "", "| stage | s |", "|---|---|"]
     md += [f"| {k} | {v:.0f} |" for k, v in meta["stage_seconds"].items()]
     atomic_write(res_dir / f"{stem}.md", "\n".join(md) + "\n")
+    # paired bootstrap CIs, IQM / probability of improvement, power: table2_<preset>_stats.*
+    write_stats(reports, res_dir, f"{stem}_stats", meta={"command": meta["command"],
+                                                         "machine": meta["machine"]})
     print("\n".join(md))
     return summary
 

@@ -1,0 +1,191 @@
+"""Paired statistics of a Table 2 run (issue #12): SEMI − SW/OREO/dropout/CNN on the same tests.
+
+Reads a ``benchmarks/table2.py`` run directory (``<out_dir>/<preset>``: one folder per suite
+with ``<method>_s<seed>/eval/routes.jsonl`` and ``baselines.jsonl``) and writes
+``<results>/table2_<preset>_stats.json`` and ``.md``: per suite, the paired bootstrap
+differences, the Table 2 Totals with intervals, IQM and probability of improvement, and the
+power of the design (definitions: ``semi_torchrl.evaluation.paired``).  The JSON also
+carries every suite's per-route rows, so the statistics can be recomputed from the committed
+file alone (``root=`` that JSON).  ``table2.py`` calls ``write_stats`` after each run.
+
+    python benchmarks/table2_stats.py root=/tmp/runs/table2/reduced
+    python benchmarks/table2_stats.py root=benchmarks/results/table2_reduced_stats.json  # recompute
+    keys: root (required), results (benchmarks/results), preset (root's name, or the JSON's),
+          resamples (10000), seed (0)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from semi_torchrl._utils.io import atomic_write, write_json_atomic
+from semi_torchrl.evaluation.metrics import RouteResult
+from semi_torchrl.evaluation.paired import HEADLINE_METRICS, N_RESAMPLES, PAIRED_METRICS, summary
+from semi_torchrl.evaluation.report import FORMATS, LABELS, MISSING, load_results
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def load_run(root: str | os.PathLike) -> dict[str, list[RouteResult]]:
+    """``{suite: results}`` of a run directory (every method's routes and the baselines)."""
+    root = Path(root)
+    suites = {}
+    for d in sorted(p for p in root.iterdir() if p.is_dir()):
+        files = sorted(d.glob("*/eval/routes.jsonl")) + sorted(d.glob("baselines.jsonl"))
+        if files:
+            suites[d.name] = [r for f in files for r in load_results(f)]
+    if not suites:
+        raise ValueError(f"{root}: no suite folder with */eval/routes.jsonl or baselines.jsonl")
+    return suites
+
+
+def load_stats(path: str | os.PathLike) -> tuple[dict[str, list[RouteResult]], dict[str, Any]]:
+    """The per-route rows and the meta of a stats JSON written by ``write_stats``."""
+    data = json.loads(Path(path).read_text(encoding="utf-8"))
+    return ({s: [RouteResult.from_dict(row) for row in v["routes"]] for s, v in data["suites"].items()},
+            data.get("meta", {}))
+
+
+def _ci(metric: str, c: Mapping[str, Any] | None, fmt: str | None = None) -> str:
+    if not c or c.get("value") is None:
+        return MISSING
+    f = fmt or FORMATS[metric]
+    lo, hi = (MISSING if c.get(x) is None else f.format(c[x]) for x in ("low", "high"))
+    return f"{f.format(c['value'])} [{lo}, {hi}]"
+
+
+def _n(v: Any) -> str:
+    return "unreachable" if v is None else str(v)
+
+
+def _power_md(p: Mapping[str, Any] | None, base: str) -> list[str]:
+    c = (p or {}).get("collision_rate") or {}
+    if "components" not in c:
+        return ["### Power", "", f"Not computed: {c.get('error', 'no SW rows paired with ' + base)}.", ""]
+    vc, tot, req = c["components"], p.get("total_collision_rate", {}), c["required"]
+    md = [f"### Power ({round(100 * p['power'])} % power, two-sided α = {p['alpha']})", "",
+          f"Method: {p['test']}. Per-test paired {base} − sw collision rate: mean {vc['mean']:.3f} pp, analytic SE "
+          f"{vc['se_mean']:.3f} ({vc['n_routes']} routes × {vc['n_seeds']} seeds). Variance "
+          f"components: route {vc['route']:.3f} (df {vc['df_route']}), seed {vc['seed']:.3f} "
+          f"(df {vc['df_seed']}), residual {vc['residual']:.3f} (df {vc['df_residual']}); "
+          f"intra-seed correlation {vc['icc_seed']:.2f}, intra-route {vc['icc_route']:.2f}, "
+          f"design effect {vc['design_effect']:.2f}.", "",
+          f"- Minimum detectable effect of this run, per-test mean: **{c['mde']:.3f} pp** "
+          f"({100 * c['mde_relative']:.0f} % of sw's mean per-test collision rate, {c['reference_mean']:.3f} %)."]
+    if tot:
+        md.append(f"- Minimum detectable effect of the Total (bootstrap SE {tot['se_bootstrap']:.3f}): "
+                  f"**{tot['mde']:.3f} pp** ({100 * tot['mde_relative']:.0f} % of sw's Total, "
+                  f"{tot['reference_total']:.3f} %).")
+    if (d := p.get("driving_score") or {}).get("mde") is not None:
+        md.append(f"- Driving score: minimum detectable effect {d['mde']:.1f} points "
+                  f"({100 * d['mde_relative']:.0f} % of sw's mean {d['reference_mean']:.1f}).")
+    rows = {"per-test mean": req["per_test"], "per-test, σ_seed² = 0": req["per_test_no_seed_component"]}
+    if "total" in req:
+        rows["Total (SE scaled)"] = req["total"]
+    seeds = [x["seeds"] for x in req["per_test"]["by_seeds"]]
+    md += ["", f"Routes per town needed to detect the paper's {round(100 * p['effect_relative'])} % "
+           f"(relative to sw: {c['target']:.3f} pp per-test, {tot.get('target', math.nan):.3f} pp "
+           f"on the Total), at {vc['n_towns']} towns:", "",
+           "| Estimate | " + " | ".join(f"{s} seeds" for s in seeds)
+           + " | fewest seeds | cheapest (seeds × routes/town = tests) |",
+           "|" + "---|" * (len(seeds) + 3)]
+    for name, r in rows.items():
+        ch = r["cheapest"]
+        md.append(f"| {name} | " + " | ".join(_n(x["routes_per_town"]) for x in r["by_seeds"])
+                  + f" | {_n(r['min_seeds'])} | " + ("unreachable" if ch is None else
+                  f"{ch['seeds']} × {ch['routes_per_town']} = {ch['tests']}") + " |")
+    md += ["", f"Caveat: the seed component rests on {vc['df_seed']} df (relative SE of a variance "
+           f"≈ √(2/df) = {math.sqrt(2 / max(vc['df_seed'], 1)):.0%}) and a z-test with few seeds is "
+           "optimistic; the σ_seed² = 0 row is the other end. The components were measured on this "
+           "run's routes, frame cap and training budget; a preset that changes those changes them. "
+           "Read the sizes as orders of magnitude.", ""]
+    return md
+
+
+def summary_markdown(s: Mapping[str, Any], *, title: str) -> str:
+    """A Markdown section of ``paired.summary``'s dict: paired differences, Totals, IQM, power."""
+    st, base = s["settings"], s["settings"]["baseline"]
+    conf = round(100 * st["confidence"])
+    md = [f"## {title}", "", f"Bootstrap: {st['n_resamples']} resamples (seed {st['seed']}), "
+          f"{st['bootstrap']}; paired by (town, route, seed); {conf} % percentile intervals. "
+          f"IQM and probability of improvement: {st['aggregates']}. Definitions: "
+          f"`{s['definitions']}`.", ""]
+    if s["paired"]:
+        md += [f"### Paired differences {base} − baseline", "",
+               f"Mean paired diff: mean over tests of ({base} − baseline); Total diff: difference of "
+               f"the Table 2 Totals; P({base} better): probability of improvement (a lower collision "
+               "rate is better).", "",
+               f"| Baseline | Metric | Mean paired diff [{conf} % CI] | Total diff | "
+               f"P({base} better) | Pairs (dropped) |", "|---|---|---|---|---|---|"]
+        md += [f"| {other} | {LABELS[k]} | {_ci(k, e['mean_difference'])} | "
+               f"{_ci(k, e['total_difference'])} | {_ci(k, e['probability_of_improvement'], '{:.2f}')}"
+               f" | {e['n_pairs']} ({e['n_dropped']}) |"
+               for other, entry in s["paired"].items() for k, e in entry.items()]
+        md.append("")
+    for name, metrics, block in (("Table 2 Totals", HEADLINE_METRICS, s["headline"]),
+                                 ("IQM over tests", PAIRED_METRICS, s["iqm"])):
+        md += [f"### {name} [{conf} % bootstrap CI]", "",
+               "| Method | " + " | ".join(LABELS[k] for k in metrics) + " |",
+               "|" + "---|" * (len(metrics) + 1)]
+        md += [f"| {m} | " + " | ".join(_ci(k, v.get(k)) for k in metrics) + " |" for m, v in block.items()]
+        md.append("")
+    md += [f"Skipped: {x}" for x in s["skipped"]] + ([""] if s["skipped"] else [])
+    return "\n".join(md + _power_md(s.get("power"), base))
+
+
+def _meta() -> dict[str, str]:
+    return {"command": "python " + " ".join(sys.argv),
+            "machine": f"{platform.platform()} | {platform.machine()} | {os.cpu_count()} CPUs",
+            "python": platform.python_version(), "numpy": np.__version__}
+
+
+def write_stats(suites: Mapping[str, Sequence[RouteResult]], results_dir: str | os.PathLike,
+                stem: str, *, meta: Mapping[str, Any] | None = None,
+                n_resamples: int = N_RESAMPLES, seed: int = 0) -> dict[str, Path]:
+    """``<stem>.json`` (statistics + per-route rows per suite) and ``<stem>.md``."""
+    meta = {**_meta(), **(meta or {})}
+    stats = {s: summary(rs, n_resamples=n_resamples, seed=seed) | {"routes": [r.to_dict() for r in rs]}
+             for s, rs in suites.items()}
+    preset = stem.removeprefix("table2_").removesuffix("_stats")
+    source = meta.get("root") or meta.get("recomputed_from")
+    md = [f"# Table 2: paired statistics ({preset} preset)", "", f"Command: `{meta['command']}`  ",
+          f"Machine: {meta['machine']}" + (f"  \nPer-route results: `{source}`" if source else ""), ""]
+    md += [summary_markdown(v, title=f"{s} suite") for s, v in stats.items()]
+    res = Path(results_dir)
+    return {"json": write_json_atomic(res / f"{stem}.json", {"meta": meta, "suites": stats}),
+            "markdown": atomic_write(res / f"{stem}.md", "\n".join(md) + "\n")}
+
+
+def main(argv: Sequence[str]) -> dict[str, Path]:
+    keys = {"root": None, "results": str(RESULTS), "preset": None, "resamples": N_RESAMPLES, "seed": 0}
+    for a in argv:
+        k, sep, v = a.partition("=")
+        if not sep or k not in keys:
+            raise SystemExit(f"table2_stats: bad argument {a!r}; keys: {', '.join(keys)} (key=value)")
+        keys[k] = v
+    if not keys["root"]:
+        raise SystemExit("table2_stats: root=<table2 run directory or stats JSON> is required")
+    root = Path(keys["root"])
+    if root.suffix == ".json":
+        suites, old = load_stats(root)
+        preset = keys["preset"] or Path(root).stem.removeprefix("table2_").removesuffix("_stats")
+        meta = {"recomputed_from": str(root), "original_command": old.get("command")}
+    else:
+        suites, preset, meta = load_run(root), keys["preset"] or root.name, {"root": str(root)}
+    paths = write_stats(suites, keys["results"], f"table2_{preset}_stats", meta=meta,
+                        n_resamples=int(keys["resamples"]), seed=int(keys["seed"]))
+    print(paths["markdown"].read_text(encoding="utf-8"))
+    return paths
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
