@@ -13,7 +13,7 @@ Variants (each drives ``frames`` policy steps, 5 Hz policy / 15 Hz sim):
   termination, as in collection): the simulator + BEV + expert, no TorchRL, nothing stored.
 * ``collect xN``: ``semi_torchrl.data.collect`` with N worker processes (TorchRL collector,
   memmap storage, fsync + atomic metadata per episode). ``steady`` is the committed frames/s
-  between the first and the last committed episode; ``wall`` includes process start-up and
+  from the end of the first round (the commit of the N-th episode) to the last commit; ``wall`` includes process start-up and
   the frames collected but not committed (the episodes in flight at the end).
 
 The raw and expert variants visit different maps and states (highway-env's roundabout
@@ -98,7 +98,11 @@ def bench_collect(n: int, workers: int, bev_size: int, episode_len: int) -> dict
                           on_episode=lambda i: stamps.append((time.perf_counter(), i.frames)))  # fmt: skip
         wall = time.perf_counter() - start
         s = ds.summarize(Path(tmp) / "d")
-    (t0, f0), (t1, f1) = stamps[0], stamps[-1]
+    # Steady: from the commit that ends the first round (every worker's first episode: the
+    # start-up is behind, and no episode counted was driven before the window opened) to the
+    # last commit. Starting at the very first commit would count episodes the other workers
+    # drove during start-up (it read 2.5x on 2 cores).
+    (t0, f0), (t1, f1) = stamps[min(workers, len(stamps)) - 1], stamps[-1]
     return {"wall": info.frames / wall, "steady": (f1 - f0) / (t1 - t0) if t1 > t0 else float("nan"),
             "frames": info.frames, "episodes": info.episodes, "collision_episodes": s["collision_episodes"]}  # fmt: skip
 

@@ -2,17 +2,20 @@
 
 What is timed (the same frames everywhere, so the ratios are costs, not different drives):
 
-* ``env``: the gymnasium :class:`DrivingEnv` alone, driving every route of the measurement
-  with a constant gentle-throttle action (reset per route, stepped until its test ends). This
-  is the cost floor of closed-loop evaluation: simulation, traffic, BEV.
+* ``env``: the gymnasium :class:`DrivingEnv` alone (``expert=True``), driving every route of
+  the measurement with its own expert action (reset per route, stepped until its test ends):
+  the cost floor of closed-loop evaluation (simulation, traffic, BEV, and the expert, which
+  every row pays alike).
 * ``batch=B`` (B in ``batches``): ``evaluate_policy`` of a full-size SEMI policy (default
   ``SEMINet``, n_s = 4) on a default-size VQ-VAE (``VQEncode`` + ``CatFrames`` on the env),
-  B routes stepped together in one ``SerialEnv``. The policy's output is replaced by the same
-  constant action after the network ran (``_ConstantAfterNet``), so every route drives exactly
-  the frames of ``env``, and the ratio is what the policy, the encoder, TorchRL and the
+  B routes stepped together in one ``SerialEnv``. The policy's output is replaced by the
+  expert's action after the network ran (``_ExpertAfterNet``), so every route drives exactly
+  the frames of ``env`` (routes as long as real tests), and the ratio is what the policy, the encoder, TorchRL and the
   bookkeeping cost on top of the simulation (target: ≥ 0.8× the env's rate).
 * ``workers``: the same with routes sharded over ``workers`` spawned processes
-  (``parallel=true``) at batch ``worker_batch``, against one such process (target: 2 ≥ 1.8× 1).
+  (``parallel=true``) at batch ``worker_batch``, against one such process (target: 2 ≥ 1.8× 1),
+  wall time including the workers' start-up; ``startup_s`` is that start-up alone (a 1-frame
+  evaluation on the same pool size).
 * ``ray`` (when ``ray=true`` and ray is installed): the same shards as Ray tasks on a local
   instance of ``workers`` CPUs, against the local processes.
 
@@ -51,7 +54,6 @@ from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 CONFIGS = Path(__file__).resolve().parent / "configs"
-ACTION = (0.25, 0.0, 0.0)  # gentle throttle, straight: routes end at different frames
 
 
 @dataclass
@@ -66,36 +68,35 @@ class BenchEvalConfig:
     out: str | None = None  # results folder (null: benchmarks/results)
 
 
-class _ConstantAfterNet(nn.Module):
-    """Runs the full SEMI network, then drives the constant action (same frames as ``env``)."""
+class _ExpertAfterNet(nn.Module):
+    """Runs the full SEMI network, then drives the expert's action (same frames as ``env``)."""
 
     def __init__(self, net: SEMINet) -> None:
         super().__init__()
         self.net = net
         self.in_shape = net.in_shape  # evaluate_policy reads n_s and checks shapes from it
-        self.register_buffer("action", torch.tensor(ACTION))
 
-    def forward(self, latent: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+    def forward(self, latent: torch.Tensor, speed: torch.Tensor, expert_action: torch.Tensor) -> torch.Tensor:
         out = self.net(latent, speed)
-        return self.action.expand_as(out) + 0.0 * out
+        return expert_action.to(out.dtype) + 0.0 * out
 
 
 def make_bench_policy(vqvae: VQVAE, bev: int = 64) -> TensorDictModule:
     with torch.no_grad():
         d, h, w = vqvae.encode(torch.zeros(1, 3, bev, bev)).shape[1:]
     net = SEMINet((d, h, w), n_s=4)
-    return TensorDictModule(_ConstantAfterNet(net).eval(), in_keys=["latent", "speed"],
+    return TensorDictModule(_ExpertAfterNet(net).eval(), in_keys=["latent", "speed", "expert_action"],
                             out_keys=["action"])
 
 
 def bench_env(town: str, seeds: Sequence[int], max_steps: int) -> tuple[int, float]:
-    """(frames, seconds) of DrivingEnv alone on every route, constant action."""
-    env = DrivingEnv(town, max_steps=max_steps)
+    """(frames, seconds) of DrivingEnv alone on every route, driven by its expert."""
+    env = DrivingEnv(town, max_steps=max_steps, expert=True)
     frames, start = 0, time.perf_counter()
     for s in seeds:
-        env.reset(seed=int(s))
+        obs, _ = env.reset(seed=int(s))
         while True:
-            _, _, term, trunc, _ = env.step(list(ACTION))
+            obs, _, term, trunc, _ = env.step(obs["expert_action"])
             frames += 1
             if term or trunc:
                 break
@@ -121,7 +122,7 @@ def main(argv: Sequence[str]) -> None:
     policy = make_bench_policy(vqvae)
     seeds = eval_route_seeds(args.town, args.routes)
     kw = dict(policy=policy, method="semi", towns=[args.town], num_routes=args.routes,
-              max_steps=args.max_steps, vqvae=vqvae)
+              max_steps=args.max_steps, vqvae=vqvae, env_options={"expert": True})
     evaluate_policy(**{**kw, "num_routes": 1, "max_steps": 5})  # warm caches (maps, kernels)
     frames, sec = bench_env(args.town, seeds, args.max_steps)
     env_rate = frames / sec
@@ -140,12 +141,19 @@ def main(argv: Sequence[str]) -> None:
                      "frames_s": n / s, "vs_env": n / s / env_rate})
         print(json.dumps(rows[-1]), flush=True)
     shard = {}
+    startup = {}
     for w in (1, args.workers):
+        start = time.perf_counter()
+        evaluate_policy(**{**kw, "num_routes": w, "max_steps": 1}, parallel=True, num_workers=w, batch=1)
+        startup[w] = time.perf_counter() - start
         n, s, _ = _timed(batch=args.worker_batch, parallel=True, num_workers=w, **kw)
         shard[w] = n / s
-        rows.append({"run": f"{w} worker process(es), batch={args.worker_batch}", "frames": n,
+        name = (f"{w} worker processes" if w > 1 else "in-process (num_workers=1)")
+        rows.append({"run": f"{name}, batch={args.worker_batch}", "frames": n,
                      "seconds": s, "frames_s": n / s, "vs_env": n / s / env_rate,
-                     "vs_1_worker": n / s / shard[1]})
+                     "vs_1_worker": n / s / shard[1], "startup_s": startup[w],
+                     # the same without the workers' start-up (a long evaluation's rate)
+                     "vs_1_worker_after_startup": n / (s - startup[w]) / shard[1]})
         print(json.dumps(rows[-1]), flush=True)
     if args.ray:
         from semi_torchrl.distributed import evaluate_ray  # optional extra
@@ -171,16 +179,21 @@ def main(argv: Sequence[str]) -> None:
         "# bench_eval", "", f"Command: `{meta['command'].strip()}`  ",
         f"Machine: {meta['machine']}, torch {meta['torch']}, torchrl {meta['torchrl']}", "",
         f"`{args.town}`, {args.routes} evaluation routes, cap {args.max_steps} frames, the same "
-        f"{frames} frames in every row (constant action after a full-size SEMI network + "
+        f"{frames} frames in every row (the expert's action after a full-size SEMI network + "
         "VQ-VAE encoder: see the module docstring).", "",
-        "| run | frames/s | × env alone | × 1 worker |", "|---|---|---|---|",
+        "| run | frames/s | × env alone | × in-process | worker start-up (s) | × in-process after start-up |",
+        "|---|---|---|---|---|---|",
     ]
     for r in rows:
         rel = r.get("vs_1_worker", r.get("vs_local_workers"))
+        up = r.get("startup_s")
+        steady = r.get("vs_1_worker_after_startup")
         lines.append(f"| {r['run']} | {r['frames_s']:.0f} | {r['vs_env']:.2f} | "
-                     f"{'–' if rel is None else format(rel, '.2f')} |")
-    lines += ["", "Targets: batched evaluation ≥ 0.8× the env alone; 2 workers ≥ 1.8× one. The Ray "
-              "row's last column is against the local worker processes."]
+                     f"{'–' if rel is None else format(rel, '.2f')} | "
+                     f"{'–' if up is None else format(up, '.1f')} | "
+                     f"{'–' if steady is None else format(steady, '.2f')} |")
+    lines += ["", "Targets: batched evaluation ≥ 0.8× the env alone; 2 workers ≥ 1.8× one. The "
+              "Ray row's × column is against the local worker processes."]
     (out / "bench_eval.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

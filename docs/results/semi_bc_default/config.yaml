@@ -1,13 +1,21 @@
 seed: 0
 threads: 1
-progress: false
+progress: true
 logger: csv
-out_dir: /tmp/runs/default_s4
+out_dir: /tmp/runs/default_s5
 dataset_dir: null
 vqvae_checkpoint: null
 method: semi
 n_s: 4
 bev_size: 64
+backend: local
+ray:
+  address: null
+  num_workers: 2
+  num_cpus_per_worker: 1.0
+  route_batch: null
+  max_retries: 1
+  start_timeout_s: 300.0
 collect:
   frames: 20000
   towns:
@@ -51,6 +59,7 @@ vqvae:
     val_size: 512
     oversample: 1.0
     probe_mask_prob: 0.6
+    device: cpu
 policy:
   net:
     compressor:
@@ -79,12 +88,14 @@ policy:
     lr: 0.0001
     num_masks: 4
     mask_prob: 0.6
+    mask_rescale: false
     ckpt_every: 500
     resume: true
     log_every: 50
     val_every: 250
     val_size: 1024
     weight_decay: 0.0
+    device: cpu
 eval:
   towns: null
   num_routes: 10
@@ -92,6 +103,7 @@ eval:
   expert: true
   zero: true
   stop: true
+  batch: 8
   parallel: false
   num_workers: 2
   threads: 1
