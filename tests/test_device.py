@@ -6,10 +6,13 @@ bit-for-bit reference; the CUDA test is skipped on machines without one.
 
 import pytest
 import torch
-from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from test_training import (  # the same tiny data (tests/ is on sys.path)
+    POLICY,
+    VQ,
+    buffer,
+    sampler,
+)
 
-from semi_torchrl.data.sequences import SequenceSampler
 from semi_torchrl.methods import METHODS
 from semi_torchrl.modules.vqvae import VQVAE
 from semi_torchrl.trainers import (
@@ -24,39 +27,7 @@ from semi_torchrl.trainers import (
 from semi_torchrl.trainers._device import check_device, cpu_state, to_device
 from semi_torchrl.trainers.latents import encode_frames_once
 
-LAT = (4, 4, 4)
-POLICY = dict(latent_shape=LAT, compressor=(16,), head_hidden=(8,))
-VQ = dict(hidden_channels=8, num_res_blocks=1, num_codes=8, embedding_dim=4)
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-def buffer(n=40, ep_len=10) -> TensorDictReplayBuffer:
-    g = torch.Generator().manual_seed(0)
-    td = TensorDict({
-        "pixels": torch.randint(0, 256, (n, 3, 16, 16), dtype=torch.uint8, generator=g),
-        "latent": torch.randn(n, *LAT, generator=g),
-        "codes": torch.randint(0, 8, (n, 4, 4), generator=g),
-        "speed": torch.rand(n, 1, generator=g),
-        "action": torch.rand(n, 3, generator=g),
-        "episode": torch.arange(n) // ep_len,
-        "step": torch.arange(n) % ep_len,
-    }, [n])
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n))
-    rb.extend(td)
-    return rb
-
-
-def sampler(method="semi"):
-    m = METHODS[method]
-    return SequenceSampler(buffer(), m.n_s(4), seq_keys=m.frame_keys)
 
 
 def policy_cfg(method="semi", **kw):
