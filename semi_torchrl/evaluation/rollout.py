@@ -177,7 +177,7 @@ def _check_shapes(policy: Any, method: str, env: TransformedEnv) -> None:
                              "set bev_size to the training size")
     elif _reads_latent(method) and hasattr(net, "in_shape"):
         want = tuple(net.in_shape)
-        got = tuple(spec["latent"].shape[env.batch_dims:])  # a ParallelEnv spec has a batch dim
+        got = tuple(spec["latent"].shape[env.batch_dims:])  # a batched (SerialEnv) spec has a batch dim
         if got != want:
             raise ValueError(f"the {method} policy expects latent {want}, the env gives {got}: "
                              "check bev_size, the VQ-VAE and n_s")
