@@ -9,9 +9,12 @@ from semi_torchrl import TOWNS, eval_route_seeds, eval_towns, make_env, train_to
 from semi_torchrl.envs.action import (
     ACCEL_MAX,
     BRAKE_MAX,
+    DRAG,
+    ROLLING,
     STEER_MAX,
     action_to_controls,
     controls_to_action,
+    resistance,
 )
 from semi_torchrl.envs.driving_env import DrivingEnv
 from semi_torchrl.envs.towns import EVAL_SEED_BASE, check_collection_seed, get_town
@@ -57,6 +60,29 @@ def test_action_mapping_and_inverse():
     np.testing.assert_allclose(controls_to_action(2.0, STEER_MAX / 2), [2.0 / ACCEL_MAX, 0.0, 0.5])
     np.testing.assert_allclose(controls_to_action(-4.0, 0.0), [0.0, 0.5, 0.0])
     np.testing.assert_allclose(controls_to_action(100.0, -10.0), [1.0, 0.0, -1.0])  # clipped
+
+
+def test_driving_resistance_bounds_a_small_throttle_and_the_expert_compensates():
+    """A held throttle (the learned policies over-throttled at cruise) must settle, not run away."""
+    assert resistance(0.0) == 0.0 and resistance(-1.0) == 0.0
+    assert resistance(0.5) < resistance(1.0) < resistance(10.0)
+    # The expert's pedals give the planned net acceleration at any speed.
+    for speed, acc in ((8.0, 0.0), (8.0, 1.0), (12.0, -2.0)):
+        thr, brk, _ = controls_to_action(acc, 0.0, speed=speed)
+        net, _ = action_to_controls(np.array([thr, brk, 0.0]))
+        assert net - resistance(speed) == pytest.approx(acc, abs=1e-5)
+    env = DrivingEnv("rural", bev_size=32, density=0.0)
+    env.reset(seed=1)
+    ego = env.ego  # the vehicle model alone: 90 s of a held 0.2 throttle, no road to leave
+    ego.action = {"acceleration": action_to_controls(np.array([0.2, 0.0, 0.0]))[0], "steering": 0.0}
+    for _ in range(90 * 15):
+        ego.step(1 / 15)
+    assert ego.speed == pytest.approx((0.2 * ACCEL_MAX - ROLLING) / DRAG, rel=0.02)  # 6.9 m/s
+    env.reset(seed=1)
+    env.ego.speed = v0 = 10.0
+    for _ in range(10):  # coasting for 2 s slows the car down
+        env.step([0.0, 0.0, 0.0])
+    assert env.ego.speed < v0 - 1.0
 
 
 def test_out_of_range_actions_are_clipped_and_counted_nan_raises():

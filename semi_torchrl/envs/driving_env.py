@@ -30,7 +30,7 @@ from gymnasium import spaces
 from highway_env.utils import wrap_to_pi
 from highway_env.vehicle.kinematics import Vehicle
 
-from semi_torchrl.envs.action import ACTION_HIGH, ACTION_LOW, action_to_controls
+from semi_torchrl.envs.action import ACTION_HIGH, ACTION_LOW, action_to_controls, resistance
 from semi_torchrl.envs.bev import (
     BEVRasteriser,
     VehicleBox,
@@ -65,8 +65,9 @@ def _static_grid(map_name: str, resolution: float) -> WorldGrid:
 
 
 class EgoVehicle(_Predict, _LocalLane, Vehicle):
-    """The controlled car: speed clamped to [0, MAX_SPEED], local lane search, a prediction along
-    its route (``planned``, set by the env) for the traffic's conflict checks."""
+    """The controlled car: driving resistance (``envs.action.resistance``), speed clamped to
+    [0, MAX_SPEED], local lane search, a prediction along its route (``planned``, set by the env)
+    for the traffic's conflict checks."""
 
     MIN_SPEED = 0.0
     MAX_SPEED = MAX_SPEED
@@ -76,7 +77,11 @@ class EgoVehicle(_Predict, _LocalLane, Vehicle):
         super().__init__(road, position, heading, speed)
 
     def step(self, dt: float) -> None:
+        command = self.action.get("acceleration", 0.0)
+        if not self.crashed:  # a crashed car's action is overridden by highway-env anyway
+            self.action["acceleration"] = float(command) - resistance(self.speed)
         super().step(dt)
+        self.action["acceleration"] = command  # the pedals' command stays what was asked
         self.speed = float(np.clip(self.speed, 0.0, self.MAX_SPEED))
 
 

@@ -247,7 +247,7 @@ class ExpertDriver:
         ygap = self._yield_gap(path, others)
         if ygap is not None:
             acc = min(acc, idm_acceleration(ego.speed, v0, ygap, 0.0))
-        return controls_to_action(acc, steering)
+        return controls_to_action(acc, steering, speed=ego.speed)
 
 
 class _ReadExpertAction(nn.Module):
