@@ -29,6 +29,7 @@ refused.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import platform
 import sys
@@ -89,26 +90,61 @@ def _run(job: DictConfig, names: Sequence[str], timings: dict[str, float], tag: 
     return res
 
 
-def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]) -> list:
-    """One suite end to end; returns every route result of it."""
+def _rows_of(cfg: DictConfig, suite: str) -> list[tuple[str, str, dict]]:
+    """(row name, method, main-job overrides) of every row a suite runs: the methods, then the
+    SEMI ablations where ``ablation_suites`` names the suite."""
+    rows = [(m, get_method(m).name, {}) for m in (cfg.methods or list(METHODS))]
+    if suite not in cfg.ablation_suites:
+        return rows
+    for name in cfg.ablations:
+        if name in METHODS or name in BASELINES:
+            raise ConfigError(f"ablations: {name!r} is a method or baseline name; name the row "
+                              "after what it changes, e.g. semi_p03")
+        if name not in cfg.ablation_rows:
+            raise ConfigError(f"ablations: unknown row {name!r}; ablation_rows has "
+                              f"{', '.join(cfg.ablation_rows)} (add one: +ablation_rows.{name}.<key>=<value>)")
+        over = OmegaConf.to_container(cfg.ablation_rows[name])
+        if over.pop("method", "semi") != "semi":
+            raise ConfigError(f"ablation_rows.{name}: an ablation is a SEMI run (leave method out)")
+        rows.append((name, "semi", over))
+    return rows
+
+
+def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]) -> tuple:
+    """One suite end to end; returns (method rows' + baselines' results, training summaries,
+    ablation rows' results)."""
     job = _suite_job(cfg, suite, root)
     job.method = "semi"  # any latent method: the shared stages do not depend on it
-    shared = _run(job, ("collect", "vqvae", "encode"), timings, f"{suite}/shared")
-    results, summaries = [], {"vqvae": shared["vqvae"].get("metrics"), "policies": {}}
-    for method in cfg.methods or list(METHODS):
-        get_method(method)
+    per_seed = bool(cfg.vqvae_per_seed)
+    shared = _run(job, ("collect",) if per_seed else ("collect", "vqvae", "encode"), timings,
+                  f"{suite}/shared")
+    vqvaes = {int(s): shared.get("vqvae") for s in cfg.seeds}
+    if per_seed:  # seed s's VQ-VAE, trained with seed s on the suite's dataset
+        for s in cfg.seeds:
+            sj = OmegaConf.merge(job, {"out_dir": str(root / f"vqvae_s{s}"), "seed": int(s),
+                                       "dataset_dir": shared["collect"]["dataset_dir"]})
+            vqvaes[int(s)] = _run(sj, ("collect", "vqvae", "encode"), timings, f"{suite}/shared")["vqvae"]
+    results, ablated = [], []
+    summaries = {"vqvae": vqvaes[int(cfg.seeds[0])].get("metrics"), "policies": {},
+                 "vqvae_per_seed": {f"s{s}": v.get("metrics") for s, v in vqvaes.items()}
+                 if per_seed else None}
+    for name, method, over in _rows_of(cfg, suite):
         for seed in cfg.seeds:
-            run = OmegaConf.merge(job, {
-                "out_dir": str(root / f"{method}_s{seed}"), "method": method, "seed": int(seed),
+            run = OmegaConf.merge(job, over, {
+                "out_dir": str(root / f"{name}_s{seed}"), "method": method, "seed": int(seed),
                 "dataset_dir": shared["collect"]["dataset_dir"],
-                "vqvae_checkpoint": shared["vqvae"]["checkpoint"],
+                "vqvae_checkpoint": vqvaes[int(seed)]["checkpoint"],
                 "eval": dict.fromkeys(BASELINES, False), "report": {"video": False}})
-            print(f"[table2] {suite}: {method} seed {seed}", flush=True)
+            print(f"[table2] {suite}: {name} seed {seed}", flush=True)
             res = _run(run, ("collect", "vqvae", "encode", "policy", "evaluate", "report"),
-                       timings, f"{suite}/{method}")
-            results += load_results(res["evaluate"]["routes_jsonl"])
+                       timings, f"{suite}/{name}")
+            rows = load_results(res["evaluate"]["routes_jsonl"])
+            if name == method:
+                results += rows
+            else:  # an ablation: its run is a SEMI run, its row is named after the ablation
+                ablated += [dataclasses.replace(r, method=name) for r in rows]
             p = res["policy"]
-            summaries["policies"][f"{method}_s{seed}"] = {
+            summaries["policies"][f"{name}_s{seed}"] = {
                 k: p.get(k) for k in ("chosen", "last_train_loss", "undersample", "steps")}
     jsonl = root / "baselines.jsonl"
     stages = Stages(root, echo=False)
@@ -127,7 +163,7 @@ def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]
     results += [r for r in load_results(jsonl) if r.method in BASELINES]
     write_report(results, root / "report", title=f"Table 2 ({suite} suite)",
                  reference=reference_results(results))
-    return results, summaries
+    return results, summaries, ablated
 
 
 def _compact(results: list) -> dict:
@@ -145,12 +181,14 @@ def _compact(results: list) -> dict:
 def _training_md(suite: str, sm: dict) -> list[str]:
     """Why the rows drive as they do: the suite's VQ-VAE and each policy's chosen checkpoint."""
     md = [f"### Training summary ({suite} suite)", ""]
-    v = sm.get("vqvae") or {}
-    if v:
+    per_seed = sm.get("vqvae_per_seed") or {}
+    for seed, v in (per_seed.items() if per_seed else [("", sm.get("vqvae") or {})]):
+        if not v:
+            continue
         fmt = lambda d: ", ".join(f"{k} {x:.3f}" for k, x in (d or {}).items())  # noqa: E731
         sem = v.get("semantics") or {}
         prec = f"precision {fmt(v['precision'])}; " if v.get("precision") else ""
-        md += [f"VQ-VAE (held-out frames): recall {fmt(v.get('recall'))}; {prec}vehicle-specific codes on {sem.get('specificity', float('nan')):.3f} "
+        md += [f"VQ-VAE{f' of seed {seed[1:]}' if seed else ''} (held-out frames): recall {fmt(v.get('recall'))}; {prec}vehicle-specific codes on {sem.get('specificity', float('nan')):.3f} "
                f"of the vehicle cells; a semantic mask hides a vehicle {sem.get('removal_semantic', float('nan')):.3f} "
                f"of the time at p = {sem.get('mask_prob')} (cell dropout {sem.get('removal_dropout', float('nan')):.3f}).", ""]
     md += ["| run | steps | chosen step | held-out loss | last train loss | rare : abundant before → after |",
@@ -170,7 +208,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     timings: dict[str, float] = {}
     start = time.perf_counter()
     runs = {suite: run_suite(cfg, suite, out / suite, timings) for suite in cfg.suites}
-    reports = {suite: r for suite, (r, _) in runs.items()}
+    reports = {suite: r for suite, (r, _, _) in runs.items()}
     wall = time.perf_counter() - start
     meta = {
         "command": "python " + " ".join(sys.argv), "preset": str(cfg.preset),
@@ -184,7 +222,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     res_dir = Path(cfg.results)
     stem = f"table2_{cfg.preset}"
     summary = {"meta": meta, "suites": {s: _compact(r) for s, r in reports.items()},
-               "training": {s: sm for s, (_, sm) in runs.items()}}
+               "training": {s: sm for s, (_, sm, _) in runs.items()}}
     write_json_atomic(res_dir / f"{stem}.json", summary)
     j = cfg.job
     md = [f"# Table 2 on the town suite ({cfg.preset} preset)", "",
@@ -206,6 +244,11 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     # paired bootstrap CIs, IQM / probability of improvement, power: table2_<preset>_stats.*
     write_stats(reports, res_dir, f"{stem}_stats", meta={"command": meta["command"],
                                                          "machine": meta["machine"]})
+    ablations = {s: reports[s] + ab for s, (_, _, ab) in runs.items() if ab}
+    if ablations:  # each ablation paired with the semi row (and the same reference rows)
+        write_stats(ablations, res_dir, f"{stem}_ablations", compared=list(cfg.ablations),
+                    meta={"command": meta["command"], "machine": meta["machine"]},
+                    title="SEMI ablations")
     print("\n".join(md))
     return summary
 

@@ -29,7 +29,13 @@ import numpy as np
 
 from semi_torchrl._utils.io import atomic_write, write_json_atomic
 from semi_torchrl.evaluation.metrics import RouteResult
-from semi_torchrl.evaluation.paired import HEADLINE_METRICS, N_RESAMPLES, PAIRED_METRICS, summary
+from semi_torchrl.evaluation.paired import (
+    COMPARED,
+    HEADLINE_METRICS,
+    N_RESAMPLES,
+    PAIRED_METRICS,
+    summary,
+)
 from semi_torchrl.evaluation.report import FORMATS, LABELS, MISSING, load_results
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -111,7 +117,7 @@ def _power_md(p: Mapping[str, Any] | None, base: str) -> list[str]:
     return md
 
 
-def summary_markdown(s: Mapping[str, Any], *, title: str) -> str:
+def summary_markdown(s: Mapping[str, Any], *, title: str, power: bool = True) -> str:
     """A Markdown section of ``paired.summary``'s dict: paired differences, Totals, IQM, power."""
     st, base = s["settings"], s["settings"]["baseline"]
     conf = round(100 * st["confidence"])
@@ -120,11 +126,11 @@ def summary_markdown(s: Mapping[str, Any], *, title: str) -> str:
           f"IQM and probability of improvement: {st['aggregates']}. Definitions: "
           f"`{s['definitions']}`.", ""]
     if s["paired"]:
-        md += [f"### Paired differences {base} − baseline", "",
-               f"Mean paired diff: mean over tests of ({base} − baseline); Total diff: difference of "
+        md += [f"### Paired differences {base} − compared row", "",
+               f"Mean paired diff: mean over tests of ({base} − row); Total diff: difference of "
                f"the Table 2 Totals; P({base} better): probability of improvement (a lower collision "
                "rate is better).", "",
-               f"| Baseline | Metric | Mean paired diff [{conf} % CI] | Total diff | "
+               f"| Compared row | Metric | Mean paired diff [{conf} % CI] | Total diff | "
                f"P({base} better) | Pairs (dropped) |", "|---|---|---|---|---|---|"]
         md += [f"| {other} | {LABELS[k]} | {_ci(k, e['mean_difference'])} | "
                f"{_ci(k, e['total_difference'])} | {_ci(k, e['probability_of_improvement'], '{:.2f}')}"
@@ -139,7 +145,7 @@ def summary_markdown(s: Mapping[str, Any], *, title: str) -> str:
         md += [f"| {m} | " + " | ".join(_ci(k, v.get(k)) for k in metrics) + " |" for m, v in block.items()]
         md.append("")
     md += [f"Skipped: {x}" for x in s["skipped"]] + ([""] if s["skipped"] else [])
-    return "\n".join(md + _power_md(s.get("power"), base))
+    return "\n".join(md + (_power_md(s.get("power"), base) if power else []))
 
 
 def _meta() -> dict[str, str]:
@@ -150,16 +156,19 @@ def _meta() -> dict[str, str]:
 
 def write_stats(suites: Mapping[str, Sequence[RouteResult]], results_dir: str | os.PathLike,
                 stem: str, *, meta: Mapping[str, Any] | None = None,
-                n_resamples: int = N_RESAMPLES, seed: int = 0) -> dict[str, Path]:
-    """``<stem>.json`` (statistics + per-route rows per suite) and ``<stem>.md``."""
+                n_resamples: int = N_RESAMPLES, seed: int = 0,
+                compared: Sequence[str] = COMPARED, title: str = "Table 2") -> dict[str, Path]:
+    """``<stem>.json`` (statistics + per-route rows per suite) and ``<stem>.md``; ``compared``:
+    the rows paired with SEMI (the baselines; or the ablation rows)."""
     meta = {**_meta(), **(meta or {})}
-    stats = {s: summary(rs, n_resamples=n_resamples, seed=seed) | {"routes": [r.to_dict() for r in rs]}
-             for s, rs in suites.items()}
-    preset = stem.removeprefix("table2_").removesuffix("_stats")
+    stats = {s: summary(rs, n_resamples=n_resamples, seed=seed, compared=compared)
+             | {"routes": [r.to_dict() for r in rs]} for s, rs in suites.items()}
+    preset = stem.removeprefix("table2_").removesuffix("_stats").removesuffix("_ablations")
     source = meta.get("root") or meta.get("recomputed_from")
-    md = [f"# Table 2: paired statistics ({preset} preset)", "", f"Command: `{meta['command']}`  ",
+    md = [f"# {title}: paired statistics ({preset} preset)", "", f"Command: `{meta['command']}`  ",
           f"Machine: {meta['machine']}" + (f"  \nPer-route results: `{source}`" if source else ""), ""]
-    md += [summary_markdown(v, title=f"{s} suite") for s, v in stats.items()]
+    power = tuple(compared) == tuple(COMPARED)  # the SEMI - SW power analysis of the main table
+    md += [summary_markdown(v, title=f"{s} suite", power=power) for s, v in stats.items()]
     res = Path(results_dir)
     return {"json": write_json_atomic(res / f"{stem}.json", {"meta": meta, "suites": stats}),
             "markdown": atomic_write(res / f"{stem}.md", "\n".join(md) + "\n")}

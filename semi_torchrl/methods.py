@@ -31,14 +31,19 @@ MaskFactory = Callable[..., Transform]
 
 
 def _semantic_mask(num_codes: int, mask_prob: float, num_masks: int,
-                   generator: torch.Generator | None = None, rescale: bool = False) -> Transform:
+                   generator: torch.Generator | None = None, rescale: bool = False,
+                   reference: str = "first_frame") -> Transform:
     return SemanticMaskTransform(num_codes, mask_prob, num_masks, generator=generator,
-                                 rescale=rescale)
+                                 rescale=rescale, reference=reference)
 
 
 def _random_dropout(num_codes: int, mask_prob: float, num_masks: int,
-                    generator: torch.Generator | None = None, rescale: bool = False) -> Transform:
+                    generator: torch.Generator | None = None, rescale: bool = False,
+                    reference: str = "first_frame") -> Transform:
     del num_codes  # dropout hides latent cells, not codebook entries
+    if reference != "first_frame":
+        raise ValueError(f"mask_reference={reference!r} applies to semantic masks only; random cell "
+                         "dropout hides the same cells in every frame (leave it 'first_frame')")
     return RandomDropoutTransform(mask_prob, num_masks, generator=generator, rescale=rescale)
 
 
@@ -53,7 +58,7 @@ class Method:
         input_key: the observation the policy reads: ``"pixels"`` or ``"latent"``.
         sequence: reads ``n_s`` frames (True) or a single frame (False).
         mask: builds the training-time mask transform ``(num_codes, mask_prob, num_masks,
-            generator, rescale)``; ``None``: the policy trains on the clean input.
+            generator, rescale, reference)``; ``None``: the policy trains on the clean input.
         finetune_encoder: trains the VQ-VAE encoder with the policy (published OREO does);
             ``False``: the frozen encoder's latents are cached once.
     """
@@ -97,13 +102,15 @@ class Method:
         return int(n_s) if self.sequence else 1
 
     def make_mask(self, num_codes: int, mask_prob: float, num_masks: int,
-                  generator: torch.Generator | None = None, rescale: bool = False
-                  ) -> Transform | None:
+                  generator: torch.Generator | None = None, rescale: bool = False,
+                  reference: str = "first_frame") -> Transform | None:
         """The training mask; ``rescale`` divides kept latents by 1 - p (dropout's
-        convention; ``PolicyTrainConfig.mask_rescale`` chooses)."""
+        convention; ``PolicyTrainConfig.mask_rescale`` chooses); ``reference``: which frame's
+        codes pick what a semantic mask hides (``first_frame``: paper §3.2; ``per_frame``:
+        each frame's own codes, the issue #12 ablation)."""
         if self.mask is None:
             return None
-        return self.mask(num_codes, mask_prob, num_masks, generator, rescale)
+        return self.mask(num_codes, mask_prob, num_masks, generator, rescale, reference)
 
     def make_policy(self, **cfg: Any) -> SEMIPolicy | CNNPolicy:
         """The policy net, keyed for training (``cfg``: the net's kwargs and input shape)."""

@@ -171,7 +171,7 @@ def test_stats_file_of_a_tiny_run_directory(tmp_path):
     clean = data["suites"]["clean"]
     assert len(clean["routes"]) == 2 * 2 * 6 + 6 and set(clean["paired"]) == {"sw"}
     md = paths["markdown"].read_text()
-    assert "Paired differences semi − baseline" in md and "Power" in md
+    assert "Paired differences semi − compared row" in md and "Power" in md
     # the committed file alone reproduces its statistics
     again = mod.main([f"root={paths['json']}", f"results={tmp_path / 'res2'}", "resamples=200"])
     redo = json.loads(again["json"].read_text())["suites"]["clean"]

@@ -18,7 +18,7 @@ def table2(*args: str) -> subprocess.CompletedProcess:
 @pytest.mark.slow
 def test_table2_smoke_shares_stages_and_resumes(tmp_path):
     args = (f"out_dir={tmp_path / 'w'}", f"results={tmp_path / 'res'}", "suites=[clean]",
-            "methods=[cnn,semi]", "seeds=[0]")
+            "methods=[cnn,semi]", "seeds=[0]", "ablations=[semi_p03]")
     r = table2(*args)
     assert r.returncode == 0, r.stderr[-3000:]
     suite = tmp_path / "w" / "smoke" / "clean"
@@ -46,5 +46,15 @@ def test_table2_smoke_shares_stages_and_resumes(tmp_path):
     assert "vehicle" in training["vqvae"]["recall"] and set(training["policies"]) == {"cnn_s0", "semi_s0"}
     assert training["policies"]["semi_s0"]["chosen"]["step"] >= 1
     assert "Training summary (clean suite)" in (tmp_path / "res" / "table2_smoke.md").read_text()
+    # the ablation row: a SEMI run with its override, paired with the semi row on the same tests
+    ab_cfg = json.loads((suite / "semi_p03_s0" / "stages" / "policy.json").read_text())
+    assert "0.3" in json.dumps(ab_cfg["config"]) and "semi_p03" not in summary["suites"]["clean"]
+    ab = json.loads((tmp_path / "res" / "table2_smoke_ablations.json").read_text())["suites"]["clean"]
+    assert set(ab["paired"]) == {"semi_p03"} and ab["design"]["semi_p03"] == ab["design"]["semi"]
+    assert {r["method"] for r in ab["routes"]} >= {"semi", "semi_p03", "expert"}
+    r = table2(*args, "ablations=[semi]")
+    assert r.returncode == 2 and "is a method or baseline name" in r.stderr
+    r = table2(*args, "ablations=[semi_p5]")
+    assert r.returncode == 2 and "unknown row 'semi_p5'" in r.stderr
     r = table2(*args, "suites=[nowhere]")
     assert r.returncode == 2 and "unknown suite 'nowhere'" in r.stderr

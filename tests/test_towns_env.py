@@ -146,6 +146,15 @@ def test_check_env_specs_and_route_for_every_town(town):
     assert td["next", "collision"].dtype == torch.bool
     assert td["pixels"].dtype == torch.uint8 and td["pixels"].shape[-3:] == (3, 32, 32)
     assert float(td["route_distance"][0]) == 0.0
+    # DrivingGymWrapper reads entries without spec encoding: every one must already match its
+    # spec's dtype and shape, and a later step must not overwrite an earlier step's tensors
+    spec = env.base_env.full_observation_spec
+    for key in spec.keys(True, True):
+        assert td["next", key].dtype == spec[key].dtype and td["next", key].shape[1:] == spec[key].shape, key
+    first = env.rand_step(env.reset())["next"]
+    kept = first.clone()
+    env.rand_step(first.clone())
+    assert (first == kept).all()
 
 
 @pytest.mark.parametrize("town", sorted(TOWNS))

@@ -280,6 +280,16 @@ class TeleopConfig:
     bev_size: int = 64
 
 
+# The SEMI ablations of issue #12 (Table 1's values are the semi row itself).
+ABLATION_ROWS: dict[str, dict] = {
+    "semi_p03": {"policy": {"train": {"mask_prob": 0.3}}},
+    "semi_p08": {"policy": {"train": {"mask_prob": 0.8}}},
+    "semi_masks1": {"policy": {"train": {"num_masks": 1}}},
+    "semi_per_frame": {"policy": {"train": {"mask_reference": "per_frame"}}},
+    "semi_no_speed": {"policy": {"net": {"use_speed": False}}},
+}
+
+
 @dataclass
 class Table2Config:
     """benchmarks/table2.py: every method x seed on the clean and confounded suites."""
@@ -291,6 +301,15 @@ class Table2Config:
     results: str = "benchmarks/results"  # where table2_<preset>.md/.json go
     preset: str = "reduced"  # the name in the results files (set by each preset)
     job: SemiBCConfig = field(default_factory=SemiBCConfig)  # every run's main-job settings
+    # one VQ-VAE per seed (trained with that seed, shared by every method of that seed), so the
+    # encoder is part of each seed's variance; false: one VQ-VAE per suite (cheaper)
+    vqvae_per_seed: bool = False
+    # SEMI ablations (issue #12): the rows of ablation_rows to run; each runs every seed on
+    # ablation_suites and table2_<preset>_ablations.* pairs it with the semi row on the same tests
+    ablations: list[str] = field(default_factory=list)
+    # row name -> main-job overrides of a SEMI run (add one: +ablation_rows.<name>.policy...=...)
+    ablation_rows: dict[str, Any] = field(default_factory=lambda: {k: dict(v) for k, v in ABLATION_ROWS.items()})
+    ablation_suites: list[str] = field(default_factory=lambda: ["clean"])
 
 
 SCHEMAS: dict[str, type] = {

@@ -75,6 +75,9 @@ class PolicyTrainConfig:
     # semantic mask drops whole regions coherently, so the masked inputs never show the test
     # input's scale; with it on, SEMI crawled (11.6 vs 23.9 km/h, DESIGN.md session 5).
     mask_rescale: bool = False
+    # Which frame's codes choose what a semantic mask hides: first_frame (paper §3.2: masks
+    # "based on ... the sequence's first image") or per_frame (each frame's own codes).
+    mask_reference: str = "first_frame"
     num_codes: int = 128  # Table 1 Num_embeddings; must match the VQ-VAE
     seed: int = 0
     ckpt_every: int = 500
@@ -89,6 +92,8 @@ class PolicyTrainConfig:
     def __post_init__(self) -> None:
         get_method(self.method)  # a clear error naming the valid methods
         check_device(self.device)
+        if self.mask_reference not in ("first_frame", "per_frame"):
+            raise ValueError(f"mask_reference must be 'first_frame' or 'per_frame', got {self.mask_reference!r}")
         wd = self.weight_decay
         if isinstance(wd, bool) or not isinstance(wd, (int, float)) or not math.isfinite(wd) or wd < 0:
             raise ValueError(f"weight_decay must be a finite number >= 0, got {wd!r}")
@@ -109,7 +114,7 @@ class ValSource(Protocol):
 def make_mask_transform(cfg: PolicyTrainConfig, generator: torch.Generator | None = None):
     """The method's training mask (semantic, dropout, or None: see the method registry)."""
     return get_method(cfg.method).make_mask(cfg.num_codes, cfg.mask_prob, cfg.num_masks, generator,
-                                            rescale=cfg.mask_rescale)
+                                            rescale=cfg.mask_rescale, reference=cfg.mask_reference)
 
 
 def _prepare(batch: TensorDictBase, method: str) -> TensorDictBase:

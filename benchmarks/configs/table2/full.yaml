@@ -15,3 +15,6 @@ job:
   policy: {train: {steps: 20000, ckpt_every: 1000, log_every: 100, val_every: 1000, val_size: 2048}}
   eval: {num_routes: 10, max_steps: 2500}
   report: {video: false}
+vqvae_per_seed: true  # the encoder is part of each seed's variance (issue #12)
+ablation_suites: [clean]
+ablations: [semi_p03, semi_p08, semi_masks1, semi_per_frame, semi_no_speed]  # ablation_rows

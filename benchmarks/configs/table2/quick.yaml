@@ -4,6 +4,7 @@ defaults:
   - reduced
   - _self_
 
+ablations: []  # a first look at the methods only
 preset: quick
 job:
   collect: {frames: 6000}

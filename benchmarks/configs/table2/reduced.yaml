@@ -25,3 +25,10 @@ job:
     max_steps: 150
   report:
     video: false
+# One VQ-VAE per suite (a per-seed one costs ~5.6 min more per seed and suite; the full preset
+# trains one per seed).
+vqvae_per_seed: false
+# SEMI ablations (issue #12) on the clean suite, every seed, paired with the semi row:
+# table2_reduced_ablations.*
+ablation_suites: [clean]
+ablations: [semi_p03, semi_p08, semi_masks1, semi_per_frame, semi_no_speed]  # ablation_rows

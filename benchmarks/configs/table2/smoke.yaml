@@ -4,6 +4,7 @@ defaults:
   - reduced
   - _self_
 
+ablations: []  # none unless asked for (tests/test_table2.py asks for one)
 preset: smoke
 seeds: [0, 1]
 job:
