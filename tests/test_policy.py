@@ -6,7 +6,7 @@ from tensordict import TensorDict
 from torchrl.objectives import BCLoss
 
 from semi_torchrl.methods import METHODS, make_policy
-from semi_torchrl.modules.policy import CNNPolicy, SEMIPolicy
+from semi_torchrl.modules.policy import ActionHeads, CNNPolicy, SEMIPolicy, straight_through_clamp
 from semi_torchrl.modules.transforms import SemanticMaskTransform
 from semi_torchrl.objectives.bc import SEMIBCLoss
 
@@ -62,6 +62,30 @@ def test_speed_option():
     nospeed = SEMIPolicy(use_speed=False, **SMALL)
     assert nospeed.in_keys == ["masked_latent"]
     assert nospeed(td.exclude("speed"))["action"].shape == (5, 3)
+
+
+def test_clamped_heads_are_bounded_and_keep_a_gradient_where_a_sigmoid_saturates():
+    """head_output="clamp": valid commands, and a frame that needs a hard brake moves a brake
+    head that sits far below zero (a saturated sigmoid would not)."""
+    x = torch.tensor([-4.0, 0.5, 3.0], requires_grad=True)
+    y = straight_through_clamp(x, 0.0, 1.0)
+    assert y.tolist() == [0.0, 0.5, 1.0]
+    ((y - 1.0) ** 2).sum().backward()
+    assert x.grad.tolist() == pytest.approx([-2.0, -1.0, 0.0])
+    grads = {}
+    for output in ("clamp", "sigmoid"):
+        torch.manual_seed(0)
+        heads = ActionHeads(4, (8,), output=output)
+        last = heads.heads["brake"][-1]
+        with torch.no_grad():
+            last.bias.fill_(-6.0)  # the brake head "off", as after many frames without braking
+        out = heads(torch.randn(16, 4) * 10)
+        assert (out[:, :2] >= 0).all() and (out[:, :2] <= 1).all() and (out[:, 2].abs() <= 1).all()
+        ((out[:, 1] - 1.0) ** 2).mean().backward()  # every frame wants a full brake
+        grads[output] = last.bias.grad.abs().item()
+    assert grads["clamp"] > 100 * grads["sigmoid"]
+    with pytest.raises(ValueError, match="head_output must be one of"):
+        SEMIPolicy(head_output="relu", **SMALL)
 
 
 def test_gradients_reach_every_parameter():

@@ -77,7 +77,9 @@ def test_every_method_trains_and_reloads(tmp_path, method):
     assert len(hist) == 2 and all(h["loss"] > 0 for h in hist)
     ck = torch.load(tmp_path / f"policy_{method}.pt", weights_only=True)
     assert ck["step"] == 2 and ck["config"]["method"] == method
-    assert same_weights(load_policy(tmp_path / f"policy_{method}.pt", method), policy)
+    loaded = load_policy(tmp_path / f"policy_{method}.pt", method)
+    assert same_weights(loaded, policy) and ck["config"]["policy"]["head_output"] == "sigmoid"
+    assert loaded.module.tail.heads.output == "sigmoid"
     assert not list(tmp_path.glob("*.tmp"))  # atomic write left nothing behind
 
 

@@ -2,9 +2,13 @@
 
 Feature compressor: an MLP over the flattened latents of the n_s frames. Action
 predictors: three MLPs (throttle, brake, steer), each producing one scalar, combined
-into `action` `[3]`. Outputs are bounded to the action ranges of DESIGN.md: sigmoid for
-throttle/brake ([0, 1]) and tanh for steer ([-1, 1]); the paper does not state its output
-activations, this keeps every prediction a valid command.
+into `action` `[3]`. Outputs are bounded to the action ranges of DESIGN.md; the paper does
+not state its output activations. `head_output="sigmoid"` (default): sigmoid for
+throttle/brake ([0, 1]) and tanh for steer ([-1, 1]). `"clamp"`: each head's linear output
+clamped to its range in the forward pass, the gradient passed straight through (MSE through
+a saturated sigmoid vanishes, and the brake head sits near 0 on the ~90 % of frames without
+braking). Measured in session 6 (DESIGN.md): the clamp did not make the brake generalise to
+held-out episodes, so the default stays the sigmoid.
 
 Speed (`use_speed`, default on): the paper records the ego speed with every frame, and a
 BEV frame alone does not show how fast the ego moves, which throttle/brake depend on. The
@@ -47,32 +51,45 @@ def mlp(in_dim: int, hidden: Sequence[int]) -> tuple[nn.Module, int]:
     return net, widths[-1]
 
 
+HEAD_OUTPUTS = ("sigmoid", "clamp")
+
+
+def straight_through_clamp(x: Tensor, low: float, high: float) -> Tensor:
+    """``x`` clamped to ``[low, high]`` in the forward pass, the identity's gradient backward."""
+    return x + (x.clamp(low, high) - x).detach()
+
+
 class ActionHeads(nn.Module):
     """Three scalar predictors -> `[throttle, brake, steer]` with bounded outputs."""
 
     names = ("throttle", "brake", "steer")
 
-    def __init__(self, in_dim: int, hidden: Sequence[int] = (64,)) -> None:
+    def __init__(self, in_dim: int, hidden: Sequence[int] = (64,), output: str = "sigmoid") -> None:
         super().__init__()
+        if output not in HEAD_OUTPUTS:
+            raise ValueError(f"head_output must be one of {HEAD_OUTPUTS}, got {output!r}")
+        self.output = output
         self.heads = nn.ModuleDict()
         for name in self.names:  # Linear+ReLU per hidden width, then a plain Linear to 1
             self.heads[name] = MLP(in_features=in_dim, out_features=1,
                                    num_cells=[int(h) for h in hidden], activation_class=nn.ReLU)
 
     def forward(self, features: Tensor) -> Tensor:
-        throttle = torch.sigmoid(self.heads["throttle"](features))
-        brake = torch.sigmoid(self.heads["brake"](features))
-        steer = torch.tanh(self.heads["steer"](features))
-        return torch.cat([throttle, brake, steer], dim=-1)
+        t, b, s = (self.heads[n](features) for n in self.names)
+        if self.output == "sigmoid":
+            return torch.cat([torch.sigmoid(t), torch.sigmoid(b), torch.tanh(s)], dim=-1)
+        return torch.cat([straight_through_clamp(t, 0.0, 1.0), straight_through_clamp(b, 0.0, 1.0),
+                          straight_through_clamp(s, -1.0, 1.0)], dim=-1)
 
 
 class _SpeedHeads(nn.Module):
     """Shared tail: optional scaled speed concat, then `ActionHeads`."""
 
-    def __init__(self, feat_dim: int, use_speed: bool, speed_scale: float, head_hidden) -> None:
+    def __init__(self, feat_dim: int, use_speed: bool, speed_scale: float, head_hidden,
+                 head_output: str = "sigmoid") -> None:
         super().__init__()
         self.use_speed, self.speed_scale = bool(use_speed), float(speed_scale)
-        self.heads = ActionHeads(feat_dim + int(self.use_speed), head_hidden)
+        self.heads = ActionHeads(feat_dim + int(self.use_speed), head_hidden, head_output)
 
     def forward(self, feat: Tensor, speed: Tensor | None) -> Tensor:
         if self.use_speed:
@@ -103,6 +120,7 @@ class SEMINet(nn.Module):
         compressor: Sequence[int] = (512, 256),
         head_hidden: Sequence[int] = (64,),
         conv: Sequence[int] = (),
+        head_output: str = "sigmoid",
     ) -> None:
         super().__init__()
         if len(latent_shape) != 3 or min(latent_shape) < 1:
@@ -123,7 +141,7 @@ class SEMINet(nn.Module):
             with torch.no_grad():
                 in_dim = self.conv(torch.zeros(1, d * (n_s or 1), h, w)).numel()
         self.compressor, out = mlp(in_dim, compressor)
-        self.tail = _SpeedHeads(out, use_speed, speed_scale, head_hidden)
+        self.tail = _SpeedHeads(out, use_speed, speed_scale, head_hidden, head_output)
 
     def forward(self, latent: Tensor, speed: Tensor | None = None) -> Tensor:
         k = len(self.in_shape)
@@ -152,6 +170,7 @@ class CNNNet(nn.Module):
         speed_scale: float = SPEED_SCALE,
         compressor: Sequence[int] = (256,),
         head_hidden: Sequence[int] = (64,),
+        head_output: str = "sigmoid",
     ) -> None:
         super().__init__()
         if not channels:
@@ -163,7 +182,7 @@ class CNNNet(nn.Module):
         with torch.no_grad():
             n = self.conv(torch.zeros(1, 3, *self.image_size)).numel()
         self.compressor, width = mlp(n, compressor)
-        self.tail = _SpeedHeads(width, use_speed, speed_scale, head_hidden)
+        self.tail = _SpeedHeads(width, use_speed, speed_scale, head_hidden, head_output)
 
     def forward(self, pixels: Tensor, speed: Tensor | None = None) -> Tensor:
         if pixels.ndim < 3 or tuple(pixels.shape[-3:]) != (3, *self.image_size):

@@ -81,6 +81,7 @@ class SEMINetSection:
     conv: list[int] = field(default_factory=lambda: list(_kw(SEMINet, "conv")))  # conv stem widths
     use_speed: bool = _kw(SEMINet, "use_speed")
     speed_scale: float = _kw(SEMINet, "speed_scale")
+    head_output: str = _kw(SEMINet, "head_output")  # sigmoid | clamp (straight-through; see modules/policy.py)
 
 
 @dataclass
@@ -92,6 +93,7 @@ class CNNNetSection:
     head_hidden: list[int] = field(default_factory=lambda: _kw(CNNNet, "head_hidden"))
     use_speed: bool = _kw(CNNNet, "use_speed")
     speed_scale: float = _kw(CNNNet, "speed_scale")
+    head_output: str = _kw(CNNNet, "head_output")  # sigmoid | clamp (straight-through; see modules/policy.py)
 
 
 @dataclass

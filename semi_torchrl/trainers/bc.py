@@ -276,6 +276,9 @@ def train_policy(
         val_idx = ends[val_subset(ends.numel(), cfg.val_size, cfg.seed + 3)]
     step, history, best = 0, [], None
     stored_cfg = asdict(cfg)
+    # the head output the net was built with, stored explicitly (a later default change must
+    # not change how an old checkpoint loads)
+    stored_cfg["policy"] = {**stored_cfg["policy"], "head_output": policy.module.tail.heads.output}
     if cfg.resume and ckpt_path.exists():
         ck = load_checkpoint(ckpt_path, "policy")
         check_compatible(ckpt_path, _with_defaults(ck["config"]), stored_cfg)
