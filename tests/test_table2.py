@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -43,7 +44,7 @@ def test_table2_smoke_shares_stages_and_resumes(tmp_path):
     rerun = json.loads((tmp_path / "res" / "table2_smoke.json").read_text())
     assert rerun["meta"]["compute_s"] == summary["meta"]["compute_s"] > rerun["meta"]["wall_time_s"]
     training = rerun["training"]["clean"]
-    assert "vehicle" in training["vqvae"]["recall"] and set(training["policies"]) == {"cnn_s0", "semi_s0"}
+    assert "vehicle" in training["vqvae"]["recall"] and set(training["policies"]) == {"cnn_s0", "semi_s0", "semi_p03_s0"}
     assert training["policies"]["semi_s0"]["chosen"]["step"] >= 1
     assert "Training summary (clean suite)" in (tmp_path / "res" / "table2_smoke.md").read_text()
     # the ablation row: a SEMI run with its override, paired with the semi row on the same tests
@@ -58,3 +59,22 @@ def test_table2_smoke_shares_stages_and_resumes(tmp_path):
     assert r.returncode == 2 and "unknown row 'semi_p5'" in r.stderr
     r = table2(*args, "suites=[nowhere]")
     assert r.returncode == 2 and "unknown suite 'nowhere'" in r.stderr
+
+
+@pytest.mark.slow
+def test_table2_one_vqvae_per_seed(tmp_path):
+    """vqvae_per_seed: seed s's runs share seed s's VQ-VAE; the suite trains no other one."""
+    r = table2(f"out_dir={tmp_path / 'w'}", f"results={tmp_path / 'res'}", "suites=[clean]",
+               "methods=[sw]", "seeds=[0,1]", "vqvae_per_seed=true")
+    assert r.returncode == 0, r.stderr[-3000:]
+    suite = tmp_path / "w" / "smoke" / "clean"
+    assert not (suite / "vqvae").exists()
+    for s in (0, 1):
+        marker = json.loads((suite / f"sw_s{s}" / "stages" / "vqvae.json").read_text())
+        assert marker["result"]["checkpoint"] == str(suite / f"vqvae_s{s}" / "vqvae" / "vqvae.pt")
+    a, b = (torch.load(suite / f"vqvae_s{s}" / "vqvae" / "vqvae.pt", weights_only=False) for s in (0, 1))
+    w = next(k for k in a["model"] if k.startswith("encoder."))  # seeded init: the seeds differ
+    assert not torch.equal(a["model"][w], b["model"][w])
+    training = json.loads((tmp_path / "res" / "table2_smoke.json").read_text())["training"]["clean"]
+    assert set(training["vqvae_per_seed"]) == {"s0", "s1"}
+    assert "VQ-VAE of seed 1" in (tmp_path / "res" / "table2_smoke.md").read_text()
