@@ -4,31 +4,16 @@ The gymnasium :class:`~semi_torchrl.driving_env.DrivingEnv` is wrapped by TorchR
 ``GymWrapper`` (its Dict observation becomes TensorDict entries, at the root and under
 ``"next"``), plus a ``StepCounter``. The result passes ``check_env_specs`` and runs inside
 ``SerialEnv``/``ParallelEnv`` and TorchRL collectors (build it with ``functools.partial``).
-
-:class:`DrivingGymWrapper` is ``GymWrapper`` with one change: the observation is read with one
-``torch.from_numpy`` per entry instead of each spec's ``encode`` (issue #11: the wrapper cost
-~1 ms a step over the gym env, most of it spec encoding of 12 entries). ``DrivingEnv`` already
-returns each entry as a fresh array of the spec's dtype and shape, which
-``tests/test_towns_env.py`` checks against the specs.
 """
 
 from __future__ import annotations
 
 from typing import Any, Literal
 
-import torch
 from torchrl.envs import GymWrapper, StepCounter, TransformedEnv
 
 from semi_torchrl.envs.driving_env import DrivingEnv
 from semi_torchrl.envs.towns import check_collection_seed, check_seed, get_town, is_eval_seed
-
-
-class DrivingGymWrapper(GymWrapper):
-    """``GymWrapper`` reading :class:`DrivingEnv`'s observation without spec encoding."""
-
-    def read_obs(self, observations: dict[str, Any]) -> dict[str, torch.Tensor]:
-        # fresh arrays of the right dtype and shape every step: no copy and no cast needed
-        return {k: torch.from_numpy(v) for k, v in observations.items()}
 
 
 def make_env(
@@ -61,7 +46,7 @@ def make_env(
             raise ValueError(f"split='eval' needs an evaluation route seed, got {seed}")
     elif split is not None:
         raise ValueError(f"split must be 'collect', 'eval' or None, got {split!r}")
-    base = DrivingGymWrapper(DrivingEnv(town, **options), device=device)
+    base = GymWrapper(DrivingEnv(town, **options), device=device)
     env = TransformedEnv(base, StepCounter())
     env.set_seed(seed)
     return env
