@@ -148,6 +148,37 @@ def summary_markdown(s: Mapping[str, Any], *, title: str, power: bool = True) ->
     return "\n".join(md + (_power_md(s.get("power"), base) if power else []))
 
 
+def plot_paired(stats: Mapping[str, Any], path: str | os.PathLike, *, title: str) -> Path | None:
+    """A forest plot: per suite and paired metric, each compared row's mean paired difference
+    (SEMI − row) with its bootstrap interval; 0 (no difference) is drawn. None without pairs."""
+    rows = [(suite, m) for suite, v in stats.items() for m in PAIRED_METRICS
+            if any(m in e for e in v["paired"].values())]
+    if not rows:
+        return None
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(rows), figsize=(3.6 * len(rows), 0.5 + 0.45 * max(
+        len(v["paired"]) for v in stats.values()) + 1.2), squeeze=False)
+    for ax, (suite, m) in zip(axes[0], rows, strict=True):
+        base = stats[suite]["settings"]["baseline"]
+        items = [(o, e[m]["mean_difference"]) for o, e in stats[suite]["paired"].items() if m in e]
+        y = np.arange(len(items))[::-1]
+        for yi, (_, c) in zip(y, items, strict=True):
+            ax.errorbar(c["value"], yi, xerr=[[c["value"] - c["low"]], [c["high"] - c["value"]]],
+                        fmt="o", color="C0", capsize=3)
+        ax.axvline(0.0, color="grey", lw=1, ls="--")
+        ax.set_yticks(y, [o for o, _ in items])
+        better = "lower" if m == "collision_rate" else "higher"
+        ax.set_title(f"{suite}: {LABELS[m]}\n{base} − row ({better} is better for {base})", fontsize=9)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _meta() -> dict[str, str]:
     return {"command": "python " + " ".join(sys.argv),
             "machine": f"{platform.platform()} | {platform.machine()} | {os.cpu_count()} CPUs",
@@ -170,8 +201,14 @@ def write_stats(suites: Mapping[str, Sequence[RouteResult]], results_dir: str | 
     power = tuple(compared) == tuple(COMPARED)  # the SEMI - SW power analysis of the main table
     md += [summary_markdown(v, title=f"{s} suite", power=power) for s, v in stats.items()]
     res = Path(results_dir)
-    return {"json": write_json_atomic(res / f"{stem}.json", {"meta": meta, "suites": stats}),
-            "markdown": atomic_write(res / f"{stem}.md", "\n".join(md) + "\n")}
+    res.mkdir(parents=True, exist_ok=True)
+    plot = plot_paired(stats, res / f"{stem}_paired.png", title=f"{title} ({preset}): paired "
+                       "differences, 95 % bootstrap CIs")
+    if plot is not None:
+        md += [f"![paired differences]({plot.name})", ""]
+    out = {"json": write_json_atomic(res / f"{stem}.json", {"meta": meta, "suites": stats}),
+           "markdown": atomic_write(res / f"{stem}.md", "\n".join(md) + "\n")}
+    return out | ({"plot": plot} if plot is not None else {})
 
 
 def main(argv: Sequence[str]) -> dict[str, Path]:

@@ -168,6 +168,7 @@ def test_stats_file_of_a_tiny_run_directory(tmp_path):
     paths = mod.main([f"root={tmp_path / 'tiny'}", f"results={tmp_path / 'res'}", "resamples=200"])
     data = json.loads(paths["json"].read_text())
     assert paths["json"].name == "table2_tiny_stats.json" and data["meta"]["machine"]
+    assert paths["plot"].name == "table2_tiny_stats_paired.png" and paths["plot"].stat().st_size > 0
     clean = data["suites"]["clean"]
     assert len(clean["routes"]) == 2 * 2 * 6 + 6 and set(clean["paired"]) == {"sw"}
     md = paths["markdown"].read_text()
