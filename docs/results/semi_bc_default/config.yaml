@@ -2,7 +2,7 @@ seed: 0
 threads: 1
 progress: true
 logger: csv
-out_dir: /tmp/runs/default_s5
+out_dir: /tmp/runs/default_s6
 dataset_dir: null
 vqvae_checkpoint: null
 method: semi
