@@ -6,7 +6,10 @@ with ``<method>_s<seed>/eval/routes.jsonl`` and ``baselines.jsonl``) and writes
 differences, the Table 2 Totals with intervals, IQM and probability of improvement, and the
 power of the design (definitions: ``semi_torchrl.evaluation.paired``).  The JSON also
 carries every suite's per-route rows, so the statistics can be recomputed from the committed
-file alone (``root=`` that JSON).  ``table2.py`` calls ``write_stats`` after each run.
+file alone (``root=`` that JSON).  ``table2.py`` calls ``write_stats`` after each run.  A
+suite with SEMI ablation rows (run folders ``<row>_s<seed>`` of SEMI runs) also gets
+``table2_<preset>_ablations.*``: each row paired with ``semi`` on the same tests.  Each stats
+file has a forest plot of its paired differences beside it (``*_paired.png``).
 
     python benchmarks/table2_stats.py root=/tmp/runs/table2/reduced
     python benchmarks/table2_stats.py root=benchmarks/results/table2_reduced_stats.json  # recompute
@@ -16,6 +19,7 @@ file alone (``root=`` that JSON).  ``table2.py`` calls ``write_stats`` after eac
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -37,21 +41,40 @@ from semi_torchrl.evaluation.paired import (
     summary,
 )
 from semi_torchrl.evaluation.report import FORMATS, LABELS, MISSING, load_results
+from semi_torchrl.evaluation.rollout import BASELINES
+from semi_torchrl.methods import METHODS
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def load_run(root: str | os.PathLike) -> dict[str, list[RouteResult]]:
-    """``{suite: results}`` of a run directory (every method's routes and the baselines)."""
+    """``{suite: results}`` of a run directory (every row's routes and the baselines).
+
+    A run folder is ``<row>_s<seed>``; an ablation row's run is a SEMI run, so its routes are
+    relabelled with the row name (as ``table2.py`` does)."""
     root = Path(root)
     suites = {}
     for d in sorted(p for p in root.iterdir() if p.is_dir()):
-        files = sorted(d.glob("*/eval/routes.jsonl")) + sorted(d.glob("baselines.jsonl"))
-        if files:
-            suites[d.name] = [r for f in files for r in load_results(f)]
+        rows = []
+        for f in sorted(d.glob("*/eval/routes.jsonl")):
+            row = f.parent.parent.name.rpartition("_s")[0]
+            rows += [r if r.method == row else dataclasses.replace(r, method=row) for r in load_results(f)]
+        rows += [r for f in sorted(d.glob("baselines.jsonl")) for r in load_results(f)]
+        if rows:
+            suites[d.name] = rows
     if not suites:
         raise ValueError(f"{root}: no suite folder with */eval/routes.jsonl or baselines.jsonl")
     return suites
+
+
+def split_ablations(suites: Mapping[str, Sequence[RouteResult]]) -> tuple[dict, dict, list[str]]:
+    """(the method and baseline rows, {suite: those + the ablation rows} where a suite has
+    ablation rows, the ablation row names)."""
+    known = set(METHODS) | set(BASELINES)
+    main_rows = {s: [r for r in rs if r.method in known] for s, rs in suites.items()}
+    names = list(dict.fromkeys(r.method for rs in suites.values() for r in rs if r.method not in known))
+    ablated = {s: list(rs) for s, rs in suites.items() if any(r.method not in known for r in rs)}
+    return main_rows, ablated, names
 
 
 def load_stats(path: str | os.PathLike) -> tuple[dict[str, list[RouteResult]], dict[str, Any]]:
@@ -227,9 +250,18 @@ def main(argv: Sequence[str]) -> dict[str, Path]:
         meta = {"recomputed_from": str(root), "original_command": old.get("command")}
     else:
         suites, preset, meta = load_run(root), keys["preset"] or root.name, {"root": str(root)}
-    paths = write_stats(suites, keys["results"], f"table2_{preset}_stats", meta=meta,
-                        n_resamples=int(keys["resamples"]), seed=int(keys["seed"]))
-    print(paths["markdown"].read_text(encoding="utf-8"))
+    preset = preset.removesuffix("_ablations")
+    main_rows, ablated, names = split_ablations(suites)
+    opts = {"meta": meta, "n_resamples": int(keys["resamples"]), "seed": int(keys["seed"])}
+    paths = {}
+    if any(main_rows.values()) and not (root.suffix == ".json" and root.stem.endswith("_ablations")):
+        paths = write_stats(main_rows, keys["results"], f"table2_{preset}_stats", **opts)
+        print(paths["markdown"].read_text(encoding="utf-8"))
+    if ablated:
+        ab = write_stats(ablated, keys["results"], f"table2_{preset}_ablations", compared=names,
+                         title="SEMI ablations", **opts)
+        print(ab["markdown"].read_text(encoding="utf-8"))
+        paths |= {f"ablations_{k}": v for k, v in ab.items()}
     return paths
 
 

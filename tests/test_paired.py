@@ -156,11 +156,11 @@ def test_stats_file_of_a_tiny_run_directory(tmp_path):
     spec.loader.exec_module(mod)
     suite = tmp_path / "tiny" / "clean"
     rng = np.random.default_rng(3)
-    for m in ("semi", "sw"):
+    for row, m in (("semi", "semi"), ("sw", "sw"), ("semi_p03", "semi")):  # an ablation: a SEMI run
         for s in range(2):
             for t in TOWNS:
                 for r in range(2):
-                    append_route_result(suite / f"{m}_s{s}" / "eval" / "routes.jsonl",
+                    append_route_result(suite / f"{row}_s{s}" / "eval" / "routes.jsonl",
                                         route_result(t, r, s, m, rate=float(rng.random() < 0.5)))
     for t in TOWNS:
         for r in range(2):
@@ -177,3 +177,8 @@ def test_stats_file_of_a_tiny_run_directory(tmp_path):
     again = mod.main([f"root={paths['json']}", f"results={tmp_path / 'res2'}", "resamples=200"])
     redo = json.loads(again["json"].read_text())["suites"]["clean"]
     assert redo["paired"] == clean["paired"] and redo["power"] == clean["power"]
+    # the ablation row is relabelled from its folder and paired with semi in its own file
+    ab = json.loads(paths["ablations_json"].read_text())["suites"]["clean"]
+    assert paths["ablations_json"].name == "table2_tiny_ablations.json" and set(ab["paired"]) == {"semi_p03"}
+    assert ab["design"]["semi_p03"]["tests"] == 2 * len(TOWNS) * 2 and ab["power"] is None
+    assert "SEMI ablations" in paths["ablations_markdown"].read_text()
