@@ -12,6 +12,9 @@ What is timed (the same frames everywhere, so the ratios are costs, not differen
   expert's action after the network ran (``_ExpertAfterNet``), so every route drives exactly
   the frames of ``env`` (routes as long as real tests), and the ratio is what the policy, the encoder, TorchRL and the
   bookkeeping cost on top of the simulation (target: ≥ 0.8× the env's rate).
+* ``threads`` (> 1): the largest batch again with that many torch threads in-process (the
+  main job's ``threads`` key): the simulation runs on one core, the network and encoder can
+  use the second between steps; per-route results must equal the one-thread rows.
 * ``workers``: the same with routes sharded over ``workers`` spawned processes
   (``parallel=true``) at batch ``worker_batch``, against one such process (target: 2 ≥ 1.8× 1),
   wall time including the workers' start-up; ``startup_s`` is that start-up alone (a 1-frame
@@ -65,6 +68,9 @@ class BenchEvalConfig:
     workers: int = 2  # processes of the sharded measurement (vs 1)
     worker_batch: int = 8  # batch inside each worker
     ray: bool = False  # also time the Ray path (needs `pip install -e .[ray]`)
+    # also time the largest batch with this many torch threads in-process (the main job's
+    # `threads` key; 0: skip): the env steps on one core, the network can use both between steps
+    threads: int = 2
     out: str | None = None  # results folder (null: benchmarks/results)
 
 
@@ -139,6 +145,18 @@ def main(argv: Sequence[str]) -> None:
             raise RuntimeError(f"batch {b} gave other per-route results than batch {args.batches[0]}")
         rows.append({"run": f"evaluate_policy batch={b}", "frames": n, "seconds": s,
                      "frames_s": n / s, "vs_env": n / s / env_rate})
+        print(json.dumps(rows[-1]), flush=True)
+    if args.threads > 1:
+        b = max(args.batches)
+        torch.set_num_threads(int(args.threads))
+        try:
+            n, s, res = _timed(batch=int(b), **kw)
+        finally:
+            torch.set_num_threads(1)
+        if [r.to_dict() for r in res] != ref:
+            raise RuntimeError(f"{args.threads} threads gave other per-route results than 1 thread")
+        rows.append({"run": f"evaluate_policy batch={b}, {args.threads} torch threads", "frames": n,
+                     "seconds": s, "frames_s": n / s, "vs_env": n / s / env_rate})
         print(json.dumps(rows[-1]), flush=True)
     shard = {}
     startup = {}
