@@ -78,3 +78,19 @@ def test_table2_one_vqvae_per_seed(tmp_path):
     training = json.loads((tmp_path / "res" / "table2_smoke.json").read_text())["training"]["clean"]
     assert set(training["vqvae_per_seed"]) == {"s0", "s1"}
     assert "VQ-VAE of seed 1" in (tmp_path / "res" / "table2_smoke.md").read_text()
+
+
+def test_every_table2_preset_composes():
+    """Presets: reduced runs the five ablation rows on one VQ-VAE per suite, full trains one
+    VQ-VAE per seed, powered is SEMI vs SW only; every ablation row names a known override."""
+    from semi_torchrl._utils.config import compose_config
+    from semi_torchrl.pipeline.config import ABLATION_ROWS, Table2Config
+
+    configs = ROOT / "benchmarks" / "configs"
+    got = {p.stem: compose_config(configs, "table2", ["--config-name", p.stem], default="reduced",
+                                  schema=Table2Config) for p in sorted((configs / "table2").glob("*.yaml"))}
+    assert {"reduced", "full", "quick", "smoke", "powered"} <= set(got)
+    assert list(got["reduced"].ablations) == list(ABLATION_ROWS) and not got["reduced"].vqvae_per_seed
+    assert got["full"].vqvae_per_seed and list(got["full"].ablations) == list(ABLATION_ROWS)
+    assert list(got["powered"].methods) == ["sw", "semi"] and len(got["powered"].seeds) == 7
+    assert not got["smoke"].ablations and not got["quick"].ablations
