@@ -20,10 +20,12 @@ training resume from their checkpoints, evaluation skips finished routes), so an
 run is continued by re-running the same command, and a finished stage with other settings is
 refused.
 
-    python benchmarks/table2.py                          # the reduced preset (~85 min on 2 cores)
-    python benchmarks/table2.py suites=[clean]           # its clean suite only (42 min)
+    python benchmarks/table2.py                          # the reduced preset (~71 min on 2 cores)
+    python benchmarks/table2.py suites=[clean]           # its clean suite only (54 min)
+    python benchmarks/table2.py suite_methods.confounded=[cnn,oreo,sw,semi,dropout]  # all five there too
     python benchmarks/table2.py --config-name quick      # ~12 min, a first look
     python benchmarks/table2.py --config-name full       # paper scale (hours)
+    python benchmarks/table2.py --config-name powered    # SEMI vs SW sized for the paper's effect
     python benchmarks/table2.py --help                   # every key (job.* = the main job's)
 """
 
@@ -93,7 +95,10 @@ def _run(job: DictConfig, names: Sequence[str], timings: dict[str, float], tag: 
 def _rows_of(cfg: DictConfig, suite: str) -> list[tuple[str, str, dict]]:
     """(row name, method, main-job overrides) of every row a suite runs: the methods, then the
     SEMI ablations where ``ablation_suites`` names the suite."""
-    rows = [(m, get_method(m).name, {}) for m in (cfg.methods or list(METHODS))]
+    if unknown := set(cfg.suite_methods) - set(SUITES):
+        raise ConfigError(f"suite_methods: unknown suite(s) {sorted(unknown)}; valid: {', '.join(SUITES)}")
+    methods = cfg.suite_methods.get(suite) or cfg.methods or list(METHODS)
+    rows = [(m, get_method(m).name, {}) for m in methods]
     if suite not in cfg.ablation_suites:
         return rows
     for name in cfg.ablations:

@@ -94,3 +94,27 @@ def test_every_table2_preset_composes():
     assert got["full"].vqvae_per_seed and list(got["full"].ablations) == list(ABLATION_ROWS)
     assert list(got["powered"].methods) == ["sw", "semi"] and len(got["powered"].seeds) == 7
     assert not got["smoke"].ablations and not got["quick"].ablations
+    assert dict(got["reduced"].suite_methods) == {"confounded": ["sw", "semi"]} and not got["full"].suite_methods
+
+
+def test_rows_per_suite_and_ablation_rows():
+    """suite_methods overrides the methods for one suite; ablations follow the methods on
+    ablation_suites only; bad names are refused naming what is allowed."""
+    import importlib.util
+
+    from semi_torchrl._utils.config import ConfigError, compose_config
+    from semi_torchrl.pipeline.config import Table2Config
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    spec = importlib.util.spec_from_file_location("table2", ROOT / "benchmarks" / "table2.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    cfg = compose_config(ROOT / "benchmarks" / "configs", "table2", [], default="reduced", schema=Table2Config)
+    clean = [r[0] for r in mod._rows_of(cfg, "clean")]
+    assert clean == ["cnn", "oreo", "sw", "semi", "dropout", *cfg.ablations]
+    assert [r[:2] for r in mod._rows_of(cfg, "confounded")] == [("sw", "sw"), ("semi", "semi")]
+    assert dict(mod._rows_of(cfg, "clean")[-1][2]) == {"policy": {"net": {"use_speed": False}}}
+    bad = compose_config(ROOT / "benchmarks" / "configs", "table2", ["+suite_methods.nowhere=[sw]"],
+                         default="reduced", schema=Table2Config)
+    with pytest.raises(ConfigError, match="unknown suite"):
+        mod._rows_of(bad, "clean")

@@ -299,6 +299,8 @@ class Table2Config:
     out_dir: str = "runs/table2"  # one main-job run directory per (suite, method, seed)
     suites: list[str] = field(default_factory=lambda: ["clean", "confounded"])
     methods: list[str] | None = None  # null: every registered method
+    # per-suite methods, overriding `methods` for that suite (e.g. {confounded: [sw, semi]})
+    suite_methods: dict[str, list[str]] = field(default_factory=dict)
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     results: str = "benchmarks/results"  # where table2_<preset>.md/.json go
     preset: str = "reduced"  # the name in the results files (set by each preset)

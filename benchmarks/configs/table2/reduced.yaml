@@ -1,7 +1,7 @@
 # @package _global_
-# The clean suite alone (suites=[clean]: 5 methods x 3 seeds + expert, zero and stop rows) took
-# 42 min on a 2-core machine (session 4, sharing it with a main job for 20 min); both suites
-# about twice that. The numbers are real but small-sample.
+# ~71 min on a 2-core machine (session 6, stage times summed): the clean suite with every
+# method and the five SEMI ablations x 3 seeds (54.3 min), the confounded suite's SW and SEMI
+# rows (16.2 min; all five there would add ~30 min). Small-sample: see the stats files' power.
 # Every key: semi_torchrl/pipeline/config.py (Table2Config; job: SemiBCConfig), or --help.
 defaults:
   - /schema/table2@_global_
@@ -9,6 +9,7 @@ defaults:
 
 preset: reduced
 seeds: [0, 1, 2]
+suite_methods: {confounded: [sw, semi]}  # all five: suite_methods.confounded=[cnn,oreo,sw,semi,dropout]
 job:
   progress: false
   logger: none
