@@ -109,7 +109,7 @@ def _rows_of(cfg: DictConfig, suite: str) -> list[tuple[str, str, dict]]:
             raise ConfigError(f"ablations: unknown row {name!r}; ablation_rows has "
                               f"{', '.join(cfg.ablation_rows)} (add one: +ablation_rows.{name}.<key>=<value>)")
         over = OmegaConf.to_container(cfg.ablation_rows[name])
-        if over.pop("method", "semi") != "semi":
+        if "method" in over:
             raise ConfigError(f"ablation_rows.{name}: an ablation is a SEMI run (leave method out)")
         rows.append((name, "semi", over))
     return rows
