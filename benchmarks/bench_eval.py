@@ -174,10 +174,12 @@ def main(argv: Sequence[str]) -> None:
                      "vs_1_worker_after_startup": n / (s - startup[w]) / shard[1]})
         print(json.dumps(rows[-1]), flush=True)
     if args.ray:
-        from semi_torchrl.distributed import evaluate_ray  # optional extra
+        from semi_torchrl.distributed import RayOptions, evaluate_ray  # optional extra
 
-        start = time.perf_counter()
-        res = evaluate_ray(batch=args.worker_batch, num_workers=args.workers, **kw)
+        # the same shards as the local workers: one task per worker's stripe of routes
+        opts = RayOptions(num_workers=args.workers, route_batch=-(-args.routes // args.workers))
+        start = time.perf_counter()  # includes starting the local Ray instance
+        res = evaluate_ray([{**kw, "batch": args.worker_batch}], options=opts)
         s = time.perf_counter() - start
         n = sum(r.frames for r in res)
         rows.append({"run": f"ray, {args.workers} CPUs, batch={args.worker_batch}", "frames": n,
