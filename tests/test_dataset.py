@@ -402,3 +402,18 @@ def test_two_workers_give_the_one_worker_dataset(tmp_path):
         tiny(tmp_path / "two", frames=40, num_workers=2)
     assert_same(tmp_path / "one", tmp_path / "two")
     assert ds.read_metadata(tmp_path / "two")["num_workers"] == 2
+
+
+def test_undersampler_balances_braking_on_its_own_when_asked():
+    a = synthetic_actions()  # 500 braking, 500 steering, 9000 cruising frames
+    brake = a[:, 1] > 0.1  # the default brake threshold
+    base = ds.undersample_indices(a, generator=1)
+    idx = ds.undersample_indices(a, generator=1, brake_abundant_per_rare=1.0)
+    n_ab = int((~ds.rare_mask(a)[base]).sum())  # 3000 cruising frames kept either way
+    assert int((~ds.rare_mask(a)[idx]).sum()) == n_ab
+    assert torch.equal(idx.unique(), base)  # the same frames, the braking ones repeated
+    n_brake = int(brake[idx].sum())
+    assert n_brake == 6 * int(brake[base].sum()) and n_ab / n_brake <= 1.0  # ceil(3000 / 500) = 6
+    assert int((brake[idx] == 0).sum()) == int((brake[base] == 0).sum())  # others once each
+    with pytest.raises(ValueError, match="brake_abundant_per_rare must be a number > 0"):
+        ds.undersample_indices(a, brake_abundant_per_rare=0)

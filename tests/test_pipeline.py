@@ -108,3 +108,24 @@ def test_save_reconstructions_png(tmp_path):
     model = VQVAE(num_codes=8, embedding_dim=4, hidden_channels=8, num_res_blocks=0)
     p = save_reconstructions(model, torch.randint(0, 256, (3, 3, 16, 16), dtype=torch.uint8), tmp_path / "r.png")
     assert p.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_release_standstill_brake_zeroes_only_standstill_brakes():
+    from semi_torchrl.data.labels import STANDSTILL_SPEED, release_standstill_brake, with_labels
+
+    action = torch.tensor([[0.0, 0.8, 0.1],   # stopped, braking: released
+                           [0.0, 0.8, 0.1],   # moving, braking: kept
+                           [0.3, 0.0, -0.2],  # stopped, starting off: untouched
+                           [0.0, 0.2, 0.0]])  # just below the threshold: released
+    speed = torch.tensor([[0.0], [3.0], [0.0], [STANDSTILL_SPEED * 0.99]])
+    out = release_standstill_brake(action, speed)
+    assert torch.equal(out[:, 1], torch.tensor([0.0, 0.8, 0.0, 0.0]))
+    assert torch.equal(out[:, [0, 2]], action[:, [0, 2]]) and action[0, 1] == 0.8  # a copy
+    td = TensorDict({"action": action, "speed": speed, "step": torch.arange(4)}, [4])
+    assert with_labels(td, "keep") is td
+    rel = with_labels(td, "release")
+    assert torch.equal(rel["action"], out) and rel["step"] is td["step"] and td["action"][0, 1] == 0.8
+    with pytest.raises(ValueError, match="standstill_brake must be one of"):
+        with_labels(td, "zero")
+    with pytest.raises(ValueError, match=r"action must be \[N, 3\]"):
+        release_standstill_brake(action[:, :2], speed)

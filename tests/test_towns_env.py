@@ -284,3 +284,29 @@ def test_parallel_env_and_collector(town):
     n = sum(b.numel() for b in coll)
     coll.shutdown()
     assert n == 16
+
+
+def test_expert_lane_change_target_belongs_to_its_road():
+    """A lane change's target is a full lane index: on the next road it is dropped, not applied.
+
+    (A bare lane number outlived its road and steered the ego into a car beside it, unchecked:
+    3 of the expert's 4 crashes in grid on 2500-frame routes, session 7.)"""
+    env = DrivingEnv("grid", bev_size=32, expert=True, max_steps=400)
+    obs, _ = env.reset(seed=EVAL_SEED_BASE + 2)
+    net = env.sim.road.network
+    for _ in range(400):
+        a, b, cur = env.ego.lane_index
+        if ">" in a and len(net.graph[a][b]) >= 2 and env.expert.target_lane is None:
+            break
+        obs, _, term, trunc, _ = env.step(obs["expert_action"])
+        assert not (term or trunc)
+    ex, other = env.expert, 1 - min(cur, 1)
+    here = ex._path()[0]
+    ex.target_lane = ("not", "this road", other)  # left over from an earlier road
+    assert np.allclose(ex._path()[0], here)  # ignored by the path
+    ex._change_lane()
+    assert ex.target_lane is None or ex.target_lane[:2] == (a, b)  # and dropped
+    ex.target_lane = (a, b, other)  # a change on this road steers towards that lane
+    p = ex._path()[8]  # past the bridge from the ego to the other lane
+    assert abs(net.get_lane((a, b, other)).local_coordinates(p)[1]) < 0.5
+    assert abs(net.get_lane((a, b, cur)).local_coordinates(here)[1]) < 0.5

@@ -13,13 +13,19 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import torch
 from tensordict import TensorDictBase
 
 from semi_torchrl._utils.config import ConfigError
-from semi_torchrl.data.undersampling import achieved_ratio, undersample_indices
+from semi_torchrl.data.undersampling import (
+    BRAKE_THRESHOLD,
+    achieved_ratio,
+    rare_mask,
+    undersample_indices,
+)
 
 __all__ = ["Split", "split_episodes", "end_frames", "ratio_summary"]
 
@@ -77,7 +83,18 @@ def ratio_summary(frames: TensorDictBase, split: Split, ends: torch.Tensor,
     defaults without it)."""
     th = {k: v for k, v in (undersample or {}).items() if k in ("brake_threshold", "steer_threshold")}
     rows = torch.arange(split.boundary)
+    brake = float(th.get("brake_threshold", BRAKE_THRESHOLD))
+    b = torch.as_tensor(frames.get("action"))[:, 1] > brake
+
+    def brake_ratio(idx: torch.Tensor) -> float:  # cruising (not rare) frames per braking frame
+        n_b = int(b[idx].sum())
+        n_ab = idx.numel() - int(rare_mask(frames, **th)[idx].sum())
+        return n_ab / n_b if n_b else math.inf
+
     return {"candidates": int(rows.numel()), "kept": int(ends.numel()),
+            "unique_kept": int(ends.unique().numel()),
             "abundant_per_rare_before": achieved_ratio(frames, rows, **th),
             "abundant_per_rare_after": achieved_ratio(frames, ends, **th),
-            "target": None if not undersample else undersample.get("abundant_per_rare", 3.0)}
+            "abundant_per_brake_before": brake_ratio(rows), "abundant_per_brake_after": brake_ratio(ends),
+            "target": None if not undersample else undersample.get("abundant_per_rare", 3.0),
+            "brake_target": None if not undersample else undersample.get("brake_abundant_per_rare")}

@@ -52,6 +52,7 @@ def undersample_indices(
     brake_threshold: float = BRAKE_THRESHOLD,
     steer_threshold: float = STEER_THRESHOLD,
     abundant_per_rare: float = 3.0,
+    brake_abundant_per_rare: float | None = None,
     candidates: Tensor | None = None,
     generator: torch.Generator | int | None = 0,
 ) -> Tensor:
@@ -62,6 +63,14 @@ def undersample_indices(
     (default: all rows) restricts the choice, e.g. to valid sequence end frames or to the
     training episodes. Returns indices only: the data is never copied. Without any rare frame
     there is nothing to balance against, so every candidate is kept (with a warning).
+
+    ``brake_abundant_per_rare`` (default None: off) balances the braking frames on their own:
+    they are repeated (whole repeats, so a uniform sampler draws each one more often) until
+    kept cruising frames : braking frames ≤ that ratio. Why: the joint rare class is mostly
+    steering, so braking for a moving leader was ~9 % of the end frames, and the nets did not
+    fit it even on their own training episodes (session 7, DESIGN.md). The paper names brake
+    and steer as the two rare actions; this keeps each of them at its 1 : 3, not only their sum.
+    Pair it with ``data.standstill_brake=release`` so that "braking" means slowing a moving car.
     """
     rare = rare_mask(actions, brake_threshold=brake_threshold, steer_threshold=steer_threshold)
     n = rare.numel()
@@ -78,7 +87,16 @@ def undersample_indices(
         return cand
     k = min(ab_idx.numel(), round(abundant_per_rare * rare_idx.numel()))
     keep = ab_idx[torch.randperm(ab_idx.numel(), generator=generator)[:k]]
-    return torch.cat([rare_idx, keep]).sort().values
+    out = torch.cat([rare_idx, keep])
+    if brake_abundant_per_rare is not None:
+        if not (isinstance(brake_abundant_per_rare, int | float) and brake_abundant_per_rare > 0):
+            raise ValueError(f"brake_abundant_per_rare must be a number > 0 or None, got {brake_abundant_per_rare!r}")
+        a = _actions(actions)
+        brake = out[a[out, 1] > brake_threshold]
+        if brake.numel():
+            reps = max(1, math.ceil(keep.numel() / (brake_abundant_per_rare * brake.numel())))
+            out = torch.cat([out] + [brake] * (reps - 1))
+    return out.sort().values
 
 
 def achieved_ratio(
@@ -88,7 +106,8 @@ def achieved_ratio(
     brake_threshold: float = BRAKE_THRESHOLD,
     steer_threshold: float = STEER_THRESHOLD,
 ) -> float:
-    """Abundant frames per rare frame among ``indices`` (all rows by default); inf without rare."""
+    """Abundant frames per rare frame among ``indices`` (all rows by default; a repeated row
+    counts each time, as a sampler draws it); inf without rare."""
     rare = rare_mask(actions, brake_threshold=brake_threshold, steer_threshold=steer_threshold)
     if indices is not None:
         rare = rare[torch.as_tensor(indices).long()]

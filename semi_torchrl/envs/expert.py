@@ -74,7 +74,9 @@ class ExpertDriver:
         self.cruise = 10.0  # m/s, re-read from the route's speed limits on every command
 
     def reset(self) -> None:
-        self.target_lane_id: int | None = None
+        # The lane change in progress, as the full lane index: a bare lane number outlived its
+        # road and steered the ego, unchecked, into a lane of the next road (session 7).
+        self.target_lane: tuple[str, str, int] | None = None
         self.last_change_time = -np.inf
 
     # -------------------------------------------------------------- geometry
@@ -86,8 +88,8 @@ class ExpertDriver:
         pts, remaining = [], length
         for j in range(k, len(env.route)):
             a, b, lane_id = env.route[j]
-            if j == k and self.target_lane_id is not None:
-                lane_id = min(self.target_lane_id, len(net.graph[a][b]) - 1)
+            if j == k and self.target_lane is not None and self.target_lane[:2] == (a, b):
+                lane_id = self.target_lane[2]
             lane = net.get_lane((a, b, lane_id))
             s0 = lane.local_coordinates(ego.position)[0] if j == k else 0.0
             s0 = float(np.clip(s0, 0.0, lane.length))
@@ -206,11 +208,13 @@ class ExpertDriver:
         env, ego = self.env, self.env.ego
         net = env.sim.road.network
         a, b, cur = ego.lane_index
+        if self.target_lane is not None and self.target_lane[:2] != (a, b):
+            self.target_lane = None  # that road is behind us (a route may come back to it later)
         if (env.sim.time - self.last_change_time < LANE_CHANGE_COOLDOWN or len(net.graph[a][b]) < 2
                 or not is_road(ego.lane_index)):
             return
         road = env.sim.road
-        if self.target_lane_id is not None and self.target_lane_id != cur:
+        if self.target_lane is not None and self.target_lane[2] != cur:
             return  # a change is in progress
         k = env.route_k
         need = cur
@@ -223,7 +227,7 @@ class ExpertDriver:
             front, rear = road.neighbour_vehicles(ego, (a, b, step))
             if rear is None or self._idm_to(rear, ego) >= -MOBIL_SAFE_BRAKE:
                 if front is None or ego.lane_distance_to(front) >= ego.LENGTH + 2:
-                    self.target_lane_id, self.last_change_time = step, env.sim.time
+                    self.target_lane, self.last_change_time = (a, b, step), env.sim.time
 
     def _idm_to(self, follower, leader) -> float:
         v0 = self.cruise if follower is self.env.ego else max(getattr(follower, "target_speed", follower.speed), 1.0)

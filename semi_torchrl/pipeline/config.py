@@ -127,12 +127,16 @@ class UndersampleSection:
     brake_threshold: float = BRAKE_THRESHOLD
     steer_threshold: float = STEER_THRESHOLD  # 0.4: binds at 1 : 3 in central (data/undersampling.py)
     abundant_per_rare: float = 3.0  # paper: rare : abundant = 1 : 3
+    # braking frames repeated until cruising : braking <= this (null: off; data/undersampling.py)
+    brake_abundant_per_rare: float | None = None
 
 
 @dataclass
 class DataSection:
     val_fraction: float = 0.1  # the last 10 % of the episodes are held out for validation
     undersample: UndersampleSection | None = field(default_factory=UndersampleSection)  # null: off
+    # keep | release: brake label 0 where the car stands still (same next state; data/labels.py)
+    standstill_brake: str = "keep"
 
 
 @dataclass

@@ -98,10 +98,15 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
         vq = {**split, "vqvae_checkpoint": _resolved(cfg.vqvae_checkpoint)}
     else:
         vq = {**split, "seed": cfg.seed, "vqvae": _trained(cfg.vqvae)}
+    und = to_plain(cfg.data.undersample)
+    if und and und.get("brake_abundant_per_rare") is None:  # runs from before the key keep theirs
+        und = {k: v for k, v in und.items() if k != "brake_abundant_per_rare"}
     pol = {**(vq if m.needs_vqvae else split), "method": m.name, "n_s": cfg.n_s,
-           "undersample": to_plain(cfg.data.undersample), "policy": _trained(cfg.policy)}
+           "undersample": und, "policy": _trained(cfg.policy)}
     if m.finetune_encoder:  # a run from before oreo fine-tuned is not silently reused
         pol["finetune_encoder"] = True
+    if cfg.data.standstill_brake != "keep":  # runs from before the option keep their key
+        pol["standstill_brake"] = str(cfg.data.standstill_brake)
     ev = {**pol, "eval": _what(cfg.eval, "eval") | {"towns": _towns(cfg.eval.towns)}}
     out = {"collect": data}
     if m.needs_vqvae:
@@ -202,7 +207,7 @@ def train_policy(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, A
         n_s=int(cfg.n_s), seed=int(cfg.seed), vqvae_path=vq["checkpoint"] if vq else None,
         val_fraction=float(cfg.data.val_fraction), undersample=to_plain(cfg.data.undersample),
         latents_dir=_latents_dir(res) if vq else None, logger=str(cfg.logger),
-        progress=bool(cfg.progress))
+        progress=bool(cfg.progress), standstill_brake=str(cfg.data.standstill_brake))
 
 
 def summarize(results: list) -> dict[str, dict[str, float]]:
@@ -296,6 +301,12 @@ def _stage_summary(cfg: DictConfig, res: dict[str, Any]) -> list[str]:
                      f"{_ratio(u['abundant_per_rare_before'])} before, {_ratio(u['abundant_per_rare_after'])} "
                      f"after (target {_ratio(u['target'])}); {u['kept']} of {u['candidates']} training "
                      "frames kept as sequence ends.")
+        if u.get("abundant_per_brake_after") is not None:
+            lines[-1] += (f" Braking : cruising {_ratio(u['abundant_per_brake_before'])} before, "
+                          f"{_ratio(u['abundant_per_brake_after'])} after (target "
+                          f"{_ratio(u.get('brake_target'))}; {u['unique_kept']} distinct end frames).")
+        if p.get("standstill_brake", "keep") != "keep":
+            lines[-1] += " Brake labels at a standstill released to 0 (data/labels.py)."
     v = res.get("vqvae") or {}
     met = v.get("metrics") or {}
     if met:

@@ -22,6 +22,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from semi_torchrl import data as ds
 from semi_torchrl._utils.config import ConfigError, to_dataclass, to_plain
+from semi_torchrl.data.labels import STANDSTILL_BRAKE, with_labels
 from semi_torchrl.data.sequences import SequenceSampler, frames_view
 from semi_torchrl.data.splits import Split, end_frames, ratio_summary, split_episodes
 from semi_torchrl.evaluation.figures import (
@@ -163,6 +164,7 @@ def run_train_policy(
     latents_dir: str | Path | None = None,
     logger: str = "csv",
     progress: bool = True,
+    standstill_brake: str = "keep",
 ) -> dict[str, Any]:
     """Train (or resume) one BC policy; write its figures. Returns a JSON-able summary;
     ``chosen`` is the step and val loss of the weights evaluation loads (the checkpoint's
@@ -170,6 +172,9 @@ def run_train_policy(
     m = get_method(check_method(method))
     out_dir = Path(out_dir)
     _, info, frames = open_dataset(dataset_dir)
+    if standstill_brake not in STANDSTILL_BRAKE:
+        raise ConfigError(f"data.standstill_brake must be one of {STANDSTILL_BRAKE}, got {standstill_brake!r}")
+    frames = with_labels(frames, standstill_brake)  # before undersampling: its rare class too
     vqvae = None
     if m.needs_vqvae or vqvae_path is not None:
         if vqvae_path is None or not Path(vqvae_path).is_file():
@@ -186,6 +191,7 @@ def run_train_policy(
     else:
         source = encode_cached(dataset_dir, vqvae_path, latents_dir or out_dir / "latents",
                                device=cfg.device)
+        source = with_labels(source, standstill_brake)
         if m.finetune_encoder:  # pixels for the trainable encoder, frozen codes for the mask
             source = join_codes(frames, source)
     split = split_episodes(frames, val_fraction)
@@ -200,6 +206,7 @@ def run_train_policy(
               "end_frames": int(ends.numel()), "val": val_summary(history),
               "undersample": ratio_summary(frames, split, ends, undersample),
               "chosen": {"step": best["step"], "val_loss": best["val_loss"]},
+              "standstill_brake": standstill_brake,
               "last_train_loss": history[-1]["loss"] if history else None, "figures": {}}
     if vqvae is not None and m.needs_vqvae:
         result["figures"] = _policy_figures(load_policy(ckpt, method), vqvae, frames, split, cfg, out_dir)
