@@ -201,3 +201,17 @@ def test_bad_input(tmp_path):
     with pytest.raises(ValueError, match="columns"):
         render_table({"similarity": {"A": [1.0, 2.0]}}, ["Town1"])
     assert best_methods({"A": math.nan, "B": None}, "similarity") == set()
+
+
+def test_mismatch_warning_compares_untrained_rows_on_routes_only():
+    from semi_torchrl.evaluation.report import report_markdown
+
+    def rows(method, seeds, routes=(0, 1)):
+        return [RouteResult.from_dict({**_row(method, "Town1", r, 100, 0.0, 90.0, 20.0), "seed": s})
+                for s in seeds for r in routes]
+
+    learned = rows("semi", (0, 1, 2)) + rows("sw", (0, 1, 2))
+    md = report_markdown(learned + rows("expert", (0,)) + rows("stop", (0,)), title="t")
+    assert "Warning" not in md  # one expert run per route beside three training seeds is fine
+    assert "Warning" in report_markdown(learned + rows("sw", (3,)), title="t")  # another seed
+    assert "Warning" in report_markdown(learned + rows("expert", (0,), routes=(0,)), title="t")

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from semi_torchrl._utils.io import atomic_write, atomic_write_with
+from semi_torchrl.evaluation.baselines import BASELINES
 from semi_torchrl.evaluation.driving_score import INFRACTIONS, score_routes
 from semi_torchrl.evaluation.metrics import (
     DRIVING_METRICS,
@@ -274,8 +275,12 @@ def report_markdown(results: Sequence[RouteResult], *, title: str, notes: str = 
     out = [f"# {title}", ""]
     if notes:
         out += [notes, ""]
-    test_sets = {meth: {r.key[:3] for r in results if r.method == meth} for meth in methods}
-    if len({frozenset(s) for s in test_sets.values()}) > 1:
+    # The untrained rows (expert, zero, stop) run once per route, with no training seed to
+    # vary: they are compared on (town, route), the learned rows on (town, route, seed).
+    routes = {meth: frozenset(r.key[:2] for r in results if r.method == meth) for meth in methods}
+    seeded = {meth: frozenset(r.key[:3] for r in results if r.method == meth)
+              for meth in methods if meth not in BASELINES}
+    if len(set(routes.values())) > 1 or len(set(seeded.values())) > 1:
         out += ["> **Warning:** methods were run on different (town, route, seed) sets, so "
                 "their columns are not directly comparable.", ""]
     out += [
