@@ -73,6 +73,10 @@ class BenchEnvConfig:
     resets: int = 10  # seeds timed for reset_ms
     raw_episode: int = 150  # raw: steps between resets
     parallel_towns: list[str] = field(default_factory=lambda: ["central"])  # + ParallelEnv(2) vs (1)
+    # gym and TorchRL timed alternately this many times, the fastest of each kept: whichever
+    # ran first paid the process's first-run costs (session 7: `central`, the first town,
+    # read TorchRL 1.20x its gym env with one rep)
+    reps: int = 3
     out: str | None = None  # results folder (null: benchmarks/results)
 
 
@@ -204,8 +208,16 @@ def main(argv: Sequence[str]) -> None:
     for town in args.towns:
         acts = expert_drive(town, args.seed, args.late_at + args.steps)
         steps = min(args.steps, len(acts))
-        row = {"town": town, "steps": steps, **bench_gym(town, args.seed, acts, steps, args.late_at)}
-        row["torchrl_steps_s"] = bench_torchrl(town, args.seed, acts, steps)
+        if args.reps < 1:
+            raise ValueError(f"reps must be >= 1, got {args.reps}")
+        gyms, tls = [], []
+        for _ in range(args.reps):  # alternating, so neither side always runs first
+            gyms.append(bench_gym(town, args.seed, acts, steps, args.late_at))
+            tls.append(bench_torchrl(town, args.seed, acts, steps))
+        row = {"town": town, "steps": steps, **max(gyms, key=lambda g: g["gym_steps_s"])}
+        row["torchrl_steps_s"] = max(tls)
+        row["gym_steps_s_reps"] = [g["gym_steps_s"] for g in gyms]
+        row["torchrl_steps_s_reps"] = tls
         row["torchrl_vs_gym"] = row["torchrl_steps_s"] / row["gym_steps_s"]
         row["torchrl_vs_raw"] = row["torchrl_steps_s"] / raw
         row["reset_ms"] = bench_reset(town, args.resets)
@@ -231,7 +243,8 @@ def main(argv: Sequence[str]) -> None:
         f"Reference: raw highway-env `{RAW_ID}` (its own `step()`, ContinuousAction, Kinematics obs, "
         f"open-loop action): **{raw:.0f} steps/s**. Towns: the expert's drive of route seed {args.seed} "
         f"replayed open-loop; early = steps [0, {args.steps}), late = [{args.late_at}, "
-        f"{args.late_at + args.steps}) of the same route.", "",
+        f"{args.late_at + args.steps}) of the same route. DrivingEnv and TorchRL env timed alternately "
+        f"{args.reps}×, the fastest of each kept (every rep in the JSON).", "",
         "| town | DrivingEnv steps/s | early ms | late ms | late/early | TorchRL env steps/s | TorchRL/gym "
         "| TorchRL/raw | BEV ms | BEV share | reset ms | ParallelEnv(2)/1 | (use_buffers=False) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
