@@ -78,6 +78,7 @@ class ExpertDriver:
         # road and steered the ego, unchecked, into a lane of the next road (session 7).
         self.target_lane: tuple[str, str, int] | None = None
         self.last_change_time = -np.inf
+        self.last_reason = "free"
 
     # -------------------------------------------------------------- geometry
     def _path(self, length: float = 60.0, step: float = 1.0) -> np.ndarray:
@@ -248,9 +249,15 @@ class ExpertDriver:
         v0 = self._curve_speed(path)
         gap, lead_speed = self._leader_in_path(path, others)
         acc = idm_acceleration(ego.speed, v0, gap, lead_speed)
+        terms = [(idm_acceleration(ego.speed, v0, None, 0.0), "free"), (acc if gap is not None else np.inf, "leader")]
         ygap = self._yield_gap(path, others)
         if ygap is not None:
-            acc = min(acc, idm_acceleration(ego.speed, v0, ygap, 0.0))
+            y = idm_acceleration(ego.speed, v0, ygap, 0.0)
+            terms.append((y, "yield"))
+            acc = min(acc, y)
+        # What bound the command (diagnostics: benchmarks/brake_diagnosis.py): the free road
+        # (speed limit, bend), the leader in the path, or a predicted conflict to yield to.
+        self.last_reason = min(terms)[1]
         return controls_to_action(acc, steering, speed=ego.speed)
 
 

@@ -1,0 +1,169 @@
+"""Why does a policy crash? Its pedals beside the expert's, by the expert's reason to brake.
+
+Session 7's diagnosis of issue #10 as a command (DESIGN.md, "the policies never brake while
+moving"). The expert drives (with the collection recipe's DART noise, so the states are the
+data's kind of states) on evaluation routes of a town that no test of the main job uses; the
+policy runs beside it on the same observations, open loop, and never acts. Every frame is
+classed by what bound the expert's command (``ExpertDriver.last_reason``: the free road, the
+leader in its path, a conflict to yield to), by moving (> 1 m/s) or standing still, and by the
+expert's brake. A policy that fits its data brakes where the expert brakes in every class; the
+main job's SEMI policy brakes only at a standstill.
+
+The expert's own braking is summarised too: how long its hard-brake bursts last while moving
+(a one-frame spike is a label no net can predict from the frame).
+
+    python benchmarks/brake_diagnosis.py checkpoint=RUN/policy/policy_semi.pt vqvae=RUN/vqvae/vqvae.pt
+    python benchmarks/brake_diagnosis.py checkpoint=null routes=2      # the expert's braking only
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from omegaconf import OmegaConf  # noqa: E402
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp  # noqa: E402
+
+from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
+from semi_torchrl.evaluation.rollout import _prepare_policy, make_eval_env  # noqa: E402
+from semi_torchrl.trainers import load_policy, load_policy_vqvae, load_vqvae  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+CONFIGS = Path(__file__).resolve().parent / "configs"
+BINS = ((0.0, 0.05), (0.05, 0.3), (0.3, 0.7), (0.7, 1.01))
+MOVING = 1.0  # m/s
+
+
+@dataclass
+class BrakeDiagnosisConfig:
+    checkpoint: str | None = None  # policy_<method>.pt (null: the expert's braking only)
+    vqvae: str | None = None  # the policy's VQ-VAE (a fine-tuning method's own is used when stored)
+    method: str = "semi"
+    town: str = "central"
+    routes: int = 4  # evaluation routes past the first `skip` (those no main-job test drives)
+    skip: int = 10  # the main job evaluates the first 10 routes of each town
+    max_steps: int = 500
+    noise: float = 0.1  # DART std on the expert's executed action (the collection recipe's)
+    seed: int = 0  # noise seed
+    out: str | None = None  # results folder (null: benchmarks/results)
+
+
+def _bursts(brake: np.ndarray, speed: np.ndarray, route: np.ndarray) -> dict:
+    """Runs of consecutive moving frames with expert brake ≥ 0.3."""
+    runs, cur, onsets, hard = [], 0, 0, 0
+    for k in range(len(brake)):
+        on = brake[k] >= 0.3 and speed[k] > MOVING
+        if on:
+            hard += 1
+            if k > 0 and route[k - 1] == route[k] and brake[k - 1] < 0.05:
+                onsets += 1
+        if on and (cur == 0 or route[k - 1] == route[k]):
+            cur += 1
+        elif cur:
+            runs.append(cur)
+            cur = int(on)
+    if cur:
+        runs.append(cur)
+    r = np.asarray(runs)
+    return {"hard_moving_frames": hard, "bursts": len(runs), "mean_burst_frames": float(r.mean()) if len(r) else None,
+            "single_frame_share": float((r == 1).mean()) if len(r) else None,
+            "from_no_brake_share": onsets / hard if hard else None}
+
+
+def main(argv: Sequence[str]) -> dict:
+    cfg = compose_config(CONFIGS, "brake_diagnosis", argv, schema=BrakeDiagnosisConfig)
+    a: BrakeDiagnosisConfig = OmegaConf.to_object(cfg)
+    if a.routes < 1 or a.max_steps < 1:
+        raise ValueError(f"routes and max_steps must be >= 1, got {a.routes} and {a.max_steps}")
+    torch.set_num_threads(1)
+    policy = vq = None
+    if a.checkpoint:
+        policy = load_policy(a.checkpoint, a.method)
+        vq = load_policy_vqvae(a.checkpoint) or (load_vqvae(a.vqvae) if a.vqvae else None)
+    seeds = eval_route_seeds(a.town, a.skip + a.routes)[a.skip:]
+    rng = np.random.default_rng(a.seed)
+    rec: dict[str, list] = {k: [] for k in ("reason", "speed", "expert", "policy", "route")}
+    for i, rs in enumerate(seeds):
+        env = make_eval_env(a.town, int(rs), method=a.method if policy else "expert", vqvae=vq,
+                            max_steps=a.max_steps, expert=True)
+        actor = _prepare_policy(policy, a.method, env) if policy else None
+        driver = env.base_env._env.expert if hasattr(env, "base_env") else env._env.expert
+        td = env.reset()
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            for _ in range(a.max_steps):
+                expert = td["expert_action"].numpy().copy()
+                rec["reason"].append(driver.last_reason)
+                rec["speed"].append(float(td["speed"]))
+                rec["expert"].append(expert)
+                rec["route"].append(i)
+                if actor is not None:
+                    td = actor(td)
+                    rec["policy"].append(td["action"].numpy().copy())
+                act = np.clip(expert + rng.normal(0.0, a.noise, 3), [0, 0, -1], [1, 1, 1]).astype(np.float32)
+                td["action"] = torch.as_tensor(act)
+                td = env.step(td)
+                if td["next", "done"].item():
+                    break
+                td = step_mdp(td)
+        env.close()
+    reason, speed = np.asarray(rec["reason"]), np.asarray(rec["speed"])
+    E = np.asarray(rec["expert"])
+    P = np.asarray(rec["policy"]) if rec["policy"] else None
+    rows = []
+    for why in ("leader", "yield", "free"):
+        for state, m0 in (("moving", speed > MOVING), ("standstill", speed <= MOVING)):
+            for lo, hi in BINS:
+                m = m0 & (reason == why) & (E[:, 1] >= lo) & (E[:, 1] < hi)
+                if m.sum():
+                    row = {"reason": why, "state": state, "expert_brake": [lo, min(hi, 1.0)], "frames": int(m.sum()),
+                           "expert_throttle": float(E[m, 0].mean()), "expert_brake_mean": float(E[m, 1].mean())}
+                    if P is not None:
+                        row |= {"policy_throttle": float(P[m, 0].mean()), "policy_brake": float(P[m, 1].mean())}
+                    rows.append(row)
+    command = lambda x: 4.0 * x[:, 0] - 8.0 * x[:, 1]  # noqa: E731  pedals -> m/s² (envs/action.py)
+    dec = (speed > MOVING) & (command(E) < -1.0)
+    summary = {"frames": len(speed), "decelerating_moving_frames": int(dec.sum()),
+               "expert_command_ms2": float(command(E)[dec].mean()) if dec.any() else None,
+               "policy_command_ms2": float(command(P)[dec].mean()) if P is not None and dec.any() else None,
+               "expert_bursts": _bursts(E[:, 1], speed, np.asarray(rec["route"]))}
+    meta = {"command": "python benchmarks/brake_diagnosis.py " + " ".join(sys.argv[1:]),
+            "machine": f"{platform.platform()} | {os.cpu_count()} CPUs", "config": OmegaConf.to_container(cfg),
+            "route_seeds": [int(s) for s in seeds]}
+    out = Path(a.out) if a.out else RESULTS
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "brake_diagnosis.json").write_text(json.dumps({"meta": meta, "summary": summary, "rows": rows}, indent=2))
+    f = lambda x: "–" if x is None else f"{x:.2f}"  # noqa: E731
+    b = summary["expert_bursts"]
+    lines = ["# brake_diagnosis", "", f"Command: `{meta['command'].strip()}`  ", f"Machine: {meta['machine']}", "",
+             f"Town {a.town}, {a.routes} evaluation routes past the first {a.skip}, ≤ {a.max_steps} frames, the expert "
+             f"driving with DART noise {a.noise}; the policy (`{a.checkpoint}`) beside it, open loop.", "",
+             "| expert's reason | state | expert brake | frames | expert throttle / brake | policy throttle / brake |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        pol = f"{f(r.get('policy_throttle'))} / {f(r.get('policy_brake'))}"
+        lines.append(f"| {r['reason']} | {r['state']} | {r['expert_brake'][0]:.2f}–{r['expert_brake'][1]:.2f} | "
+                     f"{r['frames']} | {r['expert_throttle']:.2f} / {r['expert_brake_mean']:.2f} | {pol} |")
+    lines += ["", f"Moving frames where the expert decelerates (net command < −1 m/s²): "
+              f"{summary['decelerating_moving_frames']}; expert {f(summary['expert_command_ms2'])} m/s², policy "
+              f"{f(summary['policy_command_ms2'])} m/s².  ",
+              f"The expert's hard braking while moving (brake ≥ 0.3): {b['hard_moving_frames']} frames in "
+              f"{b['bursts']} bursts, {f(b['mean_burst_frames'])} frames long on average, "
+              f"{f(b['single_frame_share'])} of them a single frame; {f(b['from_no_brake_share'])} of those frames "
+              "start from no brake at all."]
+    (out / "brake_diagnosis.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return {"summary": summary, "rows": rows}
+
+
+if __name__ == "__main__":
+    run_recipe(main)
