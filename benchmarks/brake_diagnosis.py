@@ -55,6 +55,10 @@ class BrakeDiagnosisConfig:
     max_steps: int = 500
     noise: float = 0.1  # DART std on the expert's executed action (the collection recipe's)
     seed: int = 0  # noise seed
+    # The labels' learnability: an MLP on the expert's own privileged inputs (speed, leader gap
+    # and speed, yield gap, curve speed, limit), fitted on these many collection episodes
+    # (the last quarter held out); 0: skip
+    privileged_episodes: int = 24
     out: str | None = None  # results folder (null: benchmarks/results)
 
 
@@ -78,6 +82,57 @@ def _bursts(brake: np.ndarray, speed: np.ndarray, route: np.ndarray) -> dict:
     return {"hard_moving_frames": hard, "bursts": len(runs), "mean_burst_frames": float(r.mean()) if len(r) else None,
             "single_frame_share": float((r == 1).mean()) if len(r) else None,
             "from_no_brake_share": onsets / hard if hard else None}
+
+
+def _features(inputs: tuple) -> list[float]:
+    """The expert's privileged state, scaled to ~[0, 1] (None: nothing there)."""
+    v, gap, lead, ygap, v0, limit = inputs
+    return [v / 14, min(gap, 70) / 70 if gap is not None else 1.0, lead / 14, float(gap is None),
+            min(ygap, 45) / 45 if ygap is not None else 1.0, float(ygap is None), v0 / 14, limit / 14]
+
+
+def privileged_fit(town: str, episodes: int, max_steps: int, noise: float, seed: int) -> dict:
+    """Can the expert's pedals be predicted from its own state? MLP (64, 64), 4000 Adam steps."""
+    from semi_torchrl.envs.driving_env import DrivingEnv
+
+    rng = np.random.default_rng(seed)
+    X, Y, ep_of = [], [], []
+    for ep in range(episodes):
+        env = DrivingEnv(town, expert=True, max_steps=max_steps, bev_size=16)
+        obs, _ = env.reset(seed=9000 + ep)  # collection-style seeds, none an evaluation route
+        for _ in range(max_steps):
+            X.append(_features(env.expert.last_inputs))
+            Y.append(obs["expert_action"][:2].copy())
+            ep_of.append(ep)
+            act = np.clip(obs["expert_action"] + rng.normal(0.0, noise, 3), [0, 0, -1], [1, 1, 1])
+            obs, _, term, trunc, _ = env.step(act.astype(np.float32))
+            if term or trunc:
+                break
+    X, Y = torch.tensor(X, dtype=torch.float32), torch.tensor(np.asarray(Y))
+    ep_of = torch.tensor(ep_of)
+    train = ep_of < max(1, int(0.75 * episodes))
+    torch.manual_seed(seed)
+    net = torch.nn.Sequential(torch.nn.Linear(X.shape[1], 64), torch.nn.ReLU(), torch.nn.Linear(64, 64),
+                              torch.nn.ReLU(), torch.nn.Linear(64, 2), torch.nn.Sigmoid())
+    opt = torch.optim.Adam(net.parameters(), 1e-3)
+    xt, yt = X[train], Y[train]
+    for _ in range(4000):
+        i = torch.randint(len(xt), (64,))
+        loss = ((net(xt[i]) - yt[i]) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    out = {"frames": len(X), "train_frames": int(train.sum())}
+    with torch.no_grad():
+        for name, m in (("train", train), ("held_out", ~train)):
+            p, e, v = net(X[m]), Y[m], X[m][:, 0] * 14
+            hard = (e[:, 1] >= 0.3) & (v > MOVING)
+            out[name] = {"hard_moving_frames": int(hard.sum()),
+                         "expert_brake": float(e[hard, 1].mean()) if hard.any() else None,
+                         "predicted_brake": float(p[hard, 1].mean()) if hard.any() else None,
+                         "predicted_throttle": float(p[hard, 0].mean()) if hard.any() else None,
+                         "mse_throttle_brake": [float(x) for x in ((p - e) ** 2).mean(0)]}
+    return out
 
 
 def main(argv: Sequence[str]) -> dict:
@@ -136,6 +191,8 @@ def main(argv: Sequence[str]) -> dict:
                "expert_command_ms2": float(command(E)[dec].mean()) if dec.any() else None,
                "policy_command_ms2": float(command(P)[dec].mean()) if P is not None and dec.any() else None,
                "expert_bursts": _bursts(E[:, 1], speed, np.asarray(rec["route"]))}
+    if a.privileged_episodes > 0:
+        summary["privileged_fit"] = privileged_fit(a.town, a.privileged_episodes, a.max_steps, a.noise, a.seed)
     meta = {"command": "python benchmarks/brake_diagnosis.py " + " ".join(sys.argv[1:]),
             "machine": f"{platform.platform()} | {os.cpu_count()} CPUs", "config": OmegaConf.to_container(cfg),
             "route_seeds": [int(s) for s in seeds]}
@@ -160,6 +217,16 @@ def main(argv: Sequence[str]) -> dict:
               f"{b['bursts']} bursts, {f(b['mean_burst_frames'])} frames long on average, "
               f"{f(b['single_frame_share'])} of them a single frame; {f(b['from_no_brake_share'])} of those frames "
               "start from no brake at all."]
+    pf = summary.get("privileged_fit")
+    if pf:
+        t, h = pf["train"], pf["held_out"]
+        lines += ["", f"Privileged fit (an MLP on the expert's own state, {pf['frames']} frames of "
+                  f"{a.privileged_episodes} episodes, the last quarter held out), moving frames with expert brake "
+                  f"≥ 0.3: predicted brake {f(t['predicted_brake'])} (train, expert {f(t['expert_brake'])}, "
+                  f"n = {t['hard_moving_frames']}) / {f(h['predicted_brake'])} (held out, expert "
+                  f"{f(h['expert_brake'])}, n = {h['hard_moving_frames']}); predicted throttle there "
+                  f"{f(t['predicted_throttle'])} / {f(h['predicted_throttle'])}. A label the expert's own state "
+                  "cannot predict, a BEV policy cannot either."]
     (out / "brake_diagnosis.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return {"summary": summary, "rows": rows}

@@ -32,9 +32,11 @@ def test_bursts_count_runs_of_moving_hard_braking_per_route():
 
 def test_expert_only_run_writes_rows_that_cover_every_frame(tmp_path):
     mod = _module()
-    out = mod.main(["checkpoint=null", "routes=1", "max_steps=30", f"out={tmp_path}"])
+    out = mod.main(["checkpoint=null", "routes=1", "max_steps=30", "privileged_episodes=2", f"out={tmp_path}"])
     data = json.loads((tmp_path / "brake_diagnosis.json").read_text())
     assert sum(r["frames"] for r in data["rows"]) == data["summary"]["frames"] == out["summary"]["frames"] > 0
     assert {r["reason"] for r in data["rows"]} <= {"free", "leader", "yield"}
     assert "policy_brake" not in data["rows"][0]  # no policy given
     assert "expert's reason" in (tmp_path / "brake_diagnosis.md").read_text()
+    fit = data["summary"]["privileged_fit"]
+    assert fit["frames"] > fit["train_frames"] > 0 and len(fit["held_out"]["mse_throttle_brake"]) == 2

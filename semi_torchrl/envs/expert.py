@@ -79,6 +79,7 @@ class ExpertDriver:
         self.target_lane: tuple[str, str, int] | None = None
         self.last_change_time = -np.inf
         self.last_reason = "free"
+        self.last_inputs: tuple = ()
 
     # -------------------------------------------------------------- geometry
     def _path(self, length: float = 60.0, step: float = 1.0) -> np.ndarray:
@@ -258,6 +259,7 @@ class ExpertDriver:
         # What bound the command (diagnostics: benchmarks/brake_diagnosis.py): the free road
         # (speed limit, bend), the leader in the path, or a predicted conflict to yield to.
         self.last_reason = min(terms)[1]
+        self.last_inputs = (ego.speed, gap, lead_speed, ygap, v0, self.cruise)  # its privileged state
         return controls_to_action(acc, steering, speed=ego.speed)
 
 
