@@ -34,6 +34,7 @@ from omegaconf import OmegaConf  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp  # noqa: E402
 
 from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl.envs.action import ACCEL_MAX, BRAKE_MAX  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
 from semi_torchrl.evaluation.rollout import _prepare_policy, make_eval_env  # noqa: E402
 from semi_torchrl.trainers import load_policy, load_policy_vqvae, load_vqvae  # noqa: E402
@@ -185,7 +186,7 @@ def main(argv: Sequence[str]) -> dict:
                     if P is not None:
                         row |= {"policy_throttle": float(P[m, 0].mean()), "policy_brake": float(P[m, 1].mean())}
                     rows.append(row)
-    command = lambda x: 4.0 * x[:, 0] - 8.0 * x[:, 1]  # noqa: E731  pedals -> m/s² (envs/action.py)
+    command = lambda x: ACCEL_MAX * x[:, 0] - BRAKE_MAX * x[:, 1]  # noqa: E731  pedals -> m/s²
     dec = (speed > MOVING) & (command(E) < -1.0)
     summary = {"frames": len(speed), "decelerating_moving_frames": int(dec.sum()),
                "expert_command_ms2": float(command(E)[dec].mean()) if dec.any() else None,

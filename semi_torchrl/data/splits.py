@@ -85,10 +85,11 @@ def ratio_summary(frames: TensorDictBase, split: Split, ends: torch.Tensor,
     rows = torch.arange(split.boundary)
     brake = float(th.get("brake_threshold", BRAKE_THRESHOLD))
     b = torch.as_tensor(frames.get("action"))[:, 1] > brake
+    rare = rare_mask(frames, **th)
 
     def brake_ratio(idx: torch.Tensor) -> float:  # cruising (not rare) frames per braking frame
         n_b = int(b[idx].sum())
-        n_ab = idx.numel() - int(rare_mask(frames, **th)[idx].sum())
+        n_ab = idx.numel() - int(rare[idx].sum())
         return n_ab / n_b if n_b else math.inf
 
     return {"candidates": int(rows.numel()), "kept": int(ends.numel()),

@@ -72,7 +72,8 @@ def undersample_indices(
     and steer as the two rare actions; this keeps each of them at its 1 : 3, not only their sum.
     Pair it with ``data.standstill_brake=release`` so that "braking" means slowing a moving car.
     """
-    rare = rare_mask(actions, brake_threshold=brake_threshold, steer_threshold=steer_threshold)
+    a = _actions(actions)
+    rare = rare_mask(a, brake_threshold=brake_threshold, steer_threshold=steer_threshold)
     n = rare.numel()
     if not (isinstance(abundant_per_rare, int | float) and abundant_per_rare >= 0):
         raise ValueError(f"abundant_per_rare must be a number ≥ 0, got {abundant_per_rare!r}")
@@ -91,7 +92,6 @@ def undersample_indices(
     if brake_abundant_per_rare is not None:
         if not (isinstance(brake_abundant_per_rare, int | float) and brake_abundant_per_rare > 0):
             raise ValueError(f"brake_abundant_per_rare must be a number > 0 or None, got {brake_abundant_per_rare!r}")
-        a = _actions(actions)
         brake = out[a[out, 1] > brake_threshold]
         if brake.numel():
             reps = max(1, math.ceil(keep.numel() / (brake_abundant_per_rare * brake.numel())))

@@ -22,7 +22,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from semi_torchrl import data as ds
 from semi_torchrl._utils.config import ConfigError, to_dataclass, to_plain
-from semi_torchrl.data.labels import STANDSTILL_BRAKE, with_labels
+from semi_torchrl.data.labels import with_labels
 from semi_torchrl.data.sequences import SequenceSampler, frames_view
 from semi_torchrl.data.splits import Split, end_frames, ratio_summary, split_episodes
 from semi_torchrl.evaluation.figures import (
@@ -172,9 +172,10 @@ def run_train_policy(
     m = get_method(check_method(method))
     out_dir = Path(out_dir)
     _, info, frames = open_dataset(dataset_dir)
-    if standstill_brake not in STANDSTILL_BRAKE:
-        raise ConfigError(f"data.standstill_brake must be one of {STANDSTILL_BRAKE}, got {standstill_brake!r}")
-    frames = with_labels(frames, standstill_brake)  # before undersampling: its rare class too
+    try:
+        frames = with_labels(frames, standstill_brake)  # before undersampling: its rare class too
+    except ValueError as err:
+        raise ConfigError(f"data.standstill_brake: {err}") from None
     vqvae = None
     if m.needs_vqvae or vqvae_path is not None:
         if vqvae_path is None or not Path(vqvae_path).is_file():
