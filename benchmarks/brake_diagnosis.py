@@ -36,7 +36,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp  
 from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
 from semi_torchrl.envs.action import ACCEL_MAX, BRAKE_MAX  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
-from semi_torchrl.evaluation.rollout import _prepare_policy, make_eval_env  # noqa: E402
+from semi_torchrl.evaluation.rollout import make_eval_env, prepare_policy  # noqa: E402
 from semi_torchrl.trainers import load_policy, load_policy_vqvae, load_vqvae  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -152,8 +152,8 @@ def main(argv: Sequence[str]) -> dict:
     for i, rs in enumerate(seeds):
         env = make_eval_env(a.town, int(rs), method=a.method if policy else "expert", vqvae=vq,
                             max_steps=a.max_steps, expert=True)
-        actor = _prepare_policy(policy, a.method, env) if policy else None
-        driver = env.base_env._env.expert if hasattr(env, "base_env") else env._env.expert
+        actor = prepare_policy(policy, a.method, env) if policy else None
+        driver = env.expert  # TorchRL envs forward unknown attributes to the wrapped DrivingEnv
         td = env.reset()
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             for _ in range(a.max_steps):

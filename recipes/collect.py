@@ -44,6 +44,7 @@ def run(cfg: DictConfig) -> ds.DatasetInfo | None:
             str(cfg.backend), out, ray=RayOptions.of(cfg.ray), towns=list(cfg.towns),
             frames=int(cfg.frames), seed=int(cfg.seed),
             num_workers=int(cfg.num_workers), env_options=env_options, noise=float(cfg.noise),
+            perturb=OmegaConf.to_container(cfg.perturb, resolve=True),
             episode_len=None if cfg.episode_len is None else int(cfg.episode_len),
             progress=bool(cfg.progress),
         )  # fmt: skip

@@ -14,7 +14,8 @@ import torch
 from tensordict import TensorDict
 
 from semi_torchrl import data as ds
-from semi_torchrl.data import collection, storage
+from semi_torchrl.data import storage
+from semi_torchrl.data.dart import Perturbation, _CollectAction
 from semi_torchrl.data.sequences import frames_view, sequence_indices
 from semi_torchrl.envs.driving_env import DrivingEnv
 from semi_torchrl.envs.towns import EVAL_SEED_BASE, is_eval_seed
@@ -371,7 +372,7 @@ def test_summary_and_contact_sheet(tmp_path):
 
 
 def test_dart_noise_changes_the_executed_action_not_the_label(tmp_path):
-    pol = collection._DartNoise(0.3, seed=0)
+    pol = _CollectAction(0.3, 0, Perturbation())
     clean = torch.tensor([[0.5, 0.0, 0.0], [0.0, 1.0, -1.0]])
     ep, st = torch.tensor([[4], [4]]), torch.tensor([[0], [1]])
     noisy = pol(clean, ep, st)
@@ -390,7 +391,7 @@ def test_dart_noise_changes_the_executed_action_not_the_label(tmp_path):
     obs, _ = env.reset(seed=ds.episode_seed(3, 0))
     for t in range(8):
         assert np.array_equal(d["action"][t].numpy(), obs["expert_action"])
-        executed = pol.__class__(0.3, 3)(torch.as_tensor(obs["expert_action"])[None], torch.tensor([[0]]), torch.tensor([[t]]))
+        executed = _CollectAction(0.3, 3, Perturbation())(torch.as_tensor(obs["expert_action"])[None], torch.tensor([[0]]), torch.tensor([[t]]))
         obs, *_ = env.step(executed[0].numpy())
 
 

@@ -129,3 +129,27 @@ def test_release_standstill_brake_zeroes_only_standstill_brakes():
         with_labels(td, "zero")
     with pytest.raises(ValueError, match=r"action must be \[N, 3\]"):
         release_standstill_brake(action[:, :2], speed)
+
+
+def test_stage_identity_leaves_out_options_at_their_neutral_value():
+    """Options added after runs existed (recovery perturbations, standstill brake labels, the
+    brake balance) change no stage key while off, so finished runs are still reused; set, they
+    are part of the key of the stages they change."""
+    from pathlib import Path
+
+    from semi_torchrl._utils.config import compose_config
+    from semi_torchrl.pipeline.config import SemiBCConfig
+    from semi_torchrl.pipeline.stages import stage_configs
+
+    configs = Path(__file__).resolve().parents[1] / "recipes" / "configs"
+    off = stage_configs(compose_config(configs, "semi_bc", [], schema=SemiBCConfig))
+    assert "perturb" not in off["collect"]["collect"]
+    assert "standstill_brake" not in off["policy"] and "brake_abundant_per_rare" not in off["policy"]["undersample"]
+    on = stage_configs(compose_config(configs, "semi_bc", [
+        "collect.perturb.prob=0.01", "data.standstill_brake=release",
+        "data.undersample.brake_abundant_per_rare=3"], schema=SemiBCConfig))
+    assert on["collect"]["collect"]["perturb"]["prob"] == 0.01
+    assert on["vqvae"]["collect"]["perturb"]["prob"] == 0.01  # downstream stages follow their data
+    assert on["policy"]["standstill_brake"] == "release"
+    assert on["policy"]["undersample"]["brake_abundant_per_rare"] == 3
+    assert "standstill_brake" not in on["vqvae"]  # a label option does not retrain the VQ-VAE

@@ -13,6 +13,7 @@ from semi_torchrl.data.collection import (
     make_collect_env,
     make_collect_policy,
 )
+from semi_torchrl.data.dart import Perturbation
 from semi_torchrl.data.inspection import contact_sheet, format_summary, summarize
 from semi_torchrl.data.sequences import (
     SequenceSampler,
@@ -45,6 +46,6 @@ __all__ = [
     "BRAKE_THRESHOLD", "EPISODE_LEN", "FORMAT", "FORMAT_VERSION", "FRAME_KEYS", "METADATA_FILE", "STORAGE_DIR", "STEER_THRESHOLD",
     "DatasetInfo", "DatasetWriter", "EpisodeScheduleEnv", "IndexSampler", "SequenceSampler", "achieved_ratio",
     "code_fingerprint", "collect", "contact_sheet", "episode_seed", "format_summary", "frames_view",
-    "gather_sequences", "load_dataset", "make_collect_env", "make_collect_policy", "rare_mask", "read_metadata",
+    "Perturbation", "gather_sequences", "load_dataset", "make_collect_env", "make_collect_policy", "rare_mask", "read_metadata",
     "sequence_indices", "summarize", "undersample_indices",
 ]

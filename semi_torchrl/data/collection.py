@@ -8,8 +8,9 @@ metadata), so an interruption loses at most the episodes in flight.
 Determinism: global episode ``g`` uses town ``towns[g % len(towns)]`` and reset seed
 :func:`episode_seed` ``(seed, g)``; worker ``w`` of ``W`` drives episodes ``g ≡ w (mod W)`` and
 the parent commits them in order ``g = 0, 1, 2, ...``. So the dataset depends on
-``(towns, frames, seed, noise, episode_len, env_options)`` only, not on the number of workers or
-on interruptions. DART noise is a hash of ``(seed, episode, step)`` for the same reason.
+``(towns, frames, seed, noise, perturb, episode_len, env_options)`` only, not on the number of
+workers or on interruptions. DART noise and recovery perturbations (``semi_torchrl.data.dart``)
+are hashes of ``(seed, episode, step)`` for the same reason.
 
 Episode length: a test (evaluation) runs up to the town's cap of 2500 frames, but routes never
 run out, so one collection episode could fill a small dataset with a single start and a single
@@ -37,12 +38,10 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
-from torch import Tensor, nn
 from torchrl.envs import GymWrapper, StepCounter, TransformedEnv
 
+from semi_torchrl.data.dart import Perturbation, make_collect_policy, mix64
 from semi_torchrl.data.storage import DatasetInfo, DatasetWriter
-from semi_torchrl.envs.action import ACTION_HIGH, ACTION_LOW
 from semi_torchrl.envs.driving_env import DrivingEnv
 from semi_torchrl.envs.towns import check_collection_seed, get_town, is_eval_seed
 
@@ -52,26 +51,14 @@ __all__ = ["EPISODE_LEN", "EpisodeScheduleEnv", "collect", "episode_seed", "make
 EPISODE_LEN = 500
 """Default frames per collection episode (100 s at 5 Hz; the towns' test cap is 2500)."""
 
-_M64 = (1 << 64) - 1
-_NOISE_SALT = 0x5EED_DA27
-
-
-def _mix(x: int) -> int:
-    """splitmix64 finaliser: a fixed, platform-independent integer hash."""
-    x = (x + 0x9E3779B97F4A7C15) & _M64
-    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _M64
-    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _M64
-    return x ^ (x >> 31)
-
-
 def episode_seed(seed: int, episode: int) -> int:
     """Reset seed (route) of global episode ``episode``: a hash of both, never an eval seed.
 
     A hash rather than ``seed + episode``, so datasets of seeds 0 and 1 share no routes.
     """
-    h = _mix(_mix(int(seed)) ^ int(episode))
+    h = mix64(mix64(int(seed)) ^ int(episode))
     while is_eval_seed(h % 2**31):
-        h = _mix(h)
+        h = mix64(h)
     return check_collection_seed(h % 2**31)
 
 
@@ -125,40 +112,6 @@ def make_collect_env(
         torch.set_num_threads(1)
     base = GymWrapper(EpisodeScheduleEnv(towns, seed=seed, start=start, stride=stride, **options))
     return TransformedEnv(base, StepCounter())
-
-
-class _DartNoise(nn.Module):
-    """Executed action = clean expert action + N(0, std²), clipped; the label stays clean."""
-
-    def __init__(self, std: float, seed: int) -> None:
-        super().__init__()
-        self.std, self.seed = float(std), int(seed)
-        self.register_buffer("low", torch.as_tensor(ACTION_LOW), persistent=False)
-        self.register_buffer("high", torch.as_tensor(ACTION_HIGH), persistent=False)
-
-    def forward(self, expert_action: Tensor, episode: Tensor, step: Tensor) -> Tensor:
-        # One generator per (episode, step): the noise does not depend on the process or on
-        # where a collection was interrupted.
-        lead = expert_action.shape[:-1]
-        ep, st = episode.reshape(-1).tolist(), step.reshape(-1).tolist()
-        noise = torch.stack([
-            torch.randn(3, generator=torch.Generator().manual_seed(
-                _mix(_mix(_mix(self.seed ^ _NOISE_SALT) ^ int(e)) ^ int(s)) >> 1))
-            for e, s in zip(ep, st, strict=True)
-        ]).reshape(*lead, 3)  # fmt: skip
-        noisy = expert_action + self.std * noise.to(expert_action)
-        return torch.maximum(torch.minimum(noisy, self.high), self.low)
-
-
-def make_collect_policy(noise: float = 0.0, seed: int = 0) -> TensorDictModule:
-    """The expert policy: ``expert_action`` → ``action``, plus DART noise when ``noise > 0``."""
-    if noise == 0:
-        from semi_torchrl.envs.expert import make_expert
-
-        return make_expert()
-    return TensorDictModule(
-        _DartNoise(noise, seed), in_keys=["expert_action", "episode", "step_count"], out_keys=["action"]
-    )
 
 
 # ---------------------------------------------------------------------------------- collect
@@ -220,7 +173,7 @@ def _check_args(towns: tuple[str, ...], frames: int, seed: int, num_workers: int
 
 def _open_writer(
     out_dir: str | os.PathLike, towns: tuple[str, ...], frames: int, seed: int, num_workers: int,
-    episode_len: int | None, env_options: dict[str, Any], noise: float,
+    episode_len: int | None, env_options: dict[str, Any], noise: float, perturb: Perturbation | None = None,
 ) -> tuple[DatasetWriter, dict[str, Any]]:
     """Check the arguments, open (or resume) the dataset; returns the writer and the options of
     every worker's ``make_collect_env`` (shared with ``semi_torchrl.distributed``)."""
@@ -230,6 +183,8 @@ def _open_writer(
         {"towns": list(towns), "frames": frames, "seed": seed, "noise": float(noise),
          "episode_len": episode_len, "env_options": env_options}
     ))  # fmt: skip
+    if perturb is not None and perturb.active:  # off: the config of datasets from before the option
+        config["perturb"] = perturb.to_config()
     writer = DatasetWriter(out_dir, config, max_episode_len=max_len,
                            resume={"episode_seed": "splitmix64(seed, episode) v1"})  # fmt: skip
     options = {**env_options, "single_thread": num_workers > 1}
@@ -289,6 +244,7 @@ def collect(
     episode_len: int | None = EPISODE_LEN,
     env_options: dict[str, Any] | None = None,
     noise: float = 0.0,
+    perturb: Perturbation | dict[str, Any] | None = None,
     progress: bool = True,
     on_episode: Callable[[DatasetInfo], None] | None = None,
     frames_per_batch: int = 128,
@@ -296,7 +252,8 @@ def collect(
     """Collect (or resume collecting) at least ``frames`` expert frames into ``out_dir``.
 
     Stops after the first committed episode that reaches ``frames`` (episodes are never cut,
-    so up to one episode more is stored). ``noise`` is the DART std of the executed action.
+    so up to one episode more is stored). ``noise`` is the DART std of the executed action;
+    ``perturb`` (a ``Perturbation`` or its mapping, default off) adds recovery perturbations.
     ``episode_len`` caps each episode (the env's ``max_steps``; ``None``: the towns' own cap,
     2500); an episode also ends at a collision, leaving the road or the ego blocked.
     ``on_episode`` is called after each commit (a hook for progress or tests).
@@ -309,13 +266,15 @@ def collect(
     """
     towns = tuple(towns)
     env_options = dict(env_options or {})
-    writer, options = _open_writer(out_dir, towns, frames, seed, num_workers, episode_len, env_options, noise)
+    perturb = Perturbation.from_config(perturb)
+    writer, options = _open_writer(out_dir, towns, frames, seed, num_workers, episode_len, env_options, noise,
+                                   perturb)
     if writer.frames >= frames:
         return writer.info
 
     env_fns = [partial(make_collect_env, towns, seed=seed, start=start, stride=num_workers, **options)
                for start in _worker_starts(writer.episodes, num_workers)]  # fmt: skip
-    policy = make_collect_policy(noise, seed)
+    policy = make_collect_policy(noise, seed, perturb)
     kwargs = _collector_kwargs(frames_per_batch)
     if num_workers == 1:
         from torchrl.collectors import Collector

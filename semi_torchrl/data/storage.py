@@ -54,7 +54,7 @@ FRAME_KEYS = (
 # The sources that decide what a frame holds (paths relative to the package): the env, BEV,
 # expert and towns, and the collection code (episode schedule, DART noise, frame rows).
 _RECORDING_SOURCES = ("envs/driving_env.py", "envs/action.py", "envs/bev.py", "envs/expert.py",
-                      "envs/towns.py", "data/collection.py")
+                      "envs/towns.py", "data/collection.py", "data/dart.py")
 
 
 def code_fingerprint() -> str:

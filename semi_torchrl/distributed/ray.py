@@ -56,6 +56,7 @@ from semi_torchrl.data.collection import (
     make_collect_env,
     make_collect_policy,
 )
+from semi_torchrl.data.dart import Perturbation
 from semi_torchrl.data.storage import DatasetInfo
 from semi_torchrl.envs.towns import eval_route_seeds
 from semi_torchrl.evaluation.metrics import RouteResult
@@ -149,12 +150,14 @@ class _CollectWorker:
     """One Ray actor: the local backend's TorchRL ``Collector`` over one episode stripe."""
 
     def __init__(self, towns: Sequence[str], *, seed: int, start: int, stride: int, noise: float,
-                 options: dict[str, Any], frames_per_batch: int, threads: int) -> None:
+                 options: dict[str, Any], frames_per_batch: int, threads: int,
+                 perturb: dict[str, Any] | None = None) -> None:
         from torchrl.collectors import Collector
 
         torch.set_num_threads(threads)
         env_fn = partial(make_collect_env, tuple(towns), seed=seed, start=start, stride=stride, **options)
-        self._collector = Collector(env_fn, make_collect_policy(noise, seed), **_collector_kwargs(frames_per_batch))
+        self._collector = Collector(env_fn, make_collect_policy(noise, seed, perturb),
+                                    **_collector_kwargs(frames_per_batch))
         self._episodes = iter(self._collector)
 
     def ready(self) -> int:
@@ -220,6 +223,7 @@ def collect_ray(
     episode_len: int | None = EPISODE_LEN,
     env_options: dict[str, Any] | None = None,
     noise: float = 0.0,
+    perturb: Perturbation | Mapping[str, Any] | None = None,
     progress: bool = True,
     on_episode: Callable[[DatasetInfo], None] | None = None,
     frames_per_batch: int = 128,
@@ -235,8 +239,9 @@ def collect_ray(
     opts = RayOptions.of(options)
     workers = opts.num_workers if num_workers is None else num_workers
     towns = tuple(towns)
+    perturb = Perturbation.from_config(perturb)
     writer, env_opts = _open_writer(out_dir, towns, frames, seed, workers, episode_len,
-                                    dict(env_options or {}), noise)
+                                    dict(env_options or {}), noise, perturb)
     if writer.frames >= frames:
         return writer.info
     ray = init_ray(opts.address)
@@ -251,7 +256,7 @@ def collect_ray(
         worker_cls.options(name=f"semi-collect-{tag}-w{w}", num_cpus=opts.num_cpus_per_worker,
                            max_restarts=0, max_task_retries=0).remote(
             towns, seed=seed, start=s, stride=workers, noise=noise, options=env_opts,
-            frames_per_batch=frames_per_batch, threads=threads)
+            frames_per_batch=frames_per_batch, threads=threads, perturb=perturb.to_config())
         for w, s in enumerate(starts)
     ]  # fmt: skip
     try:

@@ -60,7 +60,8 @@ from semi_torchrl.modules.vqvae import VQVAE
 
 __all__ = [
     "Baseline", "BASELINES", "EVAL_METHODS", "eval_transforms", "make_eval_env", "zero_policy",
-    "stop_policy", "constant_policy", "reference_results", "policy_n_s", "evaluate_policy",
+    "stop_policy", "constant_policy", "reference_results", "policy_n_s", "prepare_policy",
+    "evaluate_policy",
 ]
 
 
@@ -153,8 +154,10 @@ def _resolve_n_s(policy: Any, method: str, n_s: int | None) -> int:
     return n_s
 
 
-def _prepare_policy(policy: Any, method: str, env: TransformedEnv) -> Any:
-    """The module to roll out: baselines are built here; latent methods read ``latent``."""
+def prepare_policy(policy: Any, method: str, env: TransformedEnv) -> Any:
+    """The module to roll out on ``env`` (``make_eval_env``'s): a baseline row is built here,
+    a latent method's policy is switched to read ``latent``, and its input shape is checked
+    against the env's (a mismatch is a ValueError naming both, not 50 failed routes)."""
     row = _row(method)
     if isinstance(row, Baseline):
         return row.make(env)
@@ -199,7 +202,7 @@ def _eval_mode(module: Any) -> Iterator[None]:
 def _frames_done(env: Any) -> int:
     """Steps the underlying DrivingEnv took (for a failure record); 0 if unknown."""
     try:
-        return int(env.base_env._env.steps)
+        return int(env.steps)  # TorchRL forwards the attribute to the wrapped DrivingEnv
     except AttributeError:
         return 0
 
@@ -218,7 +221,7 @@ def _run_route(
     env = make_eval_env(town, route_seed, method=method, vqvae=vqvae, n_s=n_s,
                         max_steps=max_steps, **env_options)
     try:
-        actor = _prepare_policy(policy, method, env)
+        actor = prepare_policy(policy, method, env)
         try:
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
                 td = env.rollout(max_steps, actor, break_when_any_done=True)
@@ -247,7 +250,7 @@ def _run_shard(shard: RouteShard, policy: Any, *, method: str, label: str, vqvae
         if batch > 1 and len(shard.routes) > 1:
             try:
                 run_routes_batched(
-                    policy, prepare=lambda p, env: _prepare_policy(p, method, env),
+                    policy, prepare=lambda p, env: prepare_policy(p, method, env),
                     make_transforms=lambda: eval_transforms(method, vqvae, shard.n_s),
                     town=shard.town, routes=shard.routes, method=method, label=label,
                     seed=shard.seed, max_steps=shard.max_steps, env_options=opts, batch=batch,

@@ -19,9 +19,9 @@ from semi_torchrl.evaluation.rollout import (
     DEFAULT_N_S,
     _eval_mode,
     _is_sequence,
-    _prepare_policy,
     _resolve_n_s,
     make_eval_env,
+    prepare_policy,
 )
 from semi_torchrl.modules.vqvae import VQVAE
 
@@ -64,7 +64,7 @@ def record_video(
     env = make_eval_env(town, seed, method=method, vqvae=vqvae, n_s=k_ns, max_steps=cap,
                         **(env_options or {}))
     try:
-        actor = _prepare_policy(policy, method, env)
+        actor = prepare_policy(policy, method, env)
         with _eval_mode(policy), torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             td = env.rollout(cap, actor, break_when_any_done=True)
     finally:

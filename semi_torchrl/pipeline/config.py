@@ -106,6 +106,16 @@ class PolicySection:
 
 
 @dataclass
+class PerturbSection:
+    """``collect.perturb``: recovery perturbations of the executed action (``data/dart.py``)."""
+
+    prob: float = 0.0  # chance per frame that one starts (0: off)
+    steps: int = 10  # frames each lasts (2 s at 5 Hz)
+    throttle: float = 0.5  # added to the expert's throttle meanwhile (the brake is released)
+    steer: float = 0.0  # pushed onto the steer meanwhile, the sign drawn per perturbation
+
+
+@dataclass
 class CollectSection:
     """Expert demonstrations (``semi_torchrl.data.collect``)."""
 
@@ -115,6 +125,8 @@ class CollectSection:
     num_workers: int = 2  # collector processes; the data do not depend on it
     # Measured (16k frames, 3 routes/town): SEMI avg timesteps 42 (noise 0) -> 85 (noise 0.1).
     noise: float = 0.1  # DART std of the executed action (labels stay the expert's): recovery data
+    # recovery perturbations (data/dart.py): brake released + throttle added for `steps` frames
+    perturb: PerturbSection = field(default_factory=PerturbSection)
     # shorter episodes than a test's 2500 frames: more starts, routes and traffic draws per dataset
     episode_len: int | None = _kw(collect, "episode_len")  # frames per episode at most (null: the town cap)
     env_options: dict[str, Any] = field(default_factory=dict)  # more make_env options (not max_steps)

@@ -34,6 +34,7 @@ from typing import Any
 from omegaconf import DictConfig
 
 from semi_torchrl._utils.config import ConfigError, to_plain
+from semi_torchrl.data.dart import Perturbation
 from semi_torchrl.distributed import RayOptions, check_backend, collect_with, evaluate_rows
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, get_town
 from semi_torchrl.evaluation.driving_score import INFRACTIONS, score_routes
@@ -77,8 +78,26 @@ _EXECUTION_KEYS = {"collect": ("num_workers",), "eval": ("batch", "parallel", "n
                    "train": ("device",)}
 
 
+# Keys added after runs existed, with the value that computes what those runs computed: at that
+# value a key is left out of the stage identity, so the runs from before it are still reused.
+_NEUTRAL: dict[str, Any] = {"perturb": lambda v: not v.get("prob"), "brake_abundant_per_rare": None,
+                            "standstill_brake": "keep"}
+
+
+def _is_neutral(key: str, value: Any) -> bool:
+    if key not in _NEUTRAL:
+        return False
+    neutral = _NEUTRAL[key]
+    return bool(neutral(value)) if callable(neutral) else value == neutral
+
+
+def _identity(d: dict[str, Any]) -> dict[str, Any]:
+    """``d`` without its keys at their neutral value (``_NEUTRAL``)."""
+    return {k: v for k, v in d.items() if not _is_neutral(k, v)}
+
+
 def _what(node: Any, section: str) -> dict[str, Any]:
-    return {k: v for k, v in to_plain(node).items() if k not in _EXECUTION_KEYS[section]}
+    return _identity({k: v for k, v in to_plain(node).items() if k not in _EXECUTION_KEYS[section]})
 
 
 def _trained(node: Any) -> dict[str, Any]:
@@ -99,14 +118,12 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     else:
         vq = {**split, "seed": cfg.seed, "vqvae": _trained(cfg.vqvae)}
     und = to_plain(cfg.data.undersample)
-    if und and und.get("brake_abundant_per_rare") is None:  # runs from before the key keep theirs
-        und = {k: v for k, v in und.items() if k != "brake_abundant_per_rare"}
+    und = _identity(und) if und else und
     pol = {**(vq if m.needs_vqvae else split), "method": m.name, "n_s": cfg.n_s,
            "undersample": und, "policy": _trained(cfg.policy)}
     if m.finetune_encoder:  # a run from before oreo fine-tuned is not silently reused
         pol["finetune_encoder"] = True
-    if cfg.data.standstill_brake != "keep":  # runs from before the option keep their key
-        pol["standstill_brake"] = str(cfg.data.standstill_brake)
+    pol = _identity(pol | {"standstill_brake": str(cfg.data.standstill_brake)})
     ev = {**pol, "eval": _what(cfg.eval, "eval") | {"towns": _towns(cfg.eval.towns)}}
     out = {"collect": data}
     if m.needs_vqvae:
@@ -123,11 +140,12 @@ def validate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
         bev = int(frames.get("pixels").shape[-1])
     else:
         bev = int(cfg.bev_size)
-        for t in cfg.collect.towns:
-            try:
+        try:
+            for t in cfg.collect.towns:
                 get_town(t)
-            except ValueError as err:
-                raise ConfigError(f"collect.towns: {err}") from None
+            Perturbation.from_config(to_plain(cfg.collect.perturb))
+        except ValueError as err:
+            raise ConfigError(f"collect: {err}") from None
     if cfg.vqvae_checkpoint:
         try:
             vqvae = load_vqvae(cfg.vqvae_checkpoint)
@@ -166,7 +184,7 @@ def collect(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
             collect_with(backend, path, ray=ray, towns=list(c.towns), frames=int(c.frames),
                          seed=int(c.seed), num_workers=int(c.num_workers), env_options=env_options,
                          episode_len=None if c.episode_len is None else int(c.episode_len),
-                         noise=float(c.noise), progress=bool(cfg.progress))
+                         noise=float(c.noise), perturb=to_plain(c.perturb), progress=bool(cfg.progress))
         except ValueError as err:
             if "different config" in str(err) or "not a dataset" in str(err):
                 raise ConfigError(f"collect: {err}") from None
