@@ -142,14 +142,14 @@ def test_stage_identity_leaves_out_options_at_their_neutral_value():
     from semi_torchrl.pipeline.stages import stage_configs
 
     configs = Path(__file__).resolve().parents[1] / "recipes" / "configs"
-    off = stage_configs(compose_config(configs, "semi_bc", [], schema=SemiBCConfig))
+    off = stage_configs(compose_config(configs, "semi_bc", ["collect.perturb.prob=0"], schema=SemiBCConfig))
     assert "perturb" not in off["collect"]["collect"]
     assert "standstill_brake" not in off["policy"] and "brake_abundant_per_rare" not in off["policy"]["undersample"]
     on = stage_configs(compose_config(configs, "semi_bc", [
-        "collect.perturb.prob=0.01", "data.standstill_brake=release",
+        "collect.perturb.prob=0.02", "data.standstill_brake=release",
         "data.undersample.brake_abundant_per_rare=3"], schema=SemiBCConfig))
-    assert on["collect"]["collect"]["perturb"]["prob"] == 0.01
-    assert on["vqvae"]["collect"]["perturb"]["prob"] == 0.01  # downstream stages follow their data
+    assert on["collect"]["collect"]["perturb"]["prob"] == 0.02
+    assert on["vqvae"]["collect"]["perturb"]["prob"] == 0.02  # downstream stages follow their data
     assert on["policy"]["standstill_brake"] == "release"
     assert on["policy"]["undersample"]["brake_abundant_per_rare"] == 3
     assert "standstill_brake" not in on["vqvae"]  # a label option does not retrain the VQ-VAE

@@ -109,7 +109,9 @@ class PolicySection:
 class PerturbSection:
     """``collect.perturb``: recovery perturbations of the executed action (``data/dart.py``)."""
 
-    prob: float = 0.0  # chance per frame that one starts (0: off)
+    # 0.01 (10 % of frames perturbed): SEMI in `central`, 2 seeds x 10 routes, DS 27.2 -> 35.6 and
+    # 18 -> 13 collided routes; 0.02 crawled (8 km/h); DESIGN.md, session 8
+    prob: float = 0.01  # chance per frame that one starts (0: off)
     steps: int = 10  # frames each lasts (2 s at 5 Hz)
     throttle: float = 0.5  # added to the expert's throttle meanwhile (the brake is released)
     steer: float = 0.0  # pushed onto the steer meanwhile, the sign drawn per perturbation
