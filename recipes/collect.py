@@ -3,7 +3,7 @@
     python recipes/collect.py                                  # default: 20k frames, central
     python recipes/collect.py --config-name smoke out_dir=/tmp/smoke
     python recipes/collect.py --config-name paper              # ~100k frames
-    python recipes/collect.py frames=5000 noise=0 out_dir=data/central_5k_nonoise
+    python recipes/collect.py frames=5000 noise=0 perturb.prob=0 out_dir=data/central_5k_expert  # the plain expert
     python recipes/collect.py episode_len=2500                 # whole 2500-frame tests per episode
     python recipes/collect.py --help                           # every key, its default and meaning
 
