@@ -153,3 +153,16 @@ def test_stage_identity_leaves_out_options_at_their_neutral_value():
     assert on["policy"]["standstill_brake"] == "release"
     assert on["policy"]["undersample"]["brake_abundant_per_rare"] == 3
     assert "standstill_brake" not in on["vqvae"]  # a label option does not retrain the VQ-VAE
+
+
+def test_main_job_refuses_a_bad_perturbation_before_any_stage_runs():
+    from pathlib import Path
+
+    from semi_torchrl._utils.config import compose_config
+    from semi_torchrl.pipeline.config import SemiBCConfig
+    from semi_torchrl.pipeline.stages import validate
+
+    configs = Path(__file__).resolve().parents[1] / "recipes" / "configs"
+    cfg = compose_config(configs, "semi_bc", ["collect.perturb.prob=1.5"], schema=SemiBCConfig)
+    with pytest.raises(ConfigError, match=r"perturb\.prob must be a number in \[0.0, 1.0\], got 1.5"):
+        validate(cfg)
