@@ -2,7 +2,7 @@ seed: 0
 threads: 1
 progress: true
 logger: csv
-out_dir: /tmp/runs/default_s6
+out_dir: /tmp/runs/default_s8
 dataset_dir: null
 vqvae_checkpoint: null
 method: semi
@@ -23,6 +23,11 @@ collect:
   seed: 0
   num_workers: 2
   noise: 0.1
+  perturb:
+    prob: 0.01
+    steps: 10
+    throttle: 0.5
+    steer: 0.0
   episode_len: 500
   env_options: {}
 data:
@@ -31,6 +36,8 @@ data:
     brake_threshold: 0.1
     steer_threshold: 0.4
     abundant_per_rare: 3.0
+    brake_abundant_per_rare: null
+  standstill_brake: keep
 vqvae:
   model:
     num_codes: 128
@@ -70,6 +77,7 @@ policy:
     conv: []
     use_speed: true
     speed_scale: 0.07
+    head_output: sigmoid
   cnn:
     channels:
     - 32
@@ -82,6 +90,7 @@ policy:
     - 64
     use_speed: true
     speed_scale: 0.07
+    head_output: sigmoid
   train:
     steps: 2500
     batch_size: 32
@@ -89,6 +98,7 @@ policy:
     num_masks: 4
     mask_prob: 0.6
     mask_rescale: false
+    mask_reference: first_frame
     ckpt_every: 500
     resume: true
     log_every: 50
