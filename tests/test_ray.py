@@ -23,7 +23,9 @@ from semi_torchrl.pipeline.config import SemiBCConfig  # noqa: E402
 CONFIGS = Path(__file__).resolve().parents[1] / "recipes" / "configs"
 BEV = 32
 # 200 frames in 50-frame episodes, with DART noise (the main job's default).
-COLLECT = dict(towns=["central"], frames=200, seed=3, episode_len=50, noise=0.1,
+# perturbations on (often, so these 200 frames hold some): the Ray actors must get them too
+PERTURB = {"prob": 0.05, "steps": 10, "throttle": 0.5, "steer": 0.0}
+COLLECT = dict(towns=["central"], frames=200, seed=3, episode_len=50, noise=0.1, perturb=PERTURB,
                env_options={"bev_size": BEV}, progress=False)
 EVAL = dict(towns=["central"], num_routes=2, max_steps=25, seeds=(0,), env_options={"bev_size": BEV})
 TWO = {"num_workers": 2, "start_timeout_s": 120.0}
@@ -65,7 +67,8 @@ def test_ray_collection_gives_the_local_dataset_bit_for_bit_also_resumed_by_the_
     cfg = compose_config(CONFIGS, "semi_bc", [
         f"out_dir={tmp_path}", "backend=ray", "ray.num_workers=2", f"bev_size={BEV}", "progress=false",
         f"collect.frames={c['frames']}", f"collect.seed={c['seed']}",
-        f"collect.episode_len={c['episode_len']}", f"collect.noise={c['noise']}"], schema=SemiBCConfig)
+        f"collect.episode_len={c['episode_len']}", f"collect.noise={c['noise']}",
+        *(f"collect.perturb.{k}={v}" for k, v in PERTURB.items())], schema=SemiBCConfig)
     res = st.collect(cfg, tmp_path, {})  # the main job's stage resumes it, on Ray
     assert res["dataset_dir"] == str(tmp_path / "dataset") and res["bev_size"] == BEV
     assert ds.read_metadata(tmp_path / "dataset")["num_workers"] == 2
