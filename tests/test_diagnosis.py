@@ -1,4 +1,5 @@
-"""benchmarks/brake_diagnosis.py: the expert's reason per frame, burst statistics, files written."""
+"""benchmarks/brake_diagnosis.py (the expert's reason per frame, burst statistics) and
+benchmarks/crash_diagnosis.py (crash classes): the files they write."""
 
 import importlib.util
 import json
@@ -11,9 +12,10 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _module():
+def _module(name: str = "brake_diagnosis"):
+    """A benchmark script loaded as a module (benchmarks/ is no package)."""
     sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("brake_diagnosis", ROOT / "benchmarks" / "brake_diagnosis.py")
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod  # a dataclass looks its module up there
     spec.loader.exec_module(mod)
@@ -43,17 +45,8 @@ def test_expert_only_run_writes_rows_that_cover_every_frame(tmp_path):
     assert fit["frames"] > fit["train_frames"] > 0 and len(fit["held_out"]["mse_throttle_brake"]) == 2
 
 
-def _crash_module():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("crash_diagnosis", ROOT / "benchmarks" / "crash_diagnosis.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_crash_classes_follow_the_other_cars_place_and_heading():
-    mod = _crash_module()
+    mod = _module("crash_diagnosis")
     assert mod.classify(5.0, 0.3, 2.0) == "rear-end"
     assert mod.classify(-4.0, -0.5, 5.0) == "from behind"
     assert mod.classify(3.0, -2.6, 165.0) == "crossing"  # an oncoming car in a turn
@@ -80,7 +73,7 @@ def test_crash_diagnosis_drives_a_policy_and_writes_both_files(tmp_path):
     cfg = dict(method="cnn", steps=2, batch_size=2, ckpt_every=2, val_every=2,
                policy={"image_size": [64, 64], "channels": [4], "compressor": [8], "head_hidden": [4]})
     train_policy(_RandomFrames(), cfg, tmp_path / "p", progress=False, logger=None)
-    mod = _crash_module()
+    mod = _module("crash_diagnosis")
     out = mod.main([f"checkpoint={tmp_path / 'p' / 'policy_cnn.pt'}", "method=cnn", "towns=[central]", "routes=1",
                     "max_steps=40", f"out={tmp_path}"])
     (row,) = out["rows"]
