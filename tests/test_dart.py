@@ -55,8 +55,28 @@ def test_perturbed_action_releases_the_brake_and_adds_throttle():
     assert torch.equal(_CollectAction(0.0, 0, Perturbation())(expert, ep, st), expert)
 
 
+def test_hold_backs_release_the_throttle_and_brake_for_half_the_perturbations():
+    p = Perturbation(prob=0.05, steps=6, throttle=0.5, steer=0.0, brake=0.8)
+    on = [s for s in range(3000) if p.sign(0, 2, s)]
+    held = [s for s in on if p.holds_back(0, 2, s)]
+    assert 0.3 < len(held) / len(on) < 0.7, (len(held), len(on))
+    # a hold-back: throttle 0, brake at least `brake` (kept when the expert brakes harder)
+    pol, expert = _CollectAction(0.0, 0, p), torch.tensor([[0.6, 0.0, 0.1], [0.1, 0.9, 0.0]])
+    s = held[0]
+    out = pol(expert, torch.tensor([[2], [2]]), torch.tensor([[s], [s]]))
+    assert torch.allclose(out, torch.tensor([[0.0, 0.8, 0.1], [0.0, 0.9, 0.0]]))
+    push = next(x for x in on if not p.holds_back(0, 2, x))
+    out = pol(expert[:1], torch.tensor([[2]]), torch.tensor([[push]]))
+    assert torch.allclose(out, torch.tensor([[1.0, 0.0, 0.1]]))
+    # brake 0 (the default): no hold-backs, and the dataset config has no `brake` key
+    assert not any(Perturbation(prob=0.05, steps=6).holds_back(0, 2, x) for x in on)
+    assert "brake" not in Perturbation(prob=0.05).to_config()
+    assert p.to_config()["brake"] == 0.8
+
+
 @pytest.mark.parametrize("bad, match", [
     ({"prob": 1.5}, "perturb.prob"), ({"steps": 0}, "perturb.steps"), ({"throttle": -0.1}, "perturb.throttle"),
+    ({"brake": 1.5}, "perturb.brake"),
     ({"rate": 0.1}, "unknown keys"),
 ])
 def test_bad_perturbation_is_a_clear_error(bad, match):

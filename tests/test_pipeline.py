@@ -149,6 +149,9 @@ def test_stage_identity_leaves_out_options_at_their_neutral_value():
         "collect.perturb.prob=0.02", "data.standstill_brake=release",
         "data.undersample.brake_abundant_per_rare=3"], schema=SemiBCConfig))
     assert on["collect"]["collect"]["perturb"]["prob"] == 0.02
+    assert "brake" not in on["collect"]["collect"]["perturb"]  # no hold-backs: the key from before them
+    held = stage_configs(compose_config(configs, "semi_bc", ["collect.perturb.brake=1.0"], schema=SemiBCConfig))
+    assert held["collect"]["collect"]["perturb"]["brake"] == 1.0
     assert on["vqvae"]["collect"]["perturb"]["prob"] == 0.02  # downstream stages follow their data
     assert on["policy"]["standstill_brake"] == "release"
     assert on["policy"]["undersample"]["brake_abundant_per_rare"] == 3

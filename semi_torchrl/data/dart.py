@@ -10,10 +10,15 @@ off its own course. Two ways, both leaving the recorded label the expert's clean
 - **Recovery perturbations** (``Perturbation``; synthetic perturbations in the spirit of
   ChauffeurNet, Bansal et al. 2018): now and then, for ``steps`` frames, the executed brake is
   released and ``throttle`` is added to the throttle (optionally ``steer`` pushed one way), and
-  then the expert takes over again. Measured in session 8 (DESIGN.md): the main job's policies
+  then the expert takes over again. With ``brake > 0`` half of them *hold the car back*
+  instead (throttle released, brake at least ``brake``), so the data also show the expert
+  pulling away from a speed below its own. Measured in session 8 (DESIGN.md): the main job's policies
   crash mostly by running into a slower leader at 8-12 m/s, where the expert beside them
   brakes fully. A state the expert never puts itself in, hence no label for it in the data;
-  a perturbation puts it there with the expert's label (brake) attached.
+  a perturbation puts it there with the expert's label (brake) attached. Pushes alone made
+  the policy slow (session 9: in closed loop it stood still in 25 % of the frames, where the
+  expert beside it wanted a throttle of 0.6, a state its data hardly hold); hold-backs put
+  those states, with their labels, into the data.
 
 Both are functions of ``(seed, episode, step)`` only (hashes, no generator state), so a
 dataset does not depend on the number of workers or on where a collection was interrupted.
@@ -58,16 +63,19 @@ class Perturbation:
 
     A perturbation starts at a frame with probability ``prob`` (0: off) and lasts ``steps``
     frames; meanwhile the brake is 0, the throttle is the expert's + ``throttle`` (clipped to
-    1) and the steer is the expert's ± ``steer`` (the sign drawn per perturbation).
+    1) and the steer is the expert's ± ``steer`` (the sign drawn per perturbation). With
+    ``brake > 0`` each perturbation is, by a second hash bit, such a push or a hold-back: the
+    throttle is 0 and the brake at least ``brake`` (the steer as for a push).
     """
 
     prob: float = 0.0
     steps: int = 10
     throttle: float = 0.5
     steer: float = 0.0
+    brake: float = 0.0
 
     def __post_init__(self) -> None:
-        for name, lo, hi in (("prob", 0.0, 1.0), ("throttle", 0.0, 1.0), ("steer", 0.0, 2.0)):
+        for name, lo, hi in (("prob", 0.0, 1.0), ("throttle", 0.0, 1.0), ("steer", 0.0, 2.0), ("brake", 0.0, 1.0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or not lo <= v <= hi:
                 raise ValueError(f"perturb.{name} must be a number in [{lo}, {hi}], got {v!r}")
@@ -92,18 +100,39 @@ class Perturbation:
 
     def to_config(self) -> dict[str, Any] | None:
         """The dataset-config form: ``None`` when off, so datasets from before the option keep
-        their config (and can be resumed)."""
-        return asdict(self) if self.active else None
-
-    def sign(self, seed: int, episode: int, step: int) -> int:
-        """+1 / −1 when ``step`` of ``episode`` lies in a perturbation (its steer sign), else 0."""
+        their config (and can be resumed); ``brake`` only when on, for the same reason."""
         if not self.active:
-            return 0
+            return None
+        d = asdict(self)
+        return d if self.brake else {k: v for k, v in d.items() if k != "brake"}
+
+    def _start(self, seed: int, episode: int, step: int) -> int | None:
+        """The hash of the perturbation ``step`` lies in, or None."""
+        if not self.active:
+            return None
         for start in range(step, max(-1, step - self.steps), -1):
             h = _hash(_PERTURB_SALT, seed, episode, start)
             if (h >> 11) * 2.0**-53 < self.prob:
-                return 1 if h & 1 else -1
-        return 0
+                return h
+        return None
+
+    def sign(self, seed: int, episode: int, step: int) -> int:
+        """+1 / −1 when ``step`` of ``episode`` lies in a perturbation (its steer sign), else 0."""
+        h = self._start(seed, episode, step)
+        return 0 if h is None else (1 if h & 1 else -1)
+
+    def holds_back(self, seed: int, episode: int, step: int) -> bool:
+        """Whether ``step`` lies in a hold-back (only with ``brake > 0``: half the perturbations)."""
+        h = self._start(seed, episode, step) if self.brake else None
+        return h is not None and bool(h & 2)
+
+    def apply(self, action: Tensor, seed: int, episode: int, step: int) -> Tensor:
+        """``action`` (throttle, brake, steer; unclipped) as perturbed at this frame."""
+        if not (sign := self.sign(seed, episode, step)):
+            return action
+        if self.holds_back(seed, episode, step):
+            return torch.stack([action[0] * 0, action[1].clamp(min=self.brake), action[2] + sign * self.steer])
+        return action + torch.tensor([self.throttle, -1.0, sign * self.steer], dtype=action.dtype)
 
 
 class _CollectAction(nn.Module):
@@ -122,8 +151,7 @@ class _CollectAction(nn.Module):
         p = self.perturb
         if p.active:
             for i, (e, s) in enumerate(zip(ep, st, strict=True)):
-                if sign := p.sign(self.seed, int(e), int(s)):
-                    act[i] += torch.tensor([p.throttle, -1.0, sign * p.steer], dtype=act.dtype)
+                act[i] = p.apply(act[i], self.seed, int(e), int(s))
         if self.std > 0:  # one generator per (episode, step): independent of the process
             noise = torch.stack([
                 torch.randn(3, generator=torch.Generator().manual_seed(

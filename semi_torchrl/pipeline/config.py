@@ -115,6 +115,7 @@ class PerturbSection:
     steps: int = 10  # frames each lasts (2 s at 5 Hz)
     throttle: float = 0.5  # added to the expert's throttle meanwhile (the brake is released)
     steer: float = 0.0  # pushed onto the steer meanwhile, the sign drawn per perturbation
+    brake: float = 0.0  # > 0: half the perturbations hold the car back (throttle 0, brake >= this)
 
 
 @dataclass

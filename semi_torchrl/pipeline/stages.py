@@ -27,7 +27,6 @@ stage runs, so a mistake fails at once, not after an hour.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
 
@@ -37,12 +36,12 @@ from semi_torchrl._utils.config import ConfigError, to_plain
 from semi_torchrl.data.dart import Perturbation
 from semi_torchrl.distributed import RayOptions, check_backend, collect_with, evaluate_rows
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, get_town
-from semi_torchrl.evaluation.driving_score import INFRACTIONS, score_routes
 from semi_torchrl.evaluation.report import load_results, write_report
 from semi_torchrl.evaluation.rollout import BASELINES, reference_results
 from semi_torchrl.evaluation.video import record_video
 from semi_torchrl.methods import get_method
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
+from semi_torchrl.pipeline.summary import notes, print_results, summarize
 from semi_torchrl.pipeline.training import (
     check_method,
     open_dataset,
@@ -82,6 +81,8 @@ _EXECUTION_KEYS = {"collect": ("num_workers",), "eval": ("batch", "parallel", "n
 # value a key is left out of the stage identity, so the runs from before it are still reused.
 _NEUTRAL: dict[str, Any] = {"perturb": lambda v: not v.get("prob"), "brake_abundant_per_rare": None,
                             "standstill_brake": "keep"}
+# ... and inside a key's value: `perturb.brake` 0 (no hold-backs) is left out too
+_NEUTRAL_IN = {"perturb": {"brake": 0.0}}
 
 
 def _is_neutral(key: str, value: Any) -> bool:
@@ -92,8 +93,10 @@ def _is_neutral(key: str, value: Any) -> bool:
 
 
 def _identity(d: dict[str, Any]) -> dict[str, Any]:
-    """``d`` without its keys at their neutral value (``_NEUTRAL``)."""
-    return {k: v for k, v in d.items() if not _is_neutral(k, v)}
+    """``d`` without its keys at their neutral value (``_NEUTRAL``, ``_NEUTRAL_IN``)."""
+    d = {k: v for k, v in d.items() if not _is_neutral(k, v)}
+    return d | {k: {i: x for i, x in d[k].items() if _NEUTRAL_IN[k].get(i, ...) != x}
+                for k in _NEUTRAL_IN if isinstance(d.get(k), dict)}
 
 
 def _what(node: Any, section: str) -> dict[str, Any]:
@@ -228,39 +231,6 @@ def train_policy(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, A
         progress=bool(cfg.progress), standstill_brake=str(cfg.data.standstill_brake))
 
 
-def summarize(results: list) -> dict[str, dict[str, float]]:
-    """Per method: mean timesteps / driving score / completion / distance / collision rate over
-    its finished routes and its infraction totals (completion against the expert's rows)."""
-    out: dict[str, dict[str, float]] = {}
-    results = score_routes(results, reference_results(results))
-    for method in dict.fromkeys(r.method for r in results):
-        ok = [r for r in results if r.method == method and not r.failed]
-
-        def mean(xs: list[float]) -> float:
-            xs = [x for x in xs if x is not None and math.isfinite(x)]
-            return sum(xs) / len(xs) if xs else math.nan
-
-        counts = {k: [int(getattr(r, k)) for r in ok if getattr(r, k) is not None] for k in INFRACTIONS}
-        out[method] = {
-            "routes": len(ok),
-            "failed": sum(r.method == method and r.failed for r in results),
-            "timesteps": mean([r.timesteps for r in ok]),
-            "driving_score": mean([r.driving_score for r in ok]),
-            "route_completion": mean([r.route_completion for r in ok]),
-            "distance_m": mean([r.distance_m for r in ok]),
-            "collision_rate": mean([r.collision_rate for r in ok]),
-            "collided_routes": sum(r.collided for r in ok),
-            "avg_speed_kmh": mean([r.avg_speed_kmh for r in ok]),
-        } | {k: sum(v) if v else None for k, v in counts.items()}  # infraction totals
-        out[method] = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                       for k, v in out[method].items()}
-    return out
-
-
-def _fmt(x: float | None) -> str:
-    return "n/a" if x is None else f"{x:.1f}"
-
-
 def _rows(cfg: DictConfig, policy_ckpt: str) -> list[tuple[str, Any]]:
     """The trained policy, then the reference rows switched on in ``eval`` (expert, zero, stop)."""
     rows: list[tuple[str, Any]] = [(str(cfg.method), load_policy(policy_ckpt, str(cfg.method)))]
@@ -299,80 +269,11 @@ def evaluate(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     return {"routes_jsonl": str(out / "eval" / "routes.jsonl"), "summary": summarize(results)}
 
 
-def _pct(x: float | None) -> str:
-    return "n/a" if x is None else f"{100 * x:.1f} %"
-
-
-def _ratio(x: float | None) -> str:
-    return "n/a" if x is None or not math.isfinite(x) else f"1 : {x:.2f}"
-
-
-def _stage_summary(cfg: DictConfig, res: dict[str, Any]) -> list[str]:
-    """One line per stage: what the data, the VQ-VAE and the policy were, so a reader can see
-    why the policy drives as it does (issue #10)."""
-    c, p = res["collect"], res["policy"]
-    lines = [f"- **Data**: `{c['dataset_dir']}`: {c['frames']} frames, {c['episodes']} episodes "
-             f"(DART noise {cfg.collect.noise}); {p['split']['val_episodes']} held out for validation."]
-    u = p.get("undersample")
-    if u:
-        lines.append(f"- **Undersampling** (rare = braking or steering): rare : abundant "
-                     f"{_ratio(u['abundant_per_rare_before'])} before, {_ratio(u['abundant_per_rare_after'])} "
-                     f"after (target {_ratio(u['target'])}); {u['kept']} of {u['candidates']} training "
-                     "frames kept as sequence ends.")
-        if u.get("abundant_per_brake_after") is not None:
-            lines[-1] += (f" Braking : cruising {_ratio(u['abundant_per_brake_before'])} before, "
-                          f"{_ratio(u['abundant_per_brake_after'])} after (target "
-                          f"{_ratio(u.get('brake_target'))}; {u['unique_kept']} distinct end frames).")
-        if p.get("standstill_brake", "keep") != "keep":
-            lines[-1] += " Brake labels at a standstill released to 0 (data/labels.py)."
-    v = res.get("vqvae") or {}
-    met = v.get("metrics") or {}
-    if met:
-        rec = ", ".join(f"{k} {x:.3f}" for k, x in met.get("recall", {}).items())
-        sem = met.get("semantics") or {}
-        prec = ", ".join(f"{k} {x:.3f}" for k, x in met.get("precision", {}).items())
-        lines.append(f"- **VQ-VAE** ({v.get('steps')} steps): held-out pixel recall per class: {rec}; "
-                     + (f"precision: {prec}; " if prec else "") +
-                     f"val perplexity {met.get('val_perplexity', float('nan')):.1f}.")
-        if sem:
-            lines.append(f"- **Code semantics** (held-out frames): {_pct(sem.get('specificity'))} of the "
-                         f"vehicle cells carry a vehicle-specific code ({sem.get('codes_specific')} such "
-                         f"codes); a semantic mask at p = {sem.get('mask_prob')} hides a given vehicle "
-                         f"{_pct(sem.get('removal_semantic'))} of the time (cell dropout at the same rate: "
-                         f"{_pct(sem.get('removal_dropout'))}).")
-    elif v.get("reused"):
-        lines.append(f"- **VQ-VAE**: reused `{v['checkpoint']}` (its `metrics.json` has the recalls).")
-    val, ch = p.get("val") or {}, p.get("chosen") or {}
-    tr = p.get("last_train_loss")
-    lines.append(
-        f"- **Policy** ({p['steps']} steps): last train loss {tr:.4f} (masked when the method masks)"
-        + (f"; held-out loss best {val['best_val_loss']:.4f}, last {val['last_val_loss']:.4f}" if val else "")
-        + (f"; evaluated checkpoint: step {ch['step']}"
-           + (f" (lowest held-out loss {ch['val_loss']:.4f})" if ch.get("val_loss") is not None else " (last)")
-           if ch else "") + ".")
-    return lines
-
-
-def _notes(cfg: DictConfig, res: dict[str, Any]) -> str:
-    s = res["evaluate"]["summary"]
-    lines = [f"Run `{cfg.out_dir}` (method `{cfg.method}`, n_s {cfg.n_s}, seed {cfg.seed}).", ""]
-    lines += _stage_summary(cfg, res)
-    lines += ["", "Average timesteps (frames before the first collision; mean over routes). A policy "
-              "that brakes to a halt also scores high here (the `stop` row), so read it with the "
-              "driving score, route completion and speed:", ""]
-    lines += [f"- {m}: {v['timesteps']:.1f} (driving score {_fmt(v.get('driving_score'))}, "
-              f"completion {_fmt(v.get('route_completion'))} %, distance "
-              f"{_fmt(v.get('distance_m'))} m, speed {_fmt(v['avg_speed_kmh'])} km/h, "
-              f"{v['collided_routes']}/{v['routes']} routes collided, {v['failed']} failed)"
-              for m, v in s.items() if v["timesteps"] is not None]
-    return "\n".join(lines)
-
-
 def report(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     """Table 2 layout (Markdown + JSON + plots) and one GIF per town."""
     rep = out / "report"
     results = load_results(res["evaluate"]["routes_jsonl"])
-    paths = write_report(results, rep, title=str(cfg.report.title), notes=_notes(cfg, res),
+    paths = write_report(results, rep, title=str(cfg.report.title), notes=notes(cfg, res),
                          reference=reference_results(results))
     videos = {}
     if cfg.report.video:
@@ -386,14 +287,3 @@ def report(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
                          env_options=_env_options(cfg, res["collect"]["bev_size"]))
             videos[town] = str(dest)
     return {"markdown": str(paths["markdown"]), "json": str(paths["json"]), "videos": videos}
-
-
-
-def print_results(res: dict[str, Any]) -> None:
-    """One ``[result]`` line per evaluated row, then the report's path."""
-    for m, v in res["evaluate"]["summary"].items():
-        ts, ds, comp, kmh = (_fmt(v.get(k)) for k in ("timesteps", "driving_score",
-                                                      "route_completion", "avg_speed_kmh"))
-        print(f"[result] {m}: average timesteps {ts}, driving score {ds}, completion {comp} %, "
-              f"speed {kmh} km/h")
-    print(f"\nReport: {res['report']['markdown']}")
