@@ -18,10 +18,7 @@ The expert's own braking is summarised too: how long its hard-brake bursts last 
 
 from __future__ import annotations
 
-import json
 import os
-import platform
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +31,7 @@ from omegaconf import OmegaConf  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp  # noqa: E402
 
 from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl._utils.results import run_meta, write_results  # noqa: E402
 from semi_torchrl.envs.action import ACCEL_MAX, BRAKE_MAX  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
 from semi_torchrl.evaluation.rollout import make_eval_env, prepare_policy  # noqa: E402
@@ -194,12 +192,8 @@ def main(argv: Sequence[str]) -> dict:
                "expert_bursts": _bursts(E[:, 1], speed, np.asarray(rec["route"]))}
     if a.privileged_episodes > 0:
         summary["privileged_fit"] = privileged_fit(a.town, a.privileged_episodes, a.max_steps, a.noise, a.seed)
-    meta = {"command": "python benchmarks/brake_diagnosis.py " + " ".join(sys.argv[1:]),
-            "machine": f"{platform.platform()} | {os.cpu_count()} CPUs", "config": OmegaConf.to_container(cfg),
-            "route_seeds": [int(s) for s in seeds]}
-    out = Path(a.out) if a.out else RESULTS
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "brake_diagnosis.json").write_text(json.dumps({"meta": meta, "summary": summary, "rows": rows}, indent=2))
+    meta = run_meta("benchmarks/brake_diagnosis.py", config=OmegaConf.to_container(cfg),
+                    route_seeds=[int(s) for s in seeds])
     f = lambda x: "–" if x is None else f"{x:.2f}"  # noqa: E731
     b = summary["expert_bursts"]
     lines = ["# brake_diagnosis", "", f"Command: `{meta['command'].strip()}`  ", f"Machine: {meta['machine']}", "",
@@ -228,7 +222,7 @@ def main(argv: Sequence[str]) -> dict:
                   f"{f(h['expert_brake'])}, n = {h['hard_moving_frames']}); predicted throttle there "
                   f"{f(t['predicted_throttle'])} / {f(h['predicted_throttle'])}. A label the expert's own state "
                   "cannot predict, a BEV policy cannot either."]
-    (out / "brake_diagnosis.md").write_text("\n".join(lines) + "\n")
+    write_results(a.out or RESULTS, "brake_diagnosis", {"meta": meta, "summary": summary, "rows": rows}, lines)
     print("\n".join(lines))
     return {"summary": summary, "rows": rows}
 

@@ -22,10 +22,7 @@ it some other way.
 
 from __future__ import annotations
 
-import json
 import os
-import platform
-import sys
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -39,6 +36,7 @@ from omegaconf import OmegaConf  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp  # noqa: E402
 
 from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
+from semi_torchrl._utils.results import run_meta, write_results  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
 from semi_torchrl.evaluation.rollout import make_eval_env, prepare_policy  # noqa: E402
 from semi_torchrl.trainers import load_policy, load_policy_vqvae, load_vqvae  # noqa: E402
@@ -127,11 +125,7 @@ def main(argv: Sequence[str]) -> dict:
                "classes": {c: sum(r["class"] == c for r in crashes) for c in CLASSES},
                "expert_braked_hard": sum(r["expert_max_brake"] >= 0.3 for r in crashes),
                "policy_braked_hard": sum(r["policy_max_brake"] >= 0.3 for r in crashes)}
-    meta = {"command": "python benchmarks/crash_diagnosis.py " + " ".join(sys.argv[1:]),
-            "machine": f"{platform.platform()} | {os.cpu_count()} CPUs", "config": OmegaConf.to_container(cfg)}
-    out = Path(a.out) if a.out else RESULTS
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "crash_diagnosis.json").write_text(json.dumps({"meta": meta, "summary": summary, "rows": rows}, indent=2))
+    meta = run_meta("benchmarks/crash_diagnosis.py", config=OmegaConf.to_container(cfg))
     n = len(crashes)
     lines = ["# crash_diagnosis", "", f"Command: `{meta['command'].strip()}`  ", f"Machine: {meta['machine']}", "",
              f"Policy `{a.checkpoint}` ({a.method}) on {a.routes} evaluation routes of {', '.join(a.towns)}, ≤ "
@@ -146,7 +140,7 @@ def main(argv: Sequence[str]) -> dict:
     lines += [f"| {r['town']} | {r['route_seed']} | {r['frames']} | {r['class']} | {r['forward']:.1f} / "
               f"{r['lateral']:.1f} | {r['heading_diff_deg']:.0f} | {r['ego_speed']:.1f} / {r['other_speed']:.1f} | "
               f"{r['expert_reason']} | {r['expert_max_brake']:.2f} / {r['policy_max_brake']:.2f} |" for r in crashes]
-    (out / "crash_diagnosis.md").write_text("\n".join(lines) + "\n")
+    write_results(a.out or RESULTS, "crash_diagnosis", {"meta": meta, "summary": summary, "rows": rows}, lines)
     print("\n".join(lines[:14]))
     return {"summary": summary, "rows": rows}
 

@@ -63,3 +63,19 @@ def test_fsync_tree_visits_nested_files(tmp_path):
     (tmp_path / "a" / "b" / "x.memmap").write_bytes(b"1")
     (tmp_path / "y").write_bytes(b"2")
     fsync_tree(tmp_path)  # no error on files and directories alike
+
+
+def test_diagnosis_results_carry_command_and_machine_and_keep_the_old_file_on_failure(tmp_path):
+    import json
+
+    from semi_torchrl._utils.results import run_meta, write_results
+
+    meta = run_meta("benchmarks/x.py", config={"a": 1})
+    assert meta["command"].startswith("python benchmarks/x.py") and "CPUs" in meta["machine"]
+    write_results(tmp_path, "x", {"meta": meta, "n": 1}, ["# x", "| a |"])
+    assert json.loads((tmp_path / "x.json").read_text())["n"] == 1
+    assert (tmp_path / "x.md").read_text() == "# x\n| a |\n"
+    with pytest.raises(TypeError):  # a payload JSON cannot encode: the old results stay
+        write_results(tmp_path, "x", {"n": object()}, ["new"])
+    assert json.loads((tmp_path / "x.json").read_text())["n"] == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.json", "x.md"]
