@@ -15,8 +15,9 @@ are hashes of ``(seed, episode, step)`` for the same reason.
 Episode length: a test (evaluation) runs up to the town's cap of 2500 frames, but routes never
 run out, so one collection episode could fill a small dataset with a single start and a single
 traffic draw. Collection therefore truncates its episodes at ``episode_len`` frames (default
-:data:`EPISODE_LEN` = 500, 100 s at 5 Hz): more episodes, hence more starts, routes and traffic
-seeds, per dataset. ``episode_len`` is the env's ``max_steps`` during collection (set it here,
+:data:`EPISODE_LEN` = 250, 50 s at 5 Hz): more episodes, hence more starts, routes and traffic
+seeds, per dataset. Session 9 (DESIGN.md): 40k frames in 250-frame episodes against 20k in
+500-frame ones closed the policy's train/held-out loss gap (0.06 vs 0.14 → 0.09 vs 0.09). ``episode_len`` is the env's ``max_steps`` during collection (set it here,
 not in ``env_options``); ``None`` keeps the towns' own cap.
 
 This file decides what a frame holds, so it is part of
@@ -48,7 +49,7 @@ from semi_torchrl.envs.towns import check_collection_seed, get_town, is_eval_see
 __all__ = ["EPISODE_LEN", "EpisodeScheduleEnv", "collect", "episode_seed", "make_collect_env",
            "make_collect_policy"]
 
-EPISODE_LEN = 500
+EPISODE_LEN = 250
 """Default frames per collection episode (100 s at 5 Hz; the towns' test cap is 2500)."""
 
 def episode_seed(seed: int, episode: int) -> int:

@@ -122,7 +122,9 @@ class PerturbSection:
 class CollectSection:
     """Expert demonstrations (``semi_torchrl.data.collect``)."""
 
-    frames: int = 20_000  # at least this many frames (whole episodes); ~3.5 min with 2 workers
+    # 40k in 250-frame episodes vs 20k in 500: SEMI in `central` DS 32.8 -> 40.9 (3 seeds), no
+    # train/held-out gap (0.09 / 0.09, was 0.06 / 0.14); DESIGN.md, session 9
+    frames: int = 40_000  # at least this many frames (whole episodes); ~3.6 min with 2 workers
     towns: list[str] = field(default_factory=lambda: ["central"])  # training town(s)
     seed: int = 0  # collection seed (evaluation seeds are refused)
     num_workers: int = 2  # collector processes; the data do not depend on it
