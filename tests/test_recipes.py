@@ -164,7 +164,10 @@ def test_smoke_main_job_end_to_end(smoke):
         assert {"driving_score", "route_completion", "distance_m"} <= set(per_town["Total"])
     assert {(x["method"], x["town"]) for x in data["routes"]} == {
         (m, t) for m in ("semi", "expert", "zero", "stop") for t in towns}
-    assert "Average Timesteps" in (rep / "report.md").read_text()
+    text = (rep / "report.md").read_text()
+    assert "Average Timesteps" in text
+    # the stage summary names the data recipe: DART noise and the (default) perturbations
+    assert "(DART noise 0.1; recovery perturbations: start chance 0.01 per frame, 10 frames each" in text
     for town in towns:
         gif = rep / f"semi_{town}.gif"
         assert gif.is_file() and gif.read_bytes()[:3] == b"GIF"

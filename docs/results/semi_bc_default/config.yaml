@@ -1,8 +1,8 @@
 seed: 0
 threads: 1
-progress: true
+progress: false
 logger: csv
-out_dir: /tmp/runs/default_s8
+out_dir: /tmp/runs/default_s9
 dataset_dir: null
 vqvae_checkpoint: null
 method: semi
@@ -17,7 +17,7 @@ ray:
   max_retries: 1
   start_timeout_s: 300.0
 collect:
-  frames: 20000
+  frames: 40000
   towns:
   - central
   seed: 0
@@ -28,7 +28,8 @@ collect:
     steps: 10
     throttle: 0.5
     steer: 0.0
-  episode_len: 500
+    brake: 0.0
+  episode_len: 250
   env_options: {}
 data:
   val_fraction: 0.1
