@@ -3,7 +3,7 @@
 # (benchmarks/results/table2_reduced_stats.md, "Power") needs ~7 seeds x 6 routes per town
 # (210 tests) to detect a 45 % lower Total collision rate than SW's with 80 % power
 # (per-test estimate: 6 x 4). Same data, VQ-VAE and training as reduced; only SW and SEMI,
-# clean suite. 35.3 min on a 2-core machine (session 8, its own dataset and VQ-VAE).
+# clean suite. 33.1 min on a 2-core machine (session 9, its own dataset and VQ-VAE).
 defaults:
   - reduced
   - _self_
