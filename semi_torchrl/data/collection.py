@@ -17,8 +17,9 @@ run out, so one collection episode could fill a small dataset with a single star
 traffic draw. Collection therefore truncates its episodes at ``episode_len`` frames (default
 :data:`EPISODE_LEN` = 250, 50 s at 5 Hz): more episodes, hence more starts, routes and traffic
 seeds, per dataset. Session 9 (DESIGN.md): 40k frames in 250-frame episodes against 20k in
-500-frame ones closed the policy's train/held-out loss gap (0.06 vs 0.14 → 0.09 vs 0.09). ``episode_len`` is the env's ``max_steps`` during collection (set it here,
-not in ``env_options``); ``None`` keeps the towns' own cap.
+500-frame ones closed the policy's train/held-out loss gap (0.06 vs 0.14 → 0.09 vs 0.09).
+``episode_len`` is the env's ``max_steps`` during collection (set it here, not in
+``env_options``); ``None`` keeps the towns' own cap.
 
 This file decides what a frame holds, so it is part of
 :func:`~semi_torchrl.data.storage.code_fingerprint`: editing it refuses to resume old datasets.
@@ -50,7 +51,7 @@ __all__ = ["EPISODE_LEN", "EpisodeScheduleEnv", "collect", "episode_seed", "make
            "make_collect_policy"]
 
 EPISODE_LEN = 250
-"""Default frames per collection episode (100 s at 5 Hz; the towns' test cap is 2500)."""
+"""Default frames per collection episode (50 s at 5 Hz; the towns' test cap is 2500)."""
 
 def episode_seed(seed: int, episode: int) -> int:
     """Reset seed (route) of global episode ``episode``: a hash of both, never an eval seed.

@@ -116,21 +116,26 @@ class Perturbation:
                 return h
         return None
 
+    def _kind(self, seed: int, episode: int, step: int) -> tuple[int, bool]:
+        """(steer sign, hold-back?) of the perturbation ``step`` lies in; (0, False) outside one.
+        Bit 0 of its hash is the sign, bit 1 a hold-back (only with ``brake > 0``)."""
+        h = self._start(seed, episode, step)
+        return (0, False) if h is None else (1 if h & 1 else -1, bool(self.brake) and bool(h & 2))
+
     def sign(self, seed: int, episode: int, step: int) -> int:
         """+1 / −1 when ``step`` of ``episode`` lies in a perturbation (its steer sign), else 0."""
-        h = self._start(seed, episode, step)
-        return 0 if h is None else (1 if h & 1 else -1)
+        return self._kind(seed, episode, step)[0]
 
     def holds_back(self, seed: int, episode: int, step: int) -> bool:
         """Whether ``step`` lies in a hold-back (only with ``brake > 0``: half the perturbations)."""
-        h = self._start(seed, episode, step) if self.brake else None
-        return h is not None and bool(h & 2)
+        return self._kind(seed, episode, step)[1]
 
     def apply(self, action: Tensor, seed: int, episode: int, step: int) -> Tensor:
         """``action`` (throttle, brake, steer; unclipped) as perturbed at this frame."""
-        if not (sign := self.sign(seed, episode, step)):
+        sign, held = self._kind(seed, episode, step)
+        if not sign:
             return action
-        if self.holds_back(seed, episode, step):
+        if held:
             return torch.stack([action[0] * 0, action[1].clamp(min=self.brake), action[2] + sign * self.steer])
         return action + torch.tensor([self.throttle, -1.0, sign * self.steer], dtype=action.dtype)
 

@@ -79,10 +79,8 @@ _EXECUTION_KEYS = {"collect": ("num_workers",), "eval": ("batch", "parallel", "n
 
 # Keys added after runs existed, with the value that computes what those runs computed: at that
 # value a key is left out of the stage identity, so the runs from before it are still reused.
-_NEUTRAL: dict[str, Any] = {"perturb": lambda v: not v.get("prob"), "brake_abundant_per_rare": None,
-                            "standstill_brake": "keep"}
-# ... and inside a key's value: `perturb.brake` 0 (no hold-backs) is left out too
-_NEUTRAL_IN = {"perturb": {"brake": 0.0}}
+# (`perturb` enters as the dataset records it, `_perturb_identity`: None when off.)
+_NEUTRAL: dict[str, Any] = {"perturb": None, "brake_abundant_per_rare": None, "standstill_brake": "keep"}
 
 
 def _is_neutral(key: str, value: Any) -> bool:
@@ -93,10 +91,17 @@ def _is_neutral(key: str, value: Any) -> bool:
 
 
 def _identity(d: dict[str, Any]) -> dict[str, Any]:
-    """``d`` without its keys at their neutral value (``_NEUTRAL``, ``_NEUTRAL_IN``)."""
-    d = {k: v for k, v in d.items() if not _is_neutral(k, v)}
-    return d | {k: {i: x for i, x in d[k].items() if _NEUTRAL_IN[k].get(i, ...) != x}
-                for k in _NEUTRAL_IN if isinstance(d.get(k), dict)}
+    """``d`` without its keys at their neutral value (``_NEUTRAL``)."""
+    return {k: v for k, v in d.items() if not _is_neutral(k, v)}
+
+
+def _perturb_identity(node: Any) -> dict[str, Any] | None:
+    """``collect.perturb`` in its dataset-config form (``Perturbation.to_config``: None when off,
+    ``brake`` only when on), so the stage key follows exactly what the data depend on."""
+    try:
+        return Perturbation.from_config(to_plain(node)).to_config()
+    except ValueError as err:
+        raise ConfigError(f"collect: {err}") from None
 
 
 def _what(node: Any, section: str) -> dict[str, Any]:
@@ -114,7 +119,8 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     m = get_method(check_method(str(cfg.method)))
     data = {"dataset_dir": _resolved(cfg.dataset_dir)}
     if cfg.dataset_dir is None:
-        data["collect"] = _what(cfg.collect, "collect") | {"bev_size": cfg.bev_size}
+        c = _what(cfg.collect, "collect") | {"perturb": _perturb_identity(cfg.collect.perturb)}
+        data["collect"] = _identity(c) | {"bev_size": cfg.bev_size}
     split = {**data, "val_fraction": cfg.data.val_fraction}
     if cfg.vqvae_checkpoint:
         vq = {**split, "vqvae_checkpoint": _resolved(cfg.vqvae_checkpoint)}
@@ -136,7 +142,7 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
 
 def validate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     """Every config error the stages would hit, raised before any of them runs."""
-    configs = stage_configs(cfg)  # method, eval towns
+    configs = stage_configs(cfg)  # method, eval towns, collect.perturb
     _backend(cfg)
     if cfg.dataset_dir:
         _, _, frames = open_dataset(cfg.dataset_dir)
@@ -146,7 +152,6 @@ def validate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
         try:
             for t in cfg.collect.towns:
                 get_town(t)
-            Perturbation.from_config(to_plain(cfg.collect.perturb))
         except ValueError as err:
             raise ConfigError(f"collect: {err}") from None
     if cfg.vqvae_checkpoint:

@@ -10,6 +10,8 @@ from typing import Any
 
 from omegaconf import DictConfig
 
+from semi_torchrl._utils.config import to_plain
+from semi_torchrl.data.dart import Perturbation
 from semi_torchrl.evaluation.driving_score import INFRACTIONS, score_routes
 from semi_torchrl.evaluation.rollout import reference_results
 
@@ -59,10 +61,9 @@ def _ratio(x: float | None) -> str:
 
 def _perturb(cfg: DictConfig) -> str:
     """The recovery perturbations in words (none when ``dataset_dir`` was given or they are off)."""
-    p = cfg.collect.get("perturb") if cfg.dataset_dir is None else None
-    if not p or not p.get("prob"):
+    if cfg.dataset_dir is not None or not (p := Perturbation.from_config(to_plain(cfg.collect.perturb))).active:
         return ""
-    held = f", half of them hold-backs with brake ≥ {p.brake}" if p.get("brake") else ""
+    held = f", half of them hold-backs with brake ≥ {p.brake}" if p.brake else ""
     return (f"; recovery perturbations: start chance {p.prob} per frame, {p.steps} frames each, "
             f"throttle +{p.throttle}, steer ±{p.steer}{held}")
 
