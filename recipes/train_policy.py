@@ -37,7 +37,7 @@ def main(argv: Sequence[str]) -> dict | None:
         seed=int(cfg.seed), vqvae_path=cfg.vqvae, val_fraction=float(cfg.data.val_fraction),
         undersample=to_plain(cfg.data.undersample), latents_dir=cfg.latents_dir,
         logger=str(cfg.logger), progress=bool(cfg.progress),
-        standstill_brake=str(cfg.data.standstill_brake),
+        standstill_brake=str(cfg.data.standstill_brake), pedal_horizon=cfg.data.pedal_horizon,
     )
     print(json.dumps(result, indent=1))
     return result

@@ -131,6 +131,26 @@ def test_release_standstill_brake_zeroes_only_standstill_brakes():
         release_standstill_brake(action[:, :2], speed)
 
 
+def test_smooth_pedals_averages_the_next_frames_of_the_same_episode_only():
+    from semi_torchrl.data.labels import smooth_pedals, with_labels
+
+    # two episodes of 3 and 2 frames, rows shuffled: the order must not matter
+    episode = torch.tensor([1, 0, 0, 1, 0])
+    step = torch.tensor([1, 2, 0, 0, 1])
+    brake = {(0, 0): 0.0, (0, 1): 0.0, (0, 2): 0.9, (1, 0): 0.6, (1, 1): 0.0}
+    action = torch.tensor([[0.3, brake[(int(e), int(s))], -0.5] for e, s in zip(episode, step, strict=True)])
+    out = smooth_pedals(action, episode, step, 2)
+    want = {(0, 0): 0.0, (0, 1): 0.45, (0, 2): 0.9, (1, 0): 0.3, (1, 1): 0.0}  # ends: fewer frames
+    assert torch.allclose(out[:, 1], torch.tensor([want[(int(e), int(s))] for e, s in zip(episode, step, strict=True)]))
+    assert torch.allclose(out[:, 0], action[:, 0]) and torch.equal(out[:, 2], action[:, 2])  # steer kept
+    assert torch.equal(smooth_pedals(action, episode, step, 1), action)
+    td = TensorDict({"action": action, "speed": torch.ones(5, 1), "episode": episode, "step": step}, [5])
+    assert with_labels(td) is td
+    assert torch.equal(with_labels(td, pedal_horizon=2)["action"], out) and td["action"][1, 1] == 0.9
+    with pytest.raises(ValueError, match="pedal_horizon must be an int >= 1"):
+        with_labels(td, pedal_horizon=0)
+
+
 def test_stage_identity_leaves_out_options_at_their_neutral_value():
     """Options added after runs existed (recovery perturbations, standstill brake labels, the
     brake balance) change no stage key while off, so finished runs are still reused; set, they
@@ -145,15 +165,16 @@ def test_stage_identity_leaves_out_options_at_their_neutral_value():
     off = stage_configs(compose_config(configs, "semi_bc", ["collect.perturb.prob=0"], schema=SemiBCConfig))
     assert "perturb" not in off["collect"]["collect"]
     assert "standstill_brake" not in off["policy"] and "brake_abundant_per_rare" not in off["policy"]["undersample"]
+    assert "pedal_horizon" not in off["policy"]
     on = stage_configs(compose_config(configs, "semi_bc", [
-        "collect.perturb.prob=0.02", "data.standstill_brake=release",
+        "collect.perturb.prob=0.02", "data.standstill_brake=release", "data.pedal_horizon=5",
         "data.undersample.brake_abundant_per_rare=3"], schema=SemiBCConfig))
     assert on["collect"]["collect"]["perturb"]["prob"] == 0.02
     assert "brake" not in on["collect"]["collect"]["perturb"]  # no hold-backs: the key from before them
     held = stage_configs(compose_config(configs, "semi_bc", ["collect.perturb.brake=1.0"], schema=SemiBCConfig))
     assert held["collect"]["collect"]["perturb"]["brake"] == 1.0
     assert on["vqvae"]["collect"]["perturb"]["prob"] == 0.02  # downstream stages follow their data
-    assert on["policy"]["standstill_brake"] == "release"
+    assert on["policy"]["standstill_brake"] == "release" and on["policy"]["pedal_horizon"] == 5
     assert on["policy"]["undersample"]["brake_abundant_per_rare"] == 3
     assert "standstill_brake" not in on["vqvae"]  # a label option does not retrain the VQ-VAE
 

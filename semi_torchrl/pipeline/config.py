@@ -154,6 +154,9 @@ class DataSection:
     undersample: UndersampleSection | None = field(default_factory=UndersampleSection)  # null: off
     # keep | release: brake label 0 where the car stands still (same next state; data/labels.py)
     standstill_brake: str = "keep"
+    # 1: the expert's recorded pedals; k > 1: throttle and brake labels averaged over the next
+    # k frames of the episode (steer kept; data/labels.py, an option: not the paper's label)
+    pedal_horizon: int = 1
 
 
 @dataclass

@@ -80,7 +80,8 @@ _EXECUTION_KEYS = {"collect": ("num_workers",), "eval": ("batch", "parallel", "n
 # Keys added after runs existed, with the value that computes what those runs computed: at that
 # value a key is left out of the stage identity, so the runs from before it are still reused.
 # (`perturb` enters as the dataset records it, `_perturb_identity`: None when off.)
-_NEUTRAL: dict[str, Any] = {"perturb": None, "brake_abundant_per_rare": None, "standstill_brake": "keep"}
+_NEUTRAL: dict[str, Any] = {"perturb": None, "brake_abundant_per_rare": None, "standstill_brake": "keep",
+                             "pedal_horizon": 1}
 
 
 def _is_neutral(key: str, value: Any) -> bool:
@@ -132,7 +133,8 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
            "undersample": und, "policy": _trained(cfg.policy)}
     if m.finetune_encoder:  # a run from before oreo fine-tuned is not silently reused
         pol["finetune_encoder"] = True
-    pol = _identity(pol | {"standstill_brake": str(cfg.data.standstill_brake)})
+    pol = _identity(pol | {"standstill_brake": str(cfg.data.standstill_brake),
+                           "pedal_horizon": cfg.data.pedal_horizon})
     ev = {**pol, "eval": _what(cfg.eval, "eval") | {"towns": _towns(cfg.eval.towns)}}
     out = {"collect": data}
     if m.needs_vqvae:
@@ -233,7 +235,8 @@ def train_policy(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, A
         n_s=int(cfg.n_s), seed=int(cfg.seed), vqvae_path=vq["checkpoint"] if vq else None,
         val_fraction=float(cfg.data.val_fraction), undersample=to_plain(cfg.data.undersample),
         latents_dir=_latents_dir(res) if vq else None, logger=str(cfg.logger),
-        progress=bool(cfg.progress), standstill_brake=str(cfg.data.standstill_brake))
+        progress=bool(cfg.progress), standstill_brake=str(cfg.data.standstill_brake),
+        pedal_horizon=cfg.data.pedal_horizon)
 
 
 def _rows(cfg: DictConfig, policy_ckpt: str) -> list[tuple[str, Any]]:

@@ -87,6 +87,9 @@ def _stage_summary(cfg: DictConfig, res: dict[str, Any]) -> list[str]:
                           f"{_ratio(u.get('brake_target'))}; {u['unique_kept']} distinct end frames).")
         if p.get("standstill_brake", "keep") != "keep":
             lines[-1] += " Brake labels at a standstill released to 0 (data/labels.py)."
+        if p.get("pedal_horizon", 1) != 1:
+            lines[-1] += (f" Throttle and brake labels averaged over the next {p['pedal_horizon']} "
+                          "frames (data/labels.py).")
     v = res.get("vqvae") or {}
     met = v.get("metrics") or {}
     if met:

@@ -165,6 +165,7 @@ def run_train_policy(
     logger: str = "csv",
     progress: bool = True,
     standstill_brake: str = "keep",
+    pedal_horizon: int = 1,
 ) -> dict[str, Any]:
     """Train (or resume) one BC policy; write its figures. Returns a JSON-able summary;
     ``chosen`` is the step and val loss of the weights evaluation loads (the checkpoint's
@@ -173,9 +174,10 @@ def run_train_policy(
     out_dir = Path(out_dir)
     _, info, frames = open_dataset(dataset_dir)
     try:
-        frames = with_labels(frames, standstill_brake)  # before undersampling: its rare class too
+        # before undersampling: its rare class too
+        frames = with_labels(frames, standstill_brake, pedal_horizon)
     except ValueError as err:
-        raise ConfigError(f"data.standstill_brake: {err}") from None
+        raise ConfigError(f"data: {err}") from None
     vqvae = None
     if m.needs_vqvae or vqvae_path is not None:
         if vqvae_path is None or not Path(vqvae_path).is_file():
@@ -192,7 +194,7 @@ def run_train_policy(
     else:
         source = encode_cached(dataset_dir, vqvae_path, latents_dir or out_dir / "latents",
                                device=cfg.device)
-        source = with_labels(source, standstill_brake)
+        source = with_labels(source, standstill_brake, pedal_horizon)
         if m.finetune_encoder:  # pixels for the trainable encoder, frozen codes for the mask
             source = join_codes(frames, source)
     split = split_episodes(frames, val_fraction)
@@ -207,7 +209,7 @@ def run_train_policy(
               "end_frames": int(ends.numel()), "val": val_summary(history),
               "undersample": ratio_summary(frames, split, ends, undersample),
               "chosen": {"step": best["step"], "val_loss": best["val_loss"]},
-              "standstill_brake": standstill_brake,
+              "standstill_brake": standstill_brake, "pedal_horizon": pedal_horizon,
               "last_train_loss": history[-1]["loss"] if history else None, "figures": {}}
     if vqvae is not None and m.needs_vqvae:
         result["figures"] = _policy_figures(load_policy(ckpt, method), vqvae, frames, split, cfg, out_dir)
