@@ -1,5 +1,6 @@
 """The town suite and the TorchRL env: registry, seeds, action mapping, specs, routes, infractions."""
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -136,7 +137,7 @@ def test_bad_seeds_raise(seed):
 def test_check_env_specs_and_route_for_every_town(town):
     env = make_env(town, seed=7, bev_size=32, expert=True)
     check_env_specs(env)
-    base = env.base_env._env
+    base = env.env
     assert base.route and base.ego.lane_index[:2] in [r[:2] for r in base.route]
     assert base.route_length > 200.0  # a chain of destinations, extended as the ego advances
     td = env.rollout(15, break_when_any_done=False)
@@ -146,9 +147,9 @@ def test_check_env_specs_and_route_for_every_town(town):
     assert td["next", "collision"].dtype == torch.bool
     assert td["pixels"].dtype == torch.uint8 and td["pixels"].shape[-3:] == (3, 32, 32)
     assert float(td["route_distance"][0]) == 0.0
-    # DrivingGymWrapper reads entries without spec encoding: every one must already match its
+    # DictObsEnv reads entries without spec encoding: every one must already match its
     # spec's dtype and shape, and a later step must not overwrite an earlier step's tensors
-    spec = env.base_env.full_observation_spec
+    spec = env.full_observation_spec
     for key in spec.keys(True, True):
         assert td["next", key].dtype == spec[key].dtype and td["next", key].shape[1:] == spec[key].shape, key
     first = env.rand_step(env.reset())["next"]
@@ -310,3 +311,32 @@ def test_expert_lane_change_target_belongs_to_its_road():
     p = ex._path()[8]  # past the bridge from the ego to the other lane
     assert abs(net.get_lane((a, b, other)).local_coordinates(p)[1]) < 0.5
     assert abs(net.get_lane((a, b, cur)).local_coordinates(here)[1]) < 0.5
+
+
+def test_dict_obs_env_equals_gymwrapper_with_stepcounter():
+    """DictObsEnv replaces TransformedEnv(GymWrapper(env), StepCounter()) for speed (issue #11):
+    the same specs, key for key, and the same seeded rollout, value for value, so no dataset or
+    evaluation changes."""
+    from tensordict.nn import TensorDictModule
+    from torchrl.envs import GymWrapper, StepCounter, TransformedEnv
+
+    from semi_torchrl.envs.torchrl_env import DictObsEnv
+
+    ref = TransformedEnv(GymWrapper(DrivingEnv("village", bev_size=32, expert=True)), StepCounter())
+    new = DictObsEnv(DrivingEnv("village", bev_size=32, expert=True))
+    for key in ref.observation_spec.keys(True, True):
+        assert new.observation_spec[key] == ref.observation_spec[key], key
+    assert set(new.observation_spec.keys(True, True)) == set(ref.observation_spec.keys(True, True))
+    assert new.full_action_spec == ref.full_action_spec and new.full_reward_spec == ref.full_reward_spec
+    assert new.full_done_spec == ref.full_done_spec
+    expert = TensorDictModule(lambda a: a, in_keys=["expert_action"], out_keys=["action"])
+    ref.set_seed(EVAL_SEED_BASE + 1)
+    new.set_seed(EVAL_SEED_BASE + 1)
+    a = ref.rollout(40, expert, break_when_any_done=False)
+    b = new.rollout(40, expert, break_when_any_done=False)
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        assert torch.equal(a[key], b[key]), key
+    assert int(b["next", "step_count"][-1]) == 40
+    with pytest.raises(TypeError, match="gymnasium Dict"):
+        DictObsEnv(gym.make("CartPole-v1"))

@@ -75,10 +75,10 @@ def check_batched_specs(env: EnvBase, n: int) -> None:
 
 # ------------------------------------------------------------------------- env cases
 def test_single_trans_env_check():
-    # Appended after the env's own StepCounter, and as the only transform of a base env.
+    # Appended to the base env, and given to TransformedEnv's constructor.
     env = make_base_env().append_transform(VQEncode(make_vqvae()))
     check_env_specs(env)
-    env = TransformedEnv(make_base_env().base_env, VQEncode(make_vqvae()))
+    env = TransformedEnv(make_base_env(), VQEncode(make_vqvae()))
     check_env_specs(env)
     spec = env.observation_spec
     assert spec["latent"].shape == (D, H, W) and spec["latent"].dtype == torch.float32

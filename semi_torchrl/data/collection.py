@@ -40,11 +40,12 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from tensordict import TensorDict, TensorDictBase
-from torchrl.envs import GymWrapper, StepCounter, TransformedEnv
+from torchrl.envs import EnvBase
 
 from semi_torchrl.data.dart import Perturbation, make_collect_policy, mix64
 from semi_torchrl.data.storage import DatasetInfo, DatasetWriter
 from semi_torchrl.envs.driving_env import DrivingEnv
+from semi_torchrl.envs.torchrl_env import DictObsEnv
 from semi_torchrl.envs.towns import check_collection_seed, get_town, is_eval_seed
 
 __all__ = ["EPISODE_LEN", "EpisodeScheduleEnv", "collect", "episode_seed", "make_collect_env",
@@ -107,13 +108,12 @@ class EpisodeScheduleEnv(gym.Env):
 
 def make_collect_env(
     towns: Sequence[str], *, seed: int, start: int, stride: int, single_thread: bool = False, **options: Any
-) -> TransformedEnv:
+) -> EnvBase:
     """The TorchRL env of one collection worker (module-level: picklable for worker processes)."""
     if single_thread:  # one worker per core: no intra-op threads competing with the others
         os.environ["OMP_NUM_THREADS"] = "1"
         torch.set_num_threads(1)
-    base = GymWrapper(EpisodeScheduleEnv(towns, seed=seed, start=start, stride=stride, **options))
-    return TransformedEnv(base, StepCounter())
+    return DictObsEnv(EpisodeScheduleEnv(towns, seed=seed, start=start, stride=stride, **options))
 
 
 # ---------------------------------------------------------------------------------- collect

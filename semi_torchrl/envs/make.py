@@ -1,18 +1,20 @@
 """``make_env``: a town of the suite as a TorchRL environment.
 
-The gymnasium :class:`~semi_torchrl.driving_env.DrivingEnv` is wrapped by TorchRL's
-``GymWrapper`` (its Dict observation becomes TensorDict entries, at the root and under
-``"next"``), plus a ``StepCounter``. The result passes ``check_env_specs`` and runs inside
-``SerialEnv``/``ParallelEnv`` and TorchRL collectors (build it with ``functools.partial``).
+The gymnasium :class:`~semi_torchrl.driving_env.DrivingEnv` becomes a TorchRL ``EnvBase``
+through :class:`~semi_torchrl.envs.torchrl_env.DictObsEnv` (its Dict observation becomes
+TensorDict entries, at the root and under ``"next"``, with a ``step_count``): the same specs
+and values as ``TransformedEnv(GymWrapper(env), StepCounter())``, at a third of its per-step
+cost (why: ``torchrl_env.py``). The result passes ``check_env_specs`` and runs inside
+``SerialEnv``/``ParallelEnv`` and TorchRL collectors (build it with ``functools.partial``);
+``env.append_transform(t)`` returns it with transforms.
 """
 
 from __future__ import annotations
 
 from typing import Any, Literal
 
-from torchrl.envs import GymWrapper, StepCounter, TransformedEnv
-
 from semi_torchrl.envs.driving_env import DrivingEnv
+from semi_torchrl.envs.torchrl_env import DictObsEnv
 from semi_torchrl.envs.towns import check_collection_seed, check_seed, get_town, is_eval_seed
 
 
@@ -23,7 +25,7 @@ def make_env(
     split: Literal["collect", "eval"] | None = None,
     device: str | None = None,
     **options: Any,
-) -> TransformedEnv:
+) -> DictObsEnv:
     """A seeded TorchRL env of ``town``.
 
     Args:
@@ -46,7 +48,6 @@ def make_env(
             raise ValueError(f"split='eval' needs an evaluation route seed, got {seed}")
     elif split is not None:
         raise ValueError(f"split must be 'collect', 'eval' or None, got {split!r}")
-    base = GymWrapper(DrivingEnv(town, **options), device=device)
-    env = TransformedEnv(base, StepCounter())
+    env = DictObsEnv(DrivingEnv(town, **options), device=device)
     env.set_seed(seed)
     return env

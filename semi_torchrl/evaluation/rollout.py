@@ -130,6 +130,7 @@ def make_eval_env(
     if isinstance(row, Baseline):
         env_options = {**env_options, **row.env_options}
     env = make_env(town, seed=seed, split="eval", **env_options)
+    env = TransformedEnv(env)
     for t in transforms:
         env.append_transform(t)
     return env
