@@ -44,7 +44,7 @@ def _box_spec(space: spaces.Box, device: torch.device | None) -> Any:
     if not isinstance(space, spaces.Box):
         raise TypeError(f"only Box spaces are supported, got {type(space).__name__}")
     dtype = torch.from_numpy(np.zeros((), space.dtype)).dtype
-    if dtype in (torch.bool, torch.uint8) or not dtype.is_floating_point:
+    if not dtype.is_floating_point:  # bool, uint8, ints
         return Unbounded(shape=space.shape, dtype=dtype, device=device)
     low, high = np.asarray(space.low), np.asarray(space.high)
     if (low == -np.inf).all() and (high == np.inf).all():
@@ -94,6 +94,8 @@ class DictObsEnv(EnvBase):
         out = {k: torch.from_numpy(np.asarray(obs[k])) for k in self._keys}
         out.update(extra)
         out["step_count"] = torch.tensor([self._count], dtype=torch.int64)
+        # Unchecked construction, as GymWrapper's own once its first step validated: every entry
+        # is built here with its spec's dtype and shape (tests/test_towns_env.py checks them).
         td = TensorDict._new_unsafe(out, batch_size=())
         return td if self.device is None or self.device.type == "cpu" else td.to(self.device)
 
