@@ -20,8 +20,8 @@ training resume from their checkpoints, evaluation skips finished routes), so an
 run is continued by re-running the same command, and a finished stage with other settings is
 refused.
 
-    python benchmarks/table2.py                          # the reduced preset (~71 min on 2 cores)
-    python benchmarks/table2.py suites=[clean]           # its clean suite only (54 min)
+    python benchmarks/table2.py                          # the reduced preset (~80-90 min on 2 cores)
+    python benchmarks/table2.py suites=[clean]           # its clean suite only (54-66 min)
     python benchmarks/table2.py suite_methods.confounded=[cnn,oreo,sw,semi,dropout]  # all five there too
     python benchmarks/table2.py --config-name quick      # ~12 min, a first look
     python benchmarks/table2.py --config-name full       # paper scale (hours)

@@ -1,7 +1,8 @@
 # @package _global_
 # ~71 min on a 2-core machine (session 6, stage times summed): the clean suite with every
 # method and the five SEMI ablations x 3 seeds (54.3 min), the confounded suite's SW and SEMI
-# rows (16.2 min; all five there would add ~30 min). Small-sample: see the stats files' power.
+# rows (16.2 min; all five there would add ~30 min). Session 10 ran the two suites side by side
+# (all five methods on both): 66 min of wall time. Small-sample: see the stats files' power.
 # Every key: semi_torchrl/pipeline/config.py (Table2Config; job: SemiBCConfig), or --help.
 defaults:
   - /schema/table2@_global_
