@@ -190,3 +190,6 @@ def test_main_job_refuses_a_bad_perturbation_before_any_stage_runs():
     cfg = compose_config(configs, "semi_bc", ["collect.perturb.prob=1.5"], schema=SemiBCConfig)
     with pytest.raises(ConfigError, match=r"perturb\.prob must be a number in \[0.0, 1.0\], got 1.5"):
         validate(cfg)
+    cfg = compose_config(configs, "semi_bc", ["data.pedal_horizon=0"], schema=SemiBCConfig)
+    with pytest.raises(ConfigError, match=r"data: pedal_horizon must be an int >= 1 .*, got 0"):
+        validate(cfg)

@@ -36,8 +36,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
-__all__ = ["STANDSTILL_SPEED", "STANDSTILL_BRAKE", "release_standstill_brake", "smooth_pedals",
-           "with_labels"]
+__all__ = ["STANDSTILL_SPEED", "STANDSTILL_BRAKE", "check_label_options", "release_standstill_brake",
+           "smooth_pedals", "with_labels"]
 
 STANDSTILL_SPEED = 0.1  # m/s: below it a released brake moves the car < 2 cm in a 0.2 s step
 STANDSTILL_BRAKE = ("keep", "release")  # keep: the expert's labels as recorded
@@ -86,6 +86,15 @@ def smooth_pedals(action: Tensor, episode: Tensor, step: Tensor, horizon: int) -
     return out
 
 
+def check_label_options(standstill_brake: str = "keep", pedal_horizon: int = 1) -> None:
+    """A ValueError naming a bad label option and what is allowed (the main job checks these
+    before any stage runs)."""
+    if standstill_brake not in STANDSTILL_BRAKE:
+        raise ValueError(f"standstill_brake must be one of {STANDSTILL_BRAKE}, got {standstill_brake!r}")
+    if isinstance(pedal_horizon, bool) or not isinstance(pedal_horizon, int) or pedal_horizon < 1:
+        raise ValueError(f"pedal_horizon must be an int >= 1 (1: the recorded labels), got {pedal_horizon!r}")
+
+
 def with_labels(frames: TensorDictBase, standstill_brake: str = "keep",
                 pedal_horizon: int = 1) -> TensorDictBase:
     """``frames`` (any row-per-frame TensorDict with ``action`` and ``speed``; ``episode`` and
@@ -93,10 +102,7 @@ def with_labels(frames: TensorDictBase, standstill_brake: str = "keep",
     standstill brake first, then the pedal smoothing. The defaults return ``frames`` itself;
     otherwise a new TensorDict sharing every other tensor (a memmap stays a memmap, nothing is
     written)."""
-    if standstill_brake not in STANDSTILL_BRAKE:
-        raise ValueError(f"standstill_brake must be one of {STANDSTILL_BRAKE}, got {standstill_brake!r}")
-    if isinstance(pedal_horizon, bool) or not isinstance(pedal_horizon, int) or pedal_horizon < 1:
-        raise ValueError(f"pedal_horizon must be an int >= 1 (1: the recorded labels), got {pedal_horizon!r}")
+    check_label_options(standstill_brake, pedal_horizon)
     if standstill_brake == "keep" and pedal_horizon == 1:
         return frames
     cols = {k: frames.get(k) for k in frames.keys()}

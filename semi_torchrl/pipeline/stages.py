@@ -34,6 +34,7 @@ from omegaconf import DictConfig
 
 from semi_torchrl._utils.config import ConfigError, to_plain
 from semi_torchrl.data.dart import Perturbation
+from semi_torchrl.data.labels import check_label_options
 from semi_torchrl.distributed import RayOptions, check_backend, collect_with, evaluate_rows
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, get_town
 from semi_torchrl.evaluation.report import load_results, write_report
@@ -146,6 +147,10 @@ def validate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     """Every config error the stages would hit, raised before any of them runs."""
     configs = stage_configs(cfg)  # method, eval towns, collect.perturb
     _backend(cfg)
+    try:
+        check_label_options(str(cfg.data.standstill_brake), cfg.data.pedal_horizon)
+    except ValueError as err:
+        raise ConfigError(f"data: {err}") from None
     if cfg.dataset_dir:
         _, _, frames = open_dataset(cfg.dataset_dir)
         bev = int(frames.get("pixels").shape[-1])
