@@ -26,7 +26,9 @@ the image, so MSE learns a brake near 0 everywhere (held-out R² ≈ 0.2, sessio
 the next second is what the scene ahead shows (a curve, a junction, a closing car) and starts
 earlier, so a policy that learns it brakes sooner and more gently. It is not the paper's label
 (the paper regresses each frame's action), hence an option; the steer stays per frame because
-an early steer cuts the junction turns the policies already crash in.
+an early steer cuts the junction turns the policies already crash in. Measured (DESIGN.md,
+session 10): k = 5 drove faster and collided more, on the same speed–collision line as every
+variant before it, so it stays off.
 """
 
 from __future__ import annotations
