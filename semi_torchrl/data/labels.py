@@ -58,12 +58,16 @@ def release_standstill_brake(action: Tensor, speed: Tensor, threshold: float = S
     return out
 
 
+def _check_pedal_horizon(pedal_horizon: int) -> None:
+    if isinstance(pedal_horizon, bool) or not isinstance(pedal_horizon, int) or pedal_horizon < 1:
+        raise ValueError(f"pedal_horizon must be an int >= 1 (1: the recorded labels), got {pedal_horizon!r}")
+
+
 def smooth_pedals(action: Tensor, episode: Tensor, step: Tensor, horizon: int) -> Tensor:
     """A copy of ``action [N, 3]`` whose throttle and brake at each frame are their mean over
     that frame and the next ``horizon − 1`` frames of its episode (``episode``, ``step`` ``[N]``
     place the rows; any row order). ``horizon`` 1 returns an unchanged copy."""
-    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        raise ValueError(f"pedal_horizon must be an int >= 1 (1: the recorded labels), got {horizon!r}")
+    _check_pedal_horizon(horizon)
     action = torch.as_tensor(action)
     episode, step = torch.as_tensor(episode).reshape(-1), torch.as_tensor(step).reshape(-1)
     n = action.shape[0]
@@ -93,8 +97,7 @@ def check_label_options(standstill_brake: str = "keep", pedal_horizon: int = 1) 
     before any stage runs)."""
     if standstill_brake not in STANDSTILL_BRAKE:
         raise ValueError(f"standstill_brake must be one of {STANDSTILL_BRAKE}, got {standstill_brake!r}")
-    if isinstance(pedal_horizon, bool) or not isinstance(pedal_horizon, int) or pedal_horizon < 1:
-        raise ValueError(f"pedal_horizon must be an int >= 1 (1: the recorded labels), got {pedal_horizon!r}")
+    _check_pedal_horizon(pedal_horizon)
 
 
 def with_labels(frames: TensorDictBase, standstill_brake: str = "keep",
