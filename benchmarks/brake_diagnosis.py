@@ -83,13 +83,6 @@ def _bursts(brake: np.ndarray, speed: np.ndarray, route: np.ndarray) -> dict:
             "from_no_brake_share": onsets / hard if hard else None}
 
 
-def _features(inputs: tuple) -> list[float]:
-    """The expert's privileged state, scaled to ~[0, 1] (None: nothing there)."""
-    v, gap, lead, ygap, v0, limit = inputs
-    return [v / 14, min(gap, 70) / 70 if gap is not None else 1.0, lead / 14, float(gap is None),
-            min(ygap, 45) / 45 if ygap is not None else 1.0, float(ygap is None), v0 / 14, limit / 14]
-
-
 def privileged_fit(town: str, episodes: int, max_steps: int, noise: float, seed: int) -> dict:
     """Can the expert's pedals be predicted from its own state? MLP (64, 64), 4000 Adam steps."""
     from semi_torchrl.envs.driving_env import DrivingEnv
@@ -100,14 +93,14 @@ def privileged_fit(town: str, episodes: int, max_steps: int, noise: float, seed:
         env = DrivingEnv(town, expert=True, max_steps=max_steps, bev_size=16)
         obs, _ = env.reset(seed=9000 + ep)  # collection-style seeds, none an evaluation route
         for _ in range(max_steps):
-            X.append(_features(env.expert.last_inputs))
+            X.append(obs["expert_state"].copy())
             Y.append(obs["expert_action"][:2].copy())
             ep_of.append(ep)
             act = np.clip(obs["expert_action"] + rng.normal(0.0, noise, 3), [0, 0, -1], [1, 1, 1])
             obs, _, term, trunc, _ = env.step(act.astype(np.float32))
             if term or trunc:
                 break
-    X, Y = torch.tensor(X, dtype=torch.float32), torch.tensor(np.asarray(Y))
+    X, Y = torch.tensor(np.asarray(X), dtype=torch.float32), torch.tensor(np.asarray(Y))
     ep_of = torch.tensor(ep_of)
     train = ep_of < max(1, int(0.75 * episodes))
     torch.manual_seed(seed)

@@ -33,13 +33,14 @@ def tiny(path, frames=30, seed=3, **kw):
 
 def rows(path) -> TensorDict:
     rb, _ = ds.load_dataset(path)
-    return frames_view(rb).select(*ds.FRAME_KEYS).to_tensordict()
+    f = frames_view(rb)
+    return f.select(*ds.FRAME_KEYS, *(k for k in ds.OPTIONAL_FRAME_KEYS if k in f.keys())).to_tensordict()
 
 
 def assert_same(a, b):
     ta, tb = rows(a), rows(b)
-    assert ta.shape == tb.shape
-    for k in ds.FRAME_KEYS:
+    assert ta.shape == tb.shape and set(ta.keys()) == set(tb.keys())
+    for k in ta.keys():
         assert torch.equal(ta[k], tb[k]), k
     ma, mb = ds.read_metadata(a), ds.read_metadata(b)
     for k in ("frames", "episodes", "episode_seeds", "complete"):
@@ -69,6 +70,7 @@ def test_round_trip_content_matches_a_direct_rollout(tmp_path):
         row = f[8 + t]
         assert np.array_equal(row["pixels"].numpy(), obs["pixels"])
         assert np.array_equal(row["action"].numpy(), obs["expert_action"])
+        assert np.array_equal(row["expert_state"].numpy(), obs["expert_state"])  # what it acted on
         assert row["speed"].item() == pytest.approx(float(obs["speed"][0]))
         obs, _, term, trunc, _ = env.step(obs["expert_action"])
         assert row["collision"].item() == bool(obs["collision"][0])

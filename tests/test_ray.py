@@ -44,9 +44,10 @@ def local_dataset(tmp_path_factory):
 
 
 def assert_same(a, b):
-    ta, tb = (frames_view(ds.load_dataset(p)[0]).select(*ds.FRAME_KEYS).to_tensordict() for p in (a, b))
+    keys = (*ds.FRAME_KEYS, *ds.OPTIONAL_FRAME_KEYS)  # collections record the expert's state too
+    ta, tb = (frames_view(ds.load_dataset(p)[0]).select(*keys).to_tensordict() for p in (a, b))
     assert ta.shape == tb.shape
-    for k in ds.FRAME_KEYS:
+    for k in keys:
         assert torch.equal(ta[k], tb[k]), k
     ma, mb = ds.read_metadata(a), ds.read_metadata(b)
     for k in ("frames", "episodes", "episode_seeds", "complete", "config"):

@@ -26,6 +26,7 @@ from semi_torchrl.data.storage import (
     FORMAT_VERSION,
     FRAME_KEYS,
     METADATA_FILE,
+    OPTIONAL_FRAME_KEYS,
     STORAGE_DIR,
     DatasetInfo,
     DatasetWriter,
@@ -43,7 +44,7 @@ from semi_torchrl.data.undersampling import (
 )
 
 __all__ = [
-    "BRAKE_THRESHOLD", "EPISODE_LEN", "FORMAT", "FORMAT_VERSION", "FRAME_KEYS", "METADATA_FILE", "STORAGE_DIR", "STEER_THRESHOLD",
+    "BRAKE_THRESHOLD", "EPISODE_LEN", "FORMAT", "FORMAT_VERSION", "FRAME_KEYS", "METADATA_FILE", "OPTIONAL_FRAME_KEYS", "STORAGE_DIR", "STEER_THRESHOLD",
     "DatasetInfo", "DatasetWriter", "EpisodeScheduleEnv", "IndexSampler", "SequenceSampler", "achieved_ratio",
     "code_fingerprint", "collect", "contact_sheet", "episode_seed", "format_summary", "frames_view",
     "Perturbation", "gather_sequences", "load_dataset", "make_collect_env", "make_collect_policy", "rare_mask", "read_metadata",

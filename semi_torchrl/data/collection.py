@@ -134,6 +134,7 @@ def _episode_frames(td: TensorDictBase) -> TensorDict:
             "pixels": td.get("pixels"),
             "speed": td.get("speed"),
             "action": td.get("expert_action"),
+            "expert_state": td.get("expert_state"),
             "episode": ep.long(),
             "step": step.long(),
             "done": nxt.get("done"),

@@ -38,7 +38,7 @@ from semi_torchrl._utils.config import config_diff
 from semi_torchrl._utils.io import fsync_tree, write_json_atomic
 
 __all__ = [
-    "FORMAT", "FORMAT_VERSION", "FRAME_KEYS", "METADATA_FILE", "STORAGE_DIR",
+    "FORMAT", "FORMAT_VERSION", "FRAME_KEYS", "METADATA_FILE", "OPTIONAL_FRAME_KEYS", "STORAGE_DIR",
     "DatasetInfo", "DatasetWriter", "code_fingerprint", "load_dataset", "read_metadata",
 ]  # fmt: skip
 
@@ -50,6 +50,9 @@ FRAME_KEYS = (
     "pixels", "speed", "action", "episode", "step", "done", "terminated", "truncated",
     "collision", "route_heading_error", "route_lateral_offset", "town",
 )  # fmt: skip
+# Recorded when there is an expert to record them from (collection; not manual driving):
+# ``expert_state`` float32 [9], the expert's privileged state (``envs.expert.EXPERT_STATE``).
+OPTIONAL_FRAME_KEYS = ("expert_state",)
 
 # The sources that decide what a frame holds (paths relative to the package): the env, BEV,
 # expert and towns, and the collection code (episode schedule, DART noise, frame rows).
@@ -270,8 +273,13 @@ class DatasetWriter:
                 f"an episode must be 1-D with 1..{self.capacity - self.frames} rows (capacity "
                 f"{self.capacity}, {self.frames} committed), got batch {tuple(rows.batch_size)}"
             )
-        if set(rows.keys()) != set(FRAME_KEYS):
-            raise ValueError(f"episode rows must hold the keys {sorted(FRAME_KEYS)}, got {sorted(rows.keys())}")
+        keys = set(rows.keys())
+        if not set(FRAME_KEYS) <= keys <= set(FRAME_KEYS) | set(OPTIONAL_FRAME_KEYS):
+            raise ValueError(f"episode rows must hold the keys {sorted(FRAME_KEYS)} (and optionally "
+                             f"{list(OPTIONAL_FRAME_KEYS)}), got {sorted(keys)}")
+        if self._data is not None and keys != set(self._data.keys()):
+            raise ValueError(f"episode rows hold the keys {sorted(keys)}, but this dataset's frames "
+                             f"hold {sorted(self._data.keys())}")
         if self._data is None:  # first commit: lay the memmap out as TorchRL's LazyMemmapStorage does
             self._data = rows[0].clone().to("cpu").expand(self.capacity).memmap_like(
                 prefix=self.path / STORAGE_DIR, existsok=True)  # fmt: skip

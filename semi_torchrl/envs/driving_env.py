@@ -39,7 +39,7 @@ from semi_torchrl.envs.bev import (
     rasterise_map,
     static_resolution,
 )
-from semi_torchrl.envs.expert import ExpertDriver
+from semi_torchrl.envs.expert import EXPERT_STATE_DIM, ExpertDriver
 from semi_torchrl.envs.prediction import _Predict
 from semi_torchrl.envs.town_map import get_map
 from semi_torchrl.envs.towns import Town, check_seed, get_town
@@ -173,6 +173,7 @@ class DrivingEnv(gym.Env):
         }
         if self.expert is not None:
             obs["expert_action"] = spaces.Box(ACTION_LOW, ACTION_HIGH, (3,), np.float32)
+            obs["expert_state"] = spaces.Box(-np.inf, np.inf, (EXPERT_STATE_DIM,), np.float32)
         self.observation_space = spaces.Dict(obs)
         self.action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, (3,), np.float32)
 
@@ -391,6 +392,7 @@ class DrivingEnv(gym.Env):
         }
         if self.expert is not None:
             obs["expert_action"] = self.expert.act().astype(np.float32)
+            obs["expert_state"] = self.expert.state()
         return obs
 
     def render(self) -> np.ndarray | None:

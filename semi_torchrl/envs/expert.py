@@ -55,6 +55,28 @@ CONFLICT_MARGIN = 0.3  # m between the predicted car bodies (see prediction.conf
 PATH_HALF_WIDTH = 2.4  # m, a vehicle closer than this to the path is "in the path"
 MOBIL_SAFE_BRAKE, LANE_CHANGE_COOLDOWN = 2.0, 2.0
 
+# The expert's privileged state as a vector (``DrivingEnv``'s ``"expert_state"``, recorded in
+# datasets): what its pedals are a function of. An auxiliary regression target for a policy's
+# features (``SEMINet(aux_dim=...)``) and the inputs of brake_diagnosis's privileged fit.
+EXPERT_STATE = ("speed", "leader_gap", "leader_speed", "no_leader", "closing_speed", "yield_gap",
+                "no_yield", "curve_speed", "speed_limit")
+EXPERT_STATE_DIM = len(EXPERT_STATE)
+_SPEED, _GAP, _YGAP = 14.0, 70.0, 45.0  # m/s, m, m: each feature scaled to about [0, 1]
+
+
+def privileged_features(inputs: tuple) -> np.ndarray:
+    """``ExpertDriver.last_inputs`` as the float32 vector :data:`EXPERT_STATE` (scaled to ~[0, 1];
+    an absent leader or yield point reads as the far end of its range plus a flag)."""
+    if not inputs:
+        return np.zeros(EXPERT_STATE_DIM, np.float32)
+    v, gap, lead, ygap, v0, limit = inputs
+    has_lead = gap is not None
+    return np.array([
+        v / _SPEED, min(gap, _GAP) / _GAP if has_lead else 1.0, lead / _SPEED, float(not has_lead),
+        (v - lead) / _SPEED if has_lead else 0.0,
+        min(ygap, _YGAP) / _YGAP if ygap is not None else 1.0, float(ygap is None), v0 / _SPEED, limit / _SPEED,
+    ], np.float32)  # fmt: skip
+
 
 def idm_acceleration(speed: float, v0: float, gap: float | None, lead_speed: float) -> float:
     """Intelligent Driver Model acceleration (free road when ``gap`` is None)."""
@@ -261,6 +283,10 @@ class ExpertDriver:
         self.last_reason = min(terms)[1]
         self.last_inputs = (ego.speed, gap, lead_speed, ygap, v0, self.cruise)  # its privileged state
         return controls_to_action(acc, steering, speed=ego.speed)
+
+    def state(self) -> np.ndarray:
+        """The privileged state behind the last :meth:`act` (:func:`privileged_features`)."""
+        return privileged_features(self.last_inputs)
 
 
 class _ReadExpertAction(nn.Module):

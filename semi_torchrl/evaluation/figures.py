@@ -137,7 +137,8 @@ def gradient_saliency(policy: nn.Module, latent: Tensor, speed: Tensor | None = 
     net = _semi_net(policy)
     x = latent.detach().float().clone().requires_grad_(True)
     sp = None if not net.tail.use_speed else (speed if speed is not None else torch.zeros(1)).float().view(1)
-    net(x, sp).abs().sum().backward()
+    out = net(x, sp)
+    (out[0] if isinstance(out, tuple) else out).abs().sum().backward()  # the actions, not the aux head
     sal = x.grad.abs().sum(-3)
     return sal / sal.max().clamp_min(1e-12)
 

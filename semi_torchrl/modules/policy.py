@@ -16,6 +16,13 @@ scaled speed is concatenated to the *compressed* features (the heads' input) rat
 the 16k flattened latents, where one scalar would be swamped at initialisation. Turn it
 off to rule speed out as a causal-confusion shortcut (it correlates with past actions).
 
+Auxiliary state head (``aux_dim > 0``, off by default): a linear read-out of the compressed
+features trained to predict the expert's privileged state (gap and closing speed to the leader,
+yield gap, curve speed: ``envs.expert.EXPERT_STATE``) beside the actions. Not in the paper: the
+BC loss alone fits the brake poorly from BEV latents (held-out R² ≈ 0.2, DESIGN.md session 9)
+while an MLP on that state predicts it (session 7), so the head asks the compressor to encode
+what the brake depends on. The module then writes ``aux_key`` too; evaluation ignores it.
+
 Latent key: training reads `masked_latent` (output of a mask transform, with the trailing
 num_masks batch dim), evaluation reads `latent`; `with_latent_key` returns a module on the
 other key that shares the weights. Any leading batch dims are accepted.
@@ -34,7 +41,7 @@ from torchrl.modules import MLP, ConvNet
 # 1 / 14 m/s: the towns' top limit (50 km/h = 13.9 m/s) maps to ~1, like the other inputs
 SPEED_SCALE = 0.07
 
-__all__ = ["ActionHeads", "SEMINet", "CNNNet", "SEMIPolicy", "CNNPolicy"]
+__all__ = ["AUX_KEY", "ActionHeads", "SEMINet", "CNNNet", "SEMIPolicy", "CNNPolicy"]
 
 def mlp(in_dim: int, hidden: Sequence[int]) -> tuple[nn.Module, int]:
     """Linear+ReLU stack (every layer activated, the last too); returns it and its width.
@@ -121,8 +128,11 @@ class SEMINet(nn.Module):
         head_hidden: Sequence[int] = (64,),
         conv: Sequence[int] = (),
         head_output: str = "sigmoid",
+        aux_dim: int = 0,
     ) -> None:
         super().__init__()
+        if isinstance(aux_dim, bool) or not isinstance(aux_dim, int) or aux_dim < 0:
+            raise ValueError(f"aux_dim must be an int >= 0, got {aux_dim!r}")
         if len(latent_shape) != 3 or min(latent_shape) < 1:
             raise ValueError(f"latent_shape must be (D, h, w) of positive ints, got {latent_shape}")
         if n_s is not None and (isinstance(n_s, bool) or not isinstance(n_s, int) or n_s < 1):
@@ -142,8 +152,11 @@ class SEMINet(nn.Module):
                 in_dim = self.conv(torch.zeros(1, d * (n_s or 1), h, w)).numel()
         self.compressor, out = mlp(in_dim, compressor)
         self.tail = _SpeedHeads(out, use_speed, speed_scale, head_hidden, head_output)
+        self.aux_dim = aux_dim
+        self.aux = nn.Linear(out, aux_dim) if aux_dim else None
 
-    def forward(self, latent: Tensor, speed: Tensor | None = None) -> Tensor:
+    def forward(self, latent: Tensor, speed: Tensor | None = None) -> Tensor | tuple[Tensor, Tensor]:
+        """The action; with an auxiliary head, ``(action, predicted expert state)``."""
         k = len(self.in_shape)
         if latent.ndim < k or tuple(latent.shape[-k:]) != self.in_shape:
             raise ValueError(
@@ -155,7 +168,9 @@ class SEMINet(nn.Module):
         else:
             x = self.conv(latent.reshape(-1, int(torch.tensor(self.in_shape[:-2]).prod()),
                                          *self.in_shape[-2:])).reshape(*lead, -1)
-        return self.tail(self.compressor(x), speed)
+        feat = self.compressor(x)
+        action = self.tail(feat, speed)
+        return action if self.aux is None else (action, self.aux(feat))
 
 
 class CNNNet(nn.Module):
@@ -196,12 +211,17 @@ class CNNNet(nn.Module):
         return self.tail(feat, speed)
 
 
+AUX_KEY = "expert_state_pred"
+
+
 class _KeyedPolicy(TensorDictModule):
-    """TensorDictModule reading `[obs_key, speed_key?]` and writing `action_key`."""
+    """TensorDictModule reading `[obs_key, speed_key?]` and writing `action_key` (+ `AUX_KEY`
+    with an auxiliary state head)."""
 
     def __init__(self, net: nn.Module, obs_key, speed_key, action_key) -> None:
         in_keys = [obs_key, speed_key] if net.tail.use_speed else [obs_key]
-        super().__init__(net, in_keys=in_keys, out_keys=[action_key])
+        out_keys = [action_key, AUX_KEY] if getattr(net, "aux", None) is not None else [action_key]
+        super().__init__(net, in_keys=in_keys, out_keys=out_keys)
         self.obs_key, self.speed_key, self.action_key = obs_key, speed_key, action_key
 
     def with_latent_key(self, key: NestedKey) -> TensorDictModule:

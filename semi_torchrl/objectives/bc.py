@@ -5,15 +5,27 @@ Built on TorchRL's `BCLoss` (functional actor parameters, `set_keys`, the actor-
 here, because `BCLoss`'s own "mean" would be Eq. 2 divided by 3 (mean over the 3 action
 components) and would not report the per-head terms that are worth logging.
 
+Auxiliary state loss (``aux_weight > 0``, off by default; not the paper's): the MSE between the
+policy's ``AUX_KEY`` output and the batch's ``aux_target`` (the expert's privileged state,
+``expert_state``), times ``aux_weight``, added to ``loss`` and logged as ``loss_aux``. BCLoss
+runs the actor on a shallow copy of the batch and returns only its action loss, so the
+prediction is read where BCLoss reads the action (``_get_prediction``), not by a second
+forward pass.
+
 All leading batch dims are averaged over, so the trailing `num_masks` dim of a masked
 batch (target action expanded to `[B, M, 3]`) counts as B·M samples, which is N in Eq. 2.
 """
 
 from __future__ import annotations
 
+import math
+
+import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule
 from torchrl.objectives import BCLoss
+
+from semi_torchrl.modules.policy import AUX_KEY
 
 __all__ = ["SEMIBCLoss"]
 
@@ -31,8 +43,21 @@ class SEMIBCLoss(BCLoss):
     # Declared so LossModule.convert_to_functional does not warn (BCLoss lacks it).
     target_actor_network_params: TensorDictParams | None
 
-    def __init__(self, actor_network: TensorDictModule) -> None:
+    def __init__(self, actor_network: TensorDictModule, *, aux_weight: float = 0.0,
+                 aux_target: str = "expert_state") -> None:
+        if isinstance(aux_weight, bool) or not isinstance(aux_weight, (int, float)) or not (
+                math.isfinite(aux_weight) and aux_weight >= 0):
+            raise ValueError(f"aux_weight must be a finite number >= 0, got {aux_weight!r}")
+        if aux_weight > 0 and AUX_KEY not in getattr(actor_network, "out_keys", ()):
+            raise ValueError(f"aux_weight={aux_weight} needs a policy with an auxiliary state head "
+                             "(policy net aux_dim > 0)")
         super().__init__(actor_network, loss_function="mse", reduction="none")
+        self.aux_weight, self.aux_target = float(aux_weight), aux_target
+        self._aux_pred: torch.Tensor | None = None
+
+    def _get_prediction(self, tensordict: TensorDictBase, action_expert: torch.Tensor) -> torch.Tensor:
+        self._aux_pred = tensordict.get(AUX_KEY, default=None) if self.aux_weight else None
+        return super()._get_prediction(tensordict, action_expert)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         target = tensordict.get(self.tensor_keys.action, default=None)
@@ -46,4 +71,12 @@ class SEMIBCLoss(BCLoss):
         per_head = per_elem.reshape(-1, 3).mean(0)
         out = {"loss": per_head.sum()}
         out.update({f"loss_{h}": per_head[i] for i, h in enumerate(HEADS)})
+        if self.aux_weight:
+            aux_target = tensordict.get(self.aux_target, default=None)
+            if aux_target is None:
+                raise KeyError(f"aux_weight > 0 needs {self.aux_target!r} in the batch (a dataset "
+                               "recorded with the expert's state: collected after session 11)")
+            pred, self._aux_pred = self._aux_pred, None
+            out["loss_aux"] = ((pred - aux_target.to(pred.dtype)) ** 2).mean()
+            out["loss"] = out["loss"] + self.aux_weight * out["loss_aux"]
         return TensorDict(out, batch_size=[])

@@ -82,10 +82,13 @@ def open_dataset(path: str | os.PathLike) -> tuple[Any, Any, TensorDictBase]:
     return rb, info, frames_view(rb)
 
 
-def make_sampler(frames: TensorDictBase, method: str, n_s: int, ends: torch.Tensor) -> SequenceSampler:
-    """The BC batch source of ``method``: its frame keys, n_s frames (1 for single-frame)."""
+def make_sampler(frames: TensorDictBase, method: str, n_s: int, ends: torch.Tensor,
+                 *, aux: bool = False) -> SequenceSampler:
+    """The BC batch source of ``method``: its frame keys, n_s frames (1 for single-frame); with
+    ``aux`` the end frame's ``expert_state`` too (the auxiliary target)."""
     m = get_method(method)
-    return SequenceSampler(frames, m.n_s(n_s), end_indices=ends, seq_keys=m.frame_keys)
+    last = ("speed", "action", "expert_state") if aux else ("speed", "action")
+    return SequenceSampler(frames, m.n_s(n_s), end_indices=ends, seq_keys=m.frame_keys, last_keys=last)
 
 
 # ------------------------------------------------------------------------------ configs
@@ -197,10 +200,13 @@ def run_train_policy(
         source = with_labels(source, standstill_brake, pedal_horizon)
         if m.finetune_encoder:  # pixels for the trainable encoder, frozen codes for the mask
             source = join_codes(frames, source)
+    aux = cfg.aux_weight > 0
+    if aux:
+        source = _join_expert_state(frames, source)
     split = split_episodes(frames, val_fraction)
     ends = end_frames(frames, split, undersample)
-    train_src = make_sampler(source, method, n_s, ends)
-    val_src = make_sampler(source, method, n_s, split.val_rows) if split.val_episodes else None
+    train_src = make_sampler(source, method, n_s, ends, aux=aux)
+    val_src = make_sampler(source, method, n_s, split.val_rows, aux=aux) if split.val_episodes else None
     policy, history = train_policy(train_src, cfg, out_dir, val_source=val_src, vqvae=vqvae,
                                    logger=logger, progress=progress)
     ckpt = out_dir / f"policy_{method}.pt"
@@ -216,6 +222,23 @@ def run_train_policy(
     return result
 
 
+def _check_aligned(frames: TensorDictBase, latents: TensorDictBase) -> None:
+    if latents.shape[:1] != frames.shape[:1] or any(
+            not torch.equal(latents.get(k), frames.get(k)) for k in ("episode", "step")):
+        raise ConfigError(f"the latent cache ({latents.shape[0]} rows) is not row-aligned with the "
+                          f"dataset ({frames.shape[0]} frames): delete the cache and re-run")
+
+
+def _join_expert_state(frames: TensorDictBase, source: TensorDictBase) -> TensorDict:
+    """``source`` with the dataset's ``expert_state`` column, row for row (memmap views)."""
+    if "expert_state" not in frames.keys():
+        raise ConfigError("policy.train.aux_weight > 0 needs the expert's state in the dataset "
+                          "(`expert_state`, recorded by collections since session 11): re-collect it")
+    _check_aligned(frames, source)
+    cols = {k: source.get(k) for k in source.keys()}
+    return TensorDict({**cols, "expert_state": frames.get("expert_state")}, batch_size=frames.shape[:1])
+
+
 def join_codes(frames: TensorDictBase, latents: TensorDictBase) -> TensorDict:
     """The dataset's frames with the frozen VQ-VAE's cached ``codes``, row for row: the batch
     source of a fine-tuning method (its encoder reads ``pixels``, its mask the pretrained codes).
@@ -224,10 +247,7 @@ def join_codes(frames: TensorDictBase, latents: TensorDictBase) -> TensorDict:
     hold the same episodes and steps in the same order (it does when built from this dataset).
     """
     keys = ("pixels", "speed", "action", "episode", "step")
-    if latents.shape[:1] != frames.shape[:1] or any(
-            not torch.equal(latents.get(k), frames.get(k)) for k in ("episode", "step")):
-        raise ConfigError(f"the latent cache ({latents.shape[0]} rows) is not row-aligned with the "
-                          f"dataset ({frames.shape[0]} frames): delete the cache and re-run")
+    _check_aligned(frames, latents)
     cols = {k: frames.get(k) for k in keys}
     return TensorDict({**cols, "codes": latents.get("codes")}, batch_size=frames.shape[:1])
 

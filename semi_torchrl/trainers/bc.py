@@ -29,6 +29,7 @@ from typing import Any, Protocol
 import torch
 from tensordict import TensorDictBase
 
+from semi_torchrl.envs.expert import EXPERT_STATE_DIM
 from semi_torchrl.methods import Method, get_method, make_policy
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
 from semi_torchrl.objectives.bc import SEMIBCLoss
@@ -86,6 +87,9 @@ class PolicyTrainConfig:
     val_every: int = 250  # validation every N steps (and at the last), when a val source is given
     val_size: int = 1024  # held-out sequences scored (a fixed subset)
     weight_decay: float = 0.0  # > 0: AdamW with this decoupled weight decay; 0: plain Adam
+    # > 0: the policy also predicts the expert's privileged state (`expert_state`, a dataset
+    # key) from its compressed features, this weight on that MSE (objectives/bc.py); 0: off.
+    aux_weight: float = 0.0
     device: str = "cpu"  # cpu, cuda or cuda:N: where the policy (+ encoder), batches, loss run
     policy: dict = field(default_factory=dict)  # make_policy kwargs
 
@@ -94,9 +98,12 @@ class PolicyTrainConfig:
         check_device(self.device)
         if self.mask_reference not in ("first_frame", "per_frame"):
             raise ValueError(f"mask_reference must be 'first_frame' or 'per_frame', got {self.mask_reference!r}")
-        wd = self.weight_decay
-        if isinstance(wd, bool) or not isinstance(wd, (int, float)) or not math.isfinite(wd) or wd < 0:
-            raise ValueError(f"weight_decay must be a finite number >= 0, got {wd!r}")
+        for name in ("weight_decay", "aux_weight"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if self.aux_weight > 0 and not get_method(self.method).needs_vqvae:
+            raise ValueError(f"aux_weight > 0 needs a latent policy (SEMINet); {self.method!r} has none")
 
 
 class SequenceSource(Protocol):
@@ -215,8 +222,10 @@ def _policy_val(loss_mod: SEMIBCLoss, policy, val_source: ValSource, end_idx: to
         if policy.obs_key not in batch.keys() and "latent" in batch.keys():
             batch.set(policy.obs_key, batch.get("latent"))
         out = loss_mod(batch)
+        if "loss_aux" in out.keys():  # the checkpoint is chosen on Eq. 2 alone, as for every method
+            out["loss"] = out["loss"] - loss_mod.aux_weight * out["loss_aux"]
         n = batch.batch_size[0]
-        for k in _POLICY_KEYS:
+        for k in (k for k in out.keys() if k in _POLICY_KEYS or k == "loss_aux"):
             sums[k] += float(out[k]) * n
     loss_mod.train(was)
     return {f"val_{k}": v / end_idx.numel() for k, v in sums.items()}
@@ -261,8 +270,11 @@ def train_policy(
     torch.manual_seed(cfg.seed)
     # Built on the CPU (the same initial weights on every device), moved before the loss
     # wraps its parameters, so the optimiser and the returned policy share them.
+    if cfg.aux_weight > 0:  # the head's width is the state's (stored in the config: load_policy rebuilds it)
+        cfg.policy = {**cfg.policy, "aux_dim": EXPERT_STATE_DIM}
     policy = make_policy(cfg.method, **cfg.policy).to(device)
-    loss_mod = SEMIBCLoss(policy)
+    loss_mod = SEMIBCLoss(policy, aux_weight=cfg.aux_weight)
+    keys = _POLICY_KEYS + (("loss_aux",) if cfg.aux_weight > 0 else ())
     params = [*loss_mod.parameters(), *(encoder.encoder.parameters() if encoder is not None else ())]
     opt = _optimizer(params, cfg)
     mask_gen = torch.Generator().manual_seed(cfg.seed + 1)
@@ -319,7 +331,7 @@ def train_policy(
             out["loss"].backward()
             opt.step()
             step += 1
-            history.append({"step": step, **_record(out, _POLICY_KEYS)})
+            history.append({"step": step, **_record(out, keys)})
             mon.step(step, history[-1])
             if val_idx is not None and _due(step, cfg.val_every, cfg.steps):
                 rec = _policy_val(loss_mod, policy, val_source, val_idx, cfg.method,
