@@ -82,6 +82,10 @@ def _run(job: DictConfig, names: Sequence[str], timings: dict[str, float], tag: 
     res: dict[str, Any] = {}
     fns = {"collect": st.collect, "vqvae": st.train_vqvae, "encode": st.encode,
            "policy": st.train_policy, "evaluate": st.evaluate, "report": st.report}
+    rounds = [n for n in configs if n.startswith("dagger")]  # job.dagger.rounds (the presets: 0)
+    fns |= {n: (lambda job, out, res, r=int(n[6:]): st.dagger_round(job, out, res, r)) for n in rounds}
+    if "policy" in names:
+        names = [*names[: names.index("policy") + 1], *rounds, *names[names.index("policy") + 1:]]
     for name in names:
         if name not in configs:  # e.g. a pixel method has no VQ-VAE stages
             continue

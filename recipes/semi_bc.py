@@ -53,6 +53,10 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         stage("encode", st.encode)
     # Red arrow (masks from each sequence's first frame) and blue arrow (BC policy, Eq. 2).
     stage("policy", st.train_policy)
+    # DAgger (not the paper's; dagger.rounds=0 turns it off): the policy drives, the expert labels
+    # the frames it visits, the next policy trains on them too.
+    for r in range(1, int(cfg.dagger.rounds) + 1):
+        stage(f"dagger{r}", lambda cfg, out, res, r=r: st.dagger_round(cfg, out, res, r))
     # §5.1: every test route of every town, the expert and zero-action rows beside the policy.
     torch.set_num_threads(int(cfg.eval.threads))
     stage("evaluate", st.evaluate)

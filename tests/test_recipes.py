@@ -184,8 +184,10 @@ def test_smoke_main_job_end_to_end(smoke):
 def test_smoke_run_matches_the_golden_summary(smoke):
     """Same seed, same dataset bits, same trained weights, same routes as the recorded run
     (tests/golden/smoke_golden.json: recorded before the architecture moves of issue #8,
-    re-recorded deliberately for the town suite of issue #9, and in session 6 for the driving
-    resistance, which changes the expert's data; procedure in smoke_summary.py)."""
+    re-recorded deliberately for the town suite of issue #9, in session 6 for the driving
+    resistance, which changes the expert's data, and in session 11 for the conv-stem net and the
+    DAgger round, which change the policy and its routes (the dataset and VQ-VAE hashes did not
+    change); procedure in smoke_summary.py)."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("smoke_summary", GOLDEN / "smoke_summary.py")

@@ -13,10 +13,9 @@ blocked* (no progress along the route for ``blocked_after_s`` seconds while noth
 which ends a test in the CARLA Leaderboard). Routes never run out: the route is a chain of
 random destinations, extended as the ego advances.
 
-Action mapping (documented in the README): ``acceleration = throttle·ACCEL_MAX −
-brake·BRAKE_MAX`` (m/s²), ``steering angle = steer·STEER_MAX`` (rad, front wheel). Actions
-outside ``[0,1]×[0,1]×[-1,1]`` are clipped and counted (``num_clipped_actions``, and the
-``action_clipped`` flag of the step); NaN/inf actions raise ``ValueError``.
+Action mapping: ``envs/action.py``. Actions outside ``[0,1]×[0,1]×[-1,1]`` are clipped and
+counted (``num_clipped_actions``, the step's ``action_clipped``); NaN/inf raise ``ValueError``.
+With ``expert=True`` each observation carries the expert's ``expert_action`` and ``expert_state``.
 """
 
 from __future__ import annotations
@@ -119,11 +118,9 @@ class DrivingEnv(gym.Env):
             if isinstance(val, bool) or not isinstance(val, int) or val < 1:
                 raise ValueError(f"{name} must be a positive int (Hz), got {val!r}")
         if simulation_frequency % policy_frequency:
-            raise ValueError(
-                f"simulation_frequency ({simulation_frequency} Hz) must be a multiple of "
-                f"policy_frequency ({policy_frequency} Hz), otherwise each step simulates the "
-                "wrong duration; e.g. policy 5 Hz with simulation 15 Hz, or 10 Hz with 20 Hz"
-            )
+            raise ValueError(f"simulation_frequency ({simulation_frequency} Hz) must be a multiple of "
+                             f"policy_frequency ({policy_frequency} Hz), otherwise each step simulates the "
+                             "wrong duration; e.g. policy 5 Hz with simulation 15 Hz, or 10 Hz with 20 Hz")
         max_steps = self.town.max_steps if max_steps is None else max_steps
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
             raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")

@@ -27,7 +27,7 @@ from semi_torchrl.trainers.vqvae import VQTrainConfig
 
 __all__ = [
     "CollectSection", "DataSection", "RaySection", "UndersampleSection", "VQVAESection", "PolicySection",
-    "EvalSection", "ReportSection", "SemiBCConfig", "CollectConfig", "TrainVQVAEConfig",
+    "DaggerSection", "EvalSection", "ReportSection", "SemiBCConfig", "CollectConfig", "TrainVQVAEConfig",
     "TrainPolicyConfig", "EvaluateConfig", "SummarizeConfig", "ShowTownsConfig", "TeleopConfig",
     "Table2Config", "SCHEMAS", "register_configs",
 ]
@@ -76,9 +76,13 @@ class VQVAESection:
 class SEMINetSection:
     """SEMIPolicy kwargs (latent methods); latent_shape and n_s come from the data."""
 
-    compressor: list[int] = field(default_factory=lambda: _kw(SEMINet, "compressor"))
+    # The recipes' net is SEMINet with a conv stem over the latent grid (the paper's compressor is an
+    # MLP: `policy.net.conv=[] policy.net.compressor=[512,256]`, the paper preset). With DAgger the
+    # conv stem drives better (central DS 45.8 vs the MLP's 33.2 after one round; DESIGN.md session 11)
+    # and trains ~3x faster; without DAgger it stalls (20.2 vs 40.9).
+    compressor: list[int] = field(default_factory=lambda: [256])
     head_hidden: list[int] = field(default_factory=lambda: _kw(SEMINet, "head_hidden"))
-    conv: list[int] = field(default_factory=lambda: list(_kw(SEMINet, "conv")))  # conv stem widths
+    conv: list[int] = field(default_factory=lambda: [64, 64])  # conv stem widths ([]: none, the MLP over 16k inputs)
     use_speed: bool = _kw(SEMINet, "use_speed")
     speed_scale: float = _kw(SEMINet, "speed_scale")
     head_output: str = _kw(SEMINet, "head_output")  # sigmoid | clamp (straight-through; see modules/policy.py)
@@ -160,6 +164,19 @@ class DataSection:
 
 
 @dataclass
+class DaggerSection:
+    """DAgger rounds after BC (``pipeline/dagger.py``): the policy drives collection-seed
+    episodes, the expert labels them, the next policy trains on them + the dataset. Not the
+    paper's method (pure BC: ``rounds: 0``, the paper preset)."""
+
+    # conv-stem SEMI in central, 3 seeds x 10 routes: DS 20.2 (0 rounds), 45.8 (1), see DESIGN.md session 11
+    rounds: int = 2
+    frames: int = 10_000  # policy-driven frames per round (whole episodes)
+    seed: int = 1000  # round r drives the episodes of collection seed `seed + r` (never an eval route)
+    episode_len: int = 250  # frames per policy-driven episode at most
+
+
+@dataclass
 class EvalSection:
     """Closed-loop evaluation (``semi_torchrl.evaluation.evaluate_policy``)."""
 
@@ -211,6 +228,7 @@ class SemiBCConfig(_Run):
     data: DataSection = field(default_factory=DataSection)
     vqvae: VQVAESection = field(default_factory=VQVAESection)
     policy: PolicySection = field(default_factory=PolicySection)
+    dagger: DaggerSection = field(default_factory=DaggerSection)
     eval: EvalSection = field(default_factory=EvalSection)
     report: ReportSection = field(default_factory=ReportSection)
 

@@ -35,6 +35,7 @@ from omegaconf import DictConfig
 from semi_torchrl._utils.config import ConfigError, to_plain
 from semi_torchrl.data.dart import Perturbation
 from semi_torchrl.data.labels import check_label_options
+from semi_torchrl.data.storage import read_metadata
 from semi_torchrl.distributed import RayOptions, check_backend, collect_with, evaluate_rows
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, get_town
 from semi_torchrl.evaluation.report import load_results, write_report
@@ -42,6 +43,7 @@ from semi_torchrl.evaluation.rollout import BASELINES, reference_results
 from semi_torchrl.evaluation.video import record_video
 from semi_torchrl.methods import get_method
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
+from semi_torchrl.pipeline.dagger import drive_and_label
 from semi_torchrl.pipeline.summary import notes, print_results, summarize
 from semi_torchrl.pipeline.training import (
     check_method,
@@ -55,7 +57,7 @@ from semi_torchrl.trainers import load_policy, load_policy_vqvae, load_vqvae
 from semi_torchrl.trainers.latents import encode_cached
 
 __all__ = ["stage_configs", "validate", "collect", "train_vqvae", "encode", "train_policy",
-           "evaluate", "report", "summarize", "print_results"]
+           "dagger_round", "final_policy", "evaluate", "report", "summarize", "print_results"]
 
 
 def _towns(node: Any) -> list[str]:
@@ -136,11 +138,31 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
         pol["finetune_encoder"] = True
     pol = _identity(pol | {"standstill_brake": str(cfg.data.standstill_brake),
                            "pedal_horizon": cfg.data.pedal_horizon})
-    ev = {**pol, "eval": _what(cfg.eval, "eval") | {"towns": _towns(cfg.eval.towns)}}
+    rounds = _rounds(cfg)
+    # round r depends on rounds 1..r only, so asking for more rounds reuses the finished ones
+    what = {k: v for k, v in (to_plain(cfg.get("dagger")) or {}).items() if k != "rounds"}
+    dag: dict[str, dict[str, Any]] = {}
+    for r in range(1, rounds + 1):
+        dag[f"dagger{r}"] = {**(dag.get(f"dagger{r - 1}") or pol), "dagger": what, "round": r}
+    last = dag[f"dagger{rounds}"] if rounds else pol
+    ev = {**last, "eval": _what(cfg.eval, "eval") | {"towns": _towns(cfg.eval.towns)}}
     out = {"collect": data}
     if m.needs_vqvae:
         out |= {"vqvae": vq, "encode": vq}
-    return out | {"policy": pol, "evaluate": ev, "report": {**ev, "report": to_plain(cfg.report)}}
+    return out | {"policy": pol, **dag, "evaluate": ev, "report": {**ev, "report": to_plain(cfg.report)}}
+
+
+def _rounds(cfg: DictConfig) -> int:
+    """``dagger.rounds``, checked (0: none; the section is absent from older configs)."""
+    d = cfg.get("dagger")
+    if d is None:
+        return 0
+    for key in ("rounds", "frames", "episode_len", "seed"):
+        v = d[key]
+        low = 0 if key in ("rounds", "seed") else 1
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            raise ConfigError(f"dagger.{key} must be an int >= {low}, got {v!r}")
+    return int(d.rounds)
 
 
 def validate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
@@ -244,6 +266,36 @@ def train_policy(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, A
         pedal_horizon=cfg.data.pedal_horizon)
 
 
+def dagger_round(cfg: DictConfig, out: Path, res: dict[str, Any], r: int) -> dict[str, Any]:
+    """DAgger round ``r`` (``pipeline/dagger.py``): the previous policy drives, the expert
+    labels, a new policy trains on those episodes + the previous round's dataset."""
+    prev = res["policy"] if r == 1 else res[f"dagger{r - 1}"]
+    src = res["collect"]["dataset_dir"] if r == 1 else prev["dataset_dir"]
+    d, vq = out / f"dagger{r}", res.get("vqvae")
+    info = drive_and_label(src, d / "dataset", load_policy(prev["checkpoint"], str(cfg.method)),
+                           method=str(cfg.method), policy_checkpoint=prev["checkpoint"],
+                           vqvae=_eval_vqvae(res, prev), frames=int(cfg.dagger.frames),
+                           seed=int(cfg.dagger.seed) + r, episode_len=int(cfg.dagger.episode_len),
+                           n_s=int(cfg.n_s), env_options=_env_options(cfg, res["collect"]["bev_size"]),
+                           progress=bool(cfg.progress))
+    meta = read_metadata(info.path)
+    trained = run_train_policy(
+        info.path, d / "policy", cfg.policy, method=str(cfg.method), n_s=int(cfg.n_s), seed=int(cfg.seed),
+        vqvae_path=vq["checkpoint"] if vq else None, val_fraction=float(cfg.data.val_fraction),
+        undersample=to_plain(cfg.data.undersample), latents_dir=d / "latents" if vq else None,
+        logger=str(cfg.logger), progress=bool(cfg.progress), standstill_brake=str(cfg.data.standstill_brake),
+        pedal_horizon=cfg.data.pedal_horizon)
+    return trained | {"dataset_dir": str(info.path), "dagger": {
+        "round": r, "frames": info.frames, "policy_frames": meta["policy_frames"],
+        "policy_episodes": meta["policy_episodes"], "policy_crashed": meta["policy_crashed"]}}
+
+
+def final_policy(cfg: DictConfig, res: dict[str, Any]) -> dict[str, Any]:
+    """The policy stage result that is evaluated: the last DAgger round's, else the BC policy's."""
+    rounds = _rounds(cfg)
+    return res[f"dagger{rounds}"] if rounds else res["policy"]
+
+
 def _rows(cfg: DictConfig, policy_ckpt: str) -> list[tuple[str, Any]]:
     """The trained policy, then the reference rows switched on in ``eval`` (expert, zero, stop)."""
     rows: list[tuple[str, Any]] = [(str(cfg.method), load_policy(policy_ckpt, str(cfg.method)))]
@@ -254,10 +306,11 @@ def _env_options(cfg: DictConfig, bev_size: int) -> dict[str, Any]:
     return {"bev_size": bev_size, **to_plain(cfg.eval.env_options)}
 
 
-def _eval_vqvae(res: dict[str, Any]) -> VQVAE | None:
-    """The VQ-VAE the policy drives with: the fine-tuned one its checkpoint holds (a
-    fine-tuning method), else the pretrained ``vqvae`` stage's (None for pixel methods)."""
-    fine_tuned = load_policy_vqvae(res["policy"]["checkpoint"])
+def _eval_vqvae(res: dict[str, Any], policy: dict[str, Any] | None = None) -> VQVAE | None:
+    """The VQ-VAE ``policy`` (a policy stage result; default the BC one) drives with: the
+    fine-tuned one its checkpoint holds (a fine-tuning method), else the pretrained ``vqvae``
+    stage's (None for pixel methods)."""
+    fine_tuned = load_policy_vqvae((policy or res["policy"])["checkpoint"])
     if fine_tuned is not None:
         return fine_tuned
     vqvae_path = res.get("vqvae", {}).get("checkpoint")
@@ -266,11 +319,12 @@ def _eval_vqvae(res: dict[str, Any]) -> VQVAE | None:
 
 def evaluate(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     """Closed-loop tests (§5.1): the trained policy, then the expert, zero and stop rows."""
-    vqvae = _eval_vqvae(res)
+    final = final_policy(cfg, res)
+    vqvae = _eval_vqvae(res, final)
     e = cfg.eval
     backend, ray = _backend(cfg)
     rows = []
-    for method, policy in _rows(cfg, res["policy"]["checkpoint"]):
+    for method, policy in _rows(cfg, final["checkpoint"]):
         print(f"[evaluate] {method} on {_towns(e.towns)}, {e.num_routes} route(s) each"
               + (f" (Ray, {ray.num_workers} workers)" if backend == "ray" else ""), flush=True)
         rows.append(dict(
@@ -290,8 +344,9 @@ def report(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
                          reference=reference_results(results))
     videos = {}
     if cfg.report.video:
-        vqvae = _eval_vqvae(res)
-        policy = load_policy(res["policy"]["checkpoint"], str(cfg.method))
+        final = final_policy(cfg, res)
+        vqvae = _eval_vqvae(res, final)
+        policy = load_policy(final["checkpoint"], str(cfg.method))
         cap = cfg.report.video_max_steps or cfg.eval.max_steps
         for town in _towns(cfg.eval.towns):
             dest = rep / f"{cfg.method}_{town}.gif"

@@ -112,9 +112,19 @@ def _stage_summary(cfg: DictConfig, res: dict[str, Any]) -> list[str]:
     lines.append(
         f"- **Policy** ({p['steps']} steps): last train loss {tr:.4f} (masked when the method masks)"
         + (f"; held-out loss best {val['best_val_loss']:.4f}, last {val['last_val_loss']:.4f}" if val else "")
-        + (f"; evaluated checkpoint: step {ch['step']}"
+        + (f"; {'chosen' if 'dagger1' in res else 'evaluated'} checkpoint: step {ch['step']}"
            + (f" (lowest held-out loss {ch['val_loss']:.4f})" if ch.get("val_loss") is not None else " (last)")
            if ch else "") + ".")
+    for name in sorted((k for k in res if k.startswith("dagger")), key=lambda k: int(k[6:])):
+        d, dv = res[name], res[name].get("val") or {}
+        info = d["dagger"]
+        lines.append(
+            f"- **DAgger round {info['round']}**: the previous policy drove {info['policy_frames']} frames "
+            f"({info['policy_episodes']} collection-seed episodes, {info['policy_crashed']} ended by a "
+            f"collision), labelled by the expert; the next policy trained on {info['frames']} frames"
+            + (f"; held-out loss best {dv['best_val_loss']:.4f}" if dv else "")
+            + (f"; evaluated checkpoint: step {d['chosen']['step']}" if name == max(
+                (k for k in res if k.startswith("dagger")), key=lambda k: int(k[6:])) else "") + ".")
     return lines
 
 

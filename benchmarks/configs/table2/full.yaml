@@ -12,7 +12,10 @@ job:
   logger: none
   collect: {frames: 100000}  # DART noise 0.1, as every entry point (issue #10)
   vqvae: {train: {steps: 10000, ckpt_every: 500, log_every: 100, val_every: 1000, val_size: 1024}}
-  policy: {train: {steps: 20000, ckpt_every: 1000, log_every: 100, val_every: 1000, val_size: 2048}}
+  dagger: {rounds: 0}  # the paper's method: behaviour cloning alone, its MLP compressor
+  policy:
+    net: {conv: [], compressor: [512, 256]}
+    train: {steps: 20000, ckpt_every: 1000, log_every: 100, val_every: 1000, val_size: 2048}
   eval: {num_routes: 10, max_steps: 2500}
   report: {video: false}
 vqvae_per_seed: true  # the encoder is part of each seed's variance (issue #12)

@@ -18,8 +18,11 @@ job:
     frames: 12000
   vqvae:  # the main job's VQ-VAE (issue #10: a smaller one does not reach 0.9 vehicle recall)
     train: {ckpt_every: 500, val_every: 500}
+  # Table 2 measures the paper's method: behaviour cloning alone, an MLP compressor (the main
+  # job's default adds a conv stem and DAgger rounds; its committed results are these settings').
+  dagger: {rounds: 0}
   policy:
-    net: {compressor: [256, 128], head_hidden: [64]}
+    net: {conv: [], compressor: [256, 128], head_hidden: [64]}
     cnn: {channels: [16, 32, 32], compressor: [128], head_hidden: [64]}
     train: {steps: 1500, ckpt_every: 500, val_every: 500, val_size: 256}
   eval:

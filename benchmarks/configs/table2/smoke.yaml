@@ -14,7 +14,7 @@ job:
     model: {hidden_channels: 16, num_res_blocks: 1}
     train: {steps: 20, ckpt_every: 10, log_every: 10, val_every: 10, val_size: 32}
   policy:
-    net: {compressor: [32], head_hidden: [16]}
+    net: {conv: [], compressor: [32], head_hidden: [16]}
     cnn: {channels: [8, 8], compressor: [16], head_hidden: [16]}
     train: {steps: 10, ckpt_every: 10, log_every: 5, val_every: 10, val_size: 32}
   eval: {num_routes: 1, max_steps: 20}

@@ -14,7 +14,12 @@ vqvae:
     lr: 2.0e-4
     ckpt_every: 1000
     val_every: 2000
+dagger:
+  rounds: 0  # the paper's method is behaviour cloning alone
 policy:
+  net:  # the paper's feature compressor: an MLP
+    conv: []
+    compressor: [512, 256]
   train:
     steps: 100000
     lr: 1.0e-7          # Table 1; with Adam it barely moves the weights (DESIGN.md, "lr")

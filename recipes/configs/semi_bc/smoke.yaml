@@ -24,6 +24,7 @@ vqvae:
     val_size: 64
 policy:
   net:
+    conv: [8]
     compressor: [64]
     head_hidden: [16]
   cnn:
@@ -36,6 +37,10 @@ policy:
     log_every: 10
     val_every: 20
     val_size: 64
+dagger:  # one short round: the path runs, in seconds
+  rounds: 1
+  frames: 60
+  episode_len: 30
 eval:
   num_routes: 1
   max_steps: 30

@@ -1,0 +1,119 @@
+"""DAgger rounds: policy-driven, expert-labelled episodes, then the source's episodes; resumable;
+the main job's stage identity and config errors."""
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from semi_torchrl import data as ds
+from semi_torchrl._utils.config import ConfigError, compose_config
+from semi_torchrl.data.sequences import frames_view
+from semi_torchrl.methods import make_policy
+from semi_torchrl.pipeline import stages as st
+from semi_torchrl.pipeline.config import SemiBCConfig
+from semi_torchrl.pipeline.dagger import drive_and_label
+
+BEV = {"bev_size": 32}
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory):
+    path = tmp_path_factory.mktemp("src") / "d"
+    ds.collect(path, frames=24, seed=3, env_options=BEV, episode_len=8, frames_per_batch=16, progress=False)
+    return path
+
+
+@pytest.fixture(scope="module")
+def policy(tmp_path_factory):
+    torch.manual_seed(0)
+    p = make_policy("cnn", image_size=(32, 32), channels=[4, 4], compressor=[8], head_hidden=[4])
+    ck = tmp_path_factory.mktemp("ck") / "policy_cnn.pt"
+    torch.save({"model": p.state_dict()}, ck)
+    return p, ck
+
+
+def label(source, out, policy, **kw):
+    p, ck = policy
+    args = dict(method="cnn", policy_checkpoint=ck, vqvae=None, frames=10, seed=5, episode_len=6,
+                env_options=BEV, progress=False) | kw
+    return drive_and_label(source, out, p, **args)
+
+
+def rows(path):
+    f = frames_view(ds.load_dataset(path)[0])
+    return f.select(*ds.FRAME_KEYS, "expert_state").to_tensordict()
+
+
+def test_policy_episodes_first_then_the_source_unchanged(tmp_path, source, policy):
+    info = label(source, tmp_path / "d", policy)
+    meta, src = ds.read_metadata(tmp_path / "d"), rows(source)
+    new = rows(tmp_path / "d")
+    n_pol = meta["policy_frames"]
+    assert n_pol >= 10 and meta["policy_episodes"] == 2 and info.frames == n_pol + src.shape[0]
+    assert info.episodes == meta["policy_episodes"] + 3  # the source's 3 episodes, all of them
+    for k in ("pixels", "action", "speed", "expert_state", "step", "done"):  # copied bit for bit
+        assert torch.equal(new[k][n_pol:], src[k]), k
+    assert new["episode"].tolist() == sorted(new["episode"].tolist())  # renumbered in order
+    assert meta["episode_seeds"][2:] == ds.read_metadata(source)["episode_seeds"]
+    # the policy's episodes: its own driving, each frame labelled by the expert
+    pol = new[:n_pol]
+    assert pol["step"][:6].tolist() == list(range(6)) and pol["done"][5].item()
+    assert (pol["expert_state"][:, 0] * 14 - pol["speed"][:, 0]).abs().max() < 1e-4
+    assert ((pol["action"] >= torch.tensor([0, 0, -1])) & (pol["action"] <= 1)).all()
+    # the held-out split (last episodes) is still the source's last expert episode
+    assert torch.equal(new["pixels"][-8:], src["pixels"][-8:])
+
+
+def test_rerun_resumes_and_other_settings_are_refused(tmp_path, source, policy):
+    a = label(source, tmp_path / "d", policy)
+    again = label(source, tmp_path / "d", policy)  # finished: nothing is driven again
+    assert again.frames == a.frames and again.episodes == a.episodes
+    with pytest.raises(ValueError, match="different config"):
+        label(source, tmp_path / "d", policy, frames=20)
+    with pytest.raises(ValueError, match="dagger frames"):
+        label(source, tmp_path / "e", policy, frames=0)
+
+
+def test_resume_after_an_interruption_in_the_copy_phase_equals_one_run(tmp_path, source, policy, monkeypatch):
+    full = label(source, tmp_path / "full", policy)
+    from semi_torchrl.data import storage
+
+    real, calls = storage.DatasetWriter.commit_episode, {"n": 0}
+
+    def flaky(self, rows, **kw):
+        calls["n"] += 1
+        if calls["n"] == 4:  # 2 policy episodes, 1 source episode, then "killed"
+            raise KeyboardInterrupt
+        return real(self, rows, **kw)
+
+    monkeypatch.setattr(storage.DatasetWriter, "commit_episode", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        label(source, tmp_path / "cut", policy)
+    monkeypatch.setattr(storage.DatasetWriter, "commit_episode", real)
+    resumed = label(source, tmp_path / "cut", policy)
+    assert resumed.frames == full.frames
+    a, b = rows(tmp_path / "full"), rows(tmp_path / "cut")
+    assert all(torch.equal(a[k], b[k]) for k in a.keys())
+
+
+def cfg_with(*over):
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "recipes" / "configs"
+    return compose_config(root, "semi_bc", list(over), schema=SemiBCConfig)
+
+
+def test_stage_identity_and_config_errors():
+    on = st.stage_configs(cfg_with())
+    assert [k for k in on if k.startswith("dagger")] == ["dagger1", "dagger2"]  # the default: 2 rounds
+    assert on["evaluate"]["round"] == 2 and on["dagger1"]["dagger"]["frames"] == 10_000
+    off = st.stage_configs(cfg_with("dagger.rounds=0"))
+    assert not any(k.startswith("dagger") for k in off) and "dagger" not in off["evaluate"]
+    assert off["evaluate"] == {**off["policy"], "eval": off["evaluate"]["eval"]}  # runs without DAgger are reused
+    three = st.stage_configs(cfg_with("dagger.rounds=3"))
+    assert three["dagger2"] == on["dagger2"] and three["evaluate"]["round"] == 3  # finished rounds reused
+    for bad in ("dagger.rounds=-1", "dagger.frames=0", "dagger.episode_len=0"):
+        with pytest.raises(ConfigError, match="dagger"):
+            st.stage_configs(cfg_with(bad))
+    paper = OmegaConf.to_container(cfg_with(), resolve=True)
+    assert paper["policy"]["net"]["conv"] == [64, 64]  # the recipes' default net
