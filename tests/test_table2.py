@@ -63,11 +63,16 @@ def test_table2_smoke_shares_stages_and_resumes(tmp_path):
 
 @pytest.mark.slow
 def test_table2_one_vqvae_per_seed(tmp_path):
-    """vqvae_per_seed: seed s's runs share seed s's VQ-VAE; the suite trains no other one."""
+    """vqvae_per_seed: seed s's runs share seed s's VQ-VAE; the suite trains no other one. With
+    job.dagger.rounds, each run adds its DAgger round and evaluates that round's policy."""
     r = table2(f"out_dir={tmp_path / 'w'}", f"results={tmp_path / 'res'}", "suites=[clean]",
-               "methods=[sw]", "seeds=[0,1]", "vqvae_per_seed=true")
+               "methods=[sw]", "seeds=[0,1]", "vqvae_per_seed=true", "job.dagger.rounds=1",
+               "job.dagger.frames=20", "job.dagger.episode_len=10")
     assert r.returncode == 0, r.stderr[-3000:]
     suite = tmp_path / "w" / "smoke" / "clean"
+    log = [json.loads(x) for x in (suite / "sw_s0" / "stages.jsonl").read_text().splitlines()]
+    assert [e["stage"] for e in log if e["status"] == "done"] == [
+        "collect", "vqvae", "encode", "policy", "dagger1", "evaluate", "report"]
     assert not (suite / "vqvae").exists()
     for s in (0, 1):
         marker = json.loads((suite / f"sw_s{s}" / "stages" / "vqvae.json").read_text())
@@ -94,6 +99,8 @@ def test_every_table2_preset_composes():
     assert got["full"].vqvae_per_seed and list(got["full"].ablations) == list(ABLATION_ROWS)
     assert list(got["powered"].methods) == ["sw", "semi"] and len(got["powered"].seeds) == 7
     assert not got["smoke"].ablations and not got["quick"].ablations
+    for name in ("reduced", "full", "powered"):  # pinned to what their results were measured with
+        assert got[name].job.dagger.rounds == 0 and list(got[name].job.policy.net.conv) == [], name
     assert dict(got["reduced"].suite_methods) == {"confounded": ["sw", "semi"]} and not got["full"].suite_methods
 
 

@@ -170,7 +170,7 @@ class DaggerSection:
     paper's method (pure BC: ``rounds: 0``, the paper preset)."""
 
     # conv-stem SEMI in central, 3 seeds x 10 routes: DS 20.2 (0 rounds), 45.8 (1), see DESIGN.md session 11
-    rounds: int = 2
+    rounds: int = 2  # DAgger rounds after BC (0: behaviour cloning alone, the paper's method)
     frames: int = 10_000  # policy-driven frames per round (whole episodes)
     seed: int = 1000  # round r drives the episodes of collection seed `seed + r` (never an eval route)
     episode_len: int = 250  # frames per policy-driven episode at most
@@ -187,7 +187,8 @@ class EvalSection:
     zero: bool = True  # the zero-action row (the floor a policy must beat)
     stop: bool = True  # the full-brake row (never crashes: what the paper's metrics reward)
     batch: int = 8  # routes stepped together in one SerialEnv (one encoder + policy call per step)
-    parallel: bool = False  # shard the routes over num_workers processes (each batched)
+    # 2 worker processes: 1.80x one including their start-up (bench_eval, session 10); same results
+    parallel: bool = True  # shard the routes over num_workers processes (each batched)
     num_workers: int = 2
     threads: int = 1  # torch threads while evaluating (the env is the bottleneck)
     env_options: dict[str, Any] = field(default_factory=dict)

@@ -8,7 +8,8 @@ here: the policy drives ``frames`` frames of collection-seed episodes (never an 
 route) with its own actions (β = 0), the privileged expert running in the env labels every
 frame (``expert_action``, ``expert_state``), and the next policy is trained on those episodes
 plus every episode of the source dataset. Measured in ``central`` with the conv-stem SEMI
-policy (3 seeds × 10 routes): DS 20.2 without, 45.8 after one round, higher after two.
+policy (3 seeds × 10 routes): DS 20.2 without, 45.8 after one round, 64.5 after two, 63.2
+after three. The policy drives in this process, one episode at a time (~70 frames/s here).
 
 The new dataset is a normal dataset directory (``DatasetWriter``: episode commits, resumable
 after an interruption): the policy's episodes first, then the source's episodes in their order,
@@ -19,7 +20,6 @@ validation loss stays comparable across rounds. Not the paper's method (pure BC)
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -42,16 +42,9 @@ from semi_torchrl.data.storage import (
 from semi_torchrl.envs import make_env
 from semi_torchrl.evaluation.rollout import eval_transforms, prepare_policy
 from semi_torchrl.modules.vqvae import VQVAE
+from semi_torchrl.trainers.latents import _sha256
 
 __all__ = ["drive_and_label"]
-
-
-def _sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:16]
 
 
 def _policy_rows(td: TensorDictBase, keys: Sequence[str], episode: int, town: int) -> TensorDict:
@@ -95,7 +88,7 @@ def drive_and_label(
     towns, env_options = list(src.towns), dict(env_options or {})
     config = {"towns": towns, "frames": src.frames + frames, "seed": int(seed),
               "dagger": {"source": str(Path(source_dir).resolve()), "source_frames": src.frames,
-                         "policy": _sha256(policy_checkpoint), "method": method, "frames": frames,
+                         "policy": _sha256(Path(policy_checkpoint))[:16], "method": method, "frames": frames,
                          "episode_len": episode_len, "n_s": n_s, "env_options": env_options}}
     eps = src_frames.get("episode")
     starts = torch.nonzero(torch.diff(eps, prepend=eps[:1] - 1)).flatten().tolist() + [eps.numel()]
