@@ -2,7 +2,7 @@ seed: 0
 threads: 1
 progress: false
 logger: csv
-out_dir: /tmp/runs/default_s9
+out_dir: /tmp/s11/mj_run
 dataset_dir: null
 vqvae_checkpoint: null
 method: semi
@@ -39,6 +39,7 @@ data:
     abundant_per_rare: 3.0
     brake_abundant_per_rare: null
   standstill_brake: keep
+  pedal_horizon: 1
 vqvae:
   model:
     num_codes: 128
@@ -71,11 +72,12 @@ vqvae:
 policy:
   net:
     compressor:
-    - 512
     - 256
     head_hidden:
     - 64
-    conv: []
+    conv:
+    - 64
+    - 64
     use_speed: true
     speed_scale: 0.07
     head_output: sigmoid
@@ -106,7 +108,13 @@ policy:
     val_every: 250
     val_size: 1024
     weight_decay: 0.0
+    aux_weight: 0.0
     device: cpu
+dagger:
+  rounds: 2
+  frames: 10000
+  seed: 1000
+  episode_len: 250
 eval:
   towns: null
   num_routes: 10
@@ -115,7 +123,7 @@ eval:
   zero: true
   stop: true
   batch: 8
-  parallel: false
+  parallel: true
   num_workers: 2
   threads: 1
   env_options: {}
