@@ -117,3 +117,27 @@ def test_stage_identity_and_config_errors():
             st.stage_configs(cfg_with(bad))
     paper = OmegaConf.to_container(cfg_with(), resolve=True)
     assert paper["policy"]["net"]["conv"] == [64, 64]  # the recipes' default net
+
+
+def test_latents_of_the_copied_rows_are_reused_not_re_encoded(source):
+    from semi_torchrl.modules.vqvae import VQVAE
+    from semi_torchrl.trainers.latents import encode_frames_once
+
+    torch.manual_seed(0)
+    vq = VQVAE(hidden_channels=8, num_res_blocks=1, num_codes=8, embedding_dim=4).eval()
+    frames = frames_view(ds.load_dataset(source)[0])
+    full = encode_frames_once(frames, vq)[:]
+    tail = encode_frames_once(frames[8:], vq)[:]  # "the previous dataset": rows 8.. of this one
+    got = encode_frames_once(frames, vq, reuse=(tail, 8))[:]
+    assert torch.equal(got["codes"], full["codes"]) and torch.allclose(got["latent"], full["latent"], atol=1e-6)
+    assert torch.equal(got["episode"], frames["episode"]) and torch.equal(got["action"], frames["action"])
+    with pytest.raises(ValueError, match="do not line up"):
+        encode_frames_once(frames, vq, reuse=(tail, 4))
+
+
+def test_two_workers_give_the_one_worker_dataset(tmp_path, source, policy):
+    one = label(source, tmp_path / "one", policy)
+    two = label(source, tmp_path / "two", policy, num_workers=2)
+    assert one.frames == two.frames and one.episodes == two.episodes
+    a, b = rows(tmp_path / "one"), rows(tmp_path / "two")
+    assert all(torch.equal(a[k], b[k]) for k in a.keys())

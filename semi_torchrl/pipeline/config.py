@@ -174,6 +174,7 @@ class DaggerSection:
     frames: int = 10_000  # policy-driven frames per round (whole episodes)
     seed: int = 1000  # round r drives the episodes of collection seed `seed + r` (never an eval route)
     episode_len: int = 250  # frames per policy-driven episode at most
+    num_workers: int = 2  # collector processes driving the policy; the data do not depend on it
 
 
 @dataclass

@@ -9,7 +9,9 @@ route) with its own actions (β = 0), the privileged expert running in the env l
 frame (``expert_action``, ``expert_state``), and the next policy is trained on those episodes
 plus every episode of the source dataset. Measured in ``central`` with the conv-stem SEMI
 policy (3 seeds × 10 routes): DS 20.2 without, 45.8 after one round, 64.5 after two, 63.2
-after three. The policy drives in this process, one episode at a time (~70 frames/s here).
+after three. The policy drives on ``num_workers`` TorchRL collector processes, the collection's
+own episode schedule and in-order commits (``data/collection.py``), so the dataset does not
+depend on the number of workers.
 
 The new dataset is a normal dataset directory (``DatasetWriter``: episode commits, resumable
 after an interruption): the policy's episodes first, then the source's episodes in their order,
@@ -21,15 +23,22 @@ validation loss stays comparable across rounds. Not the paper's method (pure BC)
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from torchrl.collectors import Collector, MultiAsyncCollector
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from semi_torchrl.data.collection import episode_seed
+from semi_torchrl.data.collection import (  # the collection's own machinery, shared on purpose
+    _collector_kwargs,
+    _commit_in_order,
+    _episode_frames,
+    _worker_starts,
+    make_collect_env,
+)
 from semi_torchrl.data.sequences import frames_view
 from semi_torchrl.data.storage import (
     FRAME_KEYS,
@@ -39,7 +48,6 @@ from semi_torchrl.data.storage import (
     load_dataset,
     read_metadata,
 )
-from semi_torchrl.envs import make_env
 from semi_torchrl.evaluation.rollout import eval_transforms, prepare_policy
 from semi_torchrl.modules.vqvae import VQVAE
 from semi_torchrl.trainers.latents import _sha256
@@ -47,17 +55,37 @@ from semi_torchrl.trainers.latents import _sha256
 __all__ = ["drive_and_label"]
 
 
-def _policy_rows(td: TensorDictBase, keys: Sequence[str], episode: int, town: int) -> TensorDict:
-    """One rollout (``[T]``) → dataset rows labelled by the expert (the executed action is the
-    policy's; the label of a frame is what the expert would have done there)."""
-    nxt, n = td.get("next"), td.shape[0]
-    cols = {"pixels": td.get("pixels"), "speed": td.get("speed"), "action": td.get("expert_action"),
-            "episode": torch.full((n,), episode, dtype=torch.long), "step": torch.arange(n),
-            "done": nxt.get("done"), "terminated": nxt.get("terminated"), "truncated": nxt.get("truncated"),
-            "collision": nxt.get("collision"), "route_heading_error": td.get("route_heading_error"),
-            "route_lateral_offset": td.get("route_lateral_offset"), "town": torch.full((n,), town, dtype=torch.long),
-            "expert_state": td.get("expert_state")}  # fmt: skip
-    return TensorDict({k: cols[k] for k in keys}, batch_size=[n]).clone()
+def _dagger_env(towns: Sequence[str], *, method: str, vqvae: VQVAE | None, n_s: int, **options: Any):
+    """One worker's env: the collection's episode schedule (``make_collect_env``: episode ``g``
+    is collection seed ``episode_seed(seed, g)``) plus the transforms the policy reads."""
+    env = TransformedEnv(make_collect_env(towns, **options))
+    for t in eval_transforms(method, vqvae, n_s):
+        env.append_transform(t)
+    return env
+
+
+def _drive(writer: DatasetWriter, policy: Any, keys: Sequence[str], *, towns: Sequence[str], method: str,
+           vqvae: VQVAE | None, n_s: int, frames: int, seed: int, episode_len: int,
+           env_options: dict[str, Any], num_workers: int, progress: bool) -> None:
+    """Phase 1: the policy drives until ``frames`` are committed, on ``num_workers`` TorchRL
+    collector processes, episodes committed in episode order (as ``collect`` does, so the
+    dataset does not depend on the number of workers)."""
+    opts = {**env_options, "max_steps": episode_len, "single_thread": num_workers > 1}
+    env_fns = [partial(_dagger_env, towns, method=method, vqvae=vqvae, n_s=n_s, seed=seed, start=start,
+                       stride=num_workers, **opts) for start in _worker_starts(writer.episodes, num_workers)]
+    probe = env_fns[0]()
+    actor = prepare_policy(policy, method, probe)  # reads `latent`; shapes checked once
+    probe.close()
+    kwargs = _collector_kwargs(episode_len + 1)
+    collector = (Collector(env_fns[0], actor, **kwargs) if num_workers == 1
+                 else MultiAsyncCollector(env_fns, actor, **kwargs))
+    try:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            rows = (_episode_frames(td).select(*keys) for td in collector)
+            _commit_in_order(writer, rows, frames=frames, seed=seed, num_workers=num_workers,
+                             progress=progress, on_episode=None)
+    finally:
+        collector.shutdown()
 
 
 def drive_and_label(
@@ -73,6 +101,7 @@ def drive_and_label(
     episode_len: int = 250,
     n_s: int = 4,
     env_options: dict[str, Any] | None = None,
+    num_workers: int = 1,
     progress: bool = True,
 ) -> DatasetInfo:
     """One DAgger round's dataset at ``out_dir``: ≥ ``frames`` policy-driven, expert-labelled
@@ -80,8 +109,9 @@ def drive_and_label(
     policy is identified by its checkpoint's hash)."""
     if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
         raise ValueError(f"dagger frames must be a positive int, got {frames!r}")
-    if isinstance(episode_len, bool) or not isinstance(episode_len, int) or episode_len < 1:
-        raise ValueError(f"dagger episode_len must be a positive int, got {episode_len!r}")
+    for name, v in (("episode_len", episode_len), ("num_workers", num_workers)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"dagger {name} must be a positive int, got {v!r}")
     rb, src = load_dataset(source_dir)
     src_frames, src_meta = frames_view(rb), read_metadata(source_dir)
     keys = [*FRAME_KEYS, *(k for k in OPTIONAL_FRAME_KEYS if k in src_frames.keys())]
@@ -95,29 +125,21 @@ def drive_and_label(
     longest = max(b - a for a, b in zip(starts[:-1], starts[1:], strict=True))
     writer = DatasetWriter(out_dir, config, max_episode_len=max(episode_len, longest))
     meta = read_metadata(out_dir)
-    n_pol, pol_frames = int(meta.get("policy_episodes", 0)), int(meta.get("policy_frames", 0))
-    crashed = int(meta.get("policy_crashed", 0))
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        while pol_frames < frames and writer.episodes == n_pol:  # phase 1: the policy drives
-            k = n_pol
-            town_i = k % len(towns)
-            s = episode_seed(seed, k)
-            env = TransformedEnv(make_env(towns[town_i], seed=s, split="collect", expert=True,
-                                          max_steps=episode_len, **env_options))
-            for t in eval_transforms(method, vqvae, n_s):
-                env.append_transform(t)
-            td = env.rollout(episode_len, prepare_policy(policy, method, env), break_when_any_done=True)
-            env.close()
-            rows = _policy_rows(td, keys, writer.episodes, town_i)
-            n_pol, pol_frames = n_pol + 1, pol_frames + rows.shape[0]
-            crashed += int(rows.get("collision")[-1].item())
-            writer.commit_episode(rows, episode_seed=s, policy_episodes=n_pol, policy_frames=pol_frames,
-                                  policy_crashed=crashed)
-            if progress:
-                print(f"[dagger] policy episode {n_pol}: {rows.shape[0]} frames ({pol_frames}/{frames}), "
-                      f"{crashed} ended by a collision", flush=True)
-        for e in range(writer.episodes - n_pol, len(starts) - 1):  # phase 2: the source episodes
-            rows = src_frames[starts[e]:starts[e + 1]].select(*keys).to_tensordict()
-            rows.set("episode", torch.full((rows.shape[0],), writer.episodes, dtype=torch.long))
-            writer.commit_episode(rows, episode_seed=int(src_meta["episode_seeds"][e]))
+    n_pol, pol_frames, crashed = (int(meta.get(k, 0)) for k in ("policy_episodes", "policy_frames",
+                                                                  "policy_crashed"))
+    if "policy_episodes" not in meta:  # phase 1 not finished, or finished but nothing copied yet
+        _drive(writer, policy, keys, towns=towns, method=method, vqvae=vqvae, n_s=n_s, frames=frames,
+               seed=seed, episode_len=episode_len, env_options=env_options, num_workers=num_workers,
+               progress=progress)
+        f = frames_view(load_dataset(out_dir)[0])
+        n_pol, pol_frames = writer.episodes, writer.frames
+        crashed = int((f.get("done") & f.get("collision")).sum())  # episodes ended by a collision
+    fields = {"policy_episodes": n_pol, "policy_frames": pol_frames, "policy_crashed": crashed}
+    if progress:
+        print(f"[dagger] the policy drove {pol_frames} frames ({n_pol} episodes, {crashed} ended by a "
+              "collision); copying the source's episodes", flush=True)
+    for e in range(writer.episodes - n_pol, len(starts) - 1):  # phase 2: the source episodes
+        rows = src_frames[starts[e]:starts[e + 1]].select(*keys).to_tensordict()
+        rows.set("episode", torch.full((rows.shape[0],), writer.episodes, dtype=torch.long))
+        writer.commit_episode(rows, episode_seed=int(src_meta["episode_seeds"][e]), **fields)
     return writer.info

@@ -27,6 +27,7 @@ stage runs, so a mistake fails at once, not after an hour.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -140,7 +141,7 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
                            "pedal_horizon": cfg.data.pedal_horizon})
     rounds = _rounds(cfg)
     # round r depends on rounds 1..r only, so asking for more rounds reuses the finished ones
-    what = {k: v for k, v in (to_plain(cfg.get("dagger")) or {}).items() if k != "rounds"}
+    what = {k: v for k, v in (to_plain(cfg.get("dagger")) or {}).items() if k not in ("rounds", "num_workers")}
     dag: dict[str, dict[str, Any]] = {}
     for r in range(1, rounds + 1):
         dag[f"dagger{r}"] = {**(dag.get(f"dagger{r - 1}") or pol), "dagger": what, "round": r}
@@ -157,7 +158,7 @@ def _rounds(cfg: DictConfig) -> int:
     d = cfg.get("dagger")
     if d is None:
         return 0
-    for key in ("rounds", "frames", "episode_len", "seed"):
+    for key in ("rounds", "frames", "episode_len", "seed", "num_workers"):
         v = d[key]
         low = 0 if key in ("rounds", "seed") else 1
         if isinstance(v, bool) or not isinstance(v, int) or v < low:
@@ -277,14 +278,20 @@ def dagger_round(cfg: DictConfig, out: Path, res: dict[str, Any], r: int) -> dic
                            vqvae=_eval_vqvae(res, prev), frames=int(cfg.dagger.frames),
                            seed=int(cfg.dagger.seed) + r, episode_len=int(cfg.dagger.episode_len),
                            n_s=int(cfg.n_s), env_options=_env_options(cfg, res["collect"]["bev_size"]),
-                           progress=bool(cfg.progress))
+                           num_workers=int(cfg.dagger.num_workers), progress=bool(cfg.progress))
     meta = read_metadata(info.path)
+    # the copied episodes' latents are the previous dataset's: only the policy's frames are encoded
+    prev_latents = _latents_dir(res) if r == 1 else out / f"dagger{r - 1}" / "latents"
+    reuse = None
+    if vq and (prev_latents / "cache.json").is_file() and json.loads(
+            (prev_latents / "cache.json").read_text()).get("dataset") == str(Path(src).resolve()):
+        reuse = (prev_latents, int(meta["policy_frames"]))
     trained = run_train_policy(
         info.path, d / "policy", cfg.policy, method=str(cfg.method), n_s=int(cfg.n_s), seed=int(cfg.seed),
         vqvae_path=vq["checkpoint"] if vq else None, val_fraction=float(cfg.data.val_fraction),
         undersample=to_plain(cfg.data.undersample), latents_dir=d / "latents" if vq else None,
         logger=str(cfg.logger), progress=bool(cfg.progress), standstill_brake=str(cfg.data.standstill_brake),
-        pedal_horizon=cfg.data.pedal_horizon)
+        pedal_horizon=cfg.data.pedal_horizon, latents_reuse=reuse)
     return trained | {"dataset_dir": str(info.path), "dagger": {
         "round": r, "frames": info.frames, "policy_frames": meta["policy_frames"],
         "policy_episodes": meta["policy_episodes"], "policy_crashed": meta["policy_crashed"]}}

@@ -169,6 +169,7 @@ def run_train_policy(
     progress: bool = True,
     standstill_brake: str = "keep",
     pedal_horizon: int = 1,
+    latents_reuse: tuple[str | Path, int] | None = None,
 ) -> dict[str, Any]:
     """Train (or resume) one BC policy; write its figures. Returns a JSON-able summary;
     ``chosen`` is the step and val loss of the weights evaluation loads (the checkpoint's
@@ -196,7 +197,7 @@ def run_train_policy(
         source = frames
     else:
         source = encode_cached(dataset_dir, vqvae_path, latents_dir or out_dir / "latents",
-                               device=cfg.device)
+                               device=cfg.device, reuse=latents_reuse)
         source = with_labels(source, standstill_brake, pedal_horizon)
         if m.finetune_encoder:  # pixels for the trainable encoder, frozen codes for the mask
             source = join_codes(frames, source)

@@ -44,6 +44,7 @@ def encode_frames_once(
     batch_size: int = 512,
     keys: Sequence[str] = ("speed", "action", "episode", "step"),
     device: torch.device | str | None = None,
+    reuse: tuple[TensorDictBase, int] | None = None,
 ) -> TensorDictReplayBuffer:
     """Encode every frame's `pixels` once with the frozen `vqvae` into a new buffer.
 
@@ -52,7 +53,9 @@ def encode_frames_once(
     `path` it is a `LazyMemmapStorage` there (latents of 100k frames are ~1.6 GB at
     D=16, 16×16), otherwise an in-memory `LazyTensorStorage`. `device` (default: the
     VQ-VAE's) is where the encoder runs; a VQ-VAE elsewhere is copied there (the caller's
-    model is not moved), and the rows come back to the CPU storage.
+    model is not moved), and the rows come back to the CPU storage. ``reuse=(latents, start)``:
+    rows ``start:`` are the frames ``latents`` (an earlier buffer of this function) encodes, in
+    order (a DAgger round's copied episodes): their ``latent``/``codes`` are copied, not encoded.
     """
     frames = frames_view(source)
     n = frames.shape[0]
@@ -66,11 +69,21 @@ def encode_frames_once(
     here = next(vqvae.parameters()).device
     device = torch.device(device) if device is not None else here
     enc = VQEncode(vqvae if device == here else copy.deepcopy(vqvae).to(device))
-    for start in range(0, n, batch_size):
+    base, first = reuse if reuse is not None else (None, n)
+    if base is not None and (base.shape[0] != n - first
+                             or not torch.equal(base.get("step"), frames.get("step")[first:])):
+        raise ValueError(f"reuse: {base.shape[0]} cached rows do not line up with rows {first}: of "
+                         f"this {n}-frame source")
+    for start in range(0, first, batch_size):
         # to_tensordict(): a plain in-memory copy, never writing into the source storage.
-        chunk = to_device(cols[start : start + batch_size].to_tensordict(), device)
+        chunk = to_device(cols[start : min(start + batch_size, first)].to_tensordict(), device)
         chunk = enc(chunk).exclude("pixels")
         out.extend(chunk.cpu())
+    for start in range(first, n, batch_size):
+        stop = min(start + batch_size, n)
+        chunk = cols[start:stop].exclude("pixels").to_tensordict()
+        chunk.update(base[start - first : stop - first].select("latent", "codes").to_tensordict())
+        out.extend(chunk)
     return out
 
 
@@ -83,11 +96,13 @@ def _sha256(path: Path) -> str:
 
 
 def encode_cached(dataset_dir: str | Path, vqvae_path: str | Path, cache_dir: str | Path,
-                  *, device: str = "cpu") -> TensorDictBase:
+                  *, device: str = "cpu", reuse: tuple[str | Path, int] | None = None) -> TensorDictBase:
     """Latents of every dataset frame (memmap), encoded once per (dataset, VQ-VAE).
 
     ``device`` (``cpu``, ``cuda``, ``cuda:N``) runs the encoder; it is not part of the cache
-    key: latents encoded on either device are the same VQ-VAE's (equal within rounding)."""
+    key: latents encoded on either device are the same VQ-VAE's (equal within rounding).
+    ``reuse=(other_cache_dir, start)``: rows ``start:`` of this dataset are, in order, the frames
+    another cache of the same VQ-VAE encodes; they are copied from it (a DAgger round)."""
     dev = check_device(device)
     cache_dir = Path(cache_dir)
     rb, info = load_dataset(dataset_dir)
@@ -100,7 +115,13 @@ def encode_cached(dataset_dir: str | Path, vqvae_path: str | Path, cache_dir: st
     tmp = cache_dir.with_name(cache_dir.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     vqvae = load_vqvae(vqvae_path)
-    encode_frames_once(frames, vqvae, path=str(tmp / "storage"), device=dev)
+    base = None
+    if reuse is not None:
+        other = Path(reuse[0])
+        if json.loads((other / "cache.json").read_text()).get("vqvae_sha256") != key["vqvae_sha256"]:
+            raise ValueError(f"reuse: {other} holds another VQ-VAE's latents")
+        base = (TensorDict.load_memmap(other / "storage"), int(reuse[1]))
+    encode_frames_once(frames, vqvae, path=str(tmp / "storage"), device=dev, reuse=base)
     # Latents on disk before the key that declares them valid; then swap the whole folder
     # (a directory rename: the one atomic step that replaces storage and key together).
     fsync_tree(tmp / "storage")

@@ -41,6 +41,7 @@ dagger:  # one short round: the path runs, in seconds
   rounds: 1
   frames: 60
   episode_len: 30
+  num_workers: 1
 eval:
   parallel: false  # 5 one-route towns: worker start-up would cost more than it saves
   num_routes: 1
