@@ -165,7 +165,7 @@ def test_smoke_main_job_end_to_end(smoke):
     assert {(x["method"], x["town"]) for x in data["routes"]} == {
         (m, t) for m in ("semi", "expert", "zero", "stop") for t in towns}
     text = (rep / "report.md").read_text()
-    assert "Average Timesteps" in text
+    assert "Average Timesteps" in text and "DAgger round 1" in text and "evaluated checkpoint" in text
     # the stage summary names the data recipe: DART noise and the (default) perturbations
     assert "(DART noise 0.1; recovery perturbations: start chance 0.01 per frame, 10 frames each" in text
     for town in towns:
@@ -175,7 +175,7 @@ def test_smoke_main_job_end_to_end(smoke):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
     assert "method: semi" in (out / "config.yaml").read_text()
     done = [e["stage"] for e in stage_log(out) if e["status"] == "done"]
-    assert done == ["collect", "vqvae", "encode", "policy", "evaluate", "report"]
+    assert done == ["collect", "vqvae", "encode", "policy", "dagger1", "evaluate", "report"]
     assert all(e["wall_s"] >= 0 for e in stage_log(out) if e["status"] == "done")
     assert "| total |" in (out / "timings.md").read_text()
 
@@ -213,7 +213,7 @@ def test_smoke_rerun_reuses_every_stage_and_refuses_other_settings(smoke):
     assert r.returncode == 0, r.stderr[-3000:]
     new = stage_log(out)[before:]
     assert [(e["stage"], e["status"]) for e in new] == [
-        (s, "reused") for s in ("collect", "vqvae", "encode", "policy", "evaluate", "report")]
+        (s, "reused") for s in ("collect", "vqvae", "encode", "policy", "dagger1", "evaluate", "report")]
     r = run_main_job("--config-name", "smoke", f"out_dir={out}", "policy.train.lr=0.5")
     assert r.returncode == 2
     assert "stage 'policy'" in r.stderr and "policy.train.lr: 0.0001 -> 0.5" in r.stderr
@@ -223,9 +223,11 @@ def test_smoke_rerun_reuses_every_stage_and_refuses_other_settings(smoke):
 @pytest.mark.slow
 def test_smoke_interrupted_stages_restart_from_their_checkpoints(smoke):
     """As if killed after the policy checkpoint was written: the policy stage resumes from
-    it (no step retrained), evaluation resumes from routes.jsonl (no route re-driven)."""
+    it (no step retrained), the DAgger round from its dataset and checkpoint (nothing re-driven
+    or retrained), evaluation from routes.jsonl (no route re-driven)."""
     out, _ = smoke
-    for name in ("policy", "evaluate", "report"):
+    dagger_data = (out / "dagger1" / "dataset" / "dataset.json").read_text()
+    for name in ("policy", "dagger1", "evaluate", "report"):
         (out / "stages" / f"{name}.json").unlink()
     routes = (out / "eval" / "routes.jsonl").read_text()
     before = len(stage_log(out))
@@ -233,8 +235,11 @@ def test_smoke_interrupted_stages_restart_from_their_checkpoints(smoke):
     assert r.returncode == 0, r.stderr[-3000:]
     new = [(e["stage"], e["status"]) for e in stage_log(out)[before:] if e["status"] != "started"]
     assert new == [("collect", "reused"), ("vqvae", "reused"), ("encode", "reused"),
-                   ("policy", "done"), ("evaluate", "done"), ("report", "done")]
+                   ("policy", "done"), ("dagger1", "done"), ("evaluate", "done"), ("report", "done")]
     assert (out / "eval" / "routes.jsonl").read_text() == routes
+    assert (out / "dagger1" / "dataset" / "dataset.json").read_text() == dagger_data
+    ck = torch.load(out / "dagger1" / "policy" / "policy_semi.pt", weights_only=True)
+    assert ck["step"] == len(ck["history"]) == 40
     ck = torch.load(out / "policy" / "policy_semi.pt", weights_only=True)
     assert ck["step"] == len(ck["history"]) == 40
 
