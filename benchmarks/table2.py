@@ -152,9 +152,9 @@ def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]
                 results += rows
             else:  # an ablation: its run is a SEMI run, its row is named after the ablation
                 ablated += [dataclasses.replace(r, method=name) for r in rows]
-            p = res["policy"]
+            p = st.final_policy(run, res)  # the evaluated policy: the last DAgger round's
             summaries["policies"][f"{name}_s{seed}"] = {
-                k: p.get(k) for k in ("chosen", "last_train_loss", "undersample", "steps")}
+                k: p.get(k) for k in ("chosen", "last_train_loss", "undersample", "steps", "dagger")}
     jsonl = root / "baselines.jsonl"
     stages = Stages(root, echo=False)
     env_options = {"bev_size": shared["collect"]["bev_size"], **OmegaConf.to_container(job.eval.env_options)}
@@ -200,12 +200,13 @@ def _training_md(suite: str, sm: dict) -> list[str]:
         md += [f"VQ-VAE{f' of seed {seed[1:]}' if seed else ''} (held-out frames): recall {fmt(v.get('recall'))}; {prec}vehicle-specific codes on {sem.get('specificity', float('nan')):.3f} "
                f"of the vehicle cells; a semantic mask hides a vehicle {sem.get('removal_semantic', float('nan')):.3f} "
                f"of the time at p = {sem.get('mask_prob')} (cell dropout {sem.get('removal_dropout', float('nan')):.3f}).", ""]
-    md += ["| run | steps | chosen step | held-out loss | last train loss | rare : abundant before → after |",
-           "|---|---|---|---|---|---|"]
+    md += ["| run | DAgger round (its policy's episodes: crashed / driven) | steps | chosen step | held-out loss | last train loss | rare : abundant before → after |",
+           "|---|---|---|---|---|---|---|"]
     for name, p in sm["policies"].items():
-        ch, u = p.get("chosen") or {}, p.get("undersample") or {}
+        ch, u, dg = p.get("chosen") or {}, p.get("undersample") or {}, p.get("dagger")
         vl = ch.get("val_loss")
-        md.append(f"| {name} | {p.get('steps')} | {ch.get('step')} | {'n/a' if vl is None else f'{vl:.4f}'} | "
+        rnd = f"{dg['round']} ({dg['policy_crashed']} / {dg['policy_episodes']})" if dg else "0 (BC)"
+        md.append(f"| {name} | {rnd} | {p.get('steps')} | {ch.get('step')} | {'n/a' if vl is None else f'{vl:.4f}'} | "
                   f"{p.get('last_train_loss') or float('nan'):.4f} | 1 : {u.get('abundant_per_rare_before', float('nan')):.2f}"
                   f" → 1 : {u.get('abundant_per_rare_after', float('nan')):.2f} |")
     return md + [""]

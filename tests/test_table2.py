@@ -66,13 +66,16 @@ def test_table2_one_vqvae_per_seed(tmp_path):
     """vqvae_per_seed: seed s's runs share seed s's VQ-VAE; the suite trains no other one. With
     job.dagger.rounds, each run adds its DAgger round and evaluates that round's policy."""
     r = table2(f"out_dir={tmp_path / 'w'}", f"results={tmp_path / 'res'}", "suites=[clean]",
-               "methods=[sw]", "seeds=[0,1]", "vqvae_per_seed=true", "job.dagger.rounds=1",
+               "methods=[cnn,sw]", "seeds=[0,1]", "vqvae_per_seed=true", "job.dagger.rounds=1",
                "job.dagger.frames=20", "job.dagger.episode_len=10")
     assert r.returncode == 0, r.stderr[-3000:]
     suite = tmp_path / "w" / "smoke" / "clean"
     log = [json.loads(x) for x in (suite / "sw_s0" / "stages.jsonl").read_text().splitlines()]
     assert [e["stage"] for e in log if e["status"] == "done"] == [
         "collect", "vqvae", "encode", "policy", "dagger1", "evaluate", "report"]
+    cnn = [json.loads(x) for x in (suite / "cnn_s0" / "stages.jsonl").read_text().splitlines()]
+    assert [e["stage"] for e in cnn if e["status"] == "done"] == [  # a pixel method: no VQ-VAE
+        "collect", "policy", "dagger1", "evaluate", "report"]
     assert not (suite / "vqvae").exists()
     for s in (0, 1):
         marker = json.loads((suite / f"sw_s{s}" / "stages" / "vqvae.json").read_text())
@@ -82,7 +85,9 @@ def test_table2_one_vqvae_per_seed(tmp_path):
     assert not torch.equal(a["model"][w], b["model"][w])
     training = json.loads((tmp_path / "res" / "table2_smoke.json").read_text())["training"]["clean"]
     assert set(training["vqvae_per_seed"]) == {"s0", "s1"}
-    assert "VQ-VAE of seed 1" in (tmp_path / "res" / "table2_smoke.md").read_text()
+    assert training["policies"]["cnn_s1"]["dagger"]["round"] == 1  # the evaluated policy's summary
+    md = (tmp_path / "res" / "table2_smoke.md").read_text()
+    assert "VQ-VAE of seed 1" in md and "| cnn_s1 | 1 (" in md
 
 
 def test_every_table2_preset_composes():

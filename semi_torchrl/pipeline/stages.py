@@ -281,9 +281,9 @@ def dagger_round(cfg: DictConfig, out: Path, res: dict[str, Any], r: int) -> dic
                            num_workers=int(cfg.dagger.num_workers), progress=bool(cfg.progress))
     meta = read_metadata(info.path)
     # the copied episodes' latents are the previous dataset's: only the policy's frames are encoded
-    prev_latents = _latents_dir(res) if r == 1 else out / f"dagger{r - 1}" / "latents"
-    reuse = None
-    if vq and (prev_latents / "cache.json").is_file() and json.loads(
+    reuse = None  # (a pixel method has no VQ-VAE and no latents)
+    prev_latents = (_latents_dir(res) if r == 1 else out / f"dagger{r - 1}" / "latents") if vq else None
+    if prev_latents and (prev_latents / "cache.json").is_file() and json.loads(
             (prev_latents / "cache.json").read_text()).get("dataset") == str(Path(src).resolve()):
         reuse = (prev_latents, int(meta["policy_frames"]))
     trained = run_train_policy(
