@@ -99,7 +99,11 @@ def test_every_table2_preset_composes():
     configs = ROOT / "benchmarks" / "configs"
     got = {p.stem: compose_config(configs, "table2", ["--config-name", p.stem], default="reduced",
                                   schema=Table2Config) for p in sorted((configs / "table2").glob("*.yaml"))}
-    assert {"reduced", "full", "quick", "smoke", "powered"} <= set(got)
+    assert {"reduced", "reduced_dagger", "full", "quick", "smoke", "powered"} <= set(got)
+    dag = got["reduced_dagger"]  # the main job's recipe (conv stem + DAgger) on reduced's scale
+    assert dag.job.dagger.rounds == 2 and list(dag.job.policy.net.conv) == [64, 64]
+    assert list(dag.suites) == ["clean"] and not dag.ablations
+    assert dag.job.collect.frames == got["reduced"].job.collect.frames
     assert list(got["reduced"].ablations) == list(ABLATION_ROWS) and not got["reduced"].vqvae_per_seed
     assert got["full"].vqvae_per_seed and list(got["full"].ablations) == list(ABLATION_ROWS)
     assert list(got["powered"].methods) == ["sw", "semi"] and len(got["powered"].seeds) == 7
