@@ -133,6 +133,26 @@ def test_a_dead_evaluation_worker_is_reported_by_name(tmp_path):
     assert not (tmp_path / "r.jsonl").exists()
 
 
+@pytest.mark.slow
+def test_a_dagger_round_on_ray_gives_the_local_dataset(local_dataset, tmp_path):
+    """The policy (a latent method: Ray ships it and the VQ-VAE to each actor) drives the same
+    episodes, labelled by the same expert, whichever backend."""
+    from semi_torchrl.pipeline.dagger import drive_and_label
+
+    torch.manual_seed(0)
+    vqvae = VQVAE(hidden_channels=8, num_res_blocks=1, num_codes=8, embedding_dim=4).eval()
+    semi = make_policy("semi", n_s=3, latent_shape=(4, 8, 8), compressor=(16,), head_hidden=(8,))
+    torch.save({"model": semi.state_dict()}, tmp_path / "policy_semi.pt")
+    args = dict(method="semi", policy_checkpoint=tmp_path / "policy_semi.pt", vqvae=vqvae, frames=60,
+                seed=7, episode_len=20, n_s=3, env_options={"bev_size": BEV}, progress=False)
+    local = drive_and_label(local_dataset, tmp_path / "local", semi, **args)
+    on_ray = drive_and_label(local_dataset, tmp_path / "ray", semi, backend="ray", ray=TWO, **args)
+    assert local.frames == on_ray.frames > 200 and local.episodes == on_ray.episodes
+    assert_same(tmp_path / "local", tmp_path / "ray")
+    meta = ds.read_metadata(tmp_path / "ray")
+    assert meta["policy_frames"] >= 60 and meta["policy_episodes"] == ds.read_metadata(tmp_path / "local")["policy_episodes"]
+
+
 def test_the_backend_switch_refuses_unknown_backends(tmp_path):
     assert check_backend("ray") == "ray" and check_backend("local") == "local"
     with pytest.raises(ValueError, match="backend must be one of local, ray"):

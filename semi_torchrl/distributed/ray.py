@@ -57,13 +57,13 @@ from semi_torchrl.data.collection import (
     make_collect_policy,
 )
 from semi_torchrl.data.dart import Perturbation
-from semi_torchrl.data.storage import DatasetInfo
+from semi_torchrl.data.storage import DatasetInfo, DatasetWriter
 from semi_torchrl.envs.towns import eval_route_seeds
 from semi_torchrl.evaluation.metrics import RouteResult
 from semi_torchrl.evaluation.report import append_route_result, load_results
 from semi_torchrl.evaluation.rollout import BASELINES, evaluate_policy
 
-__all__ = ["INSTALL_HINT", "RayOptions", "RayWorkerError", "collect_ray", "evaluate_ray", "init_ray",
+__all__ = ["INSTALL_HINT", "RayOptions", "RayWorkerError", "collect_ray", "drive_ray", "evaluate_ray", "init_ray",
            "require_ray"]
 
 INSTALL_HINT = "backend=ray needs `pip install -e .[ray]` (Ray is not installed in this environment)"
@@ -147,25 +147,25 @@ def _get(ray: Any, ref: Any, what: str) -> Any:
 
 # ------------------------------------------------------------------------------ collection
 class _CollectWorker:
-    """One Ray actor: the local backend's TorchRL ``Collector`` over one episode stripe."""
+    """One Ray actor: the local backend's TorchRL ``Collector`` over one episode stripe (the
+    expert's collection, or a DAgger round's policy driving)."""
 
-    def __init__(self, towns: Sequence[str], *, seed: int, start: int, stride: int, noise: float,
-                 options: dict[str, Any], frames_per_batch: int, threads: int,
-                 perturb: dict[str, Any] | None = None) -> None:
+    def __init__(self, env_fn: Callable[[], Any], policy: Any, *, frames_per_batch: int, threads: int,
+                 keys: Sequence[str] | None = None) -> None:
         from torchrl.collectors import Collector
 
         torch.set_num_threads(threads)
-        env_fn = partial(make_collect_env, tuple(towns), seed=seed, start=start, stride=stride, **options)
-        self._collector = Collector(env_fn, make_collect_policy(noise, seed, perturb),
-                                    **_collector_kwargs(frames_per_batch))
+        self._collector = Collector(env_fn, policy, **_collector_kwargs(frames_per_batch))
         self._episodes = iter(self._collector)
+        self._keys = list(keys) if keys else None
 
     def ready(self) -> int:
         return os.getpid()
 
     def next_episode(self) -> TensorDict:
-        """The next complete episode of this stripe, as dataset rows."""
-        return _episode_frames(next(self._episodes))
+        """The next complete episode of this stripe, as dataset rows (only ``keys`` if given)."""
+        ep = _episode_frames(next(self._episodes))
+        return ep.select(*self._keys) if self._keys else ep
 
 
 @functools.cache
@@ -244,33 +244,60 @@ def collect_ray(
                                     dict(env_options or {}), noise, perturb)
     if writer.frames >= frames:
         return writer.info
+    env_opts["single_thread"] = True  # one env per reserved CPU
+    drive_ray(writer, lambda start, stride: partial(make_collect_env, towns, seed=seed, start=start,
+                                                    stride=stride, **env_opts),
+              make_collect_policy(noise, seed, perturb), num_workers=workers, frames=frames, seed=seed,
+              progress=progress, on_episode=on_episode, frames_per_batch=frames_per_batch, options=opts)
+    return writer.info
+
+
+def drive_ray(
+    writer: DatasetWriter,
+    env_fn_of: Callable[[int, int], Callable[[], Any]],
+    policy: Any,
+    *,
+    num_workers: int,
+    frames: int,
+    seed: int,
+    progress: bool = True,
+    on_episode: Callable[[DatasetInfo], None] | None = None,
+    frames_per_batch: int = 128,
+    options: RayOptions | Mapping[str, Any] | None = None,
+    keys: Sequence[str] | None = None,
+) -> None:
+    """Drive episodes on ``num_workers`` Ray actors until ``writer`` holds ``frames`` frames,
+    committed in episode order (``_commit_in_order``, as the local backend does).
+
+    ``env_fn_of(start, stride)`` is worker ``start``'s env factory over the episodes ``start,
+    start + stride, ...`` (``make_collect_env``'s schedule); ``policy`` is shipped to every
+    actor (a TensorDict module or the collection's expert policy). Shared by ``collect_ray``
+    and the DAgger rounds (``pipeline/dagger.py``), so both give their local datasets."""
+    opts = RayOptions.of(options)
     ray = init_ray(opts.address)
     _check_cpus(ray, opts)
-    env_opts["single_thread"] = True  # one env per reserved CPU
     threads = max(1, int(opts.num_cpus_per_worker))
     tag = uuid.uuid4().hex[:8]
-    starts = _worker_starts(writer.episodes, workers)
-    names = [_worker_name(w, s, workers) for w, s in enumerate(starts)]
+    starts = _worker_starts(writer.episodes, num_workers)
+    names = [_worker_name(w, s, num_workers) for w, s in enumerate(starts)]
     worker_cls = _remote_worker(ray)
     actors = [
         worker_cls.options(name=f"semi-collect-{tag}-w{w}", num_cpus=opts.num_cpus_per_worker,
                            max_restarts=0, max_task_retries=0).remote(
-            towns, seed=seed, start=s, stride=workers, noise=noise, options=env_opts,
-            frames_per_batch=frames_per_batch, threads=threads, perturb=perturb.to_config())
+            env_fn_of(s, num_workers), policy, frames_per_batch=frames_per_batch, threads=threads, keys=keys)
         for w, s in enumerate(starts)
     ]  # fmt: skip
     try:
         _wait_started(ray, actors, names, opts.start_timeout_s)
         episodes = _episodes(ray, actors, starts, names, lambda: writer.episodes)
         try:
-            _commit_in_order(writer, episodes, frames=frames, seed=seed, num_workers=workers,
+            _commit_in_order(writer, episodes, frames=frames, seed=seed, num_workers=num_workers,
                              progress=progress, on_episode=on_episode)
         finally:
             episodes.close()
     finally:
         for a in actors:
             ray.kill(a)
-    return writer.info
 
 
 # ------------------------------------------------------------------------------ evaluation

@@ -48,6 +48,7 @@ from semi_torchrl.data.storage import (
     load_dataset,
     read_metadata,
 )
+from semi_torchrl.distributed.backend import check_backend
 from semi_torchrl.evaluation.rollout import eval_transforms, prepare_policy
 from semi_torchrl.modules.vqvae import VQVAE
 from semi_torchrl.trainers.latents import _sha256
@@ -66,16 +67,29 @@ def _dagger_env(towns: Sequence[str], *, method: str, vqvae: VQVAE | None, n_s: 
 
 def _drive(writer: DatasetWriter, policy: Any, keys: Sequence[str], *, towns: Sequence[str], method: str,
            vqvae: VQVAE | None, n_s: int, frames: int, seed: int, episode_len: int,
-           env_options: dict[str, Any], num_workers: int, progress: bool) -> None:
+           env_options: dict[str, Any], num_workers: int, progress: bool, backend: str = "local",
+           ray: Any = None) -> None:
     """Phase 1: the policy drives until ``frames`` are committed, on ``num_workers`` TorchRL
-    collector processes, episodes committed in episode order (as ``collect`` does, so the
-    dataset does not depend on the number of workers)."""
-    opts = {**env_options, "max_steps": episode_len, "single_thread": num_workers > 1}
-    env_fns = [partial(_dagger_env, towns, method=method, vqvae=vqvae, n_s=n_s, seed=seed, start=start,
-                       stride=num_workers, **opts) for start in _worker_starts(writer.episodes, num_workers)]
-    probe = env_fns[0]()
+    collector processes (or, ``backend="ray"``, on ``ray.num_workers`` Ray actors each running
+    a TorchRL collector), episodes committed in episode order (as ``collect`` does, so the
+    dataset depends neither on the number of workers nor on the backend)."""
+    opts = {**env_options, "max_steps": episode_len, "single_thread": num_workers > 1 or backend == "ray"}
+
+    def env_fn_of(start: int, stride: int) -> Any:
+        return partial(_dagger_env, towns, method=method, vqvae=vqvae, n_s=n_s, seed=seed, start=start,
+                       stride=stride, **opts)
+
+    probe = env_fn_of(0, 1)()
     actor = prepare_policy(policy, method, probe)  # reads `latent`; shapes checked once
     probe.close()
+    if check_backend(backend) == "ray":
+        from semi_torchrl.distributed.ray import RayOptions, drive_ray
+
+        ray = RayOptions.of(ray)
+        drive_ray(writer, env_fn_of, actor, num_workers=ray.num_workers, frames=frames, seed=seed,
+                  progress=progress, frames_per_batch=episode_len + 1, options=ray, keys=keys)
+        return
+    env_fns = [env_fn_of(start, num_workers) for start in _worker_starts(writer.episodes, num_workers)]
     kwargs = _collector_kwargs(episode_len + 1)
     collector = (Collector(env_fns[0], actor, **kwargs) if num_workers == 1
                  else MultiAsyncCollector(env_fns, actor, **kwargs))
@@ -103,10 +117,13 @@ def drive_and_label(
     env_options: dict[str, Any] | None = None,
     num_workers: int = 1,
     progress: bool = True,
+    backend: str = "local",
+    ray: Any = None,
 ) -> DatasetInfo:
     """One DAgger round's dataset at ``out_dir``: ≥ ``frames`` policy-driven, expert-labelled
     frames, then every episode of ``source_dir``. Re-running resumes (same arguments; the
-    policy is identified by its checkpoint's hash)."""
+    policy is identified by its checkpoint's hash). ``backend="ray"`` drives on Ray actors
+    (``ray``: ``RayOptions`` or its config section); the dataset is the local one."""
     if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
         raise ValueError(f"dagger frames must be a positive int, got {frames!r}")
     for name, v in (("episode_len", episode_len), ("num_workers", num_workers)):
@@ -130,7 +147,7 @@ def drive_and_label(
     if "policy_episodes" not in meta:  # phase 1 not finished, or finished but nothing copied yet
         _drive(writer, policy, keys, towns=towns, method=method, vqvae=vqvae, n_s=n_s, frames=frames,
                seed=seed, episode_len=episode_len, env_options=env_options, num_workers=num_workers,
-               progress=progress)
+               progress=progress, backend=backend, ray=ray)
         f = frames_view(load_dataset(out_dir)[0])
         n_pol, pol_frames = writer.episodes, writer.frames
         crashed = int((f.get("done") & f.get("collision")).sum())  # episodes ended by a collision

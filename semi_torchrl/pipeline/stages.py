@@ -273,12 +273,14 @@ def dagger_round(cfg: DictConfig, out: Path, res: dict[str, Any], r: int) -> dic
     prev = res["policy"] if r == 1 else res[f"dagger{r - 1}"]
     src = res["collect"]["dataset_dir"] if r == 1 else prev["dataset_dir"]
     d, vq = out / f"dagger{r}", res.get("vqvae")
+    backend, ray = _backend(cfg)  # where the policy drives (the dataset does not depend on it)
     info = drive_and_label(src, d / "dataset", load_policy(prev["checkpoint"], str(cfg.method)),
                            method=str(cfg.method), policy_checkpoint=prev["checkpoint"],
                            vqvae=_eval_vqvae(res, prev), frames=int(cfg.dagger.frames),
                            seed=int(cfg.dagger.seed) + r, episode_len=int(cfg.dagger.episode_len),
                            n_s=int(cfg.n_s), env_options=_env_options(cfg, res["collect"]["bev_size"]),
-                           num_workers=int(cfg.dagger.num_workers), progress=bool(cfg.progress))
+                           num_workers=int(cfg.dagger.num_workers), progress=bool(cfg.progress),
+                           backend=backend, ray=ray)
     meta = read_metadata(info.path)
     # the copied episodes' latents are the previous dataset's: only the policy's frames are encoded
     reuse = None  # (a pixel method has no VQ-VAE and no latents)
