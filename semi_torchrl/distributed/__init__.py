@@ -14,11 +14,11 @@ from semi_torchrl.distributed.ray import (
     INSTALL_HINT,
     RayOptions,
     RayWorkerError,
-    collect_ray,
     evaluate_ray,
     init_ray,
     require_ray,
 )
+from semi_torchrl.distributed.ray_collection import collect_ray, drive_ray
 
 __all__ = ["BACKENDS", "INSTALL_HINT", "RayOptions", "RayWorkerError", "check_backend",
-           "collect_ray", "collect_with", "evaluate_ray", "evaluate_rows", "init_ray", "require_ray"]
+           "collect_ray", "collect_with", "drive_ray", "evaluate_ray", "evaluate_rows", "init_ray", "require_ray"]

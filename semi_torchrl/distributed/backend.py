@@ -13,7 +13,8 @@ from typing import Any
 
 from semi_torchrl.data.collection import collect
 from semi_torchrl.data.storage import DatasetInfo
-from semi_torchrl.distributed.ray import RayOptions, collect_ray, evaluate_ray, require_ray
+from semi_torchrl.distributed.ray import RayOptions, evaluate_ray, require_ray
+from semi_torchrl.distributed.ray_collection import collect_ray
 from semi_torchrl.evaluation.metrics import RouteResult
 from semi_torchrl.evaluation.rollout import evaluate_policy
 

@@ -83,7 +83,8 @@ def _drive(writer: DatasetWriter, policy: Any, keys: Sequence[str], *, towns: Se
     actor = prepare_policy(policy, method, probe)  # reads `latent`; shapes checked once
     probe.close()
     if check_backend(backend) == "ray":
-        from semi_torchrl.distributed.ray import RayOptions, drive_ray
+        from semi_torchrl.distributed.ray import RayOptions
+        from semi_torchrl.distributed.ray_collection import drive_ray
 
         ray = RayOptions.of(ray)
         drive_ray(writer, env_fn_of, actor, num_workers=ray.num_workers, frames=frames, seed=seed,
