@@ -26,7 +26,7 @@ refused.
     python benchmarks/table2.py --config-name quick      # ~12 min, a first look
     python benchmarks/table2.py --config-name full       # paper scale (hours)
     python benchmarks/table2.py --config-name powered    # SEMI vs SW sized for the paper's effect
-    python benchmarks/table2.py --config-name reduced_dagger  # every method + 2 DAgger rounds (~100 core-min per seed)
+    python benchmarks/table2.py --config-name reduced_dagger  # every method + 2 DAgger rounds (~100 min of stage time per seed)
     python benchmarks/table2.py --help                   # every key (job.* = the main job's)
 """
 
