@@ -283,11 +283,12 @@ def dagger_round(cfg: DictConfig, out: Path, res: dict[str, Any], r: int) -> dic
                            backend=backend, ray=ray)
     meta = read_metadata(info.path)
     # the copied episodes' latents are the previous dataset's: only the policy's frames are encoded
-    reuse = None  # (a pixel method has no VQ-VAE and no latents)
-    prev_latents = (_latents_dir(res) if r == 1 else out / f"dagger{r - 1}" / "latents") if vq else None
-    if prev_latents and (prev_latents / "cache.json").is_file() and json.loads(
-            (prev_latents / "cache.json").read_text()).get("dataset") == str(Path(src).resolve()):
-        reuse = (prev_latents, int(meta["policy_frames"]))
+    reuse = None
+    if vq:  # a pixel method has no VQ-VAE and no latents
+        prev_latents = _latents_dir(res) if r == 1 else out / f"dagger{r - 1}" / "latents"
+        cache = prev_latents / "cache.json"
+        if cache.is_file() and json.loads(cache.read_text()).get("dataset") == str(Path(src).resolve()):
+            reuse = (prev_latents, int(meta["policy_frames"]))
     trained = run_train_policy(
         info.path, d / "policy", cfg.policy, method=str(cfg.method), n_s=int(cfg.n_s), seed=int(cfg.seed),
         vqvae_path=vq["checkpoint"] if vq else None, val_fraction=float(cfg.data.val_fraction),
