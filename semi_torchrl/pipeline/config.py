@@ -207,8 +207,10 @@ class _Run:
     """Keys every training recipe has."""
 
     seed: int = 0  # training seed (VQ-VAE and policy); also the evaluation seed label
-    # torch threads: 2 threads on this 2-core box ran ~6x slower (oversubscription)
-    threads: int = 1
+    # torch threads for training (VQ-VAE, encoding, BC; the process trains alone). 2 on this 2-core
+    # box: 1.72x VQ-VAE images/s, 1.83x BC steps/s over 1 (bench_train compare_threads=[1,2], session
+    # 13). Set 1 when several runs share the cores. Evaluation has its own `eval.threads`.
+    threads: int = 2
     progress: bool = True  # tqdm bars
     logger: str = "csv"  # csv | tensorboard | none (training scalars under <stage>/logs/)
 
