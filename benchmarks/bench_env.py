@@ -15,8 +15,10 @@ Measures:
     ``early_ms`` = mean over steps ``[0, steps)``, ``late_ms`` = mean over ``[late_at,
     late_at + steps)`` of the same route (the cost must stay flat along a long test; null when
     the expert's test ended before);
-  * ``torchrl``: ``make_env`` (GymWrapper + StepCounter) driven by ``env.rollout`` with the same
-    actions, steps ``[0, steps)``;
+  * ``torchrl``: ``make_env`` (``DictObsEnv``) driven by ``env.rollout`` with the same
+    actions through a replay policy module, steps ``[0, steps)``;
+  * ``torchrl step``: the same env stepped with ``env.step`` + ``step_mdp`` and the action
+    written in, no policy module, nothing stacked (the env's own cost, as ``gym`` times it);
   * ``bev_ms``: the BEV rasteriser alone, on poses the drive visited; ``bev_share`` of an early step;
   * ``reset_ms``: ``DrivingEnv.reset`` with ``resets`` different seeds;
   * ``parallel`` (``parallel_towns``): ``ParallelEnv(2)`` vs ``ParallelEnv(1)`` driven by the
@@ -52,6 +54,7 @@ from omegaconf import OmegaConf  # noqa: E402
 from tensordict.nn import TensorDictModule  # noqa: E402
 from torch import nn  # noqa: E402
 from torchrl.envs import ParallelEnv  # noqa: E402
+from torchrl.envs.utils import step_mdp  # noqa: E402
 
 from semi_torchrl import make_env, make_expert  # noqa: E402
 from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
@@ -180,6 +183,20 @@ def bench_torchrl(town: str, seed: int, acts: np.ndarray, steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
+def bench_torchrl_step(town: str, seed: int, acts: np.ndarray, steps: int) -> float:
+    """The TorchRL env alone, as the gym loop times ``DrivingEnv.step`` alone: ``env.step`` then
+    ``step_mdp`` (what carries ``next`` to the root), the action written into the tensordict, no
+    policy module and no trajectory kept (``rollout`` adds both: ``bench_torchrl``)."""
+    env = make_env(town, seed=seed, max_steps=len(acts) + 1)
+    a = torch.as_tensor(acts)
+    td = env.reset()
+    start = time.perf_counter()
+    for i in range(steps):
+        td.set("action", a[i])
+        td = step_mdp(env.step(td), keep_other=True)
+    return steps / (time.perf_counter() - start)
+
+
 def bench_parallel(town: str, n: int, workers: int, use_buffers: bool) -> float:
     fns = [partial(make_env, town, seed=s, expert=True) for s in range(workers)]
     penv = ParallelEnv(workers, fns, use_buffers=use_buffers)
@@ -210,15 +227,19 @@ def main(argv: Sequence[str]) -> None:
         steps = min(args.steps, len(acts))
         if args.reps < 1:
             raise ValueError(f"reps must be >= 1, got {args.reps}")
-        gyms, tls = [], []
+        gyms, tls, tsteps = [], [], []
         for _ in range(args.reps):  # alternating, so neither side always runs first
             gyms.append(bench_gym(town, args.seed, acts, steps, args.late_at))
             tls.append(bench_torchrl(town, args.seed, acts, steps))
+            tsteps.append(bench_torchrl_step(town, args.seed, acts, steps))
         row = {"town": town, "steps": steps, **max(gyms, key=lambda g: g["gym_steps_s"])}
         row["torchrl_steps_s"] = max(tls)
+        row["torchrl_step_steps_s"] = max(tsteps)
         row["gym_steps_s_reps"] = [g["gym_steps_s"] for g in gyms]
         row["torchrl_steps_s_reps"] = tls
+        row["torchrl_step_steps_s_reps"] = tsteps
         row["torchrl_vs_gym"] = row["torchrl_steps_s"] / row["gym_steps_s"]
+        row["torchrl_step_vs_gym"] = row["torchrl_step_steps_s"] / row["gym_steps_s"]
         row["torchrl_vs_raw"] = row["torchrl_steps_s"] / raw
         row["reset_ms"] = bench_reset(town, args.resets)
         if town in args.parallel_towns:
@@ -246,17 +267,23 @@ def main(argv: Sequence[str]) -> None:
         f"{args.late_at + args.steps}) of the same route. DrivingEnv and TorchRL env timed alternately "
         f"{args.reps}×, the fastest of each kept (every rep in the JSON).", "",
         "| town | DrivingEnv steps/s | early ms | late ms | late/early | TorchRL env steps/s | TorchRL/gym "
-        "| TorchRL/raw | BEV ms | BEV share | reset ms | ParallelEnv(2)/1 | (use_buffers=False) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| TorchRL/raw | env.step loop steps/s | step loop/gym | BEV ms | BEV share | reset ms "
+        "| ParallelEnv(2)/1 | (use_buffers=False) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
     for r in rows:
         lines.append(
             f"| {r['town']} | {r['gym_steps_s']:.0f} | {r['early_ms']:.2f} | {_f(r['late_ms'], '.2f')} | "
             f"{_f(r['late_vs_early'], '.2f')} | {r['torchrl_steps_s']:.0f} | {r['torchrl_vs_gym']:.2f}× | "
-            f"{r['torchrl_vs_raw']:.2f}× | {r['bev_ms']:.2f} | {100 * r['bev_share']:.1f} % | "
+            f"{r['torchrl_vs_raw']:.2f}× | {r['torchrl_step_steps_s']:.0f} | {r['torchrl_step_vs_gym']:.2f}× | "
+            f"{r['bev_ms']:.2f} | {100 * r['bev_share']:.1f} % | "
             f"{r['reset_ms']:.1f} | {_f(r.get('parallel2_vs_1'), '.2f')} | {_f(r.get('parallel2_nobuf_vs_1'), '.2f')} |"
         )  # fmt: skip
-    lines += ["", "Targets: BEV ≤ 10 % of a step; late/early ≈ 1 (flat cost along a route); "
+    lines += ["", "TorchRL env steps/s: `env.rollout` with a replay policy module (what evaluation and "
+              "collection run: policy call, `step`, `step_mdp`, the stacked trajectory). env.step loop: "
+              "`env.step` + `step_mdp` with the action written in, the TorchRL analogue of the gym loop, "
+              "which times `DrivingEnv.step` alone (the env's cost without the rollout's).",
+              "", "Targets: BEV ≤ 10 % of a step; late/early ≈ 1 (flat cost along a route); "
               "2 workers ≥ 1.8× one. A late cell is – when the expert's test ended before "
               f"step {args.late_at + args.steps} (route_steps in the JSON)."]
     (out / "bench_env.md").write_text("\n".join(lines) + "\n")

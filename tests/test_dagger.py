@@ -137,7 +137,14 @@ def test_latents_of_the_copied_rows_are_reused_not_re_encoded(source):
 
 def test_two_workers_give_the_one_worker_dataset(tmp_path, source, policy):
     one = label(source, tmp_path / "one", policy)
-    two = label(source, tmp_path / "two", policy, num_workers=2)
+    n = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        two = label(source, tmp_path / "two", policy, num_workers=2)
+        # TorchRL's multi-process collector lowers the parent's torch threads; the run's are kept
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(n)
     assert one.frames == two.frames and one.episodes == two.episodes
     a, b = rows(tmp_path / "one"), rows(tmp_path / "two")
     assert all(torch.equal(a[k], b[k]) for k in a.keys())

@@ -402,7 +402,14 @@ def test_two_workers_give_the_one_worker_dataset(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         tiny(tmp_path / "one", frames=40)
-        tiny(tmp_path / "two", frames=40, num_workers=2)
+        n = torch.get_num_threads()
+        torch.set_num_threads(2)
+        try:
+            tiny(tmp_path / "two", frames=40, num_workers=2)
+            # TorchRL's multi-process collector lowers the parent's torch threads; the run's are kept
+            assert torch.get_num_threads() == 2
+        finally:
+            torch.set_num_threads(n)
     assert_same(tmp_path / "one", tmp_path / "two")
     assert ds.read_metadata(tmp_path / "two")["num_workers"] == 2
 

@@ -42,6 +42,7 @@ from gymnasium import spaces
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 
+from semi_torchrl._utils.threads import keep_torch_threads
 from semi_torchrl.data.dart import Perturbation, make_collect_policy, mix64
 from semi_torchrl.data.storage import DatasetInfo, DatasetWriter
 from semi_torchrl.envs.driving_env import DrivingEnv
@@ -279,17 +280,18 @@ def collect(
                for start in _worker_starts(writer.episodes, num_workers)]  # fmt: skip
     policy = make_collect_policy(noise, seed, perturb)
     kwargs = _collector_kwargs(frames_per_batch)
-    if num_workers == 1:
-        from torchrl.collectors import Collector
+    with keep_torch_threads():  # the multi-process collector lowers the parent's threads
+        if num_workers == 1:
+            from torchrl.collectors import Collector
 
-        collector = Collector(env_fns[0], policy, **kwargs)
-    else:
-        from torchrl.collectors import MultiAsyncCollector
+            collector = Collector(env_fns[0], policy, **kwargs)
+        else:
+            from torchrl.collectors import MultiAsyncCollector
 
-        collector = MultiAsyncCollector(env_fns, policy, **kwargs)
-    try:
-        _commit_in_order(writer, map(_episode_frames, collector), frames=frames, seed=seed,
-                         num_workers=num_workers, progress=progress, on_episode=on_episode)
-    finally:
-        collector.shutdown()
+            collector = MultiAsyncCollector(env_fns, policy, **kwargs)
+        try:
+            _commit_in_order(writer, map(_episode_frames, collector), frames=frames, seed=seed,
+                             num_workers=num_workers, progress=progress, on_episode=on_episode)
+        finally:
+            collector.shutdown()
     return writer.info

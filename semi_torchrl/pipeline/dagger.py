@@ -32,6 +32,7 @@ from torchrl.collectors import Collector, MultiAsyncCollector
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from semi_torchrl._utils.threads import keep_torch_threads
 from semi_torchrl.data.collection import (  # the collection's own machinery, shared on purpose
     _collector_kwargs,
     _commit_in_order,
@@ -79,9 +80,10 @@ def _drive(writer: DatasetWriter, policy: Any, keys: Sequence[str], *, towns: Se
         return partial(_dagger_env, towns, method=method, vqvae=vqvae, n_s=n_s, seed=seed, start=start,
                        stride=stride, **opts)
 
-    probe = env_fn_of(0, 1)()
-    actor = prepare_policy(policy, method, probe)  # reads `latent`; shapes checked once
-    probe.close()
+    with keep_torch_threads():  # a worker's env sets one torch thread; the probe runs here
+        probe = env_fn_of(0, 1)()
+        actor = prepare_policy(policy, method, probe)  # reads `latent`; shapes checked once
+        probe.close()
     if check_backend(backend) == "ray":
         from semi_torchrl.distributed.ray import RayOptions
         from semi_torchrl.distributed.ray_collection import drive_ray
@@ -92,15 +94,16 @@ def _drive(writer: DatasetWriter, policy: Any, keys: Sequence[str], *, towns: Se
         return
     env_fns = [env_fn_of(start, num_workers) for start in _worker_starts(writer.episodes, num_workers)]
     kwargs = _collector_kwargs(episode_len + 1)
-    collector = (Collector(env_fns[0], actor, **kwargs) if num_workers == 1
-                 else MultiAsyncCollector(env_fns, actor, **kwargs))
-    try:
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            rows = (_episode_frames(td).select(*keys) for td in collector)
-            _commit_in_order(writer, rows, frames=frames, seed=seed, num_workers=num_workers,
-                             progress=progress, on_episode=None)
-    finally:
-        collector.shutdown()
+    with keep_torch_threads():  # the multi-process collector lowers the parent's threads
+        collector = (Collector(env_fns[0], actor, **kwargs) if num_workers == 1
+                     else MultiAsyncCollector(env_fns, actor, **kwargs))
+        try:
+            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+                rows = (_episode_frames(td).select(*keys) for td in collector)
+                _commit_in_order(writer, rows, frames=frames, seed=seed, num_workers=num_workers,
+                                 progress=progress, on_episode=None)
+        finally:
+            collector.shutdown()
 
 
 def drive_and_label(

@@ -1,8 +1,8 @@
 seed: 0
-threads: 1
+threads: 2
 progress: false
 logger: csv
-out_dir: /tmp/s11/mj_run
+out_dir: /tmp/s13/mj/run
 dataset_dir: null
 vqvae_checkpoint: null
 method: semi
@@ -115,6 +115,7 @@ dagger:
   frames: 10000
   seed: 1000
   episode_len: 250
+  num_workers: 2
 eval:
   towns: null
   num_routes: 10
