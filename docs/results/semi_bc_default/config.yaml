@@ -2,7 +2,7 @@ seed: 0
 threads: 2
 progress: false
 logger: csv
-out_dir: /tmp/s13/mj/run
+out_dir: /tmp/s13/mj2/run
 dataset_dir: null
 vqvae_checkpoint: null
 method: semi
