@@ -31,7 +31,8 @@ import json
 import math
 import os
 import warnings
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from functools import partial
 from typing import Any
 
@@ -208,6 +209,27 @@ def _collector_kwargs(frames_per_batch: int) -> dict[str, Any]:
                 auto_register_policy_transforms=False)  # fmt: skip
 
 
+@contextmanager
+def _local_collector(env_fns: Sequence[Callable[[], EnvBase]], policy: Any, frames_per_batch: int) -> Iterator[Any]:
+    """The local backend's TorchRL collector over ``env_fns`` (one ``Collector`` in this process
+    for one env, a ``MultiAsyncCollector`` of worker processes otherwise), shut down on exit.
+    Shared by the collection and the DAgger rounds. The multi-process collector lowers this
+    process's torch threads (``keep_torch_threads``): they are restored on exit."""
+    with keep_torch_threads():
+        if len(env_fns) == 1:
+            from torchrl.collectors import Collector
+
+            collector = Collector(env_fns[0], policy, **_collector_kwargs(frames_per_batch))
+        else:
+            from torchrl.collectors import MultiAsyncCollector
+
+            collector = MultiAsyncCollector(list(env_fns), policy, **_collector_kwargs(frames_per_batch))
+        try:
+            yield collector
+        finally:
+            collector.shutdown()
+
+
 def _commit_in_order(
     writer: DatasetWriter, episodes: Iterable[TensorDict], *, frames: int, seed: int, num_workers: int,
     progress: bool, on_episode: Callable[[DatasetInfo], None] | None,
@@ -279,19 +301,7 @@ def collect(
     env_fns = [partial(make_collect_env, towns, seed=seed, start=start, stride=num_workers, **options)
                for start in _worker_starts(writer.episodes, num_workers)]  # fmt: skip
     policy = make_collect_policy(noise, seed, perturb)
-    kwargs = _collector_kwargs(frames_per_batch)
-    with keep_torch_threads():  # the multi-process collector lowers the parent's threads
-        if num_workers == 1:
-            from torchrl.collectors import Collector
-
-            collector = Collector(env_fns[0], policy, **kwargs)
-        else:
-            from torchrl.collectors import MultiAsyncCollector
-
-            collector = MultiAsyncCollector(env_fns, policy, **kwargs)
-        try:
-            _commit_in_order(writer, map(_episode_frames, collector), frames=frames, seed=seed,
-                             num_workers=num_workers, progress=progress, on_episode=on_episode)
-        finally:
-            collector.shutdown()
+    with _local_collector(env_fns, policy, frames_per_batch) as collector:
+        _commit_in_order(writer, map(_episode_frames, collector), frames=frames, seed=seed,
+                         num_workers=num_workers, progress=progress, on_episode=on_episode)
     return writer.info

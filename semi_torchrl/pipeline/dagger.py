@@ -28,15 +28,14 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torchrl.collectors import Collector, MultiAsyncCollector
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from semi_torchrl._utils.threads import keep_torch_threads
 from semi_torchrl.data.collection import (  # the collection's own machinery, shared on purpose
-    _collector_kwargs,
     _commit_in_order,
     _episode_frames,
+    _local_collector,
     _worker_starts,
     make_collect_env,
 )
@@ -93,17 +92,11 @@ def _drive(writer: DatasetWriter, policy: Any, keys: Sequence[str], *, towns: Se
                   progress=progress, frames_per_batch=episode_len + 1, options=ray, keys=keys)
         return
     env_fns = [env_fn_of(start, num_workers) for start in _worker_starts(writer.episodes, num_workers)]
-    kwargs = _collector_kwargs(episode_len + 1)
-    with keep_torch_threads():  # the multi-process collector lowers the parent's threads
-        collector = (Collector(env_fns[0], actor, **kwargs) if num_workers == 1
-                     else MultiAsyncCollector(env_fns, actor, **kwargs))
-        try:
-            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-                rows = (_episode_frames(td).select(*keys) for td in collector)
-                _commit_in_order(writer, rows, frames=frames, seed=seed, num_workers=num_workers,
-                                 progress=progress, on_episode=None)
-        finally:
-            collector.shutdown()
+    with (_local_collector(env_fns, actor, episode_len + 1) as collector, torch.no_grad(),
+          set_exploration_type(ExplorationType.DETERMINISTIC)):
+        rows = (_episode_frames(td).select(*keys) for td in collector)
+        _commit_in_order(writer, rows, frames=frames, seed=seed, num_workers=num_workers,
+                         progress=progress, on_episode=None)
 
 
 def drive_and_label(
