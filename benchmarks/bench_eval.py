@@ -51,7 +51,7 @@ from torch import nn  # noqa: E402
 from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
-from semi_torchrl.evaluation.rollout import evaluate_policy  # noqa: E402
+from semi_torchrl.evaluation.evaluate import evaluate_policy  # noqa: E402
 from semi_torchrl.modules.policy import SEMINet  # noqa: E402
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig  # noqa: E402
 

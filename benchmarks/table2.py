@@ -85,6 +85,8 @@ def _run(job: DictConfig, names: Sequence[str], timings: dict[str, float], tag: 
            "policy": st.train_policy, "evaluate": st.evaluate, "report": st.report}
     rounds = [n for n in configs if n.startswith("dagger")]  # job.dagger.rounds (the presets: 0)
     fns |= {n: (lambda job, out, res, r=int(n[6:]): st.dagger_round(job, out, res, r)) for n in rounds}
+    fns["select"] = st.select_policy  # dagger.select=drive: the best driver of BC + each round
+    rounds += ["select"] if "select" in configs else []
     if "policy" in names:
         names = [*names[: names.index("policy") + 1], *rounds, *names[names.index("policy") + 1:]]
     for name in names:
@@ -153,7 +155,7 @@ def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]
                 results += rows
             else:  # an ablation: its run is a SEMI run, its row is named after the ablation
                 ablated += [dataclasses.replace(r, method=name) for r in rows]
-            p = st.final_policy(run, res)  # the evaluated policy: the last DAgger round's
+            p = st.final_policy(run, res)  # the evaluated policy (dagger.select)
             summaries["policies"][f"{name}_s{seed}"] = {
                 k: p.get(k) for k in ("chosen", "last_train_loss", "undersample", "steps", "dagger")}
     jsonl = root / "baselines.jsonl"

@@ -20,7 +20,7 @@ from semi_torchrl.envs import (
     make_expert,
     train_towns,
 )
-from semi_torchrl.evaluation.rollout import evaluate_policy
+from semi_torchrl.evaluation.evaluate import evaluate_policy
 from semi_torchrl.methods import METHODS, Method, get_method, make_policy
 from semi_torchrl.modules.transforms import RandomDropoutTransform, SemanticMaskTransform, VQEncode
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig

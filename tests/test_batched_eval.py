@@ -9,7 +9,8 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from semi_torchrl.evaluation.rollout import constant_policy, evaluate_policy
+from semi_torchrl.evaluation.evaluate import evaluate_policy
+from semi_torchrl.evaluation.rollout import constant_policy
 from semi_torchrl.methods import make_policy
 from semi_torchrl.modules.vqvae import VQVAE
 
@@ -105,3 +106,23 @@ def test_worker_shards_equal_serial_and_a_dead_worker_is_reported(tmp_path):
                               **kw)
     assert len(res) == 4 and all(r.failed and "died twice" in r.reason for r in res)
     assert len(jsonl.read_text().splitlines()) == 4  # recorded: a re-run can retry_failed
+
+
+@pytest.mark.slow
+def test_rows_share_one_worker_pool_with_the_row_by_row_results(tmp_path, monkeypatch):
+    from semi_torchrl.evaluation import evaluate as ev
+
+    kw = dict(towns=["central", "village"], num_routes=2, max_steps=15, env_options=ENV)
+    rows = [dict(policy=constant_policy([0.5, 0.0, 0.0]), method="cnn", label="t", **kw),
+            dict(policy=None, method="expert", **kw), dict(policy=None, method="zero", **kw)]
+    by_row = [r for row in rows for r in evaluate_policy(**row)]  # serial, one row at a time
+    pools = []
+    real = ev.run_shards
+    monkeypatch.setattr(ev, "run_shards", lambda *a, **k: pools.append(1) or real(*a, **k))
+    jsonl = tmp_path / "r.jsonl"
+    got = ev.evaluate_rows_local([row | {"parallel": True, "num_workers": 2} for row in rows], jsonl_path=jsonl)
+    assert len(pools) == 1 and _dicts(got) == _dicts(by_row)  # one pool, the same routes in row order
+    assert len(jsonl.read_text().splitlines()) == len(by_row)
+    assert _dicts(ev.evaluate_rows_local(rows, jsonl_path=jsonl)) == _dicts(by_row) and len(pools) == 1  # resumed
+    mixed = [rows[0] | {"parallel": True, "num_workers": 2}, rows[1]]  # rows that run differently: in turn
+    assert _dicts(ev.evaluate_rows_local(mixed)) == _dicts(by_row[:8]) and len(pools) == 2

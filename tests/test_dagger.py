@@ -148,3 +148,54 @@ def test_two_workers_give_the_one_worker_dataset(tmp_path, source, policy):
     assert one.frames == two.frames and one.episodes == two.episodes
     a, b = rows(tmp_path / "one"), rows(tmp_path / "two")
     assert all(torch.equal(a[k], b[k]) for k in a.keys())
+
+
+def test_select_stage_identity_and_config_errors():
+    on = st.stage_configs(cfg_with())  # the default: dagger.select=drive
+    assert list(on)[-4:] == ["dagger2", "select", "evaluate", "report"]
+    assert on["evaluate"]["select"] == {"select_frames": 2500, "select_seed": 2000}
+    last = st.stage_configs(cfg_with("dagger.select=last"))
+    assert "select" not in last and "select" not in last["evaluate"]
+    # the rounds do not depend on how the evaluated policy is picked: switching reuses them
+    assert last["dagger2"] == on["dagger2"] == st.stage_configs(cfg_with("dagger.select_frames=100"))["dagger2"]
+    assert "select" not in st.stage_configs(cfg_with("dagger.rounds=0"))  # nothing to choose from
+    with pytest.raises(ConfigError, match="dagger.select must be one of last, drive, got 'best'"):
+        st.stage_configs(cfg_with("dagger.select=best"))
+    with pytest.raises(ConfigError, match="select_seed=1002 is the collection seed of dagger round 2"):
+        st.stage_configs(cfg_with("dagger.select_seed=1002"))
+    with pytest.raises(ConfigError, match="select_frames"):
+        st.stage_configs(cfg_with("dagger.select_frames=0"))
+
+
+def test_select_by_driving_picks_the_best_driver_and_resumes(tmp_path, monkeypatch):
+    from semi_torchrl.evaluation.baselines import constant_policy
+    from semi_torchrl.pipeline import select
+
+    def cand(name, action):
+        ck = tmp_path / f"{name}.pt"
+        ck.write_text(name)  # the drive's dataset is keyed by the checkpoint's hash
+        return constant_policy(action), ck, None
+
+    cands = {"stop": cand("stop", [0.0, 1.0, 0.0]), "go": cand("go", [0.6, 0.0, 0.0]),
+             "go_again": cand("go_again", [0.6, 0.0, 0.0])}
+    kw = dict(towns=["central"], method="cnn", n_s=1, frames=20, seed=7, episode_len=10,
+              env_options=BEV, progress=False)
+    got = select.select_by_driving(cands, tmp_path / "sel", **kw)
+    recs = got["candidates"]
+    assert recs["go"]["score"] > recs["stop"]["score"] >= 0 and recs["go"] == recs["go_again"]
+    assert got["chosen"] == "go_again"  # a tie goes to the later round
+    # the record by hand: distance = speed / 5 Hz summed per episode, x 0.6 if it ended in a collision
+    f = frames_view(ds.load_dataset(tmp_path / "sel" / "go")[0])
+    eps = f["episode"].unique()
+    by_hand = [f["speed"][f["episode"] == e].double().sum().item() / 5.0
+               * 0.6 ** bool((f["done"] & f["collision"])[f["episode"] == e].any()) for e in eps]
+    assert recs["go"]["score"] == pytest.approx(sum(by_hand) / len(by_hand))
+    assert recs["go"]["frames"] >= 20 and recs["go"]["episodes"] == len(eps)
+
+    def no_drive(*a, **k):
+        raise AssertionError("a finished drive is reused, not driven again")
+
+    monkeypatch.setattr(select, "_drive", no_drive)
+    assert select.select_by_driving(cands, tmp_path / "sel", **kw) == got
+    with pytest.raises(ValueError, match="frames must be a positive int, got 0"):
+        select.select_by_driving(cands, tmp_path / "sel", **(kw | {"frames": 0}))

@@ -13,10 +13,10 @@ from torch import nn
 from torchrl.envs import CatFrames, Compose
 
 from semi_torchrl.envs.towns import eval_route_seeds
+from semi_torchrl.evaluation.evaluate import evaluate_policy
 from semi_torchrl.evaluation.report import load_results
 from semi_torchrl.evaluation.rollout import (
     constant_policy,
-    evaluate_policy,
     make_eval_env,
     policy_n_s,
     zero_policy,

@@ -175,7 +175,8 @@ def test_smoke_main_job_end_to_end(smoke):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
     assert "method: semi" in (out / "config.yaml").read_text()
     done = [e["stage"] for e in stage_log(out) if e["status"] == "done"]
-    assert done == ["collect", "vqvae", "encode", "policy", "dagger1", "evaluate", "report"]
+    assert done == ["collect", "vqvae", "encode", "policy", "dagger1", "select", "evaluate", "report"]
+    assert "**Selection** (`dagger.select=drive`): each policy drove the same" in text
     assert all(e["wall_s"] >= 0 for e in stage_log(out) if e["status"] == "done")
     assert "| total |" in (out / "timings.md").read_text()
 
@@ -213,7 +214,7 @@ def test_smoke_rerun_reuses_every_stage_and_refuses_other_settings(smoke):
     assert r.returncode == 0, r.stderr[-3000:]
     new = stage_log(out)[before:]
     assert [(e["stage"], e["status"]) for e in new] == [
-        (s, "reused") for s in ("collect", "vqvae", "encode", "policy", "dagger1", "evaluate", "report")]
+        (s, "reused") for s in ("collect", "vqvae", "encode", "policy", "dagger1", "select", "evaluate", "report")]
     r = run_main_job("--config-name", "smoke", f"out_dir={out}", "policy.train.lr=0.5")
     assert r.returncode == 2
     assert "stage 'policy'" in r.stderr and "policy.train.lr: 0.0001 -> 0.5" in r.stderr
@@ -227,7 +228,8 @@ def test_smoke_interrupted_stages_restart_from_their_checkpoints(smoke):
     or retrained), evaluation from routes.jsonl (no route re-driven)."""
     out, _ = smoke
     dagger_data = (out / "dagger1" / "dataset" / "dataset.json").read_text()
-    for name in ("policy", "dagger1", "evaluate", "report"):
+    selected = (out / "select" / "policy" / "dataset.json").read_text()
+    for name in ("policy", "dagger1", "select", "evaluate", "report"):
         (out / "stages" / f"{name}.json").unlink()
     routes = (out / "eval" / "routes.jsonl").read_text()
     before = len(stage_log(out))
@@ -235,8 +237,10 @@ def test_smoke_interrupted_stages_restart_from_their_checkpoints(smoke):
     assert r.returncode == 0, r.stderr[-3000:]
     new = [(e["stage"], e["status"]) for e in stage_log(out)[before:] if e["status"] != "started"]
     assert new == [("collect", "reused"), ("vqvae", "reused"), ("encode", "reused"),
-                   ("policy", "done"), ("dagger1", "done"), ("evaluate", "done"), ("report", "done")]
+                   ("policy", "done"), ("dagger1", "done"), ("select", "done"), ("evaluate", "done"),
+                   ("report", "done")]
     assert (out / "eval" / "routes.jsonl").read_text() == routes
+    assert (out / "select" / "policy" / "dataset.json").read_text() == selected  # not driven again
     assert (out / "dagger1" / "dataset" / "dataset.json").read_text() == dagger_data
     ck = torch.load(out / "dagger1" / "policy" / "policy_semi.pt", weights_only=True)
     assert ck["step"] == len(ck["history"]) == 40

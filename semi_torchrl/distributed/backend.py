@@ -15,8 +15,8 @@ from semi_torchrl.data.collection import collect
 from semi_torchrl.data.storage import DatasetInfo
 from semi_torchrl.distributed.ray import RayOptions, evaluate_ray, require_ray
 from semi_torchrl.distributed.ray_collection import collect_ray
+from semi_torchrl.evaluation.evaluate import evaluate_rows_local
 from semi_torchrl.evaluation.metrics import RouteResult
-from semi_torchrl.evaluation.rollout import evaluate_policy
 
 __all__ = ["BACKENDS", "check_backend", "collect_with", "evaluate_rows"]
 
@@ -51,11 +51,9 @@ def evaluate_rows(
     ray: RayOptions | Mapping[str, Any] | None = None,
     jsonl_path: str | os.PathLike | None = None, retry_failed: bool = False,
 ) -> list[RouteResult]:
-    """``evaluate_policy(**row, jsonl_path=, retry_failed=)`` for each row, locally (in turn)
-    or on Ray (in parallel): the same results, in the same order, the same ``jsonl_path``."""
+    """``evaluate_policy(**row, jsonl_path=, retry_failed=)`` for each row, locally (every row's
+    routes in one worker pool, ``evaluate_rows_local``) or on Ray (in parallel): the same
+    results, in the same order, the same ``jsonl_path``."""
     if check_backend(backend) == "ray":
         return evaluate_ray(rows, jsonl_path=jsonl_path, retry_failed=retry_failed, options=ray)
-    results: list[RouteResult] = []
-    for row in rows:
-        results += evaluate_policy(**row, jsonl_path=jsonl_path, retry_failed=retry_failed)
-    return results
+    return evaluate_rows_local(rows, jsonl_path=jsonl_path, retry_failed=retry_failed)

@@ -45,9 +45,10 @@ import torch
 
 from semi_torchrl._utils.io import repair_jsonl
 from semi_torchrl.envs.towns import eval_route_seeds
+from semi_torchrl.evaluation.evaluate import evaluate_policy
 from semi_torchrl.evaluation.metrics import RouteResult
 from semi_torchrl.evaluation.report import append_route_result, load_results
-from semi_torchrl.evaluation.rollout import BASELINES, evaluate_policy
+from semi_torchrl.evaluation.rollout import BASELINES
 
 __all__ = ["INSTALL_HINT", "RayOptions", "RayWorkerError", "evaluate_ray", "init_ray", "require_ray"]
 

@@ -22,7 +22,7 @@ Why this shape (issue #11, measured in ``benchmarks/bench_eval.py``):
   ``tests/test_batched_eval.py``).
 * **A failing batch loses nothing.** When the batch raises (a policy or env bug), the caller
   re-runs its unfinished routes one at a time so each failure is recorded against its own
-  route (``rollout._run_route``); finished routes are kept.
+  route (``evaluate._run_route``); finished routes are kept.
 """
 
 from __future__ import annotations

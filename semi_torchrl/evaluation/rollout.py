@@ -28,21 +28,14 @@ Why this shape:
 from __future__ import annotations
 
 import contextlib
-import os
-import warnings
-from collections.abc import Callable, Iterator, Sequence
-from pathlib import Path
+from collections.abc import Iterator, Sequence
 from typing import Any
 
-import torch
 from torch import nn
 from torchrl.envs import CatFrames, TransformedEnv, UnsqueezeTransform
 from torchrl.envs.transforms import Transform
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from semi_torchrl._utils.io import repair_jsonl
 from semi_torchrl.envs import make_env
-from semi_torchrl.envs.towns import eval_route_seeds, get_town
 from semi_torchrl.evaluation.baselines import (
     BASELINES,
     Baseline,
@@ -50,10 +43,7 @@ from semi_torchrl.evaluation.baselines import (
     stop_policy,
     zero_policy,
 )
-from semi_torchrl.evaluation.batched import RouteShard, run_routes_batched, split_shards
-from semi_torchrl.evaluation.metrics import RouteResult, route_metrics
-from semi_torchrl.evaluation.report import append_route_result, load_results
-from semi_torchrl.evaluation.workers import run_shards
+from semi_torchrl.evaluation.metrics import RouteResult
 from semi_torchrl.methods import DEFAULT_N_S, METHODS, Method, get_method
 from semi_torchrl.modules.transforms import VQEncode
 from semi_torchrl.modules.vqvae import VQVAE
@@ -61,7 +51,6 @@ from semi_torchrl.modules.vqvae import VQVAE
 __all__ = [
     "Baseline", "BASELINES", "EVAL_METHODS", "eval_transforms", "make_eval_env", "zero_policy",
     "stop_policy", "constant_policy", "reference_results", "policy_n_s", "prepare_policy",
-    "evaluate_policy",
 ]
 
 
@@ -198,198 +187,3 @@ def _eval_mode(module: Any) -> Iterator[None]:
     finally:
         if isinstance(module, nn.Module) and was:
             module.train()
-
-
-def _frames_done(env: Any) -> int:
-    """Steps the underlying DrivingEnv took (for a failure record); 0 if unknown."""
-    try:
-        return int(env.steps)  # TorchRL forwards the attribute to the wrapped DrivingEnv
-    except AttributeError:
-        return 0
-
-
-def _failure(town: str, route: int, seed: int, label: str, err: BaseException, frames: int) -> RouteResult:
-    reason = f"{type(err).__name__}: {err}".strip()
-    return RouteResult.failure(town=town, route=route, seed=seed, method=label,
-                               reason=reason[:500], frames=frames)
-
-
-def _run_route(
-    policy: Any, *, method: str, label: str, town: str, route: int, route_seed: int,
-    seed: int, max_steps: int, vqvae: VQVAE | None, n_s: int, env_options: dict,
-) -> RouteResult:
-    """One test; any exception of the policy, env or metrics becomes a recorded failure."""
-    env = make_eval_env(town, route_seed, method=method, vqvae=vqvae, n_s=n_s,
-                        max_steps=max_steps, **env_options)
-    try:
-        actor = prepare_policy(policy, method, env)
-        try:
-            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-                td = env.rollout(max_steps, actor, break_when_any_done=True)
-            return route_metrics(td, town=town, route=route, method=label, seed=seed,
-                                 route_seed=route_seed, max_steps=max_steps)
-        except Exception as err:  # noqa: BLE001  (any policy bug is a failed route)
-            return _failure(town, route, seed, label, err, _frames_done(env))
-    finally:
-        env.close()
-
-
-def _run_shard(shard: RouteShard, policy: Any, *, method: str, label: str, vqvae: VQVAE | None,
-               env_options: dict, batch: int,
-               on_result: Callable[[RouteResult], None]) -> list[RouteResult]:
-    """A shard's routes, ``batch`` at a time; if the batch raises, the routes it had not
-    finished run one at a time, so each failure is recorded against its own route."""
-    row = _row(method)
-    opts = {**env_options, **(row.env_options if isinstance(row, Baseline) else {})}
-    finished: dict[int, RouteResult] = {}
-
-    def keep(r: RouteResult) -> None:
-        finished[r.route] = r
-        on_result(r)
-
-    with _eval_mode(policy):
-        if batch > 1 and len(shard.routes) > 1:
-            try:
-                run_routes_batched(
-                    policy, prepare=lambda p, env: prepare_policy(p, method, env),
-                    make_transforms=lambda: eval_transforms(method, vqvae, shard.n_s),
-                    town=shard.town, routes=shard.routes, method=method, label=label,
-                    seed=shard.seed, max_steps=shard.max_steps, env_options=opts, batch=batch,
-                    on_result=keep)
-            except Exception:  # noqa: BLE001  (re-run one by one below: per-route failures)
-                pass
-        for i, rs in shard.routes:
-            if i not in finished:
-                keep(_run_route(policy, method=method, label=label, town=shard.town, route=i,
-                                route_seed=rs, seed=shard.seed, max_steps=shard.max_steps,
-                                vqvae=vqvae, n_s=shard.n_s, env_options=env_options))
-    return [finished[i] for i, _ in shard.routes]
-
-
-def _worker_shard(payload: dict, shard: RouteShard) -> list[RouteResult]:
-    """Worker-side entry of ``workers.run_shards``: the shard with this worker's policy copy."""
-    return _run_shard(shard, payload["policies"][shard.seed], method=payload["method"],
-                      label=payload["label"], vqvae=payload["vqvae"],
-                      env_options=payload["env_options"], batch=payload["batch"],
-                      on_result=lambda r: None)
-
-
-def evaluate_policy(
-    policy: Any,
-    *,
-    method: str,
-    towns: Sequence[str],
-    num_routes: int = 10,
-    max_steps: int | None = None,
-    vqvae: VQVAE | None = None,
-    n_s: int | None = None,
-    seeds: Sequence[int] = (0,),
-    env_options: dict | None = None,
-    jsonl_path: str | os.PathLike | None = None,
-    parallel: bool = False,
-    num_workers: int = 2,
-    batch: int = DEFAULT_BATCH,
-    label: str | None = None,
-    retry_failed: bool = False,
-    routes: Sequence[int] | None = None,
-) -> list[RouteResult]:
-    """Evaluate one method on ``num_routes`` routes of each town; one ``RouteResult`` per test.
-
-    Args:
-        policy: a TensorDict policy (``make_policy``/``load_policy``), or a sequence of them,
-            one per entry of ``seeds`` (training seeds). Ignored for the ``BASELINES``.
-        method: one of ``EVAL_METHODS``; decides the env transforms.
-        max_steps: episode cap (None: each town's own ``max_steps``).
-        n_s: frames per sequence (None: the policy's own n_s, else 4).
-        seeds: training seeds of the policies, recorded as ``RouteResult.seed`` (the
-            method-seed dimension of the CIs).
-        env_options: more ``make_env`` options (``bev_size``, ``confounded``, ``density``...).
-        jsonl_path: stream results here; routes already in it are skipped (resume) and
-            returned as loaded. ``retry_failed`` re-runs recorded failures.
-        parallel: shard the routes over ``num_workers`` spawned processes (each runs its
-            routes batched, see ``evaluation.workers``); results are the same as serial.
-        batch: routes of a town stepped together in one ``SerialEnv`` (one encoder and policy
-            call per step for all of them; ``evaluation.batched``); 1 = one route at a time.
-        label: the name in the results (default ``method``).
-        routes: only these route indices (each in ``[0, num_routes)``) of every town, e.g. one
-            task's share of a distributed evaluation; None: all ``num_routes``.
-
-    Returns the results in (town, seed, route) order, whatever order they finished in.
-    """
-    _row(method)  # a clear error for an unknown method, before any env is built
-    label = label or method
-    env_options = dict(env_options or {})
-    if "max_steps" in env_options:
-        raise ValueError("pass max_steps as an argument, not in env_options")
-    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
-        raise ValueError(f"batch must be an int >= 1, got {batch!r}")
-    if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 1:
-        raise ValueError(f"num_workers must be an int >= 1, got {num_workers!r}")
-    seeds = [int(s) for s in seeds]
-    if len(set(seeds)) != len(seeds) or not seeds:
-        raise ValueError(f"seeds must be distinct training seeds, got {seeds}")
-    if method in BASELINES:
-        policies: list[Any] = [None] * len(seeds)
-    elif isinstance(policy, (list, tuple)):
-        policies = list(policy)
-    else:
-        policies = [policy]
-    if len(policies) != len(seeds):
-        raise ValueError(f"got {len(policies)} policies for {len(seeds)} seeds; give one per seed")
-    by_seed = dict(zip(seeds, policies, strict=True))
-    towns = list(towns)
-    for t in towns:
-        get_town(t)
-    if routes is not None:
-        routes = sorted({int(i) for i in routes})
-        bad = [i for i in routes if not 0 <= i < num_routes]
-        if bad:
-            raise ValueError(f"routes {bad} outside [0, num_routes={num_routes})")
-    path = Path(jsonl_path) if jsonl_path is not None else None
-    done: dict[tuple, RouteResult] = {}
-    if path is not None and path.exists():
-        if repair_jsonl(path):
-            warnings.warn(f"{path}: dropping a truncated last line", stacklevel=2)
-        done = {r.key: r for r in load_results(path) if not (retry_failed and r.failed)}
-
-    order: list[tuple] = []  # the (town, route, seed, label) keys in the returned order
-    shards: list[RouteShard] = []
-    for town in towns:
-        cap = max_steps if max_steps is not None else get_town(town).max_steps
-        route_seeds = list(enumerate(eval_route_seeds(town, num_routes)))
-        if routes is not None:
-            route_seeds = [route_seeds[i] for i in routes]
-        for seed, pol in by_seed.items():
-            k_ns = _resolve_n_s(pol, method, n_s) if _is_sequence(method) else DEFAULT_N_S
-            order += [(town, i, seed, label) for i, _ in route_seeds]
-            todo = tuple((i, rs) for i, rs in route_seeds if (town, i, seed, label) not in done)
-            if todo:
-                shards.append(RouteShard(town, seed, todo, cap, k_ns))
-
-    new: dict[tuple, RouteResult] = {}
-
-    def finish(r: RouteResult) -> None:
-        if path is not None:
-            append_route_result(path, r)
-        new[r.key] = r
-
-    kw = dict(method=method, label=label, vqvae=vqvae, env_options=env_options, batch=batch)
-    if parallel and num_workers > 1 and shards:
-        payload = {"policies": by_seed, **kw}
-
-        def lost(shard: RouteShard, reason: str) -> None:
-            warnings.warn(f"evaluation of {label} in {shard.town} (seed {shard.seed}, routes "
-                          f"{[i for i, _ in shard.routes]}): {reason}; retrying", stacklevel=2)
-
-        gone = run_shards(_worker_shard, split_shards(shards, num_workers), payload=payload,
-                          num_workers=num_workers, on_lost=lost,
-                          on_done=lambda shard, rs: [finish(r) for r in rs])
-        for shard in gone:  # died twice: recorded as failures, the evaluation goes on
-            for i, _ in shard.routes:
-                finish(RouteResult.failure(town=shard.town, route=i, seed=shard.seed, method=label,
-                                           reason="worker process died twice on this shard",
-                                           frames=0))
-    else:
-        for shard in shards:
-            _run_shard(shard, by_seed[shard.seed], on_result=finish, **kw)
-    return [new[k] if k in new else done[k] for k in order]

@@ -45,6 +45,7 @@ from semi_torchrl.evaluation.video import record_video
 from semi_torchrl.methods import get_method
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
 from semi_torchrl.pipeline.dagger import drive_and_label
+from semi_torchrl.pipeline.select import select_by_driving, selects
 from semi_torchrl.pipeline.summary import notes, print_results, summarize
 from semi_torchrl.pipeline.training import (
     check_method,
@@ -58,7 +59,7 @@ from semi_torchrl.trainers import load_policy, load_policy_vqvae, load_vqvae
 from semi_torchrl.trainers.latents import encode_cached
 
 __all__ = ["stage_configs", "validate", "collect", "train_vqvae", "encode", "train_policy",
-           "dagger_round", "final_policy", "evaluate", "report", "summarize", "print_results"]
+           "dagger_round", "select_policy", "final_policy", "evaluate", "report", "summarize", "print_results"]
 
 
 def _towns(node: Any) -> list[str]:
@@ -141,11 +142,14 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
                            "pedal_horizon": cfg.data.pedal_horizon})
     rounds = _rounds(cfg)
     # round r depends on rounds 1..r only, so asking for more rounds reuses the finished ones
-    what = {k: v for k, v in (to_plain(cfg.get("dagger")) or {}).items() if k not in ("rounds", "num_workers")}
+    dg = to_plain(cfg.get("dagger")) or {}
+    what = {k: v for k, v in dg.items() if k not in ("rounds", "num_workers") and not k.startswith("select")}
     dag: dict[str, dict[str, Any]] = {}
     for r in range(1, rounds + 1):
         dag[f"dagger{r}"] = {**(dag.get(f"dagger{r - 1}") or pol), "dagger": what, "round": r}
     last = dag[f"dagger{rounds}"] if rounds else pol
+    if _selects(cfg):  # the evaluated policy is the best driver of BC + every round
+        dag["select"] = last = {**last, "select": {k: dg[k] for k in ("select_frames", "select_seed")}}
     ev = {**last, "eval": _what(cfg.eval, "eval") | {"towns": _towns(cfg.eval.towns)}}
     out = {"collect": data}
     if m.needs_vqvae:
@@ -158,9 +162,9 @@ def _rounds(cfg: DictConfig) -> int:
     d = cfg.get("dagger")
     if d is None:
         return 0
-    for key in ("rounds", "frames", "episode_len", "seed", "num_workers"):
-        v = d[key]
-        low = 0 if key in ("rounds", "seed") else 1
+    for key in ("rounds", "frames", "episode_len", "seed", "num_workers", "select_frames", "select_seed"):
+        v = d.get(key, 1)  # select_*: absent from configs older than them
+        low = 0 if key in ("rounds", "seed", "select_seed") else 1
         if isinstance(v, bool) or not isinstance(v, int) or v < low:
             raise ConfigError(f"dagger.{key} must be an int >= {low}, got {v!r}")
     return int(d.rounds)
@@ -300,8 +304,35 @@ def dagger_round(cfg: DictConfig, out: Path, res: dict[str, Any], r: int) -> dic
         "policy_episodes": meta["policy_episodes"], "policy_crashed": meta["policy_crashed"]}}
 
 
+def _selects(cfg: DictConfig) -> bool:
+    """True when a ``select`` stage picks the evaluated policy (``dagger.select``, checked)."""
+    d = cfg.get("dagger")
+    try:
+        return d is not None and selects(d.get("select", "last"), rounds=_rounds(cfg), round_seed=int(d.seed),
+                                         select_seed=int(d.select_seed), collect_seed=int(cfg.collect.seed))
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+
+
+def select_policy(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
+    """``dagger.select=drive`` (``pipeline/select.py``): BC and every round's policy drive the
+    same collection-seed episodes; the best driver is the one evaluated."""
+    names = ["policy", *(f"dagger{r}" for r in range(1, _rounds(cfg) + 1))]
+    cands = {n: (load_policy(res[n]["checkpoint"], str(cfg.method)), res[n]["checkpoint"],
+                 _eval_vqvae(res, res[n])) for n in names}
+    d = cfg.dagger
+    return select_by_driving(
+        cands, out / "select", towns=read_metadata(res["collect"]["dataset_dir"])["towns"],
+        method=str(cfg.method), n_s=int(cfg.n_s), frames=int(d.select_frames), seed=int(d.select_seed),
+        episode_len=int(d.episode_len), env_options=_env_options(cfg, res["collect"]["bev_size"]),
+        num_workers=int(d.num_workers), progress=bool(cfg.progress))
+
+
 def final_policy(cfg: DictConfig, res: dict[str, Any]) -> dict[str, Any]:
-    """The policy stage result that is evaluated: the last DAgger round's, else the BC policy's."""
+    """The policy stage result that is evaluated: the ``select`` stage's choice, else the last
+    DAgger round's, else the BC policy's."""
+    if "select" in res:
+        return res[res["select"]["chosen"]]
     rounds = _rounds(cfg)
     return res[f"dagger{rounds}"] if rounds else res["policy"]
 

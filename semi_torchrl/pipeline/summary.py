@@ -107,15 +107,17 @@ def _stage_summary(cfg: DictConfig, res: dict[str, Any]) -> list[str]:
                          f"{_pct(sem.get('removal_dropout'))}).")
     elif v.get("reused"):
         lines.append(f"- **VQ-VAE**: reused `{v['checkpoint']}` (its `metrics.json` has the recalls).")
+    rounds = sorted((k for k in res if k.startswith("dagger")), key=lambda k: int(k[6:]))
+    evaluated = res["select"]["chosen"] if "select" in res else (rounds[-1] if rounds else "policy")
     val, ch = p.get("val") or {}, p.get("chosen") or {}
     tr = p.get("last_train_loss")
     lines.append(
         f"- **Policy** ({p['steps']} steps): last train loss {tr:.4f} (masked when the method masks)"
         + (f"; held-out loss best {val['best_val_loss']:.4f}, last {val['last_val_loss']:.4f}" if val else "")
-        + (f"; {'chosen' if 'dagger1' in res else 'evaluated'} checkpoint: step {ch['step']}"
+        + (f"; {'evaluated' if evaluated == 'policy' else 'chosen'} checkpoint: step {ch['step']}"
            + (f" (lowest held-out loss {ch['val_loss']:.4f})" if ch.get("val_loss") is not None else " (last)")
            if ch else "") + ".")
-    for name in sorted((k for k in res if k.startswith("dagger")), key=lambda k: int(k[6:])):
+    for name in rounds:
         d, dv = res[name], res[name].get("val") or {}
         info = d["dagger"]
         lines.append(
@@ -123,8 +125,15 @@ def _stage_summary(cfg: DictConfig, res: dict[str, Any]) -> list[str]:
             f"({info['policy_episodes']} collection-seed episodes, {info['policy_crashed']} ended by a "
             f"collision), labelled by the expert; the next policy trained on {info['frames']} frames"
             + (f"; held-out loss best {dv['best_val_loss']:.4f}" if dv else "")
-            + (f"; evaluated checkpoint: step {d['chosen']['step']}" if name == max(
-                (k for k in res if k.startswith("dagger")), key=lambda k: int(k[6:])) else "") + ".")
+            + (f"; evaluated checkpoint: step {d['chosen']['step']}" if name == evaluated else "") + ".")
+    if "select" in res:
+        sel = res["select"]
+        recs = "; ".join(f"{'BC' if n == 'policy' else n} {r['score']:.1f} ({r['crashed']}/{r['episodes']} "
+                         f"crashed, {r['mean_speed_kmh']:.1f} km/h)" for n, r in sel["candidates"].items())
+        lines.append(f"- **Selection** (`dagger.select=drive`): each policy drove the same {sel['frames']} "
+                     f"frames of collection seed {sel['seed']} (score: mean distance in m, x 0.6 per "
+                     f"episode ended by a collision): {recs}. Evaluated: "
+                     f"**{'BC' if evaluated == 'policy' else evaluated}**.")
     return lines
 
 
