@@ -153,49 +153,52 @@ def test_two_workers_give_the_one_worker_dataset(tmp_path, source, policy):
 def test_select_stage_identity_and_config_errors():
     on = st.stage_configs(cfg_with())  # the default: dagger.select=drive
     assert list(on)[-4:] == ["dagger2", "select", "evaluate", "report"]
-    assert on["evaluate"]["select"] == {"select_frames": 2500, "select_seed": 2000}
+    assert on["evaluate"]["select"] == {"select_routes": 10, "select_seed": 2000, "max_steps": 300,
+                                        "env_options": {}}
     last = st.stage_configs(cfg_with("dagger.select=last"))
     assert "select" not in last and "select" not in last["evaluate"]
     # the rounds do not depend on how the evaluated policy is picked: switching reuses them
-    assert last["dagger2"] == on["dagger2"] == st.stage_configs(cfg_with("dagger.select_frames=100"))["dagger2"]
+    assert last["dagger2"] == on["dagger2"] == st.stage_configs(cfg_with("dagger.select_routes=3"))["dagger2"]
+    assert st.stage_configs(cfg_with("eval.num_workers=1"))["select"] == on["select"]  # where it runs: not what
     assert "select" not in st.stage_configs(cfg_with("dagger.rounds=0"))  # nothing to choose from
     with pytest.raises(ConfigError, match="dagger.select must be one of last, drive, got 'best'"):
         st.stage_configs(cfg_with("dagger.select=best"))
     with pytest.raises(ConfigError, match="select_seed=1002 is the collection seed of dagger round 2"):
         st.stage_configs(cfg_with("dagger.select_seed=1002"))
-    with pytest.raises(ConfigError, match="select_frames"):
-        st.stage_configs(cfg_with("dagger.select_frames=0"))
+    with pytest.raises(ConfigError, match="select_routes"):
+        st.stage_configs(cfg_with("dagger.select_routes=0"))
 
 
-def test_select_by_driving_picks_the_best_driver_and_resumes(tmp_path, monkeypatch):
+def test_select_by_driving_scores_validation_routes_like_the_evaluation(tmp_path):
+    from semi_torchrl.envs.towns import is_eval_seed
     from semi_torchrl.evaluation.baselines import constant_policy
+    from semi_torchrl.evaluation.evaluate import evaluate_policy
+    from semi_torchrl.evaluation.report import load_results
     from semi_torchrl.pipeline import select
+    from semi_torchrl.pipeline.summary import summarize
 
-    def cand(name, action):
-        ck = tmp_path / f"{name}.pt"
-        ck.write_text(name)  # the drive's dataset is keyed by the checkpoint's hash
-        return constant_policy(action), ck, None
-
-    cands = {"stop": cand("stop", [0.0, 1.0, 0.0]), "go": cand("go", [0.6, 0.0, 0.0]),
-             "go_again": cand("go_again", [0.6, 0.0, 0.0])}
-    kw = dict(towns=["central"], method="cnn", n_s=1, frames=20, seed=7, episode_len=10,
-              env_options=BEV, progress=False)
-    got = select.select_by_driving(cands, tmp_path / "sel", **kw)
+    go = constant_policy([0.6, 0.0, 0.0])
+    cands = {"stop": (constant_policy([0.0, 1.0, 0.0]), None), "go": (go, None), "go_again": (go, None)}
+    kw = dict(towns=["central"], method="cnn", n_s=1, num_routes=2, seed=7, max_steps=20, env_options=BEV,
+              parallel=False)
+    jsonl = tmp_path / "routes.jsonl"
+    got = select.select_by_driving(cands, jsonl, **kw)
     recs = got["candidates"]
-    assert recs["go"]["score"] > recs["stop"]["score"] >= 0 and recs["go"] == recs["go_again"]
+    assert recs["go"]["driving_score"] > recs["stop"]["driving_score"] and recs["go"] == recs["go_again"]
     assert got["chosen"] == "go_again"  # a tie goes to the later round
-    # the record by hand: distance = speed / 5 Hz summed per episode, x 0.6 if it ended in a collision
-    f = frames_view(ds.load_dataset(tmp_path / "sel" / "go")[0])
-    eps = f["episode"].unique()
-    by_hand = [f["speed"][f["episode"] == e].double().sum().item() / 5.0
-               * 0.6 ** bool((f["done"] & f["collision"])[f["episode"] == e].any()) for e in eps]
-    assert recs["go"]["score"] == pytest.approx(sum(by_hand) / len(by_hand))
-    assert recs["go"]["frames"] >= 20 and recs["go"]["episodes"] == len(eps)
-
-    def no_drive(*a, **k):
-        raise AssertionError("a finished drive is reused, not driven again")
-
-    monkeypatch.setattr(select, "_drive", no_drive)
-    assert select.select_by_driving(cands, tmp_path / "sel", **kw) == got
-    with pytest.raises(ValueError, match="frames must be a positive int, got 0"):
-        select.select_by_driving(cands, tmp_path / "sel", **(kw | {"frames": 0}))
+    assert got["expert"]["driving_score"] == 100.0  # the expert is each route's completion denominator
+    seeds = select.validation_route_seeds(7, 2)
+    rows = load_results(jsonl)
+    assert {r.route_seed for r in rows} == set(seeds) and not any(is_eval_seed(s) for s in seeds)
+    assert {r.method for r in rows} == {"expert", "stop", "go", "go_again"} and len(rows) == 8
+    # the same routes through evaluate_policy give the same scores (validation routes = eval machinery)
+    alone = evaluate_policy(go, method="cnn", label="go", towns=["central"], num_routes=2, max_steps=20,
+                            env_options=BEV, route_seeds=seeds)
+    ref = evaluate_policy(None, method="expert", towns=["central"], num_routes=2, max_steps=20,
+                          env_options=BEV, route_seeds=seeds)
+    assert summarize(ref + alone)["go"] == recs["go"]
+    assert select.select_by_driving(cands, jsonl, **kw) == got  # resumed from the JSONL
+    with pytest.raises(ValueError, match="reserved for evaluation routes"):
+        evaluate_policy(go, method="cnn", towns=["central"], num_routes=1, route_seeds=[1_000_005])
+    with pytest.raises(ValueError, match="select_routes must be a positive int, got 0"):
+        select.select_by_driving(cands, jsonl, **(kw | {"num_routes": 0}))

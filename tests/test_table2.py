@@ -64,18 +64,20 @@ def test_table2_smoke_shares_stages_and_resumes(tmp_path):
 @pytest.mark.slow
 def test_table2_one_vqvae_per_seed(tmp_path):
     """vqvae_per_seed: seed s's runs share seed s's VQ-VAE; the suite trains no other one. With
-    job.dagger.rounds, each run adds its DAgger round and evaluates that round's policy."""
+    job.dagger.rounds, each run adds its DAgger round and a select stage (dagger.select=drive),
+    and evaluates the policy the selection chose."""
     r = table2(f"out_dir={tmp_path / 'w'}", f"results={tmp_path / 'res'}", "suites=[clean]",
                "methods=[cnn,sw]", "seeds=[0,1]", "vqvae_per_seed=true", "job.dagger.rounds=1",
-               "job.dagger.frames=20", "job.dagger.episode_len=10")
+               "job.dagger.frames=20", "job.dagger.episode_len=10",
+               "job.dagger.select_routes=1")
     assert r.returncode == 0, r.stderr[-3000:]
     suite = tmp_path / "w" / "smoke" / "clean"
     log = [json.loads(x) for x in (suite / "sw_s0" / "stages.jsonl").read_text().splitlines()]
     assert [e["stage"] for e in log if e["status"] == "done"] == [
-        "collect", "vqvae", "encode", "policy", "dagger1", "evaluate", "report"]
+        "collect", "vqvae", "encode", "policy", "dagger1", "select", "evaluate", "report"]
     cnn = [json.loads(x) for x in (suite / "cnn_s0" / "stages.jsonl").read_text().splitlines()]
     assert [e["stage"] for e in cnn if e["status"] == "done"] == [  # a pixel method: no VQ-VAE
-        "collect", "policy", "dagger1", "evaluate", "report"]
+        "collect", "policy", "dagger1", "select", "evaluate", "report"]
     assert not (suite / "vqvae").exists()
     for s in (0, 1):
         marker = json.loads((suite / f"sw_s{s}" / "stages" / "vqvae.json").read_text())
@@ -85,9 +87,12 @@ def test_table2_one_vqvae_per_seed(tmp_path):
     assert not torch.equal(a["model"][w], b["model"][w])
     training = json.loads((tmp_path / "res" / "table2_smoke.json").read_text())["training"]["clean"]
     assert set(training["vqvae_per_seed"]) == {"s0", "s1"}
-    assert training["policies"]["cnn_s1"]["dagger"]["round"] == 1  # the evaluated policy's summary
+    chosen = json.loads((suite / "cnn_s1" / "stages" / "select.json").read_text())["result"]["chosen"]
+    assert chosen in ("policy", "dagger1")
+    dg = training["policies"]["cnn_s1"]["dagger"]  # the evaluated policy's summary
+    assert (dg is None) if chosen == "policy" else dg["round"] == 1
     md = (tmp_path / "res" / "table2_smoke.md").read_text()
-    assert "VQ-VAE of seed 1" in md and "| cnn_s1 | 1 (" in md
+    assert "VQ-VAE of seed 1" in md and ("| cnn_s1 | 0 (BC)" if chosen == "policy" else "| cnn_s1 | 1 (") in md
 
 
 def test_every_table2_preset_composes():

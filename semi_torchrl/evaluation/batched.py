@@ -57,6 +57,7 @@ class RouteShard:
     routes: tuple[tuple[int, int], ...]  # (route index, route seed)
     max_steps: int
     n_s: int
+    split: str = "eval"  # "collect": validation routes (collection seeds), make_env's check
 
 
 def split_shards(shards: list[RouteShard], parts: int) -> list[RouteShard]:
@@ -64,7 +65,7 @@ def split_shards(shards: list[RouteShard], parts: int) -> list[RouteShard]:
     out = []
     for s in shards:
         for j in range(min(parts, len(s.routes))):
-            out.append(RouteShard(s.town, s.seed, s.routes[j::parts], s.max_steps, s.n_s))
+            out.append(RouteShard(s.town, s.seed, s.routes[j::parts], s.max_steps, s.n_s, s.split))
     return out
 
 
@@ -97,6 +98,7 @@ def run_routes_batched(
     env_options: dict,
     batch: int,
     on_result: Callable[[RouteResult], None] | None = None,
+    split: str = "eval",
 ) -> list[RouteResult]:
     """Drive ``routes`` (``(route index, route seed)`` pairs of ``town``) ``batch`` at a time.
 
@@ -113,7 +115,7 @@ def run_routes_batched(
         return []
     width = min(batch, len(routes))
     pending = routes[width:][::-1]  # pop() from the end = next route in order
-    fns = [partial(make_env, town, seed=rs, split="eval", max_steps=max_steps, **env_options)
+    fns = [partial(make_env, town, seed=rs, split=split, max_steps=max_steps, **env_options)
            for _, rs in routes[:width]]
     env = TransformedEnv(SerialEnv(width, fns), Compose(*make_transforms()))
     results: list[RouteResult] = []

@@ -25,7 +25,7 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from semi_torchrl._utils.io import repair_jsonl
-from semi_torchrl.envs.towns import eval_route_seeds, get_town
+from semi_torchrl.envs.towns import check_collection_seed, eval_route_seeds, get_town
 from semi_torchrl.evaluation.batched import RouteShard, run_routes_batched, split_shards
 from semi_torchrl.evaluation.metrics import RouteResult, route_metrics
 from semi_torchrl.evaluation.report import append_route_result, load_results
@@ -64,10 +64,10 @@ def _failure(town: str, route: int, seed: int, label: str, err: BaseException, f
 
 def _run_route(
     policy: Any, *, method: str, label: str, town: str, route: int, route_seed: int,
-    seed: int, max_steps: int, vqvae: VQVAE | None, n_s: int, env_options: dict,
+    seed: int, max_steps: int, vqvae: VQVAE | None, n_s: int, env_options: dict, split: str = "eval",
 ) -> RouteResult:
     """One test; any exception of the policy, env or metrics becomes a recorded failure."""
-    env = make_eval_env(town, route_seed, method=method, vqvae=vqvae, n_s=n_s,
+    env = make_eval_env(town, route_seed, method=method, vqvae=vqvae, n_s=n_s, split=split,
                         max_steps=max_steps, **env_options)
     try:
         actor = prepare_policy(policy, method, env)
@@ -103,14 +103,14 @@ def _run_shard(shard: RouteShard, policy: Any, *, method: str, label: str, vqvae
                     make_transforms=lambda: eval_transforms(method, vqvae, shard.n_s),
                     town=shard.town, routes=shard.routes, method=method, label=label,
                     seed=shard.seed, max_steps=shard.max_steps, env_options=opts, batch=batch,
-                    on_result=keep)
+                    on_result=keep, split=shard.split)
             except Exception:  # noqa: BLE001  (re-run one by one below: per-route failures)
                 pass
         for i, rs in shard.routes:
             if i not in finished:
                 keep(_run_route(policy, method=method, label=label, town=shard.town, route=i,
                                 route_seed=rs, seed=shard.seed, max_steps=shard.max_steps,
-                                vqvae=vqvae, n_s=shard.n_s, env_options=env_options))
+                                vqvae=vqvae, n_s=shard.n_s, env_options=env_options, split=shard.split))
     return [finished[i] for i, _ in shard.routes]
 
 
@@ -151,6 +151,7 @@ def _plan(
     vqvae: VQVAE | None = None, n_s: int | None = None, seeds: Sequence[int] = (0,),
     env_options: dict | None = None, jsonl_path: str | os.PathLike | None = None, batch: int = DEFAULT_BATCH,
     label: str | None = None, retry_failed: bool = False, routes: Sequence[int] | None = None,
+    route_seeds: Sequence[int] | None = None,
 ) -> _Plan:
     """Every argument of ``evaluate_policy`` checked, and the routes it still has to drive."""
     _row(method)  # a clear error for an unknown method, before any env is built
@@ -180,6 +181,10 @@ def _plan(
         bad = [i for i in routes if not 0 <= i < num_routes]
         if bad:
             raise ValueError(f"routes {bad} outside [0, num_routes={num_routes})")
+    if route_seeds is not None:  # validation routes: collection seeds, never an evaluation route
+        route_seeds = [check_collection_seed(int(s)) for s in route_seeds]
+        if not route_seeds or num_routes != len(route_seeds):
+            raise ValueError(f"route_seeds: give num_routes={num_routes} collection seeds, got {route_seeds}")
     path = Path(jsonl_path) if jsonl_path is not None else None
     done: dict[tuple, RouteResult] = {}
     if path is not None and path.exists():
@@ -190,15 +195,15 @@ def _plan(
     shards: list[RouteShard] = []
     for town in towns:
         cap = max_steps if max_steps is not None else get_town(town).max_steps
-        route_seeds = list(enumerate(eval_route_seeds(town, num_routes)))
+        indexed = list(enumerate(route_seeds if route_seeds is not None else eval_route_seeds(town, num_routes)))
         if routes is not None:
-            route_seeds = [route_seeds[i] for i in routes]
+            indexed = [indexed[i] for i in routes]
         for seed, pol in by_seed.items():
             k_ns = _resolve_n_s(pol, method, n_s) if _is_sequence(method) else DEFAULT_N_S
-            order += [(town, i, seed, label) for i, _ in route_seeds]
-            todo = tuple((i, rs) for i, rs in route_seeds if (town, i, seed, label) not in done)
+            order += [(town, i, seed, label) for i, _ in indexed]
+            todo = tuple((i, rs) for i, rs in indexed if (town, i, seed, label) not in done)
             if todo:
-                shards.append(RouteShard(town, seed, todo, cap, k_ns))
+                shards.append(RouteShard(town, seed, todo, cap, k_ns, "eval" if route_seeds is None else "collect"))
     kw = dict(method=method, label=label, vqvae=vqvae, env_options=env_options, batch=batch)
     return _Plan(label, order, done, shards, by_seed, kw, path)
 
@@ -250,6 +255,7 @@ def evaluate_policy(
     label: str | None = None,
     retry_failed: bool = False,
     routes: Sequence[int] | None = None,
+    route_seeds: Sequence[int] | None = None,
 ) -> list[RouteResult]:
     """Evaluate one method on ``num_routes`` routes of each town; one ``RouteResult`` per test.
 
@@ -271,12 +277,15 @@ def evaluate_policy(
         label: the name in the results (default ``method``).
         routes: only these route indices (each in ``[0, num_routes)``) of every town, e.g. one
             task's share of a distributed evaluation; None: all ``num_routes``.
+        route_seeds: ``num_routes`` collection seeds to drive instead of the evaluation routes
+            (validation routes of the training town, as ``dagger.select=drive`` uses them).
 
     Returns the results in (town, seed, route) order, whatever order they finished in.
     """
     plan = _plan(policy, method=method, towns=towns, num_routes=num_routes, max_steps=max_steps,
                  vqvae=vqvae, n_s=n_s, seeds=seeds, env_options=env_options, jsonl_path=jsonl_path,
-                 batch=batch, label=label, retry_failed=retry_failed, routes=routes)
+                 batch=batch, label=label, retry_failed=retry_failed, routes=routes,
+                 route_seeds=route_seeds)
     _drive([plan], parallel=parallel, num_workers=num_workers)
     return plan.results()
 

@@ -107,18 +107,20 @@ def make_eval_env(
     method: str,
     vqvae: VQVAE | None = None,
     n_s: int = DEFAULT_N_S,
+    split: str = "eval",
     **env_options: Any,
 ) -> TransformedEnv:
     """``make_env(town, seed=seed, split="eval")`` plus the transforms ``method`` reads.
 
     ``seed`` must be an evaluation route seed (see ``eval_route_seeds``); ``method="expert"``
-    turns on the env's privileged expert (``expert=True``).
+    turns on the env's privileged expert (``expert=True``). ``split="collect"``: a validation
+    route instead, a collection seed of the training town (``evaluate_policy(route_seeds=)``).
     """
     row = _row(method)
     transforms = eval_transforms(method, vqvae, n_s)
     if isinstance(row, Baseline):
         env_options = {**env_options, **row.env_options}
-    env = make_env(town, seed=seed, split="eval", **env_options)
+    env = make_env(town, seed=seed, split=split, **env_options)
     env = TransformedEnv(env)
     for t in transforms:
         env.append_transform(t)

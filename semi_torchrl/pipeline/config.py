@@ -176,12 +176,12 @@ class DaggerSection:
     episode_len: int = 250  # frames per policy-driven episode at most
     num_workers: int = 2  # collector processes driving the policy; the data do not depend on it
     # which policy is evaluated (pipeline/select.py): last = the last round's; drive = the best of
-    # BC and every round when each drives the same select_frames frames of collection seed
-    # select_seed (distance, x 0.6 per crashed episode). Session 13: the last round was the worst
-    # of three in one of two runs (central 22.1 vs 41.2), the drive record ranked them as central did.
+    # BC and every round by driving score on select_routes validation routes of the training town
+    # (collection seed select_seed, run as the evaluation runs its routes, the expert beside them).
+    # Session 13: the last round was the worst of three in one of two runs (central 22.1 vs 41.2).
     select: str = "drive"
-    select_frames: int = 2500  # frames each candidate drives (whole episodes of <= episode_len)
-    select_seed: int = 2000  # its episodes: collection seed, never an eval route nor a round's
+    select_routes: int = 10  # validation routes per training town (eval.max_steps frames each at most)
+    select_seed: int = 2000  # their collection seed: never an eval route, nor a round's or the dataset's
 
 
 @dataclass

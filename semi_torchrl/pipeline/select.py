@@ -1,22 +1,21 @@
-"""Which policy of a DAgger run is evaluated: each round's policy drives the same collection episodes.
+"""Which policy of a DAgger run is evaluated: each candidate drives the same validation routes.
 
 Why (DESIGN.md, sessions 13–14): the last DAgger round is not always the best driver. Two
 fresh-clone main jobs on one dataset went BC 29.3 → 51.5 → 66.8 and 38.5 → 41.2 → **22.1** in
 ``central``: a round can make the policy timid (its labels near crashes mostly say brake), and
 the held-out loss, measured on expert episodes, cannot tell a crawler from a driver. So with
-``dagger.select=drive`` every candidate (the BC policy and each round's) drives the *same*
-``frames`` frames of collection-seed episodes in the training town(s) (``dagger.select_seed``;
-never an evaluation route, never a round's own episodes), and the evaluated policy is the one
-that drives best there:
+``dagger.select=drive`` every candidate (the BC policy and each round's) and the expert drive
+the same ``select_routes`` *validation routes*: routes of the training town(s) from collection
+seed ``dagger.select_seed`` (``episode_seed(select_seed, i)``; never an evaluation route, never
+a round's own episodes), run exactly as the evaluation runs its routes (``evaluate_policy
+(route_seeds=...)``: same rollouts, cap, metrics). The evaluated policy is the candidate with
+the highest mean driving score there (route completion against the expert's distance on the same
+route × the Leaderboard's infraction factors, ``evaluation/driving_score.py``); ties go to the
+later round. The routes stream to ``<out_dir>/select/routes.jsonl`` (a re-run resumes).
 
-    score = mean over episodes of (distance driven in m) × 0.6 if the episode ended in a collision
-
-the driving score's idea (distance, the Leaderboard's 0.60 collision factor; ``evaluation/
-driving_score.py``) on episodes that have no route of their own. A stopped car scores 0; a
-car that crashes early drives little and pays the factor. Ties go to the later round.
-
-Each candidate's drive is a normal dataset directory (``DatasetWriter``: resumable after an
-interruption) under ``<out_dir>/select/<candidate>/``, so a reader can replay what decided.
+A first version scored 2500 frames of collection episodes by distance × 0.6 per crash, without
+the expert's distance or the min-speed rule; on session 13's run 2 it preferred the safe crawler
+(round 2: 151 against round 1's 144, `central` 22.1 against 41.2), so it was replaced by this one.
 """
 
 from __future__ import annotations
@@ -25,18 +24,14 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import torch
-
-from semi_torchrl.data.sequences import frames_view
-from semi_torchrl.data.storage import FRAME_KEYS, DatasetWriter, load_dataset
-from semi_torchrl.evaluation.driving_score import VEHICLE_COLLISION_PENALTY
+from semi_torchrl.data.collection import episode_seed
+from semi_torchrl.evaluation.evaluate import evaluate_rows_local
 from semi_torchrl.modules.vqvae import VQVAE
-from semi_torchrl.pipeline.dagger import _drive
-from semi_torchrl.trainers.latents import _sha256
+from semi_torchrl.pipeline.summary import summarize
 
-__all__ = ["SELECT_MODES", "selects", "drive_record", "select_by_driving"]
+__all__ = ["SELECT_MODES", "selects", "validation_route_seeds", "select_by_driving"]
 
-SELECT_MODES = ("last", "drive")  # the last round's policy | the best driver on selection episodes
+SELECT_MODES = ("last", "drive")  # the last round's policy | the best driver on validation routes
 
 
 def selects(mode: str, *, rounds: int, round_seed: int, select_seed: int, collect_seed: int) -> bool:
@@ -54,64 +49,44 @@ def selects(mode: str, *, rounds: int, round_seed: int, select_seed: int, collec
     return True
 
 
-def drive_record(dataset_dir: str | Path, *, policy_frequency: float = 5.0) -> dict[str, float]:
-    """Closed-loop record of a policy-driven dataset: per-episode distance (speed × dt summed),
-    collisions (an episode that ended with ``collision``), and the selection score."""
-    f = frames_view(load_dataset(dataset_dir)[0])
-    ep, speed = f.get("episode").reshape(-1), f.get("speed").reshape(-1).double()
-    crash_end = (f.get("done").reshape(-1) & f.get("collision").reshape(-1))
-    eps = ep.unique()
-    dist = torch.stack([speed[ep == e].sum() / policy_frequency for e in eps])
-    crashed = torch.stack([crash_end[ep == e].any() for e in eps]).double()
-    score = dist * VEHICLE_COLLISION_PENALTY ** crashed
-    return {"episodes": int(eps.numel()), "frames": int(ep.numel()), "crashed": int(crashed.sum()),
-            "crash_rate": float(crashed.mean()), "mean_speed_kmh": float(speed.mean() * 3.6),
-            "distance_m": float(dist.mean()), "score": float(score.mean())}
+def validation_route_seeds(seed: int, num_routes: int) -> list[int]:
+    """The route seeds of the validation routes: collection episodes ``0..num_routes-1`` of ``seed``."""
+    return [episode_seed(int(seed), i) for i in range(num_routes)]
 
 
 def select_by_driving(
-    candidates: Mapping[str, tuple[Any, str | Path, VQVAE | None]],
-    out_dir: str | Path,
+    candidates: Mapping[str, tuple[Any, VQVAE | None]],
+    jsonl_path: str | Path,
     *,
     towns: Sequence[str],
     method: str,
     n_s: int,
-    frames: int,
+    num_routes: int,
     seed: int,
-    episode_len: int,
+    max_steps: int | None,
     env_options: Mapping[str, Any],
-    num_workers: int = 1,
-    progress: bool = True,
+    parallel: bool = True,
+    num_workers: int = 2,
+    batch: int = 8,
 ) -> dict[str, Any]:
-    """Drive each candidate ``name -> (policy, checkpoint, vqvae)`` on the same ``frames``
-    frames of collection seed ``seed`` (whole episodes of ≤ ``episode_len``), in the given
-    order; return ``{"chosen": name, "candidates": {name: drive_record}, ...}``. A finished
-    drive is reused (its dataset config names the checkpoint's hash)."""
+    """The expert and each candidate ``name -> (policy, vqvae)`` drive the same ``num_routes``
+    validation routes of each town (one worker pool for all rows); returns ``{"chosen": name,
+    "candidates": {name: summary}, "expert": summary, ...}`` (``pipeline.summary.summarize``)."""
     if not candidates:
         raise ValueError("select_by_driving needs at least one candidate policy")
-    for name, v in (("frames", frames), ("episode_len", episode_len), ("num_workers", num_workers)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ValueError(f"dagger select {name} must be a positive int, got {v!r}")
-    out, env_options = Path(out_dir), dict(env_options)
-    freq = float(env_options.get("policy_frequency", 5))
-    records: dict[str, dict[str, float]] = {}
-    for name, (policy, checkpoint, vqvae) in candidates.items():
-        d = out / name.replace("/", "_")
-        config = {"towns": list(towns), "frames": frames, "seed": int(seed),
-                  "select": {"policy": _sha256(Path(checkpoint))[:16], "method": method, "n_s": n_s,
-                             "episode_len": episode_len, "env_options": env_options}}
-        writer = DatasetWriter(d, config, max_episode_len=episode_len)
-        if writer.frames < frames:
-            if progress:
-                print(f"[select] {name} drives {frames} frames of collection seed {seed}", flush=True)
-            _drive(writer, policy, list(FRAME_KEYS), towns=list(towns), method=method, vqvae=vqvae,
-                   n_s=n_s, frames=frames, seed=int(seed), episode_len=episode_len,
-                   env_options=env_options, num_workers=num_workers, progress=progress)
-        records[name] = drive_record(d, policy_frequency=freq)
-        if progress:
-            r = records[name]
-            print(f"[select] {name}: score {r['score']:.1f} ({r['episodes']} episodes, "
-                  f"{r['crashed']} crashed, {r['mean_speed_kmh']:.1f} km/h)", flush=True)
+    if isinstance(num_routes, bool) or not isinstance(num_routes, int) or num_routes < 1:
+        raise ValueError(f"dagger.select_routes must be a positive int, got {num_routes!r}")
+    if "expert" in candidates:
+        raise ValueError("'expert' is the reference row's name; name the candidates otherwise")
+    common = dict(towns=list(towns), num_routes=num_routes, max_steps=max_steps,
+                  route_seeds=validation_route_seeds(seed, num_routes), env_options=dict(env_options),
+                  parallel=parallel, num_workers=num_workers, batch=batch)
+    rows = [dict(policy=None, method="expert", **common)]
+    rows += [dict(policy=p, method=method, label=name, vqvae=vq, n_s=n_s, **common)
+             for name, (p, vq) in candidates.items()]
+    summary = summarize(evaluate_rows_local(rows, jsonl_path=jsonl_path))
     names = list(candidates)
-    chosen = max(names, key=lambda n: (records[n]["score"], names.index(n)))  # ties: the later round
-    return {"chosen": chosen, "candidates": records, "frames": frames, "seed": int(seed)}
+    score = {n: summary[n]["driving_score"] if summary[n]["driving_score"] is not None else -1.0 for n in names}
+    chosen = max(names, key=lambda n: (score[n], names.index(n)))  # ties: the later round
+    return {"chosen": chosen, "candidates": {n: summary[n] for n in names}, "expert": summary["expert"],
+            "routes": num_routes, "seed": int(seed), "towns": list(towns), "jsonl": str(jsonl_path)}

@@ -149,7 +149,8 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
         dag[f"dagger{r}"] = {**(dag.get(f"dagger{r - 1}") or pol), "dagger": what, "round": r}
     last = dag[f"dagger{rounds}"] if rounds else pol
     if _selects(cfg):  # the evaluated policy is the best driver of BC + every round
-        dag["select"] = last = {**last, "select": {k: dg[k] for k in ("select_frames", "select_seed")}}
+        dag["select"] = last = {**last, "select": {k: dg[k] for k in ("select_routes", "select_seed")}
+                                 | {k: to_plain(cfg.eval[k]) for k in ("max_steps", "env_options")}}
     ev = {**last, "eval": _what(cfg.eval, "eval") | {"towns": _towns(cfg.eval.towns)}}
     out = {"collect": data}
     if m.needs_vqvae:
@@ -162,7 +163,7 @@ def _rounds(cfg: DictConfig) -> int:
     d = cfg.get("dagger")
     if d is None:
         return 0
-    for key in ("rounds", "frames", "episode_len", "seed", "num_workers", "select_frames", "select_seed"):
+    for key in ("rounds", "frames", "episode_len", "seed", "num_workers", "select_routes", "select_seed"):
         v = d.get(key, 1)  # select_*: absent from configs older than them
         low = 0 if key in ("rounds", "seed", "select_seed") else 1
         if isinstance(v, bool) or not isinstance(v, int) or v < low:
@@ -316,16 +317,17 @@ def _selects(cfg: DictConfig) -> bool:
 
 def select_policy(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     """``dagger.select=drive`` (``pipeline/select.py``): BC and every round's policy drive the
-    same collection-seed episodes; the best driver is the one evaluated."""
+    same validation routes of the training town, the expert beside them; the best driver is the
+    one evaluated. Runs locally (``eval.parallel``/``num_workers``) whatever the backend."""
     names = ["policy", *(f"dagger{r}" for r in range(1, _rounds(cfg) + 1))]
-    cands = {n: (load_policy(res[n]["checkpoint"], str(cfg.method)), res[n]["checkpoint"],
-                 _eval_vqvae(res, res[n])) for n in names}
-    d = cfg.dagger
+    cands = {n: (load_policy(res[n]["checkpoint"], str(cfg.method)), _eval_vqvae(res, res[n])) for n in names}
+    e = cfg.eval
     return select_by_driving(
-        cands, out / "select", towns=read_metadata(res["collect"]["dataset_dir"])["towns"],
-        method=str(cfg.method), n_s=int(cfg.n_s), frames=int(d.select_frames), seed=int(d.select_seed),
-        episode_len=int(d.episode_len), env_options=_env_options(cfg, res["collect"]["bev_size"]),
-        num_workers=int(d.num_workers), progress=bool(cfg.progress))
+        cands, out / "select" / "routes.jsonl", towns=read_metadata(res["collect"]["dataset_dir"])["towns"],
+        method=str(cfg.method), n_s=int(cfg.n_s), num_routes=int(cfg.dagger.select_routes),
+        seed=int(cfg.dagger.select_seed), max_steps=e.max_steps,
+        env_options=_env_options(cfg, res["collect"]["bev_size"]), parallel=bool(e.parallel),
+        num_workers=int(e.num_workers), batch=int(e.batch))
 
 
 def final_policy(cfg: DictConfig, res: dict[str, Any]) -> dict[str, Any]:

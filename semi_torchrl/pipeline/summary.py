@@ -128,11 +128,12 @@ def _stage_summary(cfg: DictConfig, res: dict[str, Any]) -> list[str]:
             + (f"; evaluated checkpoint: step {d['chosen']['step']}" if name == evaluated else "") + ".")
     if "select" in res:
         sel = res["select"]
-        recs = "; ".join(f"{'BC' if n == 'policy' else n} {r['score']:.1f} ({r['crashed']}/{r['episodes']} "
-                         f"crashed, {r['mean_speed_kmh']:.1f} km/h)" for n, r in sel["candidates"].items())
-        lines.append(f"- **Selection** (`dagger.select=drive`): each policy drove the same {sel['frames']} "
-                     f"frames of collection seed {sel['seed']} (score: mean distance in m, x 0.6 per "
-                     f"episode ended by a collision): {recs}. Evaluated: "
+        recs = "; ".join(f"{'BC' if n == 'policy' else n} {_fmt(r['driving_score'])} ({r['collided_routes']}/"
+                         f"{r['routes']} collided, {_fmt(r['avg_speed_kmh'])} km/h)"
+                         for n, r in sel["candidates"].items())
+        lines.append(f"- **Selection** (`dagger.select=drive`): driving score on {sel['routes']} validation "
+                     f"routes per training town (collection seed {sel['seed']}, not evaluation routes; "
+                     f"expert {_fmt(sel['expert']['driving_score'])}): {recs}. Evaluated: "
                      f"**{'BC' if evaluated == 'policy' else evaluated}**.")
     return lines
 

@@ -42,7 +42,7 @@ dagger:  # one short round: the path runs, in seconds
   frames: 60
   episode_len: 30
   num_workers: 1
-  select_frames: 30  # BC and the round's policy each drive 30 frames
+  select_routes: 1  # BC and the round's policy each drive one validation route
 eval:
   parallel: false  # 5 one-route towns: worker start-up would cost more than it saves
   num_routes: 1
