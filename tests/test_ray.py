@@ -163,3 +163,17 @@ def test_the_backend_switch_refuses_unknown_backends(tmp_path):
     cfg = compose_config(CONFIGS, "semi_bc", [f"out_dir={tmp_path}", "ray.num_workers=0"], schema=SemiBCConfig)
     with pytest.raises(ConfigError, match="ray.num_workers must be an int"):
         st.validate(cfg)
+
+
+@pytest.mark.slow
+def test_the_selection_on_ray_scores_the_local_validation_routes(tmp_path):
+    from semi_torchrl.evaluation.baselines import constant_policy
+    from semi_torchrl.pipeline.select import select_by_driving
+
+    cands = {"policy": (constant_policy([0.0, 1.0, 0.0]), None), "dagger1": (constant_policy([0.6, 0.0, 0.0]), None)}
+    kw = dict(towns=["central"], method="cnn", n_s=1, num_routes=2, seed=7, max_steps=15,
+              env_options={"bev_size": 32}, parallel=False)
+    local = select_by_driving(cands, tmp_path / "local.jsonl", **kw)
+    on_ray = select_by_driving(cands, tmp_path / "ray.jsonl", backend="ray", ray=TWO, **kw)
+    assert {k: v for k, v in on_ray.items() if k != "jsonl"} == {k: v for k, v in local.items() if k != "jsonl"}
+    assert local["chosen"] == "dagger1"

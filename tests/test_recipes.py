@@ -176,7 +176,7 @@ def test_smoke_main_job_end_to_end(smoke):
     assert "method: semi" in (out / "config.yaml").read_text()
     done = [e["stage"] for e in stage_log(out) if e["status"] == "done"]
     assert done == ["collect", "vqvae", "encode", "policy", "dagger1", "select", "evaluate", "report"]
-    assert "**Selection** (`dagger.select=drive`): each policy drove the same" in text
+    assert "**Selection** (`dagger.select=drive`): driving score on 1 validation route per training town" in text
     assert all(e["wall_s"] >= 0 for e in stage_log(out) if e["status"] == "done")
     assert "| total |" in (out / "timings.md").read_text()
 
@@ -225,10 +225,10 @@ def test_smoke_rerun_reuses_every_stage_and_refuses_other_settings(smoke):
 def test_smoke_interrupted_stages_restart_from_their_checkpoints(smoke):
     """As if killed after the policy checkpoint was written: the policy stage resumes from
     it (no step retrained), the DAgger round from its dataset and checkpoint (nothing re-driven
-    or retrained), evaluation from routes.jsonl (no route re-driven)."""
+    or retrained), the selection and the evaluation from their routes.jsonl (no route re-driven)."""
     out, _ = smoke
     dagger_data = (out / "dagger1" / "dataset" / "dataset.json").read_text()
-    selected = (out / "select" / "policy" / "dataset.json").read_text()
+    selected = (out / "select" / "routes.jsonl").read_text()
     for name in ("policy", "dagger1", "select", "evaluate", "report"):
         (out / "stages" / f"{name}.json").unlink()
     routes = (out / "eval" / "routes.jsonl").read_text()
@@ -240,7 +240,7 @@ def test_smoke_interrupted_stages_restart_from_their_checkpoints(smoke):
                    ("policy", "done"), ("dagger1", "done"), ("select", "done"), ("evaluate", "done"),
                    ("report", "done")]
     assert (out / "eval" / "routes.jsonl").read_text() == routes
-    assert (out / "select" / "policy" / "dataset.json").read_text() == selected  # not driven again
+    assert (out / "select" / "routes.jsonl").read_text() == selected  # no validation route re-driven
     assert (out / "dagger1" / "dataset" / "dataset.json").read_text() == dagger_data
     ck = torch.load(out / "dagger1" / "policy" / "policy_semi.pt", weights_only=True)
     assert ck["step"] == len(ck["history"]) == 40

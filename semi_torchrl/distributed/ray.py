@@ -185,7 +185,8 @@ def evaluate_ray(
             raise ValueError(f"got {len(policies)} policies for {len(seeds)} seeds; give one per seed")
         num_routes = int(kw.setdefault("num_routes", 10))
         for town in kw.pop("towns"):
-            eval_route_seeds(town, num_routes)  # an unknown town or route count fails here, at once
+            if kw.get("route_seeds") is None:  # an unknown town or route count fails here, at once
+                eval_route_seeds(town, num_routes)
             for seed, pol in zip(seeds, policies, strict=True):
                 keys = [(town, i, seed, kw["label"]) for i in range(num_routes)]
                 if set(keys) & set(order):

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from semi_torchrl.data.collection import episode_seed
-from semi_torchrl.evaluation.evaluate import evaluate_rows_local
+from semi_torchrl.distributed.backend import evaluate_rows
 from semi_torchrl.modules.vqvae import VQVAE
 from semi_torchrl.pipeline.summary import summarize
 
@@ -68,9 +68,12 @@ def select_by_driving(
     parallel: bool = True,
     num_workers: int = 2,
     batch: int = 8,
+    backend: str = "local",
+    ray: Any = None,
 ) -> dict[str, Any]:
     """The expert and each candidate ``name -> (policy, vqvae)`` drive the same ``num_routes``
-    validation routes of each town (one worker pool for all rows); returns ``{"chosen": name,
+    validation routes of each town (locally one worker pool for all rows, or on Ray: ``backend``,
+    ``ray``); returns ``{"chosen": name,
     "candidates": {name: summary}, "expert": summary, ...}`` (``pipeline.summary.summarize``)."""
     if not candidates:
         raise ValueError("select_by_driving needs at least one candidate policy")
@@ -84,7 +87,7 @@ def select_by_driving(
     rows = [dict(policy=None, method="expert", **common)]
     rows += [dict(policy=p, method=method, label=name, vqvae=vq, n_s=n_s, **common)
              for name, (p, vq) in candidates.items()]
-    summary = summarize(evaluate_rows_local(rows, jsonl_path=jsonl_path))
+    summary = summarize(evaluate_rows(rows, backend=backend, ray=ray, jsonl_path=jsonl_path))
     names = list(candidates)
     score = {n: summary[n]["driving_score"] if summary[n]["driving_score"] is not None else -1.0 for n in names}
     chosen = max(names, key=lambda n: (score[n], names.index(n)))  # ties: the later round

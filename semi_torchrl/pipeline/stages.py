@@ -318,16 +318,16 @@ def _selects(cfg: DictConfig) -> bool:
 def select_policy(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     """``dagger.select=drive`` (``pipeline/select.py``): BC and every round's policy drive the
     same validation routes of the training town, the expert beside them; the best driver is the
-    one evaluated. Runs locally (``eval.parallel``/``num_workers``) whatever the backend."""
+    one evaluated. Runs where the evaluation runs (``backend``, ``eval.parallel``/``num_workers``)."""
     names = ["policy", *(f"dagger{r}" for r in range(1, _rounds(cfg) + 1))]
     cands = {n: (load_policy(res[n]["checkpoint"], str(cfg.method)), _eval_vqvae(res, res[n])) for n in names}
-    e = cfg.eval
+    e, (backend, ray) = cfg.eval, _backend(cfg)
     return select_by_driving(
         cands, out / "select" / "routes.jsonl", towns=read_metadata(res["collect"]["dataset_dir"])["towns"],
         method=str(cfg.method), n_s=int(cfg.n_s), num_routes=int(cfg.dagger.select_routes),
         seed=int(cfg.dagger.select_seed), max_steps=e.max_steps,
         env_options=_env_options(cfg, res["collect"]["bev_size"]), parallel=bool(e.parallel),
-        num_workers=int(e.num_workers), batch=int(e.batch))
+        num_workers=int(e.num_workers), batch=int(e.batch), backend=backend, ray=ray)
 
 
 def final_policy(cfg: DictConfig, res: dict[str, Any]) -> dict[str, Any]:

@@ -132,7 +132,7 @@ def _stage_summary(cfg: DictConfig, res: dict[str, Any]) -> list[str]:
                          f"{r['routes']} collided, {_fmt(r['avg_speed_kmh'])} km/h)"
                          for n, r in sel["candidates"].items())
         lines.append(f"- **Selection** (`dagger.select=drive`): driving score on {sel['routes']} validation "
-                     f"routes per training town (collection seed {sel['seed']}, not evaluation routes; "
+                     f"route{'s' if sel['routes'] != 1 else ''} per training town (collection seed {sel['seed']}, not evaluation routes; "
                      f"expert {_fmt(sel['expert']['driving_score'])}): {recs}. Evaluated: "
                      f"**{'BC' if evaluated == 'policy' else evaluated}**.")
     return lines
