@@ -21,9 +21,14 @@ What is timed (the same frames everywhere, so the ratios are costs, not differen
   evaluation on the same pool size).
 * ``ray`` (when ``ray=true`` and ray is installed): the same shards as Ray tasks on a local
   instance of ``workers`` CPUs, against the local processes.
+* ``rows``: the main job's four rows (this policy, expert, zero, stop) on ``workers``
+  processes, each row in its own pool (as before session 14) against every row's shards in one
+  pool (``evaluate_rows_local``, the main job's evaluate stage); both include the start-up, and
+  the per-route results must be equal.
 
     python benchmarks/bench_eval.py                      # writes benchmarks/results/bench_eval.*
     python benchmarks/bench_eval.py routes=4 max_steps=30 batches=[1,2] out=/tmp/b   # quick
+    python benchmarks/bench_eval.py variants=[rows] out=benchmarks/results/bench_eval_rows   # rows only
     python benchmarks/bench_eval.py --help
 
 Keys and defaults: ``BenchEvalConfig`` below.
@@ -51,10 +56,11 @@ from torch import nn  # noqa: E402
 from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
-from semi_torchrl.evaluation.evaluate import evaluate_policy  # noqa: E402
+from semi_torchrl.evaluation.evaluate import evaluate_policy, evaluate_rows_local  # noqa: E402
 from semi_torchrl.modules.policy import SEMINet  # noqa: E402
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig  # noqa: E402
 
+VARIANTS = ("batches", "threads", "workers", "rows")
 RESULTS = Path(__file__).resolve().parent / "results"
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
@@ -72,6 +78,8 @@ class BenchEvalConfig:
     # `threads` key; 0: skip): the env steps on one core, the network can use both between steps
     threads: int = 2
     out: str | None = None  # results folder (null: benchmarks/results)
+    # which measurements beside `env` (the env alone, always): batches, threads, workers, rows
+    variants: list[str] = field(default_factory=lambda: ["batches", "threads", "workers", "rows"])
 
 
 class _ExpertAfterNet(nn.Module):
@@ -118,6 +126,26 @@ def _timed(**kw) -> tuple[int, float, list]:
     return sum(r.frames for r in res), sec, res
 
 
+def bench_rows(kw: dict, workers: int, batch: int, env_rate: float) -> list[dict]:
+    """The main job's four rows, each in its own pool, then all in one pool (same routes)."""
+    rows = [kw, *({**kw, "policy": None, "method": m, "vqvae": None, "env_options": {}}
+                  for m in ("expert", "zero", "stop"))]
+    rows = [{**r, "parallel": True, "num_workers": workers, "batch": batch} for r in rows]
+    start = time.perf_counter()
+    each = [x for r in rows for x in evaluate_policy(**r)]
+    s_each = time.perf_counter() - start
+    start = time.perf_counter()
+    one = evaluate_rows_local(rows)
+    s_one = time.perf_counter() - start
+    if [r.to_dict() for r in one] != [r.to_dict() for r in each]:
+        raise RuntimeError("one pool gave other per-route results than a pool per row")
+    n = sum(r.frames for r in one)
+    return [{"run": f"4 rows, a pool of {workers} per row, batch={batch}", "frames": n, "seconds": s_each,
+             "frames_s": n / s_each, "vs_env": n / s_each / env_rate},
+            {"run": f"4 rows in one pool of {workers}, batch={batch}", "frames": n, "seconds": s_one,
+             "frames_s": n / s_one, "vs_env": n / s_one / env_rate, "vs_pool_per_row": s_each / s_one}]
+
+
 def main(argv: Sequence[str]) -> None:
     cfg = compose_config(CONFIGS, "bench_eval", argv, schema=BenchEvalConfig)
     args: BenchEvalConfig = OmegaConf.to_object(cfg)
@@ -135,8 +163,10 @@ def main(argv: Sequence[str]) -> None:
     rows = [{"run": "env (DrivingEnv alone)", "frames": frames, "seconds": sec, "frames_s": env_rate,
              "vs_env": 1.0}]
     print(json.dumps(rows[-1]), flush=True)
+    if unknown := set(args.variants) - set(VARIANTS):
+        raise ValueError(f"variants: unknown {sorted(unknown)}; valid: {', '.join(VARIANTS)}")
     ref = None
-    for b in args.batches:
+    for b in args.batches if "batches" in args.variants else []:
         n, s, res = _timed(batch=int(b), **kw)
         if n != frames:
             raise RuntimeError(f"batch {b} drove {n} frames, the env alone {frames}")
@@ -146,7 +176,7 @@ def main(argv: Sequence[str]) -> None:
         rows.append({"run": f"evaluate_policy batch={b}", "frames": n, "seconds": s,
                      "frames_s": n / s, "vs_env": n / s / env_rate})
         print(json.dumps(rows[-1]), flush=True)
-    if args.threads > 1:
+    if args.threads > 1 and "threads" in args.variants and ref is not None:
         b = max(args.batches)
         torch.set_num_threads(int(args.threads))
         try:
@@ -160,7 +190,7 @@ def main(argv: Sequence[str]) -> None:
         print(json.dumps(rows[-1]), flush=True)
     shard = {}
     startup = {}
-    for w in (1, args.workers):
+    for w in (1, args.workers) if "workers" in args.variants else ():
         start = time.perf_counter()
         evaluate_policy(**{**kw, "num_routes": w, "max_steps": 1}, parallel=True, num_workers=w, batch=1)
         startup[w] = time.perf_counter() - start
@@ -173,7 +203,9 @@ def main(argv: Sequence[str]) -> None:
                      # the same without the workers' start-up (a long evaluation's rate)
                      "vs_1_worker_after_startup": n / (s - startup[w]) / shard[1]})
         print(json.dumps(rows[-1]), flush=True)
-    if args.ray:
+    if "rows" in args.variants:
+        rows += bench_rows(kw, args.workers, args.worker_batch, env_rate)
+    if args.ray and shard:
         from semi_torchrl.distributed import RayOptions, evaluate_ray  # optional extra
 
         # the same shards as the local workers: one task per worker's stripe of routes
@@ -205,7 +237,7 @@ def main(argv: Sequence[str]) -> None:
         "|---|---|---|---|---|---|",
     ]
     for r in rows:
-        rel = r.get("vs_1_worker", r.get("vs_local_workers"))
+        rel = r.get("vs_1_worker", r.get("vs_local_workers", r.get("vs_pool_per_row")))
         up = r.get("startup_s")
         steady = r.get("vs_1_worker_after_startup")
         lines.append(f"| {r['run']} | {r['frames_s']:.0f} | {r['vs_env']:.2f} | "
@@ -213,7 +245,8 @@ def main(argv: Sequence[str]) -> None:
                      f"{'–' if up is None else format(up, '.1f')} | "
                      f"{'–' if steady is None else format(steady, '.2f')} |")
     lines += ["", "Targets: batched evaluation ≥ 0.8× the env alone; 2 workers ≥ 1.8× one. The "
-              "Ray row's × column is against the local worker processes."]
+              "Ray row's × column is against the local worker processes; the one-pool row's against a pool "
+              "per row (its frames/s include the expert, zero and stop rows' frames)."]
     (out / "bench_eval.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

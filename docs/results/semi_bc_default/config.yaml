@@ -2,7 +2,7 @@ seed: 0
 threads: 2
 progress: false
 logger: csv
-out_dir: /tmp/s13/mj2/run
+out_dir: /tmp/s14/mj/run
 dataset_dir: null
 vqvae_checkpoint: null
 method: semi
@@ -116,6 +116,9 @@ dagger:
   seed: 1000
   episode_len: 250
   num_workers: 2
+  select: drive
+  select_routes: 10
+  select_seed: 2000
 eval:
   towns: null
   num_routes: 10
