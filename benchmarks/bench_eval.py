@@ -232,8 +232,10 @@ def main(argv: Sequence[str]) -> None:
         f"Machine: {meta['machine']}, torch {meta['torch']}, torchrl {meta['torchrl']}", "",
         f"`{args.town}`, {args.routes} evaluation routes, cap {args.max_steps} frames, the same "
         f"{frames} frames in every row (the expert's action after a full-size SEMI network + "
-        "VQ-VAE encoder: see the module docstring).", "",
-        "| run | frames/s | × env alone | × in-process | worker start-up (s) | × in-process after start-up |",
+        "VQ-VAE encoder: see the module docstring)"
+        + (", except the two `4 rows` runs, which drive the policy's, the expert's, zero's and stop's "
+           f"routes ({rows[-1]['frames']} frames each)." if "rows" in args.variants else "."), "",
+        "| run | frames/s | × env alone | × its reference | worker start-up (s) | × in-process after start-up |",
         "|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -244,9 +246,9 @@ def main(argv: Sequence[str]) -> None:
                      f"{'–' if rel is None else format(rel, '.2f')} | "
                      f"{'–' if up is None else format(up, '.1f')} | "
                      f"{'–' if steady is None else format(steady, '.2f')} |")
-    lines += ["", "Targets: batched evaluation ≥ 0.8× the env alone; 2 workers ≥ 1.8× one. The "
-              "Ray row's × column is against the local worker processes; the one-pool row's against a pool "
-              "per row (its frames/s include the expert, zero and stop rows' frames)."]
+    lines += ["", "Targets: batched evaluation ≥ 0.8× the env alone; 2 workers ≥ 1.8× one. × its reference: "
+              "a worker row against in-process (num_workers=1), the Ray row against the local worker "
+              "processes, the one-pool row against a pool per row."]
     (out / "bench_eval.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
