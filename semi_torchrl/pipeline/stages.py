@@ -46,7 +46,7 @@ from semi_torchrl.methods import get_method
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
 from semi_torchrl.pipeline.dagger import drive_and_label
 from semi_torchrl.pipeline.select import select_by_driving, selects
-from semi_torchrl.pipeline.summary import notes, print_results, summarize
+from semi_torchrl.pipeline.summary import evaluated_name, notes, print_results, summarize
 from semi_torchrl.pipeline.training import (
     check_method,
     open_dataset,
@@ -333,10 +333,7 @@ def select_policy(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, 
 def final_policy(cfg: DictConfig, res: dict[str, Any]) -> dict[str, Any]:
     """The policy stage result that is evaluated: the ``select`` stage's choice, else the last
     DAgger round's, else the BC policy's."""
-    if "select" in res:
-        return res[res["select"]["chosen"]]
-    rounds = _rounds(cfg)
-    return res[f"dagger{rounds}"] if rounds else res["policy"]
+    return res[evaluated_name(res)]
 
 
 def _rows(cfg: DictConfig, policy_ckpt: str) -> list[tuple[str, Any]]:

@@ -15,7 +15,7 @@ from semi_torchrl.data.dart import Perturbation
 from semi_torchrl.evaluation.driving_score import INFRACTIONS, score_routes
 from semi_torchrl.evaluation.rollout import reference_results
 
-__all__ = ["summarize", "notes", "print_results"]
+__all__ = ["summarize", "notes", "print_results", "evaluated_name"]
 
 
 def summarize(results: list) -> dict[str, dict[str, float]]:
@@ -68,6 +68,17 @@ def _perturb(cfg: DictConfig) -> str:
             f"throttle +{p.throttle}, steer ±{p.steer}{held}")
 
 
+def _round_names(res: dict[str, Any]) -> list[str]:
+    return sorted((k for k in res if k.startswith("dagger")), key=lambda k: int(k[6:]))
+
+
+def evaluated_name(res: dict[str, Any]) -> str:
+    """The stage whose policy is evaluated: the ``select`` stage's choice, else the last DAgger
+    round, else ``policy`` (the one rule; ``stages.final_policy`` returns that stage's result)."""
+    rounds = _round_names(res)
+    return res["select"]["chosen"] if "select" in res else (rounds[-1] if rounds else "policy")
+
+
 def _stage_summary(cfg: DictConfig, res: dict[str, Any]) -> list[str]:
     """One line per stage: what the data, the VQ-VAE and the policy were, so a reader can see
     why the policy drives as it does (issue #10)."""
@@ -107,8 +118,8 @@ def _stage_summary(cfg: DictConfig, res: dict[str, Any]) -> list[str]:
                          f"{_pct(sem.get('removal_dropout'))}).")
     elif v.get("reused"):
         lines.append(f"- **VQ-VAE**: reused `{v['checkpoint']}` (its `metrics.json` has the recalls).")
-    rounds = sorted((k for k in res if k.startswith("dagger")), key=lambda k: int(k[6:]))
-    evaluated = res["select"]["chosen"] if "select" in res else (rounds[-1] if rounds else "policy")
+    rounds = _round_names(res)
+    evaluated = evaluated_name(res)
     val, ch = p.get("val") or {}, p.get("chosen") or {}
     tr = p.get("last_train_loss")
     lines.append(
