@@ -173,6 +173,25 @@ def test_loss_is_sum_of_per_head_mse_over_all_masked_samples():
     assert set(out.keys()) == {"loss", "loss_throttle", "loss_brake", "loss_steer"}
 
 
+@pytest.mark.filterwarnings("ignore:The name target_actor_network_params")
+def test_l1_and_huber_losses_are_per_head_means_of_their_errors():
+    """``loss_function`` swaps the per-element error (l1: |e|; smooth_l1: Huber, beta 1), same reduction."""
+    torch.manual_seed(0)
+    pol = SEMIPolicy(**SMALL)
+    td = batch(b=4, m=3)
+    e = pol(td.clone())["action"] - td["action"]
+    for name, err in (("l1", e.abs()), ("smooth_l1", torch.where(e.abs() < 1, 0.5 * e**2, e.abs() - 0.5))):
+        out = SEMIBCLoss(pol, loss_function=name)(td)
+        for i, h in enumerate(("throttle", "brake", "steer")):
+            torch.testing.assert_close(out[f"loss_{h}"], err[..., i].mean())
+        torch.testing.assert_close(out["loss"], err.mean((0, 1)).sum())
+    with pytest.raises(ValueError, match="loss_function must be one of mse, l1, smooth_l1, got 'l3'"):
+        SEMIBCLoss(pol, loss_function="l3")
+    from semi_torchrl.trainers import PolicyTrainConfig
+    with pytest.raises(ValueError, match="loss_function must be one of mse, l1, smooth_l1, got 'huber'"):
+        PolicyTrainConfig(loss_function="huber")
+
+
 @pytest.fixture()
 def one_thread():
     """Tiny nets: intra-op threads only add sync overhead (large when cores are shared)."""

@@ -1,4 +1,4 @@
-"""BC loss of Eq. 2: the SUM of the three per-head MSEs (throttle, brake, steer).
+"""BC loss of Eq. 2: the SUM of the three per-head MSEs (throttle, brake, steer); or L1 / Huber.
 
 Built on TorchRL's `BCLoss` (functional actor parameters, `set_keys`, the actor-writes-
 `action` convention): it is run with `loss_function="mse", reduction="none"` and reduced
@@ -27,9 +27,12 @@ from torchrl.objectives import BCLoss
 
 from semi_torchrl.modules.policy import AUX_KEY
 
-__all__ = ["SEMIBCLoss"]
+__all__ = ["SEMIBCLoss", "LOSS_FUNCTIONS"]
 
 HEADS = ("throttle", "brake", "steer")
+# Eq. 2 is "mse"; "l1" (CILRS's control loss, Codevilla et al. 2019) regresses each head to the
+# conditional median instead of the mean (DESIGN.md, session 15); "smooth_l1" is Huber's.
+LOSS_FUNCTIONS = ("mse", "l1", "smooth_l1")
 
 
 class SEMIBCLoss(BCLoss):
@@ -44,14 +47,16 @@ class SEMIBCLoss(BCLoss):
     target_actor_network_params: TensorDictParams | None
 
     def __init__(self, actor_network: TensorDictModule, *, aux_weight: float = 0.0,
-                 aux_target: str = "expert_state") -> None:
+                 aux_target: str = "expert_state", loss_function: str = "mse") -> None:
+        if loss_function not in LOSS_FUNCTIONS:
+            raise ValueError(f"loss_function must be one of {', '.join(LOSS_FUNCTIONS)}, got {loss_function!r}")
         if isinstance(aux_weight, bool) or not isinstance(aux_weight, (int, float)) or not (
                 math.isfinite(aux_weight) and aux_weight >= 0):
             raise ValueError(f"aux_weight must be a finite number >= 0, got {aux_weight!r}")
         if aux_weight > 0 and AUX_KEY not in getattr(actor_network, "out_keys", ()):
             raise ValueError(f"aux_weight={aux_weight} needs a policy with an auxiliary state head "
                              "(policy net aux_dim > 0)")
-        super().__init__(actor_network, loss_function="mse", reduction="none")
+        super().__init__(actor_network, loss_function=loss_function, reduction="none")
         self.aux_weight, self.aux_target = float(aux_weight), aux_target
         self._aux_pred: torch.Tensor | None = None
 
@@ -67,7 +72,7 @@ class SEMIBCLoss(BCLoss):
             raise ValueError(
                 f"action must have a last dim of 3 (throttle, brake, steer), got {tuple(target.shape)}"
             )
-        per_elem = super().forward(tensordict).get("loss_bc")  # [*B, 3] squared errors
+        per_elem = super().forward(tensordict).get("loss_bc")  # [*B, 3] per-element errors
         per_head = per_elem.reshape(-1, 3).mean(0)
         out = {"loss": per_head.sum()}
         out.update({f"loss_{h}": per_head[i] for i, h in enumerate(HEADS)})

@@ -320,7 +320,8 @@ def select_policy(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, 
     same validation routes of the training town, the expert beside them; the best driver is the
     one evaluated. Runs where the evaluation runs (``backend``, ``eval.parallel``/``num_workers``)."""
     names = ["policy", *(f"dagger{r}" for r in range(1, _rounds(cfg) + 1))]
-    cands = {n: (load_policy(res[n]["checkpoint"], str(cfg.method)), _eval_vqvae(res, res[n])) for n in names}
+    shared = _eval_vqvae(res, {"checkpoint": None})  # one pretrained VQ-VAE object: pickled once per worker
+    cands = {n: (load_policy(res[n]["checkpoint"], str(cfg.method)), _eval_vqvae(res, res[n], shared)) for n in names}
     e, (backend, ray) = cfg.eval, _backend(cfg)
     return select_by_driving(
         cands, out / "select" / "routes.jsonl", towns=read_metadata(res["collect"]["dataset_dir"])["towns"],
@@ -346,15 +347,16 @@ def _env_options(cfg: DictConfig, bev_size: int) -> dict[str, Any]:
     return {"bev_size": bev_size, **to_plain(cfg.eval.env_options)}
 
 
-def _eval_vqvae(res: dict[str, Any], policy: dict[str, Any] | None = None) -> VQVAE | None:
-    """The VQ-VAE ``policy`` (a policy stage result; default the BC one) drives with: the
-    fine-tuned one its checkpoint holds (a fine-tuning method), else the pretrained ``vqvae``
-    stage's (None for pixel methods)."""
-    fine_tuned = load_policy_vqvae((policy or res["policy"])["checkpoint"])
-    if fine_tuned is not None:
+def _eval_vqvae(res: dict[str, Any], policy: dict[str, Any] | None = None,
+                pretrained: VQVAE | None = None) -> VQVAE | None:
+    """The VQ-VAE ``policy`` (a policy stage result, default the BC one; checkpoint None: none)
+    drives with: the fine-tuned one its checkpoint holds (a fine-tuning method), else the
+    pretrained ``vqvae`` stage's (``pretrained`` if already loaded; None for pixel methods)."""
+    ckpt = (policy or res["policy"])["checkpoint"]
+    if ckpt is not None and (fine_tuned := load_policy_vqvae(ckpt)) is not None:
         return fine_tuned
     vqvae_path = res.get("vqvae", {}).get("checkpoint")
-    return load_vqvae(vqvae_path) if vqvae_path else None
+    return pretrained if pretrained is not None else (load_vqvae(vqvae_path) if vqvae_path else None)
 
 
 def evaluate(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:

@@ -32,7 +32,7 @@ from tensordict import TensorDictBase
 from semi_torchrl.envs.expert import EXPERT_STATE_DIM
 from semi_torchrl.methods import Method, get_method, make_policy
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
-from semi_torchrl.objectives.bc import SEMIBCLoss
+from semi_torchrl.objectives.bc import LOSS_FUNCTIONS, SEMIBCLoss
 from semi_torchrl.trainers._device import (
     check_device,
     cpu_state,
@@ -90,14 +90,16 @@ class PolicyTrainConfig:
     # > 0: the policy also predicts the expert's privileged state (`expert_state`, a dataset
     # key) from its compressed features, this weight on that MSE (objectives/bc.py); 0: off.
     aux_weight: float = 0.0
+    loss_function: str = "mse"  # per-head error: mse (Eq. 2) | l1 (the median; CILRS) | smooth_l1
     device: str = "cpu"  # cpu, cuda or cuda:N: where the policy (+ encoder), batches, loss run
     policy: dict = field(default_factory=dict)  # make_policy kwargs
 
     def __post_init__(self) -> None:
         get_method(self.method)  # a clear error naming the valid methods
         check_device(self.device)
-        if self.mask_reference not in ("first_frame", "per_frame"):
-            raise ValueError(f"mask_reference must be 'first_frame' or 'per_frame', got {self.mask_reference!r}")
+        for name, allowed in (("loss_function", LOSS_FUNCTIONS), ("mask_reference", ("first_frame", "per_frame"))):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
         for name in ("weight_decay", "aux_weight"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
@@ -273,7 +275,7 @@ def train_policy(
     if cfg.aux_weight > 0:  # the head's width is the state's (stored in the config: load_policy rebuilds it)
         cfg.policy = {**cfg.policy, "aux_dim": EXPERT_STATE_DIM}
     policy = make_policy(cfg.method, **cfg.policy).to(device)
-    loss_mod = SEMIBCLoss(policy, aux_weight=cfg.aux_weight)
+    loss_mod = SEMIBCLoss(policy, aux_weight=cfg.aux_weight, loss_function=cfg.loss_function)
     keys = _POLICY_KEYS + (("loss_aux",) if cfg.aux_weight > 0 else ())
     params = [*loss_mod.parameters(), *(encoder.encoder.parameters() if encoder is not None else ())]
     opt = _optimizer(params, cfg)
