@@ -24,13 +24,8 @@ checkpoint also keeps the weights of the best validation step (`"best"`), which
 `load_policy` returns by default, so the evaluated policy is chosen on held-out data.
 """
 
-from semi_torchrl.trainers.bc import (
-           PolicyTrainConfig,
-           load_policy,
-           load_policy_vqvae,
-           make_mask_transform,
-           train_policy,
-)
+from semi_torchrl.trainers.bc import PolicyTrainConfig, make_mask_transform, train_policy
+from semi_torchrl.trainers.loading import load_policy, load_policy_vqvae
 from semi_torchrl.trainers.vqvae import VQTrainConfig, load_vqvae, train_vqvae
 
 __all__ = ["PolicyTrainConfig", "VQTrainConfig", "load_policy", "load_policy_vqvae", "load_vqvae",

@@ -15,7 +15,9 @@ Checkpoint layout (``policy_<method>.pt``): the *last* state at the top level (`
 "model", ("vqvae")}``, the weights of the lowest held-out validation loss so far (= the last
 ones, ``val_loss`` None, without a val source). ``load_policy`` / ``load_policy_vqvae``
 return the best weights by default: the evaluation uses the checkpoint chosen on held-out
-validation loss, never on evaluation routes.
+validation loss, never on evaluation routes. With ``ema_decay > 0`` the top-level weights and
+``best`` are those of the weights' moving average (``trainers/averaging.py``) and ``"train"``
+holds the raw ones the optimiser steps (what a resume restores). Loading: ``trainers/loading.py``.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from semi_torchrl.trainers._device import (
     to_device,
 )
 from semi_torchrl.trainers._loop import _check_every, _due, _record
+from semi_torchrl.trainers.averaging import WeightEMA, check_ema_decay
 from semi_torchrl.trainers.checkpoint import (
     as_config,
     atomic_save,
@@ -52,10 +55,9 @@ from semi_torchrl.trainers.checkpoint import (
 )
 from semi_torchrl.trainers.monitor import TrainMonitor, make_logger, val_subset, val_summary
 
-__all__ = ["PolicyTrainConfig", "train_policy", "load_policy", "load_policy_vqvae",
+__all__ = ["PolicyTrainConfig", "train_policy",
            "make_mask_transform"]
 
-WHICH = ("best", "last")
 CPU = torch.device("cpu")
 
 
@@ -91,11 +93,13 @@ class PolicyTrainConfig:
     # key) from its compressed features, this weight on that MSE (objectives/bc.py); 0: off.
     aux_weight: float = 0.0
     loss_function: str = "mse"  # per-head error: mse (Eq. 2) | l1 (the median; CILRS) | smooth_l1
+    ema_decay: float = 0.0  # > 0: validate and save an EMA of the weights (trainers/averaging.py)
     device: str = "cpu"  # cpu, cuda or cuda:N: where the policy (+ encoder), batches, loss run
     policy: dict = field(default_factory=dict)  # make_policy kwargs
 
     def __post_init__(self) -> None:
         get_method(self.method)  # a clear error naming the valid methods
+        check_ema_decay(self.ema_decay)
         check_device(self.device)
         for name, allowed in (("loss_function", LOSS_FUNCTIONS), ("mask_reference", ("first_frame", "per_frame"))):
             if getattr(self, name) not in allowed:
@@ -279,6 +283,7 @@ def train_policy(
     keys = _POLICY_KEYS + (("loss_aux",) if cfg.aux_weight > 0 else ())
     params = [*loss_mod.parameters(), *(encoder.encoder.parameters() if encoder is not None else ())]
     opt = _optimizer(params, cfg)
+    ema = WeightEMA(policy, encoder, cfg.ema_decay) if cfg.ema_decay else None
     mask_gen = torch.Generator().manual_seed(cfg.seed + 1)
     mask = make_mask_transform(cfg, mask_gen)
     sample_gen = torch.Generator().manual_seed(cfg.seed + 2)
@@ -296,9 +301,15 @@ def train_policy(
     if cfg.resume and ckpt_path.exists():
         ck = load_checkpoint(ckpt_path, "policy")
         check_compatible(ckpt_path, _with_defaults(ck["config"]), stored_cfg)
-        load_weights(policy, ck["model"], ckpt_path)
+        train = ck.get("train") or ck  # an EMA run keeps the raw weights it trains apart
+        load_weights(policy, train["model"], ckpt_path)
         if encoder is not None:
-            _resume_encoder(encoder, ck, ckpt_path)
+            _resume_encoder(encoder, train, ckpt_path)
+        if ema is not None:
+            load_weights(ema.policy, ck["model"], ckpt_path)
+            if ema.encoder is not None:
+                _resume_encoder(ema.encoder, ck, ckpt_path)
+            ema.set_n_averaged(ck["ema_n"])
         opt.load_state_dict(ck["optim"])
         mask_gen.set_state(ck["rng"]["mask"])
         sample_gen.set_state(ck["rng"]["sample"])
@@ -309,7 +320,7 @@ def train_policy(
             best = ck["best"]
 
     def save() -> None:
-        last = _snapshot(step, None, policy, encoder, copy=False)
+        last = _snapshot(step, None, *_saved(), copy=False)
         ck = {"kind": "policy", "config": stored_cfg, "step": step, "model": last["model"],
               "optim": cpu_state(opt.state_dict(), device), "history": history,
               "val": val_summary(history), "best": best if best is not None else last,
@@ -317,7 +328,16 @@ def train_policy(
                       "torch": torch.get_rng_state(), **device_rng_state(device)}}
         if encoder is not None:
             ck["vqvae"] = {"model_cfg": asdict(encoder.cfg), "model": last["vqvae"]}
+        if ema is not None:
+            raw = _snapshot(step, None, policy, encoder, copy=False)
+            ck["train"], ck["ema_n"] = {"model": raw["model"]}, ema.n_averaged()
+            if encoder is not None:
+                ck["train"]["vqvae"] = {"model_cfg": asdict(encoder.cfg), "model": raw["vqvae"]}
         atomic_save(ck, ckpt_path)
+
+    def _saved() -> tuple[torch.nn.Module, VQVAE | None]:
+        """The weights validated and saved: the EMA's, else the trained ones."""
+        return (ema.policy, ema.encoder) if ema is not None else (policy, encoder)
 
     log = make_logger(logger, out_dir / "logs", f"policy_{cfg.method}")
     with TrainMonitor(f"policy {cfg.method}", cfg.steps, step, progress=progress, logger=log,
@@ -332,19 +352,23 @@ def train_policy(
             opt.zero_grad()
             out["loss"].backward()
             opt.step()
+            if ema is not None:
+                ema.update(policy, encoder)
             step += 1
             history.append({"step": step, **_record(out, keys)})
             mon.step(step, history[-1])
             if val_idx is not None and _due(step, cfg.val_every, cfg.steps):
-                rec = _policy_val(loss_mod, policy, val_source, val_idx, cfg.method,
-                                  encoder=encoder, device=device)
+                vp, ve = _saved()
+                vloss = loss_mod if ema is None else SEMIBCLoss(vp, aux_weight=cfg.aux_weight,
+                                                                loss_function=cfg.loss_function)
+                rec = _policy_val(vloss, vp, val_source, val_idx, cfg.method, encoder=ve, device=device)
                 history[-1].update(rec)
                 mon.validation(step, rec)
                 if _better(rec["val_loss"], best):
-                    best = _snapshot(step, rec["val_loss"], policy, encoder)
+                    best = _snapshot(step, rec["val_loss"], vp, ve)
             if _due(step, cfg.ckpt_every, cfg.steps):
                 save()
-    return policy.cpu(), history
+    return _saved()[0].cpu(), history
 
 
 def _resume_encoder(encoder: VQVAE, ck: dict, path: Path) -> None:
@@ -357,44 +381,3 @@ def _resume_encoder(encoder: VQVAE, ck: dict, path: Path) -> None:
         raise ValueError(f"checkpoint {path} fine-tuned a VQ-VAE with config {vq['model_cfg']}, "
                          f"but the given vqvae has {asdict(encoder.cfg)}")
     load_weights(encoder, vq["model"], path)
-
-
-def _weights(path: Path, which: str) -> tuple[dict, dict]:
-    """(checkpoint, the chosen ``{"model", ("vqvae")}``): best (when stored) or last."""
-    if which not in WHICH:
-        raise ValueError(f"which must be one of {WHICH}, got {which!r}")
-    ck = load_checkpoint(path, "policy")
-    if which == "best" and ck.get("best"):
-        return ck, ck["best"]
-    vq = ck.get("vqvae")
-    return ck, {"model": ck["model"], **({"vqvae": vq["model"]} if vq else {})}
-
-
-def load_policy(path: str | Path, expected_method: str | None = None, *,
-                which: str = "best") -> torch.nn.Module:
-    """Rebuild a trained policy from its checkpoint (config + weights).
-
-    ``which="best"`` (default): the weights of the lowest held-out validation loss (the last
-    ones for a run without validation or an older checkpoint); ``"last"``: the final step's.
-    """
-    path = Path(path)
-    ck, chosen = _weights(path, which)
-    method = ck["config"]["method"]
-    if expected_method is not None and method != expected_method:
-        raise ValueError(f"checkpoint {path} holds a {method!r} policy, expected {expected_method!r}")
-    policy = make_policy(method, **ck["config"]["policy"])
-    load_weights(policy, chosen["model"], path)
-    return policy
-
-
-def load_policy_vqvae(path: str | Path, *, which: str = "best") -> VQVAE | None:
-    """The fine-tuned VQ-VAE a policy checkpoint holds (encoder trained with the policy,
-    quantiser/decoder as pretrained), matching ``load_policy(path, which=which)``; None
-    when its method does not fine-tune (evaluate it with the pretrained VQ-VAE)."""
-    path = Path(path)
-    ck, chosen = _weights(path, which)
-    if ck.get("vqvae") is None:
-        return None
-    model = VQVAE(VQVAEConfig(**ck["vqvae"]["model_cfg"]))
-    load_weights(model, chosen["vqvae"], path)
-    return model.eval()
