@@ -85,7 +85,10 @@ class SEMINetSection:
     conv: list[int] = field(default_factory=lambda: [64, 64])  # conv stem widths ([]: none, the MLP over 16k inputs)
     use_speed: bool = _kw(SEMINet, "use_speed")
     speed_scale: float = _kw(SEMINet, "speed_scale")
-    head_output: str = _kw(SEMINet, "head_output")  # sigmoid | clamp (straight-through; see modules/policy.py)
+    # sigmoid | clamp (straight-through; modules/policy.py). clamp: the round-2 policy of the seed-1
+    # main job retrained on its own data with 3 seeds drove central DS 67.6 (sigmoid 51.5) and 67.2
+    # on validation routes (49.9); its brake at cruise is 0 (sigmoid: 0.037); DESIGN.md session 15
+    head_output: str = "clamp"
 
 
 @dataclass
@@ -97,7 +100,7 @@ class CNNNetSection:
     head_hidden: list[int] = field(default_factory=lambda: _kw(CNNNet, "head_hidden"))
     use_speed: bool = _kw(CNNNet, "use_speed")
     speed_scale: float = _kw(CNNNet, "speed_scale")
-    head_output: str = _kw(CNNNet, "head_output")  # sigmoid | clamp (straight-through; see modules/policy.py)
+    head_output: str = "clamp"  # as the latent methods' (one recipe for every method; SEMINetSection)
 
 
 @dataclass
