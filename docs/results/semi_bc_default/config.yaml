@@ -2,7 +2,7 @@ seed: 0
 threads: 2
 progress: false
 logger: csv
-out_dir: /tmp/s14/mj/run
+out_dir: /tmp/s15/mj/run
 dataset_dir: null
 vqvae_checkpoint: null
 method: semi
@@ -80,7 +80,7 @@ policy:
     - 64
     use_speed: true
     speed_scale: 0.07
-    head_output: sigmoid
+    head_output: clamp
   cnn:
     channels:
     - 32
@@ -93,7 +93,7 @@ policy:
     - 64
     use_speed: true
     speed_scale: 0.07
-    head_output: sigmoid
+    head_output: clamp
   train:
     steps: 2500
     batch_size: 32
@@ -109,6 +109,8 @@ policy:
     val_size: 1024
     weight_decay: 0.0
     aux_weight: 0.0
+    loss_function: mse
+    ema_decay: 0.0
     device: cpu
 dagger:
   rounds: 2
