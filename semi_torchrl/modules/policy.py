@@ -7,8 +7,11 @@ not state its output activations. `head_output="sigmoid"` (default): sigmoid for
 throttle/brake ([0, 1]) and tanh for steer ([-1, 1]). `"clamp"`: each head's linear output
 clamped to its range in the forward pass, the gradient passed straight through (MSE through
 a saturated sigmoid vanishes, and the brake head sits near 0 on the ~90 % of frames without
-braking). Measured in session 6 (DESIGN.md): the clamp did not make the brake generalise to
-held-out episodes, so the default stays the sigmoid.
+braking). Session 6 (DESIGN.md): on BC alone the clamp did not make the brake generalise to
+held-out episodes. Session 15: with DAgger data the clamp policy drives (a sigmoid never outputs
+a 0 brake, so the sigmoid policy brakes a little while cruising: `central` DS 51.5 → 67.6 over
+three seeds), so the *recipes* default to the clamp (`pipeline/config.py`); the class default
+here stays the sigmoid, so code that builds these nets directly behaves as before.
 
 Speed (`use_speed`, default on): the paper records the ego speed with every frame, and a
 BEV frame alone does not show how fast the ego moves, which throttle/brake depend on. The
