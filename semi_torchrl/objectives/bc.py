@@ -1,7 +1,7 @@
 """BC loss of Eq. 2: the SUM of the three per-head MSEs (throttle, brake, steer); or L1 / Huber.
 
 Built on TorchRL's `BCLoss` (functional actor parameters, `set_keys`, the actor-writes-
-`action` convention): it is run with `loss_function="mse", reduction="none"` and reduced
+`action` convention): it is run with `loss_function` (default "mse"), `reduction="none"` and reduced
 here, because `BCLoss`'s own "mean" would be Eq. 2 divided by 3 (mean over the 3 action
 components) and would not report the per-head terms that are worth logging.
 

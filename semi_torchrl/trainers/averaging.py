@@ -1,12 +1,14 @@
 """An exponential moving average (EMA) of the BC weights: the policy that is validated and saved.
 
 Why (DESIGN.md, session 15): trained on the same DAgger dataset with three seeds, one SEMI
-policy's closed-loop driving score in ``central`` scattered from 38 to 64 (and the checkpoint
-the held-out loss picked from step 500 to 1500), while the *mean action* of the three drove
-66.2 on the evaluation routes and 66.1 on validation routes, above every member's mean. An
-EMA of the weights along one run (Polyak averaging) is the cheap relative of that ensemble:
-one net, no extra training. Built on ``torch.optim.swa_utils`` (``AveragedModel`` +
-``get_ema_multi_avg_fn``), not by hand.
+policy's closed-loop driving score in ``central`` scattered from 38 to 64 (sigmoid heads, last
+weights), while the *mean action* of the three drove 66.2 on the evaluation routes and 66.1 on
+validation routes, above every member's mean. An EMA of the weights along one run (Polyak
+averaging) is the cheap relative of that ensemble: one net, no extra training. Built on
+``torch.optim.swa_utils`` (``AveragedModel`` + ``get_ema_multi_avg_fn``), not by hand.
+Measured with the clamp heads (decay 0.998, two seeds): no gain (the held-out loss then picked
+early, crawling checkpoints; the last averaged weights drove no better than the clamp alone), so
+it is an option, off by default.
 
 With ``ema_decay > 0`` the trainer validates, snapshots (``best``) and saves (``model``,
 ``vqvae``) the averaged weights, and keeps the raw ones it trains under ``"train"`` so a resume
