@@ -87,7 +87,7 @@ class SEMINetSection:
     speed_scale: float = _kw(SEMINet, "speed_scale")
     # sigmoid | clamp (straight-through; modules/policy.py). clamp: the round-2 policy of the seed-1
     # main job retrained on its own data with 3 seeds drove central DS 67.6 (sigmoid 51.5) and 67.2
-    # on validation routes (49.9); its brake at cruise is 0 (sigmoid: 0.037); DESIGN.md session 15
+    # on validation routes (49.9); median cruise brake 0.009 (sigmoid: 0.037); DESIGN.md session 15
     head_output: str = "clamp"
 
 
