@@ -5,15 +5,7 @@ import torch
 
 from semi_torchrl.methods import METHODS
 from semi_torchrl.trainers import PolicyTrainConfig, load_policy, load_policy_vqvae, train_policy
-from tests.test_training import cfg, same_weights, sampler, val_sampler, vq_kw
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+from tests.test_training import cfg, one_thread, same_weights, sampler, val_sampler, vq_kw  # noqa: F401  (one_thread: autouse fixture)
 
 
 def state(m):
