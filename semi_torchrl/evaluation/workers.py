@@ -10,7 +10,10 @@ Routes are independent, so each worker process instead runs whole shards
 Robustness: a worker that dies (killed, out of memory, a crash in native code) breaks the pool;
 the shards it lost are reported by name (``on_lost``) and retried once in a fresh pool, then
 returned as lost, so the caller records their routes as failures. Nothing waits forever on a
-dead process: ``concurrent.futures`` notices the death (``BrokenProcessPool``).
+dead process: ``concurrent.futures`` notices the death (``BrokenProcessPool``). The other way
+round too: a worker whose parent dies (``kill -9``, an OOM kill of the driver) exits within a
+second (``_exit_with_parent``) instead of driving its shard on as an orphan holding a core;
+session 16 found two such orphans still running half an hour after their parent was killed.
 
 Workers are spawned (fork is unsafe with torch threads), so the code that calls this must be
 importable: scripts need ``if __name__ == "__main__":``.
@@ -20,6 +23,8 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import threading
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -30,7 +35,22 @@ __all__ = ["run_shards"]
 _STATE: dict[str, Any] = {}
 
 
-def _init(payload: Any, init: Callable[[Any], Any] | None) -> None:
+def _exit_with_parent(parent: int, period_s: float = 1.0) -> None:
+    """Exit this worker as soon as ``parent`` is no longer its parent (it died: the worker was
+    re-parented). A daemon thread polls ``os.getppid`` (portable, unlike Linux's
+    ``PR_SET_PDEATHSIG``); ``os._exit`` because the main thread may be deep in a rollout."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(period_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _init(payload: Any, init: Callable[[Any], Any] | None, parent: int | None = None) -> None:
+    if parent is not None:
+        _exit_with_parent(parent)
     # One torch thread per worker: the workers already use every core (measured fastest).
     os.environ["OMP_NUM_THREADS"] = "1"
     import torch
@@ -71,7 +91,7 @@ def run_shards(
         lost: list[Any] = []
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(min(num_workers, len(todo)), mp_context=ctx, initializer=_init,
-                                 initargs=(payload, init)) as pool:
+                                 initargs=(payload, init, os.getpid())) as pool:
             futures = {pool.submit(_call, fn, s): s for s in todo}
             while futures:
                 finished, _ = wait(futures, return_when=FIRST_COMPLETED)

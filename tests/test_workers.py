@@ -1,0 +1,70 @@
+"""Worker processes of ``evaluation.workers.run_shards`` do not outlive their parent.
+
+A driver killed with ``kill -9`` runs no clean-up, so its pool's workers are re-parented and,
+without a watchdog, drive their shards on (session 16 found two such orphans half an hour
+later). The test starts a real parent process, kills it mid-shard and waits for its worker.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the worker through /proc")
+
+PARENT = textwrap.dedent(
+    """
+    import os, sys, time
+    from pathlib import Path
+    from semi_torchrl.evaluation.workers import run_shards
+
+    def slow(payload, shard):
+        Path(payload).write_text(str(os.getpid()))  # the worker is in its shard now
+        time.sleep(120)
+        return shard
+
+    if __name__ == "__main__":
+        run_shards(slow, [0], payload=sys.argv[1], num_workers=1, on_done=lambda s, r: None)
+    """
+)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has exited
+
+
+def test_worker_exits_when_its_parent_is_killed(tmp_path: Path) -> None:
+    script, marker = tmp_path / "parent.py", tmp_path / "worker.pid"
+    script.write_text(PARENT)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    parent = subprocess.Popen([sys.executable, str(script), str(marker)], env=env)
+    try:
+        deadline = time.monotonic() + 120  # spawning imports torch: slow on a loaded machine
+        while not marker.exists() or not marker.read_text():
+            assert parent.poll() is None, "the parent exited before its worker started"
+            assert time.monotonic() < deadline, "the worker never started its shard"
+            time.sleep(0.2)
+        worker = int(marker.read_text())
+        assert _alive(worker)
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(timeout=30)
+        deadline = time.monotonic() + 20
+        while _alive(worker) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not _alive(worker), f"worker {worker} still runs after its parent was killed"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        if marker.exists() and marker.read_text() and _alive(int(marker.read_text())):
+            os.kill(int(marker.read_text()), signal.SIGKILL)
