@@ -1,4 +1,4 @@
-"""Worker processes of ``evaluation.workers.run_shards`` do not outlive their parent.
+"""Worker processes do not outlive their parent, and collectors do not hang the exit.
 
 A driver killed with ``kill -9`` runs no clean-up, so its pool's workers are re-parented and,
 without a watchdog, drive their shards on (session 16 found two such orphans half an hour
@@ -16,8 +16,6 @@ import time
 from pathlib import Path
 
 import pytest
-
-pytestmark = pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the worker through /proc")
 
 PARENT = textwrap.dedent(
     """
@@ -44,6 +42,7 @@ def _alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has exited
 
 
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the worker through /proc")
 def test_worker_exits_when_its_parent_is_killed(tmp_path: Path) -> None:
     script, marker = tmp_path / "parent.py", tmp_path / "worker.pid"
     script.write_text(PARENT)
@@ -68,3 +67,43 @@ def test_worker_exits_when_its_parent_is_killed(tmp_path: Path) -> None:
             parent.kill()
         if marker.exists() and marker.read_text() and _alive(int(marker.read_text())):
             os.kill(int(marker.read_text()), signal.SIGKILL)
+
+
+COLLECTOR_HELD_AT_EXIT = textwrap.dedent(
+    """
+    from functools import partial
+
+    from tensordict.nn import TensorDictModule
+    from torch import nn
+    from torchrl.envs import GymEnv
+
+    from semi_torchrl.data.collection import _local_collector
+
+    HELD = []  # the collector stays referenced until the interpreter exits
+
+    if __name__ == "__main__":
+        policy = TensorDictModule(nn.Linear(3, 1), in_keys=["observation"], out_keys=["action"])
+        with _local_collector([partial(GymEnv, "Pendulum-v1")] * 2, policy, 50) as collector:
+            HELD.append(collector)
+            for i, _ in enumerate(collector):
+                if i >= 1:
+                    break
+        print("done", flush=True)
+    """
+)
+
+
+def test_a_collector_referenced_at_exit_does_not_hang_the_interpreter(tmp_path: Path) -> None:
+    """TorchRL 0.14 leaves a multi-process collector's weight-sync schemes to ``__del__``, which
+    hangs at interpreter exit; ``_local_collector`` shuts them down (without it this script
+    never exits: measured, killed at 120 s)."""
+    script = tmp_path / "held.py"
+    script.write_text(COLLECTOR_HELD_AT_EXIT)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    try:
+        out = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True,
+                             timeout=150)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the script did not exit: a collector's clean-up hung the interpreter")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().endswith("done")

@@ -228,6 +228,23 @@ def _local_collector(env_fns: Sequence[Callable[[], EnvBase]], policy: Any, fram
             yield collector
         finally:
             collector.shutdown()
+            _shutdown_weight_sync(collector)
+
+
+def _shutdown_weight_sync(collector: Any) -> None:
+    """Shut the collector's weight-sync schemes down now, while threads can still start.
+
+    TorchRL 0.14's ``MultiAsyncCollector.shutdown`` leaves them to their ``__del__``, which puts
+    on a multiprocessing queue (starting its feeder thread); when that ``__del__`` runs at
+    interpreter exit (a collector still referenced from a module global or a traceback), the
+    thread never starts and the process hangs instead of exiting (session 16: a script hung
+    13 min after its last line). Shutting them down is idempotent, so ``__del__`` is a no-op.
+    """
+    for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
+        try:
+            scheme.shutdown()
+        except Exception as err:  # clean-up after the collector is down: report, never mask
+            warnings.warn(f"collector weight-sync shutdown failed: {err!r}", stacklevel=2)
 
 
 def _commit_in_order(
