@@ -34,6 +34,11 @@ PARENT = textwrap.dedent(
 )
 
 
+def _script_env() -> dict[str, str]:
+    """The environment of a test script run in a subprocess: this checkout importable."""
+    return {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+
+
 def _alive(pid: int) -> bool:
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
@@ -46,7 +51,7 @@ def _alive(pid: int) -> bool:
 def test_worker_exits_when_its_parent_is_killed(tmp_path: Path) -> None:
     script, marker = tmp_path / "parent.py", tmp_path / "worker.pid"
     script.write_text(PARENT)
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env = _script_env()
     parent = subprocess.Popen([sys.executable, str(script), str(marker)], env=env)
     try:
         deadline = time.monotonic() + 120  # spawning imports torch: slow on a loaded machine
@@ -99,7 +104,7 @@ def test_a_collector_referenced_at_exit_does_not_hang_the_interpreter(tmp_path: 
     never exits: measured, killed at 120 s)."""
     script = tmp_path / "held.py"
     script.write_text(COLLECTOR_HELD_AT_EXIT)
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env = _script_env()
     try:
         out = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True,
                              timeout=150)

@@ -48,9 +48,8 @@ def _exit_with_parent(parent: int, period_s: float = 1.0) -> None:
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
-def _init(payload: Any, init: Callable[[Any], Any] | None, parent: int | None = None) -> None:
-    if parent is not None:
-        _exit_with_parent(parent)
+def _init(payload: Any, init: Callable[[Any], Any] | None, parent: int) -> None:
+    _exit_with_parent(parent)
     # One torch thread per worker: the workers already use every core (measured fastest).
     os.environ["OMP_NUM_THREADS"] = "1"
     import torch
