@@ -38,6 +38,7 @@ import os
 import platform
 import sys
 import time
+import types
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import partial
@@ -53,7 +54,7 @@ from gymnasium.envs.registration import load_env_creator  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 from tensordict.nn import TensorDictModule  # noqa: E402
 from torch import nn  # noqa: E402
-from torchrl.envs import ParallelEnv  # noqa: E402
+from torchrl.envs import EnvBase, ParallelEnv  # noqa: E402
 from torchrl.envs.utils import step_mdp  # noqa: E402
 
 from semi_torchrl import make_env, make_expert  # noqa: E402
@@ -183,11 +184,14 @@ def bench_torchrl(town: str, seed: int, acts: np.ndarray, steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def bench_torchrl_step(town: str, seed: int, acts: np.ndarray, steps: int) -> float:
+def bench_torchrl_step(town: str, seed: int, acts: np.ndarray, steps: int, envbase_pass: bool = False) -> float:
     """The TorchRL env alone, as the gym loop times ``DrivingEnv.step`` alone: ``env.step`` then
     ``step_mdp`` (what carries ``next`` to the root), the action written into the tensordict, no
-    policy module and no trajectory kept (``rollout`` adds both: ``bench_torchrl``)."""
+    policy module and no trajectory kept (``rollout`` adds both: ``bench_torchrl``).
+    ``envbase_pass``: with EnvBase's own post-step pass, which ``DictObsEnv`` skips (session 17)."""
     env = make_env(town, seed=seed, max_steps=len(acts) + 1)
+    if envbase_pass:
+        env._step_proc_data = types.MethodType(EnvBase._step_proc_data, env)
     a = torch.as_tensor(acts)
     td = env.reset()
     start = time.perf_counter()
@@ -227,19 +231,23 @@ def main(argv: Sequence[str]) -> None:
         steps = min(args.steps, len(acts))
         if args.reps < 1:
             raise ValueError(f"reps must be >= 1, got {args.reps}")
-        gyms, tls, tsteps = [], [], []
+        gyms, tls, tsteps, tpass = [], [], [], []
         for _ in range(args.reps):  # alternating, so neither side always runs first
             gyms.append(bench_gym(town, args.seed, acts, steps, args.late_at))
             tls.append(bench_torchrl(town, args.seed, acts, steps))
             tsteps.append(bench_torchrl_step(town, args.seed, acts, steps))
+            tpass.append(bench_torchrl_step(town, args.seed, acts, steps, envbase_pass=True))
         row = {"town": town, "steps": steps, **max(gyms, key=lambda g: g["gym_steps_s"])}
         row["torchrl_steps_s"] = max(tls)
         row["torchrl_step_steps_s"] = max(tsteps)
+        row["torchrl_step_envbase_pass_steps_s"] = max(tpass)
         row["gym_steps_s_reps"] = [g["gym_steps_s"] for g in gyms]
         row["torchrl_steps_s_reps"] = tls
         row["torchrl_step_steps_s_reps"] = tsteps
+        row["torchrl_step_envbase_pass_steps_s_reps"] = tpass
         row["torchrl_vs_gym"] = row["torchrl_steps_s"] / row["gym_steps_s"]
         row["torchrl_step_vs_gym"] = row["torchrl_step_steps_s"] / row["gym_steps_s"]
+        row["envbase_pass_vs_gym"] = row["torchrl_step_envbase_pass_steps_s"] / row["gym_steps_s"]
         row["torchrl_vs_raw"] = row["torchrl_steps_s"] / raw
         row["reset_ms"] = bench_reset(town, args.resets)
         if town in args.parallel_towns:
@@ -267,22 +275,25 @@ def main(argv: Sequence[str]) -> None:
         f"{args.late_at + args.steps}) of the same route. DrivingEnv and TorchRL env timed alternately "
         f"{args.reps}×, the fastest of each kept (every rep in the JSON).", "",
         "| town | DrivingEnv steps/s | early ms | late ms | late/early | TorchRL env steps/s | TorchRL/gym "
-        "| TorchRL/raw | env.step loop steps/s | step loop/gym | BEV ms | BEV share | reset ms "
+        "| TorchRL/raw | env.step loop steps/s | step loop/gym | step loop with EnvBase's post-step pass/gym | BEV ms | BEV share | reset ms "
         "| ParallelEnv(2)/1 | (use_buffers=False) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
     for r in rows:
         lines.append(
             f"| {r['town']} | {r['gym_steps_s']:.0f} | {r['early_ms']:.2f} | {_f(r['late_ms'], '.2f')} | "
             f"{_f(r['late_vs_early'], '.2f')} | {r['torchrl_steps_s']:.0f} | {r['torchrl_vs_gym']:.2f}× | "
             f"{r['torchrl_vs_raw']:.2f}× | {r['torchrl_step_steps_s']:.0f} | {r['torchrl_step_vs_gym']:.2f}× | "
+            f"{r['envbase_pass_vs_gym']:.2f}× | "
             f"{r['bev_ms']:.2f} | {100 * r['bev_share']:.1f} % | "
             f"{r['reset_ms']:.1f} | {_f(r.get('parallel2_vs_1'), '.2f')} | {_f(r.get('parallel2_nobuf_vs_1'), '.2f')} |"
         )  # fmt: skip
     lines += ["", "TorchRL env steps/s: `env.rollout` with a replay policy module (what evaluation and "
               "collection run: policy call, `step`, `step_mdp`, the stacked trajectory). env.step loop: "
               "`env.step` + `step_mdp` with the action written in, the TorchRL analogue of the gym loop, "
-              "which times `DrivingEnv.step` alone (the env's cost without the rollout's).",
+              "which times `DrivingEnv.step` alone (the env's cost without the rollout's). "
+              "With EnvBase's post-step pass: the same loop with TorchRL's reward reshape and done-key "
+              "completion, which `DictObsEnv` skips since session 17 (its `_step` already builds them).",
               "", "Targets: BEV ≤ 10 % of a step; late/early ≈ 1 (flat cost along a route); "
               "2 workers ≥ 1.8× one. A late cell is – when the expert's test ended before "
               f"step {args.late_at + args.steps} (route_steps in the JSON)."]

@@ -57,6 +57,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     # the frames it visits, the next policy trains on them too.
     for r in range(1, int(cfg.dagger.rounds) + 1):
         stage(f"dagger{r}", lambda cfg, out, res, r=r: st.dagger_round(cfg, out, res, r))
+    for seed in st.retrain_seeds(cfg):  # dagger.select_seeds: the last round retrained, more candidates
+        stage(st.retrain_name(seed), lambda cfg, out, res, seed=seed: st.retrain_round(cfg, out, res, seed))
     if "select" in configs:  # dagger.select=drive: BC and every round drive the same episodes;
         stage("select", st.select_policy)  # the best driver is the policy evaluated
     # §5.1: every test route of every town, the expert and zero-action rows beside the policy.

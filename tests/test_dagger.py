@@ -202,3 +202,23 @@ def test_select_by_driving_scores_validation_routes_like_the_evaluation(tmp_path
         evaluate_policy(go, method="cnn", towns=["central"], num_routes=1, route_seeds=[1_000_005])
     with pytest.raises(ValueError, match="select_routes must be a positive int, got 0"):
         select.select_by_driving(cands, jsonl, **(kw | {"num_routes": 0}))
+
+
+def test_retrained_candidates_stage_identity_and_config_errors():
+    """dagger.select_seeds: one retrain stage per seed after the last round, each a candidate of
+    the selection; the rounds are unchanged by it, so adding seeds to a new run reuses nothing
+    it should not, and a seed that cannot add a candidate is refused."""
+    on = st.stage_configs(cfg_with())
+    more = st.stage_configs(cfg_with("dagger.select_seeds=[11,12]"))
+    assert list(more)[-6:] == ["dagger2", "retrain_seed11", "retrain_seed12", "select", "evaluate", "report"]
+    assert more["dagger2"] == on["dagger2"]  # same rounds
+    assert more["retrain_seed11"] == {**on["dagger2"], "retrain_seed": 11}
+    assert more["select"]["select"]["retrain_seeds"] == [11, 12] and "retrain_seeds" not in on["select"]["select"]
+    with pytest.raises(ConfigError, match=r"select_seeds \[0\] holds the run's own seed 0"):
+        st.stage_configs(cfg_with("dagger.select_seeds=[0]"))
+    with pytest.raises(ConfigError, match="distinct ints >= 0, got \\[3, 3\\]"):
+        st.stage_configs(cfg_with("dagger.select_seeds=[3,3]"))
+    with pytest.raises(ConfigError, match="needs dagger.select=drive and dagger.rounds >= 1"):
+        st.stage_configs(cfg_with("dagger.select_seeds=[3]", "dagger.select=last"))
+    with pytest.raises(ConfigError, match="needs dagger.select=drive"):
+        st.stage_configs(cfg_with("dagger.select_seeds=[3]", "dagger.rounds=0"))

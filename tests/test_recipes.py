@@ -249,6 +249,31 @@ def test_smoke_interrupted_stages_restart_from_their_checkpoints(smoke):
     assert ck["step"] == len(ck["history"]) == 40
 
 
+@pytest.mark.slow
+def test_smoke_retrained_candidates_join_the_selection(smoke, tmp_path):
+    """dagger.select_seeds (DESIGN.md session 17): the last round's policy is trained again on
+    that round's dataset with each seed, and each joins the selection; the smoke run's dataset
+    and VQ-VAE are reused."""
+    src, _ = smoke
+    out = tmp_path / "run"
+    r = run_main_job("--config-name", "smoke", f"out_dir={out}", f"dataset_dir={src / 'dataset'}",
+                     f"vqvae_checkpoint={src / 'vqvae' / 'vqvae.pt'}", "dagger.select_seeds=[7]",
+                     "eval.towns=[central]", "report.video=false")
+    assert r.returncode == 0, r.stderr[-3000:]
+    done = [e["stage"] for e in stage_log(out) if e["status"] == "done"]
+    assert done == ["collect", "vqvae", "encode", "policy", "dagger1", "retrain_seed7", "select", "evaluate",
+                    "report"]
+    marker = json.loads((out / "stages" / "retrain_seed7.json").read_text())["result"]
+    assert marker["dataset_dir"] == str(out / "dagger1" / "dataset") and marker["retrain"] == {"round": 1, "seed": 7}
+    sel = json.loads((out / "stages" / "select.json").read_text())["result"]
+    assert list(sel["candidates"]) == ["policy", "dagger1", "retrain_seed7"]
+    a = torch.load(out / "dagger1" / "policy" / "policy_semi.pt", weights_only=True)["model"]
+    b = torch.load(out / "dagger1" / "retrain_seed7" / "policy_semi.pt", weights_only=True)["model"]
+    assert a.keys() == b.keys() and not all(torch.equal(a[k], b[k]) for k in a)  # same data, another seed
+    text = (out / "report" / "report.md").read_text()
+    assert "**Retrained** (`dagger.select_seeds`): round 1's data again with training seed 7" in text
+    assert "retrain_seed7 " in text.split("**Selection**")[1]
+
 def test_encoded_latents_are_cached_per_vqvae(tiny, tmp_path):
     from semi_torchrl.trainers.latents import encode_cached
 

@@ -340,3 +340,25 @@ def test_dict_obs_env_equals_gymwrapper_with_stepcounter():
     assert int(b["next", "step_count"][-1]) == 40
     with pytest.raises(TypeError, match="gymnasium Dict"):
         DictObsEnv(gym.make("CartPole-v1"))
+
+
+def test_dict_obs_env_skips_a_post_step_pass_that_would_change_nothing():
+    """DictObsEnv skips EnvBase's post-step pass (reward reshape, missing done keys) for speed:
+    on every step, the capped last one included, that pass returns the same keys, shapes, dtypes
+    and values; with ``run_type_checks`` on, the pass runs."""
+    from torchrl.envs import EnvBase
+
+    env = make_env("village", seed=EVAL_SEED_BASE + 2, max_steps=3)
+    td = env.reset()
+    for _ in range(3):
+        out = env._step(td.set("action", torch.zeros(3)))
+        ref = EnvBase._step_proc_data(env, out.clone())
+        assert env._step_proc_data(out) is out
+        assert set(ref.keys(True, True)) == set(out.keys(True, True))
+        for key in ref.keys(True, True):
+            assert ref[key].dtype == out[key].dtype and torch.equal(ref[key], out[key]), key
+        td = out
+    assert bool(out["truncated"]) and bool(out["done"]) and not bool(out["terminated"])
+    env.run_type_checks = True
+    fixed = env._step_proc_data(out.set("reward", torch.tensor(0.5)))  # EnvBase's pass reshapes it
+    assert fixed["reward"].shape == (1,) and float(fixed["reward"]) == 0.5

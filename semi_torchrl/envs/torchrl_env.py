@@ -114,6 +114,16 @@ class DictObsEnv(EnvBase):
         return self._out(obs, {"reward": torch.tensor([float(reward)], dtype=torch.float32),
                                "terminated": term, "truncated": trunc, "done": term | trunc})
 
+    def _step_proc_data(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        # Why skip EnvBase's post-step pass: it reshapes the reward to its spec and completes
+        # missing done keys by walking the specs, ~0.1 ms a step (a third of this env's TorchRL
+        # cost, bench_env's `lean_step` column) for nothing here: ``_step`` builds the reward and
+        # all three done keys at their specs' shapes and dtypes (tests/test_torchrl_env.py checks
+        # that the pass would change nothing). With ``run_type_checks`` on, it runs as usual.
+        if self.run_type_checks:
+            return super()._step_proc_data(next_tensordict)
+        return next_tensordict
+
     def _set_seed(self, seed: int | None) -> None:
         # As GymWrapper (gymnasium): a reset with the seed; the env's next plain reset replays it.
         self._reset(seed=seed)

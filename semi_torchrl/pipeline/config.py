@@ -185,6 +185,10 @@ class DaggerSection:
     select: str = "drive"
     select_routes: int = 10  # validation routes per training town (eval.max_steps frames each at most)
     select_seed: int = 2000  # their collection seed: never an eval route, nor a round's or the dataset's
+    # more candidates (pipeline/rounds.py): the last round's policy trained again on its data with
+    # each of these training seeds (~76 s each in the main job + its validation drive), since the
+    # seed alone moves a policy by ~25 driving-score points (DESIGN.md sessions 15, 17); [] = none
+    select_seeds: list[int] = field(default_factory=list)  # e.g. [11, 12]: the last round retrained, more candidates
 
 
 @dataclass

@@ -27,7 +27,6 @@ stage runs, so a mistake fails at once, not after an hour.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -36,30 +35,37 @@ from omegaconf import DictConfig
 from semi_torchrl._utils.config import ConfigError, to_plain
 from semi_torchrl.data.dart import Perturbation
 from semi_torchrl.data.labels import check_label_options
-from semi_torchrl.data.storage import read_metadata
-from semi_torchrl.distributed import RayOptions, check_backend, collect_with, evaluate_rows
+from semi_torchrl.distributed import collect_with, evaluate_rows
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, get_town
 from semi_torchrl.evaluation.report import load_results, write_report
 from semi_torchrl.evaluation.rollout import BASELINES, reference_results
 from semi_torchrl.evaluation.video import record_video
 from semi_torchrl.methods import get_method
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
-from semi_torchrl.pipeline.dagger import drive_and_label
-from semi_torchrl.pipeline.select import select_by_driving, selects
+from semi_torchrl.pipeline.context import backend_of, env_options, eval_vqvae, latents_dir
+from semi_torchrl.pipeline.rounds import (
+    dagger_round,
+    num_rounds,
+    retrain_name,
+    retrain_round,
+    retrain_seeds,
+    select_policy,
+    selects_of,
+    train_stage,
+)
 from semi_torchrl.pipeline.summary import evaluated_name, notes, print_results, summarize
 from semi_torchrl.pipeline.training import (
     check_method,
     open_dataset,
     policy_train_config,
-    run_train_policy,
     run_train_vqvae,
     vqvae_train_config,
 )
-from semi_torchrl.trainers import load_policy, load_policy_vqvae, load_vqvae
+from semi_torchrl.trainers import load_policy, load_vqvae
 from semi_torchrl.trainers.latents import encode_cached
 
 __all__ = ["stage_configs", "validate", "collect", "train_vqvae", "encode", "train_policy",
-           "dagger_round", "select_policy", "final_policy", "evaluate", "report", "summarize", "print_results"]
+           "dagger_round", "retrain_round", "retrain_name", "retrain_seeds", "select_policy", "final_policy", "evaluate", "report", "summarize", "print_results"]
 
 
 def _towns(node: Any) -> list[str]:
@@ -140,7 +146,7 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
         pol["finetune_encoder"] = True
     pol = _identity(pol | {"standstill_brake": str(cfg.data.standstill_brake),
                            "pedal_horizon": cfg.data.pedal_horizon})
-    rounds = _rounds(cfg)
+    rounds = num_rounds(cfg)
     # round r depends on rounds 1..r only, so asking for more rounds reuses the finished ones
     dg = to_plain(cfg.get("dagger")) or {}
     what = {k: v for k, v in dg.items() if k not in ("rounds", "num_workers") and not k.startswith("select")}
@@ -148,9 +154,13 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     for r in range(1, rounds + 1):
         dag[f"dagger{r}"] = {**(dag.get(f"dagger{r - 1}") or pol), "dagger": what, "round": r}
     last = dag[f"dagger{rounds}"] if rounds else pol
-    if _selects(cfg):  # the evaluated policy is the best driver of BC + every round
+    seeds = retrain_seeds(cfg)  # the last round retrained with other seeds: more candidates
+    for seed in seeds:
+        dag[retrain_name(seed)] = {**last, "retrain_seed": seed}
+    if selects_of(cfg):  # the evaluated policy is the best driver of BC + every round (+ retrains)
         dag["select"] = last = {**last, "select": {k: dg[k] for k in ("select_routes", "select_seed")}
-                                 | {k: to_plain(cfg.eval[k]) for k in ("max_steps", "env_options")}}
+                                 | {k: to_plain(cfg.eval[k]) for k in ("max_steps", "env_options")}
+                                 | ({"retrain_seeds": seeds} if seeds else {})}
     ev = {**last, "eval": _what(cfg.eval, "eval") | {"towns": _towns(cfg.eval.towns)}}
     out = {"collect": data}
     if m.needs_vqvae:
@@ -158,23 +168,10 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     return out | {"policy": pol, **dag, "evaluate": ev, "report": {**ev, "report": to_plain(cfg.report)}}
 
 
-def _rounds(cfg: DictConfig) -> int:
-    """``dagger.rounds``, checked (0: none; the section is absent from older configs)."""
-    d = cfg.get("dagger")
-    if d is None:
-        return 0
-    for key in ("rounds", "frames", "episode_len", "seed", "num_workers", "select_routes", "select_seed"):
-        v = d.get(key, 1)  # select_*: absent from configs older than them
-        low = 0 if key in ("rounds", "seed", "select_seed") else 1
-        if isinstance(v, bool) or not isinstance(v, int) or v < low:
-            raise ConfigError(f"dagger.{key} must be an int >= {low}, got {v!r}")
-    return int(d.rounds)
-
-
 def validate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     """Every config error the stages would hit, raised before any of them runs."""
     configs = stage_configs(cfg)  # method, eval towns, collect.perturb
-    _backend(cfg)
+    backend_of(cfg)
     try:
         check_label_options(str(cfg.data.standstill_brake), cfg.data.pedal_horizon)
     except ValueError as err:
@@ -205,15 +202,6 @@ def validate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     return configs
 
 
-def _backend(cfg: DictConfig) -> tuple[str, RayOptions]:
-    """``backend`` and the ``ray`` section (where collection and evaluation run); the
-    results do not depend on them, so they are in no stage's config."""
-    try:
-        return check_backend(str(cfg.get("backend", "local"))), RayOptions.of(cfg.get("ray"))
-    except (ValueError, ImportError) as err:
-        raise ConfigError(f"backend: {err}") from None
-
-
 # ------------------------------------------------------------------------ the stages
 def collect(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     """Expert demonstrations in the training town (§4.2), or a check of ``dataset_dir``."""
@@ -221,11 +209,11 @@ def collect(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
         path = Path(cfg.dataset_dir)
     else:
         c, path = cfg.collect, out / "dataset"
-        env_options = {"bev_size": int(cfg.bev_size), **to_plain(c.env_options)}
-        backend, ray = _backend(cfg)
+        options = {"bev_size": int(cfg.bev_size), **to_plain(c.env_options)}
+        backend, ray = backend_of(cfg)
         try:
             collect_with(backend, path, ray=ray, towns=list(c.towns), frames=int(c.frames),
-                         seed=int(c.seed), num_workers=int(c.num_workers), env_options=env_options,
+                         seed=int(c.seed), num_workers=int(c.num_workers), env_options=options,
                          episode_len=None if c.episode_len is None else int(c.episode_len),
                          noise=float(c.noise), perturb=to_plain(c.perturb), progress=bool(cfg.progress))
         except ValueError as err:
@@ -248,87 +236,17 @@ def train_vqvae(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, An
                            progress=bool(cfg.progress))
 
 
-def _latents_dir(res: dict[str, Any]) -> Path:
-    """Beside the VQ-VAE: runs that share a VQ-VAE share its encoded dataset."""
-    return Path(res["vqvae"]["checkpoint"]).parent / "latents"
-
-
 def encode(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     """Every frame encoded once by the frozen encoder (z_e and its codes; cached)."""
-    lat = encode_cached(res["collect"]["dataset_dir"], res["vqvae"]["checkpoint"], _latents_dir(res),
+    lat = encode_cached(res["collect"]["dataset_dir"], res["vqvae"]["checkpoint"], latents_dir(res),
                         device=str(cfg.vqvae.train.device))
-    return {"latents": str(_latents_dir(res)), "frames": int(lat.shape[0])}
+    return {"latents": str(latents_dir(res)), "frames": int(lat.shape[0])}
 
 
 def train_policy(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     """Masks from the first frame (red arrow) + the BC policy of Eq. 2 (blue arrow)."""
-    vq = res.get("vqvae")
-    return run_train_policy(
-        res["collect"]["dataset_dir"], out / "policy", cfg.policy, method=str(cfg.method),
-        n_s=int(cfg.n_s), seed=int(cfg.seed), vqvae_path=vq["checkpoint"] if vq else None,
-        val_fraction=float(cfg.data.val_fraction), undersample=to_plain(cfg.data.undersample),
-        latents_dir=_latents_dir(res) if vq else None, logger=str(cfg.logger),
-        progress=bool(cfg.progress), standstill_brake=str(cfg.data.standstill_brake),
-        pedal_horizon=cfg.data.pedal_horizon)
-
-
-def dagger_round(cfg: DictConfig, out: Path, res: dict[str, Any], r: int) -> dict[str, Any]:
-    """DAgger round ``r`` (``pipeline/dagger.py``): the previous policy drives, the expert
-    labels, a new policy trains on those episodes + the previous round's dataset."""
-    prev = res["policy"] if r == 1 else res[f"dagger{r - 1}"]
-    src = res["collect"]["dataset_dir"] if r == 1 else prev["dataset_dir"]
-    d, vq = out / f"dagger{r}", res.get("vqvae")
-    backend, ray = _backend(cfg)  # where the policy drives (the dataset does not depend on it)
-    info = drive_and_label(src, d / "dataset", load_policy(prev["checkpoint"], str(cfg.method)),
-                           method=str(cfg.method), policy_checkpoint=prev["checkpoint"],
-                           vqvae=_eval_vqvae(res, prev), frames=int(cfg.dagger.frames),
-                           seed=int(cfg.dagger.seed) + r, episode_len=int(cfg.dagger.episode_len),
-                           n_s=int(cfg.n_s), env_options=_env_options(cfg, res["collect"]["bev_size"]),
-                           num_workers=int(cfg.dagger.num_workers), progress=bool(cfg.progress),
-                           backend=backend, ray=ray)
-    meta = read_metadata(info.path)
-    # the copied episodes' latents are the previous dataset's: only the policy's frames are encoded
-    reuse = None
-    if vq:  # a pixel method has no VQ-VAE and no latents
-        prev_latents = _latents_dir(res) if r == 1 else out / f"dagger{r - 1}" / "latents"
-        cache = prev_latents / "cache.json"
-        if cache.is_file() and json.loads(cache.read_text()).get("dataset") == str(Path(src).resolve()):
-            reuse = (prev_latents, int(meta["policy_frames"]))
-    trained = run_train_policy(
-        info.path, d / "policy", cfg.policy, method=str(cfg.method), n_s=int(cfg.n_s), seed=int(cfg.seed),
-        vqvae_path=vq["checkpoint"] if vq else None, val_fraction=float(cfg.data.val_fraction),
-        undersample=to_plain(cfg.data.undersample), latents_dir=d / "latents" if vq else None,
-        logger=str(cfg.logger), progress=bool(cfg.progress), standstill_brake=str(cfg.data.standstill_brake),
-        pedal_horizon=cfg.data.pedal_horizon, latents_reuse=reuse)
-    return trained | {"dataset_dir": str(info.path), "dagger": {
-        "round": r, "frames": info.frames, "policy_frames": meta["policy_frames"],
-        "policy_episodes": meta["policy_episodes"], "policy_crashed": meta["policy_crashed"]}}
-
-
-def _selects(cfg: DictConfig) -> bool:
-    """True when a ``select`` stage picks the evaluated policy (``dagger.select``, checked)."""
-    d = cfg.get("dagger")
-    try:
-        return d is not None and selects(d.get("select", "last"), rounds=_rounds(cfg), round_seed=int(d.seed),
-                                         select_seed=int(d.select_seed), collect_seed=int(cfg.collect.seed))
-    except ValueError as err:
-        raise ConfigError(str(err)) from None
-
-
-def select_policy(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
-    """``dagger.select=drive`` (``pipeline/select.py``): BC and every round's policy drive the
-    same validation routes of the training town, the expert beside them; the best driver is the
-    one evaluated. Runs where the evaluation runs (``backend``, ``eval.parallel``/``num_workers``)."""
-    names = ["policy", *(f"dagger{r}" for r in range(1, _rounds(cfg) + 1))]
-    shared = _eval_vqvae(res, {"checkpoint": None})  # one pretrained VQ-VAE object: pickled once per worker
-    cands = {n: (load_policy(res[n]["checkpoint"], str(cfg.method)), _eval_vqvae(res, res[n], shared)) for n in names}
-    e, (backend, ray) = cfg.eval, _backend(cfg)
-    return select_by_driving(
-        cands, out / "select" / "routes.jsonl", towns=read_metadata(res["collect"]["dataset_dir"])["towns"],
-        method=str(cfg.method), n_s=int(cfg.n_s), num_routes=int(cfg.dagger.select_routes),
-        seed=int(cfg.dagger.select_seed), max_steps=e.max_steps,
-        env_options=_env_options(cfg, res["collect"]["bev_size"]), parallel=bool(e.parallel),
-        num_workers=int(e.num_workers), batch=int(e.batch), backend=backend, ray=ray)
+    latents = latents_dir(res) if res.get("vqvae") else None
+    return train_stage(cfg, res, res["collect"]["dataset_dir"], out / "policy", seed=int(cfg.seed), latents=latents)
 
 
 def final_policy(cfg: DictConfig, res: dict[str, Any]) -> dict[str, Any]:
@@ -343,28 +261,12 @@ def _rows(cfg: DictConfig, policy_ckpt: str) -> list[tuple[str, Any]]:
     return rows + [(name, None) for name in BASELINES if cfg.eval[name]]
 
 
-def _env_options(cfg: DictConfig, bev_size: int) -> dict[str, Any]:
-    return {"bev_size": bev_size, **to_plain(cfg.eval.env_options)}
-
-
-def _eval_vqvae(res: dict[str, Any], policy: dict[str, Any] | None = None,
-                pretrained: VQVAE | None = None) -> VQVAE | None:
-    """The VQ-VAE ``policy`` (a policy stage result, default the BC one; checkpoint None: none)
-    drives with: the fine-tuned one its checkpoint holds (a fine-tuning method), else the
-    pretrained ``vqvae`` stage's (``pretrained`` if already loaded; None for pixel methods)."""
-    ckpt = (policy or res["policy"])["checkpoint"]
-    if ckpt is not None and (fine_tuned := load_policy_vqvae(ckpt)) is not None:
-        return fine_tuned
-    vqvae_path = res.get("vqvae", {}).get("checkpoint")
-    return pretrained if pretrained is not None else (load_vqvae(vqvae_path) if vqvae_path else None)
-
-
 def evaluate(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     """Closed-loop tests (§5.1): the trained policy, then the expert, zero and stop rows."""
     final = final_policy(cfg, res)
-    vqvae = _eval_vqvae(res, final)
+    vqvae = eval_vqvae(res, final)
     e = cfg.eval
-    backend, ray = _backend(cfg)
+    backend, ray = backend_of(cfg)
     rows = []
     for method, policy in _rows(cfg, final["checkpoint"]):
         print(f"[evaluate] {method} on {_towns(e.towns)}, {e.num_routes} route(s) each"
@@ -372,7 +274,7 @@ def evaluate(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
         rows.append(dict(
             policy=policy, method=method, towns=_towns(e.towns), num_routes=int(e.num_routes),
             max_steps=e.max_steps, vqvae=vqvae, seeds=(int(cfg.seed),),
-            env_options=_env_options(cfg, res["collect"]["bev_size"]), parallel=bool(e.parallel),
+            env_options=env_options(cfg, res["collect"]["bev_size"]), parallel=bool(e.parallel),
             num_workers=int(e.num_workers), batch=int(e.batch)))
     results = evaluate_rows(rows, backend=backend, ray=ray, jsonl_path=out / "eval" / "routes.jsonl")
     return {"routes_jsonl": str(out / "eval" / "routes.jsonl"), "summary": summarize(results)}
@@ -387,13 +289,13 @@ def report(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
     videos = {}
     if cfg.report.video:
         final = final_policy(cfg, res)
-        vqvae = _eval_vqvae(res, final)
+        vqvae = eval_vqvae(res, final)
         policy = load_policy(final["checkpoint"], str(cfg.method))
         cap = cfg.report.video_max_steps or cfg.eval.max_steps
         for town in _towns(cfg.eval.towns):
             dest = rep / f"{cfg.method}_{town}.gif"
             record_video(policy, town, eval_route_seeds(town, 1)[0], dest, method=str(cfg.method),
                          vqvae=vqvae, max_steps=cap,
-                         env_options=_env_options(cfg, res["collect"]["bev_size"]))
+                         env_options=env_options(cfg, res["collect"]["bev_size"]))
             videos[town] = str(dest)
     return {"markdown": str(paths["markdown"]), "json": str(paths["json"]), "videos": videos}

@@ -137,6 +137,12 @@ def _stage_summary(cfg: DictConfig, res: dict[str, Any]) -> list[str]:
             f"collision), labelled by the expert; the next policy trained on {info['frames']} frames"
             + (f"; held-out loss best {dv['best_val_loss']:.4f}" if dv else "")
             + (f"; evaluated checkpoint: step {d['chosen']['step']}" if name == evaluated else "") + ".")
+    for name in (k for k in res if k.startswith("retrain_seed")):  # dagger.select_seeds
+        d, dv = res[name], res[name].get("val") or {}
+        lines.append(
+            f"- **Retrained** (`dagger.select_seeds`): round {d['retrain']['round']}'s data again with training "
+            f"seed {d['retrain']['seed']}" + (f"; held-out loss best {dv['best_val_loss']:.4f}" if dv else "")
+            + (f"; evaluated checkpoint: step {d['chosen']['step']}" if name == evaluated else "") + ".")
     if "select" in res:
         sel = res["select"]
         recs = "; ".join(f"{'BC' if n == 'policy' else n} {_fmt(r['driving_score'])} ({r['collided_routes']}/"
