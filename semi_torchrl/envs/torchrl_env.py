@@ -116,10 +116,10 @@ class DictObsEnv(EnvBase):
 
     def _step_proc_data(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         # Why skip EnvBase's post-step pass: it reshapes the reward to its spec and completes
-        # missing done keys by walking the specs, ~0.1 ms a step (a third of this env's TorchRL
-        # cost, bench_env's `lean_step` column) for nothing here: ``_step`` builds the reward and
-        # all three done keys at their specs' shapes and dtypes (tests/test_torchrl_env.py checks
-        # that the pass would change nothing). With ``run_type_checks`` on, it runs as usual.
+        # missing done keys by walking the specs, ~0.04 ms a step (a fifth of this env's TorchRL
+        # step cost; docs/results/session17_env_overhead/) for nothing here: ``_step`` builds the
+        # reward and all three done keys at their specs' shapes and dtypes (tests/test_towns_env.py
+        # checks that the pass would change nothing). With ``run_type_checks`` on, it runs.
         if self.run_type_checks:
             return super()._step_proc_data(next_tensordict)
         return next_tensordict
