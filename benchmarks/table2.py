@@ -159,7 +159,7 @@ def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]
                 ablated += [dataclasses.replace(r, method=name) for r in rows]
             p = st.final_policy(run, res)  # the evaluated policy (dagger.select)
             summaries["policies"][f"{name}_s{seed}"] = {
-                k: p.get(k) for k in ("chosen", "last_train_loss", "undersample", "steps", "dagger")}
+                k: p.get(k) for k in ("chosen", "last_train_loss", "undersample", "steps", "dagger", "retrain")}
     jsonl = root / "baselines.jsonl"
     stages = Stages(root, echo=False)
     env_options = {"bev_size": shared["collect"]["bev_size"], **OmegaConf.to_container(job.eval.env_options)}
@@ -210,7 +210,9 @@ def _training_md(suite: str, sm: dict) -> list[str]:
     for name, p in sm["policies"].items():
         ch, u, dg = p.get("chosen") or {}, p.get("undersample") or {}, p.get("dagger")
         vl = ch.get("val_loss")
-        rnd = f"{dg['round']} ({dg['policy_crashed']} / {dg['policy_episodes']})" if dg else "0 (BC)"
+        rt = p.get("retrain")  # job.dagger.select_seeds: the last round retrained with another seed
+        rnd = (f"{dg['round']} ({dg['policy_crashed']} / {dg['policy_episodes']})" if dg
+               else f"{rt['round']}, retrained with seed {rt['seed']}" if rt else "0 (BC)")
         md.append(f"| {name} | {rnd} | {p.get('steps')} | {ch.get('step')} | {'n/a' if vl is None else f'{vl:.4f}'} | "
                   f"{p.get('last_train_loss') or float('nan'):.4f} | 1 : {u.get('abundant_per_rare_before', float('nan')):.2f}"
                   f" → 1 : {u.get('abundant_per_rare_after', float('nan')):.2f} |")
