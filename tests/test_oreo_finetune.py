@@ -15,7 +15,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from semi_torchrl.data.sequences import SequenceSampler
 from semi_torchrl.methods import METHODS
 from semi_torchrl.modules.vqvae import VQVAE
-from semi_torchrl.pipeline import stages
+from semi_torchrl.pipeline.context import eval_vqvae
 from semi_torchrl.pipeline.training import join_codes, make_sampler
 from semi_torchrl.trainers import (
     PolicyTrainConfig,
@@ -248,9 +248,9 @@ def test_evaluation_uses_the_checkpoints_fine_tuned_vqvae(tmp_path, capsys, monk
     oreo, semi = str(tmp_path / "o" / "policy_oreo.pt"), str(tmp_path / "s" / "policy_semi.pt")
     pre = str(tmp_path / "vq" / "vqvae.pt")
     tuned = load_policy_vqvae(oreo)
-    got = stages._eval_vqvae({"policy": {"checkpoint": oreo}, "vqvae": {"checkpoint": pre}})
+    got = eval_vqvae({"policy": {"checkpoint": oreo}, "vqvae": {"checkpoint": pre}})
     assert same(got, tuned)
-    got = stages._eval_vqvae({"policy": {"checkpoint": semi}, "vqvae": {"checkpoint": pre}})
+    got = eval_vqvae({"policy": {"checkpoint": semi}, "vqvae": {"checkpoint": pre}})
     assert not same(got, tuned, "encoder.")  # the pretrained one
     spec = importlib.util.spec_from_file_location("evaluate_recipe", ROOT / "recipes" / "evaluate.py")
     rec = importlib.util.module_from_spec(spec)
