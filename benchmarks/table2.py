@@ -83,14 +83,11 @@ def _run(job: DictConfig, names: Sequence[str], timings: dict[str, float], tag: 
     res: dict[str, Any] = {}
     fns = {"collect": st.collect, "vqvae": st.train_vqvae, "encode": st.encode,
            "policy": st.train_policy, "evaluate": st.evaluate, "report": st.report}
-    rounds = [n for n in configs if n.startswith("dagger")]  # job.dagger.rounds (the presets: 0)
-    fns |= {n: (lambda job, out, res, r=int(n[6:]): st.dagger_round(job, out, res, r)) for n in rounds}
-    retrains = {st.retrain_name(s): s for s in st.retrain_seeds(job)}  # job.dagger.select_seeds
-    fns |= {n: (lambda job, out, res, s=s: st.retrain_round(job, out, res, s)) for n, s in retrains.items()}
-    fns["select"] = st.select_policy  # dagger.select=drive: the best driver of BC + each round
-    rounds += [*retrains, *(["select"] if "select" in configs else [])]
+    after_bc = dict(st.post_bc_stages(job))  # DAgger rounds, retrains, select (the presets: none)
+    fns |= after_bc
     if "policy" in names:
-        names = [*names[: names.index("policy") + 1], *rounds, *names[names.index("policy") + 1:]]
+        i = names.index("policy") + 1
+        names = [*names[:i], *after_bc, *names[i:]]
     for name in names:
         if name not in configs:  # e.g. a pixel method has no VQ-VAE stages
             continue

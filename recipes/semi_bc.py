@@ -54,13 +54,10 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     # Red arrow (masks from each sequence's first frame) and blue arrow (BC policy, Eq. 2).
     stage("policy", st.train_policy)
     # DAgger (not the paper's; dagger.rounds=0 turns it off): the policy drives, the expert labels
-    # the frames it visits, the next policy trains on them too.
-    for r in range(1, int(cfg.dagger.rounds) + 1):
-        stage(f"dagger{r}", lambda cfg, out, res, r=r: st.dagger_round(cfg, out, res, r))
-    for seed in st.retrain_seeds(cfg):  # dagger.select_seeds: the last round retrained, more candidates
-        stage(st.retrain_name(seed), lambda cfg, out, res, seed=seed: st.retrain_round(cfg, out, res, seed))
-    if "select" in configs:  # dagger.select=drive: BC and every round drive the same episodes;
-        stage("select", st.select_policy)  # the best driver is the policy evaluated
+    # the frames it visits, the next policy trains on them too; dagger.select_seeds retrains the
+    # last round with other seeds; dagger.select=drive keeps whichever of BC and those drives best.
+    for name, fn in st.post_bc_stages(cfg):
+        stage(name, fn)
     # §5.1: every test route of every town, the expert and zero-action rows beside the policy.
     torch.set_num_threads(int(cfg.eval.threads))
     stage("evaluate", st.evaluate)

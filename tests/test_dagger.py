@@ -222,3 +222,17 @@ def test_retrained_candidates_stage_identity_and_config_errors():
         st.stage_configs(cfg_with("dagger.select_seeds=[3]", "dagger.select=last"))
     with pytest.raises(ConfigError, match="needs dagger.select=drive"):
         st.stage_configs(cfg_with("dagger.select_seeds=[3]", "dagger.rounds=0"))
+
+
+@pytest.mark.parametrize("overrides", [(), ("dagger.select=last",), ("dagger.rounds=0",),
+                                       ("dagger.select_seeds=[11,12]",)])
+def test_post_bc_stages_are_the_configured_stages_between_policy_and_evaluate(overrides):
+    """Both entry points run ``post_bc_stages``: its names, in order, are exactly the stage
+    configs that ``validate`` puts between ``policy`` and ``evaluate`` (so no stage is built
+    one way in the recipe and another in table2, and none is configured but never run)."""
+    cfg = cfg_with(*overrides)
+    names = list(st.stage_configs(cfg))
+    between = names[names.index("policy") + 1: names.index("evaluate")]
+    stages = st.post_bc_stages(cfg)
+    assert [n for n, _ in stages] == between
+    assert all(callable(fn) for _, fn in stages)

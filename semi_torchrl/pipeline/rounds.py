@@ -13,6 +13,7 @@ the validation routes.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +28,9 @@ from semi_torchrl.pipeline.training import run_train_policy
 from semi_torchrl.trainers import load_policy
 
 __all__ = ["num_rounds", "retrain_seeds", "retrain_name", "selects_of", "train_stage", "dagger_round",
-           "retrain_round", "select_policy"]
+           "retrain_round", "select_policy", "post_bc_stages", "StageFn"]
+
+StageFn = Callable[[DictConfig, Path, dict[str, Any]], dict[str, Any]]
 
 
 def num_rounds(cfg: DictConfig) -> int:
@@ -141,3 +144,17 @@ def select_policy(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, 
         seed=int(cfg.dagger.select_seed), max_steps=e.max_steps,
         env_options=env_options(cfg, res["collect"]["bev_size"]), parallel=bool(e.parallel),
         num_workers=int(e.num_workers), batch=int(e.batch), backend=backend, ray=ray)
+
+
+def post_bc_stages(cfg: DictConfig) -> list[tuple[str, StageFn]]:
+    """The stages after ``policy``, in the order they run, as (stage name, ``fn(cfg, out, res)``):
+    DAgger rounds 1..R, the last round retrained with each ``dagger.select_seeds`` seed, then
+    ``select`` when ``dagger.select=drive``. Both entry points (``recipes/semi_bc.py``,
+    ``benchmarks/table2.py``) loop over this list, so they cannot build these stages differently;
+    the names match ``stages.validate``'s stage configs."""
+    out: list[tuple[str, StageFn]] = [
+        (f"dagger{r}", lambda cfg, o, res, r=r: dagger_round(cfg, o, res, r)) for r in range(1, num_rounds(cfg) + 1)]
+    out += [(retrain_name(s), lambda cfg, o, res, s=s: retrain_round(cfg, o, res, s)) for s in retrain_seeds(cfg)]
+    if selects_of(cfg):
+        out.append(("select", select_policy))
+    return out

@@ -46,6 +46,7 @@ from semi_torchrl.pipeline.context import backend_of, env_options, eval_vqvae, l
 from semi_torchrl.pipeline.rounds import (
     dagger_round,
     num_rounds,
+    post_bc_stages,
     retrain_name,
     retrain_round,
     retrain_seeds,
@@ -65,7 +66,7 @@ from semi_torchrl.trainers import load_policy, load_vqvae
 from semi_torchrl.trainers.latents import encode_cached
 
 __all__ = ["stage_configs", "validate", "collect", "train_vqvae", "encode", "train_policy",
-           "dagger_round", "retrain_round", "retrain_name", "retrain_seeds", "select_policy", "final_policy", "evaluate", "report", "summarize", "print_results"]
+           "dagger_round", "retrain_round", "retrain_name", "retrain_seeds", "select_policy", "post_bc_stages", "final_policy", "evaluate", "report", "summarize", "print_results"]
 
 
 def _towns(node: Any) -> list[str]:
