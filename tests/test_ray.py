@@ -28,7 +28,9 @@ PERTURB = {"prob": 0.05, "steps": 10, "throttle": 0.5, "steer": 0.0}
 COLLECT = dict(towns=["central"], frames=200, seed=3, episode_len=50, noise=0.1, perturb=PERTURB,
                env_options={"bev_size": BEV}, progress=False)
 EVAL = dict(towns=["central"], num_routes=2, max_steps=25, seeds=(0,), env_options={"bev_size": BEV})
-TWO = {"num_workers": 2, "start_timeout_s": 120.0}
+# start_timeout_s at its default: each actor imports torch/torchrl/highway-env and builds a
+# Collector, which took over 120 s on this 2-core machine while another job ran (session 18)
+TWO = {"num_workers": 2, "start_timeout_s": 300.0}
 
 
 @pytest.fixture(scope="module", autouse=True)
