@@ -216,7 +216,17 @@ def _training_md(suite: str, sm: dict) -> list[str]:
     return md + [""]
 
 
+def results_stem(cfg: DictConfig) -> str:
+    """The results files' name: ``results_stem``, or ``table2_<preset>`` when it is null."""
+    stem = cfg.get("results_stem") or f"table2_{cfg.preset}"
+    if not stem.replace("_", "").replace("-", "").isalnum():
+        raise ConfigError(f"results_stem: {stem!r} is not a file name; use letters, digits, '_' "
+                          "and '-' (e.g. table2_reduced_dagger_confounded)")
+    return stem
+
+
 def run(cfg: DictConfig) -> dict[str, Any]:
+    stem = results_stem(cfg)  # a bad name fails before hours of stages, not after
     torch.set_num_threads(int(cfg.job.threads))
     out = Path(cfg.out_dir) / str(cfg.preset)
     timings: dict[str, float] = {}
@@ -234,7 +244,6 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         "stage_seconds": {k: round(v, 1) for k, v in timings.items()},
     }
     res_dir = Path(cfg.results)
-    stem = f"table2_{cfg.preset}"
     summary = {"meta": meta, "suites": {s: _compact(r) for s, r in reports.items()},
                "training": {s: sm for s, (_, sm, _) in runs.items()}}
     write_json_atomic(res_dir / f"{stem}.json", summary)

@@ -11,6 +11,17 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _table2_module():
+    """benchmarks/table2.py as a module (it is a script beside its sibling table2_stats)."""
+    import importlib.util
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    spec = importlib.util.spec_from_file_location("table2", ROOT / "benchmarks" / "table2.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def table2(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "benchmarks/table2.py", "--config-name", "smoke", *args],
                           cwd=ROOT, capture_output=True, text=True, timeout=900)
@@ -121,15 +132,10 @@ def test_every_table2_preset_composes():
 def test_rows_per_suite_and_ablation_rows():
     """suite_methods overrides the methods for one suite; ablations follow the methods on
     ablation_suites only; bad names are refused naming what is allowed."""
-    import importlib.util
-
     from semi_torchrl._utils.config import ConfigError, compose_config
     from semi_torchrl.pipeline.config import Table2Config
 
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("table2", ROOT / "benchmarks" / "table2.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = _table2_module()
     cfg = compose_config(ROOT / "benchmarks" / "configs", "table2", [], default="reduced", schema=Table2Config)
     clean = [r[0] for r in mod._rows_of(cfg, "clean")]
     assert clean == ["cnn", "oreo", "sw", "semi", "dropout", *cfg.ablations]
@@ -139,3 +145,22 @@ def test_rows_per_suite_and_ablation_rows():
                          default="reduced", schema=Table2Config)
     with pytest.raises(ConfigError, match="unknown suite"):
         mod._rows_of(bad, "clean")
+
+
+def test_results_stem_names_the_files_of_part_of_a_preset():
+    """A run of one suite names its own results files instead of overwriting the preset's; a
+    name that is not a plain file name is refused before any stage runs."""
+    from semi_torchrl._utils.config import ConfigError, compose_config
+    from semi_torchrl.pipeline.config import Table2Config
+
+    mod = _table2_module()
+
+    def stem(*over: str) -> str:
+        return mod.results_stem(compose_config(ROOT / "benchmarks" / "configs", "table2",
+                                               ["--config-name", "reduced_dagger", *over],
+                                               default="reduced", schema=Table2Config))
+
+    assert stem() == "table2_reduced_dagger"
+    assert stem("results_stem=table2_reduced_dagger_confounded") == "table2_reduced_dagger_confounded"
+    with pytest.raises(ConfigError, match="'../x' is not a file name"):
+        stem("results_stem=../x")

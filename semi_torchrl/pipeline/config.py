@@ -363,6 +363,9 @@ class Table2Config:
     suite_methods: dict[str, list[str]] = field(default_factory=dict)
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     results: str = "benchmarks/results"  # where table2_<preset>.md/.json go
+    # the results files' name; null: table2_<preset>. A run of part of a preset (one suite, a
+    # subset of rows) names its own files instead of overwriting the preset's
+    results_stem: str | None = None
     preset: str = "reduced"  # the name in the results files (set by each preset)
     job: SemiBCConfig = field(default_factory=SemiBCConfig)  # every run's main-job settings
     # one VQ-VAE per seed (trained with that seed, shared by every method of that seed), so the
