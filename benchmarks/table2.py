@@ -20,13 +20,16 @@ training resume from their checkpoints, evaluation skips finished routes), so an
 run is continued by re-running the same command, and a finished stage with other settings is
 refused.
 
-    python benchmarks/table2.py                          # the reduced preset (~80-90 min on 2 cores)
-    python benchmarks/table2.py suites=[clean]           # its clean suite only (54-66 min)
+    python benchmarks/table2.py                          # the reduced preset (session 10: 66 min at 139 raw steps/s)
+    python benchmarks/table2.py suites=[clean]           # its clean suite only
     python benchmarks/table2.py suite_methods.confounded=[cnn,oreo,sw,semi,dropout]  # all five there too
     python benchmarks/table2.py --config-name quick      # ~12 min, a first look
     python benchmarks/table2.py --config-name full       # paper scale (hours)
     python benchmarks/table2.py --config-name powered    # SEMI vs SW sized for the paper's effect
-    python benchmarks/table2.py --config-name reduced_dagger  # every method + 2 DAgger rounds (~100 min of stage time per seed)
+    python benchmarks/table2.py --config-name reduced_dagger  # + 2 DAgger rounds (session 18: 161 min of
+                                                         # stage time for 4 methods x 3 seeds at 77 raw steps/s)
+    # part of a preset writes its own results files (here table2_reduced_dagger_confounded.*):
+    python benchmarks/table2.py --config-name reduced_dagger suites=[confounded] results_stem=table2_reduced_dagger_confounded
     python benchmarks/table2.py --help                   # every key (job.* = the main job's)
 """
 
