@@ -147,6 +147,7 @@ def summarize(rec: dict[str, np.ndarray]) -> dict[str, Any]:
         "frames": int(len(d_brake)), "moving_frames": int(moving.sum()),
         "light_on_share": float(light.mean()),
         "brake_effect": float(d_brake.mean()), "brake_effect_moving": float(d_brake[moving].mean()),
+        "throttle_effect": float((rec["on"][:, 0] - rec["off"][:, 0]).mean()),
         "command_effect_ms2": float(d_cmd.mean()),
         "brake_light_on": float(rec["on"][:, 1].mean()), "brake_light_off": float(rec["off"][:, 1].mean()),
         # the copy as the policy sees it while driving: its brake when the light is on vs off
@@ -190,7 +191,8 @@ def main(argv: Sequence[str]) -> dict:
     for r in per_run.values():
         rows.setdefault(r["row"], []).append(r)
     table = {row: {k: float(np.mean([x[k] for x in rs])) for k in ("brake_effect", "brake_effect_moving",
-                                                                  "command_effect_ms2", "light_on_share")}
+                                                                  "throttle_effect", "command_effect_ms2",
+                                                                  "light_on_share")}
              | {"seeds": [x["seed"] for x in rs], "brake_effect_per_seed": [x["brake_effect"] for x in rs]}
              for row, rs in rows.items()}
     meta = run_meta("benchmarks/copycat_diagnosis.py", config=OmegaConf.to_container(cfg), route_seeds=seeds)
@@ -199,12 +201,12 @@ def main(argv: Sequence[str]) -> dict:
              f"expert driving with DART noise {a.noise} in the confounded env; each policy (the one its run "
              "evaluated) beside it, open loop. Copycat effect: the policy's brake with the current frame's "
              "brake light drawn on minus drawn off, on the same state (0: the light does not move it).", "",
-             "| row | seeds | brake effect (all frames) | per seed | brake effect (moving) | net command effect (m/s²) | light on |",
-             "|---|---|---|---|---|---|---|"]
+             "| row | seeds | brake effect (all frames) | per seed | brake effect (moving) | throttle effect | net command effect (m/s²) | light on |",
+             "|---|---|---|---|---|---|---|---|"]
     for row, t in table.items():
         lines.append(f"| {row} | {len(t['seeds'])} | {t['brake_effect']:+.3f} | "
                      f"{', '.join(f'{x:+.3f}' for x in t['brake_effect_per_seed'])} | {t['brake_effect_moving']:+.3f} | "
-                     f"{t['command_effect_ms2']:+.2f} | {t['light_on_share']:.0%} |")
+                     f"{t['throttle_effect']:+.3f} | {t['command_effect_ms2']:+.2f} | {t['light_on_share']:.0%} |")
     lines += ["", "| run | brake, light on / off | observed brake when lit / dark | expert brake when lit / dark |",
               "|---|---|---|---|"]
     f = lambda x: "–" if x is None else f"{x:.3f}"  # noqa: E731
