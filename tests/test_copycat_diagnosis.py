@@ -63,3 +63,18 @@ def test_a_missing_suite_or_row_is_refused_naming_what_exists(tmp_path):
     (tmp_path / "sw_s0" / "stages" / "evaluate.json").write_text("{}")
     with pytest.raises(ConfigError, match=r"no finished run of \['semi'\].*it has \['sw'\]"):
         main([f"suite_dir={tmp_path}", "rows=[semi]"])
+
+
+def test_the_effect_is_the_pedal_difference_on_the_same_frames():
+    import numpy as np
+    from copycat_diagnosis import summarize
+
+    on = np.array([[0.2, 0.5, 0.0], [0.0, 0.3, 0.0]])
+    off = np.array([[0.4, 0.1, 0.0], [0.0, 0.1, 0.0]])
+    rec = {"speed": np.array([5.0, 0.0]), "light": np.array([True, False]), "on": on, "off": off,
+           "observed": on, "expert": np.zeros((2, 3))}
+    s = summarize(rec)
+    assert s["brake_effect"] == pytest.approx(0.3) and s["brake_effect_moving"] == pytest.approx(0.4)
+    assert s["throttle_effect"] == pytest.approx(-0.1)
+    assert s["command_effect_ms2"] == pytest.approx(4.0 * -0.1 - 8.0 * 0.3)  # ACCEL_MAX, BRAKE_MAX
+    assert s["observed_brake_when_lit"] == pytest.approx(0.5) and s["light_on_share"] == 0.5
