@@ -27,6 +27,7 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -55,7 +56,10 @@ class CrashDiagnosisConfig:
     towns: list[str] = field(default_factory=lambda: ["central", "grid"])
     routes: int = 10  # the first evaluation routes of each town (the main job's tests)
     max_steps: int = 300  # the main job's test cap
+    # more make_env options, e.g. {confounded: true} for a policy of table2's confounded suite
+    env_options: dict[str, Any] = field(default_factory=dict)
     out: str | None = None  # results folder (null: benchmarks/results)
+    name: str = "crash_diagnosis"  # the results files' name
 
 
 def classify(forward: float, lateral: float, heading_diff_deg: float) -> str:
@@ -80,10 +84,11 @@ def _partner(env) -> dict:
             "heading_diff_deg": float(diff), "ego_speed": float(ego.speed), "other_speed": float(car.speed)}
 
 
-def drive(policy, method: str, vqvae, town: str, route_seed: int, max_steps: int) -> dict:
+def drive(policy, method: str, vqvae, town: str, route_seed: int, max_steps: int, **env_options: Any) -> dict:
     """One closed-loop route with the expert beside the policy; the outcome and, at a crash,
     its geometry and the last 2 s of both drivers' brakes."""
-    env = make_eval_env(town, int(route_seed), method=method, vqvae=vqvae, max_steps=max_steps, expert=True)
+    env = make_eval_env(town, int(route_seed), method=method, vqvae=vqvae, max_steps=max_steps, expert=True,
+                        **env_options)
     actor, driver = prepare_policy(policy, method, env), env.expert  # forwarded to the DrivingEnv
     td, hist = env.reset(), []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -118,7 +123,7 @@ def main(argv: Sequence[str]) -> dict:
     torch.set_num_threads(1)
     policy = load_policy(a.checkpoint, a.method)
     vq = load_policy_vqvae(a.checkpoint) or (load_vqvae(a.vqvae) if a.vqvae else None)
-    rows = [drive(policy, a.method, vq, town, rs, a.max_steps)
+    rows = [drive(policy, a.method, vq, town, rs, a.max_steps, **a.env_options)
             for town in a.towns for rs in eval_route_seeds(town, a.routes)]
     crashes = [r for r in rows if r["outcome"] == "crashed"]
     summary = {"routes": len(rows), "outcomes": dict(Counter(r["outcome"] for r in rows)),
@@ -127,7 +132,7 @@ def main(argv: Sequence[str]) -> dict:
                "policy_braked_hard": sum(r["policy_max_brake"] >= 0.3 for r in crashes)}
     meta = run_meta("benchmarks/crash_diagnosis.py", config=OmegaConf.to_container(cfg))
     n = len(crashes)
-    lines = ["# crash_diagnosis", "", f"Command: `{meta['command'].strip()}`  ", f"Machine: {meta['machine']}", "",
+    lines = [f"# {a.name}", "", f"Command: `{meta['command'].strip()}`  ", f"Machine: {meta['machine']}", "",
              f"Policy `{a.checkpoint}` ({a.method}) on {a.routes} evaluation routes of {', '.join(a.towns)}, ≤ "
              f"{a.max_steps} frames, the expert beside it. Outcomes: "
              + ", ".join(f"{k} {v}" for k, v in summary["outcomes"].items()) + ".", "",
@@ -140,7 +145,7 @@ def main(argv: Sequence[str]) -> dict:
     lines += [f"| {r['town']} | {r['route_seed']} | {r['frames']} | {r['class']} | {r['forward']:.1f} / "
               f"{r['lateral']:.1f} | {r['heading_diff_deg']:.0f} | {r['ego_speed']:.1f} / {r['other_speed']:.1f} | "
               f"{r['expert_reason']} | {r['expert_max_brake']:.2f} / {r['policy_max_brake']:.2f} |" for r in crashes]
-    write_results(a.out or RESULTS, "crash_diagnosis", {"meta": meta, "summary": summary, "rows": rows}, lines)
+    write_results(a.out or RESULTS, a.name, {"meta": meta, "summary": summary, "rows": rows}, lines)
     print("\n".join(lines[:14]))
     return {"summary": summary, "rows": rows}
 

@@ -75,11 +75,12 @@ def test_crash_diagnosis_drives_a_policy_and_writes_both_files(tmp_path):
     train_policy(_RandomFrames(), cfg, tmp_path / "p", progress=False, logger=None)
     mod = _module("crash_diagnosis")
     out = mod.main([f"checkpoint={tmp_path / 'p' / 'policy_cnn.pt'}", "method=cnn", "towns=[central]", "routes=1",
-                    "max_steps=40", f"out={tmp_path}"])
+                    "max_steps=40", f"out={tmp_path}", "+env_options.confounded=true", "name=crash_confounded"])
     (row,) = out["rows"]
     assert row["outcome"] in ("crashed", "offroad", "blocked", "survived") and 0 < row["frames"] <= 40
     if row["outcome"] == "crashed":
         assert row["class"] in mod.CLASSES and {"forward", "lateral", "expert_max_brake"} <= set(row)
-    data = json.loads((tmp_path / "crash_diagnosis.json").read_text())
+    data = json.loads((tmp_path / "crash_confounded.json").read_text())  # name= names the files
     assert data["summary"]["routes"] == 1 and sum(data["summary"]["outcomes"].values()) == 1
-    assert "| crash class | crashes |" in (tmp_path / "crash_diagnosis.md").read_text()
+    assert data["meta"]["config"]["env_options"] == {"confounded": True}  # a confounded-suite policy's env
+    assert "| crash class | crashes |" in (tmp_path / "crash_confounded.md").read_text()
