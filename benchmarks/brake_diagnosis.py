@@ -28,13 +28,13 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
-from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp  # noqa: E402
+from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
 from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
 from semi_torchrl._utils.results import run_meta, write_results  # noqa: E402
 from semi_torchrl.envs.action import ACCEL_MAX, BRAKE_MAX  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
-from semi_torchrl.evaluation.rollout import make_eval_env, prepare_policy  # noqa: E402
+from semi_torchrl.evaluation.rollout import expert_step, make_eval_env, prepare_policy  # noqa: E402
 from semi_torchrl.trainers import load_policy, load_policy_vqvae, load_vqvae  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -156,12 +156,9 @@ def main(argv: Sequence[str]) -> dict:
                 if actor is not None:
                     td = actor(td)
                     rec["policy"].append(td["action"].numpy().copy())
-                act = np.clip(expert + rng.normal(0.0, a.noise, 3), [0, 0, -1], [1, 1, 1]).astype(np.float32)
-                td["action"] = torch.as_tensor(act)
-                td = env.step(td)
-                if td["next", "done"].item():
+                td = expert_step(td, env, rng, a.noise)
+                if td is None:
                     break
-                td = step_mdp(td)
         env.close()
     reason, speed = np.asarray(rec["reason"]), np.asarray(rec["speed"])
     E = np.asarray(rec["expert"])

@@ -36,14 +36,14 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 from tensordict import TensorDictBase  # noqa: E402
-from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp  # noqa: E402
+from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
 from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
 from semi_torchrl._utils.results import run_meta, write_results  # noqa: E402
 from semi_torchrl.envs.action import ACCEL_MAX, BRAKE_MAX  # noqa: E402
 from semi_torchrl.envs.driving_env import BRAKE_LIGHT_THRESHOLD  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
-from semi_torchrl.evaluation.rollout import make_eval_env, prepare_policy  # noqa: E402
+from semi_torchrl.evaluation.rollout import expert_step, make_eval_env, prepare_policy  # noqa: E402
 from semi_torchrl.modules.transforms import VQEncode  # noqa: E402
 from semi_torchrl.modules.vqvae import VQVAE  # noqa: E402
 from semi_torchrl.pipeline.context import eval_vqvae  # noqa: E402
@@ -70,16 +70,17 @@ class CopycatDiagnosisConfig:
     name: str = "copycat_diagnosis"  # the results files' name
 
 
-def load_run(run_dir: Path) -> tuple[str, str, Any, VQVAE | None]:
-    """(method, checkpoint, policy, VQ-VAE) of a finished main-job run: the policy it was
-    evaluated with (``final_policy``: the select stage's choice) and the VQ-VAE it drives
-    with, read from the run's stage markers."""
+def load_run(run_dir: Path) -> tuple[str, str, Any, VQVAE | None, int]:
+    """(method, checkpoint, policy, VQ-VAE, BEV size) of a finished main-job run: the policy it
+    was evaluated with (``final_policy``: the select stage's choice), the VQ-VAE it drives
+    with and the BEV size of its dataset, read from the run's stage markers."""
     res = {p.stem: json.loads(p.read_text())["result"] for p in (run_dir / "stages").glob("*.json")}
     if "evaluate" not in res:
         raise ConfigError(f"{run_dir}: not a finished run (no stages/evaluate.json)")
     final = final_policy(None, res)
     method = str(res["policy"]["method"])
-    return method, final["checkpoint"], load_policy(final["checkpoint"], method), eval_vqvae(res, final)
+    policy = load_policy(final["checkpoint"], method)
+    return method, final["checkpoint"], policy, eval_vqvae(res, final), int(res["collect"]["bev_size"])
 
 
 def counterfactuals(td: TensorDictBase, env: Any, encoder: VQEncode | None) -> dict[bool, TensorDictBase]:
@@ -126,12 +127,9 @@ def measure(method: str, policy: Any, vqvae: VQVAE | None, a: CopycatDiagnosisCo
                     rec[key].append(actor(x)["action"].numpy().copy())
                 td = actor(td)
                 rec["observed"].append(td["action"].numpy().copy())
-                act = np.clip(expert + rng.normal(0.0, a.noise, 3), [0, 0, -1], [1, 1, 1]).astype(np.float32)
-                td["action"] = torch.as_tensor(act)
-                td = env.step(td)
-                if td["next", "done"].item():
+                td = expert_step(td, env, rng, a.noise)
+                if td is None:
                     break
-                td = step_mdp(td)
         env.close()
     return {k: np.asarray(v) for k, v in rec.items()}
 
@@ -182,8 +180,7 @@ def main(argv: Sequence[str]) -> dict:
     seeds = [int(s) for s in eval_route_seeds(a.town, a.skip + a.routes)[a.skip:]]
     per_run: dict[str, dict] = {}
     for row, seed, run_dir in _runs(a):
-        method, ckpt, policy, vq = load_run(run_dir)
-        bev = int(json.loads((run_dir / "stages" / "collect.json").read_text())["result"]["bev_size"])
+        method, ckpt, policy, vq, bev = load_run(run_dir)
         print(f"[copycat] {row} seed {seed} ({method}, {ckpt})", flush=True)
         per_run[f"{row}_s{seed}"] = {"row": row, "seed": seed, "method": method, "checkpoint": ckpt,
                                      **summarize(measure(method, policy, vq, a, seeds, bev))}

@@ -17,6 +17,7 @@ from semi_torchrl.evaluation.evaluate import evaluate_policy
 from semi_torchrl.evaluation.report import load_results
 from semi_torchrl.evaluation.rollout import (
     constant_policy,
+    expert_step,
     make_eval_env,
     policy_n_s,
     zero_policy,
@@ -172,6 +173,26 @@ def test_expert_row_outdrives_the_zero_action_row():
     assert not expert.failed and not expert.collided and expert.timesteps == 30
     # The ego starts at rest: zero action never moves it, the expert drives off along the route.
     assert zero.distance_m == pytest.approx(0.0, abs=0.5) and expert.distance_m > 10.0
+
+
+def test_expert_step_executes_the_noisy_expert_action_and_ends_with_the_episode():
+    import numpy as np
+
+    env = make_eval_env("central", ROUTE0, method="expert", max_steps=2, expert=True, **ENV)
+    executed, step = [], env.step
+    env.step = lambda td: (executed.append(td["action"].clone()), step(td))[1]
+    td, rng, ref = env.reset(), np.random.default_rng(3), np.random.default_rng(3)
+    expected = []
+    for _ in range(2):
+        expected.append(np.clip(td["expert_action"].numpy() + ref.normal(0.0, 0.5, 3), [0, 0, -1], [1, 1, 1]))
+        td["action"] = torch.full((3,), 7.0)  # a policy's output beside the expert: not executed
+        td = expert_step(td, env, rng, 0.5)
+        if td is None:
+            break
+    assert td is None and len(executed) == 2  # max_steps=2: the second step ends the episode
+    for got, want in zip(executed, expected, strict=True):
+        assert torch.allclose(got, torch.as_tensor(want, dtype=torch.float32))
+    env.close()
 
 
 def test_zero_policy_outputs_zero_actions():

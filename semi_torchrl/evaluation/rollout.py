@@ -31,11 +31,16 @@ import contextlib
 from collections.abc import Iterator, Sequence
 from typing import Any
 
+import numpy as np
+import torch
+from tensordict import TensorDictBase
 from torch import nn
 from torchrl.envs import CatFrames, TransformedEnv, UnsqueezeTransform
 from torchrl.envs.transforms import Transform
+from torchrl.envs.utils import step_mdp
 
 from semi_torchrl.envs import make_env
+from semi_torchrl.envs.action import ACTION_HIGH, ACTION_LOW
 from semi_torchrl.evaluation.baselines import (
     BASELINES,
     Baseline,
@@ -51,6 +56,7 @@ from semi_torchrl.modules.vqvae import VQVAE
 __all__ = [
     "Baseline", "BASELINES", "EVAL_METHODS", "eval_transforms", "make_eval_env", "zero_policy",
     "stop_policy", "constant_policy", "reference_results", "policy_n_s", "prepare_policy",
+    "expert_step",
 ]
 
 
@@ -189,3 +195,18 @@ def _eval_mode(module: Any) -> Iterator[None]:
     finally:
         if isinstance(module, nn.Module) and was:
             module.train()
+
+
+def expert_step(td: TensorDictBase, env: TransformedEnv, rng: np.random.Generator,
+                noise: float) -> TensorDictBase | None:
+    """Step ``env`` with the expert's action plus DART noise of std ``noise`` (clipped to the
+    action box); the next step's tensordict, or None once the episode is done.
+
+    The open-loop diagnoses (``benchmarks/brake_diagnosis.py``, ``copycat_diagnosis.py``) let
+    the expert drive, so every policy beside it is asked on the states of the collection
+    recipe, and whatever ``td["action"]`` a policy wrote is replaced by what was executed.
+    """
+    act = td["expert_action"].numpy() + rng.normal(0.0, noise, 3)
+    td["action"] = torch.as_tensor(np.clip(act, ACTION_LOW, ACTION_HIGH).astype(np.float32))
+    td = env.step(td)
+    return None if td["next", "done"].item() else step_mdp(td)
