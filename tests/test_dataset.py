@@ -427,3 +427,28 @@ def test_undersampler_balances_braking_on_its_own_when_asked():
     assert int((brake[idx] == 0).sum()) == int((brake[base] == 0).sum())  # others once each
     with pytest.raises(ValueError, match="brake_abundant_per_rare must be a number > 0"):
         ds.undersample_indices(a, brake_abundant_per_rare=0)
+
+
+_START_FAILS = """
+import sys
+import torchrl._utils
+from semi_torchrl import data as ds
+
+def start(self):
+    raise RuntimeError("worker failed to start (test)")
+
+torchrl._utils._ProcessNoWarnMixin.start = start
+ds.collect(sys.argv[1], frames=30, seed=3, progress=False, env_options={"bev_size": 32}, episode_len=8,
+           frames_per_batch=16, num_workers=2)  # raises, uncaught: the traceback lives to exit
+"""
+
+
+def test_a_worker_that_fails_to_start_is_reported_and_the_process_exits(tmp_path):
+    # TorchRL 0.14 leaves a half-built collector's weight-sync schemes to a __del__ that hangs
+    # at interpreter exit (session 20: 35 min); the process must exit with the error instead.
+    try:
+        proc = subprocess.run([sys.executable, "-c", _START_FAILS, str(tmp_path / "d")], capture_output=True,
+                              text=True, timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    except subprocess.TimeoutExpired:
+        pytest.fail("the process hung after a worker failed to start")
+    assert proc.returncode == 1 and "worker failed to start (test)" in proc.stderr

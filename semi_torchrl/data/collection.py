@@ -41,6 +41,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from tensordict import TensorDict, TensorDictBase
+from torchrl.collectors import MultiAsyncCollector
 from torchrl.envs import EnvBase
 
 from semi_torchrl._utils.threads import keep_torch_threads
@@ -221,14 +222,32 @@ def _local_collector(env_fns: Sequence[Callable[[], EnvBase]], policy: Any, fram
 
             collector = Collector(env_fns[0], policy, **_collector_kwargs(frames_per_batch))
         else:
-            from torchrl.collectors import MultiAsyncCollector
-
-            collector = MultiAsyncCollector(list(env_fns), policy, **_collector_kwargs(frames_per_batch))
+            collector = _MultiAsyncCollector(list(env_fns), policy, **_collector_kwargs(frames_per_batch))
         try:
             yield collector
         finally:
             collector.shutdown()
             _shutdown_weight_sync(collector)
+
+
+class _MultiAsyncCollector(MultiAsyncCollector):
+    """TorchRL's ``MultiAsyncCollector``, with its weight-sync schemes shut down when a worker
+    fails to start.
+
+    TorchRL 0.14 shuts the half-built collector down and re-raises, but leaves the schemes to
+    their ``__del__``; the traceback keeps the collector alive until interpreter exit, where
+    that ``__del__`` hangs (see ``_shutdown_weight_sync``). Session 20: a worker spawned from a
+    script without a ``__main__`` guard raised in its bootstrap and then never exited, so its
+    parent waited on it for 35 min. A subclass, because the caller has no collector to clean
+    up until ``__init__`` returns.
+    """
+
+    def _run_processes(self) -> None:
+        try:
+            super()._run_processes()
+        except BaseException:
+            _shutdown_weight_sync(self)
+            raise
 
 
 def _shutdown_weight_sync(collector: Any) -> None:
