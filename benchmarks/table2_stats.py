@@ -11,10 +11,17 @@ suite with SEMI ablation rows (run folders ``<row>_s<seed>`` of SEMI runs) also 
 ``table2_<preset>_ablations.*``: each row paired with ``semi`` on the same tests.  Each stats
 file has a forest plot of its paired differences beside it (``*_paired.png``).
 
+``root`` may name several sources, comma-separated (run directories and stats JSONs): their
+rows are merged by test (town, route, seed, row), so rows run in a later session can be paired
+with committed ones.  A test that two sources both hold must carry the same metrics, or the
+merge stops naming the test and the fields that differ: a re-run that did not reproduce the
+committed rows is refused, not silently mixed in.
+
     python benchmarks/table2_stats.py root=/tmp/runs/table2/reduced
     python benchmarks/table2_stats.py root=benchmarks/results/table2_reduced_stats.json  # recompute
-    keys: root (required), results (benchmarks/results), preset (root's name, or the JSON's),
-          resamples (10000), seed (0)
+    python benchmarks/table2_stats.py root=benchmarks/results/table2_reduced_dagger_stats.json,runs/t2/reduced_dagger
+    keys: root (required; one source or several, comma-separated), results (benchmarks/results),
+          preset (the first source's name, or its JSON's), resamples (10000), seed (0)
 """
 
 from __future__ import annotations
@@ -82,6 +89,36 @@ def load_stats(path: str | os.PathLike) -> tuple[dict[str, list[RouteResult]], d
     data = json.loads(Path(path).read_text(encoding="utf-8"))
     return ({s: [RouteResult.from_dict(row) for row in v["routes"]] for s, v in data["suites"].items()},
             data.get("meta", {}))
+
+
+# set against the suite's expert rows when the statistics are computed, so not compared
+_DERIVED = ("route_completion", "driving_score")
+
+
+def merge_sources(sources: Sequence[Mapping[str, Sequence[RouteResult]]]) -> dict[str, list[RouteResult]]:
+    """``{suite: rows}`` of several sources, each test once.
+
+    A test held by two sources is kept once if its metrics agree (the derived scores aside);
+    otherwise a ``ValueError`` names the test and the differing fields.  Why strict: the point
+    of merging is to pair new rows with committed ones of the *same* runs, and a re-run that
+    did not reproduce them would quietly change the committed rows' meaning."""
+    merged: dict[str, dict[tuple, RouteResult]] = {}
+    for i, source in enumerate(sources):
+        for suite, rows in source.items():
+            seen = merged.setdefault(suite, {})
+            for r in rows:
+                old = seen.setdefault(r.key, r)
+                if old is r:
+                    continue
+                a, b = (json.dumps({k: v for k, v in x.to_dict().items() if k not in _DERIVED},
+                                   sort_keys=True) for x in (old, r))
+                if a != b:
+                    da, db = old.to_dict(), r.to_dict()
+                    diff = sorted(k for k in da if k not in _DERIVED and json.dumps(da[k]) != json.dumps(db[k]))
+                    raise ValueError(f"source {i + 1}: test {suite}/{r.key} is already held by an earlier "
+                                     f"source with other metrics ({', '.join(diff)}); a merged test must "
+                                     "be the same run in both")
+    return {s: list(v.values()) for s, v in merged.items()}
 
 
 def _ci(metric: str, c: Mapping[str, Any] | None, fmt: str | None = None) -> str:
@@ -218,7 +255,7 @@ def write_stats(suites: Mapping[str, Sequence[RouteResult]], results_dir: str | 
     stats = {s: summary(rs, n_resamples=n_resamples, seed=seed, compared=compared)
              | {"routes": [r.to_dict() for r in rs]} for s, rs in suites.items()}
     preset = stem.removeprefix("table2_").removesuffix("_stats").removesuffix("_ablations")
-    source = meta.get("root") or meta.get("recomputed_from")
+    source = ", ".join(x for x in (meta.get("recomputed_from"), meta.get("root")) if x)
     md = [f"# {title}: paired statistics ({preset} preset)", "", f"Command: `{meta['command']}`  ",
           f"Machine: {meta['machine']}" + (f"  \nPer-route results: `{source}`" if source else ""), ""]
     power = tuple(compared) == tuple(COMPARED)  # the SEMI - SW power analysis of the main table
@@ -243,18 +280,31 @@ def main(argv: Sequence[str]) -> dict[str, Path]:
         keys[k] = v
     if not keys["root"]:
         raise SystemExit("table2_stats: root=<table2 run directory or stats JSON> is required")
-    root = Path(keys["root"])
-    if root.suffix == ".json":
-        suites, old = load_stats(root)
-        preset = keys["preset"] or Path(root).stem.removeprefix("table2_").removesuffix("_stats")
-        meta = {"recomputed_from": str(root), "original_command": old.get("command")}
-    else:
-        suites, preset, meta = load_run(root), keys["preset"] or root.name, {"root": str(root)}
-    preset = preset.removesuffix("_ablations")
+    roots = [Path(r) for r in keys["root"].split(",") if r]
+    sources, commands, presets = [], [], []
+    for root in roots:
+        if not root.exists():
+            raise SystemExit(f"table2_stats: root {str(root)!r} does not exist (a table2 run "
+                             "directory <out_dir>/<preset> or a stats JSON)")
+        if root.suffix == ".json":
+            suites, old = load_stats(root)
+            presets.append(root.stem.removeprefix("table2_").removesuffix("_stats"))
+            commands.append(old.get("command"))
+        else:
+            suites = load_run(root)
+            presets.append(root.name)
+        sources.append(suites)
+    suites = merge_sources(sources)
+    preset = (keys["preset"] or presets[0]).removesuffix("_ablations")
+    jsons = [str(r) for r in roots if r.suffix == ".json"]
+    meta = {"recomputed_from": ", ".join(jsons), "original_command": " | ".join(c or "?" for c in commands)} if jsons else {}
+    if dirs := [str(r) for r in roots if r.suffix != ".json"]:
+        meta["root"] = ", ".join(dirs)
     main_rows, ablated, names = split_ablations(suites)
     opts = {"meta": meta, "n_resamples": int(keys["resamples"]), "seed": int(keys["seed"])}
     paths = {}
-    if any(main_rows.values()) and not (root.suffix == ".json" and root.stem.endswith("_ablations")):
+    only_ablations = all(r.suffix == ".json" and r.stem.endswith("_ablations") for r in roots)
+    if any(main_rows.values()) and not only_ablations:
         paths = write_stats(main_rows, keys["results"], f"table2_{preset}_stats", **opts)
         print(paths["markdown"].read_text(encoding="utf-8"))
     if ablated:

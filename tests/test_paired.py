@@ -182,3 +182,48 @@ def test_stats_file_of_a_tiny_run_directory(tmp_path):
     assert paths["ablations_json"].name == "table2_tiny_ablations.json" and set(ab["paired"]) == {"semi_p03"}
     assert ab["design"]["semi_p03"]["tests"] == 2 * len(TOWNS) * 2 and ab["power"] is None
     assert "SEMI ablations" in paths["ablations_markdown"].read_text()
+
+
+def test_rows_of_a_later_run_are_merged_with_a_committed_stats_file(tmp_path):
+    """root=<committed JSON>,<run dir>: new ablation rows pair with committed rows; a test both
+    hold is kept once when it reproduces, and refused when it does not."""
+    spec = importlib.util.spec_from_file_location("table2_stats", ROOT / "benchmarks" / "table2_stats.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rng = np.random.default_rng(5)
+    rates = {(row, t, r, s): float(rng.random() < 0.5) for row in ("semi", "sw", "semi_p03")
+             for t in TOWNS for r in range(2) for s in range(2)}
+
+    def write(suite, rows, change=None):
+        for row, m in rows:
+            for (name, t, r, s), rate in rates.items():
+                if name == row:
+                    rate = change.get((name, t, r, s), rate) if change else rate
+                    append_route_result(suite / f"{row}_s{s}" / "eval" / "routes.jsonl",
+                                        route_result(t, r, s, m, rate=rate))
+        for t in TOWNS:
+            for r in range(2):
+                append_route_result(suite / "baselines.jsonl", route_result(t, r, 0, "expert"))
+
+    write(tmp_path / "old" / "pre" / "clean", [("semi", "semi"), ("sw", "sw")])
+    committed = mod.main([f"root={tmp_path / 'old' / 'pre'}", f"results={tmp_path / 'res'}",
+                          "resamples=200"])["json"]
+    # a later session re-runs semi seed 0 (reproduced) beside the new ablation row
+    write(tmp_path / "new" / "pre" / "clean", [("semi", "semi"), ("semi_p03", "semi")])
+    paths = mod.main([f"root={committed},{tmp_path / 'new' / 'pre'}", f"results={tmp_path / 'res2'}",
+                      "resamples=200"])
+    ab = json.loads(paths["ablations_json"].read_text())
+    clean = ab["suites"]["clean"]
+    assert len(clean["routes"]) == 3 * 2 * 2 * len(TOWNS) + 2 * len(TOWNS)  # each test once
+    assert set(clean["paired"]) == {"semi_p03"} and clean["design"]["semi_p03"]["tests"] == 2 * 2 * len(TOWNS)
+    assert str(committed) in ab["meta"]["recomputed_from"] and "new" in ab["meta"]["root"]
+    main = json.loads(paths["json"].read_text())["suites"]["clean"]
+    old = json.loads(committed.read_text())["suites"]["clean"]
+    assert main["paired"] == old["paired"]  # the main table is the committed one
+    # a re-run that does not reproduce the committed rows is refused, naming the test
+    key = ("semi", "t1", 1, 0)
+    write(tmp_path / "bad" / "pre" / "clean", [("semi", "semi")], change={key: 1.0 - rates[key]})
+    with pytest.raises(ValueError, match=r"clean/\('t1', 1, 0, 'semi'\).*collision_rate"):
+        mod.main([f"root={committed},{tmp_path / 'bad' / 'pre'}", f"results={tmp_path / 'res3'}"])
+    with pytest.raises(SystemExit, match="does not exist"):
+        mod.main([f"root={tmp_path / 'nowhere'}", f"results={tmp_path / 'res4'}"])
