@@ -110,11 +110,9 @@ def merge_sources(sources: Sequence[Mapping[str, Sequence[RouteResult]]]) -> dic
                 old = seen.setdefault(r.key, r)
                 if old is r:
                     continue
-                a, b = (json.dumps({k: v for k, v in x.to_dict().items() if k not in _DERIVED},
-                                   sort_keys=True) for x in (old, r))
-                if a != b:
-                    da, db = old.to_dict(), r.to_dict()
-                    diff = sorted(k for k in da if k not in _DERIVED and json.dumps(da[k]) != json.dumps(db[k]))
+                a, b = ({k: json.dumps(v) for k, v in x.to_dict().items() if k not in _DERIVED}
+                        for x in (old, r))
+                if diff := sorted(k for k in a if a[k] != b[k]):
                     raise ValueError(f"source {i + 1}: test {suite}/{r.key} is already held by an earlier "
                                      f"source with other metrics ({', '.join(diff)}); a merged test must "
                                      "be the same run in both")
