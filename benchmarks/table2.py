@@ -8,7 +8,8 @@ screen" confounder), this script runs the main job's own stages
 1. ``collect`` and ``vqvae`` + ``encode`` once per suite, in ``<out_dir>/<preset>/<suite>/``;
 2. for every method and seed, one main-job run directory ``<suite>/<method>_s<seed>/`` that
    reuses that dataset and VQ-VAE (``dataset_dir=``, ``vqvae_checkpoint=``) and runs
-   ``policy`` → ``evaluate`` → ``report``;
+   ``policy`` → ``evaluate`` → ``report``; once it is done, its DAgger rounds' datasets and
+   latents (~1 GB per run) are deleted unless ``keep_round_data=true``;
 3. the reference rows once per suite: expert (upper bound; its distances are the denominator
    of route completion), zero action (floor) and stop (full brake: never crashes, never
    arrives), every ``BASELINES`` entry;
@@ -62,6 +63,7 @@ from semi_torchrl.evaluation.rollout import BASELINES, reference_results  # noqa
 from semi_torchrl.methods import METHODS, get_method  # noqa: E402
 from semi_torchrl.pipeline import stages as st  # noqa: E402
 from semi_torchrl.pipeline.config import Table2Config  # noqa: E402
+from semi_torchrl.pipeline.rounds import prune_round_data  # noqa: E402
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 SUITES = {"clean": False, "confounded": True}
@@ -160,6 +162,9 @@ def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]
             p = st.final_policy(run, res)  # the evaluated policy (dagger.select)
             summaries["policies"][f"{name}_s{seed}"] = {
                 k: p.get(k) for k in ("chosen", "last_train_loss", "undersample", "steps", "dagger", "retrain")}
+            if not cfg.keep_round_data and (freed := prune_round_data(run.out_dir)):
+                print(f"[table2] {suite}: {name} seed {seed}: deleted its DAgger round data "
+                      f"({freed / 2**30:.2f} GiB; keep_round_data=true keeps it)", flush=True)
     jsonl = root / "baselines.jsonl"
     stages = Stages(root, echo=False)
     env_options = {"bev_size": shared["collect"]["bev_size"], **OmegaConf.to_container(job.eval.env_options)}

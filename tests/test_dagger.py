@@ -135,6 +135,21 @@ def test_latents_of_the_copied_rows_are_reused_not_re_encoded(source):
         encode_frames_once(frames, vq, reuse=(tail, 4))
 
 
+def test_latents_on_a_full_disk_are_a_clear_error_not_a_sigbus(source, tmp_path, monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    from semi_torchrl.modules.vqvae import VQVAE
+    from semi_torchrl.trainers.latents import encode_frames_once
+
+    vq = VQVAE(hidden_channels=8, num_res_blocks=1, num_codes=8, embedding_dim=4).eval()
+    frames = frames_view(ds.load_dataset(source)[0])
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: namedtuple("u", "total used free")(0, 0, 1 << 20))
+    with pytest.raises(OSError, match=r"no space left for 24 encoded frames in .*lat"):
+        encode_frames_once(frames, vq, path=str(tmp_path / "lat"))
+    assert len(encode_frames_once(frames, vq)) == 24  # in memory: no disk to check
+
+
 def test_two_workers_give_the_one_worker_dataset(tmp_path, source, policy):
     one = label(source, tmp_path / "one", policy)
     n = torch.get_num_threads()
@@ -236,3 +251,26 @@ def test_post_bc_stages_are_the_configured_stages_between_policy_and_evaluate(ov
     stages = st.post_bc_stages(cfg)
     assert [n for n, _ in stages] == between
     assert all(callable(fn) for _, fn in stages)
+
+
+def test_prune_round_data_frees_a_finished_runs_round_datasets_and_keeps_its_policies(tmp_path):
+    """table2 (keep_round_data=false) calls this after each run's report: the rounds' copied
+    datasets and latents go, the checkpoints the table and a re-run need stay."""
+    from semi_torchrl.pipeline.rounds import prune_round_data
+
+    run = tmp_path / "semi_s0"
+    for r in (1, 2):
+        for sub, size in (("dataset/storage/pixels.memmap", 3000), ("latents/storage/latent.memmap", 500),
+                          ("policy/policy_semi.pt", 7)):
+            f = run / f"dagger{r}" / sub
+            f.parent.mkdir(parents=True, exist_ok=True)
+            f.write_bytes(b"x" * size)
+    with pytest.raises(ValueError, match="not a finished run"):  # a later round may still need them
+        prune_round_data(run)
+    assert (run / "dagger1" / "dataset").is_dir()
+    (run / "stages").mkdir()
+    (run / "stages" / "report.json").write_text("{}")
+    assert prune_round_data(run) == 2 * 3500
+    assert sorted(p.relative_to(run).as_posix() for p in run.rglob("*") if p.is_file()) == [
+        "dagger1/policy/policy_semi.pt", "dagger2/policy/policy_semi.pt", "stages/report.json"]
+    assert prune_round_data(run) == 0  # nothing left to free; a BC-only run has no rounds

@@ -1,5 +1,6 @@
 """Demonstration datasets: content, nothing lost on interruption, determinism, undersampling."""
 
+import errno
 import json
 import os
 import signal
@@ -261,6 +262,24 @@ def test_writer_resume_truncates_uncommitted_rows(tmp_path):
     assert ds.read_metadata(tmp_path / "w")["resume"]["next_episode"] == 3
     info = w.commit_episode(episode_rows(1, 3), episode_seed=8, next_episode=4)
     assert (info.frames, info.episodes, info.metadata["resume"]["next_episode"]) == (7, 2, 4)
+
+
+def test_a_full_disk_is_a_clear_error_before_the_memmap_write_and_keeps_the_commits(tmp_path, monkeypatch):
+    """A memmap write on a full disk would SIGBUS the process; the writer refuses first, names
+    the episode and the space, and the episodes already committed stay loadable."""
+    import shutil
+    from collections import namedtuple
+
+    w = ds.DatasetWriter(tmp_path / "w", WCFG, max_episode_len=4)
+    w.commit_episode(episode_rows(0, 4), episode_seed=7)
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(1 << 30, 1 << 30, 10 << 20))
+    with pytest.raises(OSError, match=r"no space left for episode 1 \(3 frames\) of the dataset") as e:
+        w.commit_episode(episode_rows(1, 3), episode_seed=8)
+    assert e.value.errno == errno.ENOSPC and "10.0 MiB are free" in str(e.value)
+    assert (ds.read_metadata(tmp_path / "w")["frames"], len(ds.load_dataset(tmp_path / "w")[0])) == (4, 4)
+    monkeypatch.undo()  # space freed: the same writer goes on
+    assert w.commit_episode(episode_rows(1, 3), episode_seed=8).frames == 7
 
 
 def test_writer_refuses_other_config_code_and_foreign_dirs(tmp_path, monkeypatch):

@@ -7,7 +7,13 @@ import stat
 import pytest
 import torch
 
-from semi_torchrl._utils.io import atomic_write, atomic_write_with, fsync_tree, write_json_atomic
+from semi_torchrl._utils.io import (
+    atomic_write,
+    atomic_write_with,
+    ensure_free_space,
+    fsync_tree,
+    write_json_atomic,
+)
 
 
 def names(d):
@@ -79,3 +85,19 @@ def test_diagnosis_results_carry_command_and_machine_and_keep_the_old_file_on_fa
         write_results(tmp_path, "x", {"n": object()}, ["new"])
     assert json.loads((tmp_path / "x.json").read_text())["n"] == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["x.json", "x.md"]
+
+
+def test_ensure_free_space_names_the_need_and_walks_up_to_an_existing_dir(tmp_path, monkeypatch):
+    import errno
+    import shutil
+    from collections import namedtuple
+
+    seen = []
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: seen.append(p) or usage(0, 0, 100 << 20))
+    ensure_free_space(tmp_path / "not" / "yet", 30 << 20, what="x")  # 30 + 64 MiB margin <= 100
+    assert seen == [tmp_path]  # the nearest existing parent is probed
+    with pytest.raises(OSError, match=r"no space left for the latents: it needs 40.0 MiB") as e:
+        ensure_free_space(tmp_path, 40 << 20, what="the latents")
+    assert e.value.errno == errno.ENOSPC and "100.0 MiB are free" in str(e.value)
+    ensure_free_space(tmp_path, 40 << 20, what="x", margin=0)

@@ -16,15 +16,44 @@ left untouched. Appending (e.g. a JSONL log) is not a replace and does not belon
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import secrets
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["atomic_write", "atomic_write_with", "fsync_dir", "fsync_tree", "repair_jsonl",
-           "write_json_atomic"]
+__all__ = ["FREE_SPACE_MARGIN", "atomic_write", "atomic_write_with", "ensure_free_space", "fsync_dir",
+           "fsync_tree", "repair_jsonl", "write_json_atomic"]
+
+# What a write into a memmap must leave free: the page cache flushes it later, and other files
+# (checkpoints, logs) share the disk.
+FREE_SPACE_MARGIN = 64 << 20
+
+
+def ensure_free_space(path: str | os.PathLike, need_bytes: int, *, what: str,
+                      margin: int = FREE_SPACE_MARGIN) -> None:
+    """Raise ``OSError(ENOSPC)`` naming ``what`` unless ``need_bytes`` (+ ``margin``) fit on
+    the filesystem that holds ``path`` (or its nearest existing parent).
+
+    Why: datasets and latents are memmap files, laid out sparse at their full capacity and
+    filled by page writes. On a full disk such a write does not raise: the kernel sends
+    SIGBUS and the process dies with no traceback (session 22 lost a run that way). Checking
+    before each write turns that into an error that says what to free, and the rows already
+    committed stay valid, so the run resumes once there is room.
+    """
+    probe = Path(path)
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    free = shutil.disk_usage(probe).free
+    if free < int(need_bytes) + int(margin):
+        raise OSError(errno.ENOSPC, (
+            f"no space left for {what}: it needs {int(need_bytes) / 2**20:.1f} MiB "
+            f"(+{int(margin) / 2**20:.0f} MiB margin) but {free / 2**20:.1f} MiB are free on the "
+            f"filesystem of {str(probe)!r}; free some space (finished table2 runs' DAgger round data "
+            f"can go: keep_round_data=false) and re-run: what is committed is kept"), str(probe))
 
 
 def fsync_dir(path: str | os.PathLike) -> None:

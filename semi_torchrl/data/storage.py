@@ -35,7 +35,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer, TensorStorag
 from torchrl.data.replay_buffers.samplers import Sampler
 
 from semi_torchrl._utils.config import config_diff
-from semi_torchrl._utils.io import fsync_tree, write_json_atomic
+from semi_torchrl._utils.io import ensure_free_space, fsync_tree, write_json_atomic
 
 __all__ = [
     "FORMAT", "FORMAT_VERSION", "FRAME_KEYS", "METADATA_FILE", "OPTIONAL_FRAME_KEYS", "STORAGE_DIR",
@@ -280,6 +280,8 @@ class DatasetWriter:
         if self._data is not None and keys != set(self._data.keys()):
             raise ValueError(f"episode rows hold the keys {sorted(keys)}, but this dataset's frames "
                              f"hold {sorted(self._data.keys())}")
+        ensure_free_space(self.path, rows.bytes(), what=f"episode {self.episodes} ({n} frames) of "
+                          f"the dataset {str(self.path)!r}")  # a full disk would SIGBUS the memmap write
         if self._data is None:  # first commit: lay the memmap out as TorchRL's LazyMemmapStorage does
             self._data = rows[0].clone().to("cpu").expand(self.capacity).memmap_like(
                 prefix=self.path / STORAGE_DIR, existsok=True)  # fmt: skip

@@ -377,6 +377,10 @@ class Table2Config:
     # row name -> main-job overrides of a SEMI run (add one: +ablation_rows.<name>.policy...=...)
     ablation_rows: dict[str, Any] = field(default_factory=lambda: {k: dict(v) for k, v in ABLATION_ROWS.items()})
     ablation_suites: list[str] = field(default_factory=lambda: ["clean"])
+    # keep each finished run's DAgger round datasets and latents (~1 GB per run with
+    # reduced_dagger); false deletes them once the run's report is written (pipeline/rounds.py
+    # prune_round_data): the policies and results stay, and a re-run still reuses every stage
+    keep_round_data: bool = False
 
 
 SCHEMAS: dict[str, type] = {

@@ -13,6 +13,7 @@ the validation routes.
 from __future__ import annotations
 
 import json
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -28,7 +29,7 @@ from semi_torchrl.pipeline.training import run_train_policy
 from semi_torchrl.trainers import load_policy
 
 __all__ = ["num_rounds", "retrain_seeds", "retrain_name", "selects_of", "train_stage", "dagger_round",
-           "retrain_round", "select_policy", "post_bc_stages", "StageFn"]
+           "retrain_round", "select_policy", "post_bc_stages", "prune_round_data", "StageFn"]
 
 StageFn = Callable[[DictConfig, Path, dict[str, Any]], dict[str, Any]]
 
@@ -158,3 +159,24 @@ def post_bc_stages(cfg: DictConfig) -> list[tuple[str, StageFn]]:
     if selects_of(cfg):
         out.append(("select", select_policy))
     return out
+
+
+def prune_round_data(out: str | Path) -> int:
+    """Delete the DAgger rounds' datasets and latents of the *finished* run in ``out`` (every
+    ``dagger<r>/dataset`` and ``dagger<r>/latents``); returns the bytes freed.
+
+    Why: each round copies the previous round's frames into a new dataset and caches their
+    latents again, so a run of table2's ``reduced_dagger`` preset leaves ~1 GB behind, ~30 GB per
+    suite, and session 22 filled a 100 GB disk that way. Once the run's ``report`` stage is done
+    nothing reads them (the chosen policy's checkpoint, kept under ``dagger<r>/policy``, and the
+    routes' results are what the table and a re-run reuse). A run that is not finished is left
+    alone: its next round or ``select`` may still need them.
+    """
+    out = Path(out)
+    if not (out / "stages" / "report.json").is_file():
+        raise ValueError(f"prune_round_data: {str(out)!r} is not a finished run (no report stage marker)")
+    freed = 0
+    for d in sorted(out.glob("dagger*/dataset")) + sorted(out.glob("dagger*/latents")):
+        freed += sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
+        shutil.rmtree(d)
+    return freed

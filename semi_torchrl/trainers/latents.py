@@ -24,7 +24,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 
-from semi_torchrl._utils.io import fsync_dir, fsync_tree, write_json_atomic
+from semi_torchrl._utils.io import ensure_free_space, fsync_dir, fsync_tree, write_json_atomic
 from semi_torchrl.data.sequences import FrameSource, _select, frames_view
 from semi_torchrl.data.storage import load_dataset
 from semi_torchrl.modules.transforms import VQEncode
@@ -78,13 +78,21 @@ def encode_frames_once(
         # to_tensordict(): a plain in-memory copy, never writing into the source storage.
         chunk = to_device(cols[start : min(start + batch_size, first)].to_tensordict(), device)
         chunk = enc(chunk).exclude("pixels")
+        _room(path, chunk)
         out.extend(chunk.cpu())
     for start in range(first, n, batch_size):
         stop = min(start + batch_size, n)
         chunk = cols[start:stop].exclude("pixels").to_tensordict()
         chunk.update(base[start - first : stop - first].select("latent", "codes").to_tensordict())
+        _room(path, chunk)
         out.extend(chunk)
     return out
+
+
+def _room(path: str | None, chunk: TensorDictBase) -> None:
+    """A memmap buffer's next rows must fit on its disk (a full one SIGBUSes the write)."""
+    if path:
+        ensure_free_space(path, chunk.bytes(), what=f"{chunk.shape[0]} encoded frames in {path!r}")
 
 
 def _sha256(path: Path) -> str:
