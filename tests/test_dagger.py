@@ -135,16 +135,13 @@ def test_latents_of_the_copied_rows_are_reused_not_re_encoded(source):
         encode_frames_once(frames, vq, reuse=(tail, 4))
 
 
-def test_latents_on_a_full_disk_are_a_clear_error_not_a_sigbus(source, tmp_path, monkeypatch):
-    import shutil
-    from collections import namedtuple
-
+def test_latents_on_a_full_disk_are_a_clear_error_not_a_sigbus(source, tmp_path, disk_free):
     from semi_torchrl.modules.vqvae import VQVAE
     from semi_torchrl.trainers.latents import encode_frames_once
 
     vq = VQVAE(hidden_channels=8, num_res_blocks=1, num_codes=8, embedding_dim=4).eval()
     frames = frames_view(ds.load_dataset(source)[0])
-    monkeypatch.setattr(shutil, "disk_usage", lambda p: namedtuple("u", "total used free")(0, 0, 1 << 20))
+    disk_free(1 << 20)
     with pytest.raises(OSError, match=r"no space left for 24 encoded frames in .*lat"):
         encode_frames_once(frames, vq, path=str(tmp_path / "lat"))
     assert len(encode_frames_once(frames, vq)) == 24  # in memory: no disk to check

@@ -264,16 +264,12 @@ def test_writer_resume_truncates_uncommitted_rows(tmp_path):
     assert (info.frames, info.episodes, info.metadata["resume"]["next_episode"]) == (7, 2, 4)
 
 
-def test_a_full_disk_is_a_clear_error_before_the_memmap_write_and_keeps_the_commits(tmp_path, monkeypatch):
+def test_a_full_disk_is_a_clear_error_before_the_memmap_write_and_keeps_the_commits(tmp_path, monkeypatch, disk_free):
     """A memmap write on a full disk would SIGBUS the process; the writer refuses first, names
     the episode and the space, and the episodes already committed stay loadable."""
-    import shutil
-    from collections import namedtuple
-
     w = ds.DatasetWriter(tmp_path / "w", WCFG, max_episode_len=4)
     w.commit_episode(episode_rows(0, 4), episode_seed=7)
-    usage = namedtuple("usage", "total used free")
-    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(1 << 30, 1 << 30, 10 << 20))
+    disk_free(10 << 20)
     with pytest.raises(OSError, match=r"no space left for episode 1 \(3 frames\) of the dataset") as e:
         w.commit_episode(episode_rows(1, 3), episode_seed=8)
     assert e.value.errno == errno.ENOSPC and "10.0 MiB are free" in str(e.value)

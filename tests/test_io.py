@@ -87,14 +87,10 @@ def test_diagnosis_results_carry_command_and_machine_and_keep_the_old_file_on_fa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["x.json", "x.md"]
 
 
-def test_ensure_free_space_names_the_need_and_walks_up_to_an_existing_dir(tmp_path, monkeypatch):
+def test_ensure_free_space_names_the_need_and_walks_up_to_an_existing_dir(tmp_path, disk_free):
     import errno
-    import shutil
-    from collections import namedtuple
 
-    seen = []
-    usage = namedtuple("usage", "total used free")
-    monkeypatch.setattr(shutil, "disk_usage", lambda p: seen.append(p) or usage(0, 0, 100 << 20))
+    seen = disk_free(100 << 20)
     ensure_free_space(tmp_path / "not" / "yet", 30 << 20, what="x")  # 30 + 64 MiB margin <= 100
     assert seen == [tmp_path]  # the nearest existing parent is probed
     with pytest.raises(OSError, match=r"no space left for the latents: it needs 40.0 MiB") as e:
