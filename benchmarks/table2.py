@@ -37,6 +37,7 @@ refused.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import os
 import platform
 import sys
@@ -239,7 +240,14 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     out = Path(cfg.out_dir) / str(cfg.preset)
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    runs = {suite: run_suite(cfg, suite, out / suite, timings) for suite in cfg.suites}
+    try:
+        runs = {suite: run_suite(cfg, suite, out / suite, timings) for suite in cfg.suites}
+    except OSError as e:  # a full disk (ensure_free_space): say what table2 itself could free
+        if e.errno != errno.ENOSPC or not cfg.keep_round_data:
+            raise
+        raise OSError(errno.ENOSPC, f"{e.strerror}; keep_round_data=true keeps every finished "
+                      "run's DAgger round datasets and latents (~1 GB per reduced_dagger run): "
+                      "re-running with keep_round_data=false deletes them", e.filename) from e
     reports = {suite: r for suite, (r, _, _) in runs.items()}
     wall = time.perf_counter() - start
     meta = {

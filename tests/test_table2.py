@@ -164,3 +164,30 @@ def test_results_stem_names_the_files_of_part_of_a_preset():
     assert stem("results_stem=table2_reduced_dagger_confounded") == "table2_reduced_dagger_confounded"
     with pytest.raises(ConfigError, match="'../x' is not a file name"):
         stem("results_stem=../x")
+
+
+def test_a_full_disk_in_table2_names_its_own_round_data_only_when_it_keeps_it(tmp_path, monkeypatch):
+    """The generic free-space error knows nothing of table2; table2 adds what it can free
+    itself (kept DAgger round data) when keep_round_data=true, and passes it on unchanged else."""
+    import errno
+
+    from semi_torchrl._utils.config import compose_config
+    from semi_torchrl.pipeline.config import Table2Config
+
+    mod = _table2_module()
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "no space left for episode 3", str(tmp_path))
+
+    monkeypatch.setattr(mod, "run_suite", full)
+    for keep in (True, False):
+        cfg = compose_config(ROOT / "benchmarks" / "configs", "table2",
+                             ["--config-name", "smoke", f"out_dir={tmp_path}", f"results={tmp_path}",
+                              f"keep_round_data={str(keep).lower()}",
+                              f"job.threads={torch.get_num_threads()}"],
+                             default="reduced", schema=Table2Config)
+        with pytest.raises(OSError) as err:
+            mod.run(cfg)
+        assert err.value.errno == errno.ENOSPC and err.value.filename == str(tmp_path)
+        assert err.value.strerror.startswith("no space left for episode 3")
+        assert ("keep_round_data=false deletes them" in err.value.strerror) is keep

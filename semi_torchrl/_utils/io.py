@@ -52,8 +52,8 @@ def ensure_free_space(path: str | os.PathLike, need_bytes: int, *, what: str,
         raise OSError(errno.ENOSPC, (
             f"no space left for {what}: it needs {int(need_bytes) / 2**20:.1f} MiB "
             f"(+{int(margin) / 2**20:.0f} MiB margin) but {free / 2**20:.1f} MiB are free on the "
-            f"filesystem of {str(probe)!r}; free some space (finished table2 runs' DAgger round data "
-            f"can go: keep_round_data=false) and re-run: what is committed is kept"), str(probe))
+            f"filesystem of {str(probe)!r}; free some space and re-run: what is committed is kept"),
+            str(probe))
 
 
 def fsync_dir(path: str | os.PathLike) -> None:
