@@ -123,6 +123,9 @@ def _rows_of(cfg: DictConfig, suite: str) -> list[tuple[str, str, dict]]:
         over = OmegaConf.to_container(cfg.ablation_rows[name])
         if "method" in over:
             raise ConfigError(f"ablation_rows.{name}: an ablation is a SEMI run (leave method out)")
+        if OmegaConf.merge(cfg.job, over) == cfg.job:  # e.g. semi_p03 with job.policy.train.mask_prob=0.3
+            raise ConfigError(f"ablation_rows.{name}: {over} changes nothing, the semi row's job "
+                              "already has those values; drop the ablation or move the job's value")
         rows.append((name, "semi", over))
     return rows
 

@@ -145,6 +145,13 @@ def test_rows_per_suite_and_ablation_rows():
                          default="reduced", schema=Table2Config)
     with pytest.raises(ConfigError, match="unknown suite"):
         mod._rows_of(bad, "clean")
+    # table2 pins Table 1's p = 0.6 (the recipes' default is 0.3), so semi_p03 is a real row;
+    # an ablation that equals the semi row is refused instead of run twice
+    assert cfg.job.policy.train.mask_prob == 0.6
+    same = compose_config(ROOT / "benchmarks" / "configs", "table2", ["job.policy.train.mask_prob=0.3"],
+                          default="reduced", schema=Table2Config)
+    with pytest.raises(ConfigError, match="semi_p03: .* changes nothing"):
+        mod._rows_of(same, "clean")
 
 
 def test_results_stem_names_the_files_of_part_of_a_preset():

@@ -15,7 +15,8 @@ job:
   dagger: {rounds: 0}  # the paper's method: behaviour cloning alone, its MLP compressor
   policy:
     net: {conv: [], compressor: [512, 256]}
-    train: {steps: 20000, ckpt_every: 1000, log_every: 100, val_every: 1000, val_size: 2048}
+    train: {steps: 20000, ckpt_every: 1000, log_every: 100, val_every: 1000, val_size: 2048,
+            mask_prob: 0.6}  # Table 1's (the recipes' default is 0.3)
   eval: {num_routes: 10, max_steps: 2500}
   report: {video: false}
 vqvae_per_seed: true  # the encoder is part of each seed's variance (issue #12)

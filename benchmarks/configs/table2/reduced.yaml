@@ -24,7 +24,9 @@ job:
   policy:
     net: {conv: [], compressor: [256, 128], head_hidden: [64]}
     cnn: {channels: [16, 32, 32], compressor: [128], head_hidden: [64]}
-    train: {steps: 1500, ckpt_every: 500, val_every: 500, val_size: 256}
+    # Table 1's mask rate (the recipes' default is 0.3, DESIGN.md session 23); the ablation
+    # rows semi_p03 / semi_p08 move it
+    train: {steps: 1500, ckpt_every: 500, val_every: 500, val_size: 256, mask_prob: 0.6}
   eval:
     num_routes: 3
     max_steps: 150

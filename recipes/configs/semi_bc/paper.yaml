@@ -23,6 +23,7 @@ policy:
   train:
     steps: 100000
     lr: 1.0e-7          # Table 1; with Adam it barely moves the weights (DESIGN.md, "lr")
+    mask_prob: 0.6      # Table 1 (the recipes' default is 0.3, DESIGN.md session 23)
     ckpt_every: 2000
     val_every: 2000
 eval:
