@@ -1,8 +1,8 @@
 seed: 0
-threads: 1
+threads: 2
 progress: false
 logger: csv
-out_dir: /work/main/runs/semi_bc_p03
+out_dir: /tmp/s23/mj/run
 dataset_dir: null
 vqvae_checkpoint: null
 method: semi
