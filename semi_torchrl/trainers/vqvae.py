@@ -54,7 +54,7 @@ class VQTrainConfig:
     val_size: int = 512  # held-out frames scored (a fixed subset)
     # frames drawn with weight 1 + oversample * (their vehicle/brake-light pixel share / the mean)
     oversample: float = 1.0
-    probe_mask_prob: float = 0.6  # mask rate of the removal measurement (the policy's, Table 1)
+    probe_mask_prob: float = 0.6  # mask rate of the removal measurement (Table 1; the recipes train at 0.3)
     device: str = "cpu"  # cpu, cuda or cuda:N: where the model, batches and validation run
     vqvae: dict = field(default_factory=dict)  # VQVAEConfig overrides
 
