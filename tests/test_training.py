@@ -104,6 +104,38 @@ def test_vqvae_trains_resumes_and_reloads(tmp_path):
     assert [h["step"] for h in hist] == [1, 2, 3, 4] and "perplexity" in hist[0]
 
 
+
+def test_vqvae_cosine_schedule_resumes_exactly_and_refuses_other_steps(tmp_path, monkeypatch):
+    from semi_torchrl.trainers.vqvae import VQTrainConfig, scheduled_lr
+
+    assert scheduled_lr(1e-3, "cosine", 0, 4) == 1e-3
+    assert scheduled_lr(1e-3, "cosine", 2, 4) == pytest.approx(5e-4)
+    assert scheduled_lr(1e-3, "constant", 3, 4) == 1e-3
+    vq_cfg = dict(steps=4, batch_size=4, ckpt_every=2, vqvae=VQ, lr_schedule="cosine")
+    full = train_vqvae(buffer(), vq_cfg, tmp_path / "a")
+    const = train_vqvae(buffer(), vq_cfg | dict(lr_schedule="constant"), tmp_path / "c")
+    assert not same_weights(full, const)  # the schedule changes what is trained
+    train_vqvae(buffer(), vq_cfg | dict(steps=2), tmp_path / "b")  # stopped at step 2 of 2
+    with pytest.raises(ValueError, match=r"steps=2 with lr_schedule='cosine'"):
+        train_vqvae(buffer(), vq_cfg, tmp_path / "b")
+    shutil.rmtree(tmp_path / "b")
+    import semi_torchrl.trainers.vqvae as vq_mod
+
+    save = vq_mod.atomic_save
+
+    def save_then_stop(obj, path):  # interrupted right after its step-2 checkpoint
+        save(obj, path)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(vq_mod, "atomic_save", save_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        train_vqvae(buffer(), vq_cfg, tmp_path / "b")
+    monkeypatch.setattr(vq_mod, "atomic_save", save)
+    assert torch.load(tmp_path / "b" / "vqvae.pt", weights_only=True)["step"] == 2
+    assert same_weights(full, train_vqvae(buffer(), vq_cfg, tmp_path / "b"))
+    with pytest.raises(ValueError, match=r"lr_schedule must be one of \('constant', 'cosine'\), got 'step'"):
+        VQTrainConfig(lr_schedule="step")
+
 class NaNAfter:
     """A sequence source that starts returning NaN latents after `good` batches."""
 

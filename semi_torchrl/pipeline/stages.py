@@ -93,7 +93,7 @@ _EXECUTION_KEYS = {"collect": ("num_workers",), "eval": ("batch", "parallel", "n
 # value a key is left out of the stage identity, so the runs from before it are still reused.
 # (`perturb` enters as the dataset records it, `_perturb_identity`: None when off.)
 _NEUTRAL: dict[str, Any] = {"perturb": None, "brake_abundant_per_rare": None, "standstill_brake": "keep",
-                             "pedal_horizon": 1}
+                             "pedal_horizon": 1, "lr_schedule": "constant"}
 
 
 def _is_neutral(key: str, value: Any) -> bool:

@@ -6,6 +6,7 @@ docstring of ``semi_torchrl.trainers``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,6 +39,16 @@ from semi_torchrl.trainers.monitor import TrainMonitor, make_logger, val_subset,
 __all__ = ["VQTrainConfig", "train_vqvae", "load_vqvae"]
 
 
+LR_SCHEDULES = ("constant", "cosine")
+
+
+def scheduled_lr(lr: float, schedule: str, step: int, steps: int) -> float:
+    """The learning rate of training step `step` (0-based) of `steps`."""
+    if schedule == "cosine":
+        return lr * 0.5 * (1.0 + math.cos(math.pi * step / max(steps, 1)))
+    return lr
+
+
 @dataclass
 class VQTrainConfig:
     """VQ-VAE training settings; these defaults are the recipes' defaults (YAML presets
@@ -46,6 +57,7 @@ class VQTrainConfig:
     steps: int = 3000  # vehicle recall 0.88 at 1500 steps, 0.97 at 3000 (issue #10)
     batch_size: int = 32
     lr: float = 1e-3
+    lr_schedule: str = "constant"  # constant | cosine: lr * (1 + cos(pi * step / steps)) / 2
     seed: int = 0
     ckpt_every: int = 250
     resume: bool = True
@@ -62,6 +74,8 @@ class VQTrainConfig:
         check_device(self.device)
         if self.oversample < 0:
             raise ValueError(f"oversample must be >= 0, got {self.oversample}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if not 0.0 <= self.probe_mask_prob <= 1.0:
             raise ValueError(f"probe_mask_prob must be in [0, 1], got {self.probe_mask_prob}")
 
@@ -188,7 +202,12 @@ def train_vqvae(
     stored_cfg = asdict(cfg)
     if cfg.resume and ckpt_path.exists():
         ck = load_checkpoint(ckpt_path, "vqvae")
-        check_compatible(ckpt_path, {**ck["config"], "method": "vqvae"}, {**stored_cfg, "method": "vqvae"})
+        stored = {"lr_schedule": "constant", **ck["config"]}  # checkpoints from before the key
+        check_compatible(ckpt_path, {**stored, "method": "vqvae"}, {**stored_cfg, "method": "vqvae"})
+        if cfg.lr_schedule != "constant" and stored["steps"] != cfg.steps:
+            raise ValueError(f"checkpoint {ckpt_path} was trained for steps={stored['steps']} with "
+                             f"lr_schedule={cfg.lr_schedule!r}, whose rates depend on steps; got "
+                             f"steps={cfg.steps} (keep {stored['steps']}, or start a new out_dir)")
         load_weights(model, ck["model"], ckpt_path)
         opt.load_state_dict(ck["optim"])
         gen.set_state(ck["rng"]["sample"])
@@ -213,6 +232,8 @@ def train_vqvae(
         while step < cfg.steps:
             idx = (torch.randint(0, pixels.shape[0], (cfg.batch_size,), generator=gen) if frame_w is None
                    else torch.multinomial(frame_w, cfg.batch_size, replacement=True, generator=gen))
+            for group in opt.param_groups:
+                group["lr"] = scheduled_lr(cfg.lr, cfg.lr_schedule, step, cfg.steps)
             out = model(to_device(pixels[idx], device))
             check_finite(out["loss"], step, ckpt_path)
             opt.zero_grad()
