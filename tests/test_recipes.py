@@ -188,8 +188,10 @@ def test_smoke_run_matches_the_golden_summary(smoke):
     re-recorded deliberately for the town suite of issue #9, in session 6 for the driving
     resistance, which changes the expert's data, and in session 11 for the conv-stem net and the
     DAgger round, which change the policy and its routes (the dataset and VQ-VAE hashes did not
-    change), and in session 15 for the recipes' clamp heads (the policy only: dataset, VQ-VAE
-    and routes as recorded); procedure in smoke_summary.py)."""
+    change), in session 15 for the recipes' clamp heads, and in session 24 for the recipes' mask
+    rate 0.3 (these two: the policy only; dataset, VQ-VAE and routes as recorded; at
+    `policy.train.mask_prob=0.6` session 24's run matched the session-15 file); procedure in
+    smoke_summary.py)."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("smoke_summary", GOLDEN / "smoke_summary.py")
