@@ -54,7 +54,7 @@ class VQVAEConfig:
     num_res_blocks: int = 2
     beta: float = 0.25
     # EMA codebook: with palette_ce + cell decoder, vehicle recall 0.85 -> 0.86 and fewer codes
-    # wasted at 1500 steps; with 3000 steps and class_weight_power 0.75 vehicle recall 0.97 (#10)
+    # wasted at 1500 steps; with 3000 steps and class_weight_power 0.75 vehicle recall 0.96-0.97 (#10)
     ema: bool = True
     ema_decay: float = 0.99
     # re-seed unused codes from encoder outputs (perplexity ~5 -> ~80 of 128 in 600 steps)
@@ -64,7 +64,11 @@ class VQVAEConfig:
     # "cell": each cell decoded alone (codes stay local; num_res_blocks then shapes the encoder
     # only) | "conv": transposed convs with context across cells (vehicle codes not specific)
     decoder: str = "cell"
-    class_weight_power: float = 0.75  # palette_ce: class weight = frequency ** -power (0: plain CE)
+    # palette_ce: class weight = frequency ** -power (0: plain CE). 1.0 over 0.75 on the main job's
+    # data, two VQ-VAE seeds: route recall 0.908/0.901 -> 0.915/0.913, vehicle 0.956/0.954 ->
+    # 0.978/0.976, background 0.979/0.976 -> 0.969/0.971 (DESIGN.md session 24; table2's reduced
+    # presets keep 0.75, their committed results')
+    class_weight_power: float = 1.0
     max_class_weight: float = 50.0  # cap, relative to a pixel-weighted mean weight of 1
 
     def __post_init__(self) -> None:
