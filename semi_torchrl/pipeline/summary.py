@@ -104,7 +104,8 @@ def _stage_summary(cfg: DictConfig, res: dict[str, Any]) -> list[str]:
     v = res.get("vqvae") or {}
     met = v.get("metrics") or {}
     if met:
-        rec = ", ".join(f"{k} {x:.3f}" for k, x in met.get("recall", {}).items())
+        # 4 decimals: issue #10's threshold is 0.9, and 0.8996 printed as 0.900 read as met (session 23)
+        rec = ", ".join(f"{k} {x:.4f}" for k, x in met.get("recall", {}).items())
         sem = met.get("semantics") or {}
         prec = ", ".join(f"{k} {x:.3f}" for k, x in met.get("precision", {}).items())
         lines.append(f"- **VQ-VAE** ({v.get('steps')} steps): held-out pixel recall per class: {rec}; "
