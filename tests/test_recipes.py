@@ -189,9 +189,9 @@ def test_smoke_run_matches_the_golden_summary(smoke):
     resistance, which changes the expert's data, and in session 11 for the conv-stem net and the
     DAgger round, which change the policy and its routes (the dataset and VQ-VAE hashes did not
     change), in session 15 for the recipes' clamp heads, and in session 24 for the recipes' mask
-    rate 0.3 (the policy only; at `policy.train.mask_prob=0.6` session 24's run matched the
-    session-15 file) and then the VQ-VAE's class_weight_power 1.0 (VQ-VAE and policy; dataset and
-    routes as recorded); procedure in smoke_summary.py)."""
+    rate 0.3 (the policy only; dataset, VQ-VAE and routes as recorded; at
+    `policy.train.mask_prob=0.6` session 24's run matched the session-15 file); procedure in
+    smoke_summary.py)."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("smoke_summary", GOLDEN / "smoke_summary.py")

@@ -64,11 +64,11 @@ class VQVAEConfig:
     # "cell": each cell decoded alone (codes stay local; num_res_blocks then shapes the encoder
     # only) | "conv": transposed convs with context across cells (vehicle codes not specific)
     decoder: str = "cell"
-    # palette_ce: class weight = frequency ** -power (0: plain CE). 1.0 over 0.75 on the main job's
-    # data, two VQ-VAE seeds: route recall 0.908/0.901 -> 0.915/0.913, vehicle 0.956/0.954 ->
-    # 0.978/0.976, background 0.979/0.976 -> 0.969/0.971 (DESIGN.md session 24; table2's reduced
-    # presets keep 0.75, their committed results')
-    class_weight_power: float = 1.0
+    # palette_ce: class weight = frequency ** -power (0: plain CE). 1.0 lifts route recall
+    # (0.908/0.901 -> 0.915/0.913) and vehicle recall (0.956/0.954 -> 0.978/0.976) on two VQ-VAE
+    # seeds, but its main job drove `central` 14 points worse on the one paired draw (Totals
+    # level): not the default until a second draw (DESIGN.md session 24)
+    class_weight_power: float = 0.75
     max_class_weight: float = 50.0  # cap, relative to a pixel-weighted mean weight of 1
 
     def __post_init__(self) -> None:

@@ -17,8 +17,8 @@ job:
   collect:
     frames: 12000
   vqvae:  # the main job's VQ-VAE (issue #10: a smaller one does not reach 0.9 vehicle recall)
-    # the class weights of every committed reduced* result (the recipes' default is 1.0 since
-    # session 24: route and vehicle recall up ~0.01 / 0.02; DESIGN.md)
+    # the class weights of every committed reduced* result, pinned against a change of the
+    # recipes' default (1.0 is measured in DESIGN.md session 24)
     model: {class_weight_power: 0.75}
     train: {ckpt_every: 500, val_every: 500}
   # Table 2 measures the paper's method: behaviour cloning alone, an MLP compressor (the main

@@ -1,0 +1,85 @@
+"""Two main-job runs paired over the same evaluation routes: A − B with bootstrap intervals.
+
+    python benchmarks/pair_runs.py a=runs/new/results.json b=docs/results/semi_bc_p03/results.json \
+        label_a="class_weight_power 1.0" label_b="0.75" out=benchmarks/results/pair_x.json
+
+Why: one main-job draw moves a town's driving score by 7-14 points, so "run A scored higher"
+says little; the same routes driven by both policies give a paired difference whose interval
+covers the routes (``evaluation/paired.py``: routes resampled within towns; one training seed
+per run, so the seed term is absent). Run A's expert rows are the route-completion yardstick
+of both (the expert drives the same routes alike); the two runs must share their evaluation
+routes (``pair`` names any missing test).
+Writes ``out`` (JSON) and the same name with ``.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from semi_torchrl._utils.io import atomic_write
+from semi_torchrl.evaluation.paired import summary
+from semi_torchrl.evaluation.report import load_results
+
+KEYS = ("a", "b", "label_a", "label_b", "method", "town", "out")
+
+
+def _args(argv: Sequence[str]) -> dict[str, str]:
+    out = {"method": "semi", "label_a": "A", "label_b": "B", "town": "", "out": ""}
+    for a in argv:
+        k, sep, v = a.partition("=")
+        if not sep or k not in KEYS:
+            raise SystemExit(f"pair_runs: bad argument {a!r}; keys: {', '.join(KEYS)} (key=value)")
+        out[k] = v
+    for k in ("a", "b"):
+        if not out.get(k) or not Path(out[k]).is_file():
+            raise SystemExit(f"pair_runs: {k}={out.get(k)!r} must be a run's results.json (or routes.jsonl)")
+    return out
+
+
+def pair_runs(a: str, b: str, method: str = "semi", town: str = "", n_resamples: int = 2000) -> dict:
+    """``method``'s rows of run ``a`` against run ``b``'s on the same routes (A − B); ``town``:
+    that town's routes only (empty: every town)."""
+    ra, rb = load_results(a), load_results(b)
+    if town:
+        ra, rb = [r for r in ra if r.town == town], [r for r in rb if r.town == town]
+    rows = [r for r in ra if r.method == method]
+    rows += [dataclasses.replace(r, method="run_b") for r in rb if r.method == method]
+    if not rows:
+        raise ValueError(f"no {method!r} rows in {a} or {b}")
+    ref = [r for r in ra if r.method == "expert"]
+    s = summary(rows, reference=ref or None, baseline=method, compared=("run_b",), power_against="none",
+                n_resamples=n_resamples)
+    return s
+
+
+def _fmt(c: dict) -> str:
+    return f"{c['value']:+.2f} [{c['low']:+.2f}, {c['high']:+.2f}]"
+
+
+def main(argv: Sequence[str]) -> dict:
+    args = _args(argv)
+    s = pair_runs(args["a"], args["b"], args["method"], args["town"])
+    p = s["paired"]["run_b"]
+    where = f", {args['town']} only" if args["town"] else ""
+    lines = [f"# {args['label_a']} − {args['label_b']} ({args['method']}{where}, paired over the same routes)", "",
+             f"A: `{args['a']}`; B: `{args['b']}`. Command: `python benchmarks/pair_runs.py {' '.join(argv)}`", "",
+             "| metric | pairs | mean difference A − B [95 % CI] | Total difference A − B [95 % CI] |",
+             "|---|---|---|---|"]
+    for k, e in p.items():
+        lines.append(f"| {k} | {e['n_pairs']} | {_fmt(e['mean_difference'])} | {_fmt(e['total_difference'])} |")
+    md = "\n".join(lines) + "\n"
+    print(md)
+    if args["out"]:
+        out = Path(args["out"])
+        atomic_write(out, json.dumps({"a": args["a"], "b": args["b"], "labels": [args["label_a"], args["label_b"]],
+                                      "stats": s}, indent=1))
+        atomic_write(out.with_suffix(".md"), md)
+    return s
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
