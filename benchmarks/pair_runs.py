@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shlex
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -66,7 +67,7 @@ def main(argv: Sequence[str]) -> dict:
     p = s["paired"]["run_b"]
     where = f", {args['town']} only" if args["town"] else ""
     lines = [f"# {args['label_a']} − {args['label_b']} ({args['method']}{where}, paired over the same routes)", "",
-             f"A: `{args['a']}`; B: `{args['b']}`. Command: `python benchmarks/pair_runs.py {' '.join(argv)}`", "",
+             f"A: `{args['a']}`; B: `{args['b']}`. Command: `python benchmarks/pair_runs.py {shlex.join(argv)}`", "",
              "| metric | pairs | mean difference A − B [95 % CI] | Total difference A − B [95 % CI] |",
              "|---|---|---|---|"]
     for k, e in p.items():

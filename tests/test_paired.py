@@ -227,3 +227,27 @@ def test_rows_of_a_later_run_are_merged_with_a_committed_stats_file(tmp_path):
         mod.main([f"root={committed},{tmp_path / 'bad' / 'pre'}", f"results={tmp_path / 'res3'}"])
     with pytest.raises(SystemExit, match="does not exist"):
         mod.main([f"root={tmp_path / 'nowhere'}", f"results={tmp_path / 'res4'}"])
+
+
+def test_pair_runs_gives_a_minus_b_over_the_same_routes_and_names_a_missing_one(tmp_path):
+    """benchmarks/pair_runs.py: two runs' rows renamed apart, paired; A drives farther -> A − B > 0."""
+    spec = importlib.util.spec_from_file_location("pair_runs", ROOT / "benchmarks" / "pair_runs.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    a, b = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
+    for t in TOWNS:
+        for r in range(4):
+            for path, dist in ((a, 100.0), (b, 50.0 + 10 * r)):
+                append_route_result(path, route_result(t, r, 0, "expert", dist=100.0))
+                append_route_result(path, route_result(t, r, 0, "semi", dist=dist))
+    s = mod.main([f"a={a}", f"b={b}", "town=t1", f"out={tmp_path / 'p.json'}"])
+    d = s["paired"]["run_b"]["driving_score"]
+    assert d["n_pairs"] == 4 and d["mean_difference"]["value"] == pytest.approx(100 - 65.0)
+    assert d["mean_difference"]["low"] > 0
+    assert json.loads((tmp_path / "p.json").read_text())["stats"]["paired"]["run_b"]
+    assert "A − B" in (tmp_path / "p.md").read_text()
+    append_route_result(a, route_result("t0", 9, 0, "semi"))
+    with pytest.raises(ValueError, match="not run on the same"):
+        mod.pair_runs(str(a), str(b))
+    with pytest.raises(SystemExit, match="bad argument 'x=1'"):
+        mod.main([f"a={a}", f"b={b}", "x=1"])
