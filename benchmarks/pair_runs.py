@@ -47,14 +47,14 @@ def pair_runs(a: str, b: str, method: str = "semi", town: str = "", n_resamples:
     ra, rb = load_results(a), load_results(b)
     if town:
         ra, rb = [r for r in ra if r.town == town], [r for r in rb if r.town == town]
-    rows = [r for r in ra if r.method == method]
-    rows += [dataclasses.replace(r, method="run_b") for r in rb if r.method == method]
-    if not rows:
-        raise ValueError(f"no {method!r} rows in {a} or {b}")
+    rows_a = [r for r in ra if r.method == method]
+    rows_b = [dataclasses.replace(r, method="run_b") for r in rb if r.method == method]
+    for path, rows in ((a, rows_a), (b, rows_b)):
+        if not rows:  # else summary() would skip the pair and leave no difference to report
+            raise ValueError(f"no {method!r} rows in {path}" + (f" for town {town!r}" if town else ""))
     ref = [r for r in ra if r.method == "expert"]
-    s = summary(rows, reference=ref or None, baseline=method, compared=("run_b",), power_against="none",
-                n_resamples=n_resamples)
-    return s
+    return summary(rows_a + rows_b, reference=ref or None, baseline=method, compared=("run_b",),
+                   power_against="none", n_resamples=n_resamples)
 
 
 def _fmt(c: dict) -> str:

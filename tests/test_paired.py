@@ -249,5 +249,9 @@ def test_pair_runs_gives_a_minus_b_over_the_same_routes_and_names_a_missing_one(
     append_route_result(a, route_result("t0", 9, 0, "semi"))
     with pytest.raises(ValueError, match="not run on the same"):
         mod.pair_runs(str(a), str(b))
+    c = tmp_path / "c.jsonl"  # a run without the method's rows: named, not a KeyError later
+    append_route_result(c, route_result("t0", 0, 0, "expert"))
+    with pytest.raises(ValueError, match=r"no 'semi' rows in .*c\.jsonl for town 't0'"):
+        mod.pair_runs(str(a), str(c), town="t0")
     with pytest.raises(SystemExit, match="bad argument 'x=1'"):
         mod.main([f"a={a}", f"b={b}", "x=1"])

@@ -66,8 +66,8 @@ class VQVAEConfig:
     decoder: str = "cell"
     # palette_ce: class weight = frequency ** -power (0: plain CE). 1.0 lifts route recall
     # (0.908/0.901 -> 0.915/0.913) and vehicle recall (0.956/0.954 -> 0.978/0.976) on two VQ-VAE
-    # seeds, but its main job drove `central` 14 points worse on the one paired draw (Totals
-    # level): not the default until a second draw (DESIGN.md session 24)
+    # seeds, but its main job missed 70 % of the expert in `central` on both draws (68.0, 66.9
+    # against 82.1, 74.8 at 0.75; DESIGN.md session 24): not the default
     class_weight_power: float = 0.75
     max_class_weight: float = 50.0  # cap, relative to a pixel-weighted mean weight of 1
 
