@@ -21,20 +21,16 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from semi_torchrl._utils.config import key_values
 from semi_torchrl._utils.io import atomic_write
 from semi_torchrl.evaluation.paired import summary
 from semi_torchrl.evaluation.report import load_results
 
-KEYS = ("a", "b", "label_a", "label_b", "method", "town", "out")
+DEFAULTS = {"a": "", "b": "", "label_a": "A", "label_b": "B", "method": "semi", "town": "", "out": ""}
 
 
 def _args(argv: Sequence[str]) -> dict[str, str]:
-    out = {"method": "semi", "label_a": "A", "label_b": "B", "town": "", "out": ""}
-    for a in argv:
-        k, sep, v = a.partition("=")
-        if not sep or k not in KEYS:
-            raise SystemExit(f"pair_runs: bad argument {a!r}; keys: {', '.join(KEYS)} (key=value)")
-        out[k] = v
+    out = key_values(argv, DEFAULTS, "pair_runs")
     for k in ("a", "b"):
         if not out.get(k) or not Path(out[k]).is_file():
             raise SystemExit(f"pair_runs: {k}={out.get(k)!r} must be a run's results.json (or routes.jsonl)")

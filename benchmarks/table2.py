@@ -109,7 +109,12 @@ def _rows_of(cfg: DictConfig, suite: str) -> list[tuple[str, str, dict]]:
     SEMI ablations where ``ablation_suites`` names the suite."""
     if unknown := set(cfg.suite_methods) - set(SUITES):
         raise ConfigError(f"suite_methods: unknown suite(s) {sorted(unknown)}; valid: {', '.join(SUITES)}")
-    methods = cfg.suite_methods.get(suite) or cfg.methods or list(METHODS)
+    own = cfg.suite_methods.get(suite)
+    if own and cfg.methods and list(own) != list(cfg.methods):  # else one would be ignored silently
+        raise ConfigError(f"methods={list(cfg.methods)} and suite_methods.{suite}={list(own)} both "
+                          f"name the {suite} suite's rows (a preset may set suite_methods); set one, "
+                          f"e.g. suite_methods.{suite}={list(cfg.methods)}")
+    methods = own or cfg.methods or list(METHODS)
     rows = [(m, get_method(m).name, {}) for m in methods]
     if suite not in cfg.ablation_suites:
         return rows
@@ -239,6 +244,9 @@ def results_stem(cfg: DictConfig) -> str:
 
 def run(cfg: DictConfig) -> dict[str, Any]:
     stem = results_stem(cfg)  # a bad name fails before hours of stages, not after
+    for suite in cfg.suites:  # bad rows, too; and say which rows will run
+        print(f"[table2] {suite}: rows {[r[0] for r in _rows_of(cfg, suite)]} x seeds {list(cfg.seeds)}",
+              flush=True)
     torch.set_num_threads(int(cfg.job.threads))
     out = Path(cfg.out_dir) / str(cfg.preset)
     timings: dict[str, float] = {}

@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from semi_torchrl._utils.config import key_values
 from semi_torchrl._utils.io import atomic_write, write_json_atomic
 from semi_torchrl.evaluation.metrics import RouteResult
 from semi_torchrl.evaluation.paired import (
@@ -270,12 +271,8 @@ def write_stats(suites: Mapping[str, Sequence[RouteResult]], results_dir: str | 
 
 
 def main(argv: Sequence[str]) -> dict[str, Path]:
-    keys = {"root": None, "results": str(RESULTS), "preset": None, "resamples": N_RESAMPLES, "seed": 0}
-    for a in argv:
-        k, sep, v = a.partition("=")
-        if not sep or k not in keys:
-            raise SystemExit(f"table2_stats: bad argument {a!r}; keys: {', '.join(keys)} (key=value)")
-        keys[k] = v
+    keys = key_values(argv, {"root": None, "results": str(RESULTS), "preset": None,
+                             "resamples": N_RESAMPLES, "seed": 0}, "table2_stats")
     if not keys["root"]:
         raise SystemExit("table2_stats: root=<table2 run directory or stats JSON> is required")
     roots = [Path(r) for r in keys["root"].split(",") if r]

@@ -130,8 +130,8 @@ def test_every_table2_preset_composes():
 
 
 def test_rows_per_suite_and_ablation_rows():
-    """suite_methods overrides the methods for one suite; ablations follow the methods on
-    ablation_suites only; bad names are refused naming what is allowed."""
+    """suite_methods sets one suite's methods (refused beside a different `methods`); ablations
+    follow the methods on ablation_suites only; bad names are refused naming what is allowed."""
     from semi_torchrl._utils.config import ConfigError, compose_config
     from semi_torchrl.pipeline.config import Table2Config
 
@@ -141,6 +141,13 @@ def test_rows_per_suite_and_ablation_rows():
     assert clean == ["cnn", "oreo", "sw", "semi", "dropout", *cfg.ablations]
     assert [r[:2] for r in mod._rows_of(cfg, "confounded")] == [("sw", "sw"), ("semi", "semi")]
     assert dict(mod._rows_of(cfg, "clean")[-1][2]) == {"policy": {"net": {"use_speed": False}}}
+    # `methods` beside a preset's suite_methods for the same suite: refused, not one of them ignored
+    both = compose_config(ROOT / "benchmarks" / "configs", "table2", ["methods=[dropout,cnn]"],
+                          default="reduced", schema=Table2Config)
+    assert [r[0] for r in mod._rows_of(both, "clean")][:2] == ["dropout", "cnn"]
+    with pytest.raises(ConfigError, match=r"suite_methods.confounded=\['sw', 'semi'\] both name.*"
+                                          r"suite_methods.confounded=\['dropout', 'cnn'\]"):
+        mod._rows_of(both, "confounded")
     bad = compose_config(ROOT / "benchmarks" / "configs", "table2", ["+suite_methods.nowhere=[sw]"],
                          default="reduced", schema=Table2Config)
     with pytest.raises(ConfigError, match="unknown suite"):

@@ -116,7 +116,7 @@ def test_vqvae_cosine_schedule_resumes_exactly_and_refuses_other_steps(tmp_path,
     const = train_vqvae(buffer(), vq_cfg | dict(lr_schedule="constant"), tmp_path / "c")
     assert not same_weights(full, const)  # the schedule changes what is trained
     train_vqvae(buffer(), vq_cfg | dict(steps=2), tmp_path / "b")  # stopped at step 2 of 2
-    with pytest.raises(ValueError, match=r"steps=2 with lr_schedule='cosine'"):
+    with pytest.raises(ValueError, match=r"steps: checkpoint 2 vs config 4 \(lr_schedule='cosine'"):
         train_vqvae(buffer(), vq_cfg, tmp_path / "b")
     shutil.rmtree(tmp_path / "b")
     import semi_torchrl.trainers.vqvae as vq_mod

@@ -21,8 +21,8 @@ from typing import Any, TypeVar
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-__all__ = ["ConfigError", "compose_config", "config_diff", "describe", "to_dataclass", "to_plain",
-           "run_recipe"]
+__all__ = ["ConfigError", "compose_config", "config_diff", "describe", "key_values", "to_dataclass",
+           "to_plain", "run_recipe"]
 
 T = TypeVar("T")
 
@@ -183,6 +183,20 @@ def to_dataclass(cls: type[T], node: Any, where: str) -> T:
         raise ConfigError(f"{where}{'.' + key if key else ''}: {msg}") from None
     except (TypeError, ValueError) as err:
         raise ConfigError(f"{where}: {err}") from None
+
+
+def key_values(argv: Sequence[str], defaults: dict[str, Any], prog: str) -> dict[str, Any]:
+    """``key=value`` arguments over ``defaults`` for the small result tools (``pair_runs``,
+    ``table2_stats``). Why not hydra: these tools take file paths and a few flags, have no
+    schema or presets, and must accept comma-separated path lists that hydra would parse as
+    lists. An unknown key or an argument without ``=`` exits naming it and the keys allowed."""
+    out = dict(defaults)
+    for a in argv:
+        k, sep, v = a.partition("=")
+        if not sep or k not in defaults:
+            raise SystemExit(f"{prog}: bad argument {a!r}; keys: {', '.join(defaults)} (key=value)")
+        out[k] = v
+    return out
 
 
 def run_recipe(main: Callable[[Sequence[str]], Any], argv: Sequence[str] | None = None) -> None:

@@ -62,17 +62,22 @@ def load_checkpoint(path: Path, kind: str) -> dict:
     return ckpt
 
 
-def check_compatible(path: Path, stored: dict, current: dict) -> None:
+def check_compatible(path: Path, stored: dict, current: dict, *,
+                     resumable: frozenset[str] | set[str] = RESUMABLE, why: str = "") -> None:
+    """Refuse a resume whose config differs from the checkpoint's outside ``resumable`` (the
+    keys a resumed run may change: length, logging, device). A trainer whose weights depend on
+    one of those keys (a cosine schedule on ``steps``) passes a smaller set and says ``why``."""
     if stored.get("method") != current.get("method"):
         raise ValueError(
             f"checkpoint {path} was trained with method {stored.get('method')!r}, "
             f"but the config asks for {current.get('method')!r}"
         )
-    diff = config_diff(plain(stored), plain(current), ignore=RESUMABLE)
+    diff = config_diff(plain(stored), plain(current), ignore=resumable)
     if diff:
         raise ValueError(
             f"checkpoint {path} has a different config for {[k for k, _, _ in diff]}: "
             + "; ".join(f"{k}: checkpoint {a!r} vs config {b!r}" for k, a, b in diff)
+            + (f" ({why})" if why else "")
         )
 
 

@@ -27,6 +27,7 @@ from semi_torchrl.trainers._device import (
 )
 from semi_torchrl.trainers._loop import _check_every, _due, _record
 from semi_torchrl.trainers.checkpoint import (
+    RESUMABLE,
     as_config,
     atomic_save,
     check_compatible,
@@ -203,11 +204,11 @@ def train_vqvae(
     if cfg.resume and ckpt_path.exists():
         ck = load_checkpoint(ckpt_path, "vqvae")
         stored = {"lr_schedule": "constant", **ck["config"]}  # checkpoints from before the key
-        check_compatible(ckpt_path, {**stored, "method": "vqvae"}, {**stored_cfg, "method": "vqvae"})
-        if cfg.lr_schedule != "constant" and stored["steps"] != cfg.steps:
-            raise ValueError(f"checkpoint {ckpt_path} was trained for steps={stored['steps']} with "
-                             f"lr_schedule={cfg.lr_schedule!r}, whose rates depend on steps; got "
-                             f"steps={cfg.steps} (keep {stored['steps']}, or start a new out_dir)")
+        scheduled = cfg.lr_schedule != "constant"  # its rates depend on steps: steps must match
+        check_compatible(ckpt_path, {**stored, "method": "vqvae"}, {**stored_cfg, "method": "vqvae"},
+                         resumable=RESUMABLE - {"steps"} if scheduled else RESUMABLE,
+                         why=f"lr_schedule={cfg.lr_schedule!r} sets each step's rate from steps; keep "
+                             f"steps={stored['steps']}, or start a new out_dir" if scheduled else "")
         load_weights(model, ck["model"], ckpt_path)
         opt.load_state_dict(ck["optim"])
         gen.set_state(ck["rng"]["sample"])
