@@ -182,6 +182,26 @@ def test_smoke_main_job_end_to_end(smoke):
 
 
 @pytest.mark.slow
+def test_vqvae_confusion_diagnoses_a_main_job_run(smoke, tmp_path):
+    """benchmarks/vqvae_confusion.py on the smoke run: each input class's shares sum to 1, and
+    the route's recall splits exactly into its boundary and inner parts."""
+    spec = importlib.util.spec_from_file_location("vqvae_confusion", ROOT / "benchmarks" / "vqvae_confusion.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    d = mod.main([f"run={smoke[0]}", "frames=16", f"out={tmp_path}", "name=c"])
+    assert d["frames"] == 16 and d["held_out"]
+    for cls, shares in d["comes_back_as"].items():
+        assert sum(shares.values()) == pytest.approx(1.0), cls
+    b = d["route"]
+    assert d["comes_back_as"]["route"]["route"] == pytest.approx(
+        b["boundary_share"] * b["recall_boundary"] + (1 - b["boundary_share"]) * b["recall_inner"])
+    assert json.loads((tmp_path / "c.json").read_text())["route"] == b
+    assert "| route |" in (tmp_path / "c.md").read_text()
+    with pytest.raises(SystemExit, match="cls='car' is not a class"):
+        mod.main([f"run={smoke[0]}", "cls=car", f"out={tmp_path}"])
+
+
+@pytest.mark.slow
 def test_smoke_run_matches_the_golden_summary(smoke):
     """Same seed, same dataset bits, same trained weights, same routes as the recorded run
     (tests/golden/smoke_golden.json: recorded before the architecture moves of issue #8,

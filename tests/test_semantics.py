@@ -8,8 +8,13 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from semi_torchrl.envs.bev import CLASS_NAMES, EGO, PALETTE, ROAD, VEHICLE
-from semi_torchrl.modules.semantics import class_recall, palette_classes
+from semi_torchrl.envs.bev import CLASS_NAMES, EGO, PALETTE, ROAD, ROUTE, VEHICLE
+from semi_torchrl.modules.semantics import (
+    boundary_recall,
+    class_confusion,
+    class_recall,
+    palette_classes,
+)
 from semi_torchrl.trainers import train_vqvae
 
 
@@ -37,6 +42,26 @@ def test_recall_sees_a_reconstruction_that_erases_vehicles():
     assert "route" not in r  # absent classes are not scored
     mse = float(((target.float() - _image(erased).float()) / 255).pow(2).mean())
     assert mse < 0.01  # what a plain MSE sees
+
+
+def test_confusion_and_boundary_recall_say_where_a_thin_class_is_lost():
+    cls = np.full((12, 12), ROAD)
+    cls[:, 4:7] = ROUTE  # a 3-px route: columns 4 and 6 are its boundary, 5 its inside
+    cls[2:4, 7:9] = VEHICLE  # a vehicle beside it
+    target = _image(cls)[None]
+    out = cls.copy()
+    out[2:4, 6] = VEHICLE  # the vehicle bleeds one pixel into the route's edge (2 pixels)
+    out[8, 5] = ROAD  # one inner route pixel lost to road
+    recon = _image(out)[None].float() / 255
+    conf = class_confusion(target, recon)
+    r, v, road = CLASS_NAMES.index("route"), CLASS_NAMES.index("vehicle"), CLASS_NAMES.index("road")
+    assert conf[r, r] == 33 and conf[r, v] == 2 and conf[r, road] == 1 and int(conf.sum()) == 144
+    assert float(conf[r, r] / conf[r].sum()) == pytest.approx(class_recall(target, recon)["route"])
+    b = boundary_recall(target, recon, "route")
+    assert b["pixels"] == 36 and b["boundary_share"] == pytest.approx(24 / 36)
+    assert b["recall_boundary"] == pytest.approx(22 / 24) and b["recall_inner"] == pytest.approx(11 / 12)
+    assert b["missed_on_boundary"] == pytest.approx(2 / 3)
+    assert b["missed_boundary_next_to"]["vehicle"] == 1.0 and b["missed_boundary_next_to"]["ego"] == 0.0
 
 
 def test_train_vqvae_writes_per_class_recall_next_to_the_checkpoint(tmp_path):

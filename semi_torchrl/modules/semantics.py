@@ -9,6 +9,8 @@ vehicles): recall per class shows it.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor
 
@@ -43,6 +45,40 @@ def class_recall(target: Tensor, recon: Tensor) -> dict[str, float]:
         if n:
             out[name] = float((r[mask] == k).sum()) / n
     return out
+
+
+def class_confusion(target: Tensor, recon: Tensor) -> Tensor:
+    """Pixel counts ``[K, K]``: row = input class, column = the class it comes back as (the
+    row's diagonal share is :func:`class_recall`; the off-diagonal says what took its place)."""
+    t, r = palette_classes(target).flatten(), palette_classes(recon).flatten()
+    k = len(CLASS_NAMES)
+    return torch.bincount(t * k + r, minlength=k * k).view(k, k)
+
+
+def boundary_recall(target: Tensor, recon: Tensor, cls: str) -> dict[str, Any]:
+    """Where ``cls`` pixels are lost: recall on its *boundary* pixels (a 4-neighbour of another
+    class) against its inner ones, and, of the missed boundary pixels, the share next to each
+    other class. Why: a cell decoder draws every ``f×f`` cell from one code, so a cell shared by
+    a thin class (the route, 2-3 px) and a rarer, higher-weighted one (markings, vehicles) is
+    where the thin class loses its pixels; a global recall cannot tell that from a class that
+    fades everywhere. ``target``/``recon``: ``[N, 3, H, W]``."""
+    t, r = palette_classes(target), palette_classes(recon)
+    k = CLASS_NAMES.index(cls)
+    pad = torch.nn.functional.pad(t[:, None].float(), (1, 1, 1, 1), mode="replicate")[:, 0]
+    nb = torch.stack([pad[:, 1:-1, :-2], pad[:, 1:-1, 2:], pad[:, :-2, 1:-1], pad[:, 2:, 1:-1]]).long()
+    is_cls, hit = t == k, r == k
+    bound = is_cls & (nb != k).any(0)
+    inner = is_cls & ~bound
+    missed = bound & ~hit
+
+    def share(a: Tensor, b: Tensor) -> float:
+        return float(a.sum()) / int(b.sum()) if b.any() else float("nan")
+
+    return {"pixels": int(is_cls.sum()), "boundary_share": share(bound, is_cls),
+            "recall_boundary": share(bound & hit, bound), "recall_inner": share(inner & hit, inner),
+            "missed_on_boundary": share(missed, is_cls & ~hit),
+            "missed_boundary_next_to": {n: share((nb == j).any(0) & missed, missed)
+                                        for j, n in enumerate(CLASS_NAMES) if j != k}}
 
 
 def _cell_share(mask: Tensor, f: int) -> Tensor:
