@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -53,6 +52,7 @@ import bench_env  # noqa: E402  (benchmarks/ is on sys.path when run as a script
 
 from semi_torchrl import data as ds  # noqa: E402
 from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl._utils.results import machine as results_machine  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 from semi_torchrl.envs.towns import train_towns  # noqa: E402
 
@@ -134,7 +134,7 @@ def main(argv: Sequence[str]) -> None:
         "collect x2 / collect x1 (wall)": med["collect x2 wall"] / med["collect x1 wall"],
     }
     cmd = "python benchmarks/bench_collect.py " + " ".join(sys.argv[1:])
-    machine = (f"{platform.platform()} | {platform.machine()} | {os.cpu_count()} CPUs, torch {torch.__version__}, "
+    machine = (f"{results_machine()}, torch {torch.__version__}, "
                f"torchrl {torchrl.__version__}, load avg before/after {load0[0]:.2f}/{load1[0]:.2f}")  # fmt: skip
     result = {"command": cmd.strip(), "machine": machine, "town": TOWN, "raw": bench_env.RAW_ID,
               "frames": args.frames, "reps": args.reps, "episode_len": args.episode_len,

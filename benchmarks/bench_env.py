@@ -59,6 +59,7 @@ from torchrl.envs.utils import step_mdp  # noqa: E402
 
 from semi_torchrl import make_env, make_expert  # noqa: E402
 from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl._utils.results import machine  # noqa: E402
 from semi_torchrl.envs.action import STEER_MAX, action_to_controls  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 from semi_torchrl.envs.towns import eval_towns  # noqa: E402
@@ -259,7 +260,7 @@ def main(argv: Sequence[str]) -> None:
         print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
     meta = {
         "command": "python benchmarks/bench_env.py " + " ".join(sys.argv[1:]),
-        "machine": f"{platform.platform()} | {platform.processor() or platform.machine()} | {os.cpu_count()} CPUs",
+        "machine": machine(),
         "torch": torch.__version__, "torchrl": torchrl.__version__, "python": platform.python_version(),
         "raw": RAW_ID, "raw_steps_s": raw, "config": OmegaConf.to_container(cfg),
         "targets": {"bev_share": "<= 0.10", "late_vs_early": "~1 (flat)", "parallel2_vs_1": ">= 1.8"},

@@ -54,6 +54,7 @@ from tensordict.nn import TensorDictModule  # noqa: E402
 from torch import nn  # noqa: E402
 
 from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl._utils.results import machine  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
 from semi_torchrl.evaluation.evaluate import evaluate_policy, evaluate_rows_local  # noqa: E402
@@ -220,7 +221,7 @@ def main(argv: Sequence[str]) -> None:
         print(json.dumps(rows[-1]), flush=True)
     meta = {
         "command": "python benchmarks/bench_eval.py " + " ".join(sys.argv[1:]),
-        "machine": f"{platform.platform()} | {platform.processor() or platform.machine()} | {os.cpu_count()} CPUs",
+        "machine": machine(),
         "torch": torch.__version__, "torchrl": torchrl.__version__, "python": platform.python_version(),
         "config": OmegaConf.to_container(cfg),
         "targets": {"batched vs_env": ">= 0.8", f"{args.workers} workers vs 1": ">= 1.8"},

@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
-import platform
 import sys
 import time
 from collections.abc import Sequence
@@ -40,6 +39,7 @@ import numpy as np  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
 from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl._utils.results import machine  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, train_towns  # noqa: E402
 from semi_torchrl.evaluation.metrics import aggregate_all, route_metrics  # noqa: E402
@@ -141,7 +141,7 @@ def main(argv: Sequence[str]) -> None:
             "expert_steps_s": float(np.mean([d["steps_s"] for d in ex])),
         })
     meta = {"command": "python benchmarks/bench_towns.py " + " ".join(sys.argv[1:]),
-            "machine": f"{platform.platform()} | {os.cpu_count()} CPUs", "wall_s": wall,
+            "machine": machine(), "wall_s": wall,
             "train_speed_p1_p99_ms": [float(lo), float(hi)], "config": OmegaConf.to_container(cfg),
             "targets": {"expert_collision_pct": "<= 0.05", "expert_survived": ">= 9 of 10",
                         "expert_free_speed_vs_limit": ">= 0.70", "floors": "stop, zero driving score <= 20 % of expert",

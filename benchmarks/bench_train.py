@@ -45,6 +45,7 @@ from torchrl.record.loggers import Logger
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl._utils.results import machine  # noqa: E402
 from semi_torchrl.data.sequences import SequenceSampler, frames_view, sequence_indices  # noqa: E402
 from semi_torchrl.methods import make_policy  # noqa: E402
 from semi_torchrl.modules.transforms import SemanticMaskTransform, VQEncode  # noqa: E402
@@ -339,6 +340,7 @@ def main(argv: Sequence[str]) -> None:
         "command": "python " + " ".join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]]),
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
+        "machine": machine(),
         "python": platform.python_version(),
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),

@@ -9,6 +9,12 @@ covers the routes (``evaluation/paired.py``: routes resampled within towns; one 
 per run, so the seed term is absent). Run A's expert rows are the route-completion yardstick
 of both (the expert drives the same routes alike); the two runs must share their evaluation
 routes (``pair`` names any missing test).
+
+Read the interval as "these two *trained policies* differ on these routes", not as "config A
+beats config B": the same default config trained twice from fresh clones (session 23 without,
+session 25 with ``OMP_NUM_THREADS=1``) differed by −12.8 [−21.3, −4.4] driving score over
+its 50 routes (``docs/results/semi_bc_p03_draw2/paired_vs_draw1.md``). A config effect needs
+several draws per side (table2's seeds, ``table2_stats.py``).
 Writes ``out`` (JSON) and the same name with ``.md``.
 """
 
@@ -64,6 +70,9 @@ def main(argv: Sequence[str]) -> dict:
     where = f", {args['town']} only" if args["town"] else ""
     lines = [f"# {args['label_a']} − {args['label_b']} ({args['method']}{where}, paired over the same routes)", "",
              f"A: `{args['a']}`; B: `{args['b']}`. Command: `python benchmarks/pair_runs.py {shlex.join(argv)}`", "",
+             "The interval covers the routes, not the training chain: two trainings of one config "
+             "differed by −12.8 [−21.3, −4.4] driving score over 50 routes "
+             "(docs/results/semi_bc_p03_draw2/paired_vs_draw1.md).", "",
              "| metric | pairs | mean difference A − B [95 % CI] | Total difference A − B [95 % CI] |",
              "|---|---|---|---|"]
     for k, e in p.items():

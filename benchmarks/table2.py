@@ -39,7 +39,6 @@ from __future__ import annotations
 import dataclasses
 import errno
 import os
-import platform
 import sys
 import time
 from collections.abc import Sequence
@@ -55,6 +54,7 @@ from table2_stats import write_stats  # noqa: E402  (sibling script: paired stat
 
 from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
 from semi_torchrl._utils.io import atomic_write, write_json_atomic  # noqa: E402
+from semi_torchrl._utils.results import machine  # noqa: E402
 from semi_torchrl._utils.stages import Stages  # noqa: E402
 from semi_torchrl.distributed import RayOptions, evaluate_rows  # noqa: E402
 from semi_torchrl.envs.towns import eval_towns  # noqa: E402
@@ -264,7 +264,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     meta = {
         "command": "python " + " ".join(sys.argv), "preset": str(cfg.preset),
         "config": OmegaConf.to_container(cfg, resolve=True),
-        "machine": f"{platform.platform()} | {platform.machine()} | {os.cpu_count()} CPUs",
+        "machine": machine(),
         "torch": torch.__version__, "torchrl": torchrl.__version__,
         "wall_time_s": round(wall, 1),  # this invocation (small when every stage was reused)
         "compute_s": round(sum(timings.values()), 1),  # the stages' own wall times, when they ran

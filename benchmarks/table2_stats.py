@@ -40,6 +40,7 @@ import numpy as np
 
 from semi_torchrl._utils.config import key_values
 from semi_torchrl._utils.io import atomic_write, write_json_atomic
+from semi_torchrl._utils.results import machine
 from semi_torchrl.evaluation.metrics import RouteResult
 from semi_torchrl.evaluation.paired import (
     COMPARED,
@@ -240,7 +241,7 @@ def plot_paired(stats: Mapping[str, Any], path: str | os.PathLike, *, title: str
 
 def _meta() -> dict[str, str]:
     return {"command": "python " + " ".join(sys.argv),
-            "machine": f"{platform.platform()} | {platform.machine()} | {os.cpu_count()} CPUs",
+            "machine": machine(),
             "python": platform.python_version(), "numpy": np.__version__}
 
 

@@ -24,6 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from semi_torchrl._utils.config import compose_config, run_recipe
 from semi_torchrl._utils.io import atomic_write
+from semi_torchrl._utils.results import machine
 from semi_torchrl._utils.stages import Stages
 from semi_torchrl.methods import get_method
 from semi_torchrl.pipeline import stages as st
@@ -65,7 +66,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     stage("report", st.report)
 
     table = stages.timing_table()
-    atomic_write(out / "timings.md", f"# Stage timings ({out})\n\n{table}\n")
+    atomic_write(out / "timings.md", f"# Stage timings ({out})\n\nMachine: {machine()}; torch threads "
+                 f"{cfg.threads}\n\n{table}\n")
     print("\n" + table)
     st.print_results(res)
     return res

@@ -17,13 +17,34 @@ from typing import Any
 
 from semi_torchrl._utils.io import atomic_write
 
-__all__ = ["run_meta", "write_results"]
+__all__ = ["machine", "run_meta", "write_results"]
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.partition(":")[2].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine() -> str:
+    """The machine a number was measured on: OS, CPU model, CPU count and the instruction set
+    torch's CPU kernels use. Why the last: the same run gives other floats on a host whose CPU
+    has another vector ISA (AVX512 vs AVX2 kernels), so a later run can only reproduce a
+    committed one bit for bit on the same capability (``ATEN_CPU_CAPABILITY=avx2`` forces the
+    AVX2 kernels on an AVX512 host; DESIGN.md session 25)."""
+    import torch
+
+    cap = torch.backends.cpu.get_cpu_capability()
+    return f"{platform.platform()} | {_cpu_model()} | {os.cpu_count()} CPUs | torch CPU kernels {cap}"
 
 
 def run_meta(script: str, **extra: Any) -> dict[str, Any]:
     """``command`` (as a user would type it again) and ``machine``, plus ``extra`` entries."""
-    return {"command": f"python {script} " + " ".join(sys.argv[1:]),
-            "machine": f"{platform.platform()} | {os.cpu_count()} CPUs"} | extra
+    return {"command": f"python {script} " + " ".join(sys.argv[1:]), "machine": machine()} | extra
 
 
 def write_results(out: str | os.PathLike, name: str, payload: dict[str, Any], lines: Sequence[str]) -> Path:
