@@ -11,9 +11,9 @@ of both (the expert drives the same routes alike); the two runs must share their
 routes (``pair`` names any missing test).
 
 Read the interval as "these two *trained policies* differ on these routes", not as "config A
-beats config B": the same default config trained twice from fresh clones (session 23 without,
-session 25 with ``OMP_NUM_THREADS=1``) differed by −12.8 [−21.3, −4.4] driving score over
-its 50 routes (``docs/results/semi_bc_p03_draw2/paired_vs_draw1.md``). A config effect needs
+beats config B": the same default config trained twice from fresh clones (sessions 23 and 25,
+on hosts of different speed, most likely with different CPU kernel ISAs: README "Reproducing a
+number bit for bit") differed by −12.8 [−21.3, −4.4] driving score over its 50 routes (``docs/results/semi_bc_p03_draw2/paired_vs_draw1.md``). A config effect needs
 several draws per side (table2's seeds, ``table2_stats.py``).
 Writes ``out`` (JSON) and the same name with ``.md``.
 """

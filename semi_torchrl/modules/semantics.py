@@ -37,14 +37,8 @@ def palette_image(classes: Tensor) -> Tensor:
 
 def class_recall(target: Tensor, recon: Tensor) -> dict[str, float]:
     """Recall per class present in ``target`` (``{"vehicle": 0.0, "road": 0.95, ...}``)."""
-    t, r = palette_classes(target), palette_classes(recon)
-    out = {}
-    for k, name in enumerate(CLASS_NAMES):
-        mask = t == k
-        n = int(mask.sum())
-        if n:
-            out[name] = float((r[mask] == k).sum()) / n
-    return out
+    conf = class_confusion(target, recon)
+    return {name: int(conf[k, k]) / int(conf[k].sum()) for k, name in enumerate(CLASS_NAMES) if conf[k].sum()}
 
 
 def class_confusion(target: Tensor, recon: Tensor) -> Tensor:

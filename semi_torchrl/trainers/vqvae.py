@@ -16,7 +16,7 @@ import torch
 from semi_torchrl._utils.io import write_json_atomic
 from semi_torchrl.data.sequences import FrameSource, frames_view
 from semi_torchrl.envs.bev import CLASS_NAMES
-from semi_torchrl.modules.semantics import code_semantics, palette_classes
+from semi_torchrl.modules.semantics import class_confusion, code_semantics, palette_classes
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
 from semi_torchrl.trainers._device import (
     check_device,
@@ -91,7 +91,7 @@ def _vqvae_val(model: VQVAE, pixels: torch.Tensor, chunk: int = 256) -> dict[str
     model.eval()
     sums: dict[str, float] = {"loss": 0.0, "recon_loss": 0.0}
     counts = torch.zeros(model.cfg.num_codes, device=pixels.device)
-    hits: dict[str, list[float]] = {}
+    conf = torch.zeros(len(CLASS_NAMES), len(CLASS_NAMES), dtype=torch.long)  # pixels: input x decoded class
     with torch.no_grad():
         for start in range(0, pixels.shape[0], chunk):
             batch = pixels[start : start + chunk]
@@ -101,20 +101,16 @@ def _vqvae_val(model: VQVAE, pixels: torch.Tensor, chunk: int = 256) -> dict[str
                 sums[k] += float(out[k]) * n
             counts += torch.bincount(out["codes"].flatten(), minlength=model.cfg.num_codes).float()
             if batch.dtype == torch.uint8:  # palette images: score each semantic class
-                t, r = palette_classes(batch), palette_classes(out["recon"].clamp(0, 1))
-                for k, name in enumerate(CLASS_NAMES):
-                    m = t == k
-                    h = hits.setdefault(name, [0.0, 0.0, 0.0])
-                    h[0] += float((r[m] == k).sum())
-                    h[1] += float(m.sum())
-                    h[2] += float((r == k).sum())  # decoded as k: precision's denominator
+                conf += class_confusion(batch, out["recon"].clamp(0, 1)).cpu()
     model.train(was)
     probs = counts / counts.sum()
     rec = {f"val_{k}": v / pixels.shape[0] for k, v in sums.items()}
     rec["val_perplexity"] = float(torch.exp(-(probs * torch.log(probs + 1e-10)).sum()))
     rec["val_code_usage"] = float((probs > 0).float().mean())
-    rec.update({f"val_recall_{k}": h[0] / h[1] for k, h in hits.items() if h[1] > 0})
-    rec.update({f"val_precision_{k}": h[0] / h[2] for k, h in hits.items() if h[1] > 0 and h[2] > 0})
+    hit, real, decoded = conf.diag().tolist(), conf.sum(1).tolist(), conf.sum(0).tolist()
+    rec.update({f"val_recall_{k}": hit[i] / real[i] for i, k in enumerate(CLASS_NAMES) if real[i] > 0})
+    rec.update({f"val_precision_{k}": hit[i] / decoded[i] for i, k in enumerate(CLASS_NAMES)
+                if real[i] > 0 and decoded[i] > 0})
     return rec
 
 
