@@ -29,7 +29,8 @@ refused.
     python benchmarks/table2.py --config-name powered    # SEMI vs SW sized for the paper's effect
     python benchmarks/table2.py --config-name reduced_dagger  # + 2 DAgger rounds (session 18: 161 min of
                                                          # stage time for 4 methods x 3 seeds at 77 raw steps/s)
-    # part of a preset writes its own results files (here table2_reduced_dagger_confounded.*):
+    # part of a preset writes its own results files (here table2_reduced_dagger_confounded.*); with
+    # the preset's stem it is refused before any stage when those files hold rows it would drop:
     python benchmarks/table2.py --config-name reduced_dagger suites=[confounded] results_stem=table2_reduced_dagger_confounded
     python benchmarks/table2.py --help                   # every key (job.* = the main job's)
 """
@@ -38,6 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import json
 import os
 import sys
 import time
@@ -242,11 +244,58 @@ def results_stem(cfg: DictConfig) -> str:
     return stem
 
 
+def _held(path: Path) -> dict[str, tuple[set, set]]:
+    """``{suite: (rows, seeds)}`` a results file holds: ``table2_*.json`` (rows under ``suites``,
+    seeds in its config) or a stats JSON (its per-route rows, merged ones included)."""
+    if not path.exists():
+        return {}
+    data = json.loads(path.read_text())
+    seeds = set(data.get("meta", {}).get("config", {}).get("seeds") or [])
+    held = {}
+    for suite, body in (data.get("suites") or {}).items():
+        if isinstance(body, dict) and "routes" in body:
+            held[suite] = ({r["method"] for r in body["routes"]}, {r["seed"] for r in body["routes"]})
+        else:
+            held[suite] = (set(body), seeds)
+    return held
+
+
+def check_results_kept(cfg: DictConfig, stem: str) -> None:
+    """Refuse, before any stage, a run whose results files would drop rows or seeds that the
+    files at ``results/<stem>*`` hold: a run of part of a preset with the preset's own stem
+    would overwrite its committed table (session 26 nearly did), and the stats files may hold
+    rows merged from other runs (``table2_stats.py``) that no single run re-creates."""
+    if cfg.results_overwrite:
+        return
+    res, seeds = Path(cfg.results), {int(s) for s in cfg.seeds}
+    refs = set(BASELINES)
+    main = {s: {r for r, _, _ in _rows_of(cfg, s) if r in METHODS} | refs for s in cfg.suites}
+    every = {s: {r for r, _, _ in _rows_of(cfg, s)} | refs for s in cfg.suites}
+    files = {f"{stem}.json": main, f"{stem}_stats.json": main}
+    if any(every[s] != main[s] for s in cfg.suites):  # this run writes the ablations file
+        files[f"{stem}_ablations.json"] = every
+    lost = []
+    for name, new in files.items():
+        for suite, (rows, held_seeds) in _held(res / name).items():
+            rows_lost = sorted(rows - new.get(suite, set()))
+            seeds_lost = sorted(held_seeds - seeds) if suite in new else []
+            what = ([f"rows {rows_lost}"] if rows_lost else []) + ([f"seeds {seeds_lost}"] if seeds_lost else [])
+            if what:
+                lost.append(f"{name}, {suite} suite: {' and '.join(what)}")
+    if lost:
+        suffix = "_" + "_".join(cfg.suites)
+        other = stem + ("_part" if stem.endswith(suffix) else suffix)
+        raise ConfigError(f"the results files in {res} hold what this run would not write: "
+                          f"{'; '.join(lost)}. Write elsewhere (results_stem=<name>, e.g. {other}, "
+                          "or results=<dir>), or pass results_overwrite=true to replace them")
+
+
 def run(cfg: DictConfig) -> dict[str, Any]:
     stem = results_stem(cfg)  # a bad name fails before hours of stages, not after
     for suite in cfg.suites:  # bad rows, too; and say which rows will run
         print(f"[table2] {suite}: rows {[r[0] for r in _rows_of(cfg, suite)]} x seeds {list(cfg.seeds)}",
               flush=True)
+    check_results_kept(cfg, stem)  # nor overwrite rows another run wrote
     torch.set_num_threads(int(cfg.job.threads))
     out = Path(cfg.out_dir) / str(cfg.preset)
     timings: dict[str, float] = {}

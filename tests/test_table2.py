@@ -205,3 +205,36 @@ def test_a_full_disk_in_table2_names_its_own_round_data_only_when_it_keeps_it(tm
         assert err.value.errno == errno.ENOSPC and err.value.filename == str(tmp_path)
         assert err.value.strerror.startswith("no space left for episode 3")
         assert ("keep_round_data=false deletes them" in err.value.strerror) is keep
+
+
+def test_a_run_that_would_drop_committed_rows_is_refused_before_any_stage(tmp_path):
+    """Session 26 ran the confounded suite's OREO and CNN rows with reduced_dagger's own stem,
+    which would have replaced the committed clean-suite table: such a run is refused up front,
+    naming the rows and seeds it would drop; the whole preset, another folder, or
+    results_overwrite=true pass."""
+    from semi_torchrl._utils.config import ConfigError, compose_config
+    from semi_torchrl.pipeline.config import Table2Config
+
+    mod = _table2_module()
+    committed = ROOT / "benchmarks" / "results"
+
+    def check(*over: str, results: Path = committed) -> None:
+        cfg = compose_config(ROOT / "benchmarks" / "configs", "table2",
+                             ["--config-name", "reduced_dagger", f"results={results}", *over],
+                             default="reduced", schema=Table2Config)
+        mod.check_results_kept(cfg, mod.results_stem(cfg))
+
+    part = ("suites=[confounded]", "suite_methods.confounded=[oreo,cnn]")
+    with pytest.raises(ConfigError, match=r"table2_reduced_dagger.json, clean suite: rows \['cnn', 'expert', "
+                                          r"'oreo', 'semi', 'stop', 'sw', 'zero'\];.*results_stem=<name>, "
+                                          r"e.g. table2_reduced_dagger_confounded,"):
+        check(*part)
+    # its own stem still meets the merged stats file, whose SW, SEMI and dropout rows it lacks
+    with pytest.raises(ConfigError, match=r"_confounded_stats.json, confounded suite: rows "
+                                          r"\['dropout', 'semi', 'sw'\]\..*e.g. table2_reduced_dagger_confounded_part"):
+        check(*part, "results_stem=table2_reduced_dagger_confounded")
+    with pytest.raises(ConfigError, match=r"clean suite: seeds \[1, 2\]"):
+        check("seeds=[0]")
+    check()  # the preset as committed: every row and seed written again
+    check(*part, "results_overwrite=true")
+    check(*part, results=tmp_path)

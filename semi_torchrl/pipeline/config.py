@@ -363,9 +363,10 @@ class Table2Config:
     suite_methods: dict[str, list[str]] = field(default_factory=dict)
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     results: str = "benchmarks/results"  # where table2_<preset>.md/.json go
-    # the results files' name; null: table2_<preset>. A run of part of a preset (one suite, a
-    # subset of rows) names its own files instead of overwriting the preset's
+    # the results files' name; null: table2_<preset>. A run that would drop rows or seeds those
+    # files hold (part of a preset) is refused unless results_overwrite: give it its own stem
     results_stem: str | None = None
+    results_overwrite: bool = False
     preset: str = "reduced"  # the name in the results files (set by each preset)
     job: SemiBCConfig = field(default_factory=SemiBCConfig)  # every run's main-job settings
     # one VQ-VAE per seed (trained with that seed, shared by every method of that seed), so the
@@ -377,9 +378,8 @@ class Table2Config:
     # row name -> main-job overrides of a SEMI run (add one: +ablation_rows.<name>.policy...=...)
     ablation_rows: dict[str, Any] = field(default_factory=lambda: {k: dict(v) for k, v in ABLATION_ROWS.items()})
     ablation_suites: list[str] = field(default_factory=lambda: ["clean"])
-    # keep each finished run's DAgger round datasets and latents (~1 GB per run with
-    # reduced_dagger); false deletes them once the run's report is written (pipeline/rounds.py
-    # prune_round_data): the policies and results stay, and a re-run still reuses every stage
+    # keep each finished run's DAgger round datasets and latents (~1 GB per reduced_dagger run);
+    # false deletes them after the run's report (rounds.prune_round_data); a re-run still reuses all
     keep_round_data: bool = False
 
 
