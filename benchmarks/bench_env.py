@@ -176,16 +176,36 @@ class _Replay(nn.Module):
         return self.acts[step_count.reshape(-1).clamp(max=len(self.acts) - 1)].reshape(*step_count.shape[:-1], 3)
 
 
-def bench_torchrl(town: str, seed: int, acts: np.ndarray, steps: int) -> float:
+def _time_inner_steps(env: EnvBase) -> list[float]:
+    """Time the wrapped ``DrivingEnv.step`` calls inside the TorchRL env: their sum over the
+    loop's wall time is the env's own share of it, measured in the same run, so it does not move
+    with the host's speed between reps (the cross-run ratios scatter by up to 30 %)."""
+    inner, step, dts = env.env, env.env.step, []
+
+    def timed(action):
+        t0 = time.perf_counter()
+        out = step(action)
+        dts.append(time.perf_counter() - t0)
+        return out
+
+    inner.step = timed  # an instance attribute: this env only
+    return dts
+
+
+def bench_torchrl(town: str, seed: int, acts: np.ndarray, steps: int) -> tuple[float, float]:
+    """``env.rollout`` steps/s, and the gym env's own share of its wall time."""
     env = make_env(town, seed=seed, max_steps=len(acts) + 1)
     policy = TensorDictModule(_Replay(acts), in_keys=["step_count"], out_keys=["action"])
     td = env.reset()  # route `seed` (a reset before any step replays the seeded episode)
+    dts = _time_inner_steps(env)
     start = time.perf_counter()
     env.rollout(steps, policy, auto_reset=False, tensordict=td, break_when_any_done=False)
-    return steps / (time.perf_counter() - start)
+    wall = time.perf_counter() - start
+    return steps / wall, sum(dts) / wall
 
 
-def bench_torchrl_step(town: str, seed: int, acts: np.ndarray, steps: int, envbase_pass: bool = False) -> float:
+def bench_torchrl_step(town: str, seed: int, acts: np.ndarray, steps: int,
+                       envbase_pass: bool = False) -> tuple[float, float]:
     """The TorchRL env alone, as the gym loop times ``DrivingEnv.step`` alone: ``env.step`` then
     ``step_mdp`` (what carries ``next`` to the root), the action written into the tensordict, no
     policy module and no trajectory kept (``rollout`` adds both: ``bench_torchrl``).
@@ -195,11 +215,13 @@ def bench_torchrl_step(town: str, seed: int, acts: np.ndarray, steps: int, envba
         env._step_proc_data = types.MethodType(EnvBase._step_proc_data, env)
     a = torch.as_tensor(acts)
     td = env.reset()
+    dts = _time_inner_steps(env)
     start = time.perf_counter()
     for i in range(steps):
         td.set("action", a[i])
         td = step_mdp(env.step(td), keep_other=True)
-    return steps / (time.perf_counter() - start)
+    wall = time.perf_counter() - start
+    return steps / wall, sum(dts) / wall
 
 
 def bench_parallel(town: str, n: int, workers: int, use_buffers: bool) -> float:
@@ -239,13 +261,18 @@ def main(argv: Sequence[str]) -> None:
             tsteps.append(bench_torchrl_step(town, args.seed, acts, steps))
             tpass.append(bench_torchrl_step(town, args.seed, acts, steps, envbase_pass=True))
         row = {"town": town, "steps": steps, **max(gyms, key=lambda g: g["gym_steps_s"])}
-        row["torchrl_steps_s"] = max(tls)
-        row["torchrl_step_steps_s"] = max(tsteps)
-        row["torchrl_step_envbase_pass_steps_s"] = max(tpass)
+        row["torchrl_steps_s"] = max(r for r, _ in tls)
+        row["torchrl_step_steps_s"] = max(r for r, _ in tsteps)
+        row["torchrl_step_envbase_pass_steps_s"] = max(r for r, _ in tpass)
+        # the gym env's own share of each TorchRL loop, same run (median over reps)
+        row["rollout_env_share"] = float(np.median([sh for _, sh in tls]))
+        row["step_loop_env_share"] = float(np.median([sh for _, sh in tsteps]))
         row["gym_steps_s_reps"] = [g["gym_steps_s"] for g in gyms]
-        row["torchrl_steps_s_reps"] = tls
-        row["torchrl_step_steps_s_reps"] = tsteps
-        row["torchrl_step_envbase_pass_steps_s_reps"] = tpass
+        row["torchrl_steps_s_reps"] = [r for r, _ in tls]
+        row["torchrl_step_steps_s_reps"] = [r for r, _ in tsteps]
+        row["torchrl_step_envbase_pass_steps_s_reps"] = [r for r, _ in tpass]
+        row["rollout_env_share_reps"] = [sh for _, sh in tls]
+        row["step_loop_env_share_reps"] = [sh for _, sh in tsteps]
         row["torchrl_vs_gym"] = row["torchrl_steps_s"] / row["gym_steps_s"]
         row["torchrl_step_vs_gym"] = row["torchrl_step_steps_s"] / row["gym_steps_s"]
         row["envbase_pass_vs_gym"] = row["torchrl_step_envbase_pass_steps_s"] / row["gym_steps_s"]
@@ -277,8 +304,8 @@ def main(argv: Sequence[str]) -> None:
         f"{args.reps}×, the fastest of each kept (every rep in the JSON).", "",
         "| town | DrivingEnv steps/s | early ms | late ms | late/early | TorchRL env steps/s | TorchRL/gym "
         "| TorchRL/raw | env.step loop steps/s | step loop/gym | step loop with EnvBase's post-step pass/gym | BEV ms | BEV share | reset ms "
-        "| ParallelEnv(2)/1 | (use_buffers=False) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| ParallelEnv(2)/1 | (use_buffers=False) | env's share of the rollout | env's share of the step loop |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
     for r in rows:
         lines.append(
@@ -287,14 +314,19 @@ def main(argv: Sequence[str]) -> None:
             f"{r['torchrl_vs_raw']:.2f}× | {r['torchrl_step_steps_s']:.0f} | {r['torchrl_step_vs_gym']:.2f}× | "
             f"{r['envbase_pass_vs_gym']:.2f}× | "
             f"{r['bev_ms']:.2f} | {100 * r['bev_share']:.1f} % | "
-            f"{r['reset_ms']:.1f} | {_f(r.get('parallel2_vs_1'), '.2f')} | {_f(r.get('parallel2_nobuf_vs_1'), '.2f')} |"
+            f"{r['reset_ms']:.1f} | {_f(r.get('parallel2_vs_1'), '.2f')} | {_f(r.get('parallel2_nobuf_vs_1'), '.2f')} | "
+            f"{100 * r['rollout_env_share']:.1f} % | {100 * r['step_loop_env_share']:.1f} % |"
         )  # fmt: skip
     lines += ["", "TorchRL env steps/s: `env.rollout` with a replay policy module (what evaluation and "
               "collection run: policy call, `step`, `step_mdp`, the stacked trajectory). env.step loop: "
               "`env.step` + `step_mdp` with the action written in, the TorchRL analogue of the gym loop, "
               "which times `DrivingEnv.step` alone (the env's cost without the rollout's). "
               "With EnvBase's post-step pass: the same loop with TorchRL's reward reshape and done-key "
-              "completion, which `DictObsEnv` skips since session 17 (its `_step` already builds them).",
+              "completion, which `DictObsEnv` skips since session 17 (its `_step` already builds them). "
+              "Env's share: the time inside `DrivingEnv.step` over the TorchRL loop's wall time, in the "
+              "same run (median of the reps): 1 − share is what TorchRL and our wrapper add, free of "
+              "the host's drift between the gym and TorchRL reps; the target ≥ 90 % is issue #11's "
+              "'within 10 %'.",
               "", "Targets: BEV ≤ 10 % of a step; late/early ≈ 1 (flat cost along a route); "
               "2 workers ≥ 1.8× one. A late cell is – when the expert's test ended before "
               f"step {args.late_at + args.steps} (route_steps in the JSON)."]
