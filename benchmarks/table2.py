@@ -109,6 +109,8 @@ def _run(job: DictConfig, names: Sequence[str], timings: dict[str, float], tag: 
 def _rows_of(cfg: DictConfig, suite: str) -> list[tuple[str, str, dict]]:
     """(row name, method, main-job overrides) of every row a suite runs: the methods, then the
     SEMI ablations where ``ablation_suites`` names the suite."""
+    if suite not in SUITES:  # before anything reads or writes files for it
+        raise ConfigError(f"suites: unknown suite {suite!r}; valid: {', '.join(SUITES)}")
     if unknown := set(cfg.suite_methods) - set(SUITES):
         raise ConfigError(f"suite_methods: unknown suite(s) {sorted(unknown)}; valid: {', '.join(SUITES)}")
     own = cfg.suite_methods.get(suite)
