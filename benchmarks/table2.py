@@ -73,9 +73,8 @@ SUITES = {"clean": False, "confounded": True}
 
 
 def _suite_job(cfg: DictConfig, suite: str, root: Path) -> DictConfig:
-    """The main-job config of a suite: the brake-light confounder at collection and test."""
-    if suite not in SUITES:
-        raise ConfigError(f"suites: unknown suite {suite!r}; valid: {', '.join(SUITES)}")
+    """The main-job config of a suite: the brake-light confounder at collection and test (the
+    suite's name is checked by ``_rows_of``, which ``run`` calls for every suite first)."""
     job = OmegaConf.merge(cfg.job, {"out_dir": str(root), "progress": False})
     with open_dict(job):  # env_options is an open dict of make_env options
         for section in ("collect", "eval"):
@@ -270,9 +269,8 @@ def check_results_kept(cfg: DictConfig, stem: str) -> None:
     if cfg.results_overwrite:
         return
     res, seeds = Path(cfg.results), {int(s) for s in cfg.seeds}
-    refs = set(BASELINES)
-    main = {s: {r for r, _, _ in _rows_of(cfg, s) if r in METHODS} | refs for s in cfg.suites}
-    every = {s: {r for r, _, _ in _rows_of(cfg, s)} | refs for s in cfg.suites}
+    every = {s: {r for r, _, _ in _rows_of(cfg, s)} | set(BASELINES) for s in cfg.suites}
+    main = {s: {r for r in rows if r in METHODS or r in BASELINES} for s, rows in every.items()}
     files = {f"{stem}.json": main, f"{stem}_stats.json": main}
     if any(every[s] != main[s] for s in cfg.suites):  # this run writes the ablations file
         files[f"{stem}_ablations.json"] = every
