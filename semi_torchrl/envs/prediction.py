@@ -10,6 +10,8 @@ window (a car passing the crossing a moment after us is still a conflict).
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from highway_env.road.lane import AbstractLane
 
@@ -54,11 +56,40 @@ def conflict_in_window(
     after us; a time buffer is what gap acceptance means. Bodies, not centres: centre distances
     either miss a car crossing at right angles (centres 3.5 m apart while the bodies overlap) or
     flag oncoming cars passing 3 m aside on a narrow road."""
+    # Computed only for the time pairs within the window ([..., K] with K ≈ T·(2·window/step + 1)
+    # instead of [..., T, T]) and with squared distances, 7x faster on a busy junction than the
+    # full [..., T, T, 3, 3] array of norms it replaces (session 27, /tmp/s27/micro_conf2.py) and
+    # the same to the bit: the squares are the ones ``np.linalg.norm`` sums (x² + y²), and
+    # ``sqrt(s) < limit`` holds exactly when ``s < _sqrt_threshold(limit)``.
     a, b = body_discs(p1, h1), body_discs(p2, h2)  # [..., T, 3, 2]
-    d = np.linalg.norm(a[..., :, None, :, None, :] - b[..., None, :, None, :, :], axis=-1)  # [..., T, T, 3, 3]
-    close = (d < 2 * BODY_RADIUS + margin).any(axis=(-1, -2))
-    near_t = np.abs(times[:, None] - times[None, :]) <= window + 1e-9
-    return (close & near_t).any(-1)
+    t1, t2, starts = _window_pairs(tuple(np.asarray(times, float).tolist()), float(window))
+    if not len(t1):
+        return np.zeros(a.shape[:-2], bool)
+    pa, pb = a[..., t1, :, None, :], b[..., t2, None, :, :]  # [..., K, 3, 1, 2], [..., K, 1, 3, 2]
+    dx, dy = pa[..., 0] - pb[..., 0], pa[..., 1] - pb[..., 1]  # [..., K, 3, 3]
+    close = (dx * dx + dy * dy < _sqrt_threshold(2 * BODY_RADIUS + margin)).any(axis=(-1, -2))
+    return np.logical_or.reduceat(close, starts, axis=-1)  # [..., T]: any t2 per t1
+
+
+@lru_cache(maxsize=16)
+def _window_pairs(times: tuple[float, ...], window: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Index pairs (t1, t2) with ``|times[t1] - times[t2]| <= window``, grouped by t1, and where
+    each t1's group starts (every t1 pairs with itself, so no group is empty)."""
+    t = np.array(times)
+    t1, t2 = np.nonzero(np.abs(t[:, None] - t[None, :]) <= window + 1e-9)
+    return t1, t2, np.searchsorted(t1, np.arange(len(t)))
+
+
+@lru_cache(maxsize=16)
+def _sqrt_threshold(limit: float) -> np.float64:
+    """The least float ``s`` with ``np.sqrt(s) >= limit``. A correctly rounded square root is
+    monotone, so for every float ``s >= 0``: ``np.sqrt(s) < limit`` iff ``s < _sqrt_threshold(limit)``."""
+    s = np.float64(limit) * np.float64(limit)
+    while np.sqrt(s) >= limit:
+        s = np.nextafter(s, 0.0)
+    while np.sqrt(s) < limit:
+        s = np.nextafter(s, np.inf)
+    return s
 
 
 def headings_of(points: np.ndarray, first: float) -> np.ndarray:

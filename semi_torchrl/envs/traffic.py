@@ -148,7 +148,6 @@ class TrafficVehicle(_Predict, _LocalLane, IDMVehicle):
         super().step(dt)
         self.speed = max(self.speed, 0.0)
 
-
     def act(self, action=None) -> None:
         if self.next_road is None:
             self._plan()
@@ -179,28 +178,32 @@ class TrafficVehicle(_Predict, _LocalLane, IDMVehicle):
         highway-env's IDM only sees cars on our lane and the lanes just before/after it; in a
         junction the car to avoid is often on a crossing lane, standing still.
         """
-        near = [v for v in self.road.vehicles if v is not self and np.abs(v.position - self.position).max() < 20.0]
+        vs = self.road.vehicles
+        box = np.abs(np.array([v.position for v in vs]) - self.position).max(1) < 20.0  # one test for all
+        near = [v for v, b in zip(vs, box, strict=True) if b and v is not self]
         if not near:
             return None
         ahead = along_lanes(self.planned, s0, np.arange(1.0, 16.0))
-        best = None
-        for v in near:
-            d = np.linalg.norm(ahead[:, None] - body_discs(v.position, np.asarray(v.heading))[None], axis=-1).min(1)
-            hit = np.nonzero(d < 2.2)[0]
-            if len(hit):
-                g = float(hit[0] + 1.0) - self.LENGTH / 2 - BODY_RADIUS
-                best = g if best is None else min(best, g)
-        return best
+        # All near bodies at once: the numbers of one car at a time (elementwise ufuncs).
+        discs = body_discs(np.array([v.position for v in near]), np.array([v.heading for v in near], float))
+        d = np.linalg.norm(ahead[:, None, None] - discs[None], axis=-1).min(2)  # [15, n]
+        hit = d < 2.2
+        if not hit.any():
+            return None
+        first = hit.argmax(0)[hit.any(0)]  # the first path point each hit car is on
+        return float(first.min() + 1.0) - self.LENGTH / 2 - BODY_RADIUS
 
 
 class TownRoad(RegulatedRoad):
     """``RegulatedRoad`` with distance-filtered, vectorised straight-line conflict checks."""
 
     CONFLICT_HORIZON, CONFLICT_STEP, CONFLICT_WINDOW = 4.0, 0.2, 1.0
+    VECTORISE_FROM = 6  # vehicles; below, Road.step's pair loop is cheaper than building arrays
 
     def __init__(self, network, np_random, locator: LaneLocator) -> None:
         super().__init__(network=network, vehicles=[], np_random=np_random, record_history=False)
         self.locator = locator
+        self._offsets: dict[LaneIndex, dict[tuple[str, str], tuple[AbstractLane, float]]] = {}
 
     def enforce_road_rules(self) -> None:
         vs = self.vehicles
@@ -243,6 +246,34 @@ class TownRoad(RegulatedRoad):
                 y.target_speed = 0.0
                 y.is_yielding = True
 
+    def step(self, dt: float) -> None:
+        """``RegulatedRoad.step`` and ``Road.step``, the collision pairs pre-filtered at once.
+
+        ``Road.step`` calls ``handle_collisions`` for every pair (n²/2 Python calls), and each call
+        first rejects, without side effects, a pair further apart than ``(diagonal_i + diagonal_j)
+        / 2 + speed_i * dt``. That test on all pairs at once, with a 1e-6 m allowance, keeps every
+        pair highway-env keeps, in its order; the states are the same to the bit
+        (``tests/test_traffic_exact.py``, ``benchmarks/bench_sim.py``)."""
+        self.steps += 1
+        if self.steps % int(1 / dt / self.REGULATION_FREQUENCY) == 0:
+            self.enforce_road_rules()
+        vs = self.vehicles
+        for vehicle in vs:
+            vehicle.step(dt)
+        if len(vs) < self.VECTORISE_FROM or self.objects:
+            for i, vehicle in enumerate(vs):  # Road.step's own loop
+                for other in vs[i + 1:]:
+                    vehicle.handle_collisions(other, dt)
+                for other in self.objects:
+                    vehicle.handle_collisions(other, dt)
+            return
+        pos = np.array([v.position for v in vs], dtype=float)
+        diag = np.array([v.diagonal for v in vs], dtype=float)
+        reach = (diag[:, None] + diag[None, :]) / 2 + np.array([v.speed for v in vs], dtype=float)[:, None] * dt
+        far = np.linalg.norm(pos[:, None] - pos[None], axis=-1) > reach + 1e-6  # NaN is never far
+        for i, j in zip(*np.nonzero(np.triu(~far, 1)), strict=True):  # row-major: Road.step's order
+            vs[i].handle_collisions(vs[j], dt)
+
     @staticmethod
     def respect_priorities(v1, v2):
         """The car to give way: lower junction priority, else the one further from the conflict."""
@@ -250,6 +281,25 @@ class TownRoad(RegulatedRoad):
         if p1 != p2:
             return v2 if p1 > p2 else v1
         return v1 if v1.front_distance_to(v2) > v2.front_distance_to(v1) else v2
+
+    def _search_offsets(self, lane_index: LaneIndex) -> dict[tuple[str, str], tuple[AbstractLane, float]]:
+        """The roads searched from a lane, each with its lane to project on and offset (built once)."""
+        cache = self._offsets
+        if lane_index not in cache:
+            net = self.network
+            lane = net.get_lane(lane_index)
+            a, b, i = lane_index
+            # Roads sharing our start (diverging) or our end (merging) overlap our lane near there.
+            offsets = {(a, c): (lane, 0.0) for c in net.graph[a]}
+            offsets.update({(p, b): (lane, 0.0) for p in self.locator.prev.get(b, [])})
+            for c, ls in net.graph.get(b, {}).items():
+                offsets[(b, c)] = (ls[min(i, len(ls) - 1)], lane.length)
+            for p in self.locator.prev.get(a, []):
+                ls = net.graph[p][a]
+                prev = ls[min(i, len(ls) - 1)]
+                offsets[(p, a)] = (prev, -prev.length)
+            cache[lane_index] = offsets
+        return cache[lane_index]
 
     def neighbour_vehicles(self, vehicle, lane_index=None):
         """Leader/follower on a lane *and* the lanes just before/after it (junction crossings).
@@ -260,19 +310,9 @@ class TownRoad(RegulatedRoad):
         lane_index = lane_index or vehicle.lane_index
         if not lane_index:
             return None, None
-        net = self.network
-        lane = net.get_lane(lane_index)
+        lane = self.network.get_lane(lane_index)
         s = lane.local_coordinates(vehicle.position)[0]
-        a, b, i = lane_index
-        # Roads sharing our start (diverging) or our end (merging) overlap our lane near there.
-        offsets = {(a, c): (lane, 0.0) for c in net.graph[a]}
-        offsets.update({(p, b): (lane, 0.0) for p in self.locator.prev.get(b, [])})
-        for c, ls in net.graph.get(b, {}).items():
-            offsets[(b, c)] = (ls[min(i, len(ls) - 1)], lane.length)
-        for p in self.locator.prev.get(a, []):
-            ls = net.graph[p][a]
-            prev = ls[min(i, len(ls) - 1)]
-            offsets[(p, a)] = (prev, -prev.length)
+        offsets = self._search_offsets(lane_index)
         s_front = s_rear = None
         v_front = v_rear = None
         for v in self.vehicles:

@@ -1,0 +1,187 @@
+"""The town simulation's own cost: today's traffic code against the code it replaced, side by side.
+
+Session 27 made the traffic step cheaper without changing a single bit of its states:
+
+* ``TownRoad.step`` pre-filters highway-env's pairwise collision checks with one vectorised
+  distance test (highway-env's ``Road.step`` makes n²/2 Python calls, each rejecting most pairs
+  by that same test);
+* ``prediction.conflict_in_window`` computes the disc distances of the time pairs within the
+  window only, with squared distances, instead of the full ``[..., T, T, 3, 3]`` array of norms;
+* ``TrafficVehicle._gap_in_path`` tests all nearby cars at once;
+* ``TownRoad.neighbour_vehicles`` builds each lane's search roads once.
+
+This script drives each town's route with the expert (``DrivingEnv(expert=True)``: the env and
+the expert, what collection pays; evaluation pays the same traffic without the expert) with the
+``previous`` code patched in and with today's ``current`` code, alternately ``reps`` times, and
+reports ms per step and their ratio. Every run hashes every observation: the two variants must
+give the same hash, or the script fails (the speed-up would not be the same simulation).
+
+    python benchmarks/bench_sim.py                  # writes benchmarks/results/bench_sim.*
+    python benchmarks/bench_sim.py towns=[central] steps=100 reps=2 out=/tmp/b
+
+Keys and defaults: ``BenchSimConfig`` below. Times are the process's CPU time
+(``time.process_time``), less sensitive to a shared host than wall time (both in the JSON).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import statistics
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+from highway_env.road.regulation import RegulatedRoad  # noqa: E402
+from omegaconf import OmegaConf  # noqa: E402
+
+from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl._utils.results import machine  # noqa: E402
+from semi_torchrl.envs import expert as expert_mod  # noqa: E402
+from semi_torchrl.envs import traffic  # noqa: E402
+from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
+from semi_torchrl.envs.prediction import BODY_RADIUS, body_discs  # noqa: E402
+from semi_torchrl.envs.towns import eval_towns  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+CONFIGS = Path(__file__).resolve().parent / "configs"
+
+
+@dataclass
+class BenchSimConfig:
+    towns: list[str] = field(default_factory=eval_towns)  # towns to drive
+    steps: int = 300  # policy steps per drive (fewer when the expert's test ends before)
+    seed: int = 1  # the route (a collection seed)
+    reps: int = 5  # previous / current alternated this many times; medians reported
+    out: str | None = None  # results folder (null: benchmarks/results)
+
+
+def previous_conflict_in_window(p1, h1, p2, h2, times, window, margin=0.3):
+    """Session 26's ``conflict_in_window``: the definition, every disc pair at every time pair."""
+    a, b = body_discs(p1, h1), body_discs(p2, h2)
+    d = np.linalg.norm(a[..., :, None, :, None, :] - b[..., None, :, None, :, :], axis=-1)
+    close = (d < 2 * BODY_RADIUS + margin).any(axis=(-1, -2))
+    near_t = np.abs(times[:, None] - times[None, :]) <= window + 1e-9
+    return (close & near_t).any(-1)
+
+
+def previous_gap_in_path(self, lane0, s0):
+    """Session 26's ``TrafficVehicle._gap_in_path``: one nearby car at a time."""
+    near = [v for v in self.road.vehicles if v is not self and np.abs(v.position - self.position).max() < 20.0]
+    if not near:
+        return None
+    ahead = traffic.along_lanes(self.planned, s0, np.arange(1.0, 16.0))
+    best = None
+    for v in near:
+        d = np.linalg.norm(ahead[:, None] - body_discs(v.position, np.asarray(v.heading))[None], axis=-1).min(1)
+        hit = np.nonzero(d < 2.2)[0]
+        if len(hit):
+            g = float(hit[0] + 1.0) - self.LENGTH / 2 - BODY_RADIUS
+            best = g if best is None else min(best, g)
+    return best
+
+
+@contextlib.contextmanager
+def previous_code() -> Iterator[None]:
+    """Session 26's traffic code patched in: highway-env's own ``Road.step`` (through
+    ``RegulatedRoad.step``), the full conflict test, one car at a time in the path test, and the
+    search roads rebuilt on every ``neighbour_vehicles`` call."""
+    cached = traffic.TownRoad._search_offsets
+
+    def rebuilt(self, lane_index):
+        self._offsets.clear()
+        return cached(self, lane_index)
+
+    saved = (traffic.TownRoad.step, traffic.conflict_in_window, expert_mod.conflict_in_window,
+             traffic.TrafficVehicle._gap_in_path, traffic.TownRoad._search_offsets)
+    traffic.TownRoad.step = RegulatedRoad.step
+    traffic.conflict_in_window = expert_mod.conflict_in_window = previous_conflict_in_window
+    traffic.TrafficVehicle._gap_in_path = previous_gap_in_path
+    traffic.TownRoad._search_offsets = rebuilt
+    try:
+        yield
+    finally:
+        (traffic.TownRoad.step, traffic.conflict_in_window, expert_mod.conflict_in_window,
+         traffic.TrafficVehicle._gap_in_path, traffic.TownRoad._search_offsets) = saved
+
+
+def drive(town: str, seed: int, steps: int, policy: Callable[[dict], np.ndarray] | None = None) -> dict:
+    """The expert (or ``policy(obs)``) drives route ``seed``: CPU and wall ms per step, and a hash
+    of every observation and of the crash flags of every car."""
+    env = DrivingEnv(town, expert=True, max_steps=steps)
+    obs, _ = env.reset(seed=seed)
+    h = hashlib.sha256()
+    n, cpu, wall = 0, 0.0, 0.0
+    while True:
+        for k in sorted(obs):
+            h.update(np.ascontiguousarray(obs[k]).tobytes())
+        c0, w0 = time.process_time(), time.perf_counter()
+        obs, _, term, trunc, _ = env.step(obs["expert_action"] if policy is None else policy(obs))
+        cpu += time.process_time() - c0
+        wall += time.perf_counter() - w0
+        h.update(bytes(int(v.crashed) for v in env.sim.road.vehicles))
+        n += 1
+        if term or trunc:
+            break
+    return {"steps": n, "cpu_ms": 1e3 * cpu / n, "wall_ms": 1e3 * wall / n, "hash": h.hexdigest()}
+
+
+def bench_town(town: str, seed: int, steps: int, reps: int) -> dict:
+    runs: dict[str, list[dict]] = {"previous": [], "current": []}
+    for _ in range(reps):  # alternating, so neither side always runs first
+        with previous_code():
+            runs["previous"].append(drive(town, seed, steps))
+        runs["current"].append(drive(town, seed, steps))
+    hashes = {r["hash"] for rs in runs.values() for r in rs}
+    if len(hashes) != 1:
+        raise RuntimeError(f"{town}: the previous and current traffic code gave different states "
+                           f"({len(hashes)} observation hashes over {2 * reps} drives)")
+    row = {"town": town, "steps": runs["current"][0]["steps"], "hash": hashes.pop()}
+    for name, rs in runs.items():
+        row[f"{name}_cpu_ms"] = statistics.median(r["cpu_ms"] for r in rs)
+        row[f"{name}_cpu_ms_reps"] = [r["cpu_ms"] for r in rs]
+        row[f"{name}_wall_ms_reps"] = [r["wall_ms"] for r in rs]
+    row["speedup"] = row["previous_cpu_ms"] / row["current_cpu_ms"]
+    return row
+
+
+def main(argv: Sequence[str]) -> None:
+    cfg = compose_config(CONFIGS, "bench_sim", argv, schema=BenchSimConfig)
+    args: BenchSimConfig = OmegaConf.to_object(cfg)
+    if args.reps < 1 or args.steps < 1:
+        raise ValueError(f"reps and steps must be >= 1, got reps={args.reps}, steps={args.steps}")
+    out = Path(args.out) if args.out else RESULTS
+    rows = []
+    for town in args.towns:
+        rows.append(bench_town(town, args.seed, args.steps, args.reps))
+        print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in rows[-1].items()
+                          if not k.endswith("_reps")}), flush=True)
+    meta = {"command": "python benchmarks/bench_sim.py " + " ".join(sys.argv[1:]), "machine": machine(),
+            "config": OmegaConf.to_container(cfg)}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_sim.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    lines = [
+        "# bench_sim", "", f"Command: `{meta['command'].strip()}`  ", f"Machine: {meta['machine']}", "",
+        f"The expert drives route seed {args.seed} of each town ({args.steps} steps at most), with the "
+        f"previous (session 26) and the current traffic code alternately, {args.reps}× each; medians of "
+        "the CPU time per step (every rep, and wall times, in the JSON). Same states: every drive of a "
+        "town gave the same hash of every observation.", "",
+        "| town | steps | previous ms/step | current ms/step | speed-up | same states |",
+        "|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    for r in rows:
+        lines.append(f"| {r['town']} | {r['steps']} | {r['previous_cpu_ms']:.2f} | {r['current_cpu_ms']:.2f} | "
+                     f"{r['speedup']:.2f}× | yes |")
+    (out / "bench_sim.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    run_recipe(main)

@@ -1,0 +1,62 @@
+"""The traffic's faster code paths (session 27) give the states of the code they replaced, bit for bit.
+
+Why: datasets, committed results and the golden smoke run all come from these simulations; a
+speed-up that moved one float would silently make every recorded number irreproducible.
+``benchmarks/bench_sim.py`` keeps the previous code as the reference and patches it in.
+"""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import bench_sim  # noqa: E402
+
+from semi_torchrl.envs.prediction import BODY_OFFSETS, BODY_RADIUS, _sqrt_threshold, conflict_in_window  # noqa: E402
+
+
+@pytest.mark.parametrize("town,policy", [("central", None), ("grid", None), ("central", "floor")])
+def test_faster_traffic_code_gives_the_same_states(town, policy):
+    """The expert's drive, and full throttle with a jerk of the wheel every 9 steps (it ends in a
+    crash or off the road: the collision and crash paths run)."""
+    def floor_it():
+        k = iter(range(10**6))
+        return lambda obs: np.array([1.0, 0.0, 0.4 if next(k) % 9 == 4 else 0.0], np.float32)
+
+    with bench_sim.previous_code():
+        before = bench_sim.drive(town, 1, 40, floor_it() if policy else None)
+    after = bench_sim.drive(town, 1, 40, floor_it() if policy else None)
+    assert before["steps"] == after["steps"]
+    assert before["hash"] == after["hash"]
+    if policy:
+        assert after["steps"] < 40  # it did end the test early
+
+
+def test_conflict_in_window_equals_the_full_definition():
+    rng = np.random.default_rng(0)
+    times = np.arange(0.2, 4.0, 0.2)
+    limit = 2 * BODY_RADIUS + 0.3
+    for trial in range(300):
+        batch = () if trial % 3 == 0 else (int(rng.integers(1, 6)),)
+        p1 = rng.uniform(-8, 8, batch + (len(times), 2))
+        p2 = rng.uniform(-8, 8, batch + (len(times), 2))
+        h1 = rng.uniform(-np.pi, np.pi, batch + (len(times),))
+        h2 = rng.uniform(-np.pi, np.pi, batch + (len(times),))
+        if trial % 5 == 1:  # bodies exactly `limit` apart, centre to centre, at one time pair
+            h1[...] = h2[...] = 0.0
+            p2[..., 3, :] = p1[..., 3, :] + np.array([limit + 2 * BODY_OFFSETS.max(), 0.0])
+        window = float(rng.choice([0.0, 1.0, 1.5]))
+        margin = float(rng.choice([0.0, 0.3]))
+        want = bench_sim.previous_conflict_in_window(p1, h1, p2, h2, times, window, margin)
+        got = conflict_in_window(p1, h1, p2, h2, times, window, margin)
+        assert got.shape == want.shape and (got == want).all(), trial
+
+
+@pytest.mark.parametrize("limit", [2.5, 2.2, 3.0, 0.1, 7.7, 1e-3])
+def test_sqrt_threshold_splits_the_floats_exactly(limit):
+    s = _sqrt_threshold(limit)
+    assert np.sqrt(s) >= limit and np.sqrt(np.nextafter(s, 0.0)) < limit
