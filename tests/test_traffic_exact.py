@@ -16,7 +16,12 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import bench_sim  # noqa: E402
 
-from semi_torchrl.envs.prediction import BODY_OFFSETS, BODY_RADIUS, _sqrt_threshold, conflict_in_window  # noqa: E402
+from semi_torchrl.envs.prediction import (  # noqa: E402
+    BODY_OFFSETS,
+    BODY_RADIUS,
+    _sqrt_threshold,
+    conflict_in_window,
+)
 
 
 @pytest.mark.parametrize("town,policy", [("central", None), ("grid", None), ("central", "floor")])

@@ -330,7 +330,7 @@ class Aggregate:
 
 
 def _aggregate(results: Sequence[RouteResult], scope: str) -> Aggregate:
-    results = list(results)
+    results = sorted(results, key=lambda r: r.key)  # sums in one order, whichever worker finished first
     if not results:
         raise ValueError("cannot aggregate an empty list of route results")
     methods = {r.method for r in results}
