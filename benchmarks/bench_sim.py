@@ -1,6 +1,6 @@
-"""The town simulation's own cost: today's traffic code against the code it replaced, side by side.
+"""The town simulation's own cost: today's env code against the code it replaced, side by side.
 
-Session 27 made the traffic step cheaper without changing a single bit of its states:
+Session 27 made the env step cheaper without changing a single bit of its states:
 
 * ``TownRoad.step`` pre-filters highway-env's pairwise collision checks with one vectorised
   distance test (highway-env's ``Road.step`` makes n²/2 Python calls, each rejecting most pairs
@@ -8,7 +8,9 @@ Session 27 made the traffic step cheaper without changing a single bit of its st
 * ``prediction.conflict_in_window`` computes the disc distances of the time pairs within the
   window only, with squared distances, instead of the full ``[..., T, T, 3, 3]`` array of norms;
 * ``TrafficVehicle._gap_in_path`` tests all nearby cars at once;
-* ``TownRoad.neighbour_vehicles`` builds each lane's search roads once.
+* ``TownRoad.neighbour_vehicles`` builds each lane's search roads once;
+* the BEV looks its two grids up with one index, draws only the cars that can reach a pixel
+  (a rectangle test instead of a circle around the view), and gathers the palette channels-first.
 
 This script drives each town's route with the expert (``DrivingEnv(expert=True)``: the env and
 the expert, what collection pays; evaluation pays the same traffic without the expert) with the
@@ -44,8 +46,8 @@ from omegaconf import OmegaConf  # noqa: E402
 
 from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
 from semi_torchrl._utils.results import machine  # noqa: E402
+from semi_torchrl.envs import bev, traffic  # noqa: E402
 from semi_torchrl.envs import expert as expert_mod  # noqa: E402
-from semi_torchrl.envs import traffic  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 from semi_torchrl.envs.prediction import BODY_RADIUS, body_discs  # noqa: E402
 from semi_torchrl.envs.towns import eval_towns  # noqa: E402
@@ -88,34 +90,98 @@ def previous_gap_in_path(self, lane0, s0):
     return best
 
 
+def previous_lookup(self, points):
+    """Session 26's ``WorldGrid.lookup``: boolean-mask indexing, one index per grid."""
+    idx = np.floor((points - self.origin) / self.resolution).astype(np.int64)
+    nx, ny = self.cells.shape
+    ok = (idx[..., 0] >= 0) & (idx[..., 0] < nx) & (idx[..., 1] >= 0) & (idx[..., 1] < ny)
+    out = np.zeros(points.shape[:-1], np.uint8)
+    out[ok] = self.cells[idx[..., 0][ok], idx[..., 1][ok]]
+    return out
+
+
+def previous_boxes_mask(self, ego, boxes):
+    """Session 26's ``BEVRasteriser._boxes_mask``: every car within a circle around the view."""
+    if not boxes:
+        return np.zeros((self.size, self.size), bool)
+    if not hasattr(self, "_view_radius"):
+        self._view_radius = float(np.hypot(self.forward, self.right).max()) + 6.0
+    b = np.array([(v.x, v.y, v.heading, v.length, v.width) for v in boxes], float)
+    c, s = np.cos(ego.heading), np.sin(ego.heading)
+    dx, dy = b[:, 0] - ego.x, b[:, 1] - ego.y
+    f, r = dx * c + dy * s, -dx * s + dy * c
+    near = np.hypot(f, r) < self._view_radius
+    if not near.any():
+        return np.zeros((self.size, self.size), bool)
+    f, r, b = f[near], r[near], b[near]
+    dh = b[:, 2] - ego.heading
+    df, dr = self.forward[None] - f[:, None, None], self.right[None] - r[:, None, None]
+    cd, sd = np.cos(dh)[:, None, None], np.sin(dh)[:, None, None]
+    along, across = df * cd + dr * sd, -df * sd + dr * cd
+    return ((np.abs(along) <= b[:, 3, None, None] / 2) & (np.abs(across) <= b[:, 4, None, None] / 2)).any(0)
+
+
+def previous_classes(self, ego, others, brake_light=False):
+    """Session 26's ``BEVRasteriser.classes``: the static and route grids looked up apart."""
+    pts = self.world_points(ego.x, ego.y, ego.heading)
+    cls = self.static.lookup(pts)
+    if self.route is not None:
+        cls[(self.route.lookup(pts) == bev.ROUTE) & (cls == bev.ROAD)] = bev.ROUTE
+    cls[self._boxes_mask(ego, others)] = bev.VEHICLE
+    half_l, half_w = ego.length / 2, ego.width / 2
+    cls[(np.abs(self.forward) <= half_l) & (np.abs(self.right) <= half_w)] = bev.EGO
+    if brake_light:
+        depth = max(1.0, 2 * self.mpp)
+        cls[(self.forward < -half_l + 1e-9) & (self.forward >= -half_l - depth)
+            & (np.abs(self.right) <= half_w + self.mpp)] = bev.BRAKE_LIGHT
+    return cls
+
+
+def previous_render(self, ego, others, brake_light=False):
+    """Session 26's ``BEVRasteriser.render``: the palette gathered [H, W, 3], then transposed."""
+    return np.ascontiguousarray(bev.PALETTE[self.classes(ego, others, brake_light)].transpose(2, 0, 1))
+
+
+_PREVIOUS = {  # (owner, attribute): session 26's code
+    (traffic.TownRoad, "step"): RegulatedRoad.step,
+    (traffic, "conflict_in_window"): previous_conflict_in_window,
+    (expert_mod, "conflict_in_window"): previous_conflict_in_window,
+    (traffic.TrafficVehicle, "_gap_in_path"): previous_gap_in_path,
+    (bev.WorldGrid, "lookup"): previous_lookup,
+    (bev.BEVRasteriser, "_boxes_mask"): previous_boxes_mask,
+    (bev.BEVRasteriser, "classes"): previous_classes,
+    (bev.BEVRasteriser, "render"): previous_render,
+}
+
+
 @contextlib.contextmanager
 def previous_code() -> Iterator[None]:
-    """Session 26's traffic code patched in: highway-env's own ``Road.step`` (through
-    ``RegulatedRoad.step``), the full conflict test, one car at a time in the path test, and the
-    search roads rebuilt on every ``neighbour_vehicles`` call."""
+    """Session 26's code patched in: highway-env's own ``Road.step`` (through
+    ``RegulatedRoad.step``), the full conflict test, one car at a time in the path test, the
+    search roads rebuilt on every ``neighbour_vehicles`` call, and the BEV's lookups, car filter
+    and palette as they were."""
     cached = traffic.TownRoad._search_offsets
 
     def rebuilt(self, lane_index):
         self._offsets.clear()
         return cached(self, lane_index)
 
-    saved = (traffic.TownRoad.step, traffic.conflict_in_window, expert_mod.conflict_in_window,
-             traffic.TrafficVehicle._gap_in_path, traffic.TownRoad._search_offsets)
-    traffic.TownRoad.step = RegulatedRoad.step
-    traffic.conflict_in_window = expert_mod.conflict_in_window = previous_conflict_in_window
-    traffic.TrafficVehicle._gap_in_path = previous_gap_in_path
-    traffic.TownRoad._search_offsets = rebuilt
+    patches = {**_PREVIOUS, (traffic.TownRoad, "_search_offsets"): rebuilt}
+    saved = {k: getattr(*k) for k in patches}
+    for (owner, name), fn in patches.items():
+        setattr(owner, name, fn)
     try:
         yield
     finally:
-        (traffic.TownRoad.step, traffic.conflict_in_window, expert_mod.conflict_in_window,
-         traffic.TrafficVehicle._gap_in_path, traffic.TownRoad._search_offsets) = saved
+        for (owner, name), fn in saved.items():
+            setattr(owner, name, fn)
 
 
-def drive(town: str, seed: int, steps: int, policy: Callable[[dict], np.ndarray] | None = None) -> dict:
+def drive(town: str, seed: int, steps: int, policy: Callable[[dict], np.ndarray] | None = None,
+          confounded: bool = False) -> dict:
     """The expert (or ``policy(obs)``) drives route ``seed``: CPU and wall ms per step, and a hash
     of every observation and of the crash flags of every car."""
-    env = DrivingEnv(town, expert=True, max_steps=steps)
+    env = DrivingEnv(town, expert=True, max_steps=steps, confounded=confounded)
     obs, _ = env.reset(seed=seed)
     h = hashlib.sha256()
     n, cpu, wall = 0, 0.0, 0.0
@@ -170,7 +236,7 @@ def main(argv: Sequence[str]) -> None:
     lines = [
         "# bench_sim", "", f"Command: `{meta['command'].strip()}`  ", f"Machine: {meta['machine']}", "",
         f"The expert drives route seed {args.seed} of each town ({args.steps} steps at most), with the "
-        f"previous (session 26) and the current traffic code alternately, {args.reps}× each; medians of "
+        f"previous (session 26) and the current env code (traffic and BEV) alternately, {args.reps}× each; medians of "
         "the CPU time per step (every rep, and wall times, in the JSON). Same states: every drive of a "
         "town gave the same hash of every observation.", "",
         "| town | steps | previous ms/step | current ms/step | speed-up | same states |",

@@ -1,4 +1,4 @@
-"""The traffic's faster code paths (session 27) give the states of the code they replaced, bit for bit.
+"""The env's faster code paths (session 27: traffic, BEV) give the states of the code they replaced, bit for bit.
 
 Why: datasets, committed results and the golden smoke run all come from these simulations; a
 speed-up that moved one float would silently make every recorded number irreproducible.
@@ -24,20 +24,22 @@ from semi_torchrl.envs.prediction import (  # noqa: E402
 )
 
 
-@pytest.mark.parametrize("town,policy", [("central", None), ("grid", None), ("central", "floor")])
-def test_faster_traffic_code_gives_the_same_states(town, policy):
-    """The expert's drive, and full throttle with a jerk of the wheel every 9 steps (it ends in a
-    crash or off the road: the collision and crash paths run)."""
+@pytest.mark.parametrize("town,policy", [("central", None), ("grid", None), ("central", "floor"),
+                                         ("rural", "confounded")])
+def test_faster_env_code_gives_the_same_states(town, policy):
+    """The expert's drive; full throttle with a jerk of the wheel every 9 steps (it ends in a crash
+    or off the road: the collision and crash paths run); the confounded BEV (brake light)."""
     def floor_it():
         k = iter(range(10**6))
         return lambda obs: np.array([1.0, 0.0, 0.4 if next(k) % 9 == 4 else 0.0], np.float32)
 
+    conf = policy == "confounded"
     with bench_sim.previous_code():
-        before = bench_sim.drive(town, 1, 40, floor_it() if policy else None)
-    after = bench_sim.drive(town, 1, 40, floor_it() if policy else None)
+        before = bench_sim.drive(town, 1, 40, floor_it() if policy == "floor" else None, conf)
+    after = bench_sim.drive(town, 1, 40, floor_it() if policy == "floor" else None, conf)
     assert before["steps"] == after["steps"]
     assert before["hash"] == after["hash"]
-    if policy:
+    if policy == "floor":
         assert after["steps"] < 40  # it did end the test early
 
 

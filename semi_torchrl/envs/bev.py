@@ -75,12 +75,19 @@ class WorldGrid:
 
     def lookup(self, points: np.ndarray) -> np.ndarray:
         """Class of the cell under each point (``[..., 2]``); 0 outside the grid."""
+        return self.take(self.flat_index(points))
+
+    def flat_index(self, points: np.ndarray) -> np.ndarray:
+        """Index into ``cells.ravel()`` of the cell under each point, -1 outside the grid (a grid
+        of the same origin, resolution and shape, as the route's, shares it: one index, two takes)."""
         idx = np.floor((points - self.origin) / self.resolution).astype(np.int64)
         nx, ny = self.cells.shape
         ok = (idx[..., 0] >= 0) & (idx[..., 0] < nx) & (idx[..., 1] >= 0) & (idx[..., 1] < ny)
-        out = np.zeros(points.shape[:-1], np.uint8)
-        out[ok] = self.cells[idx[..., 0][ok], idx[..., 1][ok]]
-        return out
+        return np.where(ok, idx[..., 0] * ny + idx[..., 1], -1)
+
+    def take(self, flat: np.ndarray) -> np.ndarray:
+        """The classes at ``flat_index`` indices, 0 where it is -1."""
+        return np.where(flat >= 0, self.cells.ravel().take(np.maximum(flat, 0)), 0).astype(np.uint8, copy=False)
 
 
 def _lane_surface_points(lane: AbstractLane, step: float, lat_half: float | None = None):
@@ -193,7 +200,9 @@ class BEVRasteriser:
         # Ego frame: forward (up in the image) and right, in metres, per pixel centre.
         self.forward = np.broadcast_to(((self.ego_row - rows) * self.mpp)[:, None], (size, size))
         self.right = np.broadcast_to(((cols - size / 2) * self.mpp)[None, :], (size, size))
-        self.view_radius = float(np.hypot(self.forward, self.right).max()) + 6.0
+        self._f_lo, self._f_hi = float(self.forward.min()), float(self.forward.max())
+        self._r_lo, self._r_hi = float(self.right.min()), float(self.right.max())
+        self._palette_t = np.ascontiguousarray(PALETTE.T)  # [3, classes]: one take per channel
 
     def set_route(self, route_lanes: Sequence[AbstractLane]) -> None:
         """Rasterise the planned route (call on reset and whenever the route changes).
@@ -233,7 +242,11 @@ class BEVRasteriser:
         dx, dy = b[:, 0] - ego.x, b[:, 1] - ego.y
         f = dx * c + dy * s
         r = -dx * s + dy * c
-        near = np.hypot(f, r) < self.view_radius
+        # Only a car whose body can reach a pixel centre: its centre within its half-diagonal of
+        # the image's rectangle (a car outside adds no pixel, so the mask is the same).
+        reach = np.hypot(b[:, 3], b[:, 4]) / 2 + 1e-6
+        near = ((f >= self._f_lo - reach) & (f <= self._f_hi + reach)
+                & (r >= self._r_lo - reach) & (r <= self._r_hi + reach))
         if not near.any():
             return np.zeros((self.size, self.size), bool)
         f, r, b = f[near], r[near], b[near]
@@ -252,10 +265,10 @@ class BEVRasteriser:
         self, ego: VehicleBox, others: Sequence[VehicleBox], brake_light: bool = False
     ) -> np.ndarray:
         """Semantic class per pixel, uint8 ``[H, W]`` (values index :data:`PALETTE`)."""
-        pts = self.world_points(ego.x, ego.y, ego.heading)
-        cls = self.static.lookup(pts)
+        flat = self.static.flat_index(self.world_points(ego.x, ego.y, ego.heading))
+        cls = self.static.take(flat)
         if self.route is not None:
-            on_route = (self.route.lookup(pts) == ROUTE) & (cls == ROAD)
+            on_route = (self.route.take(flat) == ROUTE) & (cls == ROAD)
             cls[on_route] = ROUTE
         cls[self._boxes_mask(ego, others)] = VEHICLE
         half_l, half_w = ego.length / 2, ego.width / 2
@@ -275,4 +288,4 @@ class BEVRasteriser:
         self, ego: VehicleBox, others: Sequence[VehicleBox], brake_light: bool = False
     ) -> np.ndarray:
         """The BEV image, uint8 ``[3, H, W]`` (channels first, as TorchRL pixels)."""
-        return np.ascontiguousarray(PALETTE[self.classes(ego, others, brake_light)].transpose(2, 0, 1))
+        return self._palette_t.take(self.classes(ego, others, brake_light), axis=1)
