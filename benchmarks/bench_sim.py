@@ -214,7 +214,12 @@ def bench_town(town: str, seed: int, steps: int, reps: int) -> dict:
         row[f"{name}_cpu_ms"] = statistics.median(r["cpu_ms"] for r in rs)
         row[f"{name}_cpu_ms_reps"] = [r["cpu_ms"] for r in rs]
         row[f"{name}_wall_ms_reps"] = [r["wall_ms"] for r in rs]
-    row["speedup"] = row["previous_cpu_ms"] / row["current_cpu_ms"]
+    # Each rep's previous and current drives ran one after the other, so their ratio is free of
+    # the host's drift between reps (rural's reps drifted by 40 % within one run, session 27).
+    pairs = [p["cpu_ms"] / c["cpu_ms"] for p, c in zip(runs["previous"], runs["current"], strict=True)]
+    row["speedup_reps"] = pairs
+    row["speedup"] = statistics.median(pairs)
+    row["speedup_of_medians"] = row["previous_cpu_ms"] / row["current_cpu_ms"]
     return row
 
 
@@ -237,14 +242,16 @@ def main(argv: Sequence[str]) -> None:
         "# bench_sim", "", f"Command: `{meta['command'].strip()}`  ", f"Machine: {meta['machine']}", "",
         f"The expert drives route seed {args.seed} of each town ({args.steps} steps at most), with the "
         f"previous (session 26) and the current env code (traffic and BEV) alternately, {args.reps}× each; medians of "
-        "the CPU time per step (every rep, and wall times, in the JSON). Same states: every drive of a "
+        "the CPU time per step (every rep, and wall times, in the JSON). Speed-up: the median over reps "
+        "of previous / current within a rep (the two drives of a rep ran back to back, so the host's "
+        "drift between reps cancels); min–max over reps beside it. Same states: every drive of a "
         "town gave the same hash of every observation.", "",
-        "| town | steps | previous ms/step | current ms/step | speed-up | same states |",
-        "|---|---|---|---|---|---|",
+        "| town | steps | previous ms/step | current ms/step | speed-up | (reps) | same states |",
+        "|---|---|---|---|---|---|---|",
     ]  # fmt: skip
     for r in rows:
         lines.append(f"| {r['town']} | {r['steps']} | {r['previous_cpu_ms']:.2f} | {r['current_cpu_ms']:.2f} | "
-                     f"{r['speedup']:.2f}× | yes |")
+                     f"{r['speedup']:.2f}× | {min(r['speedup_reps']):.2f}–{max(r['speedup_reps']):.2f} | yes |")
     (out / "bench_sim.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
