@@ -67,6 +67,20 @@ class WorldGrid:
     resolution: float
     cells: np.ndarray  # uint8 [nx, ny]
 
+    def __post_init__(self) -> None:
+        # ``cells`` becomes a view of a flat buffer with one 0 after the last cell, so a lookup
+        # is one ``take`` with -1 (the 0) for points outside the grid; painting the view paints it.
+        self._flat = np.zeros(self.cells.size + 1, np.uint8)
+        self._flat[:-1] = self.cells.ravel()
+        self.cells = self._flat[:-1].reshape(self.cells.shape)
+
+    def __getstate__(self) -> dict:
+        return {"origin": self.origin, "resolution": self.resolution, "cells": np.array(self.cells)}
+
+    def __setstate__(self, state: dict) -> None:  # a copy keeps ``cells`` a view of its buffer
+        self.__dict__.update(state)
+        self.__post_init__()
+
     def paint(self, points: np.ndarray, value: int) -> None:
         """Set every cell containing one of ``points`` (``[..., 2]``) to ``value``."""
         idx = np.floor((points.reshape(-1, 2) - self.origin) / self.resolution).astype(np.int64)
@@ -87,7 +101,7 @@ class WorldGrid:
 
     def take(self, flat: np.ndarray) -> np.ndarray:
         """The classes at ``flat_index`` indices, 0 where it is -1."""
-        return np.where(flat >= 0, self.cells.ravel().take(np.maximum(flat, 0)), 0).astype(np.uint8, copy=False)
+        return self._flat.take(flat)
 
 
 def _lane_surface_points(lane: AbstractLane, step: float, lat_half: float | None = None):
@@ -203,6 +217,7 @@ class BEVRasteriser:
         self._f_lo, self._f_hi = float(self.forward.min()), float(self.forward.max())
         self._r_lo, self._r_hi = float(self.right.min()), float(self.right.max())
         self._palette_t = np.ascontiguousarray(PALETTE.T)  # [3, classes]: one take per channel
+        self._ego_cache: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
 
     def set_route(self, route_lanes: Sequence[AbstractLane]) -> None:
         """Rasterise the planned route (call on reset and whenever the route changes).
@@ -271,18 +286,27 @@ class BEVRasteriser:
             on_route = (self.route.take(flat) == ROUTE) & (cls == ROAD)
             cls[on_route] = ROUTE
         cls[self._boxes_mask(ego, others)] = VEHICLE
-        half_l, half_w = ego.length / 2, ego.width / 2
-        ego_px = (np.abs(self.forward) <= half_l) & (np.abs(self.right) <= half_w)
+        ego_px, light = self._ego_masks(ego.length, ego.width)
         cls[ego_px] = EGO
         if brake_light:
+            cls[light] = BRAKE_LIGHT
+        return cls
+
+    def _ego_masks(self, length: float, width: float) -> tuple[np.ndarray, np.ndarray]:
+        """The ego's pixels and its brake light's, fixed for a car size (the ego sits still in
+        its own view), so computed once per size."""
+        key = (float(length), float(width))
+        if key not in self._ego_cache:
+            half_l, half_w = length / 2, width / 2
+            ego_px = (np.abs(self.forward) <= half_l) & (np.abs(self.right) <= half_w)
             depth = max(1.0, 2 * self.mpp)
             light = (
                 (self.forward < -half_l + 1e-9)
                 & (self.forward >= -half_l - depth)
                 & (np.abs(self.right) <= half_w + self.mpp)
             )
-            cls[light] = BRAKE_LIGHT
-        return cls
+            self._ego_cache[key] = (ego_px, light)
+        return self._ego_cache[key]
 
     def render(
         self, ego: VehicleBox, others: Sequence[VehicleBox], brake_light: bool = False
