@@ -196,7 +196,22 @@ def drive(town: str, seed: int, steps: int, policy: Callable[[dict], np.ndarray]
         n += 1
         if term or trunc:
             break
-    return {"steps": n, "cpu_ms": 1e3 * cpu / n, "wall_ms": 1e3 * wall / n, "hash": h.hexdigest()}
+    return {"steps": n, "cpu_ms": 1e3 * cpu / n, "wall_ms": 1e3 * wall / n, "hash": h.hexdigest(),
+            "env": env}
+
+
+def bev_ms(env: DrivingEnv, poses: list, reps: int) -> dict[str, list[float]]:
+    """The BEV alone on ``poses`` (the drive's ego and car boxes): CPU ms a frame, previous and
+    current code alternately, ``reps`` times each."""
+    out: dict[str, list[float]] = {"previous": [], "current": []}
+    for _ in range(reps):
+        for name in ("previous", "current"):
+            with previous_code() if name == "previous" else contextlib.nullcontext():
+                c0 = time.process_time()
+                for ego, others in poses:
+                    env.bev.render(ego, others)
+                out[name].append(1e3 * (time.process_time() - c0) / len(poses))
+    return out
 
 
 def bench_town(town: str, seed: int, steps: int, reps: int) -> dict:
@@ -220,6 +235,19 @@ def bench_town(town: str, seed: int, steps: int, reps: int) -> dict:
     row["speedup_reps"] = pairs
     row["speedup"] = statistics.median(pairs)
     row["speedup_of_medians"] = row["previous_cpu_ms"] / row["current_cpu_ms"]
+    env = runs["current"][-1]["env"]  # the BEV on poses of this town: the drive's final traffic, panned
+    ego, others = env.vehicle_boxes()
+    poses = [(type(ego)(ego.x + dx, ego.y, ego.heading + 0.01 * dx, ego.length, ego.width), others)
+             for dx in np.linspace(-20.0, 20.0, 100)]
+    bev = bev_ms(env, poses, reps)
+    row["bev_previous_ms_reps"], row["bev_current_ms_reps"] = bev["previous"], bev["current"]
+    row["bev_previous_ms"] = statistics.median(bev["previous"])
+    row["bev_current_ms"] = statistics.median(bev["current"])
+    row["bev_speedup"] = statistics.median(p / c for p, c in zip(bev["previous"], bev["current"], strict=True))
+    row["bev_share"] = row["bev_current_ms"] / row["current_cpu_ms"]  # of today's step
+    for rs in runs.values():
+        for r in rs:
+            r.pop("env")
     return row
 
 
@@ -246,12 +274,17 @@ def main(argv: Sequence[str]) -> None:
         "of previous / current within a rep (the two drives of a rep ran back to back, so the host's "
         "drift between reps cancels); min–max over reps beside it. Same states: every drive of a "
         "town gave the same hash of every observation.", "",
-        "| town | steps | previous ms/step | current ms/step | speed-up | (reps) | same states |",
-        "|---|---|---|---|---|---|---|",
+        "BEV: the rasteriser alone on 100 poses of the town (the drive's last traffic, the ego "
+        "panned 40 m), previous and current alternately; its share of today's step.", "",
+        "| town | steps | previous ms/step | current ms/step | speed-up | (reps) | same states "
+        "| BEV previous ms | BEV current ms | BEV speed-up | BEV share of a step |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
     for r in rows:
         lines.append(f"| {r['town']} | {r['steps']} | {r['previous_cpu_ms']:.2f} | {r['current_cpu_ms']:.2f} | "
-                     f"{r['speedup']:.2f}× | {min(r['speedup_reps']):.2f}–{max(r['speedup_reps']):.2f} | yes |")
+                     f"{r['speedup']:.2f}× | {min(r['speedup_reps']):.2f}–{max(r['speedup_reps']):.2f} | yes | "
+                     f"{r['bev_previous_ms']:.3f} | {r['bev_current_ms']:.3f} | {r['bev_speedup']:.2f}× | "
+                     f"{100 * r['bev_share']:.1f} % |")
     (out / "bench_sim.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
