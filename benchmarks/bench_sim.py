@@ -219,10 +219,12 @@ def bench_town(town: str, seed: int, steps: int, reps: int) -> dict:
     for _ in range(reps):  # alternating, so neither side always runs first
         with previous_code():
             runs["previous"].append(drive(town, seed, steps))
+        runs["previous"][-1].pop("env")
         runs["current"].append(drive(town, seed, steps))
+        env = runs["current"][-1].pop("env")  # the last one's traffic gives the BEV's poses
     hashes = {r["hash"] for rs in runs.values() for r in rs}
     if len(hashes) != 1:
-        raise RuntimeError(f"{town}: the previous and current traffic code gave different states "
+        raise RuntimeError(f"{town}: the previous and current env code gave different states "
                            f"({len(hashes)} observation hashes over {2 * reps} drives)")
     row = {"town": town, "steps": runs["current"][0]["steps"], "hash": hashes.pop()}
     for name, rs in runs.items():
@@ -235,7 +237,6 @@ def bench_town(town: str, seed: int, steps: int, reps: int) -> dict:
     row["speedup_reps"] = pairs
     row["speedup"] = statistics.median(pairs)
     row["speedup_of_medians"] = row["previous_cpu_ms"] / row["current_cpu_ms"]
-    env = runs["current"][-1]["env"]  # the BEV on poses of this town: the drive's final traffic, panned
     ego, others = env.vehicle_boxes()
     poses = [(type(ego)(ego.x + dx, ego.y, ego.heading + 0.01 * dx, ego.length, ego.width), others)
              for dx in np.linspace(-20.0, 20.0, 100)]
@@ -245,9 +246,6 @@ def bench_town(town: str, seed: int, steps: int, reps: int) -> dict:
     row["bev_current_ms"] = statistics.median(bev["current"])
     row["bev_speedup"] = statistics.median(p / c for p, c in zip(bev["previous"], bev["current"], strict=True))
     row["bev_share"] = row["bev_current_ms"] / row["current_cpu_ms"]  # of today's step
-    for rs in runs.values():
-        for r in rs:
-            r.pop("env")
     return row
 
 

@@ -254,19 +254,14 @@ class TownRoad(RegulatedRoad):
         / 2 + speed_i * dt``. That test on all pairs at once, with a 1e-6 m allowance, keeps every
         pair highway-env keeps, in its order; the states are the same to the bit
         (``tests/test_traffic_exact.py``, ``benchmarks/bench_sim.py``)."""
+        vs = self.vehicles  # neither the rules nor the vehicles' steps add or remove one
+        if len(vs) < self.VECTORISE_FROM or self.objects:
+            return super().step(dt)  # highway-env's own pair loop
         self.steps += 1
         if self.steps % int(1 / dt / self.REGULATION_FREQUENCY) == 0:
             self.enforce_road_rules()
-        vs = self.vehicles
         for vehicle in vs:
             vehicle.step(dt)
-        if len(vs) < self.VECTORISE_FROM or self.objects:
-            for i, vehicle in enumerate(vs):  # Road.step's own loop
-                for other in vs[i + 1:]:
-                    vehicle.handle_collisions(other, dt)
-                for other in self.objects:
-                    vehicle.handle_collisions(other, dt)
-            return
         pos = np.array([v.position for v in vs], dtype=float)
         diag = np.array([v.diagonal for v in vs], dtype=float)
         reach = (diag[:, None] + diag[None, :]) / 2 + np.array([v.speed for v in vs], dtype=float)[:, None] * dt
