@@ -15,10 +15,12 @@ What is timed (the same frames everywhere, so the ratios are costs, not differen
 * ``threads`` (> 1): the largest batch again with that many torch threads in-process (the
   main job's ``threads`` key): the simulation runs on one core, the network and encoder can
   use the second between steps; per-route results must equal the one-thread rows.
-* ``workers``: the same with routes sharded over ``workers`` spawned processes
+* ``workers``: the same with routes sharded over ``workers`` worker processes
   (``parallel=true``) at batch ``worker_batch``, against one such process (target: 2 ≥ 1.8× 1),
   wall time including the workers' start-up; ``startup_s`` is that start-up alone (a 1-frame
-  evaluation on the same pool size).
+  evaluation on the same pool size). Workers fork from a forkserver that imports the libraries
+  once per process, so the first pool's start-up (``first_pool_startup_s``, measured first) is
+  reported apart from a later pool's.
 * ``ray`` (when ``ray=true`` and ray is installed): the same shards as Ray tasks on a local
   instance of ``workers`` CPUs, against the local processes.
 * ``rows``: the main job's four rows (this policy, expert, zero, stop) on ``workers``
@@ -191,6 +193,14 @@ def main(argv: Sequence[str]) -> None:
         print(json.dumps(rows[-1]), flush=True)
     shard = {}
     startup = {}
+    cold = None
+    if "workers" in args.variants and args.workers > 1:
+        # The first pool of a process also starts the workers' forkserver, which imports torch,
+        # torchrl and highway-env once (evaluation.workers); every later pool forks from it.
+        start = time.perf_counter()
+        evaluate_policy(**{**kw, "num_routes": args.workers, "max_steps": 1}, parallel=True,
+                        num_workers=args.workers, batch=1)
+        cold = time.perf_counter() - start
     for w in (1, args.workers) if "workers" in args.variants else ():
         start = time.perf_counter()
         evaluate_policy(**{**kw, "num_routes": w, "max_steps": 1}, parallel=True, num_workers=w, batch=1)
@@ -225,6 +235,7 @@ def main(argv: Sequence[str]) -> None:
         "torch": torch.__version__, "torchrl": torchrl.__version__, "python": platform.python_version(),
         "config": OmegaConf.to_container(cfg),
         "targets": {"batched vs_env": ">= 0.8", f"{args.workers} workers vs 1": ">= 1.8"},
+        "first_pool_startup_s": cold,
     }  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench_eval.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
@@ -250,6 +261,9 @@ def main(argv: Sequence[str]) -> None:
     lines += ["", "Targets: batched evaluation ≥ 0.8× the env alone; 2 workers ≥ 1.8× one. × its reference: "
               "a worker row against in-process (num_workers=1), the Ray row against the local worker "
               "processes, the one-pool row against a pool per row."]
+    if cold is not None:
+        lines += ["", f"Worker start-up: {cold:.1f} s for the first pool of the process (its forkserver imports "
+                  "torch, torchrl and highway-env once), the column's value for each later pool."]
     (out / "bench_eval.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -112,3 +112,27 @@ def test_a_collector_referenced_at_exit_does_not_hang_the_interpreter(tmp_path: 
         pytest.fail("the script did not exit: a collector's clean-up hung the interpreter")
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().endswith("done")
+
+
+def _parent_pid(payload: object, shard: int) -> int:
+    return os.getppid()
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads the server's command line in /proc")
+def test_pools_fork_their_workers_from_one_preloaded_server() -> None:
+    """Every pool's workers are children of the same forkserver, which imported the package
+    before forking (so a later pool skips the imports); the driver is never their parent."""
+    from semi_torchrl.evaluation import workers
+
+    if "forkserver" not in __import__("multiprocessing").get_all_start_methods():
+        pytest.skip("no forkserver on this OS (workers are spawned)")
+    parents: list[int] = []
+    for pool in range(2):
+        lost = workers.run_shards(_parent_pid, [0, 1], payload=None, num_workers=2,
+                                  on_done=lambda s, r: parents.append(r))
+        assert lost == [] and len(parents) == 2 * (pool + 1)
+    assert len(set(parents)) == 1 and parents[0] != os.getpid()
+    server = parents[0]
+    with open(f"/proc/{server}/cmdline", "rb") as f:
+        cmd = f.read().decode(errors="replace")
+    assert "forkserver" in cmd and "semi_torchrl.evaluation.evaluate" in cmd

@@ -210,7 +210,7 @@ def _plan(
 
 def _drive(plans: Sequence[_Plan], *, parallel: bool, num_workers: int) -> None:
     """Drive every plan's shards: in this process, in turn, or as one queue on ``num_workers``
-    spawned processes (a shard whose worker died twice is recorded as failed routes)."""
+    worker processes (a shard whose worker died twice is recorded as failed routes)."""
     if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 1:
         raise ValueError(f"num_workers must be an int >= 1, got {num_workers!r}")
     if not (parallel and num_workers > 1):
@@ -270,7 +270,7 @@ def evaluate_policy(
         env_options: more ``make_env`` options (``bev_size``, ``confounded``, ``density``...).
         jsonl_path: stream results here; routes already in it are skipped (resume) and
             returned as loaded. ``retry_failed`` re-runs recorded failures.
-        parallel: shard the routes over ``num_workers`` spawned processes (each runs its
+        parallel: shard the routes over ``num_workers`` worker processes (each runs its
             routes batched, see ``evaluation.workers``); results are the same as serial.
         batch: routes of a town stepped together in one ``SerialEnv`` (one encoder and policy
             call per step for all of them; ``evaluation.batched``); 1 = one route at a time.

@@ -15,8 +15,16 @@ round too: a worker whose parent dies (``kill -9``, an OOM kill of the driver) e
 second (``_exit_with_parent``) instead of driving its shard on as an orphan holding a core;
 session 16 found two such orphans still running half an hour after their parent was killed.
 
-Workers are spawned (fork is unsafe with torch threads), so the code that calls this must be
-importable: scripts need ``if __name__ == "__main__":``.
+Workers start from a **forkserver** preloaded with this package (``_PRELOAD``), not by plain
+``spawn``. Why: a spawned worker imports torch, tensordict, torchrl and highway-env before it
+drives a frame, 4.8 s for a pool of two on the fast host of session 27 and 12.9 s on session
+28's slow one, and a program that evaluates several times (the main job's select and evaluate
+stages, table2's ~60 evaluations) paid it for every pool. The forkserver imports them once, in
+a fresh single-threaded process, and forks each worker from it, so every pool after the first
+starts in a fraction of a second (``benchmarks/bench_eval.py``'s cold and warm start-up). Plain
+``fork`` of the driver would be faster still but is unsafe: the driver may hold torch/OpenMP
+threads. Semantics are spawn's: a worker imports the caller's ``__main__`` as ``__mp_main__``,
+so scripts still need ``if __name__ == "__main__":``. Where the OS has no forkserver, ``spawn``.
 """
 
 from __future__ import annotations
@@ -34,14 +42,40 @@ __all__ = ["run_shards"]
 
 _STATE: dict[str, Any] = {}
 
+# What the forkserver imports once for every worker it forks: the evaluation entry points and,
+# through them, torch, tensordict, torchrl, gymnasium and highway-env.
+_PRELOAD = ["semi_torchrl.evaluation.evaluate"]
+
+
+def _context() -> mp.context.BaseContext:
+    """The forkserver context, preloaded (module docstring); spawn where there is none."""
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(_PRELOAD)  # read when the server starts; later calls change nothing
+    return ctx
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
+
 
 def _exit_with_parent(parent: int, period_s: float = 1.0) -> None:
-    """Exit this worker as soon as ``parent`` is no longer its parent (it died: the worker was
-    re-parented). A daemon thread polls ``os.getppid`` (portable, unlike Linux's
-    ``PR_SET_PDEATHSIG``); ``os._exit`` because the main thread may be deep in a rollout."""
+    """Exit this worker as soon as the driver ``parent`` is gone. A daemon thread polls
+    (portable, unlike Linux's ``PR_SET_PDEATHSIG``); ``os._exit`` because the main thread may be
+    deep in a rollout. A forkserver's worker is the server's child, not the driver's, so the
+    thread watches both: the driver itself, and its own parent (the server exits with the
+    driver, and the worker is then re-parented)."""
+    own_parent = os.getppid()
 
     def watch() -> None:
-        while os.getppid() == parent:
+        while os.getppid() == own_parent and _alive(parent):
             time.sleep(period_s)
         os._exit(1)
 
@@ -73,7 +107,7 @@ def run_shards(
     init: Callable[[Any], Any] | None = None,
     retries: int = 1,
 ) -> list[Any]:
-    """Run ``fn(payload, shard)`` for every shard on ``num_workers`` spawned processes.
+    """Run ``fn(payload, shard)`` for every shard on ``num_workers`` worker processes.
 
     ``payload`` (the policies, the VQ-VAE) is sent once per worker, ``init(payload)`` runs there
     first. ``on_done(shard, result)`` is called in this process as each shard finishes;
@@ -88,9 +122,8 @@ def run_shards(
         if not todo:
             return []
         lost: list[Any] = []
-        ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(min(num_workers, len(todo)), mp_context=ctx, initializer=_init,
-                                 initargs=(payload, init, os.getpid())) as pool:
+        with ProcessPoolExecutor(min(num_workers, len(todo)), mp_context=_context(),
+                                 initializer=_init, initargs=(payload, init, os.getpid())) as pool:
             futures = {pool.submit(_call, fn, s): s for s in todo}
             while futures:
                 finished, _ = wait(futures, return_when=FIRST_COMPLETED)
