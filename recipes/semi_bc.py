@@ -1,6 +1,6 @@
 """The main job, end to end: the boxes of the paper's Fig. 2, top to bottom.
 
-    python recipes/semi_bc.py                              # default: 29-45 min on 2 idle cores, by the host's speed (docs/results/semi_bc_*/timings.md)
+    python recipes/semi_bc.py                              # default: 20-25 min on 2 idle cores since session 27 (44.5 min on a slow day before) (docs/results/semi_bc_*/timings.md)
     python recipes/semi_bc.py --config-name smoke out_dir=/tmp/smoke   # CI, ~1 min
     python recipes/semi_bc.py --config-name paper          # paper scale (100k frames, Table 1)
     python recipes/semi_bc.py method=sw dataset_dir=runs/semi_bc/dataset out_dir=runs/sw
