@@ -11,7 +11,11 @@ What is timed (the same frames everywhere, so the ratios are costs, not differen
   B routes stepped together in one ``SerialEnv``. The policy's output is replaced by the
   expert's action after the network ran (``_ExpertAfterNet``), so every route drives exactly
   the frames of ``env`` (routes as long as real tests), and the ratio is what the policy, the encoder, TorchRL and the
-  bookkeeping cost on top of the simulation (target: ≥ 0.8× the env's rate).
+  bookkeeping cost on top of the simulation (target: ≥ 0.8× the env's rate). Since the
+  expert drives, "the same per-route results" checked below means the same frames driven, not
+  the network's floats (those change with the row count: ``evaluation/invariant.py``).
+* ``invariant``: the largest batch again with ``batch_invariant=True`` (each route encoded and
+  acted on alone inside the batched step): what one-at-a-time floats cost.
 * ``threads`` (> 1): the largest batch again with that many torch threads in-process (the
   main job's ``threads`` key): the simulation runs on one core, the network and encoder can
   use the second between steps; per-route results must equal the one-thread rows.
@@ -63,7 +67,7 @@ from semi_torchrl.evaluation.evaluate import evaluate_policy, evaluate_rows_loca
 from semi_torchrl.modules.policy import SEMINet  # noqa: E402
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig  # noqa: E402
 
-VARIANTS = ("batches", "threads", "workers", "rows")
+VARIANTS = ("batches", "threads", "workers", "rows", "invariant")
 RESULTS = Path(__file__).resolve().parent / "results"
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
@@ -81,7 +85,8 @@ class BenchEvalConfig:
     # `threads` key; 0: skip): the env steps on one core, the network can use both between steps
     threads: int = 2
     out: str | None = None  # results folder (null: benchmarks/results)
-    # which measurements beside `env` (the env alone, always): batches, threads, workers, rows
+    # which measurements beside `env` (the env alone, always): batches, threads, workers, rows,
+    # invariant (not in the default list: its own results folder, bench_eval_invariant/)
     variants: list[str] = field(default_factory=lambda: ["batches", "threads", "workers", "rows"])
 
 
@@ -190,6 +195,14 @@ def main(argv: Sequence[str]) -> None:
             raise RuntimeError(f"{args.threads} threads gave other per-route results than 1 thread")
         rows.append({"run": f"evaluate_policy batch={b}, {args.threads} torch threads", "frames": n,
                      "seconds": s, "frames_s": n / s, "vs_env": n / s / env_rate})
+        print(json.dumps(rows[-1]), flush=True)
+    if "invariant" in args.variants and ref is not None:
+        b = max(args.batches)
+        n, s, res = _timed(batch=int(b), batch_invariant=True, **kw)
+        if [r.to_dict() for r in res] != ref:
+            raise RuntimeError("batch_invariant drove other frames than the plain batch")
+        rows.append({"run": f"evaluate_policy batch={b}, batch_invariant", "frames": n, "seconds": s,
+                     "frames_s": n / s, "vs_env": n / s / env_rate})
         print(json.dumps(rows[-1]), flush=True)
     shard = {}
     startup = {}

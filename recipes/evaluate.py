@@ -142,7 +142,7 @@ def run(cfg: DictConfig) -> dict[str, Path]:
             policy=row.policy, method=row.method, towns=towns, num_routes=int(cfg.num_routes),
             max_steps=cfg.max_steps, vqvae=row.vqvae, seeds=(row.seed,), label=row.label,
             env_options=_env_options(cfg, row), parallel=bool(cfg.parallel),
-            num_workers=int(cfg.num_workers), batch=int(cfg.batch),
+            num_workers=int(cfg.num_workers), batch=int(cfg.batch), batch_invariant=bool(cfg.batch_invariant),
         ))
     try:
         results = evaluate_rows(jobs, backend=str(cfg.backend), ray=RayOptions.of(cfg.ray),

@@ -1,6 +1,7 @@
 """Batched evaluation (routes stepped together, ended routes replaced) and route shards on
-worker processes give the one-at-a-time results; failures stay per route; a dead worker is
-reported and its routes recorded, never waited on."""
+worker processes give the one-at-a-time results (small nets; at full size with
+``batch_invariant``); failures stay per route; a dead worker is reported and its routes
+recorded, never waited on."""
 
 import os
 
@@ -53,6 +54,29 @@ def test_batched_sequence_policy_equals_one_at_a_time(vqvae):
     one = evaluate_policy(policy, batch=1, **kw)
     assert _dicts(evaluate_policy(policy, batch=3, **kw)) == _dicts(one)
     assert _dicts(evaluate_policy(policy, batch=2, **kw)) == _dicts(one)
+
+
+def test_batch_invariant_full_size_equals_one_at_a_time_in_process_and_on_workers():
+    """At full size (the default VQ-VAE and SEMI net) the CPU kernels change with the batch's
+    row count, so plain batching may drive another route than one-at-a-time evaluation (it did
+    on the AVX2 host of session 29: other speeds and similarities in the last digits);
+    ``batch_invariant`` must give one-at-a-time's results, in process and on 2 workers."""
+    from semi_torchrl.modules.vqvae import VQVAEConfig
+
+    torch.manual_seed(0)
+    vq = VQVAE(VQVAEConfig()).eval()
+    policy = make_policy("semi", n_s=4, latent_shape=vq.latent_shape((64, 64)))
+    heads = policy.module.tail.heads.heads
+    with torch.no_grad():  # drive (throttle on, brake off), steered by the random net
+        heads["throttle"][-1].bias.fill_(2.0)
+        heads["brake"][-1].bias.fill_(-5.0)
+    kw = dict(method="semi", towns=["central"], num_routes=3, max_steps=60, vqvae=vq,
+              env_options={"bev_size": 64})
+    one = _dicts(evaluate_policy(policy, batch=1, **kw))
+    assert min(r["distance_m"] for r in one) > 1.0  # the routes drive, so floats matter
+    assert _dicts(evaluate_policy(policy, batch=3, batch_invariant=True, **kw)) == one
+    assert _dicts(evaluate_policy(policy, batch=2, batch_invariant=True, parallel=True,
+                                  num_workers=2, **kw)) == one
 
 
 class _FailsBatched(nn.Module):

@@ -27,6 +27,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from semi_torchrl._utils.io import repair_jsonl
 from semi_torchrl.envs.towns import check_collection_seed, eval_route_seeds, get_town
 from semi_torchrl.evaluation.batched import RouteShard, run_routes_batched, split_shards
+from semi_torchrl.evaluation.invariant import RowwiseActor
 from semi_torchrl.evaluation.metrics import RouteResult, route_metrics
 from semi_torchrl.evaluation.report import append_route_result, load_results
 from semi_torchrl.evaluation.rollout import (
@@ -82,8 +83,12 @@ def _run_route(
         env.close()
 
 
+def _actor(actor: Any, batch_invariant: bool) -> Any:
+    return RowwiseActor(actor) if batch_invariant else actor
+
+
 def _run_shard(shard: RouteShard, policy: Any, *, method: str, label: str, vqvae: VQVAE | None,
-               env_options: dict, batch: int,
+               env_options: dict, batch: int, batch_invariant: bool = False,
                on_result: Callable[[RouteResult], None]) -> list[RouteResult]:
     """A shard's routes, ``batch`` at a time; if the batch raises, the routes it had not
     finished run one at a time, so each failure is recorded against its own route."""
@@ -99,8 +104,8 @@ def _run_shard(shard: RouteShard, policy: Any, *, method: str, label: str, vqvae
         if batch > 1 and len(shard.routes) > 1:
             try:
                 run_routes_batched(
-                    policy, prepare=lambda p, env: prepare_policy(p, method, env),
-                    make_transforms=lambda: eval_transforms(method, vqvae, shard.n_s),
+                    policy, prepare=lambda p, env: _actor(prepare_policy(p, method, env), batch_invariant),
+                    make_transforms=lambda: eval_transforms(method, vqvae, shard.n_s, rowwise=batch_invariant),
                     town=shard.town, routes=shard.routes, method=method, label=label,
                     seed=shard.seed, max_steps=shard.max_steps, env_options=opts, batch=batch,
                     on_result=keep, split=shard.split)
@@ -121,6 +126,7 @@ def _worker_shard(payload: dict, item: tuple[int, RouteShard]) -> list[RouteResu
     row = payload[i]
     return _run_shard(shard, row["policies"][shard.seed], method=row["method"], label=row["label"],
                       vqvae=row["vqvae"], env_options=row["env_options"], batch=row["batch"],
+                      batch_invariant=row["batch_invariant"],
                       on_result=lambda r: None)
 
 
@@ -133,7 +139,7 @@ class _Plan:
     done: dict[tuple, RouteResult]
     shards: list[RouteShard]
     policies: dict[int, Any]
-    kw: dict[str, Any]  # method, label, vqvae, env_options, batch
+    kw: dict[str, Any]  # method, label, vqvae, env_options, batch, batch_invariant
     path: Path | None
     new: dict[tuple, RouteResult] = field(default_factory=dict)
 
@@ -151,7 +157,7 @@ def _plan(
     vqvae: VQVAE | None = None, n_s: int | None = None, seeds: Sequence[int] = (0,),
     env_options: dict | None = None, jsonl_path: str | os.PathLike | None = None, batch: int = DEFAULT_BATCH,
     label: str | None = None, retry_failed: bool = False, routes: Sequence[int] | None = None,
-    route_seeds: Sequence[int] | None = None,
+    route_seeds: Sequence[int] | None = None, batch_invariant: bool = False,
 ) -> _Plan:
     """Every argument of ``evaluate_policy`` checked, and the routes it still has to drive."""
     _row(method)  # a clear error for an unknown method, before any env is built
@@ -204,7 +210,8 @@ def _plan(
             todo = tuple((i, rs) for i, rs in indexed if (town, i, seed, label) not in done)
             if todo:
                 shards.append(RouteShard(town, seed, todo, cap, k_ns, "eval" if route_seeds is None else "collect"))
-    kw = dict(method=method, label=label, vqvae=vqvae, env_options=env_options, batch=batch)
+    kw = dict(method=method, label=label, vqvae=vqvae, env_options=env_options, batch=batch,
+              batch_invariant=bool(batch_invariant))
     return _Plan(label, order, done, shards, by_seed, kw, path)
 
 
@@ -256,6 +263,7 @@ def evaluate_policy(
     retry_failed: bool = False,
     routes: Sequence[int] | None = None,
     route_seeds: Sequence[int] | None = None,
+    batch_invariant: bool = False,
 ) -> list[RouteResult]:
     """Evaluate one method on ``num_routes`` routes of each town; one ``RouteResult`` per test.
 
@@ -271,9 +279,15 @@ def evaluate_policy(
         jsonl_path: stream results here; routes already in it are skipped (resume) and
             returned as loaded. ``retry_failed`` re-runs recorded failures.
         parallel: shard the routes over ``num_workers`` worker processes (each runs its
-            routes batched, see ``evaluation.workers``); results are the same as serial.
+            routes batched, see ``evaluation.workers``).
         batch: routes of a town stepped together in one ``SerialEnv`` (one encoder and policy
             call per step for all of them; ``evaluation.batched``); 1 = one route at a time.
+            The routes, metrics and statistics are those of one-at-a-time evaluation, but at
+            full model size not their floats: the CPU kernels change with the row count, so
+            ``batch``, the workers and a resume can each change a route's drive.
+        batch_invariant: encode and act on each route alone inside the batched step, so every
+            route's results equal one-at-a-time evaluation's bit for bit, whatever ``batch``,
+            ``parallel`` / ``num_workers`` or a resume (``evaluation.invariant``; ~10 % slower).
         label: the name in the results (default ``method``).
         routes: only these route indices (each in ``[0, num_routes)``) of every town, e.g. one
             task's share of a distributed evaluation; None: all ``num_routes``.
@@ -285,7 +299,7 @@ def evaluate_policy(
     plan = _plan(policy, method=method, towns=towns, num_routes=num_routes, max_steps=max_steps,
                  vqvae=vqvae, n_s=n_s, seeds=seeds, env_options=env_options, jsonl_path=jsonl_path,
                  batch=batch, label=label, retry_failed=retry_failed, routes=routes,
-                 route_seeds=route_seeds)
+                 route_seeds=route_seeds, batch_invariant=batch_invariant)
     _drive([plan], parallel=parallel, num_workers=num_workers)
     return plan.results()
 

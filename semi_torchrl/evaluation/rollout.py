@@ -48,6 +48,7 @@ from semi_torchrl.evaluation.baselines import (
     stop_policy,
     zero_policy,
 )
+from semi_torchrl.evaluation.invariant import RowwiseVQEncode
 from semi_torchrl.evaluation.metrics import RouteResult
 from semi_torchrl.methods import DEFAULT_N_S, METHODS, Method, get_method
 from semi_torchrl.modules.transforms import VQEncode
@@ -87,13 +88,16 @@ def _is_sequence(method: str) -> bool:
     return isinstance(r := _row(method), Method) and r.needs_vqvae and r.sequence
 
 
-def eval_transforms(method: str, vqvae: VQVAE | None = None, n_s: int = DEFAULT_N_S) -> list[Transform]:
-    """The observation transforms ``method`` needs on top of ``make_env`` (no masking)."""
+def eval_transforms(method: str, vqvae: VQVAE | None = None, n_s: int = DEFAULT_N_S, *,
+                    rowwise: bool = False) -> list[Transform]:
+    """The observation transforms ``method`` needs on top of ``make_env`` (no masking);
+    ``rowwise``: each frame of a batch encoded alone (``evaluation.invariant``)."""
     if not _reads_latent(method):
         return []
     if not isinstance(vqvae, VQVAE):
         raise ValueError(f"method {method!r} reads VQ-VAE latents: pass vqvae=<a trained VQVAE>")
-    ts: list[Transform] = [VQEncode(vqvae.eval(), finetune=False)]  # frozen at test time
+    encode = RowwiseVQEncode if rowwise else VQEncode
+    ts: list[Transform] = [encode(vqvae.eval(), finetune=False)]  # frozen at test time
     if _is_sequence(method):
         if isinstance(n_s, bool) or not isinstance(n_s, int) or n_s < 1:
             raise ValueError(f"n_s must be an int >= 1, got {n_s!r}")

@@ -68,6 +68,7 @@ def select_by_driving(
     parallel: bool = True,
     num_workers: int = 2,
     batch: int = 8,
+    batch_invariant: bool = False,
     backend: str = "local",
     ray: Any = None,
 ) -> dict[str, Any]:
@@ -83,7 +84,7 @@ def select_by_driving(
         raise ValueError("'expert' is the reference row's name; name the candidates otherwise")
     common = dict(towns=list(towns), num_routes=num_routes, max_steps=max_steps,
                   route_seeds=validation_route_seeds(seed, num_routes), env_options=dict(env_options),
-                  parallel=parallel, num_workers=num_workers, batch=batch)
+                  parallel=parallel, num_workers=num_workers, batch=batch, batch_invariant=batch_invariant)
     rows = [dict(policy=None, method="expert", **common)]
     rows += [dict(policy=p, method=method, label=name, vqvae=vq, n_s=n_s, **common)
              for name, (p, vq) in candidates.items()]

@@ -83,8 +83,10 @@ def _resolved(path: Any) -> str | None:
     return str(Path(path).resolve()) if path else None
 
 
-# Keys that say where or how fast a stage runs, not what it computes (the results are the same,
-# tested): left out of the stage identity, so changing them reuses finished stages.
+# Keys that say where or how fast a stage runs: left out of the stage identity, so changing them
+# reuses finished stages. The routes, metrics and statistics do not change with them; at full
+# model size the eval keys can change a route's floats, and so its drive (CPU kernels change with
+# the batch's row count: evaluation/invariant.py); eval.batch_invariant=true removes that.
 _EXECUTION_KEYS = {"collect": ("num_workers",), "eval": ("batch", "parallel", "num_workers", "threads"),
                    "train": ("device",)}
 
@@ -93,7 +95,7 @@ _EXECUTION_KEYS = {"collect": ("num_workers",), "eval": ("batch", "parallel", "n
 # value a key is left out of the stage identity, so the runs from before it are still reused.
 # (`perturb` enters as the dataset records it, `_perturb_identity`: None when off.)
 _NEUTRAL: dict[str, Any] = {"perturb": None, "brake_abundant_per_rare": None, "standstill_brake": "keep",
-                             "pedal_horizon": 1, "lr_schedule": "constant"}
+                             "pedal_horizon": 1, "lr_schedule": "constant", "batch_invariant": False}
 
 
 def _is_neutral(key: str, value: Any) -> bool:
@@ -161,6 +163,7 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     if selects_of(cfg):  # the evaluated policy is the best driver of BC + every round (+ retrains)
         dag["select"] = last = {**last, "select": {k: dg[k] for k in ("select_routes", "select_seed")}
                                  | {k: to_plain(cfg.eval[k]) for k in ("max_steps", "env_options")}
+                                 | ({"batch_invariant": True} if cfg.eval.batch_invariant else {})
                                  | ({"retrain_seeds": seeds} if seeds else {})}
     ev = {**last, "eval": _what(cfg.eval, "eval") | {"towns": _towns(cfg.eval.towns)}}
     out = {"collect": data}
@@ -276,7 +279,7 @@ def evaluate(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
             policy=policy, method=method, towns=_towns(e.towns), num_routes=int(e.num_routes),
             max_steps=e.max_steps, vqvae=vqvae, seeds=(int(cfg.seed),),
             env_options=env_options(cfg, res["collect"]["bev_size"]), parallel=bool(e.parallel),
-            num_workers=int(e.num_workers), batch=int(e.batch)))
+            num_workers=int(e.num_workers), batch=int(e.batch), batch_invariant=bool(e.batch_invariant)))
     results = evaluate_rows(rows, backend=backend, ray=ray, jsonl_path=out / "eval" / "routes.jsonl")
     return {"routes_jsonl": str(out / "eval" / "routes.jsonl"), "summary": summarize(results)}
 
