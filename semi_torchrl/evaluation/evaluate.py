@@ -104,7 +104,8 @@ def _run_shard(shard: RouteShard, policy: Any, *, method: str, label: str, vqvae
         if batch > 1 and len(shard.routes) > 1:
             try:
                 run_routes_batched(
-                    policy, prepare=lambda p, env: _actor(prepare_policy(p, method, env), batch_invariant),
+                    policy, prepare=lambda p, env: _actor(prepare_policy(p, method, env),
+                                                          batch_invariant and not isinstance(row, Baseline)),
                     make_transforms=lambda: eval_transforms(method, vqvae, shard.n_s, rowwise=batch_invariant),
                     town=shard.town, routes=shard.routes, method=method, label=label,
                     seed=shard.seed, max_steps=shard.max_steps, env_options=opts, batch=batch,

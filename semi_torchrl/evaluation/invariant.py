@@ -28,6 +28,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
 from torch import Tensor
 
 from semi_torchrl.modules.transforms import VQEncode
@@ -50,17 +51,30 @@ class RowwiseVQEncode(VQEncode):
 
 
 class RowwiseActor:
-    """Runs ``actor`` on each row of a 1-D batched tensordict alone (its row as an unbatched
-    tensordict, as one-at-a-time evaluation does) and writes the rows' outputs back."""
+    """Runs ``actor`` on each row of a 1-D batched tensordict alone, with the inputs one-at-a-time
+    evaluation gives it (a row without the batch dim), and writes the rows' outputs back.
+
+    A plain ``TensorDictModule`` (our policies) is called on its module directly, row by row:
+    the same ``module(*inputs)`` call its ``forward`` makes on an unbatched tensordict, without
+    indexing and re-stacking every key of the tensordict (which cost more than the rows'
+    network calls). Any other actor gets each row as an unbatched tensordict."""
 
     def __init__(self, actor: Any) -> None:
         self.actor = actor
+        self.direct = isinstance(actor, TensorDictModule) and type(actor).forward is TensorDictModule.forward
 
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
         if td.batch_dims == 0:
             return self.actor(td)
         if td.batch_dims != 1:
             raise ValueError(f"RowwiseActor needs a 1-D batch, got batch size {tuple(td.batch_size)}")
-        rows = [self.actor(td[i]) for i in range(td.shape[0])]
-        td.update(torch.stack(rows))
+        n = td.shape[0]
+        if not self.direct:
+            td.update(torch.stack([self.actor(td[i]) for i in range(n)]))
+            return td
+        ins = [td.get(k) for k in self.actor.in_keys]
+        outs = [self.actor.module(*(x[i] for x in ins)) for i in range(n)]
+        outs = [o if isinstance(o, tuple) else (o,) for o in outs]
+        for j, key in enumerate(self.actor.out_keys):
+            td.set(key, torch.stack([o[j] for o in outs]))
         return td
