@@ -173,6 +173,12 @@ def test_select_stage_identity_and_config_errors():
     assert last["dagger2"] == on["dagger2"] == st.stage_configs(cfg_with("dagger.select_routes=3"))["dagger2"]
     assert st.stage_configs(cfg_with("eval.num_workers=1"))["select"] == on["select"]  # where it runs: not what
     assert "select" not in st.stage_configs(cfg_with("dagger.rounds=0"))  # nothing to choose from
+    # batch_invariant changes what select and evaluate compute (full-size floats), not the
+    # rounds; at its default (false) the identity is the one of runs made before the key
+    inv = st.stage_configs(cfg_with("eval.batch_invariant=true"))
+    assert inv["dagger2"] == on["dagger2"]
+    assert inv["select"] != on["select"] and inv["evaluate"] != on["evaluate"]
+    assert "batch_invariant" not in str(on)
     with pytest.raises(ConfigError, match="dagger.select must be one of last, drive, got 'best'"):
         st.stage_configs(cfg_with("dagger.select=best"))
     with pytest.raises(ConfigError, match="select_seed=1002 is the collection seed of dagger round 2"):
