@@ -19,7 +19,9 @@ Why this shape (issue #11, measured in ``benchmarks/bench_eval.py``):
   (``DrivingEnv.reset(seed)``); a slot re-seeded with route ``s`` replays exactly what a fresh
   env seeded with ``s`` drives, and the first frames are padded the same way, so a
   deterministic policy gives the same per-route results (tested in
-  ``tests/test_batched_eval.py``).
+  ``tests/test_batched_eval.py``) as long as its floats do not depend on the batch. At full
+  model size they do (the CPU kernels change with the row count), so there ``batch_invariant``
+  (``evaluation.invariant``) computes each row alone to keep this equality.
 * **A failing batch loses nothing.** When the batch raises (a policy or env bug), the caller
   re-runs its unfinished routes one at a time so each failure is recorded against its own
   route (``evaluate._run_route``); finished routes are kept.
