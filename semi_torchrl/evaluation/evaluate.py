@@ -288,7 +288,7 @@ def evaluate_policy(
             ``batch``, the workers and a resume can each change a route's drive.
         batch_invariant: encode and act on each route alone inside the batched step, so every
             route's results equal one-at-a-time evaluation's bit for bit, whatever ``batch``,
-            ``parallel`` / ``num_workers`` or a resume (``evaluation.invariant``; 0.85× the frames/s).
+            ``parallel`` / ``num_workers`` or a resume (``evaluation.invariant``; 0.90× the frames/s).
         label: the name in the results (default ``method``).
         routes: only these route indices (each in ``[0, num_routes)``) of every town, e.g. one
             task's share of a distributed evaluation; None: all ``num_routes``.

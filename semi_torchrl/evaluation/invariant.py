@@ -17,9 +17,10 @@ env stepping and computes each row alone, with the shapes one-at-a-time evaluati
 batch dim), so every route's results are one-at-a-time evaluation's, bit for bit, whatever the
 batch, the workers or the resume (tested at full size in ``tests/test_batched_eval.py``). Not
 covered: the host's kernel ISA and the torch thread count, which choose the kernels too. Cost:
-the encoder 1.5×, the policy network 3.6× their batched time at 8 routes, and a tensordict per
-row: 0.85× the plain batch's frames/s (``bench_eval`` ``invariant``, batch 8). Off by default
-because every committed result was computed batched.
+the encoder 1.5×, the policy network 3.6× their batched time at 8 routes: 0.90× the plain
+batch's frames/s (``bench_eval``'s ``invariant`` variant, batch 8; 0.85× when the actor got
+each row as a tensordict). Off by default because every committed result was computed
+batched.
 """
 
 from __future__ import annotations
