@@ -10,7 +10,11 @@ Session 27 made the env step cheaper without changing a single bit of its states
 * ``TrafficVehicle._gap_in_path`` tests all nearby cars at once;
 * ``TownRoad.neighbour_vehicles`` builds each lane's search roads once;
 * the BEV looks its two grids up with one index, draws only the cars that can reach a pixel
-  (a rectangle test instead of a circle around the view), and gathers the palette channels-first.
+  (a rectangle test instead of a circle around the view), and gathers the palette channels-first;
+* session 29: the traffic's IDM ``act`` / ``acceleration`` and lane-keeping
+  ``steering_control`` clip scalars with ``min``/``max`` instead of ``np.clip``
+  (``envs/exact_control.py``; the ``previous`` code then is session 26's traffic with
+  highway-env's own methods).
 
 This script drives each town's route with the expert (``DrivingEnv(expert=True)``: the env and
 the expert, what collection pays; evaluation pays the same traffic without the expert) with the
@@ -42,6 +46,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 from highway_env.road.regulation import RegulatedRoad  # noqa: E402
+from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
+from highway_env.vehicle.controller import ControlledVehicle  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
 from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
@@ -49,6 +55,7 @@ from semi_torchrl._utils.results import machine  # noqa: E402
 from semi_torchrl.envs import bev, traffic  # noqa: E402
 from semi_torchrl.envs import expert as expert_mod  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
+from semi_torchrl.envs.exact_control import ExactClipIDM  # noqa: E402
 from semi_torchrl.envs.prediction import BODY_RADIUS, body_discs  # noqa: E402
 from semi_torchrl.envs.towns import eval_towns  # noqa: E402
 
@@ -143,6 +150,10 @@ def previous_render(self, ego, others, brake_light=False):
 
 
 _PREVIOUS = {  # (owner, attribute): session 26's code
+    # session 29: highway-env's own IDM / lane-keeping methods, with np.clip on scalars
+    (ExactClipIDM, "act"): IDMVehicle.act,
+    (ExactClipIDM, "acceleration"): IDMVehicle.acceleration,
+    (ExactClipIDM, "steering_control"): ControlledVehicle.steering_control,
     (traffic.TownRoad, "step"): RegulatedRoad.step,
     (traffic, "conflict_in_window"): previous_conflict_in_window,
     (expert_mod, "conflict_in_window"): previous_conflict_in_window,
@@ -156,7 +167,7 @@ _PREVIOUS = {  # (owner, attribute): session 26's code
 
 @contextlib.contextmanager
 def previous_code() -> Iterator[None]:
-    """Session 26's code patched in: highway-env's own ``Road.step`` (through
+    """Session 26's code patched in: highway-env's own IDM and lane-keeping methods and ``Road.step`` (through
     ``RegulatedRoad.step``), the full conflict test, one car at a time in the path test, the
     search roads rebuilt on every ``neighbour_vehicles`` call, and the BEV's lookups, car filter
     and palette as they were."""

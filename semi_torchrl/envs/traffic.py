@@ -35,6 +35,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 
 from semi_torchrl.envs.blocks import is_road
+from semi_torchrl.envs.exact_control import ExactClipIDM
 from semi_torchrl.envs.prediction import (
     BODY_RADIUS,
     _Predict,
@@ -106,7 +107,7 @@ class _LocalLane:
             self.lane = self.road.network.get_lane(self.lane_index)
 
 
-class TrafficVehicle(_Predict, _LocalLane, IDMVehicle):
+class TrafficVehicle(_Predict, _LocalLane, ExactClipIDM, IDMVehicle):
     """highway-env's IDM/MOBIL vehicle with local lane search, speed limits, a next road chosen in
     advance (so its prediction knows where it turns) and lane-following predictions."""
 
