@@ -83,10 +83,6 @@ def _run_route(
         env.close()
 
 
-def _actor(actor: Any, batch_invariant: bool) -> Any:
-    return RowwiseActor(actor) if batch_invariant else actor
-
-
 def _run_shard(shard: RouteShard, policy: Any, *, method: str, label: str, vqvae: VQVAE | None,
                env_options: dict, batch: int, batch_invariant: bool = False,
                on_result: Callable[[RouteResult], None]) -> list[RouteResult]:
@@ -94,6 +90,12 @@ def _run_shard(shard: RouteShard, policy: Any, *, method: str, label: str, vqvae
     finished run one at a time, so each failure is recorded against its own route."""
     row = _row(method)
     opts = {**env_options, **(row.env_options if isinstance(row, Baseline) else {})}
+    rowwise = batch_invariant and not isinstance(row, Baseline)  # a baseline runs no network
+
+    def prepare(p: Any, env: Any) -> Any:
+        actor = prepare_policy(p, method, env)
+        return RowwiseActor(actor) if rowwise else actor
+
     finished: dict[int, RouteResult] = {}
 
     def keep(r: RouteResult) -> None:
@@ -104,9 +106,8 @@ def _run_shard(shard: RouteShard, policy: Any, *, method: str, label: str, vqvae
         if batch > 1 and len(shard.routes) > 1:
             try:
                 run_routes_batched(
-                    policy, prepare=lambda p, env: _actor(prepare_policy(p, method, env),
-                                                          batch_invariant and not isinstance(row, Baseline)),
-                    make_transforms=lambda: eval_transforms(method, vqvae, shard.n_s, rowwise=batch_invariant),
+                    policy, prepare=prepare,
+                    make_transforms=lambda: eval_transforms(method, vqvae, shard.n_s, rowwise=rowwise),
                     town=shard.town, routes=shard.routes, method=method, label=label,
                     seed=shard.seed, max_steps=shard.max_steps, env_options=opts, batch=batch,
                     on_result=keep, split=shard.split)

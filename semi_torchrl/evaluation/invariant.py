@@ -44,7 +44,8 @@ class RowwiseVQEncode(VQEncode):
         if pixels.ndim <= 3:
             return super().encode(pixels)
         flat = pixels.reshape(-1, *pixels.shape[-3:])
-        pairs = [super(RowwiseVQEncode, self).encode(p) for p in flat]
+        encode = super().encode
+        pairs = [encode(p) for p in flat]
         latent = torch.stack([lat for lat, _ in pairs])
         codes = torch.stack([c for _, c in pairs])
         lead = pixels.shape[:-3]
