@@ -8,14 +8,16 @@ What is timed (the same frames everywhere, so the ratios are costs, not differen
   every row pays alike).
 * ``batch=B`` (B in ``batches``): ``evaluate_policy`` of a full-size SEMI policy (default
   ``SEMINet``, n_s = 4) on a default-size VQ-VAE (``VQEncode`` + ``CatFrames`` on the env),
-  B routes stepped together in one ``SerialEnv``. The policy's output is replaced by the
+  B routes stepped together in one ``SerialEnv``, with ``batch_invariant=False`` (one
+  encoder and one policy call for the batch; every row but ``invariant`` runs so). The policy's output is replaced by the
   expert's action after the network ran (``_ExpertAfterNet``), so every route drives exactly
   the frames of ``env`` (routes as long as real tests), and the ratio is what the policy, the encoder, TorchRL and the
   bookkeeping cost on top of the simulation (target: ≥ 0.8× the env's rate). Since the
   expert drives, "the same per-route results" checked below means the same frames driven, not
   the network's floats (those change with the row count: ``evaluation/invariant.py``).
 * ``invariant``: the largest batch again with ``batch_invariant=True`` (each route encoded and
-  acted on alone inside the batched step): what one-at-a-time floats cost.
+  acted on alone inside the batched step; the default of ``evaluate_policy`` and the recipes
+  since session 30): what one-at-a-time floats cost.
 * ``threads`` (> 1): the largest batch again with that many torch threads in-process (the
   main job's ``threads`` key): the simulation runs on one core, the network and encoder can
   use the second between steps; per-route results must equal the one-thread rows.
@@ -164,7 +166,7 @@ def main(argv: Sequence[str]) -> None:
     policy = make_bench_policy(vqvae)
     seeds = eval_route_seeds(args.town, args.routes)
     kw = dict(policy=policy, method="semi", towns=[args.town], num_routes=args.routes,
-              max_steps=args.max_steps, vqvae=vqvae, env_options={"expert": True})
+              max_steps=args.max_steps, vqvae=vqvae, env_options={"expert": True}, batch_invariant=False)
     evaluate_policy(**{**kw, "num_routes": 1, "max_steps": 5})  # warm caches (maps, kernels)
     frames, sec = bench_env(args.town, seeds, args.max_steps)
     env_rate = frames / sec
@@ -198,7 +200,7 @@ def main(argv: Sequence[str]) -> None:
         print(json.dumps(rows[-1]), flush=True)
     if "invariant" in args.variants and ref is not None:
         b = max(args.batches)
-        n, s, res = _timed(batch=int(b), batch_invariant=True, **kw)
+        n, s, res = _timed(**{**kw, "batch": int(b), "batch_invariant": True})
         if [r.to_dict() for r in res] != ref:
             raise RuntimeError("batch_invariant drove other frames than the plain batch")
         rows.append({"run": f"evaluate_policy batch={b}, batch_invariant", "frames": n, "seconds": s,

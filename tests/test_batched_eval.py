@@ -60,7 +60,8 @@ def test_batch_invariant_full_size_equals_one_at_a_time_in_process_and_on_worker
     """At full size (the default VQ-VAE and SEMI net) the CPU kernels change with the batch's
     row count, so plain batching may drive another route than one-at-a-time evaluation (it did
     on the AVX2 host of session 29: other speeds and similarities in the last digits);
-    ``batch_invariant`` must give one-at-a-time's results, in process and on 2 workers."""
+    ``batch_invariant`` (the default since session 30) must give one-at-a-time's results, in
+    process and on 2 workers."""
     from semi_torchrl.modules.vqvae import VQVAEConfig
 
     torch.manual_seed(0)
@@ -74,7 +75,7 @@ def test_batch_invariant_full_size_equals_one_at_a_time_in_process_and_on_worker
               env_options={"bev_size": 64})
     one = _dicts(evaluate_policy(policy, batch=1, **kw))
     assert min(r["distance_m"] for r in one) > 1.0  # the routes drive, so floats matter
-    assert _dicts(evaluate_policy(policy, batch=3, batch_invariant=True, **kw)) == one
+    assert _dicts(evaluate_policy(policy, batch=3, **kw)) == one  # the default
     assert _dicts(evaluate_policy(policy, batch=2, batch_invariant=True, parallel=True,
                                   num_workers=2, **kw)) == one
 

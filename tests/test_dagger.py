@@ -166,7 +166,7 @@ def test_select_stage_identity_and_config_errors():
     on = st.stage_configs(cfg_with())  # the default: dagger.select=drive
     assert list(on)[-4:] == ["dagger2", "select", "evaluate", "report"]
     assert on["evaluate"]["select"] == {"select_routes": 10, "select_seed": 2000, "max_steps": 300,
-                                        "env_options": {}}
+                                        "env_options": {}, "batch_invariant": True}
     last = st.stage_configs(cfg_with("dagger.select=last"))
     assert "select" not in last and "select" not in last["evaluate"]
     # the rounds do not depend on how the evaluated policy is picked: switching reuses them
@@ -174,11 +174,12 @@ def test_select_stage_identity_and_config_errors():
     assert st.stage_configs(cfg_with("eval.num_workers=1"))["select"] == on["select"]  # where it runs: not what
     assert "select" not in st.stage_configs(cfg_with("dagger.rounds=0"))  # nothing to choose from
     # batch_invariant changes what select and evaluate compute (full-size floats), not the
-    # rounds; at its default (false) the identity is the one of runs made before the key
-    inv = st.stage_configs(cfg_with("eval.batch_invariant=true"))
-    assert inv["dagger2"] == on["dagger2"]
-    assert inv["select"] != on["select"] and inv["evaluate"] != on["evaluate"]
-    assert "batch_invariant" not in str(on)
+    # rounds; at false (batched, as every run before session 30) the identity is the one of runs
+    # made before the key, so they are still reused with eval.batch_invariant=false
+    batched = st.stage_configs(cfg_with("eval.batch_invariant=false"))
+    assert batched["dagger2"] == on["dagger2"]
+    assert batched["select"] != on["select"] and batched["evaluate"] != on["evaluate"]
+    assert "batch_invariant" not in str(batched)
     with pytest.raises(ConfigError, match="dagger.select must be one of last, drive, got 'best'"):
         st.stage_configs(cfg_with("dagger.select=best"))
     with pytest.raises(ConfigError, match="select_seed=1002 is the collection seed of dagger round 2"):

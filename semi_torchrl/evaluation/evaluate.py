@@ -84,7 +84,7 @@ def _run_route(
 
 
 def _run_shard(shard: RouteShard, policy: Any, *, method: str, label: str, vqvae: VQVAE | None,
-               env_options: dict, batch: int, batch_invariant: bool = False,
+               env_options: dict, batch: int, batch_invariant: bool = True,
                on_result: Callable[[RouteResult], None]) -> list[RouteResult]:
     """A shard's routes, ``batch`` at a time; if the batch raises, the routes it had not
     finished run one at a time, so each failure is recorded against its own route."""
@@ -159,7 +159,7 @@ def _plan(
     vqvae: VQVAE | None = None, n_s: int | None = None, seeds: Sequence[int] = (0,),
     env_options: dict | None = None, jsonl_path: str | os.PathLike | None = None, batch: int = DEFAULT_BATCH,
     label: str | None = None, retry_failed: bool = False, routes: Sequence[int] | None = None,
-    route_seeds: Sequence[int] | None = None, batch_invariant: bool = False,
+    route_seeds: Sequence[int] | None = None, batch_invariant: bool = True,
 ) -> _Plan:
     """Every argument of ``evaluate_policy`` checked, and the routes it still has to drive."""
     _row(method)  # a clear error for an unknown method, before any env is built
@@ -265,7 +265,7 @@ def evaluate_policy(
     retry_failed: bool = False,
     routes: Sequence[int] | None = None,
     route_seeds: Sequence[int] | None = None,
-    batch_invariant: bool = False,
+    batch_invariant: bool = True,
 ) -> list[RouteResult]:
     """Evaluate one method on ``num_routes`` routes of each town; one ``RouteResult`` per test.
 
@@ -284,12 +284,15 @@ def evaluate_policy(
             routes batched, see ``evaluation.workers``).
         batch: routes of a town stepped together in one ``SerialEnv`` (one encoder and policy
             call per step for all of them; ``evaluation.batched``); 1 = one route at a time.
-            The routes, metrics and statistics are those of one-at-a-time evaluation, but at
-            full model size not their floats: the CPU kernels change with the row count, so
-            ``batch``, the workers and a resume can each change a route's drive.
+            With ``batch_invariant`` (the default) every route's results are one-at-a-time
+            evaluation's, bit for bit.
         batch_invariant: encode and act on each route alone inside the batched step, so every
             route's results equal one-at-a-time evaluation's bit for bit, whatever ``batch``,
-            ``parallel`` / ``num_workers`` or a resume (``evaluation.invariant``; 0.90× the frames/s).
+            ``parallel`` / ``num_workers`` or a resume (``evaluation.invariant``; 0.90-0.95× the
+            frames/s). False: one encoder and policy call for the whole batch, whose floats at
+            full model size change with the row count (the CPU kernels do), so ``batch``, the
+            workers and a resume can each change a route's drive; results committed before
+            session 30 were computed so.
         label: the name in the results (default ``method``).
         routes: only these route indices (each in ``[0, num_routes)``) of every town, e.g. one
             task's share of a distributed evaluation; None: all ``num_routes``.

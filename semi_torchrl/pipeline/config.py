@@ -202,7 +202,7 @@ class EvalSection:
     zero: bool = True  # the zero-action row (the floor a policy must beat)
     stop: bool = True  # the full-brake row (never crashes: what the paper's metrics reward)
     batch: int = 8  # routes stepped together in one SerialEnv (one encoder + policy call per step)
-    batch_invariant: bool = False  # each route encoded/acted on alone: results independent of batch/workers/resume
+    batch_invariant: bool = True  # each route encoded/acted on alone: results independent of batch/workers/resume
     parallel: bool = True  # shard the routes over num_workers processes (each batched)
     num_workers: int = 2
     threads: int = 1  # torch threads while evaluating (the env is the bottleneck)
@@ -299,7 +299,7 @@ class EvaluateConfig:
     bev_size: int | None = None  # null: inferred from each policy
     env_options: dict[str, Any] = field(default_factory=dict)
     batch: int = 8  # routes stepped together in one SerialEnv
-    batch_invariant: bool = False  # each route encoded/acted on alone (evaluation/invariant.py)
+    batch_invariant: bool = True  # each route encoded/acted on alone (evaluation/invariant.py)
     parallel: bool = False  # shard the routes over num_workers processes (each batched)
     num_workers: int = 2
     backend: str = "local"  # local | ray: evaluate on a Ray cluster (pip install -e .[ray]); same results

@@ -68,7 +68,7 @@ def select_by_driving(
     parallel: bool = True,
     num_workers: int = 2,
     batch: int = 8,
-    batch_invariant: bool = False,
+    batch_invariant: bool = True,
     backend: str = "local",
     ray: Any = None,
 ) -> dict[str, Any]:

@@ -84,15 +84,17 @@ def _resolved(path: Any) -> str | None:
 
 
 # Keys that say where or how fast a stage runs: left out of the stage identity, so changing them
-# reuses finished stages. The routes, metrics and statistics do not change with them; at full
-# model size the eval keys can change a route's floats, and so its drive (CPU kernels change with
-# the batch's row count: evaluation/invariant.py); eval.batch_invariant=true removes that.
+# reuses finished stages. The routes, metrics and statistics do not change with them, nor, with
+# eval.batch_invariant (the default since session 30), a route's floats; with it false the eval
+# keys can change those at full model size, and so a drive (CPU kernels change with the batch's
+# row count: evaluation/invariant.py).
 _EXECUTION_KEYS = {"collect": ("num_workers",), "eval": ("batch", "parallel", "num_workers", "threads"),
                    "train": ("device",)}
 
 
 # Keys added after runs existed, with the value that computes what those runs computed: at that
-# value a key is left out of the stage identity, so the runs from before it are still reused.
+# value a key is left out of the stage identity, so the runs from before it are still reused
+# (batch_invariant: runs made before session 30 evaluated batched, at false).
 # (`perturb` enters as the dataset records it, `_perturb_identity`: None when off.)
 _NEUTRAL: dict[str, Any] = {"perturb": None, "brake_abundant_per_rare": None, "standstill_brake": "keep",
                              "pedal_horizon": 1, "lr_schedule": "constant", "batch_invariant": False}

@@ -18,7 +18,8 @@ job:
     train: {steps: 20000, ckpt_every: 1000, log_every: 100, val_every: 1000, val_size: 2048,
             mask_prob: 0.6}  # Table 1's (the recipes' default is 0.3)
   # batch_invariant: each route's floats as if driven alone, so the results do not depend on how a
-  # cluster batches the routes (ray.route_batch, workers); no full run existed before it (session 29)
+  # cluster batches the routes (ray.route_batch, workers); no full run existed before it (session 29).
+  # The recipes' default since session 30; set here against reduced's pin to false
   eval: {num_routes: 10, max_steps: 2500, batch_invariant: true}
   report: {video: false}
 vqvae_per_seed: true  # the encoder is part of each seed's variance (issue #12)

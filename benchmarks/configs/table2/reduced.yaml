@@ -33,6 +33,9 @@ job:
   eval:
     num_routes: 3
     max_steps: 150
+    # every committed reduced* / quick / powered result was evaluated batched (one encoder and
+    # policy call for the batch), pinned against session 30's default (true: each route alone)
+    batch_invariant: false
   report:
     video: false
 # One VQ-VAE per suite (a per-seed one costs ~5.6 min more per seed and suite; the full preset
