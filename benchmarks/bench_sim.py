@@ -45,6 +45,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+from highway_env.road.lane import CircularLane, SineLane, StraightLane  # noqa: E402
 from highway_env.road.regulation import RegulatedRoad  # noqa: E402
 from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
 from highway_env.vehicle.controller import ControlledVehicle  # noqa: E402
@@ -56,6 +57,7 @@ from semi_torchrl.envs import bev, traffic  # noqa: E402
 from semi_torchrl.envs import expert as expert_mod  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 from semi_torchrl.envs.exact_control import ExactClipIDM  # noqa: E402
+from semi_torchrl.envs.exact_lanes import ExactCircularLane, ExactSineLane, ExactStraightLane  # noqa: E402
 from semi_torchrl.envs.prediction import BODY_RADIUS, body_discs  # noqa: E402
 from semi_torchrl.envs.towns import eval_towns  # noqa: E402
 
@@ -154,6 +156,10 @@ _PREVIOUS = {  # (owner, attribute): session 26's code
     (ExactClipIDM, "act"): IDMVehicle.act,
     (ExactClipIDM, "acceleration"): IDMVehicle.acceleration,
     (ExactClipIDM, "steering_control"): ControlledVehicle.steering_control,
+    # session 30: highway-env's own lane coordinates (np.dot, np.linalg.norm)
+    (ExactStraightLane, "local_coordinates"): StraightLane.local_coordinates,
+    (ExactSineLane, "local_coordinates"): SineLane.local_coordinates,
+    (ExactCircularLane, "local_coordinates"): CircularLane.local_coordinates,
     (traffic.TownRoad, "step"): RegulatedRoad.step,
     (traffic, "conflict_in_window"): previous_conflict_in_window,
     (expert_mod, "conflict_in_window"): previous_conflict_in_window,
@@ -167,8 +173,8 @@ _PREVIOUS = {  # (owner, attribute): session 26's code
 
 @contextlib.contextmanager
 def previous_code() -> Iterator[None]:
-    """Session 26's code patched in: highway-env's own IDM and lane-keeping methods and ``Road.step`` (through
-    ``RegulatedRoad.step``), the full conflict test, one car at a time in the path test, the
+    """Session 26's code patched in: highway-env's own IDM and lane-keeping methods, lane
+    coordinates and ``Road.step`` (through ``RegulatedRoad.step``), the full conflict test, one car at a time in the path test, the
     search roads rebuilt on every ``neighbour_vehicles`` call, and the BEV's lookups, car filter
     and palette as they were."""
     cached = traffic.TownRoad._search_offsets

@@ -67,3 +67,24 @@ def test_conflict_in_window_equals_the_full_definition():
 def test_sqrt_threshold_splits_the_floats_exactly(limit):
     s = _sqrt_threshold(limit)
     assert np.sqrt(s) >= limit and np.sqrt(np.nextafter(s, 0.0)) < limit
+
+
+def test_exact_lanes_give_highway_env_coordinates_to_the_bit():
+    """``envs/exact_lanes.py``'s coordinates are highway-env's, bit for bit and of the same type,
+    on random lanes and points (clockwise and counter-clockwise arcs, sines, straights)."""
+    from highway_env.road.lane import CircularLane, SineLane, StraightLane
+
+    from semi_torchrl.envs.exact_lanes import ExactCircularLane, ExactSineLane, ExactStraightLane
+
+    rng = np.random.default_rng(0)
+    for k in range(60):
+        a, b, c = rng.normal(0, 200, (3, 2))
+        r, (ph0, ph1), cw = rng.uniform(3, 60), rng.uniform(-4, 4, 2), bool(k % 2)
+        pairs = [(StraightLane(a, b), ExactStraightLane(a, b)),
+                 (SineLane(a, b, 1.3, 0.07, -np.pi / 2), ExactSineLane(a, b, 1.3, 0.07, -np.pi / 2)),
+                 (CircularLane(c, r, ph0, ph1, clockwise=cw), ExactCircularLane(c, r, ph0, ph1, clockwise=cw))]
+        for old, new in pairs:
+            for p in rng.normal(0, 250, (40, 2)):
+                want, got = old.local_coordinates(p), new.local_coordinates(p)
+                assert [type(v) for v in got] == [type(v) for v in want]
+                assert [np.float64(v).tobytes() for v in got] == [np.float64(v).tobytes() for v in want]

@@ -4,7 +4,8 @@ A town (``envs/town_map.py``) is a set of *nodes* (junctions, roundabouts, bends
 axis-aligned two-way *roads*, after MetaDrive's block-based maps (Straight, Curve, Roundabout,
 T-intersection, Intersection, Ramp/Bottleneck). Every block here turns a node or a road into
 ``StraightLane``/``SineLane``/``CircularLane`` objects added to a ``RoadNetwork``, with lane
-priorities for highway-env's ``RegulatedRoad`` (a lower priority yields).
+priorities for highway-env's ``RegulatedRoad`` (a lower priority yields). The lanes are
+``envs/exact_lanes.py``'s subclasses: the same geometry and floats, cheaper coordinates.
 
 Conventions (highway-env's world: x right, y *down* on screen): a direction is a heading ``h``
 with unit vector ``(cos h, sin h)``; the right-hand side of a lane is ``right(h) = (-sin h,
@@ -23,8 +24,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from highway_env.road.lane import AbstractLane, CircularLane, LineType, SineLane, StraightLane
+from highway_env.road.lane import AbstractLane, LineType
 from highway_env.road.road import RoadNetwork
+
+from semi_torchrl.envs.exact_lanes import ExactCircularLane, ExactSineLane, ExactStraightLane
 
 N, C, S = LineType.NONE, LineType.CONTINUOUS, LineType.STRIPED
 ARM_HEADINGS = {"E": 0.0, "S": np.pi / 2, "W": np.pi, "N": -np.pi / 2}
@@ -73,8 +76,8 @@ class Arm:
         return ARM_HEADINGS[self.direction]
 
 
-def _arc(center: np.ndarray, radius: float, phi0: float, phi1: float, clockwise: bool, **kw) -> CircularLane:
-    return CircularLane(center, radius, phi0, phi1, clockwise=clockwise, line_types=[N, N], **kw)
+def _arc(center: np.ndarray, radius: float, phi0: float, phi1: float, clockwise: bool, **kw) -> ExactCircularLane:
+    return ExactCircularLane(center, radius, phi0, phi1, clockwise=clockwise, line_types=[N, N], **kw)
 
 
 def _turn_lane(
@@ -83,7 +86,7 @@ def _turn_lane(
     """The lane from ``p_in`` (heading ``h_in``) to ``p_out`` (heading ``h_out``): straight or a 90° arc."""
     dh = float(np.angle(np.exp(1j * (h_out - h_in))))
     if abs(dh) < 1e-6:
-        return StraightLane(p_in, p_out, width=width, line_types=[N, N], speed_limit=min(limit, JUNCTION_SPEED),
+        return ExactStraightLane(p_in, p_out, width=width, line_types=[N, N], speed_limit=min(limit, JUNCTION_SPEED),
                             priority=priority)
     if abs(abs(dh) - np.pi / 2) > 1e-6:
         raise ValueError(f"a junction turn must be straight or 90°, got {np.degrees(dh):.1f}°")
@@ -111,11 +114,11 @@ def _offset_turn(
     fwd, lat = float(d @ unit(h_in)), float(abs(d @ right(h_in)))
     if fwd > lat:  # stub first
         mid = p_in + (fwd - lat) * unit(h_in)
-        stub = StraightLane(p_in, mid, width=width, line_types=[N, N], speed_limit=min(limit, JUNCTION_SPEED),
+        stub = ExactStraightLane(p_in, mid, width=width, line_types=[N, N], speed_limit=min(limit, JUNCTION_SPEED),
                             priority=priority)
         return [stub, _turn_lane(mid, h_in, p_out, h_out, width, limit, priority)]
     mid = p_out - (lat - fwd) * unit(h_out)
-    stub = StraightLane(mid, p_out, width=width, line_types=[N, N], speed_limit=min(limit, JUNCTION_SPEED),
+    stub = ExactStraightLane(mid, p_out, width=width, line_types=[N, N], speed_limit=min(limit, JUNCTION_SPEED),
                         priority=priority)
     return [_turn_lane(p_in, h_in, mid, h_out, width, limit, priority), stub]
 
@@ -147,13 +150,13 @@ def add_road(
             if wiggle > 0:
                 amp = sign * wiggle / 2  # the reverse direction's right is the other side
                 shift = right(h) * (off + amp)
-                lane = SineLane(
+                lane = ExactSineLane(
                     p0 + shift, p1 + shift, amp, 2 * np.pi * waves / length, -np.pi / 2,
                     width=width, line_types=lines, speed_limit=speed_limit, priority=PRIO_MAIN,
                 )
             else:
                 shift = right(h) * off
-                lane = StraightLane(
+                lane = ExactStraightLane(
                     p0 + shift, p1 + shift, width=width, line_types=lines, speed_limit=speed_limit,
                     priority=PRIO_MAIN,
                 )
@@ -208,9 +211,9 @@ def add_junction(
                         net.add_lane(src if k == 0 else mid, mid if k == 0 else dst, part)
                     continue
                 if abs(dh) < 1e-6 and i != j:  # taper: a diagonal lane change across the node
-                    lane = StraightLane(p_in, p_out, width=width, line_types=[N, N], speed_limit=limit, priority=prio)
+                    lane = ExactStraightLane(p_in, p_out, width=width, line_types=[N, N], speed_limit=limit, priority=prio)
                 elif abs(dh) < 1e-6 and len(arms) == 2:  # a straight taper is no junction: keep the limit
-                    lane = StraightLane(p_in, p_out, width=width, line_types=[N, N], speed_limit=limit, priority=prio)
+                    lane = ExactStraightLane(p_in, p_out, width=width, line_types=[N, N], speed_limit=limit, priority=prio)
                 else:
                     lane = _turn_lane(p_in, h_in, p_out, h_out, width, limit, prio)
                 lane.junction = True
@@ -281,7 +284,7 @@ def add_roundabout(
         sweep = (ang - ang_next) % (2 * np.pi)
         for j in range(ring_lanes):
             lines = [C if j == 0 else S, C if j == ring_lanes - 1 else N]
-            lane = CircularLane(
+            lane = ExactCircularLane(
                 center, radius + j * ring_width, ang, ang - sweep, clockwise=False, width=ring_width,
                 line_types=lines, speed_limit=speed_limit, priority=PRIO_RING,
             )
