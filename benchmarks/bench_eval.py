@@ -6,8 +6,10 @@ What is timed (the same frames everywhere, so the ratios are costs, not differen
   the measurement with its own expert action (reset per route, stepped until its test ends):
   the cost floor of closed-loop evaluation (simulation, traffic, BEV, and the expert, which
   every row pays alike).
-* ``batch=B`` (B in ``batches``): ``evaluate_policy`` of a full-size SEMI policy (default
-  ``SEMINet``, n_s = 4) on a default-size VQ-VAE (``VQEncode`` + ``CatFrames`` on the env),
+* ``batch=B`` (B in ``batches``): ``evaluate_policy`` of a full-size SEMI policy (``net``:
+  ``paper``, ``SEMINet``'s own default, the MLP 16384 → 512 → 256 of the paper and table2's
+  ``full`` preset; ``recipes``, the main job's default, ``SEMINetSection``: a conv stem, then
+  256; n_s = 4) on a default-size VQ-VAE (``VQEncode`` + ``CatFrames`` on the env),
   B routes stepped together in one ``SerialEnv``, with ``batch_invariant=False`` (one
   encoder and one policy call for the batch; every row but ``invariant`` runs so). The policy's output is replaced by the
   expert's action after the network ran (``_ExpertAfterNet``), so every route drives exactly
@@ -44,6 +46,7 @@ Keys and defaults: ``BenchEvalConfig`` below.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -68,8 +71,10 @@ from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
 from semi_torchrl.evaluation.evaluate import evaluate_policy, evaluate_rows_local  # noqa: E402
 from semi_torchrl.modules.policy import SEMINet  # noqa: E402
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig  # noqa: E402
+from semi_torchrl.pipeline.config import SEMINetSection  # noqa: E402
 
 VARIANTS = ("batches", "threads", "workers", "rows", "invariant")
+NETS = ("paper", "recipes")
 RESULTS = Path(__file__).resolve().parent / "results"
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
@@ -87,6 +92,8 @@ class BenchEvalConfig:
     # `threads` key; 0: skip): the env steps on one core, the network can use both between steps
     threads: int = 2
     out: str | None = None  # results folder (null: benchmarks/results)
+    # the policy's network: paper (SEMINet's default MLP, table2 full) | recipes (the main job's)
+    net: str = "paper"
     # which measurements beside `env` (the env alone, always): batches, threads, workers, rows,
     # invariant (not in the default list: its own results folder, bench_eval_invariant/)
     variants: list[str] = field(default_factory=lambda: ["batches", "threads", "workers", "rows"])
@@ -105,10 +112,13 @@ class _ExpertAfterNet(nn.Module):
         return expert_action.to(out.dtype) + 0.0 * out
 
 
-def make_bench_policy(vqvae: VQVAE, bev: int = 64) -> TensorDictModule:
+def make_bench_policy(vqvae: VQVAE, bev: int = 64, net: str = "paper") -> TensorDictModule:
+    if net not in NETS:
+        raise ValueError(f"net: unknown {net!r}; valid: {', '.join(NETS)}")
     with torch.no_grad():
         d, h, w = vqvae.encode(torch.zeros(1, 3, bev, bev)).shape[1:]
-    net = SEMINet((d, h, w), n_s=4)
+    kwargs = dataclasses.asdict(SEMINetSection()) if net == "recipes" else {}
+    net = SEMINet((d, h, w), n_s=4, **kwargs)
     return TensorDictModule(_ExpertAfterNet(net).eval(), in_keys=["latent", "speed", "expert_action"],
                             out_keys=["action"])
 
@@ -163,7 +173,7 @@ def main(argv: Sequence[str]) -> None:
     torch.set_num_threads(1)
     torch.manual_seed(0)
     vqvae = VQVAE(VQVAEConfig()).eval()
-    policy = make_bench_policy(vqvae)
+    policy = make_bench_policy(vqvae, net=args.net)
     seeds = eval_route_seeds(args.town, args.routes)
     kw = dict(policy=policy, method="semi", towns=[args.town], num_routes=args.routes,
               max_steps=args.max_steps, vqvae=vqvae, env_options={"expert": True}, batch_invariant=False)
@@ -258,8 +268,8 @@ def main(argv: Sequence[str]) -> None:
         "# bench_eval", "", f"Command: `{meta['command'].strip()}`  ",
         f"Machine: {meta['machine']}, torch {meta['torch']}, torchrl {meta['torchrl']}", "",
         f"`{args.town}`, {args.routes} evaluation routes, cap {args.max_steps} frames, the same "
-        f"{frames} frames in every row (the expert's action after a full-size SEMI network + "
-        "VQ-VAE encoder: see the module docstring)"
+        f"{frames} frames in every row (the expert's action after a full-size SEMI network, "
+        f"net={args.net}, + VQ-VAE encoder: see the module docstring)"
         + (", except the two `4 rows` runs, which drive the policy's, the expert's, zero's and stop's "
            f"routes ({rows[-1]['frames']} frames each)." if "rows" in args.variants else "."), "",
         "| run | frames/s | × env alone | × its reference | worker start-up (s) | × in-process after start-up |",
