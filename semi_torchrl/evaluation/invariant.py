@@ -7,9 +7,9 @@ number of rows. The default VQ-VAE encoder gives other floats for 1 row, for 2�
 other floats when it falls in the last, partial block of 4 rows (the GEMM's tail). The closed
 loop amplifies a 1e-6 difference into another drive: the trained default SEMI policy drove 4
 `central` routes differently at batch 1 than at batch 4 or 8 (another similarity, speed and
-distance on every route, one collision a frame earlier). So, by default, evaluation results
-depend on ``batch``, on the worker count (it sets the batch width of each shard) and on which
-routes are left when an interrupted evaluation resumes. The small models of the test suite do
+distance on every route, one collision a frame earlier). So, batched plainly, evaluation
+results depend on ``batch``, on the worker count (it sets the batch width of each shard) and on
+which routes are left when an interrupted evaluation resumes. The small models of the test suite do
 not show it (their kernels do not change with the row count).
 
 ``batch_invariant=True`` (``evaluate_policy``, ``eval.batch_invariant``) keeps the batched
@@ -19,8 +19,9 @@ batch, the workers or the resume (tested at full size in ``tests/test_batched_ev
 covered: the host's kernel ISA and the torch thread count, which choose the kernels too. Cost:
 the encoder 1.5×, the policy network 3.6× their batched time at 8 routes: 0.90× the plain
 batch's frames/s (``bench_eval``'s ``invariant`` variant, batch 8; 0.85× when the actor got
-each row as a tensordict). Off by default because every committed result was computed
-batched.
+each row as a tensordict; 0.94–0.95× with the main job's conv-stem net, session 30). The default
+since session 30 (``evaluate_policy``, the recipes' ``eval`` section); results committed before
+it were computed batched and reproduce with ``batch_invariant=False``.
 """
 
 from __future__ import annotations
