@@ -118,8 +118,8 @@ def make_bench_policy(vqvae: VQVAE, bev: int = 64, net: str = "paper") -> Tensor
     with torch.no_grad():
         d, h, w = vqvae.encode(torch.zeros(1, 3, bev, bev)).shape[1:]
     kwargs = dataclasses.asdict(SEMINetSection()) if net == "recipes" else {}
-    net = SEMINet((d, h, w), n_s=4, **kwargs)
-    return TensorDictModule(_ExpertAfterNet(net).eval(), in_keys=["latent", "speed", "expert_action"],
+    model = SEMINet((d, h, w), n_s=4, **kwargs)
+    return TensorDictModule(_ExpertAfterNet(model).eval(), in_keys=["latent", "speed", "expert_action"],
                             out_keys=["action"])
 
 
