@@ -33,6 +33,7 @@ from semi_torchrl.evaluation.report import append_route_result, load_results
 from semi_torchrl.evaluation.rollout import (
     BASELINES,
     DEFAULT_BATCH,
+    DEFAULT_BATCH_INVARIANT,
     Baseline,
     _eval_mode,
     _is_sequence,
@@ -84,7 +85,7 @@ def _run_route(
 
 
 def _run_shard(shard: RouteShard, policy: Any, *, method: str, label: str, vqvae: VQVAE | None,
-               env_options: dict, batch: int, batch_invariant: bool = True,
+               env_options: dict, batch: int, batch_invariant: bool,
                on_result: Callable[[RouteResult], None]) -> list[RouteResult]:
     """A shard's routes, ``batch`` at a time; if the batch raises, the routes it had not
     finished run one at a time, so each failure is recorded against its own route."""
@@ -159,7 +160,7 @@ def _plan(
     vqvae: VQVAE | None = None, n_s: int | None = None, seeds: Sequence[int] = (0,),
     env_options: dict | None = None, jsonl_path: str | os.PathLike | None = None, batch: int = DEFAULT_BATCH,
     label: str | None = None, retry_failed: bool = False, routes: Sequence[int] | None = None,
-    route_seeds: Sequence[int] | None = None, batch_invariant: bool = True,
+    route_seeds: Sequence[int] | None = None, batch_invariant: bool = DEFAULT_BATCH_INVARIANT,
 ) -> _Plan:
     """Every argument of ``evaluate_policy`` checked, and the routes it still has to drive."""
     _row(method)  # a clear error for an unknown method, before any env is built
@@ -265,7 +266,7 @@ def evaluate_policy(
     retry_failed: bool = False,
     routes: Sequence[int] | None = None,
     route_seeds: Sequence[int] | None = None,
-    batch_invariant: bool = True,
+    batch_invariant: bool = DEFAULT_BATCH_INVARIANT,
 ) -> list[RouteResult]:
     """Evaluate one method on ``num_routes`` routes of each town; one ``RouteResult`` per test.
 

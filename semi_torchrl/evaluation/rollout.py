@@ -63,6 +63,8 @@ __all__ = [
 
 EVAL_METHODS = (*METHODS, *BASELINES)
 DEFAULT_BATCH = 8  # routes stepped together (benchmarks/results/bench_eval.md)
+# each route encoded and acted on alone inside the batch (evaluation/invariant.py; session 30)
+DEFAULT_BATCH_INVARIANT = True
 
 
 def reference_results(results: Sequence[RouteResult]) -> list[RouteResult] | None:
