@@ -27,21 +27,24 @@ from highway_env.road.lane import CircularLane, SineLane, StraightLane
 __all__ = ["ExactCircularLane", "ExactSineLane", "ExactStraightLane"]
 
 
+def _straight_coordinates(lane: StraightLane, position: np.ndarray) -> tuple[float, float]:
+    """``StraightLane.local_coordinates`` with ``ndarray.dot`` for ``np.dot``."""
+    delta = position - lane.start
+    return float(delta.dot(lane.direction)), float(delta.dot(lane.direction_lateral))
+
+
 class ExactStraightLane(StraightLane):
     """``StraightLane`` with ``ndarray.dot`` for ``np.dot`` (module docstring)."""
 
     def local_coordinates(self, position: np.ndarray) -> tuple[float, float]:
-        delta = position - self.start
-        return float(delta.dot(self.direction)), float(delta.dot(self.direction_lateral))
+        return _straight_coordinates(self, position)
 
 
 class ExactSineLane(SineLane):
-    """``SineLane`` over ``ExactStraightLane``'s coordinates (module docstring)."""
+    """``SineLane`` over the straight lane's cheaper coordinates (module docstring)."""
 
     def local_coordinates(self, position: np.ndarray) -> tuple[float, float]:
-        delta = position - self.start
-        longitudinal = float(delta.dot(self.direction))
-        lateral = float(delta.dot(self.direction_lateral))
+        longitudinal, lateral = _straight_coordinates(self, position)
         return longitudinal, lateral - self.amplitude * np.sin(self.pulsation * longitudinal + self.phase)
 
 
