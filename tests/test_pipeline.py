@@ -177,6 +177,13 @@ def test_stage_identity_leaves_out_options_at_their_neutral_value():
     assert on["policy"]["standstill_brake"] == "release" and on["policy"]["pedal_horizon"] == 5
     assert on["policy"]["undersample"]["brake_abundant_per_rare"] == 3
     assert "standstill_brake" not in on["vqvae"]  # a label option does not retrain the VQ-VAE
+    ones = stage_configs(compose_config(configs, "semi_bc", ["vqvae.model.class_weight_scale.route=1.0"],
+                                        schema=SemiBCConfig))
+    assert "class_weight_scale" not in ones["vqvae"]["vqvae"]["model"]  # all factors 1: the key from before
+    route = stage_configs(compose_config(configs, "semi_bc", ["vqvae.model.class_weight_scale.route=1.5"],
+                                         schema=SemiBCConfig))
+    assert route["vqvae"]["vqvae"]["model"]["class_weight_scale"]["route"] == 1.5
+    assert route["policy"]["vqvae"]["model"]["class_weight_scale"]["route"] == 1.5  # downstream follows
 
 
 def test_main_job_refuses_a_bad_perturbation_before_any_stage_runs():

@@ -201,6 +201,20 @@ def test_palette_ce_weights_decodes_palette_colours_and_scores_cross_entropy():
     assert small_model(recon_loss="mse").decode_logits(out["z_e"]).shape[1] == 3
 
 
+def test_class_weight_scale_multiplies_one_class_and_keeps_the_mean_at_one():
+    """A factor on one class raises its weight against every other class (what decides a mixed
+    cell's ambiguous code, #10), and the pixel-weighted mean stays 1; bad names are refused."""
+    freq = torch.tensor([0.8, 0.1, 0.05, 0.04, 0.007, 0.003, 0.0])
+    plain = small_model(class_weight_scale={}).set_class_weights(freq)  # every factor 1
+    scaled = small_model(class_weight_scale={"route": 2.0}).set_class_weights(freq)
+    ratio = (scaled / plain)[:6]
+    assert torch.isclose(ratio[2] / ratio[0], torch.tensor(2.0)) and torch.allclose(ratio[[0, 1, 3, 4, 5]], ratio[0])
+    assert torch.isclose((scaled * freq).sum(), torch.tensor(1.0), atol=0.05)
+    for bad in ({"rout": 2.0}, {"route": 0.0}):
+        with pytest.raises(ValueError, match="class_weight_scale maps class names"):
+            VQVAEConfig(class_weight_scale=bad)
+
+
 def test_a_checkpoint_from_before_issue_10_loads_as_it_was(tmp_path):
     """Old vqvae.pt files (MSE objective, conv decoder, no dead-code buffers) still load."""
     from dataclasses import asdict

@@ -29,7 +29,7 @@ codes are drawn from cells sampled by their class weight, so they go to rare con
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -70,6 +70,13 @@ class VQVAEConfig:
     # against 82.1, 74.8 at 0.75; DESIGN.md session 24): not the default
     class_weight_power: float = 0.75
     max_class_weight: float = 50.0  # cap, relative to a pixel-weighted mean weight of 1
+    # per-class factors on those weights (class name -> factor, before the mean is set to 1).
+    # All 128 codes are in use, so a mixed 4×4 cell's code is ambiguous and its pixels go to the
+    # class with the larger weight: the route's 2–3 px edges went to markings and vehicles
+    # (route recall 0.8996). Route ×1.5 on the default main job's data: route 0.900 -> 0.930,
+    # vehicle 0.964 -> 0.939, ego 0.994 -> 0.988 (×2.0: 0.943 / 0.931 / 0.992; DESIGN.md s31)
+    class_weight_scale: dict[str, float] = field(
+        default_factory=lambda: {c: 1.5 if c == "route" else 1.0 for c in CLASS_NAMES})
 
     def __post_init__(self) -> None:
         for name in ("num_codes", "embedding_dim", "in_channels", "hidden_channels"):
@@ -95,6 +102,10 @@ class VQVAEConfig:
         if self.class_weight_power < 0 or self.max_class_weight < 1:
             raise ValueError(f"class_weight_power must be >= 0 and max_class_weight >= 1, got "
                              f"{self.class_weight_power} and {self.max_class_weight}")
+        for name, factor in dict(self.class_weight_scale).items():
+            if name not in CLASS_NAMES or not float(factor) > 0:
+                raise ValueError(f"class_weight_scale maps class names {CLASS_NAMES} to factors > 0, "
+                                 f"got {name!r}: {factor!r}")
 
 
 RECON_LOSSES = ("palette_ce", "mse")
@@ -177,15 +188,17 @@ class VQVAE(nn.Module):
 
     @torch.no_grad()
     def set_class_weights(self, frequency: Tensor) -> Tensor:
-        """Class weights ∝ ``frequency ** -class_weight_power`` (pixel shares per class), scaled
-        so the pixel-weighted mean is 1 and capped at ``max_class_weight``; absent classes get
-        the cap. Returns the weights."""
+        """Class weights ∝ ``frequency ** -class_weight_power`` (pixel shares per class) times
+        ``class_weight_scale``, scaled so the pixel-weighted mean is 1 and capped at
+        ``max_class_weight``; absent classes get the cap. Returns the weights."""
         f = torch.as_tensor(frequency, dtype=torch.float32).flatten()
         if f.numel() != len(CLASS_NAMES) or (f < 0).any() or f.sum() <= 0:
             raise ValueError(f"frequency must be {len(CLASS_NAMES)} non-negative pixel shares "
                              f"({', '.join(CLASS_NAMES)}), got {f.tolist()}")
         f = f / f.sum()
         w = torch.where(f > 0, f.clamp_min(1e-12) ** -self.cfg.class_weight_power, torch.inf)
+        scale = dict(self.cfg.class_weight_scale)
+        w = w * torch.tensor([float(scale.get(c, 1.0)) for c in CLASS_NAMES])
         w = w / (f * torch.where(f > 0, w, 0.0)).sum()
         self.class_weights.copy_(w.clamp(max=self.cfg.max_class_weight))
         return self.class_weights.clone()

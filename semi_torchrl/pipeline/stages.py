@@ -97,7 +97,8 @@ _EXECUTION_KEYS = {"collect": ("num_workers",), "eval": ("batch", "parallel", "n
 # (batch_invariant: runs made before session 30 evaluated batched, at false).
 # (`perturb` enters as the dataset records it, `_perturb_identity`: None when off.)
 _NEUTRAL: dict[str, Any] = {"perturb": None, "brake_abundant_per_rare": None, "standstill_brake": "keep",
-                             "pedal_horizon": 1, "lr_schedule": "constant", "batch_invariant": False}
+                             "pedal_horizon": 1, "lr_schedule": "constant", "batch_invariant": False,
+                             "class_weight_scale": lambda v: all(float(f) == 1.0 for f in v.values())}
 
 
 def _is_neutral(key: str, value: Any) -> bool:
@@ -128,6 +129,7 @@ def _what(node: Any, section: str) -> dict[str, Any]:
 def _trained(node: Any) -> dict[str, Any]:
     """A vqvae/policy section without its execution keys (``train.device``)."""
     d = to_plain(node)
+    d = d | {"model": _identity(d["model"])} if "model" in d else d
     return d | {"train": _what(d["train"], "train")} if "train" in d else d
 
 
