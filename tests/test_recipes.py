@@ -210,9 +210,8 @@ def test_smoke_run_matches_the_golden_summary(smoke):
     DAgger round, which change the policy and its routes (the dataset and VQ-VAE hashes did not
     change), in session 15 for the recipes' clamp heads, and in session 24 for the recipes' mask
     rate 0.3 (the policy only; dataset, VQ-VAE and routes as recorded; at
-    `policy.train.mask_prob=0.6` session 24's run matched the session-15 file), and in session 31
-    for the VQ-VAE's route class factor 1.5 (the VQ-VAE and policy weights; dataset and routes as
-    recorded); procedure in smoke_summary.py)."""
+    `policy.train.mask_prob=0.6` session 24's run matched the session-15 file); procedure in
+    smoke_summary.py)."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("smoke_summary", GOLDEN / "smoke_summary.py")

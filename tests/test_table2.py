@@ -133,10 +133,10 @@ def test_every_table2_preset_composes():
         assert got[name].job.eval.batch_invariant is False, name
     assert got["full"].job.eval.batch_invariant is True
     assert Table2Config().job.eval.batch_invariant is True
-    # and with session 31's route factor 1.0 (the VQ-VAE they were trained with)
+    # and the VQ-VAE's class weights they were trained with, whatever the recipes' default
     for name in ("reduced", "reduced_dagger", "quick", "powered", "smoke"):
-        assert got[name].job.vqvae.model.class_weight_scale.route == 1.0, name
-    assert got["full"].job.vqvae.model.class_weight_scale.route == 1.5
+        assert got[name].job.vqvae.model.class_weight_power == 0.75, name
+        assert set(got[name].job.vqvae.model.class_weight_scale.values()) == {1.0}, name
 
 
 def test_rows_per_suite_and_ablation_rows():

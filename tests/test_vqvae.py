@@ -205,7 +205,7 @@ def test_class_weight_scale_multiplies_one_class_and_keeps_the_mean_at_one():
     """A factor on one class raises its weight against every other class (what decides a mixed
     cell's ambiguous code, #10), and the pixel-weighted mean stays 1; bad names are refused."""
     freq = torch.tensor([0.8, 0.1, 0.05, 0.04, 0.007, 0.003, 0.0])
-    plain = small_model(class_weight_scale={}).set_class_weights(freq)  # every factor 1
+    plain = small_model().set_class_weights(freq)
     scaled = small_model(class_weight_scale={"route": 2.0}).set_class_weights(freq)
     ratio = (scaled / plain)[:6]
     assert torch.isclose(ratio[2] / ratio[0], torch.tensor(2.0)) and torch.allclose(ratio[[0, 1, 3, 4, 5]], ratio[0])

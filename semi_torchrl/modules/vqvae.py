@@ -72,11 +72,11 @@ class VQVAEConfig:
     max_class_weight: float = 50.0  # cap, relative to a pixel-weighted mean weight of 1
     # per-class factors on those weights (class name -> factor, before the mean is set to 1).
     # All 128 codes are in use, so a mixed 4×4 cell's code is ambiguous and its pixels go to the
-    # class with the larger weight: the route's 2–3 px edges went to markings and vehicles
-    # (route recall 0.8996). Route ×1.5 on the default main job's data: route 0.900 -> 0.930,
-    # vehicle 0.964 -> 0.939, ego 0.994 -> 0.988 (×2.0: 0.943 / 0.931 / 0.992; DESIGN.md s31)
-    class_weight_scale: dict[str, float] = field(
-        default_factory=lambda: {c: 1.5 if c == "route" else 1.0 for c in CLASS_NAMES})
+    # class with the larger weight: the route's 2–3 px edges went to markings and vehicles.
+    # Route ×1.5 lifts route recall 0.900 -> 0.930 and 0.899 -> 0.937 on the main job's two
+    # seeds (vehicle and ego stay >= 0.93), but its policies drove `central` at 60.1 and 63.2 %
+    # of the expert against 77.6 and 73.9 (DESIGN.md session 31): an option, not the default
+    class_weight_scale: dict[str, float] = field(default_factory=lambda: dict.fromkeys(CLASS_NAMES, 1.0))
 
     def __post_init__(self) -> None:
         for name in ("num_codes", "embedding_dim", "in_channels", "hidden_channels"):
