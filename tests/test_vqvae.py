@@ -210,7 +210,7 @@ def test_class_weight_scale_multiplies_one_class_and_keeps_the_mean_at_one():
     ratio = (scaled / plain)[:6]
     assert torch.isclose(ratio[2] / ratio[0], torch.tensor(2.0)) and torch.allclose(ratio[[0, 1, 3, 4, 5]], ratio[0])
     assert torch.isclose((scaled * freq).sum(), torch.tensor(1.0), atol=0.05)
-    for bad in ({"rout": 2.0}, {"route": 0.0}):
+    for bad in ({"rout": 2.0}, {"route": 0.0}, {"route": "high"}):
         with pytest.raises(ValueError, match="class_weight_scale maps class names"):
             VQVAEConfig(class_weight_scale=bad)
 

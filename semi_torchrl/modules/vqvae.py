@@ -103,7 +103,11 @@ class VQVAEConfig:
             raise ValueError(f"class_weight_power must be >= 0 and max_class_weight >= 1, got "
                              f"{self.class_weight_power} and {self.max_class_weight}")
         for name, factor in dict(self.class_weight_scale).items():
-            if name not in CLASS_NAMES or not float(factor) > 0:
+            try:
+                ok = name in CLASS_NAMES and float(factor) > 0
+            except (TypeError, ValueError):  # a factor that is not a number
+                ok = False
+            if not ok:
                 raise ValueError(f"class_weight_scale maps class names {CLASS_NAMES} to factors > 0, "
                                  f"got {name!r}: {factor!r}")
 
