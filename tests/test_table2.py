@@ -127,16 +127,15 @@ def test_every_table2_preset_composes():
     for name in ("reduced", "full", "powered"):  # pinned to what their results were measured with
         assert got[name].job.dagger.rounds == 0 and list(got[name].job.policy.net.conv) == [], name
     assert dict(got["reduced"].suite_methods) == {"confounded": ["sw", "semi"]} and not got["full"].suite_methods
-    # the committed reduced-based tables were evaluated batched; full (never run) and the recipes
-    # evaluate batch-invariant (session 30's default)
+    # the committed reduced-based tables were evaluated batched (full, never run, and the recipes
+    # evaluate batch-invariant: session 30's default), with the VQ-VAE class weights they were
+    # trained with, whatever the recipes' default
     for name in ("reduced", "reduced_dagger", "quick", "powered", "smoke"):
         assert got[name].job.eval.batch_invariant is False, name
-    assert got["full"].job.eval.batch_invariant is True
-    assert Table2Config().job.eval.batch_invariant is True
-    # and the VQ-VAE's class weights they were trained with, whatever the recipes' default
-    for name in ("reduced", "reduced_dagger", "quick", "powered", "smoke"):
         assert got[name].job.vqvae.model.class_weight_power == 0.75, name
         assert set(got[name].job.vqvae.model.class_weight_scale.values()) == {1.0}, name
+    assert got["full"].job.eval.batch_invariant is True
+    assert Table2Config().job.eval.batch_invariant is True
 
 
 def test_rows_per_suite_and_ablation_rows():

@@ -26,7 +26,7 @@ from typing import Any
 
 from semi_torchrl.data.collection import episode_seed
 from semi_torchrl.distributed.backend import evaluate_rows
-from semi_torchrl.evaluation.rollout import DEFAULT_BATCH_INVARIANT
+from semi_torchrl.evaluation.rollout import DEFAULT_BATCH, DEFAULT_BATCH_INVARIANT
 from semi_torchrl.modules.vqvae import VQVAE
 from semi_torchrl.pipeline.summary import summarize
 
@@ -68,7 +68,7 @@ def select_by_driving(
     env_options: Mapping[str, Any],
     parallel: bool = True,
     num_workers: int = 2,
-    batch: int = 8,
+    batch: int = DEFAULT_BATCH,
     batch_invariant: bool = DEFAULT_BATCH_INVARIANT,
     backend: str = "local",
     ray: Any = None,
