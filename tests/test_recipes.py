@@ -118,7 +118,7 @@ def test_cli_prints_config_errors_without_traceback():
 
 def test_presets_compose_table1():
     from semi_torchrl._utils.config import compose_config
-    from semi_torchrl.pipeline.config import SemiBCConfig, TrainPolicyConfig
+    from semi_torchrl.pipeline.config import SemiBCConfig, TrainPolicyConfig, TrainVQVAEConfig
 
     cfg = compose_config(ROOT / "recipes" / "configs", "semi_bc", ["--config-name", "paper"],
                             schema=SemiBCConfig)
@@ -128,6 +128,10 @@ def test_presets_compose_table1():
     assert (cfg.collect.frames, cfg.eval.num_routes, cfg.eval.max_steps) == (100_000, 10, 2500)
     default = compose_config(ROOT / "recipes" / "configs", "semi_bc", [], schema=SemiBCConfig)
     assert default.policy.train.lr == 1e-4 and default.method == "semi"
+    assert default.vqvae.model.num_codes == 256  # the recipes' K since session 32 (Table 1: 128)
+    tv = compose_config(ROOT / "recipes" / "configs", "train_vqvae", ["-cn", "paper"],
+                        schema=TrainVQVAEConfig)
+    assert tv.vqvae.model.num_codes == 128
     tp = compose_config(ROOT / "recipes" / "configs", "train_policy", ["-cn", "paper"],
                            schema=TrainPolicyConfig)
     assert tp.policy.train.lr == 1e-7 and tp.n_s == 4

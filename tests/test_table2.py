@@ -134,6 +134,8 @@ def test_every_table2_preset_composes():
         assert got[name].job.eval.batch_invariant is False, name
         assert got[name].job.vqvae.model.class_weight_power == 0.75, name
         assert set(got[name].job.vqvae.model.class_weight_scale.values()) == {1.0}, name
+    for name in ("reduced", "reduced_dagger", "quick", "powered", "smoke", "full"):  # Table 1's K
+        assert got[name].job.vqvae.model.num_codes == 128, name
     assert got["full"].job.eval.batch_invariant is True
     assert Table2Config().job.eval.batch_invariant is True
 

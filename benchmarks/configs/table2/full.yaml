@@ -11,7 +11,9 @@ job:
   progress: false
   logger: none
   collect: {frames: 100000}  # DART noise 0.1, as every entry point (issue #10)
-  vqvae: {train: {steps: 10000, ckpt_every: 500, log_every: 100, val_every: 1000, val_size: 1024}}
+  # Table 1's K = 128 codes, as its mask rate (the recipes' default is 256, DESIGN.md session 32)
+  vqvae: {model: {num_codes: 128},
+          train: {steps: 10000, ckpt_every: 500, log_every: 100, val_every: 1000, val_size: 1024}}
   dagger: {rounds: 0}  # the paper's method: behaviour cloning alone, its MLP compressor
   policy:
     net: {conv: [], compressor: [512, 256]}

@@ -17,10 +17,10 @@ job:
   collect:
     frames: 12000
   vqvae:  # the main job's VQ-VAE (issue #10: a smaller one does not reach 0.9 vehicle recall)
-    # the class weights of every committed reduced* result, pinned against a change of the
-    # recipes' default (power 1.0 is measured in DESIGN.md session 24, a route factor 1.5 in
-    # session 31)
-    model: {class_weight_power: 0.75, class_weight_scale: {route: 1.0}}
+    # Table 1's K = 128 codes and the class weights of every committed reduced* result, pinned
+    # against a change of the recipes' default (256 codes since session 32; power 1.0 is measured
+    # in DESIGN.md session 24, a route factor 1.5 in session 31)
+    model: {num_codes: 128, class_weight_power: 0.75, class_weight_scale: {route: 1.0}}
     train: {ckpt_every: 500, val_every: 500}
   # Table 2 measures the paper's method: behaviour cloning alone, an MLP compressor (the main
   # job's default adds a conv stem and DAgger rounds; its committed results are these settings').

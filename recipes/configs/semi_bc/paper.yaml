@@ -9,6 +9,8 @@ out_dir: runs/semi_bc_paper
 collect:
   frames: 100000
 vqvae:
+  model:
+    num_codes: 128  # Table 1's K (the recipes' default is 256, DESIGN.md session 32)
   train:
     steps: 50000
     lr: 2.0e-4

@@ -5,6 +5,8 @@ defaults:
   - _self_
 
 vqvae:
+  model:
+    num_codes: 128  # Table 1's K (the recipes' default is 256, DESIGN.md session 32)
   train:
     steps: 50000
     lr: 2.0e-4
