@@ -46,13 +46,12 @@ __all__ = ["VQVAEConfig", "VectorQuantizer", "VQVAE"]
 class VQVAEConfig:
     """Hyper-parameters; `asdict(cfg)` is what checkpoints store (plain types only)."""
 
-    # K. Table 1's "Num_embeddings" is 128 (the paper preset and table2 keep it). On our 64×64 BEV
-    # all 128 are in use, so a mixed 4×4 cell's code stands for several patterns and the route's
-    # edges went to markings and vehicles: route recall 0.8996 / 0.8989 on the main job's two
-    # seeds. 256 gives 0.925 / see DESIGN.md session 32, with vehicle and ego >= 0.96 and every
-    # class's precision up, and the main job drove as before (`central` 74.1 against 77.6, paired
-    # Total -1.9 [-11.6, +8.5]): the recipes' default since session 32 (issue #10)
-    num_codes: int = 256
+    # Table 1's K is 128 (the paper presets and table2 keep it). On our 64×64 BEV all 128 are in
+    # use, so a mixed 4×4 cell's code stands for several patterns and the route's thin edges went
+    # to markings and vehicles: route recall 0.8996 / 0.8989 on the main job's two seeds. 256
+    # gives 0.925 / 0.915 with vehicle and ego >= 0.96 (within 0.004 of 128's) and every class's
+    # precision up, without reweighting the classes (docs/results/vqvae_codes256; issue #10)
+    num_codes: int = 256  # K (Table 1: 128; DESIGN.md session 32)
     embedding_dim: int = 16  # D, Table 1 "Embedding dimension"
     in_channels: int = 3
     hidden_channels: int = 64
