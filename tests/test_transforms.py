@@ -250,7 +250,7 @@ def test_vqencode_in_replay_buffer_then_mask(vqvae):
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10), batch_size=4)
     rb.extend(TensorDict({"pixels": pixels(10), "action": torch.rand(10, 3)}, [10]))
     rb.append_transform(VQEncode(vqvae))
-    rb.append_transform(SemanticMaskTransform(128, 0.5, 2, generator=0))
+    rb.append_transform(SemanticMaskTransform(vqvae.cfg.num_codes, 0.5, 2, generator=0))
     s = rb.sample()
     assert s.batch_size == (4, 2)
     assert s["masked_latent"].shape == (4, 2, 16, 4, 4) and s["codes"].dtype == torch.long

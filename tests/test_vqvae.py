@@ -72,7 +72,7 @@ def test_codebook_and_commitment_gradients():
     out = m(pixels(4))
     out["codebook_loss"].backward(retain_graph=True)
     g = m.quantizer.codebook.grad
-    used = torch.zeros(128, dtype=torch.bool)
+    used = torch.zeros(m.cfg.num_codes, dtype=torch.bool)
     used[out["codes"].flatten()] = True
     assert g[used].abs().sum() > 0 and g[~used].abs().sum() == 0
     assert all(p.grad is None for p in m.encoder.parameters())  # sg[z_e]
@@ -142,8 +142,9 @@ def test_bad_pixels(bad, match):
 
 def test_bad_codes_and_latents_and_config():
     m = small_model()
-    with pytest.raises(ValueError, match=r"\[0, 128\)"):
-        m.decode_codes(torch.full((1, 4, 4), 128))
+    k = m.cfg.num_codes
+    with pytest.raises(ValueError, match=rf"\[0, {k}\)"):
+        m.decode_codes(torch.full((1, 4, 4), k))
     with pytest.raises(ValueError, match="integer"):
         m.decode_codes(torch.zeros(1, 4, 4))
     with pytest.raises(ValueError, match="latent must have shape"):
