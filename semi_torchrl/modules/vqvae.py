@@ -76,7 +76,7 @@ class VQVAEConfig:
     class_weight_power: float = 0.75
     max_class_weight: float = 50.0  # cap, relative to a pixel-weighted mean weight of 1
     # per-class factors on those weights (class name -> factor, before the mean is set to 1).
-    # All 128 codes are in use, so a mixed 4×4 cell's code is ambiguous and its pixels go to the
+    # With 128 codes all are in use, so a mixed 4×4 cell's code is ambiguous and its pixels go to the
     # class with the larger weight: the route's 2–3 px edges went to markings and vehicles.
     # Route ×1.5 lifts route recall 0.900 -> 0.930 and 0.899 -> 0.937 on the main job's two
     # seeds (vehicle and ego stay >= 0.93), but its policies drove `central` at 60.1 and 63.2 %

@@ -110,6 +110,8 @@ def policy_train_config(
         raise ConfigError(f"n_s must be an int >= 1, got {n_s!r}")
     if not m.needs_vqvae:
         net = {**(node.get("cnn") or {}), "image_size": list(image_size)}
+        # unused by a pixel policy; 128 (not today's VQ-VAE default) keeps the stage identity of
+        # pixel-policy runs made before session 32
         num_codes = vqvae.cfg.num_codes if vqvae is not None else 128
     else:
         if vqvae is None:

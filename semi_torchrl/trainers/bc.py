@@ -84,7 +84,7 @@ class PolicyTrainConfig:
     # Which frame's codes choose what a semantic mask hides: first_frame (paper §3.2: masks
     # "based on ... the sequence's first image") or per_frame (each frame's own codes).
     mask_reference: str = "first_frame"
-    num_codes: int = 256  # must match the VQ-VAE (VQVAEConfig.num_codes; Table 1: 128)
+    num_codes: int = VQVAEConfig.num_codes  # must match the VQ-VAE's (Table 1: 128)
     seed: int = 0
     ckpt_every: int = 500
     resume: bool = True
