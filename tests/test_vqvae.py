@@ -45,6 +45,22 @@ def test_codes_are_nearest_codebook_entries():
     assert torch.equal(codes.flatten(), brute)
 
 
+def test_nearest_in_place_equals_the_recorded_expression_bit_for_bit():
+    # Session 33 computes the distances in place; every committed run used this expression,
+    # so the distances (not only their argmin) must be the same floats.
+    torch.manual_seed(0)
+    q = VectorQuantizer(256, 16)
+    with torch.no_grad():
+        q.codebook.copy_(torch.randn(256, 16))
+    flat = torch.randn(4096, 16) * 3
+    cb = q.codebook.detach()
+    ref = flat.pow(2).sum(1, keepdim=True) - 2.0 * flat @ cb.t() + cb.pow(2).sum(1)[None]
+    assert torch.equal(q.nearest(flat), ref.argmin(1))
+    dist = flat @ cb.t()
+    dist.mul_(-2.0).add_(flat.pow(2).sum(1, keepdim=True)).add_(cb.pow(2).sum(1)[None])
+    assert torch.equal(dist, ref)
+
+
 def test_loss_is_sum_of_eq1_terms():
     m = small_model()
     out = m(pixels(4))

@@ -54,7 +54,12 @@ class VectorQuantizer(nn.Module):
     def nearest(self, flat: Tensor) -> Tensor:
         """Index of the nearest codebook vector for each row of `flat` [N, D]."""
         cb = self.codebook.detach()
-        dist = flat.pow(2).sum(1, keepdim=True) - 2.0 * flat @ cb.t() + cb.pow(2).sum(1)[None]
+        # ‖x‖² − 2·x·e + ‖e‖², computed in place on the [N, K] product: the same IEEE
+        # operations as `x2 - 2.0 * flat @ cb.t() + c2` (scaling by −2 is exact, and
+        # a − b = a + (−b)), so the codes are bit-identical, without the two [N, K]
+        # temporaries (64 MB each for a 256-frame batch at K = 256; session 33)
+        dist = flat @ cb.t()
+        dist.mul_(-2.0).add_(flat.pow(2).sum(1, keepdim=True)).add_(cb.pow(2).sum(1)[None])
         return dist.argmin(1)
 
     def lookup(self, codes: Tensor) -> Tensor:

@@ -2,10 +2,10 @@
 
 The encoder maps a BEV image to a grid of latent vectors z_e (default 16 channels on a
 16×16 grid for 64×64 inputs); the quantiser snaps each cell to its nearest codebook entry
-(K=128 by default), which gives the per-cell *codes* that SEMI's masks are built from
-(§3.2). Masking needs z_e *and* the codes, so both are exposed separately (`encode`,
-`quantize`), and `decode` accepts any latent (e.g. a masked z_e) so figures like Fig. 3
-can be drawn.
+(K=256 by default; Table 1's 128 in the `paper` presets), which gives the per-cell *codes*
+that SEMI's masks are built from (§3.2). Masking needs z_e *and* the codes, so both are
+exposed separately (`encode`, `quantize`), and `decode` accepts any latent (e.g. a masked
+z_e) so figures like Fig. 3 can be drawn.
 
 Loss (Eq. 1): reconstruction term + codebook ‖sg[z_e] − e‖² + β·commitment ‖z_e − sg[e]‖²,
 β = 0.25. Gradients reach the encoder through the reconstruction term via the
