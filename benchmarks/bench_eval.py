@@ -17,7 +17,7 @@ What is timed (the same frames everywhere, so the ratios are costs, not differen
   bookkeeping cost on top of the simulation (target: ≥ 0.8× the env's rate). Since the
   expert drives, "the same per-route results" checked below means the same frames driven, not
   the network's floats (those change with the row count: ``evaluation/invariant.py``).
-* ``invariant``: the largest batch again with ``batch_invariant=True`` (each route encoded and
+* ``invariant``: batch ``invariant_batch`` (8, the recipes' default) with ``batch_invariant=True`` (each route encoded and
   acted on alone inside the batched step; the default of ``evaluate_policy`` and the recipes
   since session 30): what one-at-a-time floats cost.
 * ``threads`` (> 1): the largest batch again with that many torch threads in-process (the
@@ -29,6 +29,9 @@ What is timed (the same frames everywhere, so the ratios are costs, not differen
   evaluation on the same pool size). Workers fork from a forkserver that imports the libraries
   once per process, so the first pool's start-up (``first_pool_startup_s``, measured first) is
   reported apart from a later pool's.
+* Where the time goes: every in-process row also reports the shares of its wall time spent
+  inside the env, the VQ-VAE encoder and the network (``_Clock``), and the env's own seconds
+  against the env-alone row's (session 33).
 * ``ray`` (when ``ray=true`` and ray is installed): the same shards as Ray tasks on a local
   instance of ``workers`` CPUs, against the local processes.
 * ``rows``: the main job's four rows (this policy, expert, zero, stop) on ``workers``
@@ -70,6 +73,7 @@ from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
 from semi_torchrl.evaluation.evaluate import evaluate_policy, evaluate_rows_local  # noqa: E402
 from semi_torchrl.modules.policy import SEMINet  # noqa: E402
+from semi_torchrl.modules.transforms import VQEncode  # noqa: E402
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig  # noqa: E402
 from semi_torchrl.pipeline.config import SEMINetSection  # noqa: E402
 
@@ -91,6 +95,8 @@ class BenchEvalConfig:
     # also time the largest batch with this many torch threads in-process (the main job's
     # `threads` key; 0: skip): the env steps on one core, the network can use both between steps
     threads: int = 2
+    # the batch of the `invariant` row (8: the recipes' eval.batch, what the main job runs)
+    invariant_batch: int = 8
     out: str | None = None  # results folder (null: benchmarks/results)
     # the policy's network: paper (SEMINet's default MLP, table2 full) | recipes (the main job's)
     net: str = "paper"
@@ -108,7 +114,9 @@ class _ExpertAfterNet(nn.Module):
         self.in_shape = net.in_shape  # evaluate_policy reads n_s and checks shapes from it
 
     def forward(self, latent: torch.Tensor, speed: torch.Tensor, expert_action: torch.Tensor) -> torch.Tensor:
+        t = time.perf_counter()
         out = self.net(latent, speed)
+        CLOCK.s["net"] += time.perf_counter() - t
         return expert_action.to(out.dtype) + 0.0 * out
 
 
@@ -137,7 +145,49 @@ def bench_env(town: str, seeds: Sequence[int], max_steps: int) -> tuple[int, flo
     return frames, time.perf_counter() - start
 
 
+class _Clock:
+    """Seconds spent in this process inside the env (``DrivingEnv.step`` / ``reset``), the
+    VQ-VAE encoder (``VQEncode.encode``) and the network (``_ExpertAfterNet``'s ``SEMINet``).
+
+    Why: issue #11 asks where batched evaluation's time goes before anything is changed; the
+    in-process rows report each share of their wall time, and the env's own seconds against
+    the env-alone row's (interleaving ``batch`` routes makes the simulation itself slower).
+    Worker rows run in other processes, so they get no shares.
+    """
+
+    KEYS = ("env", "encoder", "net")
+
+    def __init__(self) -> None:
+        self.s = dict.fromkeys(self.KEYS, 0.0)
+
+    def wrap(self, owner: type, name: str, key: str) -> None:
+        fn = getattr(owner, name)
+
+        def timed(*a, **k):
+            t = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                self.s[key] += time.perf_counter() - t
+
+        setattr(owner, name, timed)
+
+    def shares(self, wall: float, env_alone_s: float | None = None) -> dict:
+        out = {f"{k}_share": v / wall for k, v in self.s.items()}
+        out["rest_share"] = 1.0 - sum(out.values())
+        if env_alone_s:
+            out["env_vs_alone"] = self.s["env"] / env_alone_s
+        return out
+
+
+CLOCK = _Clock()
+CLOCK.wrap(DrivingEnv, "step", "env")
+CLOCK.wrap(DrivingEnv, "reset", "env")
+CLOCK.wrap(VQEncode, "encode", "encoder")
+
+
 def _timed(**kw) -> tuple[int, float, list]:
+    CLOCK.s = dict.fromkeys(CLOCK.KEYS, 0.0)
     start = time.perf_counter()
     res = evaluate_policy(**kw)
     sec = time.perf_counter() - start
@@ -194,7 +244,7 @@ def main(argv: Sequence[str]) -> None:
         if [r.to_dict() for r in res] != ref:
             raise RuntimeError(f"batch {b} gave other per-route results than batch {args.batches[0]}")
         rows.append({"run": f"evaluate_policy batch={b}", "frames": n, "seconds": s,
-                     "frames_s": n / s, "vs_env": n / s / env_rate})
+                     "frames_s": n / s, "vs_env": n / s / env_rate, **CLOCK.shares(s, sec)})
         print(json.dumps(rows[-1]), flush=True)
     if args.threads > 1 and "threads" in args.variants and ref is not None:
         b = max(args.batches)
@@ -206,15 +256,16 @@ def main(argv: Sequence[str]) -> None:
         if [r.to_dict() for r in res] != ref:
             raise RuntimeError(f"{args.threads} threads gave other per-route results than 1 thread")
         rows.append({"run": f"evaluate_policy batch={b}, {args.threads} torch threads", "frames": n,
-                     "seconds": s, "frames_s": n / s, "vs_env": n / s / env_rate})
+                     "seconds": s, "frames_s": n / s, "vs_env": n / s / env_rate,
+                     **CLOCK.shares(s, sec)})
         print(json.dumps(rows[-1]), flush=True)
     if "invariant" in args.variants and ref is not None:
-        b = max(args.batches)
+        b = args.invariant_batch
         n, s, res = _timed(**{**kw, "batch": int(b), "batch_invariant": True})
         if [r.to_dict() for r in res] != ref:
             raise RuntimeError("batch_invariant drove other frames than the plain batch")
         rows.append({"run": f"evaluate_policy batch={b}, batch_invariant", "frames": n, "seconds": s,
-                     "frames_s": n / s, "vs_env": n / s / env_rate})
+                     "frames_s": n / s, "vs_env": n / s / env_rate, **CLOCK.shares(s, sec)})
         print(json.dumps(rows[-1]), flush=True)
     shard = {}
     startup = {}
@@ -286,6 +337,16 @@ def main(argv: Sequence[str]) -> None:
     lines += ["", "Targets: batched evaluation ≥ 0.8× the env alone; 2 workers ≥ 1.8× one. × its reference: "
               "a worker row against in-process (num_workers=1), the Ray row against the local worker "
               "processes, the one-pool row against a pool per row."]
+    inproc = [r for r in rows if "env_share" in r]
+    if inproc:
+        lines += ["", "Where an in-process row's time goes (timed inside: `DrivingEnv.step`/`reset`, "
+                  "`VQEncode.encode`, the network; rest: TorchRL, `SerialEnv`, `CatFrames`, the "
+                  "route bookkeeping). Env time × alone: the env's own seconds in the row over the "
+                  "env-alone row's, on the same frames.", "",
+                  "| run | env | encoder | net | rest | env time × alone |", "|---|---|---|---|---|---|"]
+        lines += [f"| {r['run']} | {r['env_share']:.1%} | {r['encoder_share']:.1%} | "
+                  f"{r['net_share']:.1%} | {r['rest_share']:.1%} | {r['env_vs_alone']:.2f} |"
+                  for r in inproc]
     if cold is not None:
         lines += ["", f"Worker start-up: {cold:.1f} s for the first pool of the process (its forkserver imports "
                   "torch, torchrl and highway-env once), the column's value for each later pool."]

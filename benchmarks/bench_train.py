@@ -49,13 +49,16 @@ from semi_torchrl._utils.results import machine  # noqa: E402
 from semi_torchrl.data.sequences import SequenceSampler, frames_view, sequence_indices  # noqa: E402
 from semi_torchrl.methods import make_policy  # noqa: E402
 from semi_torchrl.modules.transforms import SemanticMaskTransform, VQEncode  # noqa: E402
-from semi_torchrl.modules.vqvae import VQVAE  # noqa: E402
+from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig  # noqa: E402
 from semi_torchrl.objectives.bc import SEMIBCLoss  # noqa: E402
 from semi_torchrl.trainers import PolicyTrainConfig, VQTrainConfig, train_policy, train_vqvae  # noqa: E402
 from semi_torchrl.trainers._device import check_device  # noqa: E402
 from semi_torchrl.trainers.latents import encode_frames_once  # noqa: E402
 
-B, M, NS, K, P = 32, 4, 4, 128, 0.6  # Table 1
+B, M, NS, P = 32, 4, 4, 0.6  # Table 1
+# K follows the VQ-VAE this benchmark builds (`VQVAE()`: 256 since session 32; Table 1: 128):
+# the masks index its codes, so a fixed 128 refuses the codes 128..255 it produces
+K = VQVAEConfig.num_codes
 RESULTS = Path(__file__).resolve().parent / "results"
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
