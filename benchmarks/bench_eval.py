@@ -267,6 +267,13 @@ def main(argv: Sequence[str]) -> None:
         rows.append({"run": f"evaluate_policy batch={b}, batch_invariant", "frames": n, "seconds": s,
                      "frames_s": n / s, "vs_env": n / s / env_rate, **CLOCK.shares(s, sec)})
         print(json.dumps(rows[-1]), flush=True)
+    if any("env_share" in r for r in rows):
+        # the host drifts by up to ~10 % within a run: a second env-alone pass brackets the
+        # in-process rows (compare its rate with the first; the shares are free of it)
+        f2, s2 = bench_env(args.town, seeds, args.max_steps)
+        rows.append({"run": "env (DrivingEnv alone), again after the in-process rows", "frames": f2,
+                     "seconds": s2, "frames_s": f2 / s2, "vs_env": f2 / s2 / env_rate})
+        print(json.dumps(rows[-1]), flush=True)
     shard = {}
     startup = {}
     cold = None
@@ -342,7 +349,10 @@ def main(argv: Sequence[str]) -> None:
         lines += ["", "Where an in-process row's time goes (timed inside: `DrivingEnv.step`/`reset`, "
                   "`VQEncode.encode`, the network; rest: TorchRL, `SerialEnv`, `CatFrames`, the "
                   "route bookkeeping). Env time × alone: the env's own seconds in the row over the "
-                  "env-alone row's, on the same frames.", "",
+                  "env-alone row's, on the same frames: the env's slow-down inside the loop plus the "
+                  "host's drift (compare the two env-alone rows). The env's share is the drift-free "
+                  "measure of issue #11's 'policy, encoding and bookkeeping cost ≤ 20 %' (≥ 80 %), as "
+                  "bench_env's share is of its 10 %; it counts the env's in-loop slow-down as env.", "",
                   "| run | env | encoder | net | rest | env time × alone |", "|---|---|---|---|---|---|"]
         lines += [f"| {r['run']} | {r['env_share']:.1%} | {r['encoder_share']:.1%} | "
                   f"{r['net_share']:.1%} | {r['rest_share']:.1%} | {r['env_vs_alone']:.2f} |"
