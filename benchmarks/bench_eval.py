@@ -181,9 +181,15 @@ class _Clock:
 
 
 CLOCK = _Clock()
-CLOCK.wrap(DrivingEnv, "step", "env")
-CLOCK.wrap(DrivingEnv, "reset", "env")
-CLOCK.wrap(VQEncode, "encode", "encoder")
+
+
+def _install_clock() -> None:
+    """Wrap the env and the encoder once, from ``main`` (importing this module patches nothing)."""
+    if not getattr(DrivingEnv.step, "_bench_eval_clock", False):
+        for owner, name, key in ((DrivingEnv, "step", "env"), (DrivingEnv, "reset", "env"),
+                                 (VQEncode, "encode", "encoder")):
+            CLOCK.wrap(owner, name, key)
+        DrivingEnv.step._bench_eval_clock = True
 
 
 def _timed(**kw) -> tuple[int, float, list]:
@@ -220,6 +226,7 @@ def main(argv: Sequence[str]) -> None:
     cfg = compose_config(CONFIGS, "bench_eval", argv, schema=BenchEvalConfig)
     args: BenchEvalConfig = OmegaConf.to_object(cfg)
     out = Path(args.out) if args.out else RESULTS
+    _install_clock()
     torch.set_num_threads(1)
     torch.manual_seed(0)
     vqvae = VQVAE(VQVAEConfig()).eval()
