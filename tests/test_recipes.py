@@ -34,8 +34,17 @@ def recipe(name: str):
     return mod
 
 
+# The golden smoke run (tests/golden/smoke_golden.json) was recorded on an AVX2 host, and torch's
+# AVX512 kernels round floats differently (README, "Reproducing a number bit for bit"): on an
+# AVX512 host the smoke VQ-VAE's weight sum differed at rel 1.7e-4 (session 34). These two
+# variables select the AVX2 kernels, with which that host reproduced the file to the last digit;
+# on an AVX2 host they change nothing. Every main-job subprocess gets them, so the fixture's run
+# and the re-runs that must reuse its stages use the same kernels.
+AVX2_KERNELS = {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2"}
+
+
 def run_main_job(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", **AVX2_KERNELS}
     return subprocess.run([sys.executable, str(ROOT / "recipes" / "semi_bc.py"), *args], cwd=ROOT,
                           env=env, capture_output=True, text=True, timeout=timeout)
 
