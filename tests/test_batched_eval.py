@@ -56,6 +56,43 @@ def test_batched_sequence_policy_equals_one_at_a_time(vqvae):
     assert _dicts(evaluate_policy(policy, batch=2, **kw)) == _dicts(one)
 
 
+def test_batch_invariant_computes_only_the_stepped_rows(vqvae, monkeypatch):
+    """Once no route is pending, ended slots are masked out of the step; the row-wise encoder and
+    actor skip them (session 34): the network runs once per recorded frame, the encoder once per
+    recorded frame plus the reset frames, and the results are one-at-a-time evaluation's."""
+    from semi_torchrl.modules.transforms import VQEncode
+
+    torch.manual_seed(1)
+    policy = make_policy("semi", n_s=3, latent_shape=LAT, compressor=(16,), head_hidden=(8,))
+    net_calls, frames_encoded = [], []
+    net = policy.module
+    forward = type(net).forward
+    monkeypatch.setattr(type(net), "forward", lambda self, *a: (net_calls.append(1), forward(self, *a))[1])
+    encode = VQEncode.encode
+
+    def counted(self, pixels):
+        frames_encoded.append(pixels.reshape(-1, *pixels.shape[-3:]).shape[0])
+        return encode(self, pixels)
+
+    monkeypatch.setattr(VQEncode, "encode", counted)
+    throttle = {"throttle": 2.0, "brake": -5.0}  # drive, so routes end at different frames
+    with torch.no_grad():
+        for name, bias in throttle.items():
+            net.tail.heads.heads[name][-1].bias.fill_(bias)
+    kw = dict(method="semi", towns=["central"], num_routes=3, max_steps=40, vqvae=vqvae,
+              env_options=ENV, batch_invariant=True)
+    one = evaluate_policy(policy, batch=1, **kw)
+    net_calls.clear(), frames_encoded.clear()
+    # 3 routes in 3 slots, none pending: a slot is masked out from its route's end to the last one's
+    batched = evaluate_policy(policy, batch=3, **kw)
+    assert _dicts(batched) == _dicts(one)
+    frames = [r.frames for r in one]
+    assert len(set(frames)) > 1, frames  # some slots are masked out for a while
+    assert len(net_calls) == sum(frames)  # one network call per recorded frame, none for masked rows
+    per_frame = [n for n in frames_encoded if n == 1]  # the row-wise encoder's calls (one frame each)
+    assert len(per_frame) == sum(frames) + 3  # + the 3 reset frames; masked rows never encoded
+
+
 def test_batch_invariant_full_size_equals_one_at_a_time_in_process_and_on_workers():
     """At full size (the default VQ-VAE and SEMI net) the CPU kernels change with the batch's
     row count, so plain batching may drive another route than one-at-a-time evaluation (it did

@@ -128,9 +128,9 @@ def run_routes_batched(
             td = env.reset()
             while any(s is not None for s in slots):
                 active = torch.tensor([s is not None for s in slots])
-                td = actor(td)
-                if not active.all():
+                if not active.all():  # set before the actor: a row-wise one skips masked rows
                     td.set("_step", active.reshape(width, 1))
+                td = actor(td)
                 td = env.step(td)
                 td.pop("_step", None)
                 nxt = td.get("next")

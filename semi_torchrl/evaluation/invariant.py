@@ -22,6 +22,16 @@ batch's frames/s (``bench_eval``'s ``invariant`` variant, batch 8; 0.85× when t
 each row as a tensordict; 0.94–0.95× with the main job's conv-stem net, session 30). The default
 since session 30 (``evaluate_policy``, the recipes' ``eval`` section); results committed before
 it were computed batched and reproduce with ``batch_invariant=False``.
+
+**Only the stepped rows are computed** (session 34). Once no route is pending, the batched loop
+masks ended slots out of the step with TorchRL's ``"_step"`` mask, but the transforms and the
+actor still get every row; batched plainly, one conv or GEMM call covers them anyway (and
+dropping rows there would change the live rows' floats). Row by row, each dead row costs a
+whole encoder and network call: at the tail of a shard whose last route drives on alone, 7 of
+8 rows were such calls. Both classes read the mask (TorchRL leaves it in the step's input
+tensordict) and skip the rows it masks out, writing zeros there (SerialEnv steps nothing
+there and the loop records nothing); each stepped row's floats are unchanged, as it is computed
+alone either way (tested: the same results, fewer calls).
 """
 
 from __future__ import annotations
@@ -38,17 +48,44 @@ from semi_torchrl.modules.transforms import VQEncode
 __all__ = ["RowwiseVQEncode", "RowwiseActor"]
 
 
+def live_rows(mask: Tensor | None, n: int) -> list[int]:
+    """The rows of an ``n``-row batch that a partial step (TorchRL's ``"_step"`` mask) steps:
+    all of them without a mask, with a mask of another size, or with one that steps none."""
+    if mask is None or mask.numel() != n:
+        return list(range(n))
+    rows = mask.reshape(n).nonzero().flatten().tolist()
+    return rows or list(range(n))
+
+
+def _stack_rows(outs: dict[int, Tensor], n: int) -> Tensor:
+    """``outs`` (row -> tensor) as an ``[n, ...]`` stack, zeros in the rows not computed."""
+    if len(outs) == n:
+        return torch.stack([outs[i] for i in range(n)])
+    zero = torch.zeros_like(next(iter(outs.values())))
+    return torch.stack([outs.get(i, zero) for i in range(n)])
+
+
 class RowwiseVQEncode(VQEncode):
-    """``VQEncode`` that encodes each ``[3, H, W]`` frame of a batch alone (module docstring)."""
+    """``VQEncode`` that encodes each ``[3, H, W]`` frame of a batch alone, the stepped rows
+    only (module docstring)."""
+
+    _live: Tensor | None = None  # the current step's "_step" mask, set by _step
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        self._live = tensordict.get("_step", None)
+        try:
+            return super()._step(tensordict, next_tensordict)
+        finally:
+            self._live = None
 
     def encode(self, pixels: Tensor) -> tuple[Tensor, Tensor]:
         if pixels.ndim <= 3:
             return super().encode(pixels)
         flat = pixels.reshape(-1, *pixels.shape[-3:])
-        encode = super().encode
-        pairs = [encode(p) for p in flat]
-        latent = torch.stack([lat for lat, _ in pairs])
-        codes = torch.stack([c for _, c in pairs])
+        n, encode = flat.shape[0], super().encode
+        pairs = {i: encode(flat[i]) for i in live_rows(self._live, n)}
+        latent = _stack_rows({i: lat for i, (lat, _) in pairs.items()}, n)
+        codes = _stack_rows({i: c for i, (_, c) in pairs.items()}, n)
         lead = pixels.shape[:-3]
         return latent.reshape(*lead, *latent.shape[1:]), codes.reshape(*lead, *codes.shape[1:])
 
@@ -72,12 +109,19 @@ class RowwiseActor:
         if td.batch_dims != 1:
             raise ValueError(f"RowwiseActor needs a 1-D batch, got batch size {tuple(td.batch_size)}")
         n = td.shape[0]
+        rows = live_rows(td.get("_step", None), n)
         if not self.direct:
-            td.update(torch.stack([self.actor(td[i]) for i in range(n)]))
+            out = torch.stack([self.actor(td[i]) for i in rows])
+            if len(rows) == n:
+                td.update(out)
+            else:  # the rows a partial step skips get zeros, as below
+                full = out[:1].expand(n).clone().zero_()
+                full[torch.as_tensor(rows)] = out
+                td.update(full)
             return td
         ins = [td.get(k) for k in self.actor.in_keys]
-        outs = [self.actor.module(*(x[i] for x in ins)) for i in range(n)]
-        outs = [o if isinstance(o, tuple) else (o,) for o in outs]
+        outs = {i: self.actor.module(*(x[i] for x in ins)) for i in rows}
+        outs = {i: o if isinstance(o, tuple) else (o,) for i, o in outs.items()}
         for j, key in enumerate(self.actor.out_keys):
-            td.set(key, torch.stack([o[j] for o in outs]))
+            td.set(key, _stack_rows({i: o[j] for i, o in outs.items()}, n))
         return td
