@@ -7,6 +7,7 @@ later). The test starts a real parent process, kills it mid-shard and waits for 
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -136,3 +137,41 @@ def test_pools_fork_their_workers_from_one_preloaded_server() -> None:
     with open(f"/proc/{server}/cmdline", "rb") as f:
         cmd = f.read().decode(errors="replace")
     assert "forkserver" in cmd and "semi_torchrl.evaluation.evaluate" in cmd
+
+
+THREADS = textwrap.dedent(
+    """
+    import json, os, sys
+    from semi_torchrl.evaluation.workers import run_shards
+
+    def blas_threads(payload, shard):
+        import numpy as np
+        before = len(os.listdir(f"/proc/{os.getpid()}/task"))
+        a = np.random.rand(400, 400)
+        a @ a  # OpenBLAS starts its pool's threads on a product this size
+        return before, len(os.listdir(f"/proc/{os.getpid()}/task"))
+
+    if __name__ == "__main__":
+        env = dict(os.environ)
+        out = []
+        run_shards(blas_threads, [0, 1], payload=None, num_workers=2, on_done=lambda s, r: out.append(r))
+        print(json.dumps({"threads": out, "environ_restored": dict(os.environ) == env}))
+    """
+)
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="counts the worker's threads through /proc")
+def test_workers_start_with_one_blas_thread_whatever_the_drivers_environment(tmp_path: Path) -> None:
+    """With OMP_NUM_THREADS unset in the driver, a worker forked from the forkserver ran a second,
+    spinning OpenBLAS thread (numpy sizes its pool at import, in the server), and two workers
+    evaluated 3-4x slower than with it set (session 34). The pool's processes now start with one
+    thread whatever the driver's environment, which is left as it was."""
+    script = tmp_path / "threads.py"
+    script.write_text(THREADS)
+    env = {k: v for k, v in _script_env().items() if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    out = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["environ_restored"]
+    for before, after in res["threads"]:
+        assert after == before, res  # no OpenBLAS thread beside the worker's own

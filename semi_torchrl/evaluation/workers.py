@@ -25,10 +25,22 @@ starts in a fraction of a second (``benchmarks/bench_eval.py``'s cold and warm s
 ``fork`` of the driver would be faster still but is unsafe: the driver may hold torch/OpenMP
 threads. Semantics are spawn's: a worker imports the caller's ``__main__`` as ``__mp_main__``,
 so scripts still need ``if __name__ == "__main__":``. Where the OS has no forkserver, ``spawn``.
+
+**One thread per pool, from the start** (session 34). The forkserver (or a spawned worker)
+starts with ``OMP_NUM_THREADS=1`` and ``OPENBLAS_NUM_THREADS=1`` in its environment
+(``_ONE_THREAD_ENV``), whatever the driver's. Why: numpy's OpenBLAS sizes its thread pool
+from the environment when numpy is imported, which the forkserver's preload does; setting the
+variable later in ``_init`` is too late for it. Without it, on this 2-core machine each worker
+ran a second OpenBLAS thread at ~48 % of a core beside its main thread, and two workers
+evaluated a trained SEMI policy at 88–110 frames/s against 357–411 with it (and 215 in one
+process), so the main job's evaluate stage took 240–374 s instead of 91 s whenever
+``OMP_NUM_THREADS`` was not set in the shell and no earlier stage had set it in the driver
+(a resumed run). Tested: a worker's OpenBLAS has one thread with the variable unset.
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import threading
@@ -45,6 +57,23 @@ _STATE: dict[str, Any] = {}
 # What the forkserver imports once for every worker it forks: the evaluation entry points and,
 # through them, torch, tensordict, torchrl, gymnasium and highway-env.
 _PRELOAD = ["semi_torchrl.evaluation.evaluate"]
+# The environment a pool's processes start with: one OpenMP and one OpenBLAS thread (docstring)
+_ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+
+
+@contextlib.contextmanager
+def _environ(overrides: dict[str, str]) -> Any:
+    """``os.environ`` with ``overrides`` inside the block, the caller's values restored after."""
+    old = {k: os.environ.get(k) for k in overrides}
+    os.environ.update(overrides)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _context() -> mp.context.BaseContext:
@@ -53,6 +82,10 @@ def _context() -> mp.context.BaseContext:
         return mp.get_context("spawn")
     ctx = mp.get_context("forkserver")
     ctx.set_forkserver_preload(_PRELOAD)  # read when the server starts; later calls change nothing
+    with _environ(_ONE_THREAD_ENV):  # the server's environment, inherited by every worker
+        from multiprocessing import forkserver
+
+        forkserver.ensure_running()  # a no-op once this driver's server runs
     return ctx
 
 
@@ -124,7 +157,8 @@ def run_shards(
         lost: list[Any] = []
         with ProcessPoolExecutor(min(num_workers, len(todo)), mp_context=_context(),
                                  initializer=_init, initargs=(payload, init, os.getpid())) as pool:
-            futures = {pool.submit(_call, fn, s): s for s in todo}
+            with _environ(_ONE_THREAD_ENV):  # spawn (no forkserver): the workers start here
+                futures = {pool.submit(_call, fn, s): s for s in todo}
             while futures:
                 finished, _ = wait(futures, return_when=FIRST_COMPLETED)
                 for fut in finished:
