@@ -23,6 +23,11 @@ Measures:
   * ``reset_ms``: ``DrivingEnv.reset`` with ``resets`` different seeds;
   * ``parallel`` (``parallel_towns``): ``ParallelEnv(2)`` vs ``ParallelEnv(1)`` driven by the
     expert, default and ``use_buffers=False``.
+* ``floor`` (once): TorchRL's own cost of a step, ``DictObsEnv`` over a stub gym env with the
+  towns' observation space that returns a fixed observation (no simulation), in ``env.rollout``
+  and in the step loop. Why: it bounds the env's share a loop can reach in a town whose env
+  steps in t ms, t / (t + floor), so a share under 90 % is TorchRL's fixed cost, not the
+  wrapper's, where even that bound is under 90 % (session 34: rural's rollout).
 
     python benchmarks/bench_env.py                 # writes benchmarks/results/bench_env.*
     python benchmarks/bench_env.py steps=50 late_at=100 towns=[village] parallel_towns=[] out=/tmp/b
@@ -237,6 +242,44 @@ def bench_parallel(town: str, n: int, workers: int, use_buffers: bool) -> float:
         penv.close()
 
 
+class _StubGym(gym.Env):
+    """The towns' spaces, a fixed observation, no simulation (``bench_floor``)."""
+
+    def __init__(self, observation_space: gym.Space, action_space: gym.Space) -> None:
+        self.observation_space, self.action_space = observation_space, action_space
+        self._obs = {k: np.asarray(v) for k, v in observation_space.sample().items()}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        return {k: v.copy() for k, v in self._obs.items()}, {}
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
+        return {k: v.copy() for k, v in self._obs.items()}, 0.0, False, False, {}
+
+
+def bench_floor(town: str, steps: int, reps: int) -> dict:
+    """TorchRL's per-step cost (µs) over a stub env with ``town``'s spaces: ``env.rollout`` with a
+    policy module, and the ``env.step`` + ``step_mdp`` loop (the fastest of ``reps``)."""
+    from semi_torchrl.envs.torchrl_env import DictObsEnv
+
+    real = DrivingEnv(town)
+    env = DictObsEnv(_StubGym(real.observation_space, real.action_space))
+    real.close()
+    act = torch.zeros(env.action_spec.shape)
+    policy = TensorDictModule(lambda speed: act.clone(), in_keys=["speed"], out_keys=["action"])
+    roll, loop = [], []
+    for _ in range(reps):
+        start = time.perf_counter()
+        env.rollout(steps, policy, break_when_any_done=False)
+        roll.append((time.perf_counter() - start) / steps * 1e6)
+        td = env.reset()
+        start = time.perf_counter()
+        for _ in range(steps):
+            td.set("action", act.clone())
+            td = step_mdp(env.step(td), keep_other=True)
+        loop.append((time.perf_counter() - start) / steps * 1e6)
+    return {"rollout_us": min(roll), "step_loop_us": min(loop), "rollout_us_reps": roll, "step_loop_us_reps": loop}
+
+
 def _f(x: float | None, fmt: str) -> str:
     return "–" if x is None else format(x, fmt)
 
@@ -248,6 +291,8 @@ def main(argv: Sequence[str]) -> None:
     torch.set_num_threads(1)
     raw = bench_raw(args.steps, args.raw_episode)
     print(json.dumps({"raw": RAW_ID, "raw_steps_s": round(raw, 1)}), flush=True)
+    floor = bench_floor(args.towns[0], max(args.steps, 1000), args.reps)
+    print(json.dumps({"floor": {k: round(v, 1) for k, v in floor.items() if not k.endswith("reps")}}), flush=True)
     rows = []
     for town in args.towns:
         acts = expert_drive(town, args.seed, args.late_at + args.steps)
@@ -277,6 +322,10 @@ def main(argv: Sequence[str]) -> None:
         row["torchrl_step_vs_gym"] = row["torchrl_step_steps_s"] / row["gym_steps_s"]
         row["envbase_pass_vs_gym"] = row["torchrl_step_envbase_pass_steps_s"] / row["gym_steps_s"]
         row["torchrl_vs_raw"] = row["torchrl_steps_s"] / raw
+        # the best env share each loop can reach over TorchRL's fixed cost (bench_floor)
+        step_us = 1e6 / row["gym_steps_s"]
+        row["rollout_share_bound"] = step_us / (step_us + floor["rollout_us"])
+        row["step_loop_share_bound"] = step_us / (step_us + floor["step_loop_us"])
         row["reset_ms"] = bench_reset(town, args.resets)
         if town in args.parallel_towns:
             one = bench_parallel(town, args.steps, 1, True)
@@ -289,7 +338,7 @@ def main(argv: Sequence[str]) -> None:
         "command": "python benchmarks/bench_env.py " + " ".join(sys.argv[1:]),
         "machine": machine(),
         "torch": torch.__version__, "torchrl": torchrl.__version__, "python": platform.python_version(),
-        "raw": RAW_ID, "raw_steps_s": raw, "config": OmegaConf.to_container(cfg),
+        "raw": RAW_ID, "raw_steps_s": raw, "floor": floor, "config": OmegaConf.to_container(cfg),
         "targets": {"bev_share": "<= 0.10", "late_vs_early": "~1 (flat)", "parallel2_vs_1": ">= 1.8"},
     }  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
@@ -304,7 +353,7 @@ def main(argv: Sequence[str]) -> None:
         f"{args.reps}×, the fastest of each kept (every rep in the JSON).", "",
         "| town | DrivingEnv steps/s | early ms | late ms | late/early | TorchRL env steps/s | TorchRL/gym "
         "| TorchRL/raw | env.step loop steps/s | step loop/gym | step loop with EnvBase's post-step pass/gym | BEV ms | BEV share | reset ms "
-        "| ParallelEnv(2)/1 | (use_buffers=False) | env's share of the rollout | env's share of the step loop |",
+        "| ParallelEnv(2)/1 | (use_buffers=False) | env's share of the rollout (bound) | env's share of the step loop (bound) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
     for r in rows:
@@ -315,10 +364,13 @@ def main(argv: Sequence[str]) -> None:
             f"{r['envbase_pass_vs_gym']:.2f}× | "
             f"{r['bev_ms']:.2f} | {100 * r['bev_share']:.1f} % | "
             f"{r['reset_ms']:.1f} | {_f(r.get('parallel2_vs_1'), '.2f')} | {_f(r.get('parallel2_nobuf_vs_1'), '.2f')} | "
-            f"{100 * r['rollout_env_share']:.1f} % | {100 * r['step_loop_env_share']:.1f} % |"
+            f"{100 * r['rollout_env_share']:.1f} % ({100 * r['rollout_share_bound']:.0f} %) | "
+            f"{100 * r['step_loop_env_share']:.1f} % ({100 * r['step_loop_share_bound']:.0f} %) |"
         )  # fmt: skip
-    lines += ["", "TorchRL env steps/s: `env.rollout` with a replay policy module (what evaluation and "
-              "collection run: policy call, `step`, `step_mdp`, the stacked trajectory). env.step loop: "
+    lines += ["", "TorchRL env steps/s: `env.rollout` with a replay policy module (TorchRL's generic "
+              "loop: policy call, `step`, `step_mdp`, a copy of each step's tensordict and the stacked "
+              "trajectory; evaluation runs the step loop, batched, and collection TorchRL's `Collector`). "
+              "env.step loop: "
               "`env.step` + `step_mdp` with the action written in, the TorchRL analogue of the gym loop, "
               "which times `DrivingEnv.step` alone (the env's cost without the rollout's). "
               "With EnvBase's post-step pass: the same loop with TorchRL's reward reshape and done-key "
@@ -326,7 +378,11 @@ def main(argv: Sequence[str]) -> None:
               "Env's share: the time inside `DrivingEnv.step` over the TorchRL loop's wall time, in the "
               "same run (median of the reps): 1 − share is what TorchRL and our wrapper add, free of "
               "the host's drift between the gym and TorchRL reps; the target ≥ 90 % is issue #11's "
-              "'within 10 %'.",
+              "'within 10 %'. "
+              f"TorchRL's floor: {floor['rollout_us']:.0f} µs a step in `env.rollout` and "
+              f"{floor['step_loop_us']:.0f} µs in the step loop, over a stub env with the towns' spaces "
+              "and no simulation (`bench_floor`); (bound): the share each loop could reach over that "
+              "fixed cost, DrivingEnv's step / (its step + the floor).",
               "", "Targets: BEV ≤ 10 % of a step; late/early ≈ 1 (flat cost along a route); "
               "2 workers ≥ 1.8× one. A late cell is – when the expert's test ended before "
               f"step {args.late_at + args.steps} (route_steps in the JSON)."]
