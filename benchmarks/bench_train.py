@@ -241,7 +241,7 @@ def markdown(r: dict) -> str:
         "# bench_train",
         "",
         f"Command: `{mach['command']}`  ",
-        f"Machine: {mach['platform']}, {mach['processor']}, {mach['cpu_count']} CPUs, "
+        f"Machine: {mach['machine']}, "  # names the torch CPU kernels' ISA, as every results file
         f"torch {mach['torch']}, torch threads {mach['torch_threads']}, "
         f"load avg before/after {mach['loadavg_before'][0]:.2f}/{mach['loadavg_after'][0]:.2f} "
         "(the machine is shared; medians of repeated runs)",
