@@ -31,7 +31,8 @@ whole encoder and network call: at the tail of a shard whose last route drives o
 8 rows were such calls. Both classes read the mask (TorchRL leaves it in the step's input
 tensordict) and skip the rows it masks out, writing zeros there (SerialEnv steps nothing
 there and the loop records nothing); each stepped row's floats are unchanged, as it is computed
-alone either way (tested: the same results, fewer calls).
+alone either way (tested: the same results, fewer calls). An actor that is not a plain
+``TensorDictModule`` still runs on every row (which keys it writes is not known here).
 """
 
 from __future__ import annotations
@@ -109,16 +110,10 @@ class RowwiseActor:
         if td.batch_dims != 1:
             raise ValueError(f"RowwiseActor needs a 1-D batch, got batch size {tuple(td.batch_size)}")
         n = td.shape[0]
-        rows = live_rows(td.get("_step", None), n)
-        if not self.direct:
-            out = torch.stack([self.actor(td[i]) for i in rows])
-            if len(rows) == n:
-                td.update(out)
-            else:  # the rows a partial step skips get zeros, as below
-                full = out[:1].expand(n).clone().zero_()
-                full[torch.as_tensor(rows)] = out
-                td.update(full)
+        if not self.direct:  # every row: which keys such an actor writes is not known here
+            td.update(torch.stack([self.actor(td[i]) for i in range(n)]))
             return td
+        rows = live_rows(td.get("_step", None), n)  # our policies: the stepped rows only
         ins = [td.get(k) for k in self.actor.in_keys]
         outs = {i: self.actor.module(*(x[i] for x in ins)) for i in rows}
         outs = {i: o if isinstance(o, tuple) else (o,) for i, o in outs.items()}
