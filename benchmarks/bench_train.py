@@ -43,7 +43,7 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _train_plain import NS, B, K, M, P, vs_plain, vs_plain_markdown  # noqa: E402
+from _train_plain import NS, B, K, M, P, timed_steps, vs_plain, vs_plain_markdown  # noqa: E402
 
 from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
 from semi_torchrl._utils.results import machine  # noqa: E402
@@ -71,14 +71,7 @@ class BenchTrainConfig:
 
 def timeit(fn, reps: int, warmup: int = 2) -> float:
     """Median wall time of `fn()` in seconds."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return statistics.median(timed_steps(fn, reps, warmup))
 
 
 def loop_mask(latent: torch.Tensor, codes: torch.Tensor, p: float, m: int, k: int) -> torch.Tensor:

@@ -82,10 +82,6 @@ def _context() -> mp.context.BaseContext:
         return mp.get_context("spawn")
     ctx = mp.get_context("forkserver")
     ctx.set_forkserver_preload(_PRELOAD)  # read when the server starts; later calls change nothing
-    with _environ(_ONE_THREAD_ENV):  # the server's environment, inherited by every worker
-        from multiprocessing import forkserver
-
-        forkserver.ensure_running()  # a no-op once this driver's server runs
     return ctx
 
 
@@ -157,7 +153,9 @@ def run_shards(
         lost: list[Any] = []
         with ProcessPoolExecutor(min(num_workers, len(todo)), mp_context=_context(),
                                  initializer=_init, initargs=(payload, init, os.getpid())) as pool:
-            with _environ(_ONE_THREAD_ENV):  # spawn (no forkserver): the workers start here
+            # The pool starts its processes on the first submit (and the forkserver with the
+            # first of them, once per driver): they inherit this environment
+            with _environ(_ONE_THREAD_ENV):
                 futures = {pool.submit(_call, fn, s): s for s in todo}
             while futures:
                 finished, _ = wait(futures, return_when=FIRST_COMPLETED)
