@@ -51,8 +51,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import bench_env  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 from semi_torchrl import data as ds  # noqa: E402
-from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
-from semi_torchrl._utils.results import machine as results_machine  # noqa: E402
+from semi_torchrl.utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl.utils.results import machine as results_machine  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 from semi_torchrl.envs.towns import train_towns  # noqa: E402
 

@@ -63,8 +63,8 @@ from torchrl.envs import EnvBase, ParallelEnv  # noqa: E402
 from torchrl.envs.utils import step_mdp  # noqa: E402
 
 from semi_torchrl import make_env, make_expert  # noqa: E402
-from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
-from semi_torchrl._utils.results import machine  # noqa: E402
+from semi_torchrl.utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl.utils.results import machine  # noqa: E402
 from semi_torchrl.envs.action import STEER_MAX, action_to_controls  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 from semi_torchrl.envs.towns import eval_towns  # noqa: E402

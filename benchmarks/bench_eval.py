@@ -67,8 +67,8 @@ from omegaconf import OmegaConf  # noqa: E402
 from tensordict.nn import TensorDictModule  # noqa: E402
 from torch import nn  # noqa: E402
 
-from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
-from semi_torchrl._utils.results import machine  # noqa: E402
+from semi_torchrl.utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl.utils.results import machine  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
 from semi_torchrl.evaluation.evaluate import evaluate_policy, evaluate_rows_local  # noqa: E402

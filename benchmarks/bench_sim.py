@@ -51,8 +51,8 @@ from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
 from highway_env.vehicle.controller import ControlledVehicle  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
-from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
-from semi_torchrl._utils.results import machine  # noqa: E402
+from semi_torchrl.utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl.utils.results import machine  # noqa: E402
 from semi_torchrl.envs import bev, traffic  # noqa: E402
 from semi_torchrl.envs import expert as expert_mod  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402

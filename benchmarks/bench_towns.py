@@ -38,8 +38,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
-from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
-from semi_torchrl._utils.results import machine  # noqa: E402
+from semi_torchrl.utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl.utils.results import machine  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, train_towns  # noqa: E402
 from semi_torchrl.evaluation.metrics import aggregate_all, route_metrics  # noqa: E402

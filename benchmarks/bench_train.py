@@ -45,8 +45,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _train_plain import NS, B, K, M, P, timed_steps, vs_plain, vs_plain_markdown  # noqa: E402
 
-from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
-from semi_torchrl._utils.results import machine  # noqa: E402
+from semi_torchrl.utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl.utils.results import machine  # noqa: E402
 from semi_torchrl.data.sequences import SequenceSampler  # noqa: E402
 from semi_torchrl.methods import make_policy  # noqa: E402
 from semi_torchrl.modules.transforms import SemanticMaskTransform, VQEncode  # noqa: E402

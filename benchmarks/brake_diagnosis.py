@@ -30,8 +30,8 @@ import torch  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
-from semi_torchrl._utils.config import compose_config, run_recipe  # noqa: E402
-from semi_torchrl._utils.results import run_meta, write_results  # noqa: E402
+from semi_torchrl.utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl.utils.results import run_meta, write_results  # noqa: E402
 from semi_torchrl.envs.action import ACCEL_MAX, BRAKE_MAX  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
 from semi_torchrl.evaluation.rollout import expert_step, make_eval_env, prepare_policy  # noqa: E402

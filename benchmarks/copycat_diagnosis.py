@@ -38,8 +38,8 @@ from omegaconf import OmegaConf  # noqa: E402
 from tensordict import TensorDictBase  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
-from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
-from semi_torchrl._utils.results import run_meta, write_results  # noqa: E402
+from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
+from semi_torchrl.utils.results import run_meta, write_results  # noqa: E402
 from semi_torchrl.envs.action import ACCEL_MAX, BRAKE_MAX  # noqa: E402
 from semi_torchrl.envs.driving_env import BRAKE_LIGHT_THRESHOLD  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402

@@ -36,8 +36,8 @@ import torch  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp  # noqa: E402
 
-from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
-from semi_torchrl._utils.results import run_meta, write_results  # noqa: E402
+from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
+from semi_torchrl.utils.results import run_meta, write_results  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
 from semi_torchrl.evaluation.rollout import make_eval_env, prepare_policy  # noqa: E402
 from semi_torchrl.trainers import load_policy, load_policy_vqvae, load_vqvae  # noqa: E402

@@ -27,8 +27,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from semi_torchrl._utils.config import key_values
-from semi_torchrl._utils.io import atomic_write
+from semi_torchrl.utils.config import key_values
+from semi_torchrl.utils.io import atomic_write
 from semi_torchrl.evaluation.paired import summary
 from semi_torchrl.evaluation.report import load_results
 

@@ -54,10 +54,10 @@ import torchrl  # noqa: E402
 from omegaconf import DictConfig, OmegaConf, open_dict  # noqa: E402
 from table2_stats import write_stats  # noqa: E402  (sibling script: paired statistics, issue #12)
 
-from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
-from semi_torchrl._utils.io import atomic_write, write_json_atomic  # noqa: E402
-from semi_torchrl._utils.results import machine  # noqa: E402
-from semi_torchrl._utils.stages import Stages  # noqa: E402
+from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
+from semi_torchrl.utils.io import atomic_write, write_json_atomic  # noqa: E402
+from semi_torchrl.utils.results import machine  # noqa: E402
+from semi_torchrl.utils.stages import Stages  # noqa: E402
 from semi_torchrl.distributed import RayOptions, evaluate_rows  # noqa: E402
 from semi_torchrl.envs.towns import eval_towns  # noqa: E402
 from semi_torchrl.evaluation.metrics import aggregate_all  # noqa: E402

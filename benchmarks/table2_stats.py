@@ -38,9 +38,9 @@ from typing import Any
 
 import numpy as np
 
-from semi_torchrl._utils.config import key_values
-from semi_torchrl._utils.io import atomic_write, write_json_atomic
-from semi_torchrl._utils.results import machine
+from semi_torchrl.utils.config import key_values
+from semi_torchrl.utils.io import atomic_write, write_json_atomic
+from semi_torchrl.utils.results import machine
 from semi_torchrl.evaluation.metrics import RouteResult
 from semi_torchrl.evaluation.paired import (
     COMPARED,

@@ -22,8 +22,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import torch  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
-from semi_torchrl._utils.config import key_values  # noqa: E402
-from semi_torchrl._utils.results import run_meta, write_results  # noqa: E402
+from semi_torchrl.utils.config import key_values  # noqa: E402
+from semi_torchrl.utils.results import run_meta, write_results  # noqa: E402
 from semi_torchrl.data.splits import split_episodes  # noqa: E402
 from semi_torchrl.envs.bev import CLASS_NAMES  # noqa: E402
 from semi_torchrl.modules.semantics import boundary_recall, class_confusion  # noqa: E402

@@ -26,7 +26,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from semi_torchrl import data as ds
-from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe
+from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe
 from semi_torchrl.distributed import RayOptions, collect_with
 from semi_torchrl.pipeline.config import CollectConfig
 

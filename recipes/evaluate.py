@@ -32,7 +32,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe
+from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe
 from semi_torchrl.distributed import RayOptions, evaluate_rows
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns
 from semi_torchrl.evaluation.report import write_report

@@ -22,10 +22,10 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from semi_torchrl._utils.config import compose_config, run_recipe
-from semi_torchrl._utils.io import atomic_write
-from semi_torchrl._utils.results import machine
-from semi_torchrl._utils.stages import Stages
+from semi_torchrl.utils.config import compose_config, run_recipe
+from semi_torchrl.utils.io import atomic_write
+from semi_torchrl.utils.results import machine
+from semi_torchrl.utils.stages import Stages
 from semi_torchrl.methods import get_method
 from semi_torchrl.pipeline import stages as st
 from semi_torchrl.pipeline.config import SemiBCConfig

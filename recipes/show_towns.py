@@ -21,7 +21,7 @@ from pathlib import Path
 import imageio.v3 as iio
 import numpy as np
 
-from semi_torchrl._utils.config import compose_config, run_recipe
+from semi_torchrl.utils.config import compose_config, run_recipe
 from semi_torchrl.envs.bev import COLOURS
 from semi_torchrl.envs.driving_env import DrivingEnv
 from semi_torchrl.envs.town_map import get_map

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from semi_torchrl import data as ds
-from semi_torchrl._utils.config import ConfigError, compose_config, run_recipe
+from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe
 from semi_torchrl.pipeline.config import SummarizeConfig
 from semi_torchrl.pipeline.training import require
 

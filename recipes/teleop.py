@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
-from semi_torchrl._utils.config import compose_config, run_recipe
+from semi_torchrl.utils.config import compose_config, run_recipe
 from semi_torchrl.pipeline.config import TeleopConfig
 
 CONFIGS = Path(__file__).resolve().parent / "configs"

@@ -7,10 +7,10 @@ The main entry points, one import away::
 
 Layers (each imports only those before it): ``envs`` → ``data`` → ``modules`` /
 ``objectives`` → ``methods`` → ``trainers``, ``evaluation`` → ``pipeline`` → the recipes;
-``_utils`` is a private leaf. See docs/DESIGN.md.
+``utils`` is a leaf (atomic I/O, config composition, stages) that recipes may import too. See docs/DESIGN.md.
 """
 
-from semi_torchrl._utils import __version__
+from semi_torchrl.utils import __version__
 from semi_torchrl.envs import (
     TOWNS,
     Town,

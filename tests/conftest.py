@@ -11,7 +11,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 @pytest.fixture
 def disk_free(monkeypatch):
     """``disk_free(free_bytes)`` makes ``shutil.disk_usage`` report that much free space and
-    returns the list of paths it was asked about (the full-disk checks of ``_utils/io.py``)."""
+    returns the list of paths it was asked about (the full-disk checks of ``utils/io.py``)."""
     import shutil
     from collections import namedtuple
 

@@ -15,8 +15,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PKG = ROOT / "semi_torchrl"
 
-# Each layer may import the layers listed before it (and itself); `_utils` is a leaf for all.
-LAYERS = ["_utils", "envs", "data", "modules", "objectives", "methods", "trainers", "evaluation",
+# Each layer may import the layers listed before it (and itself); `utils` is a leaf for all.
+LAYERS = ["utils", "envs", "data", "modules", "objectives", "methods", "trainers", "evaluation",
           "distributed", "pipeline"]
 PEERS = {("trainers", "evaluation"), ("evaluation", "trainers")}  # not allowed either way
 MAX_LINES = 400
@@ -62,7 +62,7 @@ def test_layers_import_in_one_direction_only():
             continue
         for target in imports(path):
             dep = layer(target)
-            if dep is None or dep == own or dep == "_utils":
+            if dep is None or dep == own or dep == "utils":
                 continue
             if dep not in LAYERS or LAYERS.index(dep) > LAYERS.index(own) or (own, dep) in PEERS:
                 bad.append(f"{path.relative_to(ROOT)} ({own}) imports {target} ({dep})")

@@ -17,7 +17,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from copycat_diagnosis import counterfactuals  # noqa: E402
 
-from semi_torchrl._utils.config import ConfigError  # noqa: E402
+from semi_torchrl.utils.config import ConfigError  # noqa: E402
 from semi_torchrl.envs.driving_env import BRAKE_LIGHT_THRESHOLD  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
 from semi_torchrl.evaluation.rollout import make_eval_env  # noqa: E402

@@ -6,7 +6,7 @@ import torch
 from omegaconf import OmegaConf
 
 from semi_torchrl import data as ds
-from semi_torchrl._utils.config import ConfigError, compose_config
+from semi_torchrl.utils.config import ConfigError, compose_config
 from semi_torchrl.data.sequences import frames_view
 from semi_torchrl.methods import make_policy
 from semi_torchrl.pipeline import stages as st

@@ -207,7 +207,7 @@ def test_every_baseline_has_a_config_flag_and_the_recipe_adds_the_stop_row(monke
     for schema in (EvaluateConfig, EvalSection):
         assert set(BASELINES) <= {f.name for f in fields(schema)}, schema
     assert EvalSection().stop and not EvaluateConfig().stop  # main job: all three rows
-    from semi_torchrl._utils.config import ConfigError, compose_config
+    from semi_torchrl.utils.config import ConfigError, compose_config
 
     spec = importlib.util.spec_from_file_location("recipe_evaluate", ROOT / "recipes" / "evaluate.py")
     mod = importlib.util.module_from_spec(spec)

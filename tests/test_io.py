@@ -7,7 +7,7 @@ import stat
 import pytest
 import torch
 
-from semi_torchrl._utils.io import (
+from semi_torchrl.utils.io import (
     atomic_write,
     atomic_write_with,
     ensure_free_space,
@@ -74,7 +74,7 @@ def test_fsync_tree_visits_nested_files(tmp_path):
 def test_diagnosis_results_carry_command_and_machine_and_keep_the_old_file_on_failure(tmp_path):
     import json
 
-    from semi_torchrl._utils.results import run_meta, write_results
+    from semi_torchrl.utils.results import run_meta, write_results
 
     meta = run_meta("benchmarks/x.py", config={"a": 1})
     assert meta["command"].startswith("python benchmarks/x.py") and "CPUs" in meta["machine"]

@@ -4,7 +4,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from semi_torchrl._utils.config import ConfigError
+from semi_torchrl.utils.config import ConfigError
 from semi_torchrl.data import splits
 from semi_torchrl.data.splits import end_frames, ratio_summary, split_episodes
 from semi_torchrl.evaluation.figures import save_reconstructions
@@ -157,7 +157,7 @@ def test_stage_identity_leaves_out_options_at_their_neutral_value():
     are part of the key of the stages they change."""
     from pathlib import Path
 
-    from semi_torchrl._utils.config import compose_config
+    from semi_torchrl.utils.config import compose_config
     from semi_torchrl.pipeline.config import SemiBCConfig
     from semi_torchrl.pipeline.stages import stage_configs
 
@@ -189,7 +189,7 @@ def test_stage_identity_leaves_out_options_at_their_neutral_value():
 def test_main_job_refuses_a_bad_perturbation_before_any_stage_runs():
     from pathlib import Path
 
-    from semi_torchrl._utils.config import compose_config
+    from semi_torchrl.utils.config import compose_config
     from semi_torchrl.pipeline.config import SemiBCConfig
     from semi_torchrl.pipeline.stages import validate
 

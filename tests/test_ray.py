@@ -12,7 +12,7 @@ from torch import nn
 ray = pytest.importorskip("ray")
 
 from semi_torchrl import data as ds  # noqa: E402
-from semi_torchrl._utils.config import ConfigError, compose_config  # noqa: E402
+from semi_torchrl.utils.config import ConfigError, compose_config  # noqa: E402
 from semi_torchrl.data.sequences import frames_view  # noqa: E402
 from semi_torchrl.distributed import RayWorkerError, check_backend, collect_ray, evaluate_rows  # noqa: E402
 from semi_torchrl.methods import make_policy  # noqa: E402

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from semi_torchrl._utils.config import ConfigError
+from semi_torchrl.utils.config import ConfigError
 from semi_torchrl.data import collect, frames_view, load_dataset, rare_mask
 from semi_torchrl.envs.towns import eval_towns
 from semi_torchrl.methods import METHODS
@@ -126,7 +126,7 @@ def test_cli_prints_config_errors_without_traceback():
 
 
 def test_presets_compose_table1():
-    from semi_torchrl._utils.config import compose_config
+    from semi_torchrl.utils.config import compose_config
     from semi_torchrl.pipeline.config import SemiBCConfig, TrainPolicyConfig, TrainVQVAEConfig
 
     cfg = compose_config(ROOT / "recipes" / "configs", "semi_bc", ["--config-name", "paper"],

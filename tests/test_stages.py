@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from semi_torchrl._utils.config import ConfigError
-from semi_torchrl._utils.stages import StageConfigError, Stages, write_json_atomic
+from semi_torchrl.utils.config import ConfigError
+from semi_torchrl.utils.stages import StageConfigError, Stages, write_json_atomic
 
 
 def log(tmp_path):

@@ -44,7 +44,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import MultiAsyncCollector
 from torchrl.envs import EnvBase
 
-from semi_torchrl._utils.threads import keep_torch_threads
+from semi_torchrl.utils.threads import keep_torch_threads
 from semi_torchrl.data.dart import Perturbation, make_collect_policy, mix64
 from semi_torchrl.data.storage import DatasetInfo, DatasetWriter
 from semi_torchrl.envs.driving_env import DrivingEnv

@@ -15,7 +15,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from semi_torchrl._utils.io import atomic_write_with
+from semi_torchrl.utils.io import atomic_write_with
 from semi_torchrl.data.sequences import frames_view
 from semi_torchrl.data.storage import DatasetInfo, load_dataset
 from semi_torchrl.data.undersampling import (

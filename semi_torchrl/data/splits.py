@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass
 import torch
 from tensordict import TensorDictBase
 
-from semi_torchrl._utils.config import ConfigError
+from semi_torchrl.utils.config import ConfigError
 from semi_torchrl.data.undersampling import (
     BRAKE_THRESHOLD,
     achieved_ratio,

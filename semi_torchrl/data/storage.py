@@ -34,8 +34,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.samplers import Sampler
 
-from semi_torchrl._utils.config import config_diff
-from semi_torchrl._utils.io import ensure_free_space, fsync_tree, write_json_atomic
+from semi_torchrl.utils.config import config_diff
+from semi_torchrl.utils.io import ensure_free_space, fsync_tree, write_json_atomic
 
 __all__ = [
     "FORMAT", "FORMAT_VERSION", "FRAME_KEYS", "METADATA_FILE", "OPTIONAL_FRAME_KEYS", "STORAGE_DIR",
@@ -170,7 +170,7 @@ class DatasetWriter:
         max_episode_len: int,
         resume: dict[str, Any] | None = None,
     ) -> None:
-        from semi_torchrl._utils import __version__
+        from semi_torchrl.utils import __version__
 
         missing = {"towns", "frames", "seed"} - set(config)
         if missing:

@@ -43,7 +43,7 @@ from typing import Any
 
 import torch
 
-from semi_torchrl._utils.io import repair_jsonl
+from semi_torchrl.utils.io import repair_jsonl
 from semi_torchrl.envs.towns import eval_route_seeds
 from semi_torchrl.evaluation.evaluate import evaluate_policy
 from semi_torchrl.evaluation.metrics import RouteResult
@@ -87,7 +87,7 @@ class RayOptions:
         """From a config section (a DictConfig or a dict), or the defaults for None."""
         if x is None or isinstance(x, cls):
             return x or cls()
-        from semi_torchrl._utils.config import to_plain
+        from semi_torchrl.utils.config import to_plain
 
         return cls(**dict(to_plain(x)))
 

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from semi_torchrl._utils.io import repair_jsonl
+from semi_torchrl.utils.io import repair_jsonl
 from semi_torchrl.envs.towns import check_collection_seed, eval_route_seeds, get_town
 from semi_torchrl.evaluation.batched import RouteShard, run_routes_batched, split_shards
 from semi_torchrl.evaluation.invariant import RowwiseActor

@@ -6,7 +6,7 @@ paper's own numbers beside it), then a mean ± 95 % CI table over routes and see
 reader can see whether differences are beyond noise.  Definitions live in
 ``semi_torchrl.evaluation.metrics``.
 
-Every file is written atomically (``semi_torchrl._utils.io``: temporary file in the same
+Every file is written atomically (``semi_torchrl.utils.io``: temporary file in the same
 folder, fsync, ``os.replace``) so an interrupted evaluation never leaves a half-written report;
 ``append_route_result`` streams results as routes finish, one JSON line each.
 """
@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from semi_torchrl._utils.io import atomic_write, atomic_write_with
+from semi_torchrl.utils.io import atomic_write, atomic_write_with
 from semi_torchrl.evaluation.baselines import BASELINES
 from semi_torchrl.evaluation.driving_score import INFRACTIONS, score_routes
 from semi_torchrl.evaluation.metrics import (

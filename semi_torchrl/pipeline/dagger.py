@@ -31,7 +31,7 @@ import torch
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from semi_torchrl._utils.threads import keep_torch_threads
+from semi_torchrl.utils.threads import keep_torch_threads
 from semi_torchrl.data.collection import (  # the collection's own machinery, shared on purpose
     _commit_in_order,
     _episode_frames,

@@ -20,7 +20,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from semi_torchrl._utils.config import ConfigError, to_plain
+from semi_torchrl.utils.config import ConfigError, to_plain
 from semi_torchrl.data.storage import read_metadata
 from semi_torchrl.pipeline.context import backend_of, env_options, eval_vqvae, latents_dir
 from semi_torchrl.pipeline.dagger import drive_and_label

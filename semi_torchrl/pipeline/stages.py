@@ -1,6 +1,6 @@
 """The stages of the paper's Fig. 2 as functions of the main-job config, for the recipes.
 
-``recipes/semi_bc.py`` calls them top to bottom inside ``semi_torchrl._utils.stages.Stages``
+``recipes/semi_bc.py`` calls them top to bottom inside ``semi_torchrl.utils.stages.Stages``
 (resume: a finished stage is reused; a different config is refused); ``benchmarks/table2.py``
 calls the same functions to share one dataset and one VQ-VAE across its runs. Each takes
 ``(cfg, out, res)``: the main-job config (``SemiBCConfig``), the run directory and the
@@ -32,7 +32,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from semi_torchrl._utils.config import ConfigError, to_plain
+from semi_torchrl.utils.config import ConfigError, to_plain
 from semi_torchrl.data.dart import Perturbation
 from semi_torchrl.data.labels import check_label_options
 from semi_torchrl.distributed import collect_with, evaluate_rows

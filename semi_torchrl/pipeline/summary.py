@@ -10,7 +10,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from semi_torchrl._utils.config import to_plain
+from semi_torchrl.utils.config import to_plain
 from semi_torchrl.data.dart import Perturbation
 from semi_torchrl.evaluation.driving_score import INFRACTIONS, score_routes
 from semi_torchrl.evaluation.rollout import reference_results

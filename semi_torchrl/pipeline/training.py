@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from semi_torchrl import data as ds
-from semi_torchrl._utils.config import ConfigError, to_dataclass, to_plain
+from semi_torchrl.utils.config import ConfigError, to_dataclass, to_plain
 from semi_torchrl.data.labels import with_labels
 from semi_torchrl.data.sequences import SequenceSampler, frames_view
 from semi_torchrl.data.splits import Split, end_frames, ratio_summary, split_episodes

@@ -5,7 +5,7 @@ live beside them. Layer: above ``data``, ``modules``, ``objectives`` and ``metho
 
 Checkpoints are `torch.save` of plain data only (state dicts, config dicts, RNG states,
 the loss history), so they load with `torch.load(weights_only=True)`. They are written
-atomically (`semi_torchrl._utils.io`: temporary file, fsync, `os.replace`, fsync of the
+atomically (`semi_torchrl.utils.io`: temporary file, fsync, `os.replace`, fsync of the
 folder), so a crash never leaves a torn file.
 
 Resuming restores model, optimiser, step count and every RNG the loop draws from (batch

@@ -18,8 +18,8 @@ __all__ = ["RESUMABLE", "as_config", "atomic_save", "load_checkpoint", "check_co
 
 import torch
 
-from semi_torchrl._utils.config import config_diff
-from semi_torchrl._utils.io import atomic_write_with
+from semi_torchrl.utils.config import config_diff
+from semi_torchrl.utils.io import atomic_write_with
 
 # Keys that may change between a run and its resumption: they do not change the weights
 # (``device`` only within floating-point rounding: a run may go on on another device).

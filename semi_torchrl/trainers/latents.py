@@ -24,7 +24,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 
-from semi_torchrl._utils.io import ensure_free_space, fsync_dir, fsync_tree, write_json_atomic
+from semi_torchrl.utils.io import ensure_free_space, fsync_dir, fsync_tree, write_json_atomic
 from semi_torchrl.data.sequences import FrameSource, _select, frames_view
 from semi_torchrl.data.storage import load_dataset
 from semi_torchrl.modules.transforms import VQEncode

@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from semi_torchrl._utils.io import write_json_atomic
+from semi_torchrl.utils.io import write_json_atomic
 from semi_torchrl.data.sequences import FrameSource, frames_view
 from semi_torchrl.envs.bev import CLASS_NAMES
 from semi_torchrl.modules.semantics import class_confusion, code_semantics, palette_classes

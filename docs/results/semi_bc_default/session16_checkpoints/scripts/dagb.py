@@ -6,7 +6,7 @@ import torch
 from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from semi_torchrl._utils.threads import keep_torch_threads
+from semi_torchrl.utils.threads import keep_torch_threads
 from semi_torchrl.data.collection import _episode_frames, _local_collector, make_collect_env
 from semi_torchrl.evaluation.rollout import eval_transforms, prepare_policy
 from semi_torchrl.trainers import load_policy, load_vqvae

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from semi_torchrl._utils.io import atomic_write
+from semi_torchrl.utils.io import atomic_write
 
 __all__ = ["machine", "run_meta", "write_results"]
 

@@ -1,4 +1,4 @@
-"""Private helpers shared by every layer: atomic I/O, config composition and diffs, stages.
+"""Helpers shared by every layer and by the recipes: atomic I/O, config composition and diffs, stages.
 
 A leaf: it imports nothing else of the package.
 """

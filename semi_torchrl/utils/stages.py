@@ -5,7 +5,7 @@ that already finished, and a re-run must not silently reuse results made with ot
 settings. So:
 
 * A finished stage writes ``<run>/stages/<name>.json`` (atomically, see
-  ``semi_torchrl._utils.io``) holding the config it ran with, its JSON result and its
+  ``semi_torchrl.utils.io``) holding the config it ran with, its JSON result and its
   wall time.
   A re-run with the same config reuses the result without calling the stage; with a
   different config it stops with the differing keys (reusing would mix settings).
@@ -25,8 +25,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from semi_torchrl._utils.config import ConfigError, config_diff
-from semi_torchrl._utils.io import write_json_atomic  # re-exported (stage markers use it)
+from semi_torchrl.utils.config import ConfigError, config_diff
+from semi_torchrl.utils.io import write_json_atomic  # re-exported (stage markers use it)
 
 __all__ = ["StageConfigError", "Stages", "write_json_atomic"]
 
