@@ -21,14 +21,14 @@ training resume from their checkpoints, evaluation skips finished routes), so an
 run is continued by re-running the same command, and a finished stage with other settings is
 refused.
 
-    python benchmarks/table2.py                          # the reduced preset (session 10: 66 min at 139 raw steps/s)
+    python benchmarks/table2.py                          # the reduced preset (about 66 min at 139 raw steps/s)
     python benchmarks/table2.py suites=[clean]           # its clean suite only
     python benchmarks/table2.py suite_methods.confounded=[cnn,oreo,sw,semi,dropout]  # all five there too
     python benchmarks/table2.py --config-name quick      # ~12 min, a first look
     python benchmarks/table2.py --config-name full       # paper scale (hours)
     python benchmarks/table2.py --config-name powered    # SEMI vs SW sized for the paper's effect
-    python benchmarks/table2.py --config-name reduced_dagger  # + 2 DAgger rounds (session 18: 161 min of
-                                                         # stage time for 4 methods x 3 seeds at 77 raw steps/s)
+    python benchmarks/table2.py --config-name reduced_dagger  # + 2 DAgger rounds (161 min of stage
+                                                         # time for 4 methods x 3 seeds at 77 raw steps/s)
     # part of a preset writes its own results files (here table2_reduced_dagger_confounded.*); with
     # the preset's stem it is refused before any stage when those files hold rows it would drop:
     python benchmarks/table2.py --config-name reduced_dagger suites=[confounded] results_stem=table2_reduced_dagger_confounded
@@ -52,12 +52,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import torch  # noqa: E402
 import torchrl  # noqa: E402
 from omegaconf import DictConfig, OmegaConf, open_dict  # noqa: E402
-from table2_stats import write_stats  # noqa: E402  (sibling script: paired statistics, issue #12)
+from table2_stats import write_stats  # noqa: E402  (sibling script: the paired statistics)
 
-from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
-from semi_torchrl.utils.io import atomic_write, write_json_atomic  # noqa: E402
-from semi_torchrl.utils.results import machine  # noqa: E402
-from semi_torchrl.utils.stages import Stages  # noqa: E402
 from semi_torchrl.distributed import RayOptions, evaluate_rows  # noqa: E402
 from semi_torchrl.envs.towns import eval_towns  # noqa: E402
 from semi_torchrl.evaluation.metrics import aggregate_all  # noqa: E402
@@ -67,6 +63,10 @@ from semi_torchrl.methods import METHODS, get_method  # noqa: E402
 from semi_torchrl.pipeline import stages as st  # noqa: E402
 from semi_torchrl.pipeline.config import Table2Config  # noqa: E402
 from semi_torchrl.pipeline.rounds import prune_round_data  # noqa: E402
+from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
+from semi_torchrl.utils.io import atomic_write, write_json_atomic  # noqa: E402
+from semi_torchrl.utils.results import machine  # noqa: E402
+from semi_torchrl.utils.stages import Stages  # noqa: E402
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 SUITES = {"clean": False, "confounded": True}
@@ -264,7 +264,7 @@ def _held(path: Path) -> dict[str, tuple[set, set]]:
 def check_results_kept(cfg: DictConfig, stem: str) -> None:
     """Refuse, before any stage, a run whose results files would drop rows or seeds that the
     files at ``results/<stem>*`` hold: a run of part of a preset with the preset's own stem
-    would overwrite its committed table (session 26 nearly did), and the stats files may hold
+    would overwrite its committed table, and the stats files may hold
     rows merged from other runs (``table2_stats.py``) that no single run re-creates."""
     if cfg.results_overwrite:
         return

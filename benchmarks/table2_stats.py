@@ -1,4 +1,4 @@
-"""Paired statistics of a Table 2 run (issue #12): SEMI − SW/OREO/dropout/CNN on the same tests.
+"""Paired statistics of a Table 2 run: SEMI − every other registered method on the same tests.
 
 Reads a ``benchmarks/table2.py`` run directory (``<out_dir>/<preset>``: one folder per suite
 with ``<method>_s<seed>/eval/routes.jsonl`` and ``baselines.jsonl``) and writes
@@ -12,12 +12,12 @@ suite with SEMI ablation rows (run folders ``<row>_s<seed>`` of SEMI runs) also 
 file has a forest plot of its paired differences beside it (``*_paired.png``).
 
 ``root`` may name several sources, comma-separated (run directories and stats JSONs): their
-rows are merged by test (town, route, seed, row), so rows run in a later session can be paired
+rows are merged by test (town, route, seed, row), so rows run later can be paired
 with committed ones.  A test that two sources both hold must carry the same metrics, or the
 merge stops naming the test and the fields that differ: a re-run that did not reproduce the
 committed rows is refused, not silently mixed in.
 
-    python benchmarks/table2_stats.py root=/tmp/runs/table2/reduced
+    python benchmarks/table2_stats.py root=runs/table2/reduced
     python benchmarks/table2_stats.py root=benchmarks/results/table2_reduced_stats.json  # recompute
     python benchmarks/table2_stats.py root=benchmarks/results/table2_reduced_dagger_stats.json,runs/t2/reduced_dagger
     keys: root (required; one source or several, comma-separated), results (benchmarks/results),
@@ -38,12 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from semi_torchrl.utils.config import key_values
-from semi_torchrl.utils.io import atomic_write, write_json_atomic
-from semi_torchrl.utils.results import machine
 from semi_torchrl.evaluation.metrics import RouteResult
 from semi_torchrl.evaluation.paired import (
-    COMPARED,
     HEADLINE_METRICS,
     N_RESAMPLES,
     PAIRED_METRICS,
@@ -52,6 +48,9 @@ from semi_torchrl.evaluation.paired import (
 from semi_torchrl.evaluation.report import FORMATS, LABELS, MISSING, load_results
 from semi_torchrl.evaluation.rollout import BASELINES
 from semi_torchrl.methods import METHODS
+from semi_torchrl.utils.config import key_values
+from semi_torchrl.utils.io import atomic_write, write_json_atomic
+from semi_torchrl.utils.results import machine
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -248,9 +247,10 @@ def _meta() -> dict[str, str]:
 def write_stats(suites: Mapping[str, Sequence[RouteResult]], results_dir: str | os.PathLike,
                 stem: str, *, meta: Mapping[str, Any] | None = None,
                 n_resamples: int = N_RESAMPLES, seed: int = 0,
-                compared: Sequence[str] = COMPARED, title: str = "Table 2") -> dict[str, Path]:
+                compared: Sequence[str] | None = None, title: str = "Table 2") -> dict[str, Path]:
     """``<stem>.json`` (statistics + per-route rows per suite) and ``<stem>.md``; ``compared``:
-    the rows paired with SEMI (the baselines; or the ablation rows)."""
+    the rows paired with SEMI (None: every registered method, ``paired.compared_methods``; or
+    the ablation rows)."""
     meta = {**_meta(), **(meta or {})}
     stats = {s: summary(rs, n_resamples=n_resamples, seed=seed, compared=compared)
              | {"routes": [r.to_dict() for r in rs]} for s, rs in suites.items()}
@@ -258,7 +258,7 @@ def write_stats(suites: Mapping[str, Sequence[RouteResult]], results_dir: str | 
     source = ", ".join(x for x in (meta.get("recomputed_from"), meta.get("root")) if x)
     md = [f"# {title}: paired statistics ({preset} preset)", "", f"Command: `{meta['command']}`  ",
           f"Machine: {meta['machine']}" + (f"  \nPer-route results: `{source}`" if source else ""), ""]
-    power = tuple(compared) == tuple(COMPARED)  # the SEMI - SW power analysis of the main table
+    power = compared is None  # the SEMI - SW power analysis belongs to the main table
     md += [summary_markdown(v, title=f"{s} suite", power=power) for s, v in stats.items()]
     res = Path(results_dir)
     res.mkdir(parents=True, exist_ok=True)

@@ -16,8 +16,9 @@ Episode length: a test (evaluation) runs up to the town's cap of 2500 frames, bu
 run out, so one collection episode could fill a small dataset with a single start and a single
 traffic draw. Collection therefore truncates its episodes at ``episode_len`` frames (default
 :data:`EPISODE_LEN` = 250, 50 s at 5 Hz): more episodes, hence more starts, routes and traffic
-seeds, per dataset. Session 9 (DESIGN.md): 40k frames in 250-frame episodes against 20k in
-500-frame ones closed the policy's train/held-out loss gap (0.06 vs 0.14 → 0.09 vs 0.09).
+seeds, per dataset. Measured (docs/DESIGN.md, "More and shorter episodes"): 40k frames in
+250-frame episodes against 20k in 500-frame ones closed the policy's train/held-out loss gap
+(0.06 vs 0.14 → 0.09 vs 0.09).
 ``episode_len`` is the env's ``max_steps`` during collection (set it here, not in
 ``env_options``); ``None`` keeps the towns' own cap.
 
@@ -44,12 +45,12 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import MultiAsyncCollector
 from torchrl.envs import EnvBase
 
-from semi_torchrl.utils.threads import keep_torch_threads
 from semi_torchrl.data.dart import Perturbation, make_collect_policy, mix64
 from semi_torchrl.data.storage import DatasetInfo, DatasetWriter
 from semi_torchrl.envs.driving_env import DrivingEnv
 from semi_torchrl.envs.torchrl_env import DictObsEnv
-from semi_torchrl.envs.towns import check_collection_seed, get_town, is_eval_seed
+from semi_torchrl.envs.towns import WithTowns, check_collection_seed, get_town, is_eval_seed
+from semi_torchrl.utils.threads import keep_torch_threads
 
 __all__ = ["EPISODE_LEN", "EpisodeScheduleEnv", "collect", "episode_seed", "make_collect_env",
            "make_collect_policy"]
@@ -236,7 +237,7 @@ class _MultiAsyncCollector(MultiAsyncCollector):
 
     TorchRL 0.14 shuts the half-built collector down and re-raises, but leaves the schemes to
     their ``__del__``; the traceback keeps the collector alive until interpreter exit, where
-    that ``__del__`` hangs (see ``_shutdown_weight_sync``). Session 20: a worker spawned from a
+    that ``__del__`` hangs (see ``_shutdown_weight_sync``). Observed: a worker spawned from a
     script without a ``__main__`` guard raised in its bootstrap and then never exited, so its
     parent waited on it for 35 min. A subclass, because the caller has no collector to clean
     up until ``__init__`` returns.
@@ -256,7 +257,7 @@ def _shutdown_weight_sync(collector: Any) -> None:
     TorchRL 0.14's ``MultiAsyncCollector.shutdown`` leaves them to their ``__del__``, which puts
     on a multiprocessing queue (starting its feeder thread); when that ``__del__`` runs at
     interpreter exit (a collector still referenced from a module global or a traceback), the
-    thread never starts and the process hangs instead of exiting (session 16: a script hung
+    thread never starts and the process hangs instead of exiting (observed: a script hung
     13 min after its last line). Shutting them down is idempotent, so ``__del__`` is a no-op.
     """
     for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
@@ -334,7 +335,9 @@ def collect(
     if writer.frames >= frames:
         return writer.info
 
-    env_fns = [partial(make_collect_env, towns, seed=seed, start=start, stride=num_workers, **options)
+    # WithTowns: a collector's worker process also knows the driver's user towns
+    env_fns = [WithTowns(partial(make_collect_env, towns, seed=seed, start=start, stride=num_workers,
+                                 **options))
                for start in _worker_starts(writer.episodes, num_workers)]  # fmt: skip
     policy = make_collect_policy(noise, seed, perturb)
     with _local_collector(env_fns, policy, frames_per_batch) as collector:

@@ -43,12 +43,13 @@ from typing import Any
 
 import torch
 
-from semi_torchrl.utils.io import repair_jsonl
 from semi_torchrl.envs.towns import eval_route_seeds
 from semi_torchrl.evaluation.evaluate import evaluate_policy
 from semi_torchrl.evaluation.metrics import RouteResult
 from semi_torchrl.evaluation.report import append_route_result, load_results
 from semi_torchrl.evaluation.rollout import BASELINES
+from semi_torchrl.methods import WithRegistry
+from semi_torchrl.utils.io import repair_jsonl
 
 __all__ = ["INSTALL_HINT", "RayOptions", "RayWorkerError", "evaluate_ray", "init_ray", "require_ray"]
 
@@ -130,12 +131,16 @@ def _get(ray: Any, ref: Any, what: str) -> Any:
 
 
 # ------------------------------------------------------------------------------ evaluation
-def _eval_task(kwargs: dict[str, Any], policy: Any, vqvae: Any, routes: list[int], threads: int) -> list[RouteResult]:
+def _eval_task(kwargs: dict[str, Any], policy: Any, vqvae: Any, routes: list[int], threads: int,
+               registry: WithRegistry | None = None) -> list[RouteResult]:
     """``evaluate_policy`` on some routes of one (row, town, seed), inside a Ray worker.
 
     Runs exactly ``routes`` (``evaluate_policy(routes=...)``: its batching, its rollouts, its
     metrics) and returns them in the order it appended them to a private JSONL, which is the
-    order a local run writes (a batch streams routes as they finish)."""
+    order a local run writes (a batch streams routes as they finish); ``registry``: the
+    driver's user towns and methods, registered here first."""
+    if registry is not None:
+        registry.restore()
     torch.set_num_threads(threads)
     with tempfile.TemporaryDirectory(prefix="semi-eval-") as tmp:
         jsonl = Path(tmp) / "routes.jsonl"
@@ -212,6 +217,7 @@ def _run_eval_tasks(tasks: list, new: dict[tuple, RouteResult], path: Path | Non
     remote = ray.remote(_eval_task).options(num_cpus=opts.num_cpus_per_worker, max_retries=opts.max_retries)
     threads = max(1, int(opts.num_cpus_per_worker))
     shipped: dict[int, Any] = {}  # id(object) -> its ObjectRef: each policy / VQ-VAE sent once
+    registry = WithRegistry(None)  # the driver's user towns and methods, for every task
 
     def ship(obj: Any) -> Any:
         if obj is None:
@@ -227,7 +233,7 @@ def _run_eval_tasks(tasks: list, new: dict[tuple, RouteResult], path: Path | Non
         while committed < len(tasks):
             while len(inflight) < opts.num_workers and submitted < len(tasks):
                 _, unit, pol, vq, batch = tasks[submitted]
-                inflight[remote.remote(unit, ship(pol), ship(vq), batch, threads)] = submitted
+                inflight[remote.remote(unit, ship(pol), ship(vq), batch, threads, registry)] = submitted
                 submitted += 1
             (ref,), _ = ray.wait(list(inflight), num_returns=1)
             t = inflight.pop(ref)

@@ -28,6 +28,7 @@ from semi_torchrl.data.collection import (
 from semi_torchrl.data.dart import Perturbation
 from semi_torchrl.data.storage import DatasetInfo, DatasetWriter
 from semi_torchrl.distributed.ray import RayOptions, RayWorkerError, _check_cpus, _get, init_ray
+from semi_torchrl.envs.towns import WithTowns
 
 __all__ = ["collect_ray", "drive_ray"]
 
@@ -134,8 +135,8 @@ def collect_ray(
     if writer.frames >= frames:
         return writer.info
     env_opts["single_thread"] = True  # one env per reserved CPU
-    drive_ray(writer, lambda start, stride: partial(make_collect_env, towns, seed=seed, start=start,
-                                                    stride=stride, **env_opts),
+    drive_ray(writer, lambda start, stride: WithTowns(partial(make_collect_env, towns, seed=seed,
+                                                              start=start, stride=stride, **env_opts)),
               make_collect_policy(noise, seed, perturb), num_workers=workers, frames=frames, seed=seed,
               progress=progress, on_episode=on_episode, frames_per_batch=frames_per_batch, options=opts)
     return writer.info

@@ -7,12 +7,12 @@ brake·BRAKE_MAX`` (m/s²), ``steering angle = steer·STEER_MAX`` (rad, front wh
 **Driving resistance.** The ego's net acceleration is the pedals' command minus
 :func:`resistance` (rolling resistance, drag and engine braking; ~0.9 m/s² at 30 km/h). Why:
 highway-env's kinematic model has none, so a throttle held a little above zero integrates to any
-speed. Learned policies did exactly that (session 6: every `central` route of session 5's SEMI
-policy ended in a collision, 8 of 10 rear-ending a slower car at 60–82 km/h, speeds its
-50 km/h-capped data never shows, with a mean throttle of 0.07). A real car, and CARLA's, coasts down when the pedal is released,
-so a small throttle error settles at a small speed error instead of running away. The expert
-adds the resistance back (``controls_to_action(..., speed=)``) and still drives the
-acceleration it plans.
+speed. Learned policies did exactly that (docs/DESIGN.md, "Towns and environment": every
+`central` route of a SEMI policy trained without it ended in a collision, 8 of 10 rear-ending a
+slower car at 60–82 km/h, speeds its 50 km/h-capped data never shows, with a mean throttle of
+0.07). A real car, and CARLA's, coasts down when the pedal is released, so a small throttle error
+settles at a small speed error instead of running away. The expert adds the resistance back
+(``controls_to_action(..., speed=)``) and still drives the acceleration it plans.
 """
 
 from __future__ import annotations

@@ -1,10 +1,11 @@
 """highway-env's IDM and lane-keeping methods with a scalar ``_clip`` in place of ``np.clip``:
 the same states to the bit, fewer microseconds.
 
-Why (session 29, cProfile of batched evaluation in ``central``): highway-env calls ``np.clip``
-on Python scalars ~315 times per town step (``ControlledVehicle.steering_control`` 4×,
-``IDMVehicle.act`` 2× and ``IDMVehicle.acceleration`` once per car and per MOBIL query). Each
-call is ~4 µs of ufunc dispatch on this machine, against 0.2 µs for ``_clip``.
+Why (cProfile of batched evaluation in ``central``; benchmarks/results/bench_sim.md): highway-env
+calls ``np.clip`` on Python scalars ~315 times per town step
+(``ControlledVehicle.steering_control`` 4×, ``IDMVehicle.act`` 2× and ``IDMVehicle.acceleration``
+once per car and per MOBIL query). Each call is ~4 µs of ufunc dispatch on the 2-core host
+measured, against 0.2 µs for ``_clip``.
 
 Why the same floats: a clip does no arithmetic; it returns its input or a bound. numpy's clip
 loop keeps ``x`` when it equals a bound (so ``-0.0`` clipped at ``0.0`` stays ``-0.0``) and

@@ -1,9 +1,9 @@
 """highway-env's lanes with cheaper ``local_coordinates``: the same floats, fewer microseconds.
 
-Why (session 30, cProfile of batched evaluation in ``central``): a town step converts world
-positions to lane coordinates ~570 times (the traffic's lane search, the route's progress, the
-predictions), and each call pays numpy's Python-level dispatch: ``np.dot`` through the
-array-function protocol twice for a straight lane, ``np.linalg.norm`` (argument checks, a
+Why (cProfile of batched evaluation in ``central``; benchmarks/results/bench_sim.md): a town step
+converts world positions to lane coordinates ~570 times (the traffic's lane search, the route's
+progress, the predictions), and each call pays numpy's Python-level dispatch: ``np.dot`` through
+the array-function protocol twice for a straight lane, ``np.linalg.norm`` (argument checks, a
 ``ravel``) for an arc.
 
 Why the same floats: every arithmetic operation is the one highway-env 1.12.1 (MIT licence)

@@ -14,8 +14,8 @@ reproducibly. The expert combines:
 * **speed limits**: the cruise speed is the lowest limit of the route within 30 m ahead;
 * **lane changes** on multi-lane roads: only to reach the lane its next turn leaves from, with
   MOBIL's safety criterion (the new follower's IDM braking) and a free gap ahead. (Discretionary
-  MOBIL changes for speed gain are not made: the turn rules of issue #9 left that branch unable
-  to pick any lane; re-enabling it changes the expert's data and is left to a later issue.)
+  MOBIL changes for speed gain are not made: the towns' turn rules left that branch unable
+  to pick any lane; re-enabling it changes the expert's data, so it is a decision of its own.)
 
 It runs *inside* the env (``DrivingEnv(expert=True)`` writes ``"expert_action"`` every step),
 because the simulator state lives in each worker of a ``ParallelEnv``/collector while policies
@@ -97,7 +97,8 @@ class ExpertDriver:
 
     def reset(self) -> None:
         # The lane change in progress, as the full lane index: a bare lane number outlived its
-        # road and steered the ego, unchecked, into a lane of the next road (session 7).
+        # road and steered the ego, unchecked, into a lane of the next road (3 of the expert's 4
+        # crashes in grid on 2500-frame routes; tests/test_towns_env.py).
         self.target_lane: tuple[str, str, int] | None = None
         self.last_change_time = -np.inf
         self.last_reason = "free"

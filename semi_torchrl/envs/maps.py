@@ -161,5 +161,6 @@ RURAL = MapSpec(
     ),
 )
 
-for _spec in (CENTRAL, VILLAGE, ROUNDABOUTS, GRID, RURAL):
+BUILTIN_SPECS = (CENTRAL, VILLAGE, ROUNDABOUTS, GRID, RURAL)
+for _spec in BUILTIN_SPECS:
     register_map(_spec)

@@ -1,12 +1,12 @@
 """``DictObsEnv``: a gymnasium env with a Dict-of-Box observation as a lean TorchRL ``EnvBase``.
 
-Why not ``TransformedEnv(GymWrapper(env), StepCounter())``, as before (issue #11)? That stack
-cost about 0.42 ms per step on this 2-core machine before the env did any work (a stub env
-that returns a fixed observation, ``/tmp/s10/wrapcost.py``, DESIGN.md session 10): GymWrapper
+Why not ``TransformedEnv(GymWrapper(env), StepCounter())``, as before? That stack cost about
+0.42 ms per step on a 2-core machine before the env did any work (a stub env that returns a
+fixed observation; docs/DESIGN.md, "Towns and environment"): GymWrapper
 encodes each of the 12 observation entries through its spec (58 spec lookups a step), and the
 ``TransformedEnv`` layer alone (an empty one costs 0.2 ms) clones the input and walks the
 transform for ``StepCounter``. The rural town's env steps in 1.9 ms, so that overhead alone put
-the TorchRL env at 0.73–0.86× the gym env it wraps, against the issue's 10 %. This class does
+the TorchRL env at 0.73–0.86× the gym env it wraps, against the target of within 10 %. This class does
 what that stack did for our envs, and nothing else: the observation arrays become tensors
 (``torch.from_numpy``: every array the env returns is freshly made), ``step_count`` counts the
 steps of the episode as ``StepCounter`` did (same key, spec and values), terminated /
@@ -117,9 +117,10 @@ class DictObsEnv(EnvBase):
     def _step_proc_data(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         # Why skip EnvBase's post-step pass: it reshapes the reward to its spec and completes
         # missing done keys by walking the specs, ~0.04 ms a step (a fifth of this env's TorchRL
-        # step cost; docs/results/session17_env_overhead/) for nothing here: ``_step`` builds the
-        # reward and all three done keys at their specs' shapes and dtypes (tests/test_towns_env.py
-        # checks that the pass would change nothing). With ``run_type_checks`` on, it runs.
+        # step cost; benchmarks/results/bench_env.md, the post-step pass column) for nothing
+        # here: ``_step`` builds the reward and all three done keys at their specs' shapes and
+        # dtypes (tests/test_towns_env.py checks that the pass would change nothing). With
+        # ``run_type_checks`` on, it runs.
         if self.run_type_checks:
             return super()._step_proc_data(next_tensordict)
         return next_tensordict

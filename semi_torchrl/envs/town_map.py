@@ -58,9 +58,22 @@ class Road:
 
 @dataclass(frozen=True)
 class MapSpec:
+    """A town's layout: its nodes (blocks at grid positions) and the two-way roads between them.
+
+    Checked when built (:func:`build_map`, which ``register_town`` calls): every node joins
+    2-4 roads, roads run on one axis between two nodes, and every road reaches every other.
+    """
+
     name: str
     nodes: tuple[Node, ...]
     roads: tuple[Road, ...]
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name.isidentifier():
+            raise ValueError(f"map name must be an identifier-like str (e.g. 'my_town'), got {self.name!r}")
+        # lists from a user's module compare and pickle like the tuples of envs/maps.py
+        object.__setattr__(self, "nodes", tuple(self.nodes))
+        object.__setattr__(self, "roads", tuple(self.roads))
 
 
 @dataclass
@@ -246,7 +259,18 @@ _SPECS: dict[str, MapSpec] = {}
 
 
 def register_map(spec: MapSpec) -> None:
+    """Make ``spec`` known to :func:`get_map` by its name (towns register theirs: ``register_town``)."""
+    if spec.name in _SPECS and _SPECS[spec.name] != spec:
+        # get_map and the BEV cache built maps by name: a second spec would never be seen
+        raise ValueError(f"map {spec.name!r} is already registered with another spec")
     _SPECS[spec.name] = spec
+
+
+def map_spec(name: str) -> MapSpec:
+    """The registered spec called ``name``."""
+    if name not in _SPECS:
+        raise ValueError(f"unknown map {name!r}; maps: {sorted(_SPECS)}")
+    return _SPECS[name]
 
 
 @cache

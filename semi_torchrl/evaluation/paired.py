@@ -1,5 +1,5 @@
-"""Paired statistics for Table 2 (issue #12): SEMI − baseline on the same tests, bootstrap
-CIs, rliable-style aggregates and the power of the design.
+"""Paired statistics for Table 2: SEMI − every other method on the same tests (bootstrap CIs,
+rliable-style aggregates, the design's power); the compared rows come from ``METHODS``.
 
 Why: the Totals of Table 2 are one number per method, decided by one or two crashes, and the
 Student-t columns (:mod:`~semi_torchrl.evaluation.stats`) treat tests as independent, which
@@ -17,12 +17,9 @@ they are not: a seed's tests share one trained policy, and every seed drives the
   ``numpy.random.default_rng(seed)``.  It takes the observed seeds as the population: with
   S = 3 it sees (S−1)/S of the seed variance, so its intervals are if anything too narrow
   (the analytic SE of the power section is the cross-check).
-* **Totals** (Table 2's "Total" rows) as :mod:`~semi_torchrl.evaluation.metrics` defines
-  them: collision rate, similarity, speed survival-weighted; timesteps, driving score plain.
-* **rliable aggregates**: our implementation of rliable's definitions (Agarwal et al. 2021,
-  "Deep RL at the edge of the statistical precipice"), *not* the rliable package.  IQM = mean
-  of the middle 50 % of a method's test scores, ``scipy.stats.trim_mean(x, 0.25)``'s
-  convention (drop ``int(0.25 n)`` per end); probability of improvement P(SEMI better than Y)
+* **Totals** (Table 2's "Total" rows) as :mod:`~semi_torchrl.evaluation.metrics` defines them.
+* **rliable aggregates** (Agarwal et al. 2021), our implementation: IQM = mean of the middle
+  50 % of a method's test scores, ``scipy.stats.trim_mean(x, 0.25)``'s convention (drop ``int(0.25 n)`` per end); probability of improvement P(SEMI better than Y)
   = per task (town) the Mann–Whitney U / (n m) over the two methods' tests, ties ½, averaged
   over towns (lower collision rate is better); unlike rliable both are resampled together.
 * **Power**: a two-sided normal-approximation test of the mean paired difference, its variance
@@ -50,9 +47,9 @@ import numpy as np
 
 from semi_torchrl.evaluation.driving_score import score_routes
 from semi_torchrl.evaluation.metrics import HIGHER_IS_BETTER, WEIGHTED_METRICS, RouteResult
+from semi_torchrl.methods import METHODS
 
 BASELINE = "semi"
-COMPARED = ("sw", "oreo", "dropout", "cnn")
 PAIRED_METRICS = ("collision_rate", "driving_score", "timesteps")
 HEADLINE_METRICS = ("collision_rate", "similarity", "avg_speed_kmh", "timesteps", "driving_score")
 N_RESAMPLES = 10_000
@@ -60,6 +57,11 @@ PAPER_EFFECT = -0.45  # the paper's SEMI vs SW Total collision rate: 0.33 vs 0.5
 SEED_OPTIONS = (3, 5, 10, 20)
 Key = tuple[str, int, int]
 Stat = Callable[[np.ndarray], np.ndarray]
+
+
+def compared_methods(baseline: str = BASELINE) -> tuple[str, ...]:
+    """Every registered method but ``baseline`` (``register_method`` reaches the statistics)."""
+    return tuple(m for m in METHODS if m != baseline)
 
 
 @dataclass(frozen=True)
@@ -339,7 +341,7 @@ def _power(g: Grid, ba: dict, bb: dict, total_diff: dict, *, effect: float, alph
     return out
 
 def summary(results: Sequence[RouteResult], *, reference: Sequence[RouteResult] | None = None,
-            baseline: str = BASELINE, compared: Sequence[str] = COMPARED,
+            baseline: str = BASELINE, compared: Sequence[str] | None = None,
             power_against: str = "sw", n_resamples: int = N_RESAMPLES, seed: int = 0,
             confidence: float = 0.95, effect: float = PAPER_EFFECT, alpha: float = 0.05,
             power: float = 0.8) -> dict[str, Any]:
@@ -347,9 +349,11 @@ def summary(results: Sequence[RouteResult], *, reference: Sequence[RouteResult] 
 
     ``results``: all methods' tests (expert and floor rows included); ``reference``: the
     expert's rows, the denominator of route completion (None: ``rollout.reference_results``
-    picks them from ``results``; no expert → no driving score).  Methods in ``compared`` that
+    picks them from ``results``; no expert → no driving score).  ``compared``: the rows paired
+    against ``baseline`` (None: :func:`compared_methods`, every registered method); those that
     did not run are listed under ``skipped``; a method run on other tests than ``baseline``
     raises (``pair``)."""
+    compared = compared_methods(baseline) if compared is None else compared
     if reference is None:
         from semi_torchrl.evaluation.rollout import reference_results
         reference = reference_results(results)

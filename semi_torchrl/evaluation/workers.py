@@ -13,24 +13,24 @@ returned as lost, so the caller records their routes as failures. Nothing waits 
 dead process: ``concurrent.futures`` notices the death (``BrokenProcessPool``). The other way
 round too: a worker whose parent dies (``kill -9``, an OOM kill of the driver) exits within a
 second (``_exit_with_parent``) instead of driving its shard on as an orphan holding a core;
-session 16 found two such orphans still running half an hour after their parent was killed.
+before it, two such orphans were found still running half an hour after their parent was killed.
 
 Workers start from a **forkserver** preloaded with this package (``_PRELOAD``), not by plain
 ``spawn``. Why: a spawned worker imports torch, tensordict, torchrl and highway-env before it
-drives a frame, 4.8 s for a pool of two on the fast host of session 27 and 12.9 s on session
-28's slow one, and a program that evaluates several times (the main job's select and evaluate
-stages, table2's ~60 evaluations) paid it for every pool. The forkserver imports them once, in
-a fresh single-threaded process, and forks each worker from it, so every pool after the first
-starts in a fraction of a second (``benchmarks/bench_eval.py``'s cold and warm start-up). Plain
-``fork`` of the driver would be faster still but is unsafe: the driver may hold torch/OpenMP
-threads. Semantics are spawn's: a worker imports the caller's ``__main__`` as ``__mp_main__``,
-so scripts still need ``if __name__ == "__main__":``. Where the OS has no forkserver, ``spawn``.
+drives a frame, 4.8 s for a pool of two on a fast host and 12.9 s on a slow one, and a program
+that evaluates several times (the main job's select and evaluate stages, table2's ~60 evaluations)
+paid it for every pool. The forkserver imports them once, in a fresh single-threaded process, and
+forks each worker from it, so every pool after the first starts in a fraction of a second
+(``benchmarks/bench_eval.py``'s cold and warm start-up). Plain ``fork`` of the driver would be
+faster still but is unsafe: the driver may hold torch/OpenMP threads. Semantics are spawn's: a
+worker imports the caller's ``__main__`` as ``__mp_main__``, so scripts still need
+``if __name__ == "__main__":``. Where the OS has no forkserver, ``spawn``.
 
-**One thread per pool, from the start** (session 34). The forkserver (or a spawned worker)
-starts with ``OMP_NUM_THREADS=1`` and ``OPENBLAS_NUM_THREADS=1`` in its environment
+**One thread per pool, from the start.** The forkserver (or a spawned worker) starts with
+``OMP_NUM_THREADS=1`` and ``OPENBLAS_NUM_THREADS=1`` in its environment
 (``_ONE_THREAD_ENV``), whatever the driver's. Why: numpy's OpenBLAS sizes its thread pool
 from the environment when numpy is imported, which the forkserver's preload does; setting the
-variable later in ``_init`` is too late for it. Without it, on this 2-core machine each worker
+variable later in ``_init`` is too late for it. Without it, on a 2-core machine each worker
 ran a second OpenBLAS thread at ~48 % of a core beside its main thread, and two workers
 evaluated a trained SEMI policy at 88–110 frames/s against 357–411 with it (and 215 in one
 process), so the main job's evaluate stage took 240–374 s instead of 91 s whenever
@@ -49,6 +49,8 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
+
+from semi_torchrl.methods import WithRegistry
 
 __all__ = ["run_shards"]
 
@@ -111,8 +113,9 @@ def _exit_with_parent(parent: int, period_s: float = 1.0) -> None:
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
-def _init(payload: Any, init: Callable[[Any], Any] | None, parent: int) -> None:
+def _init(payload: Any, init: Callable[[Any], Any] | None, parent: int, registry: Any) -> None:
     _exit_with_parent(parent)
+    registry.restore()  # the driver's user towns and methods (methods.WithRegistry)
     # One torch thread per worker: the workers already use every core (measured fastest).
     os.environ["OMP_NUM_THREADS"] = "1"
     import torch
@@ -152,7 +155,8 @@ def run_shards(
             return []
         lost: list[Any] = []
         with ProcessPoolExecutor(min(num_workers, len(todo)), mp_context=_context(),
-                                 initializer=_init, initargs=(payload, init, os.getpid())) as pool:
+                                 initializer=_init,
+                                 initargs=(payload, init, os.getpid(), WithRegistry(None))) as pool:
             # The pool starts its processes on the first submit (and the forkserver with the
             # first of them, once per driver): they inherit this environment
             with _environ(_ONE_THREAD_ENV):

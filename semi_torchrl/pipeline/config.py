@@ -78,8 +78,8 @@ class SEMINetSection:
 
     # The recipes' net is SEMINet with a conv stem over the latent grid (the paper's compressor is an
     # MLP: `policy.net.conv=[] policy.net.compressor=[512,256]`, the paper preset). With DAgger the
-    # conv stem drives better (central DS 45.8 vs the MLP's 33.2 after one round; DESIGN.md session 11)
-    # and trains ~3x faster; without DAgger it stalls (20.2 vs 40.9).
+    # conv stem drives better (central DS 45.8 vs the MLP's 33.2 after one round; docs/DESIGN.md,
+    # "Training and DAgger") and trains ~3x faster; without DAgger it stalls (20.2 vs 40.9).
     compressor: list[int] = field(default_factory=lambda: [256])
     head_hidden: list[int] = field(default_factory=lambda: _kw(SEMINet, "head_hidden"))
     conv: list[int] = field(default_factory=lambda: [64, 64])  # conv stem widths ([]: none, the MLP over 16k inputs)
@@ -87,7 +87,8 @@ class SEMINetSection:
     speed_scale: float = _kw(SEMINet, "speed_scale")
     # sigmoid | clamp (straight-through; modules/policy.py). clamp: the round-2 policy of the seed-1
     # main job retrained on its own data with 3 seeds drove central DS 67.6 (sigmoid 51.5) and 67.2
-    # on validation routes (49.9); median cruise brake 0.009 (sigmoid: 0.037); DESIGN.md session 15
+    # on validation routes (49.9); median cruise brake 0.009 (sigmoid: 0.037);
+    # benchmarks/results/evidence_clamp_heads.md
     head_output: str = "clamp"
 
 
@@ -117,7 +118,7 @@ class PerturbSection:
     """``collect.perturb``: recovery perturbations of the executed action (``data/dart.py``)."""
 
     # 0.01 (10 % of frames perturbed): SEMI in `central`, 2 seeds x 10 routes, DS 27.2 -> 35.6 and
-    # 18 -> 13 collided routes; 0.02 crawled (8 km/h); DESIGN.md, session 8
+    # 18 -> 13 collided routes; 0.02 crawled (8 km/h); docs/DESIGN.md, "Expert and data"
     prob: float = 0.01  # chance per frame that one starts (0: off)
     steps: int = 10  # frames each lasts (2 s at 5 Hz)
     throttle: float = 0.5  # added to the expert's throttle meanwhile (the brake is released)
@@ -130,7 +131,7 @@ class CollectSection:
     """Expert demonstrations (``semi_torchrl.data.collect``)."""
 
     # 40k in 250-frame episodes vs 20k in 500: SEMI in `central` DS 32.8 -> 40.9 (3 seeds), no
-    # train/held-out gap (0.09 / 0.09, was 0.06 / 0.14); DESIGN.md, session 9
+    # train/held-out gap (0.09 / 0.09, was 0.06 / 0.14); docs/DESIGN.md, "More and shorter episodes"
     frames: int = 40_000  # at least this many frames (whole episodes); ~3.6 min with 2 workers
     towns: list[str] = field(default_factory=lambda: ["central"])  # training town(s)
     seed: int = 0  # collection seed (evaluation seeds are refused)
@@ -172,7 +173,8 @@ class DaggerSection:
     episodes, the expert labels them, the next policy trains on them + the dataset. Not the
     paper's method (pure BC: ``rounds: 0``, the paper preset)."""
 
-    # conv-stem SEMI in central, 3 seeds x 10 routes: DS 20.2 (0 rounds), 45.8 (1), see DESIGN.md session 11
+    # conv-stem SEMI in central, 3 seeds x 10 routes: DS 20.2 (0 rounds), 45.8 (1);
+    # docs/DESIGN.md, "Training and DAgger"
     rounds: int = 2  # DAgger rounds after BC (0: behaviour cloning alone, the paper's method)
     frames: int = 10_000  # policy-driven frames per round (whole episodes)
     seed: int = 1000  # round r drives the episodes of collection seed `seed + r` (never an eval route)
@@ -181,13 +183,16 @@ class DaggerSection:
     # which policy is evaluated (pipeline/select.py): last = the last round's; drive = the best of
     # BC and every round by driving score on select_routes validation routes of the training town
     # (collection seed select_seed, run as the evaluation runs its routes, the expert beside them).
-    # Session 13: the last round was the worst of three in one of two runs (central 22.1 vs 41.2).
+    # Why drive: the last round was the worst of three in one of two main-job runs on one dataset
+    # (central 22.1 vs 41.2 for the round before; pipeline/select.py, docs/DESIGN.md, "Which
+    # policy is evaluated").
     select: str = "drive"
     select_routes: int = 10  # validation routes per training town (eval.max_steps frames each at most)
     select_seed: int = 2000  # their collection seed: never an eval route, nor a round's or the dataset's
     # more candidates (pipeline/rounds.py): the last round's policy trained again on its data with
     # each of these training seeds (~76 s each in the main job + its validation drive), since the
-    # seed alone moves a policy by ~25 driving-score points (DESIGN.md sessions 15, 17); [] = none
+    # seed alone moves a policy by ~25 driving-score points (central 63.3 / 74.6 / 65.0 for three
+    # seeds of one round-2 dataset; docs/DESIGN.md, "Which policy is evaluated"); [] = none
     select_seeds: list[int] = field(default_factory=list)  # e.g. [11, 12]: the last round retrained, more candidates
 
 
@@ -221,12 +226,15 @@ class _Run:
     """Keys every training recipe has."""
 
     seed: int = 0  # training seed (VQ-VAE and policy); also the evaluation seed label
-    # torch threads for training (VQ-VAE, encoding, BC; the process trains alone). 2 on this 2-core
-    # box: 1.72x VQ-VAE images/s, 1.83x BC steps/s over 1 (bench_train compare_threads=[1,2], session
-    # 13). Set 1 when several runs share the cores. Evaluation has its own `eval.threads`.
+    # torch threads for training (VQ-VAE, encoding, BC; the process trains alone). 2 on a 2-core
+    # box: 1.72x VQ-VAE images/s, 1.83x BC steps/s over 1 (bench_train compare_threads=[1,2],
+    # benchmarks/results/bench_train.md). Set 1 when several runs share the cores. Evaluation
+    # has its own `eval.threads`.
     threads: int = 2
     progress: bool = True  # tqdm bars
     logger: str = "csv"  # csv | tensorboard | none (training scalars under <stage>/logs/)
+    # modules imported first, for the towns and methods they register (docs/extending.md)
+    plugins: list[str] = field(default_factory=list)
 
 
 # ----------------------------------------------------------------------- recipes
@@ -286,6 +294,8 @@ class TrainPolicyConfig(_Run):
 @dataclass
 class EvaluateConfig:
     checkpoints: list[str] = field(default_factory=list)  # policy_<method>.pt files
+    # modules imported first, for the towns and methods they register (docs/extending.md)
+    plugins: list[str] = field(default_factory=list)
     labels: list[str] | None = None  # row names, one per checkpoint (default: the method)
     vqvae: Any | None = None  # one VQ-VAE path, or a list aligned with checkpoints
     towns: list[str] | None = None  # null: every evaluation town
@@ -343,7 +353,8 @@ class TeleopConfig:
     bev_size: int = 64
 
 
-# The SEMI ablations of issue #12 (Table 1's values are the semi row itself).
+# The SEMI ablations: which of SEMI's choices carries its gain over SW (Table 1's values are
+# the semi row itself).
 ABLATION_ROWS: dict[str, dict] = {
     "semi_p03": {"policy": {"train": {"mask_prob": 0.3}}},
     "semi_p08": {"policy": {"train": {"mask_prob": 0.8}}},
@@ -369,11 +380,13 @@ class Table2Config:
     results_stem: str | None = None
     results_overwrite: bool = False
     preset: str = "reduced"  # the name in the results files (set by each preset)
+    # modules imported first, for the towns and methods they register (docs/extending.md)
+    plugins: list[str] = field(default_factory=list)
     job: SemiBCConfig = field(default_factory=SemiBCConfig)  # every run's main-job settings
     # one VQ-VAE per seed (trained with that seed, shared by every method of that seed), so the
     # encoder is part of each seed's variance; false: one VQ-VAE per suite (cheaper)
     vqvae_per_seed: bool = False
-    # SEMI ablations (issue #12): the rows of ablation_rows to run; each runs every seed on
+    # SEMI ablations: the rows of ablation_rows to run; each runs every seed on
     # ablation_suites and table2_<preset>_ablations.* pairs it with the semi row on the same tests
     ablations: list[str] = field(default_factory=list)
     # row name -> main-job overrides of a SEMI run (add one: +ablation_rows.<name>.policy...=...)

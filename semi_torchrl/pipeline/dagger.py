@@ -1,17 +1,17 @@
 """DAgger rounds (Ross et al., 2011): the trained policy drives, the expert labels what it sees.
 
-Why (DESIGN.md, session 11): behaviour cloning on the expert's own states leaves the policy
-without labels for the states *it* drives into. Our policies stall behind cars that have moved
-on and rear-end cars they close in on too fast, states the expert never visits (sessions 8–9),
-and DART noise or recovery perturbations cover them only near the expert's path. One round
-here: the policy drives ``frames`` frames of collection-seed episodes (never an evaluation
-route) with its own actions (β = 0), the privileged expert running in the env labels every
-frame (``expert_action``, ``expert_state``), and the next policy is trained on those episodes
-plus every episode of the source dataset. Measured in ``central`` with the conv-stem SEMI
-policy (3 seeds × 10 routes): DS 20.2 without, 45.8 after one round, 64.5 after two, 63.2
-after three. The policy drives on ``num_workers`` TorchRL collector processes, the collection's
-own episode schedule and in-order commits (``data/collection.py``), so the dataset does not
-depend on the number of workers.
+Why (docs/DESIGN.md, "Training and DAgger"): behaviour cloning on the expert's own states leaves
+the policy without labels for the states *it* drives into. Our policies stall behind cars that
+have moved on and rear-end cars they close in on too fast, states the expert never visits
+(benchmarks/results/crash_diagnosis.md), and DART noise or recovery perturbations cover them only
+near the expert's path. One round here: the policy drives ``frames`` frames of collection-seed
+episodes (never an evaluation route) with its own actions (β = 0), the privileged expert running
+in the env labels every frame (``expert_action``, ``expert_state``), and the next policy is
+trained on those episodes plus every episode of the source dataset. Measured in ``central`` with
+the conv-stem SEMI policy (3 seeds × 10 routes): DS 20.2 without, 45.8 after one round, 64.5 after
+two, 63.2 after three. The policy drives on ``num_workers`` TorchRL collector processes, the
+collection's own episode schedule and in-order commits (``data/collection.py``), so the dataset
+does not depend on the number of workers.
 
 The new dataset is a normal dataset directory (``DatasetWriter``: episode commits, resumable
 after an interruption): the policy's episodes first, then the source's episodes in their order,
@@ -31,7 +31,6 @@ import torch
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from semi_torchrl.utils.threads import keep_torch_threads
 from semi_torchrl.data.collection import (  # the collection's own machinery, shared on purpose
     _commit_in_order,
     _episode_frames,
@@ -50,8 +49,10 @@ from semi_torchrl.data.storage import (
 )
 from semi_torchrl.distributed.backend import check_backend
 from semi_torchrl.evaluation.rollout import eval_transforms, prepare_policy
+from semi_torchrl.methods import WithRegistry
 from semi_torchrl.modules.vqvae import VQVAE
 from semi_torchrl.trainers.latents import _sha256
+from semi_torchrl.utils.threads import keep_torch_threads
 
 __all__ = ["drive_and_label"]
 
@@ -76,8 +77,9 @@ def _drive(writer: DatasetWriter, policy: Any, keys: Sequence[str], *, towns: Se
     opts = {**env_options, "max_steps": episode_len, "single_thread": num_workers > 1 or backend == "ray"}
 
     def env_fn_of(start: int, stride: int) -> Any:
-        return partial(_dagger_env, towns, method=method, vqvae=vqvae, n_s=n_s, seed=seed, start=start,
-                       stride=stride, **opts)
+        # WithRegistry: a worker process also knows the driver's user towns and methods
+        return WithRegistry(partial(_dagger_env, towns, method=method, vqvae=vqvae, n_s=n_s, seed=seed,
+                                    start=start, stride=stride, **opts))
 
     with keep_torch_threads():  # a worker's env sets one torch thread; the probe runs here
         probe = env_fn_of(0, 1)()

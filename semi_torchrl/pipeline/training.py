@@ -21,7 +21,6 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from semi_torchrl import data as ds
-from semi_torchrl.utils.config import ConfigError, to_dataclass, to_plain
 from semi_torchrl.data.labels import with_labels
 from semi_torchrl.data.sequences import SequenceSampler, frames_view
 from semi_torchrl.data.splits import Split, end_frames, ratio_summary, split_episodes
@@ -43,6 +42,7 @@ from semi_torchrl.trainers import (
 from semi_torchrl.trainers.latents import encode_cached
 from semi_torchrl.trainers.monitor import val_summary
 from semi_torchrl.trainers.vqvae import class_shares
+from semi_torchrl.utils.config import ConfigError, to_dataclass, to_plain
 
 __all__ = [
     "require",
@@ -108,15 +108,16 @@ def policy_train_config(
     node = to_plain(node)
     if isinstance(n_s, bool) or not isinstance(n_s, int) or n_s < 1:
         raise ConfigError(f"n_s must be an int >= 1, got {n_s!r}")
+    net = dict(node.get(m.net_section) or {})  # the method's own net section (Method.net_section)
     if not m.needs_vqvae:
-        net = {**(node.get("cnn") or {}), "image_size": list(image_size)}
-        # unused by a pixel policy; 128 (not today's VQ-VAE default) keeps the stage identity of
-        # pixel-policy runs made before session 32
+        net["image_size"] = list(image_size)
+        # unused by a pixel policy; a fixed 128 keeps the stage identity (the config its stage
+        # marker records) of pixel-policy runs made when the VQ-VAE default was 128 codes
         num_codes = vqvae.cfg.num_codes if vqvae is not None else 128
     else:
         if vqvae is None:
             raise ConfigError(f"method {method!r} reads VQ-VAE latents: give a VQ-VAE checkpoint")
-        net = {**(node.get("net") or {}), "latent_shape": list(vqvae.latent_shape(image_size))}
+        net["latent_shape"] = list(vqvae.latent_shape(image_size))
         if m.sequence:
             net["n_s"] = n_s
         num_codes = vqvae.cfg.num_codes
@@ -236,7 +237,7 @@ def _join_expert_state(frames: TensorDictBase, source: TensorDictBase) -> Tensor
     """``source`` with the dataset's ``expert_state`` column, row for row (memmap views)."""
     if "expert_state" not in frames.keys():
         raise ConfigError("policy.train.aux_weight > 0 needs the expert's state in the dataset "
-                          "(`expert_state`, recorded by collections since session 11): re-collect it")
+                          "(`expert_state`, which older collections lack): re-collect it")
     _check_aligned(frames, source)
     cols = {k: source.get(k) for k in source.keys()}
     return TensorDict({**cols, "expert_state": frames.get("expert_state")}, batch_size=frames.shape[:1])

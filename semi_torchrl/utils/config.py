@@ -58,21 +58,25 @@ def _field_comments(cls: type) -> dict[str, str]:
     return out
 
 
-def describe(cfg: DictConfig, schema: type | None = None, prefix: str = "") -> list[str]:
-    """One ``key = default  # comment`` line per leaf key of ``cfg`` (comments from ``schema``)."""
+def describe(cfg: DictConfig | dict[str, Any], schema: type | None = None, prefix: str = "") -> list[str]:
+    """One ``key = default  # comment`` line per leaf key of ``cfg`` (comments from ``schema``).
+
+    Values are shown as written, unresolved: a required key as ``'???'``, an interpolation as
+    its ``'${...}'`` text (``--help`` must not fail on a key the user has not set yet), which
+    ``OmegaConf.to_container(resolve=False)`` gives with public API only.
+    """
     from dataclasses import MISSING, is_dataclass
 
+    raw = OmegaConf.to_container(cfg, resolve=False) if OmegaConf.is_config(cfg) else cfg
     notes = _field_comments(schema) if schema is not None else {}
     sections = getattr(schema, "__dataclass_fields__", {})
     lines: list[str] = []
-    for key in cfg:
-        node = cfg._get_node(key)
-        if OmegaConf.is_dict(node) and len(node):
+    for key, value in raw.items():
+        if isinstance(value, dict) and value:
             factory = getattr(sections.get(key), "default_factory", MISSING)
             child = type(factory()) if factory is not MISSING else None
-            lines += describe(node, child if is_dataclass(child) else None, f"{prefix}{key}.")
+            lines += describe(value, child if is_dataclass(child) else None, f"{prefix}{key}.")
             continue
-        value = OmegaConf.to_container(node, resolve=False) if OmegaConf.is_config(node) else node._value()
         note = notes.get(key, "")
         lines.append(f"  {prefix}{key} = {value!r}" + (f"   # {note}" if note else ""))
     return lines
@@ -145,7 +149,32 @@ def compose_config(
     if print_only:
         print(OmegaConf.to_yaml(cfg))
         raise SystemExit(0)
+    if cfg.get("plugins"):  # before anything validates a town or method name they register
+        import_plugins(cfg.plugins)
     return cfg
+
+
+def import_plugins(modules: Iterable[str]) -> list[Any]:
+    """Import the user's modules named by ``plugins=[...]``, for the towns and methods they
+    register (``register_town``, ``register_method``); ConfigError naming one that fails.
+
+    The working directory is put on ``sys.path`` (last), so ``plugins=[my_towns]`` finds
+    ``./my_towns.py`` when a recipe runs from ``recipes/``; worker processes inherit the path.
+    """
+    import importlib
+
+    if str(Path.cwd()) not in sys.path:
+        sys.path.append(str(Path.cwd()))
+    out = []
+    for name in modules:
+        if not isinstance(name, str) or not name or name.endswith(".py") or "/" in name:
+            raise ConfigError(f"plugins: {name!r} is not a module name; give a dotted module name "
+                              "like my_towns or my_pkg.methods (a file ./my_towns.py is my_towns)")
+        try:
+            out.append(importlib.import_module(name))
+        except Exception as err:  # the user's module: any error it raises is theirs to fix
+            raise ConfigError(f"plugins: importing {name!r} failed: {type(err).__name__}: {err}") from None
+    return out
 
 
 def config_diff(stored: Any, current: Any, *, ignore: Iterable[str] = (),
@@ -185,11 +214,20 @@ def to_dataclass(cls: type[T], node: Any, where: str) -> T:
         raise ConfigError(f"{where}: {err}") from None
 
 
-def key_values(argv: Sequence[str], defaults: dict[str, Any], prog: str) -> dict[str, Any]:
+def key_values(argv: Sequence[str], defaults: dict[str, Any], prog: str,
+               usage: str | None = None) -> dict[str, Any]:
     """``key=value`` arguments over ``defaults`` for the small result tools (``pair_runs``,
     ``table2_stats``). Why not hydra: these tools take file paths and a few flags, have no
     schema or presets, and must accept comma-separated path lists that hydra would parse as
-    lists. An unknown key or an argument without ``=`` exits naming it and the keys allowed."""
+    lists. An unknown key or an argument without ``=`` exits naming it and the keys allowed.
+
+    ``-h`` / ``--help`` prints ``usage`` (the tool's docstring, say) and every key with its
+    default, and exits 0, as the hydra recipes' ``--help`` does."""
+    if any(a in ("-h", "--help") for a in argv):
+        print((usage.strip() + "\n\n") if usage else "", end="")
+        print(f"usage: {prog} [key=value ...]\n\nkeys (defaults):")
+        print("\n".join(f"  {k} = {v!r}" for k, v in defaults.items()))
+        raise SystemExit(0)
     out = dict(defaults)
     for a in argv:
         k, sep, v = a.partition("=")
