@@ -1,9 +1,9 @@
 """Table 1's training batch and the plain PyTorch loops ``bench_train.py`` compares the
 project's trainers with (its part 5), split out of bench_train.py to keep each file readable.
 
-Why plain loops: issue #11 asks for the trainers' TorchRL overhead (replay-buffer sampling,
+Why plain loops: the target is the trainers' TorchRL overhead (replay-buffer sampling,
 the mask transform, ``SEMIBCLoss``, history and checks) against the same model, batch and
-optimiser with batches taken by tensor indexing from in-memory tensors.
+optimiser with batches taken by tensor indexing from in-memory tensors (at most 10 %).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from semi_torchrl.trainers import PolicyTrainConfig, VQTrainConfig, train_policy
 from semi_torchrl.trainers._device import check_device
 
 B, M, NS, P = 32, 4, 4, 0.6  # Table 1
-# K follows the VQ-VAE this benchmark builds (`VQVAE()`: 256 since session 32; Table 1: 128):
+# K follows the VQ-VAE this benchmark builds (`VQVAE()`: 256 by default; Table 1: 128):
 # the masks index its codes, so a fixed 128 refuses the codes 128..255 it produces
 K = VQVAEConfig.num_codes
 

@@ -21,8 +21,8 @@ open-loop vs our town closed-loop), so ``collect/raw`` compares the cost of a re
 step with a bare highway-env step.
 
     python benchmarks/bench_collect.py            # writes benchmarks/results/bench_collect.*
-    python benchmarks/bench_collect.py frames=2500 reps=2 out=/tmp/bench
-    python benchmarks/bench_collect.py frames=50 episode_len=20 reps=1 out=/tmp/bench   # a check
+    python benchmarks/bench_collect.py frames=2500 reps=2 out=runs/bench
+    python benchmarks/bench_collect.py frames=50 episode_len=20 reps=1 out=runs/bench   # a check
     python benchmarks/bench_collect.py --help     # every key, its default and meaning
 
 Keys and defaults: ``BenchCollectConfig`` below; presets ``benchmarks/configs/bench_collect/``.
@@ -51,10 +51,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import bench_env  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 from semi_torchrl import data as ds  # noqa: E402
-from semi_torchrl.utils.config import compose_config, run_recipe  # noqa: E402
-from semi_torchrl.utils.results import machine as results_machine  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 from semi_torchrl.envs.towns import train_towns  # noqa: E402
+from semi_torchrl.utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl.utils.results import machine as results_machine  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 CONFIGS = Path(__file__).resolve().parent / "configs"

@@ -27,10 +27,11 @@ Measures:
   towns' observation space that returns a fixed observation (no simulation), in ``env.rollout``
   and in the step loop. Why: it bounds the env's share a loop can reach in a town whose env
   steps in t ms, t / (t + floor), so a share under 90 % is TorchRL's fixed cost, not the
-  wrapper's, where even that bound is under 90 % (session 34: rural's rollout).
+  wrapper's, where even that bound is under 90 % (rural's rollout on an AVX512 host,
+  benchmarks/results/bench_env_avx512.md).
 
     python benchmarks/bench_env.py                 # writes benchmarks/results/bench_env.*
-    python benchmarks/bench_env.py steps=50 late_at=100 towns=[village] parallel_towns=[] out=/tmp/b
+    python benchmarks/bench_env.py steps=50 late_at=100 towns=[village] parallel_towns=[] out=runs/bench
     python benchmarks/bench_env.py --help          # every key, its default and meaning
 
 Keys and defaults: ``BenchEnvConfig`` below; presets ``benchmarks/configs/bench_env/``.
@@ -63,11 +64,11 @@ from torchrl.envs import EnvBase, ParallelEnv  # noqa: E402
 from torchrl.envs.utils import step_mdp  # noqa: E402
 
 from semi_torchrl import make_env, make_expert  # noqa: E402
-from semi_torchrl.utils.config import compose_config, run_recipe  # noqa: E402
-from semi_torchrl.utils.results import machine  # noqa: E402
 from semi_torchrl.envs.action import STEER_MAX, action_to_controls  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 from semi_torchrl.envs.towns import eval_towns  # noqa: E402
+from semi_torchrl.utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl.utils.results import machine  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 CONFIGS = Path(__file__).resolve().parent / "configs"
@@ -84,8 +85,8 @@ class BenchEnvConfig:
     raw_episode: int = 150  # raw: steps between resets
     parallel_towns: list[str] = field(default_factory=lambda: ["central"])  # + ParallelEnv(2) vs (1)
     # gym and TorchRL timed alternately this many times, the fastest of each kept: whichever
-    # ran first paid the process's first-run costs (session 7: `central`, the first town,
-    # read TorchRL 1.20x its gym env with one rep)
+    # ran first paid the process's first-run costs (with one rep `central`, the first town,
+    # read TorchRL 1.20x its gym env)
     reps: int = 3
     out: str | None = None  # results folder (null: benchmarks/results)
 
@@ -214,7 +215,7 @@ def bench_torchrl_step(town: str, seed: int, acts: np.ndarray, steps: int,
     """The TorchRL env alone, as the gym loop times ``DrivingEnv.step`` alone: ``env.step`` then
     ``step_mdp`` (what carries ``next`` to the root), the action written into the tensordict, no
     policy module and no trajectory kept (``rollout`` adds both: ``bench_torchrl``).
-    ``envbase_pass``: with EnvBase's own post-step pass, which ``DictObsEnv`` skips (session 17)."""
+    ``envbase_pass``: with EnvBase's own post-step pass, which ``DictObsEnv`` skips (~0.04 ms a step)."""
     env = make_env(town, seed=seed, max_steps=len(acts) + 1)
     if envbase_pass:
         env._step_proc_data = types.MethodType(EnvBase._step_proc_data, env)
@@ -374,11 +375,11 @@ def main(argv: Sequence[str]) -> None:
               "`env.step` + `step_mdp` with the action written in, the TorchRL analogue of the gym loop, "
               "which times `DrivingEnv.step` alone (the env's cost without the rollout's). "
               "With EnvBase's post-step pass: the same loop with TorchRL's reward reshape and done-key "
-              "completion, which `DictObsEnv` skips since session 17 (its `_step` already builds them). "
+              "completion, which `DictObsEnv` skips (its `_step` already builds them). "
               "Env's share: the time inside `DrivingEnv.step` over the TorchRL loop's wall time, in the "
               "same run (median of the reps): 1 − share is what TorchRL and our wrapper add, free of "
-              "the host's drift between the gym and TorchRL reps; the target ≥ 90 % is issue #11's "
-              "'within 10 %'. "
+              "the host's drift between the gym and TorchRL reps; the target ≥ 90 % is the "
+              "TorchRL env's 'within 10 % of the gym env'. "
               f"TorchRL's floor: {floor['rollout_us']:.0f} µs a step in `env.rollout` and "
               f"{floor['step_loop_us']:.0f} µs in the step loop, over a stub env with the towns' spaces "
               "and no simulation (`bench_floor`); (bound): the share each loop could reach over that "

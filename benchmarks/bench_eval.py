@@ -18,8 +18,8 @@ What is timed (the same frames everywhere, so the ratios are costs, not differen
   expert drives, "the same per-route results" checked below means the same frames driven, not
   the network's floats (those change with the row count: ``evaluation/invariant.py``).
 * ``invariant``: batch ``invariant_batch`` (8, the recipes' default) with ``batch_invariant=True`` (each route encoded and
-  acted on alone inside the batched step; the default of ``evaluate_policy`` and the recipes
-  since session 30): what one-at-a-time floats cost.
+  acted on alone inside the batched step; the default of ``evaluate_policy`` and the recipes):
+  what one-at-a-time floats cost.
 * ``threads`` (> 1): the largest batch again with that many torch threads in-process (the
   main job's ``threads`` key): the simulation runs on one core, the network and encoder can
   use the second between steps; per-route results must equal the one-thread rows.
@@ -31,17 +31,17 @@ What is timed (the same frames everywhere, so the ratios are costs, not differen
   reported apart from a later pool's.
 * Where the time goes: every in-process row also reports the shares of its wall time spent
   inside the env, the VQ-VAE encoder and the network (``_Clock``), and the env's own seconds
-  against the env-alone row's (session 33).
+  against the env-alone row's.
 * ``ray`` (when ``ray=true`` and ray is installed): the same shards as Ray tasks on a local
   instance of ``workers`` CPUs, against the local processes.
 * ``rows``: the main job's four rows (this policy, expert, zero, stop) on ``workers``
-  processes, each row in its own pool (as before session 14) against every row's shards in one
+  processes, each row in its own pool (as the main job once ran them) against every row's shards in one
   pool (``evaluate_rows_local``, the main job's evaluate stage); both include the start-up, and
   the per-route results must be equal.
 
     python benchmarks/bench_eval.py                      # writes benchmarks/results/bench_eval.*
-    python benchmarks/bench_eval.py routes=4 max_steps=30 batches=[1,2] out=/tmp/b   # quick
-    python benchmarks/bench_eval.py variants=[rows] out=benchmarks/results/bench_eval_rows   # rows only
+    python benchmarks/bench_eval.py routes=4 max_steps=30 batches=[1,2] out=runs/bench   # quick
+    python benchmarks/bench_eval.py variants=[rows] out=runs/bench_eval_rows   # rows only
     python benchmarks/bench_eval.py --help
 
 Keys and defaults: ``BenchEvalConfig`` below.
@@ -67,8 +67,6 @@ from omegaconf import OmegaConf  # noqa: E402
 from tensordict.nn import TensorDictModule  # noqa: E402
 from torch import nn  # noqa: E402
 
-from semi_torchrl.utils.config import compose_config, run_recipe  # noqa: E402
-from semi_torchrl.utils.results import machine  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
 from semi_torchrl.evaluation.evaluate import evaluate_policy, evaluate_rows_local  # noqa: E402
@@ -76,6 +74,8 @@ from semi_torchrl.modules.policy import SEMINet  # noqa: E402
 from semi_torchrl.modules.transforms import VQEncode  # noqa: E402
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig  # noqa: E402
 from semi_torchrl.pipeline.config import SEMINetSection  # noqa: E402
+from semi_torchrl.utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl.utils.results import machine  # noqa: E402
 
 VARIANTS = ("batches", "threads", "workers", "rows", "invariant")
 NETS = ("paper", "recipes")
@@ -101,7 +101,7 @@ class BenchEvalConfig:
     # the policy's network: paper (SEMINet's default MLP, table2 full) | recipes (the main job's)
     net: str = "paper"
     # which measurements beside `env` (the env alone, always): batches, threads, workers, rows,
-    # invariant (not in the default list: its own results folder, bench_eval_invariant/)
+    # invariant (not in the default list: its own results file, bench_eval_invariant.md)
     variants: list[str] = field(default_factory=lambda: ["batches", "threads", "workers", "rows"])
 
 
@@ -149,7 +149,7 @@ class _Clock:
     """Seconds spent in this process inside the env (``DrivingEnv.step`` / ``reset``), the
     VQ-VAE encoder (``VQEncode.encode``) and the network (``_ExpertAfterNet``'s ``SEMINet``).
 
-    Why: issue #11 asks where batched evaluation's time goes before anything is changed; the
+    Why: where batched evaluation's time goes must be known before anything is changed; the
     in-process rows report each share of their wall time, and the env's own seconds against
     the env-alone row's (interleaving ``batch`` routes makes the simulation itself slower).
     Worker rows run in other processes, so they get no shares.
@@ -358,7 +358,7 @@ def main(argv: Sequence[str]) -> None:
                   "route bookkeeping). Env time × alone: the env's own seconds in the row over the "
                   "env-alone row's, on the same frames: the env's slow-down inside the loop plus the "
                   "host's drift (compare the two env-alone rows). The env's share is the drift-free "
-                  "measure of issue #11's 'policy, encoding and bookkeeping cost ≤ 20 %' (≥ 80 %), as "
+                  "measure of the target 'policy, encoding and bookkeeping cost ≤ 20 %' (≥ 80 %), as "
                   "bench_env's share is of its 10 %; it counts the env's in-loop slow-down as env.", "",
                   "| run | env | encoder | net | rest | env time × alone |", "|---|---|---|---|---|---|"]
         lines += [f"| {r['run']} | {r['env_share']:.1%} | {r['encoder_share']:.1%} | "

@@ -1,6 +1,6 @@
 """The protocol's own check: the expert and the floors on every town's 10 evaluation routes.
 
-Issue #9's acceptance figures, measured on the fixed evaluation routes with the paper's
+The town protocol's acceptance figures, measured on the fixed evaluation routes with the paper's
 2500-frame cap, in one run:
 
 * **expert**, per town: collision frames (% of frames), routes that survive the whole cap,
@@ -19,7 +19,7 @@ the env is the gymnasium ``DrivingEnv`` (the TorchRL wrapper adds nothing to wha
 here; its equivalence is tested in ``tests/test_evaluation.py``).
 
     python benchmarks/bench_towns.py                          # writes benchmarks/results/bench_towns.*
-    python benchmarks/bench_towns.py num_routes=2 max_steps=300 towns=[village] out=/tmp/b
+    python benchmarks/bench_towns.py num_routes=2 max_steps=300 towns=[village] out=runs/bench
 """
 
 from __future__ import annotations
@@ -38,11 +38,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
-from semi_torchrl.utils.config import compose_config, run_recipe  # noqa: E402
-from semi_torchrl.utils.results import machine  # noqa: E402
 from semi_torchrl.envs.driving_env import DrivingEnv  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, train_towns  # noqa: E402
 from semi_torchrl.evaluation.metrics import aggregate_all, route_metrics  # noqa: E402
+from semi_torchrl.utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl.utils.results import machine  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 CONFIGS = Path(__file__).resolve().parent / "configs"
@@ -165,7 +165,7 @@ def main(argv: Sequence[str]) -> None:
                      f"{r['expert_mean_kmh']:.1f} | {r['expert_distance_m']:.0f} | {r['speed_coverage_pct']:.1f} | "
                      f"{f(r['expert_driving_score'])} / {f(r['zero_driving_score'])} / {f(r['stop_driving_score'])} | "
                      f"{r['traffic_crashes_per_1000_frames']:.1f} | {r['expert_steps_s']:.0f} |")
-    lines += ["", "Targets (issue #9): expert ≤ 0.05 % collision frames and ≥ 9/10 routes surviving the cap per town; "
+    lines += ["", "Targets (the town protocol's): expert ≤ 0.05 % collision frames and ≥ 9/10 routes surviving the cap per town; "
               "free-road speed ≥ 0.70 of the limit; zero/stop driving score ≤ 20 % of the expert's; speed coverage "
               "≥ 95 %. Traffic crashes are traffic-only (cleared at once, never counted against the ego)."]
     (out / "bench_towns.md").write_text("\n".join(lines) + "\n")

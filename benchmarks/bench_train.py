@@ -15,9 +15,9 @@
    per torch thread count of `compare_threads`, on `device` (cpu; cuda when asked).
 
     python benchmarks/bench_train.py threads=1     # writes benchmarks/results/bench_train.*
-    python benchmarks/bench_train.py --config-name quick out=/tmp/bench   # smoke run
+    python benchmarks/bench_train.py --config-name quick out=runs/bench   # smoke run
     python benchmarks/bench_train.py compare_threads=[1,2]   # 5. at 1 and 2 threads
-    python benchmarks/bench_train.py device=cuda out=/tmp/bench   # 5. on the GPU
+    python benchmarks/bench_train.py device=cuda out=runs/bench   # 5. on the GPU
     python benchmarks/bench_train.py --help        # every key, its default and meaning
 
 Keys and defaults: ``BenchTrainConfig`` below; presets ``benchmarks/configs/bench_train/``.
@@ -45,14 +45,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _train_plain import NS, B, K, M, P, timed_steps, vs_plain, vs_plain_markdown  # noqa: E402
 
-from semi_torchrl.utils.config import compose_config, run_recipe  # noqa: E402
-from semi_torchrl.utils.results import machine  # noqa: E402
 from semi_torchrl.data.sequences import SequenceSampler  # noqa: E402
 from semi_torchrl.methods import make_policy  # noqa: E402
 from semi_torchrl.modules.transforms import SemanticMaskTransform, VQEncode  # noqa: E402
 from semi_torchrl.modules.vqvae import VQVAE  # noqa: E402
 from semi_torchrl.objectives.bc import SEMIBCLoss  # noqa: E402
 from semi_torchrl.trainers.latents import encode_frames_once  # noqa: E402
+from semi_torchrl.utils.config import compose_config, run_recipe  # noqa: E402
+from semi_torchrl.utils.results import machine  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 CONFIGS = Path(__file__).resolve().parent / "configs"

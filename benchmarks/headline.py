@@ -23,6 +23,7 @@ from typing import Any
 
 from semi_torchrl.evaluation.driving_score import score_routes
 from semi_torchrl.evaluation.metrics import RouteResult
+from semi_torchrl.evaluation.paired import BASELINE
 from semi_torchrl.evaluation.rollout import BASELINES, reference_results
 from semi_torchrl.evaluation.stats import t_cdf
 
@@ -32,6 +33,7 @@ SOURCES = {"clean": "benchmarks/results/table2_reduced_stats.json",
            "confounded": "benchmarks/results/table2_reduced_confounded_stats.json"}
 START, END = "<!-- headline:start -->", "<!-- headline:end -->"
 TRAIN_TOWN = "central"
+VERSUS = "sw"  # the verdict's row: the paper's claim is SEMI against the same sequence model unmasked
 
 
 def _scored(suite: dict[str, Any]) -> list[RouteResult]:
@@ -96,7 +98,7 @@ def headline(root: Path = ROOT) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     verdicts = {}
     for m in methods:
-        cells = [f"**{m}**" if m == "semi" else m]
+        cells = [f"**{m}**" if m == BASELINE else m]
         for name, (body, rows, _) in suites.items():
             if m not in body["headline"]:
                 cells += ["not run", "", ""]
@@ -109,15 +111,15 @@ def headline(root: Path = ROOT) -> str:
             if paired is None:
                 cells.append("")
                 continue
-            p, n = seed_test(rows, "semi", m)
+            p, n = seed_test(rows, BASELINE, m)
             diff = paired["mean_difference"]
             cells.append(f"{_ci(diff, signed=True)}, {_p(p)}")
             verdicts[(name, m)] = (diff, p, n)
         lines.append("| " + " | ".join(cells) + " |")
-    design = clean["design"]["semi"]
+    design = clean["design"][BASELINE]
     tests, seeds = design["tests"], len(design["seeds"])
-    sw = [f"{name} {_ci(d, signed=True)}, {_p(p)}" for (name, m), (d, p, _) in verdicts.items() if m == "sw"]
-    calls = {name: _verdict(d, p) for (name, m), (d, p, _) in verdicts.items() if m == "sw"}
+    sw = [f"{name} {_ci(d, signed=True)}, {_p(p)}" for (name, m), (d, p, _) in verdicts.items() if m == VERSUS]
+    calls = {name: _verdict(d, p) for (name, m), (d, p, _) in verdicts.items() if m == VERSUS}
     said = {"SEMI better": "SEMI is better", "SEMI worse": "SW is better", "no claim": "no difference is established"}
     lead = "SEMI beats SW" if "SEMI better" in calls.values() and "SEMI worse" not in calls.values() \
         else "SEMI does not beat SW"

@@ -1,7 +1,7 @@
 """Collect expert demonstrations into a dataset directory (paper §4.2), resumable.
 
     python recipes/collect.py                                  # default: 20k frames, central
-    python recipes/collect.py --config-name smoke out_dir=/tmp/smoke
+    python recipes/collect.py --config-name smoke out_dir=runs/smoke
     python recipes/collect.py --config-name paper              # ~100k frames
     python recipes/collect.py frames=5000 noise=0 perturb.prob=0 out_dir=data/central_5k_expert  # the plain expert
     python recipes/collect.py episode_len=2500                 # whole 2500-frame tests per episode
@@ -26,9 +26,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from semi_torchrl import data as ds
-from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe
 from semi_torchrl.distributed import RayOptions, collect_with
 from semi_torchrl.pipeline.config import CollectConfig
+from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 

@@ -32,7 +32,6 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe
 from semi_torchrl.distributed import RayOptions, evaluate_rows
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns
 from semi_torchrl.evaluation.report import write_report
@@ -41,6 +40,7 @@ from semi_torchrl.evaluation.video import record_video
 from semi_torchrl.methods import get_method
 from semi_torchrl.pipeline.config import EvaluateConfig
 from semi_torchrl.trainers import load_policy, load_policy_vqvae, load_vqvae
+from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 

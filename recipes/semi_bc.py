@@ -1,7 +1,7 @@
 """The main job, end to end: the boxes of the paper's Fig. 2, top to bottom.
 
-    python recipes/semi_bc.py                              # default: 20-25 min on 2 idle cores since session 27 (44.5 min on a slow day before) (docs/results/semi_bc_*/timings.md)
-    python recipes/semi_bc.py --config-name smoke out_dir=/tmp/smoke   # CI, ~1 min
+    python recipes/semi_bc.py                              # default: ~24 min on 2 idle cores (benchmarks/results/semi_bc_default/)
+    python recipes/semi_bc.py --config-name smoke out_dir=runs/smoke   # CI, ~1 min
     python recipes/semi_bc.py --config-name paper          # paper scale (100k frames, Table 1)
     python recipes/semi_bc.py method=sw dataset_dir=runs/semi_bc/dataset out_dir=runs/sw
     python recipes/semi_bc.py --help                       # every key, its default and meaning
@@ -22,13 +22,13 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from semi_torchrl.methods import get_method
+from semi_torchrl.pipeline import stages as st
+from semi_torchrl.pipeline.config import SemiBCConfig
 from semi_torchrl.utils.config import compose_config, run_recipe
 from semi_torchrl.utils.io import atomic_write
 from semi_torchrl.utils.results import machine
 from semi_torchrl.utils.stages import Stages
-from semi_torchrl.methods import get_method
-from semi_torchrl.pipeline import stages as st
-from semi_torchrl.pipeline.config import SemiBCConfig
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 

@@ -1,7 +1,7 @@
 """Show the towns: whole maps with their evaluation routes, and what the policy sees.
 
     python recipes/show_towns.py out_dir=docs/images
-    python recipes/show_towns.py out_dir=/tmp/towns towns=[village] num_routes=3
+    python recipes/show_towns.py out_dir=runs/towns towns=[village] num_routes=3
     python recipes/show_towns.py --help          # every key, its default and meaning
 
 Writes, per town, ``<out_dir>/map_<town>.png`` (every lane centreline in grey, the first
@@ -21,12 +21,12 @@ from pathlib import Path
 import imageio.v3 as iio
 import numpy as np
 
-from semi_torchrl.utils.config import compose_config, run_recipe
 from semi_torchrl.envs.bev import COLOURS
 from semi_torchrl.envs.driving_env import DrivingEnv
 from semi_torchrl.envs.town_map import get_map
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, get_town, train_towns
 from semi_torchrl.pipeline.config import ShowTownsConfig
+from semi_torchrl.utils.config import compose_config, run_recipe
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 

@@ -16,9 +16,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from semi_torchrl import data as ds
-from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe
 from semi_torchrl.pipeline.config import SummarizeConfig
 from semi_torchrl.pipeline.training import require
+from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 

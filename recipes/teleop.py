@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
-from semi_torchrl.utils.config import compose_config, run_recipe
 from semi_torchrl.pipeline.config import TeleopConfig
+from semi_torchrl.utils.config import compose_config, run_recipe
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 

@@ -21,9 +21,9 @@ from pathlib import Path
 
 import torch
 
-from semi_torchrl.utils.config import compose_config, run_recipe, to_plain
 from semi_torchrl.pipeline.config import TrainPolicyConfig
 from semi_torchrl.pipeline.training import require, run_train_policy
+from semi_torchrl.utils.config import compose_config, run_recipe, to_plain
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 

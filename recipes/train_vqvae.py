@@ -19,9 +19,9 @@ from pathlib import Path
 
 import torch
 
-from semi_torchrl.utils.config import compose_config, run_recipe
 from semi_torchrl.pipeline.config import TrainVQVAEConfig
 from semi_torchrl.pipeline.training import require, run_train_vqvae, vqvae_train_config
+from semi_torchrl.utils.config import compose_config, run_recipe
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 

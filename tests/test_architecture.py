@@ -1,4 +1,4 @@
-"""The package's shape (issue #8): layers import one way, no cycle, small files, one registry.
+"""The package's shape: layers import one way, no cycle, small files, one registry.
 
 Read off the source with ``ast`` (no import side effects), so a violation names the file and
 the import that breaks the rule.

@@ -142,8 +142,8 @@ def test_training_with_the_aux_head_logs_it_reloads_it_and_validates_on_eq2(tmp_
 
 
 def test_the_pipeline_joins_the_state_row_for_row_or_says_to_recollect():
-    from semi_torchrl.utils.config import ConfigError
     from semi_torchrl.pipeline.training import _join_expert_state
+    from semi_torchrl.utils.config import ConfigError
 
     frames = _rows(5)
     latents = TensorDict({"latent": torch.randn(5, *LAT), "episode": frames["episode"], "step": frames["step"]}, [5])

@@ -58,7 +58,7 @@ def test_batched_sequence_policy_equals_one_at_a_time(vqvae):
 
 def test_batch_invariant_computes_only_the_stepped_rows(vqvae, monkeypatch):
     """Once no route is pending, ended slots are masked out of the step; the row-wise encoder and
-    actor skip them (session 34): the network runs once per recorded frame, the encoder once per
+    actor skip them: the network runs once per recorded frame, the encoder once per
     recorded frame plus the reset frames, and the results are one-at-a-time evaluation's."""
     from semi_torchrl.modules.transforms import VQEncode
 
@@ -96,9 +96,9 @@ def test_batch_invariant_computes_only_the_stepped_rows(vqvae, monkeypatch):
 def test_batch_invariant_full_size_equals_one_at_a_time_in_process_and_on_workers():
     """At full size (the default VQ-VAE and SEMI net) the CPU kernels change with the batch's
     row count, so plain batching may drive another route than one-at-a-time evaluation (it did
-    on the AVX2 host of session 29: other speeds and similarities in the last digits);
-    ``batch_invariant`` (the default since session 30) must give one-at-a-time's results, in
-    process and on 2 workers."""
+    on an AVX2 host: other speeds and similarities in the last digits;
+    benchmarks/results/evidence_batch_invariant.md); ``batch_invariant`` (the default) must give
+    one-at-a-time's results, in process and on 2 workers."""
     from semi_torchrl.modules.vqvae import VQVAEConfig
 
     torch.manual_seed(0)

@@ -20,8 +20,9 @@ def test_importing_bench_eval_patches_nothing():
 
 
 def test_clock_counts_the_time_inside_wrapped_functions_and_the_shares_sum_to_one():
-    """Why: the env's share is the drift-free reading of issue #11's 'cost <= 20 %', so it must
-    time exactly the wrapped calls, and what is left over must be the rest."""
+    """Why: the env's share is the drift-free reading of the target 'policy, encoding and
+    bookkeeping cost <= 20 %', so it must time exactly the wrapped calls, and what is left over
+    must be the rest."""
 
     class Slow:
         def step(self, dt):

@@ -16,7 +16,7 @@ from semi_torchrl.modules.vqvae import VQVAE  # noqa: E402
 
 
 def test_mask_size_follows_the_default_vqvae_so_its_highest_code_is_accepted():
-    """Why: with K fixed at Table 1's 128, the 256-code default VQ-VAE (session 32) emitted
+    """Why: with K fixed at Table 1's 128, the 256-code default VQ-VAE emitted
     codes the benchmark's masks refuse, so every measurement on encoded frames raised."""
     vq = VQVAE()
     assert bench_train.K == vq.cfg.num_codes

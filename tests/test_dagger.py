@@ -6,12 +6,12 @@ import torch
 from omegaconf import OmegaConf
 
 from semi_torchrl import data as ds
-from semi_torchrl.utils.config import ConfigError, compose_config
 from semi_torchrl.data.sequences import frames_view
 from semi_torchrl.methods import make_policy
 from semi_torchrl.pipeline import stages as st
 from semi_torchrl.pipeline.config import SemiBCConfig
 from semi_torchrl.pipeline.dagger import drive_and_label
+from semi_torchrl.utils.config import ConfigError, compose_config
 
 BEV = {"bev_size": 32}
 
@@ -174,7 +174,7 @@ def test_select_stage_identity_and_config_errors():
     assert st.stage_configs(cfg_with("eval.num_workers=1"))["select"] == on["select"]  # where it runs: not what
     assert "select" not in st.stage_configs(cfg_with("dagger.rounds=0"))  # nothing to choose from
     # batch_invariant changes what select and evaluate compute (full-size floats), not the
-    # rounds; at false (batched, as every run before session 30) the identity is the one of runs
+    # rounds; at false (batched, as every run before it was the default) the identity is the one of runs
     # made before the key, so they are still reused with eval.batch_invariant=false
     batched = st.stage_configs(cfg_with("eval.batch_invariant=false"))
     assert batched["dagger2"] == on["dagger2"]

@@ -460,7 +460,7 @@ ds.collect(sys.argv[1], frames=30, seed=3, progress=False, env_options={"bev_siz
 
 def test_a_worker_that_fails_to_start_is_reported_and_the_process_exits(tmp_path):
     # TorchRL 0.14 leaves a half-built collector's weight-sync schemes to a __del__ that hangs
-    # at interpreter exit (session 20: 35 min); the process must exit with the error instead.
+    # at interpreter exit (a parent once waited 35 min); the process must exit with the error instead.
     try:
         proc = subprocess.run([sys.executable, "-c", _START_FAILS, str(tmp_path / "d")], capture_output=True,
                               text=True, timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})

@@ -1,6 +1,6 @@
 """The ``device`` key of both training loops: CPU explicitly, refused strings, CUDA where present.
 
-Why: training must run on CUDA when one is present (issue #11) while the CPU stays the
+Why: training must run on CUDA when one is present while the CPU stays the
 bit-for-bit reference; the CUDA test is skipped on machines without one.
 """
 

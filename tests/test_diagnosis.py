@@ -1,48 +1,35 @@
-"""benchmarks/brake_diagnosis.py (the expert's reason per frame, burst statistics) and
-benchmarks/crash_diagnosis.py (crash classes): the files they write."""
+"""The diagnostic tools under benchmarks/diagnostics/: crash classes and the files
+crash_diagnosis writes, vqvae_confusion on a tiny run, and every tool's ``--help`` (usage and
+keys, exit 0). pair_runs' statistics are tested in tests/test_paired.py."""
 
 import importlib.util
 import json
 import sys
 from pathlib import Path
 
-import numpy as np
+import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
+TOOLS = ROOT / "benchmarks" / "diagnostics"
 
 
-def _module(name: str = "brake_diagnosis"):
-    """A benchmark script loaded as a module (benchmarks/ is no package)."""
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+def _module(name: str):
+    """A diagnostics script loaded as a module (benchmarks/ is no package)."""
+    spec = importlib.util.spec_from_file_location(f"diagnostics_{name}", TOOLS / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod  # a dataclass looks its module up there
     spec.loader.exec_module(mod)
     return mod
 
 
-def test_bursts_count_runs_of_moving_hard_braking_per_route():
-    mod = _module()
-    brake = np.array([0.0, 0.9, 0.9, 0.0, 0.5, 0.0, 0.8, 0.8])
-    speed = np.array([5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 0.0, 5.0])  # frame 6 stands still
-    route = np.array([0, 0, 0, 0, 0, 0, 1, 1])
-    b = mod._bursts(brake, speed, route)
-    assert b["hard_moving_frames"] == 4 and b["bursts"] == 3  # [1, 2], [4], [7]
-    assert b["single_frame_share"] == 2 / 3 and b["mean_burst_frames"] == 4 / 3
-    assert b["from_no_brake_share"] == 2 / 4  # frames 1 and 4 follow a frame without brake
-
-
-def test_expert_only_run_writes_rows_that_cover_every_frame(tmp_path):
-    mod = _module()
-    out = mod.main(["checkpoint=null", "routes=1", "max_steps=30", "privileged_episodes=2", f"out={tmp_path}"])
-    data = json.loads((tmp_path / "brake_diagnosis.json").read_text())
-    assert sum(r["frames"] for r in data["rows"]) == data["summary"]["frames"] == out["summary"]["frames"] > 0
-    assert {r["reason"] for r in data["rows"]} <= {"free", "leader", "yield"}
-    assert "policy_brake" not in data["rows"][0]  # no policy given
-    assert "expert's reason" in (tmp_path / "brake_diagnosis.md").read_text()
-    fit = data["summary"]["privileged_fit"]
-    assert fit["frames"] > fit["train_frames"] > 0 and len(fit["held_out"]["mse_throttle_brake"]) == 2
+@pytest.mark.parametrize("name, key", [("crash_diagnosis", "checkpoint = '???'"),
+                                       ("pair_runs", "label_a = 'A'"), ("vqvae_confusion", "cls = 'route'")])
+def test_every_tool_prints_its_usage_and_keys_on_help(name, key, capsys):
+    with pytest.raises(SystemExit) as e:
+        _module(name).main(["--help"])
+    out = capsys.readouterr().out
+    assert e.value.code == 0 and "usage:" in out and key in out
 
 
 def test_crash_classes_follow_the_other_cars_place_and_heading():
@@ -74,6 +61,8 @@ def test_crash_diagnosis_drives_a_policy_and_writes_both_files(tmp_path):
                policy={"image_size": [64, 64], "channels": [4], "compressor": [8], "head_hidden": [4]})
     train_policy(_RandomFrames(), cfg, tmp_path / "p", progress=False, logger=None)
     mod = _module("crash_diagnosis")
+    with pytest.raises(mod.ConfigError, match="checkpoint is required"):
+        mod.main([])
     out = mod.main([f"checkpoint={tmp_path / 'p' / 'policy_cnn.pt'}", "method=cnn", "towns=[central]", "routes=1",
                     "max_steps=40", f"out={tmp_path}", "+env_options.confounded=true", "name=crash_confounded"])
     (row,) = out["rows"]
@@ -84,3 +73,36 @@ def test_crash_diagnosis_drives_a_policy_and_writes_both_files(tmp_path):
     assert data["summary"]["routes"] == 1 and sum(data["summary"]["outcomes"].values()) == 1
     assert data["meta"]["config"]["env_options"] == {"confounded": True}  # a confounded-suite policy's env
     assert "| crash class | crashes |" in (tmp_path / "crash_confounded.md").read_text()
+
+
+def test_vqvae_confusion_on_a_tiny_run(tmp_path):
+    """A 3-episode 32x32 dataset and a 4-step VQ-VAE laid out as a main job's out_dir: each
+    input class's shares sum to 1, the route's recall splits into its boundary and inner
+    parts, and an unknown class is refused naming the classes."""
+    from semi_torchrl.data import collect
+
+    collect(tmp_path / "dataset", frames=100, seed=0, num_workers=1, progress=False, episode_len=40,
+            env_options={"bev_size": 32})
+    spec = importlib.util.spec_from_file_location("recipe_train_vqvae", ROOT / "recipes" / "train_vqvae.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    vq = train.main([f"dataset_dir={tmp_path / 'dataset'}", f"out_dir={tmp_path / 'vq'}", "val_fraction=0.34",
+                     "vqvae.model.hidden_channels=8", "vqvae.model.num_res_blocks=0", "vqvae.model.num_codes=16",
+                     "vqvae.model.embedding_dim=4", "vqvae.train.steps=4", "vqvae.train.batch_size=8",
+                     "vqvae.train.val_size=16", "progress=false", "logger=none"])
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yaml").write_text(f"dataset_dir: {tmp_path / 'dataset'}\nvqvae_checkpoint: {vq['checkpoint']}\n"
+                                     "data:\n  val_fraction: 0.34\n")
+    mod = _module("vqvae_confusion")
+    d = mod.main([f"run={run}", "frames=16", f"out={tmp_path}", "name=c"])
+    assert d["frames"] == 16 and d["held_out"]
+    for cls, shares in d["comes_back_as"].items():
+        assert sum(shares.values()) == pytest.approx(1.0), cls
+    b = d["route"]
+    assert d["comes_back_as"]["route"]["route"] == pytest.approx(
+        b["boundary_share"] * b["recall_boundary"] + (1 - b["boundary_share"]) * b["recall_inner"])
+    assert json.loads((tmp_path / "c.json").read_text())["route"] == b
+    assert "| route |" in (tmp_path / "c.md").read_text()
+    with pytest.raises(SystemExit, match="cls='car' is not a class"):
+        mod.main([f"run={run}", "cls=car", f"out={tmp_path}"])

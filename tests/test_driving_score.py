@@ -1,4 +1,4 @@
-"""Issue #9: route completion against the expert, the Leaderboard penalty, the stop row.
+"""Route completion against the expert, the Leaderboard penalty, the stop row.
 
 Synthetic rollouts built by hand with the connected-town env's keys (no env is stepped)."""
 

@@ -78,7 +78,8 @@ def test_diagnosis_results_carry_command_and_machine_and_keep_the_old_file_on_fa
 
     meta = run_meta("benchmarks/x.py", config={"a": 1})
     assert meta["command"].startswith("python benchmarks/x.py") and "CPUs" in meta["machine"]
-    assert "torch CPU kernels" in meta["machine"]  # the ISA decides the floats (DESIGN session 25)
+    # the ISA decides the floats (docs/DESIGN.md, "Reproducibility")
+    assert "torch CPU kernels" in meta["machine"]
     write_results(tmp_path, "x", {"meta": meta, "n": 1}, ["# x", "| a |"])
     assert json.loads((tmp_path / "x.json").read_text())["n"] == 1
     assert (tmp_path / "x.md").read_text() == "# x\n| a |\n"

@@ -1,4 +1,4 @@
-"""Paired statistics (issue #12): pairing, stratified bootstrap, rliable definitions, power."""
+"""Paired statistics (Table 2's comparisons): pairing, stratified bootstrap, rliable definitions, power."""
 
 import importlib.util
 import json
@@ -143,7 +143,7 @@ def test_summary_totals_match_table2_and_power_is_reported():
     assert cr["total_difference"]["value"] == pytest.approx(
         aggs["semi"]["Total"].weighted["collision_rate"] - aggs["sw"]["Total"].weighted["collision_rate"])
     assert cr["n_pairs"] == 27 and cr["mean_difference"]["low"] <= cr["mean_difference"]["value"]
-    assert s["skipped"] == [f"semi - {m}: {m} did not run" for m in ("oreo", "dropout", "cnn")]
+    assert s["skipped"] == [f"semi - {m}: {m} did not run" for m in ("cnn", "oreo", "dropout")]
     p = s["power"]["collision_rate"]
     assert p["mde"] > 0 and p["components"]["df_seed"] == 2 and "per_test" in p["required"]
     assert s["power"]["total_collision_rate"]["mde"] > 0
@@ -208,7 +208,7 @@ def test_rows_of_a_later_run_are_merged_with_a_committed_stats_file(tmp_path):
     write(tmp_path / "old" / "pre" / "clean", [("semi", "semi"), ("sw", "sw")])
     committed = mod.main([f"root={tmp_path / 'old' / 'pre'}", f"results={tmp_path / 'res'}",
                           "resamples=200"])["json"]
-    # a later session re-runs semi seed 0 (reproduced) beside the new ablation row
+    # a later run re-runs semi seed 0 (reproduced) beside the new ablation row
     write(tmp_path / "new" / "pre" / "clean", [("semi", "semi"), ("semi_p03", "semi")])
     paths = mod.main([f"root={committed},{tmp_path / 'new' / 'pre'}", f"results={tmp_path / 'res2'}",
                       "resamples=200"])
@@ -230,8 +230,8 @@ def test_rows_of_a_later_run_are_merged_with_a_committed_stats_file(tmp_path):
 
 
 def test_pair_runs_gives_a_minus_b_over_the_same_routes_and_names_a_missing_one(tmp_path):
-    """benchmarks/pair_runs.py: two runs' rows renamed apart, paired; A drives farther -> A − B > 0."""
-    spec = importlib.util.spec_from_file_location("pair_runs", ROOT / "benchmarks" / "pair_runs.py")
+    """benchmarks/diagnostics/pair_runs.py: two runs' rows renamed apart, paired; A drives farther -> A − B > 0."""
+    spec = importlib.util.spec_from_file_location("pair_runs", ROOT / "benchmarks" / "diagnostics" / "pair_runs.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     a, b = tmp_path / "a.jsonl", tmp_path / "b.jsonl"

@@ -4,7 +4,6 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from semi_torchrl.utils.config import ConfigError
 from semi_torchrl.data import splits
 from semi_torchrl.data.splits import end_frames, ratio_summary, split_episodes
 from semi_torchrl.evaluation.figures import save_reconstructions
@@ -14,6 +13,7 @@ from semi_torchrl.pipeline.training import (
     policy_train_config,
     vqvae_train_config,
 )
+from semi_torchrl.utils.config import ConfigError
 
 
 def frames(lengths=(5, 3, 4, 6), h=16):
@@ -157,9 +157,9 @@ def test_stage_identity_leaves_out_options_at_their_neutral_value():
     are part of the key of the stages they change."""
     from pathlib import Path
 
-    from semi_torchrl.utils.config import compose_config
     from semi_torchrl.pipeline.config import SemiBCConfig
     from semi_torchrl.pipeline.stages import stage_configs
+    from semi_torchrl.utils.config import compose_config
 
     configs = Path(__file__).resolve().parents[1] / "recipes" / "configs"
     off = stage_configs(compose_config(configs, "semi_bc", ["collect.perturb.prob=0"], schema=SemiBCConfig))
@@ -189,9 +189,9 @@ def test_stage_identity_leaves_out_options_at_their_neutral_value():
 def test_main_job_refuses_a_bad_perturbation_before_any_stage_runs():
     from pathlib import Path
 
-    from semi_torchrl.utils.config import compose_config
     from semi_torchrl.pipeline.config import SemiBCConfig
     from semi_torchrl.pipeline.stages import validate
+    from semi_torchrl.utils.config import compose_config
 
     configs = Path(__file__).resolve().parents[1] / "recipes" / "configs"
     cfg = compose_config(configs, "semi_bc", ["collect.perturb.prob=1.5"], schema=SemiBCConfig)

@@ -12,13 +12,13 @@ from torch import nn
 ray = pytest.importorskip("ray")
 
 from semi_torchrl import data as ds  # noqa: E402
-from semi_torchrl.utils.config import ConfigError, compose_config  # noqa: E402
 from semi_torchrl.data.sequences import frames_view  # noqa: E402
 from semi_torchrl.distributed import RayWorkerError, check_backend, collect_ray, evaluate_rows  # noqa: E402
 from semi_torchrl.methods import make_policy  # noqa: E402
 from semi_torchrl.modules.vqvae import VQVAE  # noqa: E402
 from semi_torchrl.pipeline import stages as st  # noqa: E402
 from semi_torchrl.pipeline.config import SemiBCConfig  # noqa: E402
+from semi_torchrl.utils.config import ConfigError, compose_config  # noqa: E402
 
 CONFIGS = Path(__file__).resolve().parents[1] / "recipes" / "configs"
 BEV = 32
@@ -29,7 +29,7 @@ COLLECT = dict(towns=["central"], frames=200, seed=3, episode_len=50, noise=0.1,
                env_options={"bev_size": BEV}, progress=False)
 EVAL = dict(towns=["central"], num_routes=2, max_steps=25, seeds=(0,), env_options={"bev_size": BEV})
 # start_timeout_s at its default: each actor imports torch/torchrl/highway-env and builds a
-# Collector, which took over 120 s on this 2-core machine while another job ran (session 18)
+# Collector, which took over 120 s on a 2-core machine while another job ran
 TWO = {"num_workers": 2, "start_timeout_s": 300.0}
 
 

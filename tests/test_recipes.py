@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from semi_torchrl.utils.config import ConfigError
 from semi_torchrl.data import collect, frames_view, load_dataset, rare_mask
 from semi_torchrl.envs.towns import eval_towns
 from semi_torchrl.methods import METHODS
+from semi_torchrl.utils.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 GOLDEN = ROOT / "tests" / "golden"
@@ -36,7 +36,7 @@ def recipe(name: str):
 
 # The golden smoke run (tests/golden/smoke_golden.json) was recorded on an AVX2 host, and torch's
 # AVX512 kernels round floats differently (README, "Reproducing a number bit for bit"): on an
-# AVX512 host the smoke VQ-VAE's weight sum differed at rel 1.7e-4 (session 34). These two
+# AVX512 host the smoke VQ-VAE's weight sum differed at rel 1.7e-4. These two
 # variables select the AVX2 kernels, with which that host reproduced the file to the last digit;
 # on an AVX2 host they change nothing. Every main-job subprocess gets them, so the fixture's run
 # and the re-runs that must reuse its stages use the same kernels.
@@ -126,8 +126,8 @@ def test_cli_prints_config_errors_without_traceback():
 
 
 def test_presets_compose_table1():
-    from semi_torchrl.utils.config import compose_config
     from semi_torchrl.pipeline.config import SemiBCConfig, TrainPolicyConfig, TrainVQVAEConfig
+    from semi_torchrl.utils.config import compose_config
 
     cfg = compose_config(ROOT / "recipes" / "configs", "semi_bc", ["--config-name", "paper"],
                             schema=SemiBCConfig)
@@ -137,7 +137,8 @@ def test_presets_compose_table1():
     assert (cfg.collect.frames, cfg.eval.num_routes, cfg.eval.max_steps) == (100_000, 10, 2500)
     default = compose_config(ROOT / "recipes" / "configs", "semi_bc", [], schema=SemiBCConfig)
     assert default.policy.train.lr == 1e-4 and default.method == "semi"
-    assert default.vqvae.model.num_codes == 256  # the recipes' K since session 32 (Table 1: 128)
+    # the recipes' K (Table 1: 128; benchmarks/results/evidence_codes.md)
+    assert default.vqvae.model.num_codes == 256
     tv = compose_config(ROOT / "recipes" / "configs", "train_vqvae", ["-cn", "paper"],
                         schema=TrainVQVAEConfig)
     assert tv.vqvae.model.num_codes == 128
@@ -195,35 +196,14 @@ def test_smoke_main_job_end_to_end(smoke):
 
 
 @pytest.mark.slow
-def test_vqvae_confusion_diagnoses_a_main_job_run(smoke, tmp_path):
-    """benchmarks/vqvae_confusion.py on the smoke run: each input class's shares sum to 1, and
-    the route's recall splits exactly into its boundary and inner parts."""
-    spec = importlib.util.spec_from_file_location("vqvae_confusion", ROOT / "benchmarks" / "vqvae_confusion.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    d = mod.main([f"run={smoke[0]}", "frames=16", f"out={tmp_path}", "name=c"])
-    assert d["frames"] == 16 and d["held_out"]
-    for cls, shares in d["comes_back_as"].items():
-        assert sum(shares.values()) == pytest.approx(1.0), cls
-    b = d["route"]
-    assert d["comes_back_as"]["route"]["route"] == pytest.approx(
-        b["boundary_share"] * b["recall_boundary"] + (1 - b["boundary_share"]) * b["recall_inner"])
-    assert json.loads((tmp_path / "c.json").read_text())["route"] == b
-    assert "| route |" in (tmp_path / "c.md").read_text()
-    with pytest.raises(SystemExit, match="cls='car' is not a class"):
-        mod.main([f"run={smoke[0]}", "cls=car", f"out={tmp_path}"])
-
-
-@pytest.mark.slow
 def test_smoke_run_matches_the_golden_summary(smoke):
     """Same seed, same dataset bits, same trained weights, same routes as the recorded run
-    (tests/golden/smoke_golden.json: recorded before the architecture moves of issue #8,
-    re-recorded deliberately for the town suite of issue #9, in session 6 for the driving
-    resistance, which changes the expert's data, and in session 11 for the conv-stem net and the
-    DAgger round, which change the policy and its routes (the dataset and VQ-VAE hashes did not
-    change), in session 15 for the recipes' clamp heads, and in session 24 for the recipes' mask
-    rate 0.3 (the policy only; dataset, VQ-VAE and routes as recorded; at
-    `policy.train.mask_prob=0.6` session 24's run matched the session-15 file); procedure in
+    (tests/golden/smoke_golden.json: recorded before the package's layering moved every module,
+    re-recorded deliberately for the town suite, for the driving resistance, which changes the
+    expert's data, for the conv-stem net and the DAgger round, which change the policy and its
+    routes (the dataset and VQ-VAE hashes did not change), for the recipes' clamp heads, and for
+    the recipes' mask rate 0.3 (the policy only; dataset, VQ-VAE and routes as recorded; at
+    `policy.train.mask_prob=0.6` that run matched the clamp-heads file); procedure in
     smoke_summary.py)."""
     import importlib.util
 
@@ -286,9 +266,9 @@ def test_smoke_interrupted_stages_restart_from_their_checkpoints(smoke):
 
 @pytest.mark.slow
 def test_smoke_retrained_candidates_join_the_selection(smoke, tmp_path):
-    """dagger.select_seeds (DESIGN.md session 17): the last round's policy is trained again on
-    that round's dataset with each seed, and each joins the selection; the smoke run's dataset
-    and VQ-VAE are reused."""
+    """dagger.select_seeds (docs/DESIGN.md, "Which policy is evaluated"): the last round's policy
+    is trained again on that round's dataset with each seed, and each joins the selection; the
+    smoke run's dataset and VQ-VAE are reused."""
     src, _ = smoke
     out = tmp_path / "run"
     r = run_main_job("--config-name", "smoke", f"out_dir={out}", f"dataset_dir={src / 'dataset'}",

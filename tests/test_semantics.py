@@ -1,4 +1,4 @@
-"""Per-class recall of reconstructions: the measurement issue #10 starts from."""
+"""Per-class recall of reconstructions: does the VQ-VAE keep the vehicles a policy must brake for?"""
 
 import json
 
@@ -95,7 +95,7 @@ def _scenes(n: int, seed: int) -> torch.Tensor:
 
 @pytest.mark.parametrize("recon_loss", ["palette_ce", pytest.param("mse", marks=pytest.mark.slow)])
 def test_the_default_objective_keeps_small_vehicles_that_mse_erases(tmp_path, recon_loss):
-    """Issue #10's finding in miniature: the MSE objective lets a 0.8 % class vanish."""
+    """The MSE objective lets a 0.8 % class vanish (at full size: vehicle pixel recall 0.01)."""
     def buf(px):
         rb = TensorDictReplayBuffer(storage=LazyTensorStorage(px.shape[0]))
         rb.extend(TensorDict({"pixels": px}, batch_size=[px.shape[0]]))

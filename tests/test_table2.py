@@ -109,8 +109,8 @@ def test_table2_one_vqvae_per_seed(tmp_path):
 def test_every_table2_preset_composes():
     """Presets: reduced runs the five ablation rows on one VQ-VAE per suite, full trains one
     VQ-VAE per seed, powered is SEMI vs SW only; every ablation row names a known override."""
-    from semi_torchrl.utils.config import compose_config
     from semi_torchrl.pipeline.config import ABLATION_ROWS, Table2Config
+    from semi_torchrl.utils.config import compose_config
 
     configs = ROOT / "benchmarks" / "configs"
     got = {p.stem: compose_config(configs, "table2", ["--config-name", p.stem], default="reduced",
@@ -128,7 +128,7 @@ def test_every_table2_preset_composes():
         assert got[name].job.dagger.rounds == 0 and list(got[name].job.policy.net.conv) == [], name
     assert dict(got["reduced"].suite_methods) == {"confounded": ["sw", "semi"]} and not got["full"].suite_methods
     # the committed reduced-based tables were evaluated batched (full, never run, and the recipes
-    # evaluate batch-invariant: session 30's default), with the VQ-VAE class weights they were
+    # evaluate batch-invariant by default), with the VQ-VAE class weights they were
     # trained with, whatever the recipes' default
     for name in ("reduced", "reduced_dagger", "quick", "powered", "smoke"):
         assert got[name].job.eval.batch_invariant is False, name
@@ -143,8 +143,8 @@ def test_every_table2_preset_composes():
 def test_rows_per_suite_and_ablation_rows():
     """suite_methods sets one suite's methods (refused beside a different `methods`); ablations
     follow the methods on ablation_suites only; bad names are refused naming what is allowed."""
-    from semi_torchrl.utils.config import ConfigError, compose_config
     from semi_torchrl.pipeline.config import Table2Config
+    from semi_torchrl.utils.config import ConfigError, compose_config
 
     mod = _table2_module()
     cfg = compose_config(ROOT / "benchmarks" / "configs", "table2", [], default="reduced", schema=Table2Config)
@@ -175,8 +175,8 @@ def test_rows_per_suite_and_ablation_rows():
 def test_results_stem_names_the_files_of_part_of_a_preset():
     """A run of one suite names its own results files instead of overwriting the preset's; a
     name that is not a plain file name is refused before any stage runs."""
-    from semi_torchrl.utils.config import ConfigError, compose_config
     from semi_torchrl.pipeline.config import Table2Config
+    from semi_torchrl.utils.config import ConfigError, compose_config
 
     mod = _table2_module()
 
@@ -196,8 +196,8 @@ def test_a_full_disk_in_table2_names_its_own_round_data_only_when_it_keeps_it(tm
     itself (kept DAgger round data) when keep_round_data=true, and passes it on unchanged else."""
     import errno
 
-    from semi_torchrl.utils.config import compose_config
     from semi_torchrl.pipeline.config import Table2Config
+    from semi_torchrl.utils.config import compose_config
 
     mod = _table2_module()
 
@@ -219,12 +219,12 @@ def test_a_full_disk_in_table2_names_its_own_round_data_only_when_it_keeps_it(tm
 
 
 def test_a_run_that_would_drop_committed_rows_is_refused_before_any_stage(tmp_path):
-    """Session 26 ran the confounded suite's OREO and CNN rows with reduced_dagger's own stem,
-    which would have replaced the committed clean-suite table: such a run is refused up front,
+    """A run of the confounded suite's OREO and CNN rows alone, with reduced_dagger's own stem,
+    would have replaced the committed clean-suite table: such a run is refused up front,
     naming the rows and seeds it would drop; the whole preset, another folder, or
     results_overwrite=true pass."""
-    from semi_torchrl.utils.config import ConfigError, compose_config
     from semi_torchrl.pipeline.config import Table2Config
+    from semi_torchrl.utils.config import ConfigError, compose_config
 
     mod = _table2_module()
     committed = ROOT / "benchmarks" / "results"

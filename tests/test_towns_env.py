@@ -291,7 +291,7 @@ def test_expert_lane_change_target_belongs_to_its_road():
     """A lane change's target is a full lane index: on the next road it is dropped, not applied.
 
     (A bare lane number outlived its road and steered the ego into a car beside it, unchecked:
-    3 of the expert's 4 crashes in grid on 2500-frame routes, session 7.)"""
+    3 of the expert's 4 crashes in grid on 2500-frame routes.)"""
     env = DrivingEnv("grid", bev_size=32, expert=True, max_steps=400)
     obs, _ = env.reset(seed=EVAL_SEED_BASE + 2)
     net = env.sim.road.network
@@ -314,7 +314,8 @@ def test_expert_lane_change_target_belongs_to_its_road():
 
 
 def test_dict_obs_env_equals_gymwrapper_with_stepcounter():
-    """DictObsEnv replaces TransformedEnv(GymWrapper(env), StepCounter()) for speed (issue #11):
+    """DictObsEnv replaces TransformedEnv(GymWrapper(env), StepCounter()) for speed
+    (docs/DESIGN.md, "Towns and environment"):
     the same specs, key for key, and the same seeded rollout, value for value, so no dataset or
     evaluation changes."""
     from tensordict.nn import TensorDictModule

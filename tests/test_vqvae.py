@@ -46,7 +46,7 @@ def test_codes_are_nearest_codebook_entries():
 
 
 def test_nearest_in_place_equals_the_recorded_expression_bit_for_bit():
-    # Session 33 computes the distances in place; every committed run used this expression,
+    # The quantizer computes the distances in place; every run committed before used this expression,
     # so the distances (not only their argmin) must be the same floats.
     torch.manual_seed(0)
     q = VectorQuantizer(256, 16)
@@ -172,7 +172,7 @@ def test_bad_codes_and_latents_and_config():
 
 
 def test_a_rarely_used_code_is_not_recycled_and_new_codes_go_to_heavy_cells():
-    """Issue #10: a code used in one batch out of 50 (a vehicle's) survives re-seeding, and a
+    """A code used in one batch out of 50 (a vehicle's) survives re-seeding, and a
     dead code is re-seeded from the cells the class weights favour."""
     torch.manual_seed(0)
     q = VectorQuantizer(num_codes=4, dim=2, reseed_dead_codes=True, dead_code_steps=60)
@@ -220,7 +220,7 @@ def test_palette_ce_weights_decodes_palette_colours_and_scores_cross_entropy():
 
 def test_class_weight_scale_multiplies_one_class_and_keeps_the_mean_at_one():
     """A factor on one class raises its weight against every other class (what decides a mixed
-    cell's ambiguous code, #10), and the pixel-weighted mean stays 1; bad names are refused."""
+    cell's ambiguous code), and the pixel-weighted mean stays 1; bad names are refused."""
     freq = torch.tensor([0.8, 0.1, 0.05, 0.04, 0.007, 0.003, 0.0])
     plain = small_model().set_class_weights(freq)
     scaled = small_model(class_weight_scale={"route": 2.0}).set_class_weights(freq)

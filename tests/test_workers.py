@@ -1,7 +1,7 @@
 """Worker processes do not outlive their parent, and collectors do not hang the exit.
 
 A driver killed with ``kill -9`` runs no clean-up, so its pool's workers are re-parented and,
-without a watchdog, drive their shards on (session 16 found two such orphans half an hour
+without a watchdog, drive their shards on (two such orphans were once found half an hour
 later). The test starts a real parent process, kills it mid-shard and waits for its worker.
 """
 
@@ -164,7 +164,7 @@ THREADS = textwrap.dedent(
 def test_workers_start_with_one_blas_thread_whatever_the_drivers_environment(tmp_path: Path) -> None:
     """With OMP_NUM_THREADS unset in the driver, a worker forked from the forkserver ran a second,
     spinning OpenBLAS thread (numpy sizes its pool at import, in the server), and two workers
-    evaluated 3-4x slower than with it set (session 34). The pool's processes now start with one
+    evaluated 3-4x slower than with it set. The pool's processes now start with one
     thread whatever the driver's environment, which is left as it was."""
     script = tmp_path / "threads.py"
     script.write_text(THREADS)

@@ -12,13 +12,13 @@ off its own course. Two ways, both leaving the recorded label the expert's clean
   released and ``throttle`` is added to the throttle (optionally ``steer`` pushed one way), and
   then the expert takes over again. With ``brake > 0`` half of them *hold the car back*
   instead (throttle released, brake at least ``brake``), so the data also show the expert
-  pulling away from a speed below its own. Measured in session 8 (DESIGN.md): the main job's policies
-  crash mostly by running into a slower leader at 8-12 m/s, where the expert beside them
-  brakes fully. A state the expert never puts itself in, hence no label for it in the data;
-  a perturbation puts it there with the expert's label (brake) attached. Pushes alone made
-  the policy slow (session 9: in closed loop it stood still in 25 % of the frames, where the
-  expert beside it wanted a throttle of 0.6, a state its data hardly hold); hold-backs put
-  those states, with their labels, into the data.
+  pulling away from a speed below its own. Measured (benchmarks/results/crash_diagnosis.md):
+  the main job's policies crash mostly by running into a slower leader at 8-12 m/s, where the
+  expert beside them brakes fully. A state the expert never puts itself in, hence no label for
+  it in the data; a perturbation puts it there with the expert's label (brake) attached.
+  Pushes alone made the policy slow (in closed loop it stood still in 25 % of the frames, where
+  the expert beside it wanted a throttle of 0.6, a state its data hardly hold; docs/DESIGN.md,
+  "Label and data options"); hold-backs put those states, with their labels, into the data.
 
 Both are functions of ``(seed, episode, step)`` only (hashes, no generator state), so a
 dataset does not depend on the number of workers or on where a collection was interrupted.

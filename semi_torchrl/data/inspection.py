@@ -15,7 +15,6 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from semi_torchrl.utils.io import atomic_write_with
 from semi_torchrl.data.sequences import frames_view
 from semi_torchrl.data.storage import DatasetInfo, load_dataset
 from semi_torchrl.data.undersampling import (
@@ -24,6 +23,7 @@ from semi_torchrl.data.undersampling import (
     achieved_ratio,
     rare_mask,
 )
+from semi_torchrl.utils.io import atomic_write_with
 
 __all__ = ["contact_sheet", "format_summary", "summarize"]
 

@@ -4,7 +4,7 @@ A stopped car stays stopped with no pedal at all (the kinematic model does not r
 driving resistance is zero at 0 m/s), so at a standstill every brake value from 0 to 1 gives
 the same next state. The expert's brake there is whatever its planner's acceleration happens
 to be (IDM behind a stopped car, a yield at the line), and it is 45 to 60 % of the braking
-frames in the training town (session 7, DART noise 0.1, 8 episodes: 250 of 485 frames with
+frames in the training town (DART noise 0.1, 8 episodes: 250 of 485 frames with
 brake > 0.05 are at a standstill). A net can predict those from the speed input alone, and it
 did: open loop along the expert's drive, the main job's SEMI policy braked 0.14 at a
 standstill (expert 0.12) and 0.00 whenever the car moved, even where the expert braked 0.47
@@ -21,14 +21,14 @@ changed; the relabelled action is a new tensor.
 ``smooth_pedals`` (option ``data.pedal_horizon``, off at 1) replaces the throttle and brake
 labels of frame t by their mean over frames t … t+k−1 of the same episode (fewer at its end);
 the steer label is kept. Why: the expert's hard brakes while moving last about two frames
-(session 7, ``benchmarks/brake_diagnosis.py``), a spike whose exact frame no net predicts from
-the image, so MSE learns a brake near 0 everywhere (held-out R² ≈ 0.2, session 9). The mean of
-the next second is what the scene ahead shows (a curve, a junction, a closing car) and starts
-earlier, so a policy that learns it brakes sooner and more gently. It is not the paper's label
-(the paper regresses each frame's action), hence an option; the steer stays per frame because
-an early steer cuts the junction turns the policies already crash in. Measured (DESIGN.md,
-session 10): k = 5 drove faster and collided more, on the same speed–collision line as every
-variant before it, so it stays off.
+(benchmarks/results/brake_diagnosis.md), a spike whose exact frame no net predicts from the image,
+so MSE learns a brake near 0 everywhere (held-out R² ≈ 0.2; docs/DESIGN.md, "Label and data
+options"). The mean of the next second is what the scene ahead shows (a curve, a junction, a
+closing car) and starts earlier, so a policy that learns it brakes sooner and more gently. It is
+not the paper's label (the paper regresses each frame's action), hence an option; the steer stays
+per frame because an early steer cuts the junction turns the policies already crash in. Measured
+(docs/DESIGN.md, "Label and data options"): k = 5 drove faster and collided more, on the same
+speed–collision line as every variant before it, so it stays off.
 """
 
 from __future__ import annotations

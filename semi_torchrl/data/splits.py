@@ -19,13 +19,13 @@ from dataclasses import asdict, dataclass
 import torch
 from tensordict import TensorDictBase
 
-from semi_torchrl.utils.config import ConfigError
 from semi_torchrl.data.undersampling import (
     BRAKE_THRESHOLD,
     achieved_ratio,
     rare_mask,
     undersample_indices,
 )
+from semi_torchrl.utils.config import ConfigError
 
 __all__ = ["Split", "split_episodes", "end_frames", "ratio_summary"]
 

@@ -6,7 +6,7 @@ index set (and a TorchRL :class:`IndexSampler` over it), never a copy of the dat
 
 Thresholds: a frame is rare when ``brake > 0.1`` or ``|steer| > 0.4``. The ratio only binds
 when fewer than 25 % of the candidates are rare. In the training town ``central`` with DART
-noise 0.1 (the main job's 20k-frame dataset, issue #10), the rare share is 48.9 % at
+noise 0.1 (the main job's 20k-frame dataset), the rare share is 48.9 % at
 ``|steer| > 0.1``, 25.5 % at 0.3 (1 : 2.9, nothing dropped) and 20.5 % at 0.4 (1 : 3.9, so 1 : 3
 drops about a fifth of the frames, all cruising); brake > 0.1 alone is 13.6 %. 0.4 (18° of
 steering) is still a real turn: junctions, roundabouts, bends. Before the town suite the
@@ -68,7 +68,7 @@ def undersample_indices(
     they are repeated (whole repeats, so a uniform sampler draws each one more often) until
     kept cruising frames : braking frames ≤ that ratio. Why: the joint rare class is mostly
     steering, so braking for a moving leader was ~9 % of the end frames, and the nets did not
-    fit it even on their own training episodes (session 7, DESIGN.md). The paper names brake
+    fit it even on their own training episodes (benchmarks/results/brake_diagnosis.md). The paper names brake
     and steer as the two rare actions; this keeps each of them at its 1 : 3, not only their sum.
     Pair it with ``data.standstill_brake=release`` so that "braking" means slowing a moving car.
     """

@@ -14,8 +14,8 @@ return their first argument unless another is strictly larger / smaller). ``_cli
 ``np.float64`` as ``np.clip`` does on scalars, so later arithmetic keeps numpy's scalar
 semantics (inf on a division by zero, not an exception). Everything else in the methods is
 highway-env's code, unchanged (highway-env 1.12.1, MIT licence), so the transcendental functions
-stay numpy's. ``benchmarks/bench_sim.py`` and ``tests/test_traffic_exact.py`` hash every
-observation against the previous code.
+stay numpy's. ``tests/test_traffic_exact.py`` pins the hash of every observation, recorded when
+this code and the code it replaced gave the same one.
 """
 
 from __future__ import annotations

@@ -14,8 +14,8 @@ runs, on the same operands, in the same order.
 * ``np.linalg.norm(x)`` of a real 1-D array is ``sqrt(x.ravel(order="K").dot(x))`` with numpy's
   ``sqrt`` (numpy 2.x, ``linalg/_linalg.py``). A 1-D float64 ``delta`` is its own ravel.
 
-Everything else is highway-env's code, unchanged. ``benchmarks/bench_sim.py`` and
-``tests/test_traffic_exact.py`` hash every observation against highway-env's own methods.
+Everything else is highway-env's code, unchanged. ``tests/test_traffic_exact.py`` checks the
+lanes against highway-env's own classes and pins the hash of every observation.
 """
 
 from __future__ import annotations

@@ -57,7 +57,8 @@ MOBIL_SAFE_BRAKE, LANE_CHANGE_COOLDOWN = 2.0, 2.0
 
 # The expert's privileged state as a vector (``DrivingEnv``'s ``"expert_state"``, recorded in
 # datasets): what its pedals are a function of. An auxiliary regression target for a policy's
-# features (``SEMINet(aux_dim=...)``) and the inputs of brake_diagnosis's privileged fit.
+# features (``SEMINet(aux_dim=...)``) and the inputs of the privileged fit that showed the
+# expert's brake labels learnable from its state (benchmarks/results/brake_diagnosis.md).
 EXPERT_STATE = ("speed", "leader_gap", "leader_speed", "no_leader", "closing_speed", "yield_gap",
                 "no_yield", "curve_speed", "speed_limit")
 EXPERT_STATE_DIM = len(EXPERT_STATE)
@@ -279,7 +280,7 @@ class ExpertDriver:
             y = idm_acceleration(ego.speed, v0, ygap, 0.0)
             terms.append((y, "yield"))
             acc = min(acc, y)
-        # What bound the command (diagnostics: benchmarks/brake_diagnosis.py): the free road
+        # What bound the command (diagnostics: benchmarks/diagnostics/crash_diagnosis.py): the free road
         # (speed limit, bend), the leader in the path, or a predicted conflict to yield to.
         self.last_reason = min(terms)[1]
         self.last_inputs = (ego.speed, gap, lead_speed, ygap, v0, self.cruise)  # its privileged state

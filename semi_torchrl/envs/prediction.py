@@ -58,11 +58,10 @@ def conflict_in_window(
     flag oncoming cars passing 3 m aside on a narrow road."""
     # Computed only for the time pairs within the window ([..., K] with K ≈ T·(2·window/step + 1)
     # instead of [..., T, T]) and with squared distances, 7x faster on a busy junction than the
-    # full [..., T, T, 3, 3] array of norms it replaces (benchmarks/results/bench_sim.md; that
-    # definition is kept in benchmarks/bench_sim.py and tests/test_traffic_exact.py checks the
-    # two agree) and the same
-    # to the bit: the squares are the ones ``np.linalg.norm`` sums (x² + y²), and
-    # ``sqrt(s) < limit`` holds exactly when ``s < _sqrt_threshold(limit)``.
+    # full [..., T, T, 3, 3] array of norms it replaces (benchmarks/results/bench_sim.md;
+    # tests/test_traffic_exact.py checks this against that definition) and the same to the bit:
+    # the squares are the ones ``np.linalg.norm`` sums (x² + y²), and ``sqrt(s) < limit`` holds
+    # exactly when ``s < _sqrt_threshold(limit)``.
     a, b = body_discs(p1, h1), body_discs(p2, h2)  # [..., T, 3, 2]
     t1, t2, starts = _window_pairs(tuple(np.asarray(times, float).tolist()), float(window))
     if not len(t1):

@@ -254,7 +254,7 @@ class TownRoad(RegulatedRoad):
         first rejects, without side effects, a pair further apart than ``(diagonal_i + diagonal_j)
         / 2 + speed_i * dt``. That test on all pairs at once, with a 1e-6 m allowance, keeps every
         pair highway-env keeps, in its order; the states are the same to the bit
-        (``tests/test_traffic_exact.py``, ``benchmarks/bench_sim.py``)."""
+        (``tests/test_traffic_exact.py``)."""
         vs = self.vehicles  # neither the rules nor the vehicles' steps add or remove one
         if len(vs) < self.VECTORISE_FROM or self.objects:
             return super().step(dt)  # highway-env's own pair loop

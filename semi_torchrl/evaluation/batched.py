@@ -1,6 +1,7 @@
 """Batched closed-loop evaluation: ``batch`` routes of one town step together in a ``SerialEnv``.
 
-Why this shape (issue #11, measured in ``benchmarks/bench_eval.py``):
+Why this shape (evaluation's speed, measured by ``benchmarks/bench_eval.py``:
+benchmarks/results/bench_eval.md):
 
 * **One policy call per step for all routes.** The env transforms (``VQEncode``, the
   ``CatFrames`` of the sequence methods) sit on top of a ``SerialEnv`` of ``batch`` route
@@ -11,10 +12,12 @@ Why this shape (issue #11, measured in ``benchmarks/bench_eval.py``):
   are used by *sharding routes over processes* (:mod:`semi_torchrl.evaluation.workers`), each
   running its own batch with no per-step communication.
 * **A route that ends is replaced by the next pending one.** A slot whose route ended is
-  re-seeded with the next route seed (``set_seed``, then a partial reset through TorchRL's
-  ``"_reset"`` mask, which also restarts that slot's ``CatFrames`` history) so the batch stays
-  full; when no route is pending, the slot is masked out of the step with TorchRL's
-  ``"_step"`` mask and simulates nothing.
+  reset onto the next route seed by a partial reset through TorchRL's ``"_reset"`` mask, which
+  also restarts that slot's ``CatFrames`` history, with the seed passed to that sub-env's
+  reset through ``SerialEnv``'s documented per-worker ``list_of_kwargs`` (``DictObsEnv``
+  hands it to ``DrivingEnv.reset(seed=...)``, the same episode ``set_seed`` and a plain reset
+  gave, with one reset less), so the batch stays full; when no route is pending, the slot is
+  masked out of the step with TorchRL's ``"_step"`` mask and simulates nothing.
 * **Equal to one-at-a-time evaluation.** A route seed fixes the town's traffic and route
   (``DrivingEnv.reset(seed)``); a slot re-seeded with route ``s`` replays exactly what a fresh
   env seeded with ``s`` drives, and the first frames are padded the same way, so a
@@ -138,6 +141,7 @@ def run_routes_batched(
                         for k in RECORDED_KEYS if k in nxt.keys()}
                 done = rows["done"].astype(bool)
                 reset = torch.zeros(width, 1, dtype=torch.bool)
+                reset_kwargs: list[dict[str, int]] = [{} for _ in range(width)]
                 for k, slot in enumerate(slots):
                     if slot is None:
                         continue
@@ -151,7 +155,7 @@ def run_routes_batched(
                         on_result(r)
                     if pending:
                         i, rs = pending.pop()
-                        env.base_env._envs[k].set_seed(rs)  # the next reset replays route rs
+                        reset_kwargs[k] = {"seed": rs}  # this slot's reset starts route rs
                         slots[k] = _Route(i, rs)
                         reset[k] = True
                     else:
@@ -159,7 +163,7 @@ def run_routes_batched(
                 td = step_mdp(td)
                 if reset.any():
                     td.set("_reset", reset)
-                    td = env.reset(td)
+                    td = env.reset(td, list_of_kwargs=reset_kwargs)
                     td.pop("_reset", None)
     finally:
         env.close(raise_if_closed=False)

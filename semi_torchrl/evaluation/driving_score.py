@@ -1,4 +1,4 @@
-"""Route completion, infractions and the driving score (issue #9): metrics a stopped car cannot win.
+"""Route completion, infractions and the driving score: metrics a stopped car cannot win.
 
 The paper's four metrics reward standing still (a car that brakes at reset never collides
 and "survives" every frame), so next to them each route gets a CARLA-Leaderboard-style

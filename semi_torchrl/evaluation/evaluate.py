@@ -6,10 +6,11 @@ in this process, or shard by shard on worker processes (:mod:`semi_torchrl.evalu
 
 Why ``evaluate_rows_local`` runs every row in **one** worker pool: each row in its own pool paid
 the spawn and import of fresh workers and left a core idle while the row's last shard finished
-(session 13's main job: 20–35 s between rows, four rows). Planned together, the shards of all
-rows (the policy, then the expert, zero and stop rows) form one queue, so both workers stay busy
-until the last route; each worker receives every row's policy once. The per-route results are the
-same as row by row (a route's result depends only on its policy and route seed; tested).
+(measured in the main job: 20–35 s between rows, four rows; benchmarks/results/bench_eval_rows.md
+times one pool against a pool per row). Planned together, the shards of all rows (the policy, then
+the expert, zero and stop rows) form one queue, so both workers stay busy until the last route;
+each worker receives every row's policy once. The per-route results are the same as row by row (a
+route's result depends only on its policy and route seed; tested).
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ from typing import Any
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from semi_torchrl.utils.io import repair_jsonl
 from semi_torchrl.envs.towns import check_collection_seed, eval_route_seeds, get_town
 from semi_torchrl.evaluation.batched import RouteShard, run_routes_batched, split_shards
 from semi_torchrl.evaluation.invariant import RowwiseActor
@@ -46,6 +46,7 @@ from semi_torchrl.evaluation.rollout import (
 from semi_torchrl.evaluation.workers import run_shards
 from semi_torchrl.methods import DEFAULT_N_S
 from semi_torchrl.modules.vqvae import VQVAE
+from semi_torchrl.utils.io import repair_jsonl
 
 __all__ = ["evaluate_policy", "evaluate_rows_local"]
 
@@ -293,7 +294,8 @@ def evaluate_policy(
             frames/s). False: one encoder and policy call for the whole batch, whose floats at
             full model size change with the row count (the CPU kernels do), so ``batch``, the
             workers and a resume can each change a route's drive; results committed before
-            session 30 were computed so.
+            batch-invariant evaluation became the default were computed so
+            (benchmarks/results/evidence_batch_invariant.md).
         label: the name in the results (default ``method``).
         routes: only these route indices (each in ``[0, num_routes)``) of every town, e.g. one
             task's share of a distributed evaluation; None: all ``num_routes``.

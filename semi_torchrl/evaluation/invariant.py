@@ -1,16 +1,16 @@
 """Batch-invariant evaluation: the encoder and the policy computed one route at a time inside a
 batched step, so a route's floats do not depend on which routes share its batch.
 
-Why (session 29, DESIGN.md): at full model size the CPU kernels that torch picks depend on the
-number of rows. The default VQ-VAE encoder gives other floats for 1 row, for 2–15 and for 16
-(oneDNN's 3×3 convolution, measured on an AVX2 host), and the policy's linear layers give a row
-other floats when it falls in the last, partial block of 4 rows (the GEMM's tail). The closed
-loop amplifies a 1e-6 difference into another drive: the trained default SEMI policy drove 4
-`central` routes differently at batch 1 than at batch 4 or 8 (another similarity, speed and
-distance on every route, one collision a frame earlier). So, batched plainly, evaluation
+Why (benchmarks/results/evidence_batch_invariant.md): at full model size the CPU kernels that
+torch picks depend on the number of rows. The default VQ-VAE encoder gives other floats for 1 row,
+for 2–15 and for 16 (oneDNN's 3×3 convolution, measured on an AVX2 host), and the policy's linear
+layers give a row other floats when it falls in the last, partial block of 4 rows (the GEMM's
+tail). The closed loop amplifies a 1e-6 difference into another drive: the trained default SEMI
+policy drove 4 `central` routes differently at batch 1 than at batch 4 or 8 (another similarity,
+speed and distance on every route, one collision a frame earlier). So, batched plainly, evaluation
 results depend on ``batch``, on the worker count (it sets the batch width of each shard) and on
-which routes are left when an interrupted evaluation resumes. The small models of the test suite do
-not show it (their kernels do not change with the row count).
+which routes are left when an interrupted evaluation resumes. The small models of the test suite
+do not show it (their kernels do not change with the row count).
 
 ``batch_invariant=True`` (``evaluate_policy``, ``eval.batch_invariant``) keeps the batched
 env stepping and computes each row alone, with the shapes one-at-a-time evaluation uses (no
@@ -19,11 +19,12 @@ batch, the workers or the resume (tested at full size in ``tests/test_batched_ev
 covered: the host's kernel ISA and the torch thread count, which choose the kernels too. Cost:
 the encoder 1.5×, the policy network 3.6× their batched time at 8 routes: 0.90× the plain
 batch's frames/s (``bench_eval``'s ``invariant`` variant, batch 8; 0.85× when the actor got
-each row as a tensordict; 0.94–0.95× with the main job's conv-stem net, session 30). The default
-since session 30 (``evaluate_policy``, the recipes' ``eval`` section); results committed before
-it were computed batched and reproduce with ``batch_invariant=False``.
+each row as a tensordict; 0.94–0.95× with the main job's conv-stem net,
+benchmarks/results/bench_eval_recipes_net.md). The default (``evaluate_policy``, the recipes'
+``eval`` section); results committed before it became so were computed batched and reproduce with
+``batch_invariant=False``.
 
-**Only the stepped rows are computed** (session 34). Once no route is pending, the batched loop
+**Only the stepped rows are computed.** Once no route is pending, the batched loop
 masks ended slots out of the step with TorchRL's ``"_step"`` mask, but the transforms and the
 actor still get every row; batched plainly, one conv or GEMM call covers them anyway (and
 dropping rows there would change the live rows' floats). Row by row, each dead row costs a

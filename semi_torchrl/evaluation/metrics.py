@@ -19,7 +19,8 @@ run test once"; stopped by the env at 2500 frames or at a collision):
   planned road"; the paper gives no formula.)
 * ``avg_speed_kmh`` = mean over the F frames of speed (m/s) × 3.6.
 
-Ours, not the paper's (issue #9; definitions and the Leaderboard coefficients in
+Ours, not the paper's (metrics a car that stands still cannot win; definitions and the
+Leaderboard coefficients in
 :mod:`semi_torchrl.evaluation.driving_score`), ``None`` when the env lacks their keys:
 
 * ``distance_m``: final ``route_distance`` (m along the planned route).
@@ -92,7 +93,7 @@ DEFAULT_LATERAL_TOLERANCE_M = 2.0
 KMH_PER_MS = 3.6
 # The paper's four metrics, in Table 2 order.
 PAPER_METRICS = ("collision_rate", "similarity", "avg_speed_kmh", "timesteps")
-# Ours (issue #9): None where the env or the expert reference lacks what they need.
+# Ours: None where the env or the expert reference lacks what they need.
 DRIVING_METRICS = ("driving_score", "route_completion", "distance_m")
 METRICS = (*PAPER_METRICS, *DRIVING_METRICS)
 # Direction of "best" used for bolding; speed follows the paper, which bolds the highest.

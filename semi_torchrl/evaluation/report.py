@@ -24,7 +24,6 @@ from typing import Any
 
 import numpy as np
 
-from semi_torchrl.utils.io import atomic_write, atomic_write_with
 from semi_torchrl.evaluation.baselines import BASELINES
 from semi_torchrl.evaluation.driving_score import INFRACTIONS, score_routes
 from semi_torchrl.evaluation.metrics import (
@@ -36,6 +35,7 @@ from semi_torchrl.evaluation.metrics import (
     aggregate_all,
     check_metric,
 )
+from semi_torchrl.utils.io import atomic_write, atomic_write_with
 
 LABELS = {
     "collision_rate": "Collision Rate(%)",
@@ -224,7 +224,7 @@ def _driving_section(aggs: Mapping[str, Mapping[str, Aggregate]], metrics: Seque
     totals = {meth: per[TOTAL] for meth, per in aggs.items()}
     if "distance_m" not in metrics:
         out += ["> Distance, route completion, driving score and infractions: **not available**: "
-                "the environment emitted no `route_distance` (an env older than issue #9).", ""]
+                "the environment emitted no `route_distance` (an env older than the town suite).", ""]
     elif not referenced or "route_completion" not in metrics:
         out += ["> Route completion and driving score: **not computed**: no expert results on "
                 "these routes (evaluate the `expert` row on the same routes and frame budget).", ""]

@@ -63,7 +63,8 @@ __all__ = [
 
 EVAL_METHODS = (*METHODS, *BASELINES)
 DEFAULT_BATCH = 8  # routes stepped together (benchmarks/results/bench_eval.md)
-# each route encoded and acted on alone inside the batch (evaluation/invariant.py; session 30)
+# each route encoded and acted on alone inside the batch (evaluation/invariant.py;
+# benchmarks/results/evidence_batch_invariant.md)
 DEFAULT_BATCH_INVARIANT = True
 
 
@@ -208,7 +209,7 @@ def expert_step(td: TensorDictBase, env: TransformedEnv, rng: np.random.Generato
     """Step ``env`` with the expert's action plus DART noise of std ``noise`` (clipped to the
     action box); the next step's tensordict, or None once the episode is done.
 
-    The open-loop diagnoses (``benchmarks/brake_diagnosis.py``, ``copycat_diagnosis.py``) let
+    The open-loop copycat probe (``semi_torchrl/evaluation/copycat.py``) lets
     the expert drive, so every policy beside it is asked on the states of the collection
     recipe, and whatever ``td["action"]`` a policy wrote is replaced by what was executed.
     """

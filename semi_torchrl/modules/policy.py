@@ -7,10 +7,11 @@ not state its output activations. `head_output="sigmoid"` (default): sigmoid for
 throttle/brake ([0, 1]) and tanh for steer ([-1, 1]). `"clamp"`: each head's linear output
 clamped to its range in the forward pass, the gradient passed straight through (MSE through
 a saturated sigmoid vanishes, and the brake head sits near 0 on the ~90 % of frames without
-braking). Session 6 (DESIGN.md): on BC alone the clamp did not make the brake generalise to
-held-out episodes. Session 15: with DAgger data the clamp policy drives (a sigmoid never outputs
-a 0 brake, so the sigmoid policy brakes a little while cruising: `central` DS 51.5 → 67.6 over
-three seeds), so the *recipes* default to the clamp (`pipeline/config.py`); the class default
+braking). On BC alone the clamp did not make the brake generalise to held-out episodes. With
+DAgger data the clamp policy drives (a sigmoid never outputs a 0 brake, so the sigmoid policy
+brakes a little while cruising: `central` DS 51.5 → 67.6 over three seeds;
+benchmarks/results/evidence_clamp_heads.md), so the *recipes* default to the clamp
+(`pipeline/config.py`); the class default
 here stays the sigmoid, so code that builds these nets directly behaves as before.
 
 Speed (`use_speed`, default on): the paper records the ego speed with every frame, and a
@@ -22,9 +23,9 @@ off to rule speed out as a causal-confusion shortcut (it correlates with past ac
 Auxiliary state head (``aux_dim > 0``, off by default): a linear read-out of the compressed
 features trained to predict the expert's privileged state (gap and closing speed to the leader,
 yield gap, curve speed: ``envs.expert.EXPERT_STATE``) beside the actions. Not in the paper: the
-BC loss alone fits the brake poorly from BEV latents (held-out R² ≈ 0.2, DESIGN.md session 9)
-while an MLP on that state predicts it (session 7), so the head asks the compressor to encode
-what the brake depends on. The module then writes ``aux_key`` too; evaluation ignores it.
+BC loss alone fits the brake poorly from BEV latents (held-out R² ≈ 0.2) while an MLP on that
+state predicts it (benchmarks/results/brake_diagnosis.md), so the head asks the compressor to
+encode what the brake depends on. The module then writes ``aux_key`` too; evaluation ignores it.
 
 Latent key: training reads `masked_latent` (output of a mask transform, with the trailing
 num_masks batch dim), evaluation reads `latent`; `with_latent_key` returns a module on the

@@ -1,4 +1,5 @@
-"""How much of each semantic class survives a reconstruction (issue #10's first measurement).
+"""How much of each semantic class survives a reconstruction (whether the VQ-VAE keeps the
+vehicles a policy must brake for).
 
 The BEV is a palette image (``envs/bev.py``: background, road, route, marking, vehicle, ego,
 brake light), so a reconstruction can be scored class by class: every decoded pixel takes the
@@ -103,7 +104,7 @@ def code_semantics(
     codes: Tensor, pixels: Tensor, num_codes: int, *, cls: str = "vehicle", mask_prob: float = 0.6,
     draws: int = 64, cell_share: float = 0.0, generator: torch.Generator | None = None,
 ) -> dict[str, float]:
-    """How well the codebook singles out one class (issue #10's second measurement).
+    """How well the codebook singles out one class (whether a mask can hide it).
 
     ``codes`` ``[N, h, w]`` of frames ``pixels`` ``[N, 3, H, W]``. A cell *holds* ``cls`` when more
     than ``cell_share`` of its pixels are of that class (default: any pixel).

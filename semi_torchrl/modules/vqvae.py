@@ -12,7 +12,7 @@ Loss (Eq. 1): reconstruction term + codebook ‖sg[z_e] − e‖² + β·commitm
 straight-through estimator.
 
 Reconstruction term (`recon_loss`): the paper's Gaussian likelihood is an MSE, and with it
-the codebook *erased other vehicles* (issue #10: vehicle pixel recall 0.01; vehicles are
+the codebook *erased other vehicles* (vehicle pixel recall 0.01; vehicles are
 0.2–0.7 % of the pixels and cost the MSE ~0.001). The BEV is a palette image, so the default
 `"palette_ce"` decodes per-pixel logits over the palette classes and scores them with a
 class-weighted cross-entropy (weights ∝ class frequency^-`class_weight_power`, set from the
@@ -50,8 +50,9 @@ class VQVAEConfig:
     # use, so a mixed 4×4 cell's code stands for several patterns and the route's thin edges went
     # to markings and vehicles: route recall 0.8996 / 0.8989 on the main job's two seeds. 256
     # gives 0.925 / 0.915 with vehicle and ego >= 0.96 (within 0.004 of 128's) and every class's
-    # precision up, without reweighting the classes (docs/results/vqvae_codes256; issue #10)
-    num_codes: int = 256  # K (Table 1: 128; DESIGN.md session 32)
+    # precision up, without reweighting the classes (benchmarks/results/vqvae_codes.md; driving:
+    # benchmarks/results/evidence_codes.md)
+    num_codes: int = 256  # K (Table 1: 128)
     embedding_dim: int = 16  # D, Table 1 "Embedding dimension"
     in_channels: int = 3
     hidden_channels: int = 64
@@ -59,7 +60,7 @@ class VQVAEConfig:
     num_res_blocks: int = 2
     beta: float = 0.25
     # EMA codebook: with palette_ce + cell decoder, vehicle recall 0.85 -> 0.86 and fewer codes
-    # wasted at 1500 steps; with 3000 steps and class_weight_power 0.75 vehicle recall 0.96-0.97 (#10)
+    # wasted at 1500 steps; with 3000 steps and class_weight_power 0.75 vehicle recall 0.96-0.97
     ema: bool = True
     ema_decay: float = 0.99
     # re-seed unused codes from encoder outputs (perplexity ~5 -> ~80 of 128 in 600 steps)
@@ -72,7 +73,8 @@ class VQVAEConfig:
     # palette_ce: class weight = frequency ** -power (0: plain CE). 1.0 lifts route recall
     # (0.908/0.901 -> 0.915/0.913) and vehicle recall (0.956/0.954 -> 0.978/0.976) on two VQ-VAE
     # seeds, but its main job missed 70 % of the expert in `central` on both draws (68.0, 66.9
-    # against 82.1, 74.8 at 0.75; DESIGN.md session 24): not the default
+    # against 82.1, 74.8 at 0.75; benchmarks/results/evidence_class_weight_power.md,
+    # benchmarks/results/vqvae_class_weights.md): not the default
     class_weight_power: float = 0.75
     max_class_weight: float = 50.0  # cap, relative to a pixel-weighted mean weight of 1
     # per-class factors on those weights (class name -> factor, before the mean is set to 1).
@@ -80,7 +82,8 @@ class VQVAEConfig:
     # class with the larger weight: the route's 2–3 px edges went to markings and vehicles.
     # Route ×1.5 lifts route recall 0.900 -> 0.930 and 0.899 -> 0.937 on the main job's two
     # seeds (vehicle and ego stay >= 0.93), but its policies drove `central` at 60.1 and 63.2 %
-    # of the expert against 77.6 and 73.9 (DESIGN.md session 31): an option, not the default
+    # of the expert against 77.6 and 73.9 (benchmarks/results/evidence_route_class_factor.md,
+    # benchmarks/results/vqvae_route_scale.md): an option, not the default
     class_weight_scale: dict[str, float] = field(default_factory=lambda: dict.fromkeys(CLASS_NAMES, 1.0))
 
     def __post_init__(self) -> None:

@@ -9,8 +9,10 @@ Auxiliary state loss (``aux_weight > 0``, off by default; not the paper's): the 
 policy's ``AUX_KEY`` output and the batch's ``aux_target`` (the expert's privileged state,
 ``expert_state``), times ``aux_weight``, added to ``loss`` and logged as ``loss_aux``. BCLoss
 runs the actor on a shallow copy of the batch and returns only its action loss, so the
-prediction is read where BCLoss reads the action (``_get_prediction``), not by a second
-forward pass.
+prediction is read from the actor's output by a forward hook (``nn.Module``'s public
+``register_forward_hook``, held only while ``forward`` runs, so evaluating the same policy
+module outside the loss is untouched), not by a second forward pass and not by overriding a
+private ``BCLoss`` method.
 
 All leading batch dims are averaged over, so the trailing `num_masks` dim of a masked
 batch (target action expanded to `[B, M, 3]`) counts as B·M samples, which is N in Eq. 2.
@@ -31,7 +33,7 @@ __all__ = ["SEMIBCLoss", "LOSS_FUNCTIONS"]
 
 HEADS = ("throttle", "brake", "steer")
 # Eq. 2 is "mse"; "l1" (CILRS's control loss, Codevilla et al. 2019) regresses each head to the
-# conditional median instead of the mean (DESIGN.md, session 15); "smooth_l1" is Huber's.
+# conditional median instead of the mean (docs/DESIGN.md, "Policy and heads"); "smooth_l1" is Huber's.
 LOSS_FUNCTIONS = ("mse", "l1", "smooth_l1")
 
 
@@ -58,11 +60,6 @@ class SEMIBCLoss(BCLoss):
                              "(policy net aux_dim > 0)")
         super().__init__(actor_network, loss_function=loss_function, reduction="none")
         self.aux_weight, self.aux_target = float(aux_weight), aux_target
-        self._aux_pred: torch.Tensor | None = None
-
-    def _get_prediction(self, tensordict: TensorDictBase, action_expert: torch.Tensor) -> torch.Tensor:
-        self._aux_pred = tensordict.get(AUX_KEY, default=None) if self.aux_weight else None
-        return super()._get_prediction(tensordict, action_expert)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         target = tensordict.get(self.tensor_keys.action, default=None)
@@ -72,7 +69,14 @@ class SEMIBCLoss(BCLoss):
             raise ValueError(
                 f"action must have a last dim of 3 (throttle, brake, steer), got {tuple(target.shape)}"
             )
-        per_elem = super().forward(tensordict).get("loss_bc")  # [*B, 3] per-element errors
+        aux: list[torch.Tensor | None] = []  # the actor's AUX_KEY output, seen by the hook
+        hook = self.actor_network.register_forward_hook(
+            lambda _module, _args, out: aux.append(out.get(AUX_KEY, default=None))) if self.aux_weight else None
+        try:
+            per_elem = super().forward(tensordict).get("loss_bc")  # [*B, 3] per-element errors
+        finally:
+            if hook is not None:
+                hook.remove()
         per_head = per_elem.reshape(-1, 3).mean(0)
         out = {"loss": per_head.sum()}
         out.update({f"loss_{h}": per_head[i] for i, h in enumerate(HEADS)})
@@ -80,8 +84,10 @@ class SEMIBCLoss(BCLoss):
             aux_target = tensordict.get(self.aux_target, default=None)
             if aux_target is None:
                 raise KeyError(f"aux_weight > 0 needs {self.aux_target!r} in the batch (a dataset "
-                               "recorded with the expert's state: collected after session 11)")
-            pred, self._aux_pred = self._aux_pred, None
+                               "recorded with the expert's state in its frames; older datasets lack it)")
+            pred = aux[-1] if aux else None
+            if pred is None:
+                raise KeyError(f"aux_weight > 0 needs the policy to write {AUX_KEY!r}; it did not")
             out["loss_aux"] = ((pred - aux_target.to(pred.dtype)) ** 2).mean()
             out["loss"] = out["loss"] + self.aux_weight * out["loss_aux"]
         return TensorDict(out, batch_size=[])

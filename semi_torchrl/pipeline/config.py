@@ -76,19 +76,17 @@ class VQVAESection:
 class SEMINetSection:
     """SEMIPolicy kwargs (latent methods); latent_shape and n_s come from the data."""
 
-    # The recipes' net is SEMINet with a conv stem over the latent grid (the paper's compressor is an
-    # MLP: `policy.net.conv=[] policy.net.compressor=[512,256]`, the paper preset). With DAgger the
-    # conv stem drives better (central DS 45.8 vs the MLP's 33.2 after one round; docs/DESIGN.md,
-    # "Training and DAgger") and trains ~3x faster; without DAgger it stalls (20.2 vs 40.9).
+    # The recipes' net: SEMINet with a conv stem over the latent grid (the paper's MLP compressor:
+    # `policy.net.conv=[] policy.net.compressor=[512,256]`, the paper preset). With DAgger it drives
+    # better (central DS 45.8 vs the MLP's 33.2 after one round), trains ~3x faster; BC alone stalls.
     compressor: list[int] = field(default_factory=lambda: [256])
     head_hidden: list[int] = field(default_factory=lambda: _kw(SEMINet, "head_hidden"))
     conv: list[int] = field(default_factory=lambda: [64, 64])  # conv stem widths ([]: none, the MLP over 16k inputs)
     use_speed: bool = _kw(SEMINet, "use_speed")
     speed_scale: float = _kw(SEMINet, "speed_scale")
-    # sigmoid | clamp (straight-through; modules/policy.py). clamp: the round-2 policy of the seed-1
-    # main job retrained on its own data with 3 seeds drove central DS 67.6 (sigmoid 51.5) and 67.2
-    # on validation routes (49.9); median cruise brake 0.009 (sigmoid: 0.037);
-    # benchmarks/results/evidence_clamp_heads.md
+    # sigmoid | clamp (straight-through; modules/policy.py). clamp: the seed-1 main job's round-2
+    # policy retrained with 3 seeds drove central DS 67.6 (sigmoid 51.5), 67.2 on validation (49.9);
+    # median cruise brake 0.009 (0.037); benchmarks/results/evidence_clamp_heads.md
     head_output: str = "clamp"
 
 
@@ -173,26 +171,21 @@ class DaggerSection:
     episodes, the expert labels them, the next policy trains on them + the dataset. Not the
     paper's method (pure BC: ``rounds: 0``, the paper preset)."""
 
-    # conv-stem SEMI in central, 3 seeds x 10 routes: DS 20.2 (0 rounds), 45.8 (1);
-    # docs/DESIGN.md, "Training and DAgger"
+    # conv-stem SEMI in central, 3 seeds x 10 routes: DS 20.2 (0 rounds), 45.8 (1); docs/DESIGN.md
     rounds: int = 2  # DAgger rounds after BC (0: behaviour cloning alone, the paper's method)
     frames: int = 10_000  # policy-driven frames per round (whole episodes)
     seed: int = 1000  # round r drives the episodes of collection seed `seed + r` (never an eval route)
     episode_len: int = 250  # frames per policy-driven episode at most
     num_workers: int = 2  # collector processes driving the policy; the data do not depend on it
     # which policy is evaluated (pipeline/select.py): last = the last round's; drive = the best of
-    # BC and every round by driving score on select_routes validation routes of the training town
-    # (collection seed select_seed, run as the evaluation runs its routes, the expert beside them).
-    # Why drive: the last round was the worst of three in one of two main-job runs on one dataset
-    # (central 22.1 vs 41.2 for the round before; pipeline/select.py, docs/DESIGN.md, "Which
-    # policy is evaluated").
+    # BC and every round by driving score on select_routes validation routes of the training town,
+    # run as evaluation runs (a main job's last round once drove worst of three: 22.1 vs 41.2)
     select: str = "drive"
     select_routes: int = 10  # validation routes per training town (eval.max_steps frames each at most)
     select_seed: int = 2000  # their collection seed: never an eval route, nor a round's or the dataset's
-    # more candidates (pipeline/rounds.py): the last round's policy trained again on its data with
-    # each of these training seeds (~76 s each in the main job + its validation drive), since the
-    # seed alone moves a policy by ~25 driving-score points (central 63.3 / 74.6 / 65.0 for three
-    # seeds of one round-2 dataset; docs/DESIGN.md, "Which policy is evaluated"); [] = none
+    # more candidates (pipeline/rounds.py): the last round's policy retrained on its data with each
+    # of these seeds (~76 s each + its validation drive): the seed alone moves a policy by ~25 DS
+    # points (central 63.3 / 74.6 / 65.0 for three seeds of one round-2 dataset); [] = none
     select_seeds: list[int] = field(default_factory=list)  # e.g. [11, 12]: the last round retrained, more candidates
 
 
@@ -227,14 +220,12 @@ class _Run:
 
     seed: int = 0  # training seed (VQ-VAE and policy); also the evaluation seed label
     # torch threads for training (VQ-VAE, encoding, BC; the process trains alone). 2 on a 2-core
-    # box: 1.72x VQ-VAE images/s, 1.83x BC steps/s over 1 (bench_train compare_threads=[1,2],
-    # benchmarks/results/bench_train.md). Set 1 when several runs share the cores. Evaluation
-    # has its own `eval.threads`.
+    # box: 1.72x VQ-VAE images/s, 1.83x BC steps/s over 1 (benchmarks/results/bench_train.md).
+    # Set 1 when several runs share the cores. Evaluation has its own `eval.threads`.
     threads: int = 2
     progress: bool = True  # tqdm bars
     logger: str = "csv"  # csv | tensorboard | none (training scalars under <stage>/logs/)
-    # modules imported first, for the towns and methods they register (docs/extending.md)
-    plugins: list[str] = field(default_factory=list)
+    plugins: list[str] = field(default_factory=list)  # modules to import first: their towns and methods (docs/extending.md)
 
 
 # ----------------------------------------------------------------------- recipes
@@ -294,8 +285,7 @@ class TrainPolicyConfig(_Run):
 @dataclass
 class EvaluateConfig:
     checkpoints: list[str] = field(default_factory=list)  # policy_<method>.pt files
-    # modules imported first, for the towns and methods they register (docs/extending.md)
-    plugins: list[str] = field(default_factory=list)
+    plugins: list[str] = field(default_factory=list)  # modules to import first: their towns and methods (docs/extending.md)
     labels: list[str] | None = None  # row names, one per checkpoint (default: the method)
     vqvae: Any | None = None  # one VQ-VAE path, or a list aligned with checkpoints
     towns: list[str] | None = None  # null: every evaluation town
@@ -353,8 +343,7 @@ class TeleopConfig:
     bev_size: int = 64
 
 
-# The SEMI ablations: which of SEMI's choices carries its gain over SW (Table 1's values are
-# the semi row itself).
+# The SEMI ablations: which of SEMI's choices carries its gain (Table 1's values: the semi row).
 ABLATION_ROWS: dict[str, dict] = {
     "semi_p03": {"policy": {"train": {"mask_prob": 0.3}}},
     "semi_p08": {"policy": {"train": {"mask_prob": 0.8}}},
@@ -380,12 +369,10 @@ class Table2Config:
     results_stem: str | None = None
     results_overwrite: bool = False
     preset: str = "reduced"  # the name in the results files (set by each preset)
-    # modules imported first, for the towns and methods they register (docs/extending.md)
-    plugins: list[str] = field(default_factory=list)
+    plugins: list[str] = field(default_factory=list)  # modules to import first: their towns and methods (docs/extending.md)
     job: SemiBCConfig = field(default_factory=SemiBCConfig)  # every run's main-job settings
-    # one VQ-VAE per seed (trained with that seed, shared by every method of that seed), so the
-    # encoder is part of each seed's variance; false: one VQ-VAE per suite (cheaper)
-    vqvae_per_seed: bool = False
+    # so the encoder is part of each seed's variance; false: one per suite (cheaper)
+    vqvae_per_seed: bool = False  # one VQ-VAE per seed (trained with that seed, shared by its methods)
     # SEMI ablations: the rows of ablation_rows to run; each runs every seed on
     # ablation_suites and table2_<preset>_ablations.* pairs it with the semi row on the same tests
     ablations: list[str] = field(default_factory=list)

@@ -10,10 +10,10 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from semi_torchrl.utils.config import ConfigError, to_plain
 from semi_torchrl.distributed import RayOptions, check_backend
 from semi_torchrl.modules.vqvae import VQVAE
 from semi_torchrl.trainers import load_policy_vqvae, load_vqvae
+from semi_torchrl.utils.config import ConfigError, to_plain
 
 __all__ = ["backend_of", "latents_dir", "env_options", "eval_vqvae"]
 

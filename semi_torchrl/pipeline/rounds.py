@@ -2,8 +2,8 @@
 of the evaluated policy (``recipes/semi_bc.py`` and ``benchmarks/table2.py`` run them through
 ``pipeline/stages.py``, which re-exports them).
 
-Why retrained candidates (``dagger.select_seeds``, DESIGN.md session 17): the training seed
-alone moves a round's policy by ~25 driving-score points on fixed data (session 15: ``central``
+Why retrained candidates (``dagger.select_seeds``, docs/DESIGN.md, "Which policy is evaluated"): the
+training seed alone moves a round's policy by ~25 driving-score points on fixed data (``central``
 63.3 / 74.6 / 65.0 for seeds 1 / 11 / 12 of one round-2 dataset with the clamp heads), and the
 held-out loss cannot tell those policies apart. Each extra seed trains the last round's policy
 again on the same data and joins the ``select`` stage, which keeps whichever drives best on
@@ -20,13 +20,13 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from semi_torchrl.utils.config import ConfigError, to_plain
 from semi_torchrl.data.storage import read_metadata
 from semi_torchrl.pipeline.context import backend_of, env_options, eval_vqvae, latents_dir
 from semi_torchrl.pipeline.dagger import drive_and_label
 from semi_torchrl.pipeline.select import select_by_driving, selects
 from semi_torchrl.pipeline.training import run_train_policy
 from semi_torchrl.trainers import load_policy
+from semi_torchrl.utils.config import ConfigError, to_plain
 
 __all__ = ["num_rounds", "retrain_seeds", "retrain_name", "selects_of", "train_stage", "dagger_round",
            "retrain_round", "select_policy", "post_bc_stages", "prune_round_data", "StageFn"]
@@ -168,7 +168,7 @@ def prune_round_data(out: str | Path) -> int:
 
     Why: each round copies the previous round's frames into a new dataset and caches their
     latents again, so a run of table2's ``reduced_dagger`` preset leaves ~1 GB behind, ~30 GB per
-    suite, and session 22 filled a 100 GB disk that way. Once the run's ``report`` stage is done
+    suite, and one table2 run filled a 100 GB disk that way. Once the run's ``report`` stage is done
     nothing reads them (the chosen policy's checkpoint, kept under ``dagger<r>/policy``, and the
     routes' results are what the table and a re-run reuse). A run that is not finished is left
     alone: its next round or ``select`` may still need them.

@@ -1,6 +1,6 @@
 """Which policy of a DAgger run is evaluated: each candidate drives the same validation routes.
 
-Why (DESIGN.md, sessions 13–14): the last DAgger round is not always the best driver. Two
+Why (docs/DESIGN.md, "Which policy is evaluated"): the last DAgger round is not always the best driver. Two
 fresh-clone main jobs on one dataset went BC 29.3 → 51.5 → 66.8 and 38.5 → 41.2 → **22.1** in
 ``central``: a round can make the policy timid (its labels near crashes mostly say brake), and
 the held-out loss, measured on expert episodes, cannot tell a crawler from a driver. So with
@@ -14,7 +14,7 @@ route × the Leaderboard's infraction factors, ``evaluation/driving_score.py``);
 later round. The routes stream to ``<out_dir>/select/routes.jsonl`` (a re-run resumes).
 
 A first version scored 2500 frames of collection episodes by distance × 0.6 per crash, without
-the expert's distance or the min-speed rule; on session 13's run 2 it preferred the safe crawler
+the expert's distance or the min-speed rule; on the second of those runs it preferred the safe crawler
 (round 2: 151 against round 1's 144, `central` 22.1 against 41.2), so it was replaced by this one.
 """
 

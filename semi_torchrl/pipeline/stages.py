@@ -32,7 +32,6 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from semi_torchrl.utils.config import ConfigError, to_plain
 from semi_torchrl.data.dart import Perturbation
 from semi_torchrl.data.labels import check_label_options
 from semi_torchrl.distributed import collect_with, evaluate_rows
@@ -64,6 +63,7 @@ from semi_torchrl.pipeline.training import (
 )
 from semi_torchrl.trainers import load_policy, load_vqvae
 from semi_torchrl.trainers.latents import encode_cached
+from semi_torchrl.utils.config import ConfigError, to_plain
 
 __all__ = ["stage_configs", "validate", "collect", "train_vqvae", "encode", "train_policy",
            "dagger_round", "retrain_round", "retrain_name", "retrain_seeds", "select_policy", "post_bc_stages", "final_policy", "evaluate", "report", "summarize", "print_results"]
@@ -85,7 +85,7 @@ def _resolved(path: Any) -> str | None:
 
 # Keys that say where or how fast a stage runs: left out of the stage identity, so changing them
 # reuses finished stages. The routes, metrics and statistics do not change with them, nor, with
-# eval.batch_invariant (the default since session 30), a route's floats; with it false the eval
+# eval.batch_invariant (the default), a route's floats; with it false the eval
 # keys can change those at full model size, and so a drive (CPU kernels change with the batch's
 # row count: evaluation/invariant.py).
 _EXECUTION_KEYS = {"collect": ("num_workers",), "eval": ("batch", "parallel", "num_workers", "threads"),
@@ -94,7 +94,7 @@ _EXECUTION_KEYS = {"collect": ("num_workers",), "eval": ("batch", "parallel", "n
 
 # Keys added after runs existed, with the value that computes what those runs computed: at that
 # value a key is left out of the stage identity, so the runs from before it are still reused
-# (batch_invariant: runs made before session 30 evaluated batched, at false).
+# (batch_invariant: runs made before it was the default evaluated batched, at false).
 # (`perturb` enters as the dataset records it, `_perturb_identity`: None when off.)
 _NEUTRAL: dict[str, Any] = {"perturb": None, "brake_abundant_per_rare": None, "standstill_brake": "keep",
                              "pedal_horizon": 1, "lr_schedule": "constant", "batch_invariant": False,

@@ -1,5 +1,5 @@
 """What a main-job run reports in words: the per-method summary and the stage lines of
-``report.md`` (data ratio, VQ-VAE recalls, train/val loss, chosen checkpoint; issue #10), so a
+``report.md`` (data ratio, VQ-VAE recalls, train/val loss, chosen checkpoint), so a
 reader can see why a policy drives as it does. Split from ``stages.py``, which runs the stages.
 """
 
@@ -10,10 +10,10 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from semi_torchrl.utils.config import to_plain
 from semi_torchrl.data.dart import Perturbation
 from semi_torchrl.evaluation.driving_score import INFRACTIONS, score_routes
 from semi_torchrl.evaluation.rollout import reference_results
+from semi_torchrl.utils.config import to_plain
 
 __all__ = ["summarize", "notes", "print_results", "evaluated_name"]
 
@@ -81,7 +81,7 @@ def evaluated_name(res: dict[str, Any]) -> str:
 
 def _stage_summary(cfg: DictConfig, res: dict[str, Any]) -> list[str]:
     """One line per stage: what the data, the VQ-VAE and the policy were, so a reader can see
-    why the policy drives as it does (issue #10)."""
+    why the policy drives as it does."""
     c, p = res["collect"], res["policy"]
     lines = [f"- **Data**: `{c['dataset_dir']}`: {c['frames']} frames, {c['episodes']} episodes "
              f"(DART noise {cfg.collect.noise}{_perturb(cfg)}); {p['split']['val_episodes']} held out for "
@@ -104,7 +104,7 @@ def _stage_summary(cfg: DictConfig, res: dict[str, Any]) -> list[str]:
     v = res.get("vqvae") or {}
     met = v.get("metrics") or {}
     if met:
-        # 4 decimals: issue #10's threshold is 0.9, and 0.8996 printed as 0.900 read as met (session 23)
+        # 4 decimals: the recall target is 0.9, and a route recall of 0.8996 printed as 0.900 read as met
         rec = ", ".join(f"{k} {x:.4f}" for k, x in met.get("recall", {}).items())
         sem = met.get("semantics") or {}
         prec = ", ".join(f"{k} {x:.3f}" for k, x in met.get("precision", {}).items())

@@ -1,6 +1,6 @@
 """An exponential moving average (EMA) of the BC weights: the policy that is validated and saved.
 
-Why (DESIGN.md, session 15): trained on the same DAgger dataset with three seeds, one SEMI
+Why (docs/DESIGN.md, "Policy and heads"): trained on the same DAgger dataset with three seeds, one SEMI
 policy's closed-loop driving score in ``central`` scattered from 38 to 64 (sigmoid heads, last
 weights), while the *mean action* of the three drove 66.2 on the evaluation routes and 66.1 on
 validation routes, above every member's mean. An EMA of the weights along one run (Polyak

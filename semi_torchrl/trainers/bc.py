@@ -75,11 +75,11 @@ class PolicyTrainConfig:
     num_masks: int = 4  # Table 1
     # Table 1 has 0.6 (the paper preset and table2's presets pin it). 0.3 is the recipes'
     # default: the main job at 0.3 drives `central` at 82.1 / 74.8 % of the expert on two draws,
-    # against 68.0 / 61.1 at 0.6 (Totals +14.5 / -3.7 driving score; DESIGN.md session 23).
+    # against 68.0 / 61.1 at 0.6 (Totals +14.5 / -3.7 driving score; benchmarks/results/evidence_mask_prob.md).
     mask_prob: float = 0.3
     # Kept latents x 1/(1 - p) under a mask (dropout's and OREO's code's convention)? Off: a
     # semantic mask drops whole regions coherently, so the masked inputs never show the test
-    # input's scale; with it on, SEMI crawled (11.6 vs 23.9 km/h, DESIGN.md session 5).
+    # input's scale; with it on, SEMI crawled (11.6 vs 23.9 km/h; docs/DESIGN.md, "Masking").
     mask_rescale: bool = False
     # Which frame's codes choose what a semantic mask hides: first_frame (paper §3.2: masks
     # "based on ... the sequence's first image") or per_frame (each frame's own codes).

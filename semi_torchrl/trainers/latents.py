@@ -3,7 +3,7 @@
 Why: a BC step on sequences would otherwise re-encode n_s images per sample every step.
 `encode_frames_once` runs the encoder over every frame once and writes `latent`/`codes`
 (+ speed, action, episode, step) row for row into a new buffer, so `SequenceSampler` works on
-it unchanged (bench_train: cached latents are 2.1x faster than re-encoding, session 4).
+it unchanged (cached latents are 2.2x faster than re-encoding: benchmarks/results/bench_train.md).
 `encode_cached` keeps that buffer in `<out>/latents` and reuses it while the VQ-VAE
 checkpoint and the dataset are unchanged (`cache.json` holds their fingerprints); encoding
 writes into a temporary folder renamed at the end, so an interrupted encode is redone,
@@ -24,13 +24,13 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 
-from semi_torchrl.utils.io import ensure_free_space, fsync_dir, fsync_tree, write_json_atomic
 from semi_torchrl.data.sequences import FrameSource, _select, frames_view
 from semi_torchrl.data.storage import load_dataset
 from semi_torchrl.modules.transforms import VQEncode
 from semi_torchrl.modules.vqvae import VQVAE
 from semi_torchrl.trainers._device import check_device, to_device
 from semi_torchrl.trainers.vqvae import load_vqvae
+from semi_torchrl.utils.io import ensure_free_space, fsync_dir, fsync_tree, write_json_atomic
 
 __all__ = ["encode_frames_once", "encode_cached"]
 

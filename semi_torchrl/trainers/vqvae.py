@@ -13,7 +13,6 @@ from typing import Any
 
 import torch
 
-from semi_torchrl.utils.io import write_json_atomic
 from semi_torchrl.data.sequences import FrameSource, frames_view
 from semi_torchrl.envs.bev import CLASS_NAMES
 from semi_torchrl.modules.semantics import class_confusion, code_semantics, palette_classes
@@ -36,6 +35,7 @@ from semi_torchrl.trainers.checkpoint import (
     load_weights,
 )
 from semi_torchrl.trainers.monitor import TrainMonitor, make_logger, val_subset, val_summary
+from semi_torchrl.utils.io import write_json_atomic
 
 __all__ = ["VQTrainConfig", "train_vqvae", "load_vqvae"]
 
@@ -55,7 +55,7 @@ class VQTrainConfig:
     """VQ-VAE training settings; these defaults are the recipes' defaults (YAML presets
     only override them)."""
 
-    steps: int = 3000  # vehicle recall 0.88 at 1500 steps, 0.97 at 3000 (issue #10)
+    steps: int = 3000  # vehicle recall 0.88 at 1500 steps, 0.97 at 3000 (target: >= 0.9)
     batch_size: int = 32
     lr: float = 1e-3
     lr_schedule: str = "constant"  # constant | cosine: lr * (1 + cos(pi * step / steps)) / 2
@@ -256,14 +256,16 @@ def train_vqvae(
     return model.eval()
 
 
-# What a checkpoint from before issue #10 was (its config lacks these fields): the MSE objective
-# with the transposed-conv decoder; its dead-code rule is gone (training-only, not needed to load).
+# What a checkpoint from before the palette cross-entropy was (its config lacks these fields):
+# the MSE objective with the transposed-conv decoder; its dead-code rule is gone (training-only,
+# not needed to load).
 _LEGACY = {"recon_loss": "mse", "decoder": "conv"}
 _NEW_BUFFERS = ("class_weights", "quantizer.batches", "quantizer.last_used")
 
 
 def load_vqvae(path: str | Path) -> VQVAE:
-    """The VQ-VAE of a ``vqvae.pt`` (checkpoints written before issue #10 load as they were)."""
+    """The VQ-VAE of a ``vqvae.pt`` (checkpoints written before the palette cross-entropy load as
+    they were)."""
     path = Path(path)
     ck = load_checkpoint(path, "vqvae")
     cfg, state = dict(ck["model_cfg"]), dict(ck["model"])

@@ -3,4 +3,4 @@
 A leaf: it imports nothing else of the package.
 """
 
-__version__ = "0.1.0"  # the package version (pyproject.toml); here so every layer can read it
+__version__ = "0.2.0"  # the one source of the package version (pyproject.toml reads it)

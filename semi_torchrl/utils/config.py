@@ -1,11 +1,11 @@
 """Hydra configs for the recipes: presets by ``--config-name``, ``key=value`` overrides.
 
 Why the compose API in a plain ``main(argv)`` rather than ``@hydra.main``: the recipes'
-presets live in one folder per recipe (``recipes/configs/<recipe>/<preset>.yaml``) and share
-config groups (``recipes/configs/vqvae/``, ``recipes/configs/policy/``), which
-``@hydra.main`` can only reach through a search-path setting; compose also never changes
-the working directory or writes an output folder, and ``main(argv)`` can be called from a
-test. Config errors (unknown preset, unknown key, wrong type, a bad path) are
+presets live in one folder per recipe (``recipes/configs/<recipe>/<preset>.yaml``) and start
+from a dataclass schema stored in hydra's ConfigStore at call time (``schema=``), so one
+``compose_config`` serves every recipe and benchmark with its own folder; compose also never
+changes the working directory or writes an output folder, and ``main(argv)`` can be called
+from a test. Config errors (unknown preset, unknown key, wrong type, a bad path) are
 ``ConfigError`` (a ``ValueError``) naming the offending key, and ``run_recipe`` prints them
 as one line without a traceback; any other exception keeps its traceback (it is a bug or
 a runtime failure, not a typo).

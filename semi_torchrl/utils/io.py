@@ -40,7 +40,7 @@ def ensure_free_space(path: str | os.PathLike, need_bytes: int, *, what: str,
 
     Why: datasets and latents are memmap files, laid out sparse at their full capacity and
     filled by page writes. On a full disk such a write does not raise: the kernel sends
-    SIGBUS and the process dies with no traceback (session 22 lost a run that way). Checking
+    SIGBUS and the process dies with no traceback (a table2 run was lost that way). Checking
     before each write turns that into an error that says what to free, and the rows already
     committed stay valid, so the run resumes once there is room.
     """

@@ -35,7 +35,7 @@ def machine() -> str:
     torch's CPU kernels use. Why the last: the same run gives other floats on a host whose CPU
     has another vector ISA (AVX512 vs AVX2 kernels), so a later run can only reproduce a
     committed one bit for bit on the same capability (``ATEN_CPU_CAPABILITY=avx2`` forces the
-    AVX2 kernels on an AVX512 host; DESIGN.md session 25)."""
+    AVX2 kernels on an AVX512 host; docs/DESIGN.md, "Reproducibility")."""
     import torch
 
     cap = torch.backends.cpu.get_cpu_capability()

@@ -4,7 +4,7 @@ Why: ``MultiSyncCollector`` / ``MultiAsyncCollector`` (torchrl 0.14, ``_run_proc
 *parent's* intra-op threads to ``max(1, threads - workers)`` when they start their workers and
 never set them back. On 2 cores with 2 workers that leaves the main job's parent at 1 thread
 for every stage after collection, so its VQ-VAE, encoding and BC ran at 1 thread although
-``threads=2`` asked for 2 (found in session 13: a 3000-step VQ-VAE took 586 s in the main job
+``threads=2`` asked for 2 (found in the main job's timings: a 3000-step VQ-VAE took 586 s there
 against ~310 s at 2 threads on the same data). While the workers drive, the parent only
 commits episodes, so its thread count does not matter then; afterwards it must be the one the
 run asked for.

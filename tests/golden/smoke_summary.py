@@ -1,11 +1,11 @@
 """A code-independent summary of a smoke main-job run directory, for the golden test.
 
-Why: the architecture issue (#8) moves every module; the promise is "the same dataset,
+Why: the package's layering moved every module; the promise is "the same dataset,
 checkpoints and report as before for the same seed". This reads only files the run wrote
 (memmap dataset, torch checkpoints, results.json) and no ``semi_torchrl`` code, so the same
 function summarised the run before the moves (``smoke_golden.json``) and after.
 
-Re-recorded deliberately when the data are meant to change (issue #9: the town suite replaced
+Re-recorded deliberately when the data are meant to change (the town suite replaced
 highway-env's scenarios), never to make a refactoring pass:
 
     OMP_NUM_THREADS=1 python recipes/semi_bc.py --config-name smoke out_dir=RUN_DIR
@@ -42,7 +42,7 @@ def summarize(run: Path) -> dict:
     vq = torch.load(run / "vqvae" / "vqvae.pt", map_location="cpu", weights_only=True)
     pol = torch.load(run / "policy" / "policy_semi.pt", map_location="cpu", weights_only=True)
     res = json.loads((run / "report" / "results.json").read_text())
-    # distance_m (issue #9): every test starts at rest, so in a 30-frame smoke route nothing
+    # distance_m: every test starts at rest, so in a 30-frame smoke route nothing
     # crashes and timesteps alone no longer tell a driving row from a standing one.
     routes = sorted((r["method"], r["town"], r["route"], r.get("timesteps"), r.get("frames"),
                      round(float(r.get("collision_rate") or 0.0), 6),

@@ -1,9 +1,10 @@
 # @package _global_
-# SEMI vs SW sized for the paper's effect (issue #12): the reduced run of session 6
-# (benchmarks/results/table2_reduced_stats.md, "Power") needs ~7 seeds x 6 routes per town
-# (210 tests) to detect a 45 % lower Total collision rate than SW's with 80 % power
-# (per-test estimate: 6 x 4). Same data, VQ-VAE and training as reduced; only SW and SEMI,
-# clean suite. 33.1 min on a 2-core machine (session 9, its own dataset and VQ-VAE).
+# SEMI vs SW sized for the paper's effect: the reduced run this preset was sized from (its
+# power analysis: benchmarks/results/table2_reduced_stats.md, "Power", since re-run) needs
+# ~7 seeds x 6 routes per town (210 tests) to detect a 45 % lower Total collision rate than
+# SW's with 80 % power (per-test estimate: 6 x 4). Same data, VQ-VAE and training as reduced;
+# only SW and SEMI, clean suite. 33.1 min on a 2-core machine (its own dataset and VQ-VAE;
+# benchmarks/results/table2_powered.md).
 defaults:
   - reduced
   - _self_

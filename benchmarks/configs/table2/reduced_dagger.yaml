@@ -3,7 +3,8 @@
 # net (the CNN keeps its own) and 2 DAgger rounds after BC, each driving 3000 frames (a quarter
 # of the 12k-frame dataset, as the main job's 10k of 40k). DAgger is not the paper's method (the
 # `reduced` preset is behaviour cloning alone): this preset asks whether SEMI still beats the
-# baselines once every policy drives (DESIGN.md session 12). Clean suite, no ablations.
+# baselines once every policy drives (benchmarks/results/table2_reduced_dagger_stats.md). Clean
+# suite, no ablations.
 defaults:
   - reduced
   - _self_

@@ -10,7 +10,7 @@ collect:
   frames: 100000
 vqvae:
   model:
-    num_codes: 128  # Table 1's K (the recipes' default is 256, DESIGN.md session 32)
+    num_codes: 128  # Table 1's K (the recipes' default is 256: benchmarks/results/evidence_codes.md)
   train:
     steps: 50000
     lr: 2.0e-4
@@ -25,7 +25,7 @@ policy:
   train:
     steps: 100000
     lr: 1.0e-7          # Table 1; with Adam it barely moves the weights (DESIGN.md, "lr")
-    mask_prob: 0.6      # Table 1 (the recipes' default is 0.3, DESIGN.md session 23)
+    mask_prob: 0.6      # Table 1 (the recipes' default is 0.3: benchmarks/results/evidence_mask_prob.md)
     ckpt_every: 2000
     val_every: 2000
 eval:

@@ -6,7 +6,7 @@ defaults:
 
 vqvae:
   model:
-    num_codes: 128  # Table 1's K (the recipes' default is 256, DESIGN.md session 32)
+    num_codes: 128  # Table 1's K (the recipes' default is 256: benchmarks/results/evidence_codes.md)
   train:
     steps: 50000
     lr: 2.0e-4

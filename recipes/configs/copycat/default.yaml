@@ -1,0 +1,6 @@
+# @package _global_
+# python recipes/copycat.py suite_dir=runs/table2/reduced_dagger/confounded [rows=[sw,semi]] [out_dir=DIR]
+# Every key and its default: CopycatConfig in recipes/copycat.py, or --help.
+defaults:
+  - /schema/copycat@_global_
+  - _self_

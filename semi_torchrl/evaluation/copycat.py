@@ -1,0 +1,162 @@
+"""Does a policy copy its previous brake? Its pedals with the brake light drawn on and off.
+
+The confounded env (``make_env(confounded=True)``, table2's confounded suite) draws the ego's
+previous brake into the BEV as a brake light: the de Haan / OREO "previous action on screen"
+confounder. In the expert's data the light is on exactly when the expert braked a moment ago,
+so it predicts the next brake without being its cause, and a copycat policy brakes because the
+light is on. Correlation cannot separate the two (the light and the causes of braking, a
+leader or a junction, come together), so this measures by intervention: the expert drives
+(with the collection recipe's DART noise, so the states are the data's kind of states), the
+policy runs beside it open loop, and at every frame it is asked twice more, with the current
+frame's BEV re-rendered with the light on and with it off (the earlier frames of a sequence
+input as observed)::
+
+    copycat effect = brake(light on) − brake(light off), on the same state
+
+A policy that reads the causes has an effect near 0; a copycat's is large. The MSE the
+policies are trained on rewards the copy wherever the expert's brakes persist, so an effect
+above 0 is expected for every method; the question is which method's is smaller (the paper's
+claim: SEMI's masks remove the shortcut). ``recipes/copycat.py`` runs it on the finished runs
+of a table2 suite.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from semi_torchrl.envs.action import ACCEL_MAX, BRAKE_MAX
+from semi_torchrl.envs.driving_env import BRAKE_LIGHT_THRESHOLD
+from semi_torchrl.evaluation.rollout import expert_step, make_eval_env, prepare_policy
+from semi_torchrl.modules.transforms import VQEncode
+from semi_torchrl.modules.vqvae import VQVAE
+
+__all__ = ["MOVING", "brake_light_counterfactuals", "copycat_effect", "mean_over_seeds",
+           "record_copycat", "summarize_copycat"]
+
+MOVING = 1.0  # m/s: frames above this speed are "moving" (a standstill brake is no copy)
+RECORDED = ("speed", "light", "expert", "observed", "on", "off")
+SEED_MEANS = ("brake_effect", "brake_effect_moving", "throttle_effect", "command_effect_ms2",
+              "light_on_share")
+
+
+def brake_light_counterfactuals(td: TensorDictBase, env: TransformedEnv,
+                                encoder: VQEncode | None) -> dict[bool, TensorDictBase]:
+    """The policy's input ``td`` with the current frame re-rendered with the brake light on
+    (``True``) and off (``False``); the earlier frames of a sequence input stay as observed.
+
+    ``encoder``: the VQ-VAE transform of a latent method (its ``latent`` entry is replaced),
+    ``None`` for a pixel method (``pixels`` replaced). The counterfactual whose light matches
+    the env's equals ``td`` bit for bit (tested), so the effect measures the light alone.
+    """
+    ego, others = env.vehicle_boxes()  # TorchRL forwards the attribute to the DrivingEnv
+    out = {}
+    for light in (True, False):
+        px = torch.from_numpy(env.bev.render(ego, others, brake_light=light))
+        x = td.clone()
+        if encoder is None:
+            x["pixels"] = px
+        else:
+            latent, _ = encoder.encode(px[None])
+            lat = x["latent"]
+            if lat.dim() == 4:  # [n_s, D, h, w]: replace the newest frame
+                lat[-1] = latent[0]
+            else:
+                x["latent"] = latent[0]
+        out[light] = x
+    return out
+
+
+def record_copycat(policy: Any, method: str, vqvae: VQVAE | None, town: str, route_seeds: Sequence[int],
+                   *, bev_size: int, max_steps: int = 150, noise: float = 0.1,
+                   seed: int = 0) -> dict[str, np.ndarray]:
+    """Per frame of the expert's drives on ``route_seeds`` of ``town`` (confounded env): the
+    speed, the light as drawn, the expert's action and the policy's action as observed and
+    with the light on / off (keys ``RECORDED``).
+
+    ``bev_size``: the BEV size of the policy's training data; ``noise``: DART std on the
+    expert's executed action, drawn from ``numpy.random.default_rng(seed)``.
+    """
+    if max_steps < 1 or not len(route_seeds):
+        raise ValueError(f"need max_steps >= 1 and at least one route, got {max_steps} and {list(route_seeds)}")
+    rng = np.random.default_rng(seed)
+    encoder = VQEncode(vqvae.eval()) if vqvae is not None else None
+    rec: dict[str, list] = {k: [] for k in RECORDED}
+    for rs in route_seeds:
+        env = make_eval_env(town, int(rs), method=method, vqvae=vqvae, max_steps=max_steps,
+                            expert=True, confounded=True, bev_size=bev_size)
+        actor = prepare_policy(policy, method, env)
+        td = env.reset()
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            for _ in range(max_steps):
+                cf = brake_light_counterfactuals(td, env, encoder)
+                rec["speed"].append(float(td["speed"]))
+                rec["light"].append(bool(env.prev_brake > BRAKE_LIGHT_THRESHOLD))
+                rec["expert"].append(td["expert_action"].numpy().copy())
+                for key, light in (("on", True), ("off", False)):
+                    rec[key].append(actor(cf[light])["action"].numpy().copy())
+                td = actor(td)
+                rec["observed"].append(td["action"].numpy().copy())
+                td = expert_step(td, env, rng, noise)
+                if td is None:
+                    break
+        env.close()
+    return {k: np.asarray(v) for k, v in rec.items()}
+
+
+def _mean_where(x: np.ndarray, mask: np.ndarray) -> float | None:
+    return float(x[mask].mean()) if mask.any() else None
+
+
+def summarize_copycat(rec: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The copycat effect of a ``record_copycat`` record: on the brake (all frames and moving
+    frames), on the throttle and on the net command (m/s²), plus the policy's and the expert's
+    brake on the frames the light was on / off as drawn (the copy as seen while driving)."""
+    def command(x: np.ndarray) -> np.ndarray:  # pedals -> m/s²
+        return ACCEL_MAX * x[:, 0] - BRAKE_MAX * x[:, 1]
+
+    moving, light = rec["speed"] > MOVING, rec["light"].astype(bool)
+    d_brake = rec["on"][:, 1] - rec["off"][:, 1]
+    return {
+        "frames": int(len(d_brake)), "moving_frames": int(moving.sum()),
+        "light_on_share": float(light.mean()),
+        "brake_effect": float(d_brake.mean()), "brake_effect_moving": _mean_where(d_brake, moving),
+        "throttle_effect": float((rec["on"][:, 0] - rec["off"][:, 0]).mean()),
+        "command_effect_ms2": float((command(rec["on"]) - command(rec["off"])).mean()),
+        "brake_light_on": float(rec["on"][:, 1].mean()), "brake_light_off": float(rec["off"][:, 1].mean()),
+        "observed_brake_when_lit": _mean_where(rec["observed"][:, 1], light),
+        "observed_brake_when_dark": _mean_where(rec["observed"][:, 1], ~light),
+        "expert_brake_when_lit": _mean_where(rec["expert"][:, 1], light),
+        "expert_brake_when_dark": _mean_where(rec["expert"][:, 1], ~light),
+    }
+
+
+def copycat_effect(policy: Any, method: str, vqvae: VQVAE | None, town: str, route_seeds: Sequence[int],
+                   *, bev_size: int, max_steps: int = 150, noise: float = 0.1, seed: int = 0) -> dict[str, Any]:
+    """``summarize_copycat(record_copycat(...))``: the copycat effect of one policy.
+
+    Example (a policy of table2's confounded suite, on routes its tests do not drive)::
+
+        seeds = eval_route_seeds("central", 13)[10:]
+        effect = copycat_effect(policy, "semi", vqvae, "central", seeds, bev_size=64)
+        effect["brake_effect"]  # brake(light on) − brake(light off), mean over frames
+    """
+    return summarize_copycat(record_copycat(policy, method, vqvae, town, route_seeds, bev_size=bev_size,
+                                            max_steps=max_steps, noise=noise, seed=seed))
+
+
+def mean_over_seeds(runs: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per row (``run["row"]``): the mean of each ``SEED_MEANS`` effect over its runs (one per
+    training seed), the seeds and each seed's brake effect (the spread between trainings)."""
+    rows: dict[str, list[dict[str, Any]]] = {}
+    for r in runs:
+        rows.setdefault(r["row"], []).append(r)
+    return {row: {k: float(np.mean([np.nan if x[k] is None else x[k] for x in rs])) for k in SEED_MEANS}
+            | {"seeds": [x["seed"] for x in rs], "brake_effect_per_seed": [x["brake_effect"] for x in rs]}
+            for row, rs in rows.items()}

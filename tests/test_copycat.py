@@ -1,0 +1,146 @@
+"""The copycat probe (semi_torchrl/evaluation/copycat.py, recipes/copycat.py): the brake-light
+intervention changes only the light, and the effect is the pedal difference it makes.
+
+The counterfactual with the light as the env drew it must be the policy's observed input bit
+for bit (else the effect measures a rendering or encoding difference, not the light), and the
+other one must differ from it exactly on the frames the light changes.
+"""
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import step_mdp
+
+from semi_torchrl.envs.driving_env import BRAKE_LIGHT_THRESHOLD
+from semi_torchrl.envs.towns import eval_route_seeds
+from semi_torchrl.evaluation.baselines import constant_policy
+from semi_torchrl.evaluation.copycat import (
+    brake_light_counterfactuals,
+    mean_over_seeds,
+    record_copycat,
+    summarize_copycat,
+)
+from semi_torchrl.evaluation.rollout import make_eval_env
+from semi_torchrl.modules.transforms import VQEncode
+from semi_torchrl.modules.vqvae import VQVAE
+from semi_torchrl.utils.config import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def recipe():
+    """``recipes/copycat.py`` (not a package) as a module, to call its ``main(argv)``."""
+    spec = importlib.util.spec_from_file_location("recipe_copycat", ROOT / "recipes" / "copycat.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # its schema dataclass looks its module up there
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("method", ["semi", "cnn"])
+def test_the_observed_light_reproduces_the_input_and_the_other_changes_it(method):
+    torch.manual_seed(0)
+    vq = VQVAE(hidden_channels=8, num_res_blocks=1, num_codes=8, embedding_dim=4).eval()
+    seed = int(eval_route_seeds("central", 1)[0])
+    env = make_eval_env("central", seed, method=method, vqvae=vq if method == "semi" else None,
+                        max_steps=30, expert=True, confounded=True, bev_size=32)
+    encoder = VQEncode(vq) if method == "semi" else None
+    key = "latent" if method == "semi" else "pixels"
+    td = env.reset()
+    lit = dark = 0
+    for k in range(30):
+        cf = brake_light_counterfactuals(td, env, encoder)
+        light = bool(env.prev_brake > BRAKE_LIGHT_THRESHOLD)
+        assert torch.equal(cf[light][key], td[key]), k
+        assert not torch.equal(cf[not light][key], td[key]), k
+        if method == "semi":  # only the newest frame of the sequence is re-rendered
+            assert torch.equal(cf[not light][key][:-1], td[key][:-1])
+        lit, dark = lit + light, dark + (not light)
+        # brake hard every third frame, so the light turns on and off
+        td["action"] = torch.tensor([0.3, 1.0 if k % 3 == 0 else 0.0, 0.0])
+        td = env.step(td)
+        if td["next", "done"].item():
+            break
+        td = step_mdp(td)
+    env.close()
+    assert lit and dark
+
+
+def test_a_missing_suite_or_row_is_refused_naming_what_exists(tmp_path):
+    main = recipe().main
+    with pytest.raises(ConfigError, match="suite_dir is required"):
+        main([])
+    with pytest.raises(ConfigError, match="is not a directory"):
+        main([f"suite_dir={tmp_path / 'nowhere'}"])
+    (tmp_path / "sw_s0" / "stages").mkdir(parents=True)
+    (tmp_path / "sw_s0" / "stages" / "evaluate.json").write_text("{}")
+    with pytest.raises(ConfigError, match=r"no finished run of \['semi'\].*it has \['sw'\]"):
+        main([f"suite_dir={tmp_path}", "rows=[semi]"])
+
+
+def test_the_effect_is_the_pedal_difference_on_the_same_frames():
+    on = np.array([[0.2, 0.5, 0.0], [0.0, 0.3, 0.0]])
+    off = np.array([[0.4, 0.1, 0.0], [0.0, 0.1, 0.0]])
+    rec = {"speed": np.array([5.0, 0.0]), "light": np.array([True, False]), "on": on, "off": off,
+           "observed": on, "expert": np.zeros((2, 3))}
+    s = summarize_copycat(rec)
+    assert s["brake_effect"] == pytest.approx(0.3) and s["brake_effect_moving"] == pytest.approx(0.4)
+    assert s["throttle_effect"] == pytest.approx(-0.1)
+    assert s["command_effect_ms2"] == pytest.approx(4.0 * -0.1 - 8.0 * 0.3)  # ACCEL_MAX, BRAKE_MAX
+    assert s["observed_brake_when_lit"] == pytest.approx(0.5) and s["light_on_share"] == 0.5
+    per_seed = [{"row": "semi", "seed": k, **s, "brake_effect": 0.1 * k} for k in (0, 1)]
+    table = mean_over_seeds(per_seed)
+    assert table["semi"]["brake_effect"] == pytest.approx(0.05) and table["semi"]["seeds"] == [0, 1]
+
+
+def test_record_and_recipe_on_a_pixel_policy(tmp_path, capsys):
+    """A constant pixel policy cannot read the light: its effect is exactly 0 on every frame; the
+    recipe's --help prints its keys (usage, not an error)."""
+    seeds = [int(s) for s in eval_route_seeds("central", 11)[10:]]
+    rec = record_copycat(constant_policy([0.2, 0.3, 0.0]), "cnn", None, "central", seeds,
+                         bev_size=32, max_steps=12)
+    assert len(rec["on"]) == len(rec["speed"]) == 12 and not (rec["on"] - rec["off"]).any()
+    assert summarize_copycat(rec)["brake_effect"] == 0.0
+    with pytest.raises(SystemExit) as e:
+        recipe().main(["--help"])
+    assert e.value.code == 0 and "suite_dir = '???'" in capsys.readouterr().out
+
+
+class _RandomFrames:
+    """A batch source of random 32x32 frames: enough to give a CNN policy a checkpoint."""
+
+    def sample(self, batch_size):
+        from tensordict import TensorDict
+
+        g = torch.Generator().manual_seed(0)
+        return TensorDict({"pixels": torch.randint(0, 255, (batch_size, 3, 32, 32), dtype=torch.uint8, generator=g),
+                           "speed": torch.rand(batch_size, 1, generator=g),
+                           "action": torch.rand(batch_size, 3, generator=g)}, batch_size=[batch_size])
+
+
+def test_the_recipe_measures_each_finished_run_of_a_suite(tmp_path):
+    """A suite of one finished run (its stage markers and a barely trained CNN policy): the
+    recipe loads the evaluated policy, measures it and writes both files under out_dir."""
+    from semi_torchrl.trainers import train_policy
+
+    cfg = dict(method="cnn", steps=2, batch_size=2, ckpt_every=2, val_every=2,
+               policy={"image_size": [32, 32], "channels": [4], "compressor": [8], "head_hidden": [4]})
+    train_policy(_RandomFrames(), cfg, tmp_path / "p", progress=False, logger=None)
+    stages = tmp_path / "suite" / "cnn_s0" / "stages"
+    stages.mkdir(parents=True)
+    results = {"collect": {"bev_size": 32}, "evaluate": {},
+               "policy": {"method": "cnn", "checkpoint": str(tmp_path / "p" / "policy_cnn.pt")}}
+    for name, result in results.items():
+        (stages / f"{name}.json").write_text(json.dumps({"result": result}))
+    out = recipe().main([f"suite_dir={tmp_path / 'suite'}", "routes=1", "max_steps=8",
+                         f"out_dir={tmp_path / 'out'}", "name=c"])
+    run = out["runs"]["cnn_s0"]
+    assert run["frames"] == 8 and run["method"] == "cnn" and out["rows"]["cnn"]["seeds"] == [0]
+    saved = json.loads((tmp_path / "out" / "c.json").read_text())
+    assert saved["runs"]["cnn_s0"]["brake_effect"] == pytest.approx(run["brake_effect"])
+    assert "| cnn | 1 |" in (tmp_path / "out" / "c.md").read_text()
