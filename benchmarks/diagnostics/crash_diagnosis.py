@@ -1,8 +1,9 @@
 """How does a policy crash? Each crash's geometry, and what the expert beside it was doing.
 
-Session 8's diagnosis of issue #10 as a command (DESIGN.md, "the policies run into slower
-cars"). The policy drives evaluation routes in closed loop, with the privileged expert
-running beside it on the same observations (it never acts). At each vehicle collision the
+Why: a collision rate says how often a policy crashes, not how; the main job's policies were
+found to run into slower cars ahead (``benchmarks/results/crash_diagnosis.md``), which points
+at what their data lacks. The policy drives evaluation routes in closed loop, with the
+privileged expert running beside it on the same observations (it never acts). At each vehicle collision the
 nearest other car is placed in the ego's frame and the crash is classed:
 
 - ``rear-end``: the car ahead (> 2 m forward, < 2.2 m to the side), heading within 35°;
@@ -16,8 +17,14 @@ policy that crashes where the expert beside it brakes hard is in a state the exp
 never shows (covariate shift); one that crashes where the expert does not brake drove into
 it some other way.
 
-    python benchmarks/crash_diagnosis.py checkpoint=RUN/policy/policy_semi.pt vqvae=RUN/vqvae/vqvae.pt
-    python benchmarks/crash_diagnosis.py checkpoint=... towns=[central,grid] routes=10
+    python benchmarks/diagnostics/crash_diagnosis.py checkpoint=RUN/policy/policy_semi.pt vqvae=RUN/vqvae/vqvae.pt
+    python benchmarks/diagnostics/crash_diagnosis.py checkpoint=... towns=[central,grid] routes=10
+    python benchmarks/diagnostics/crash_diagnosis.py checkpoint=... method=sw +env_options.confounded=true
+    python benchmarks/diagnostics/crash_diagnosis.py --help     # every key, its default and meaning
+
+Writes ``<out>/<name>.json`` (every route's outcome, each crash's geometry) and ``<name>.md``
+(default ``benchmarks/results/crash_diagnosis.*``). Keys: ``CrashDiagnosisConfig`` below; its
+preset ``benchmarks/configs/crash_diagnosis/``.
 """
 
 from __future__ import annotations
@@ -36,14 +43,15 @@ import torch  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp  # noqa: E402
 
-from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
-from semi_torchrl.utils.results import run_meta, write_results  # noqa: E402
 from semi_torchrl.envs.towns import eval_route_seeds  # noqa: E402
 from semi_torchrl.evaluation.rollout import make_eval_env, prepare_policy  # noqa: E402
 from semi_torchrl.trainers import load_policy, load_policy_vqvae, load_vqvae  # noqa: E402
+from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
+from semi_torchrl.utils.results import run_meta, write_results  # noqa: E402
 
-RESULTS = Path(__file__).resolve().parent / "results"
-CONFIGS = Path(__file__).resolve().parent / "configs"
+BENCHMARKS = Path(__file__).resolve().parents[1]
+RESULTS = BENCHMARKS / "results"
+CONFIGS = BENCHMARKS / "configs"
 CLASSES = ("rear-end", "from behind", "crossing", "side-swipe")
 LOOKBACK = 10  # frames (2 s at 5 Hz) over which the expert's and the policy's brakes are read
 
@@ -73,7 +81,7 @@ def classify(forward: float, lateral: float, heading_diff_deg: float) -> str:
     return "side-swipe"
 
 
-def _partner(env) -> dict:
+def _partner(env: Any) -> dict:
     """The nearest other car in the ego's frame (metres, degrees, m/s)."""
     ego = env.ego
     others = [v for v in env.sim.road.vehicles if v is not ego]
@@ -84,7 +92,8 @@ def _partner(env) -> dict:
             "heading_diff_deg": float(diff), "ego_speed": float(ego.speed), "other_speed": float(car.speed)}
 
 
-def drive(policy, method: str, vqvae, town: str, route_seed: int, max_steps: int, **env_options: Any) -> dict:
+def drive(policy: Any, method: str, vqvae: Any, town: str, route_seed: int, max_steps: int,
+          **env_options: Any) -> dict:
     """One closed-loop route with the expert beside the policy; the outcome and, at a crash,
     its geometry and the last 2 s of both drivers' brakes."""
     env = make_eval_env(town, int(route_seed), method=method, vqvae=vqvae, max_steps=max_steps, expert=True,
@@ -114,6 +123,7 @@ def drive(policy, method: str, vqvae, town: str, route_seed: int, max_steps: int
 
 
 def main(argv: Sequence[str]) -> dict:
+    """Drive every route of the config, write the results files; ``{"summary", "rows"}``."""
     cfg = compose_config(CONFIGS, "crash_diagnosis", argv, schema=CrashDiagnosisConfig)
     if OmegaConf.is_missing(cfg, "checkpoint"):
         raise ConfigError("checkpoint is required: add checkpoint=RUN/policy/policy_<method>.pt")
@@ -130,7 +140,7 @@ def main(argv: Sequence[str]) -> dict:
                "classes": {c: sum(r["class"] == c for r in crashes) for c in CLASSES},
                "expert_braked_hard": sum(r["expert_max_brake"] >= 0.3 for r in crashes),
                "policy_braked_hard": sum(r["policy_max_brake"] >= 0.3 for r in crashes)}
-    meta = run_meta("benchmarks/crash_diagnosis.py", config=OmegaConf.to_container(cfg))
+    meta = run_meta("benchmarks/diagnostics/crash_diagnosis.py", config=OmegaConf.to_container(cfg))
     n = len(crashes)
     lines = [f"# {a.name}", "", f"Command: `{meta['command'].strip()}`  ", f"Machine: {meta['machine']}", "",
              f"Policy `{a.checkpoint}` ({a.method}) on {a.routes} evaluation routes of {', '.join(a.towns)}, ≤ "

@@ -1,7 +1,10 @@
 """Two main-job runs paired over the same evaluation routes: A − B with bootstrap intervals.
 
-    python benchmarks/pair_runs.py a=runs/new/results.json b=docs/results/semi_bc_p03/results.json \
-        label_a="class_weight_power 1.0" label_b="0.75" out=benchmarks/results/pair_x.json
+    python benchmarks/diagnostics/pair_runs.py a=runs/new/results.json \
+        b=benchmarks/results/semi_bc_default/results.json \
+        label_a="class_weight_power 1.0" label_b="0.75" out=runs/pair_x.json
+    python benchmarks/diagnostics/pair_runs.py a=... b=... town=central   # one town's routes
+    python benchmarks/diagnostics/pair_runs.py --help                    # the keys and defaults
 
 Why: one main-job draw moves a town's driving score by 7-14 points, so "run A scored higher"
 says little; the same routes driven by both policies give a paired difference whose interval
@@ -11,11 +14,15 @@ of both (the expert drives the same routes alike); the two runs must share their
 routes (``pair`` names any missing test).
 
 Read the interval as "these two *trained policies* differ on these routes", not as "config A
-beats config B": the same default config trained twice from fresh clones (sessions 23 and 25,
-on hosts of different speed, most likely with different CPU kernel ISAs: README "Reproducing a
-number bit for bit") differed by −12.8 [−21.3, −4.4] driving score over its 50 routes (``docs/results/semi_bc_p03_draw2/paired_vs_draw1.md``). A config effect needs
-several draws per side (table2's seeds, ``table2_stats.py``).
-Writes ``out`` (JSON) and the same name with ``.md``.
+beats config B": the same default config trained twice from fresh clones, on hosts with
+different CPU kernel ISAs (README "Reproducing a number bit for bit"), differed by −12.8
+[−21.3, −4.4] driving score over its 50 routes (``benchmarks/results/evidence_training_draws.md``).
+A config effect needs several draws per side (table2's seeds, ``benchmarks/table2_stats.py``).
+
+Keys: ``a``, ``b`` (each a run's ``results.json`` or ``routes.jsonl``), ``label_a``, ``label_b``
+(their names in the table), ``method`` (whose rows are paired, default ``semi``), ``town`` (that
+town's routes only; empty: every town), ``out`` (write it as JSON and the same name with
+``.md``; empty: print only). ``pair_runs(a, b, ...)`` does the same from Python.
 """
 
 from __future__ import annotations
@@ -27,16 +34,16 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from semi_torchrl.utils.config import key_values
-from semi_torchrl.utils.io import atomic_write
 from semi_torchrl.evaluation.paired import summary
 from semi_torchrl.evaluation.report import load_results
+from semi_torchrl.utils.config import key_values
+from semi_torchrl.utils.io import atomic_write
 
 DEFAULTS = {"a": "", "b": "", "label_a": "A", "label_b": "B", "method": "semi", "town": "", "out": ""}
 
 
 def _args(argv: Sequence[str]) -> dict[str, str]:
-    out = key_values(argv, DEFAULTS, "pair_runs")
+    out = key_values(argv, DEFAULTS, "python benchmarks/diagnostics/pair_runs.py", usage=__doc__)
     for k in ("a", "b"):
         if not out.get(k) or not Path(out[k]).is_file():
             raise SystemExit(f"pair_runs: {k}={out.get(k)!r} must be a run's results.json (or routes.jsonl)")
@@ -64,15 +71,16 @@ def _fmt(c: dict) -> str:
 
 
 def main(argv: Sequence[str]) -> dict:
+    """The paired table of the command line's two runs, printed and written to ``out``."""
     args = _args(argv)
     s = pair_runs(args["a"], args["b"], args["method"], args["town"])
     p = s["paired"]["run_b"]
     where = f", {args['town']} only" if args["town"] else ""
     lines = [f"# {args['label_a']} − {args['label_b']} ({args['method']}{where}, paired over the same routes)", "",
-             f"A: `{args['a']}`; B: `{args['b']}`. Command: `python benchmarks/pair_runs.py {shlex.join(argv)}`", "",
+             f"A: `{args['a']}`; B: `{args['b']}`. Command: `python benchmarks/diagnostics/pair_runs.py {shlex.join(argv)}`", "",
              "The interval covers the routes, not the training chain: two trainings of one config "
              "differed by −12.8 [−21.3, −4.4] driving score over 50 routes "
-             "(docs/results/semi_bc_p03_draw2/paired_vs_draw1.md).", "",
+             "(benchmarks/results/evidence_training_draws.md).", "",
              "| metric | pairs | mean difference A − B [95 % CI] | Total difference A − B [95 % CI] |",
              "|---|---|---|---|"]
     for k, e in p.items():

@@ -1,13 +1,20 @@
 """Where a main job's VQ-VAE loses each class: the confusion matrix and the route's boundary.
 
-Issue #10 asks for route recall >= 0.9; the default VQ-VAE sits at 0.90 +/- 0.005 from draw to
-draw. This says what the missing pixels became and where they were, on the run's held-out
-episodes (the frames its ``metrics.json`` recall is measured on, here more of them):
+Why: a class's recall (the VQ-VAE stage's ``metrics.json``) says how many of its pixels come
+back wrong, not what they became or where they were, and the policy sees the route only
+through the codes; the route's recall, the one the policy needs most, was found to be lost on
+its 2–3 px edges, to markings and vehicles (``benchmarks/results/vqvae_confusion.md``). This
+measures that on the run's held-out episodes (the frames its recall is measured on, here more
+of them):
 
-    python benchmarks/vqvae_confusion.py run=runs/semi_bc            # a main-job out_dir
-    python benchmarks/vqvae_confusion.py run=... cls=vehicle frames=2048 out=benchmarks/results name=x
+    python benchmarks/diagnostics/vqvae_confusion.py run=runs/semi_bc      # a main-job out_dir
+    python benchmarks/diagnostics/vqvae_confusion.py run=... cls=vehicle frames=2048 out=runs/x name=x
+    python benchmarks/diagnostics/vqvae_confusion.py --help               # the keys and defaults
 
-Writes ``<out>/<name>.json`` and ``.md`` (default ``benchmarks/results/vqvae_confusion``).
+Keys: ``run`` (a main job's ``out_dir``: its ``config.yaml``, dataset and VQ-VAE), ``cls`` (the
+class whose boundary is measured), ``frames`` (evenly spaced held-out frames), ``out`` and
+``name``: writes ``<out>/<name>.json`` and ``.md`` (empty ``out``: ``benchmarks/results``;
+default name ``vqvae_confusion``). ``diagnose(run, ...)`` does the same from Python.
 """
 
 from __future__ import annotations
@@ -22,15 +29,16 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import torch  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
-from semi_torchrl.utils.config import key_values  # noqa: E402
-from semi_torchrl.utils.results import run_meta, write_results  # noqa: E402
 from semi_torchrl.data.splits import split_episodes  # noqa: E402
 from semi_torchrl.envs.bev import CLASS_NAMES  # noqa: E402
 from semi_torchrl.modules.semantics import boundary_recall, class_confusion  # noqa: E402
 from semi_torchrl.pipeline.training import open_dataset  # noqa: E402
 from semi_torchrl.trainers.vqvae import load_vqvae  # noqa: E402
+from semi_torchrl.utils.config import key_values  # noqa: E402
+from semi_torchrl.utils.results import run_meta, write_results  # noqa: E402
 
-RESULTS = Path(__file__).resolve().parent / "results"
+RESULTS = Path(__file__).resolve().parents[1] / "results"
+SCRIPT = "benchmarks/diagnostics/vqvae_confusion.py"
 
 
 def diagnose(run: str | Path, cls: str = "route", frames: int = 1024, batch: int = 128) -> dict:
@@ -62,8 +70,9 @@ def diagnose(run: str | Path, cls: str = "route", frames: int = 1024, batch: int
 
 
 def main(argv: Sequence[str]) -> dict:
-    a = key_values(argv, {"run": "", "cls": "route", "frames": 1024, "out": str(RESULTS),
-                          "name": "vqvae_confusion"}, "vqvae_confusion")
+    """The confusion of the command line's run, printed and written to ``<out>/<name>.*``."""
+    a = key_values(argv, {"run": "", "cls": "route", "frames": 1024, "out": "",
+                          "name": "vqvae_confusion"}, f"python {SCRIPT}", usage=__doc__)
     if not a["run"]:
         raise SystemExit("vqvae_confusion: run=<a main job's out_dir> is required")
     torch.set_num_threads(1)
@@ -71,7 +80,7 @@ def main(argv: Sequence[str]) -> dict:
     c, b = a["cls"], d[a["cls"]]
     present = list(d["comes_back_as"])
     lines = [f"# Where the VQ-VAE loses each class ({d['frames']} held-out frames of `{a['run']}`)", "",
-             f"Command: `{run_meta('benchmarks/vqvae_confusion.py')['command']}`", "",
+             f"Command: `{run_meta(SCRIPT)['command']}`", "",
              "Row: the input pixel's class; column: the class it comes back as (share of the row).", "",
              "| class | " + " | ".join(present) + " | precision |", "|---" * (len(present) + 2) + "|"]
     lines += [f"| {r} | " + " | ".join(f"{d['comes_back_as'][r][k]:.3f}" for k in present)
@@ -81,7 +90,7 @@ def main(argv: Sequence[str]) -> dict:
               f"(a 4-neighbour of another class). Recall on the boundary {b['recall_boundary']:.4f}, "
               f"inside {b['recall_inner']:.4f}; {b['missed_on_boundary']:.1%} of the missed pixels are "
               f"boundary pixels, which lie next to (shares, not exclusive): {nxt}."]
-    write_results(a["out"], a["name"], {"meta": run_meta("benchmarks/vqvae_confusion.py"), **d}, lines)
+    write_results(a["out"] or RESULTS, a["name"], {"meta": run_meta(SCRIPT), **d}, lines)
     print("\n".join(lines))
     return d
 
