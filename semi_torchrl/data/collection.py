@@ -240,7 +240,8 @@ class _MultiAsyncCollector(MultiAsyncCollector):
     that ``__del__`` hangs (see ``_shutdown_weight_sync``). Observed: a worker spawned from a
     script without a ``__main__`` guard raised in its bootstrap and then never exited, so its
     parent waited on it for 35 min. A subclass, because the caller has no collector to clean
-    up until ``__init__`` returns.
+    up until ``__init__`` returns. ``_run_processes`` and ``_weight_sync_schemes`` are private
+    TorchRL names; tests/test_library_internals.py pins them for the installed version.
     """
 
     def _run_processes(self) -> None:

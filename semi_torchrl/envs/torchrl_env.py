@@ -96,6 +96,7 @@ class DictObsEnv(EnvBase):
         out["step_count"] = torch.tensor([self._count], dtype=torch.int64)
         # Unchecked construction, as GymWrapper's own once its first step validated: every entry
         # is built here with its spec's dtype and shape (tests/test_towns_env.py checks them).
+        # A private tensordict name: tests/test_library_internals.py pins its behaviour.
         td = TensorDict._new_unsafe(out, batch_size=())
         return td if self.device is None or self.device.type == "cpu" else td.to(self.device)
 
@@ -120,7 +121,8 @@ class DictObsEnv(EnvBase):
         # step cost; benchmarks/results/bench_env.md, the post-step pass column) for nothing
         # here: ``_step`` builds the reward and all three done keys at their specs' shapes and
         # dtypes (tests/test_towns_env.py checks that the pass would change nothing). With
-        # ``run_type_checks`` on, it runs.
+        # ``run_type_checks`` on, it runs. tests/test_library_internals.py pins that
+        # EnvBase.step still calls this private hook.
         if self.run_type_checks:
             return super()._step_proc_data(next_tensordict)
         return next_tensordict
