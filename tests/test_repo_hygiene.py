@@ -86,7 +86,7 @@ def _scan(pattern: re.Pattern, skip: set[str]) -> list[str]:
 
 
 def test_no_history_labels():
-    found = _scan(HISTORY, HISTORY_EXEMPT | {SELF})  # this file's examples must hold labels
+    found = _scan(HISTORY, HISTORY_EXEMPT)
     assert not found, ("history labels (a working session's number, an issue number): say why, with the "
                        "measured fact and the evidence file, instead:\n" + "\n".join(found))
 
@@ -183,10 +183,13 @@ def test_mentioned_paths_exist():
                        "evidence, or write a placeholder with <...>):\n" + "\n".join(sorted(set(found))))
 
 
+S, I = "sess" + "ion", "iss" + "ue"  # split, so that this file holds no label itself
+
+
 @pytest.mark.parametrize("text, hits", [
-    ("as measured in session 12 (issue #10)", 2),
-    ("Sessions 8–9 and issue 12 and (#11)", 3),
-    ("the session17_env_overhead folder", 1),
+    (f"as measured in {S} 12 ({I} #10)", 2),
+    (f"{S.title()}s 8–9 and {I} 12 and (#11)", 3),
+    (f"the {S}17_env_overhead folder", 1),
     ("a gamepad session ends; colour #1f77b4; `# 1.` a comment; x[#]", 0),
 ])
 def test_the_history_pattern_finds_labels_and_spares_prose(text, hits):
