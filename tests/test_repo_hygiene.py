@@ -183,13 +183,13 @@ def test_mentioned_paths_exist():
                        "evidence, or write a placeholder with <...>):\n" + "\n".join(sorted(set(found))))
 
 
-S, I = "sess" + "ion", "iss" + "ue"  # split, so that this file holds no label itself
+SES, ISS, H = "sess" + "ion", "iss" + "ue", "#"  # split, so that this file holds no label itself
 
 
 @pytest.mark.parametrize("text, hits", [
-    (f"as measured in {S} 12 ({I} #10)", 2),
-    (f"{S.title()}s 8–9 and {I} 12 and (#11)", 3),
-    (f"the {S}17_env_overhead folder", 1),
+    (f"as measured in {SES} 12 ({ISS} {H}10)", 2),
+    (f"{SES.title()}s 8–9 and {ISS} 12 and ({H}11)", 3),
+    (f"the {SES}17_env_overhead folder", 1),
     ("a gamepad session ends; colour #1f77b4; `# 1.` a comment; x[#]", 0),
 ])
 def test_the_history_pattern_finds_labels_and_spares_prose(text, hits):
