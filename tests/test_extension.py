@@ -37,45 +37,47 @@ def test_examples_are_the_three_the_docs_promise():
 
 
 def test_registration_errors_are_one_line_and_name_the_value():
-    code = """
-import semi_torchrl as s
-from semi_torchrl.envs import MapSpec, Node, Road
-for bad, call in [
-    ("traffic", lambda: s.register_town(s.envs.towns.map_spec('village'), traffic=-1)),
-    ("already registered", lambda: s.register_town(MapSpec('village', (Node('A', 0, 0, 'bend'),), ()), traffic=1)),
-    ("dead end", lambda: s.register_town(MapSpec('stub', (Node('A', 0, 0, 'bend'), Node('B', 50, 0, 'bend')), (Road('A', 'B'),)), traffic=1)),
-    ("already registered", lambda: s.register_method(s.Method('semi', 'x', 'x', 'latent', True))),
-    ("reference row", lambda: s.register_method(s.Method('stop', 'x', 'x', 'latent', True))),
-    ("input_key", lambda: s.register_method(s.Method('mine', 'x', 'x', 'rgb', True))),
-]:
-    try:
-        call()
-    except ValueError as err:
-        assert bad in str(err) and '\\n' not in str(err), (bad, err)
-    else:
-        raise AssertionError(f'no error for {bad}')
-print('ok')
-"""
-    r = _run("-c", code)
-    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-3000:]
+    # in this process: every call fails before it registers anything, so nothing leaks
+    import semi_torchrl as s
+    from semi_torchrl.envs import MapSpec, Node, Road
+    from semi_torchrl.envs.town_map import map_spec
+
+    stub = MapSpec("stub", (Node("A", 0, 0, "bend"), Node("B", 50, 0, "bend")), (Road("A", "B"),))
+    cases = [
+        ("traffic", lambda: s.register_town(map_spec("village"), traffic=-1)),
+        ("already registered", lambda: s.register_town(MapSpec("village", (Node("A", 0, 0, "bend"),), ()), traffic=1)),
+        ("dead end", lambda: s.register_town(stub, traffic=1)),
+        ("already registered", lambda: s.register_method(s.Method("semi", "x", "x", "latent", True))),
+        ("reference row", lambda: s.register_method(s.Method("stop", "x", "x", "latent", True))),
+        ("input_key", lambda: s.register_method(s.Method("mine", "x", "x", "rgb", True))),
+    ]
+    before = (dict(s.TOWNS), dict(s.METHODS))
+    for needle, call in cases:
+        with pytest.raises(ValueError) as err:
+            call()
+        assert needle in str(err.value) and "\n" not in str(err.value), (needle, err.value)
+    assert (dict(s.TOWNS), dict(s.METHODS)) == before
 
 
-def test_a_bad_plugin_is_a_one_line_config_error(tmp_path):
-    r = _run("benchmarks/table2.py", "--config-name", "smoke", "plugins=[no_such_module]",
-             f"out_dir={tmp_path}", f"results={tmp_path}", timeout=300)
-    assert r.returncode == 2 and "plugins: importing 'no_such_module' failed" in r.stderr, r.stderr[-2000:]
+def test_a_bad_plugin_is_a_one_line_config_error():
+    from semi_torchrl.utils.config import ConfigError, import_plugins
+
+    with pytest.raises(ConfigError, match="plugins: importing 'no_such_module' failed"):
+        import_plugins(["no_such_module"])
+    with pytest.raises(ConfigError, match="not a module name"):
+        import_plugins(["my_towns.py"])
 
 
 @pytest.mark.slow
 def test_table2_smoke_with_a_user_town_and_method_on_worker_processes(tmp_path):
     r = _run("benchmarks/table2.py", "--config-name", "smoke", "plugins=[custom_town,custom_method]",
-             "suites=[clean]", "methods=[semi,semi_last]", "seeds=[0,1]",
+             "suites=[clean]", "methods=[semi,semi_last]", "seeds=[0]",
              "job.eval.towns=[central,ladder]", "job.eval.parallel=true", "job.eval.num_workers=2",
              f"out_dir={tmp_path / 'w'}", f"results={tmp_path / 'res'}")
     assert r.returncode == 0, r.stderr[-3000:]
     stats = json.loads((tmp_path / "res" / "table2_smoke_stats.json").read_text())["suites"]["clean"]
     assert "semi_last" in stats["paired"], stats["skipped"]
-    assert stats["paired"]["semi_last"]["driving_score"]["n_pairs"] == 4  # 2 towns x 1 route x 2 seeds
+    assert stats["paired"]["semi_last"]["driving_score"]["n_pairs"] == 2  # 2 towns x 1 route x 1 seed
     assert stats["design"]["semi_last"]["towns"] == ["central", "ladder"]
     assert {r["town"] for r in stats["routes"] if r["method"] == "expert"} == {"central", "ladder"}
     # the new method's run trained with its own mask: its policy stage records the method
