@@ -61,7 +61,7 @@ from semi_torchrl.evaluation.report import load_results, report_markdown, write_
 from semi_torchrl.evaluation.rollout import BASELINES, reference_results  # noqa: E402
 from semi_torchrl.methods import METHODS, get_method  # noqa: E402
 from semi_torchrl.pipeline import stages as st  # noqa: E402
-from semi_torchrl.pipeline.config import Table2Config  # noqa: E402
+from semi_torchrl.pipeline.recipe_configs import Table2Config  # noqa: E402
 from semi_torchrl.pipeline.rounds import prune_round_data  # noqa: E402
 from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
 from semi_torchrl.utils.io import atomic_write, write_json_atomic  # noqa: E402

@@ -28,14 +28,14 @@ from omegaconf import DictConfig, OmegaConf
 from semi_torchrl import data as ds
 from semi_torchrl.distributed import RayOptions, collect_with
 from semi_torchrl.pipeline.config import CollectConfig
-from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe
+from semi_torchrl.utils.config import ConfigError, check_out_dir, compose_config, run_recipe
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
 
 def run(cfg: DictConfig) -> ds.DatasetInfo | None:
     torch.set_num_threads(int(cfg.threads))
-    out = Path(cfg.out_dir)
+    out = check_out_dir(cfg.out_dir)  # an unwritable out_dir: one line before any worker starts
     env_options = OmegaConf.to_container(cfg.env_options, resolve=True) or {}
     before = ds.read_metadata(out)["frames"] if (out / ds.METADATA_FILE).exists() else 0
     t0 = time.perf_counter()
@@ -48,8 +48,8 @@ def run(cfg: DictConfig) -> ds.DatasetInfo | None:
             episode_len=None if cfg.episode_len is None else int(cfg.episode_len),
             progress=bool(cfg.progress),
         )  # fmt: skip
-    except (ValueError, ImportError) as err:  # a refused seed, another config, no ray, ...
-        raise ConfigError(str(err)) from None
+    except (ValueError, ImportError) as err:  # a refused seed, another config, no ray, ...; damage keeps its kind
+        raise (err if isinstance(err, ConfigError) else ConfigError(str(err))) from None
     except KeyboardInterrupt:
         meta = ds.read_metadata(out)
         print(f"\ninterrupted: {meta['frames']} frames ({meta['episodes']} episodes) committed in {out}; "

@@ -17,7 +17,6 @@ Keys and defaults: ``CopycatConfig`` below; presets ``configs/copycat/``.
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from collections.abc import Sequence
@@ -38,6 +37,7 @@ from semi_torchrl.pipeline.stages import final_policy  # noqa: E402
 from semi_torchrl.trainers import load_policy  # noqa: E402
 from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
 from semi_torchrl.utils.results import run_meta, write_results  # noqa: E402
+from semi_torchrl.utils.stages import Stages  # noqa: E402
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 RUN = re.compile(r"^(?P<row>.+)_s(?P<seed>\d+)$")
@@ -61,7 +61,7 @@ class CopycatConfig:
 def load_run(run_dir: Path) -> tuple[str, str, Any, VQVAE | None, int]:
     """(method, checkpoint, policy, VQ-VAE, BEV size) of a finished main-job run: the policy it
     was evaluated with, the VQ-VAE it drives with and its dataset's BEV size (stage markers)."""
-    res = {p.stem: json.loads(p.read_text())["result"] for p in (run_dir / "stages").glob("*.json")}
+    res = Stages(run_dir, echo=False).results()  # paths resolved in run_dir (a run may have moved)
     if "evaluate" not in res:
         raise ConfigError(f"{run_dir}: not a finished run (no stages/evaluate.json)")
     final = final_policy(None, res)

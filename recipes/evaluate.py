@@ -39,8 +39,16 @@ from semi_torchrl.evaluation.rollout import BASELINES, reference_results
 from semi_torchrl.evaluation.video import record_video
 from semi_torchrl.methods import get_method
 from semi_torchrl.pipeline.config import EvaluateConfig
+from semi_torchrl.pipeline.training import check_vqvae_path
 from semi_torchrl.trainers import load_policy, load_policy_vqvae, load_vqvae
-from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe
+from semi_torchrl.trainers.checkpoint import load_checkpoint
+from semi_torchrl.utils.config import (
+    ConfigError,
+    check_out_dir,
+    compose_config,
+    require_file,
+    run_recipe,
+)
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
@@ -86,11 +94,12 @@ def load_rows(cfg: DictConfig) -> list[Row]:
         raise ConfigError(f"vqvae lists {len(vq_paths)} paths for {len(ckpts)} checkpoints")
     cache: dict[str, Any] = {}
     rows: list[Row] = []
-    for path in [*ckpts, *map(str, vq_paths)]:
-        if not Path(path).is_file():
-            raise ConfigError(f"{'checkpoints' if path in ckpts else 'vqvae'}: no such file {path!r}")
+    for path in ckpts:
+        require_file("checkpoints", path)
+    for path in vq_paths:
+        require_file("vqvae", path)
     for k, path in enumerate(ckpts):
-        meta = torch.load(path, map_location="cpu", weights_only=True)["config"]
+        meta = load_checkpoint(path, "policy")["config"]  # verified: damage is one line
         method, seed = meta["method"], int(meta["seed"])
         policy = load_policy(path)
         vq = load_policy_vqvae(path)  # a fine-tuning method's own encoder wins over vqvae=
@@ -100,11 +109,14 @@ def load_rows(cfg: DictConfig) -> list[Row]:
                       "the encoder with the policy); using it, not the vqvae= given", flush=True)
         elif get_method(method).needs_vqvae:
             if not vq_paths:
-                raise ConfigError(f"{path} is a {method!r} policy: pass vqvae=<vqvae.pt>")
+                check_vqvae_path(method, None, where=f"checkpoints={path}: ")
             vp = str(vq_paths[k] if len(vq_paths) > 1 else vq_paths[0])
             vq = cache.setdefault(vp, load_vqvae(vp))
         label = str(labels[k]) if labels else method
-        bev = cfg.bev_size if cfg.bev_size is not None else _bev_size(policy, method, vq)
+        bev = _bev_size(policy, method, vq)
+        if cfg.bev_size is not None and int(cfg.bev_size) != bev:  # it would crash at the first route
+            raise ConfigError(f"bev_size={cfg.bev_size} but checkpoints={path} was trained on {bev}-px frames: "
+                              f"set bev_size={bev} or leave it out")
         rows.append(Row(label, method, policy, vq, seed, bev))
     seen: dict[tuple[str, int], str] = {}
     for r, path in zip(rows, ckpts, strict=True):
@@ -131,9 +143,9 @@ def run(cfg: DictConfig) -> dict[str, Path]:
     """Evaluate every row, write the report and videos; returns ``write_report``'s paths."""
     torch.set_num_threads(int(cfg.threads))
     out = Path(cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     towns = [str(t) for t in _as_list(cfg.towns)] or eval_towns()
     rows = load_rows(cfg)
+    check_out_dir(out)
     jsonl = out / "routes.jsonl"
     jobs = []
     for row in rows:

@@ -25,7 +25,7 @@ from omegaconf import DictConfig, OmegaConf
 from semi_torchrl.methods import get_method
 from semi_torchrl.pipeline import stages as st
 from semi_torchrl.pipeline.config import SemiBCConfig
-from semi_torchrl.utils.config import compose_config, run_recipe
+from semi_torchrl.utils.config import check_out_dir, compose_config, run_recipe
 from semi_torchrl.utils.io import atomic_write
 from semi_torchrl.utils.results import machine
 from semi_torchrl.utils.stages import Stages
@@ -36,6 +36,7 @@ CONFIGS = Path(__file__).resolve().parent / "configs"
 def run(cfg: DictConfig) -> dict[str, Any]:
     out = Path(cfg.out_dir)
     configs = st.validate(cfg)  # every config error, before any stage runs
+    check_out_dir(out)  # an unwritable out_dir: one line now, not a traceback from the first stage
     stages = Stages(out)
     for name, stage_cfg in configs.items():  # a finished stage with other settings: refuse now
         stages.check(name, stage_cfg)

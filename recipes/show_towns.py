@@ -26,7 +26,7 @@ from semi_torchrl.envs.driving_env import DrivingEnv
 from semi_torchrl.envs.town_map import get_map
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, get_town, train_towns
 from semi_torchrl.pipeline.config import ShowTownsConfig
-from semi_torchrl.utils.config import compose_config, run_recipe
+from semi_torchrl.utils.config import check_out_dir, compose_config, run_recipe
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
@@ -109,8 +109,7 @@ def draw_map(town: str, path: Path, *, num_routes: int, route_m: float) -> Path:
 
 def main(argv: Sequence[str]) -> None:
     cfg = compose_config(CONFIGS, "show_towns", argv, schema=ShowTownsConfig)
-    out = Path(cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_out_dir(cfg.out_dir)
     towns = list(cfg.towns) if cfg.towns else eval_towns()
     for town in towns:
         get_town(town)

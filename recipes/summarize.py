@@ -3,6 +3,7 @@
     python recipes/summarize.py dataset_dir=data/central_20k
     python recipes/summarize.py dataset_dir=data/central_20k json=true
     python recipes/summarize.py dataset_dir=data/central_20k contact_sheet=sheet.png n=16
+    python recipes/summarize.py dataset_dir=data/central_20k verify=none   # look at a damaged one
     python recipes/summarize.py --help          # every key, its default and meaning
 
 Keys and defaults: ``SummarizeConfig`` in ``semi_torchrl/pipeline/config.py``; presets
@@ -29,11 +30,11 @@ def main(argv: Sequence[str]) -> dict | None:
     path = str(cfg.dataset_dir)
     try:
         s = ds.summarize(path, brake_threshold=float(cfg.brake_threshold),
-                         steer_threshold=float(cfg.steer_threshold))
-        if cfg.contact_sheet:
-            ds.contact_sheet(path, str(cfg.contact_sheet), n=int(cfg.n))
-    except ValueError as err:  # not a dataset, an empty one, ...
-        raise ConfigError(str(err)) from None
+                         steer_threshold=float(cfg.steer_threshold), verify=str(cfg.verify))
+        if cfg.contact_sheet:  # already verified above: its own read need not hash again
+            ds.contact_sheet(path, str(cfg.contact_sheet), n=int(cfg.n), verify="none")
+    except ValueError as err:  # not a dataset, an empty one, a bad verify, ...; damage keeps its kind
+        raise (err if isinstance(err, ConfigError) else ConfigError(str(err))) from None
     print(json.dumps(s, indent=1) if cfg.json else ds.format_summary(s))
     return s
 

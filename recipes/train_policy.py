@@ -22,8 +22,15 @@ from pathlib import Path
 import torch
 
 from semi_torchrl.pipeline.config import TrainPolicyConfig
-from semi_torchrl.pipeline.training import require, run_train_policy
-from semi_torchrl.utils.config import compose_config, run_recipe, to_plain
+from semi_torchrl.pipeline.training import check_vqvae_path, open_dataset, require, run_train_policy
+from semi_torchrl.trainers.monitor import LOGGERS
+from semi_torchrl.utils.config import (
+    ConfigError,
+    check_out_dir,
+    compose_config,
+    run_recipe,
+    to_plain,
+)
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
@@ -31,6 +38,12 @@ CONFIGS = Path(__file__).resolve().parent / "configs"
 def main(argv: Sequence[str]) -> dict | None:
     cfg = compose_config(CONFIGS, "train_policy", argv, schema=TrainPolicyConfig)
     require(cfg, "dataset_dir")
+    # every fault a user can fix, before the dataset is encoded or a step trained
+    open_dataset(cfg.dataset_dir)
+    check_vqvae_path(str(cfg.method), cfg.vqvae)
+    if str(cfg.logger) not in LOGGERS:
+        raise ConfigError(f"logger={cfg.logger}: unknown; allowed: {', '.join(LOGGERS)}")
+    check_out_dir(cfg.out_dir)
     torch.set_num_threads(int(cfg.threads))
     result = run_train_policy(
         cfg.dataset_dir, cfg.out_dir, cfg.policy, method=str(cfg.method), n_s=int(cfg.n_s),

@@ -20,8 +20,14 @@ from pathlib import Path
 import torch
 
 from semi_torchrl.pipeline.config import TrainVQVAEConfig
-from semi_torchrl.pipeline.training import require, run_train_vqvae, vqvae_train_config
-from semi_torchrl.utils.config import compose_config, run_recipe
+from semi_torchrl.pipeline.training import (
+    open_dataset,
+    require,
+    run_train_vqvae,
+    vqvae_train_config,
+)
+from semi_torchrl.trainers.monitor import LOGGERS
+from semi_torchrl.utils.config import ConfigError, check_out_dir, compose_config, run_recipe
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
@@ -29,8 +35,13 @@ CONFIGS = Path(__file__).resolve().parent / "configs"
 def main(argv: Sequence[str]) -> dict | None:
     cfg = compose_config(CONFIGS, "train_vqvae", argv, schema=TrainVQVAEConfig)
     require(cfg, "dataset_dir")
+    open_dataset(cfg.dataset_dir)  # a missing or empty dataset: one line before anything is written
+    if str(cfg.logger) not in LOGGERS:
+        raise ConfigError(f"logger={cfg.logger}: unknown; allowed: {', '.join(LOGGERS)}")
+    train_cfg = vqvae_train_config(cfg.vqvae, int(cfg.seed))
+    check_out_dir(cfg.out_dir)
     torch.set_num_threads(int(cfg.threads))
-    result = run_train_vqvae(cfg.dataset_dir, cfg.out_dir, vqvae_train_config(cfg.vqvae, int(cfg.seed)),
+    result = run_train_vqvae(cfg.dataset_dir, cfg.out_dir, train_cfg,
                              val_fraction=float(cfg.val_fraction), logger=str(cfg.logger),
                              progress=bool(cfg.progress))
     print(json.dumps(result, indent=1))

@@ -25,6 +25,7 @@ from semi_torchrl.trainers import (
     train_vqvae,
 )
 from semi_torchrl.trainers._device import check_device, cpu_state, to_device
+from semi_torchrl.trainers.checkpoint import sidecar_path
 from semi_torchrl.trainers.latents import encode_frames_once
 
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
@@ -124,6 +125,7 @@ def test_a_checkpoint_without_device_resumes(tmp_path):
     ck = torch.load(path, weights_only=True)
     del ck["config"]["device"]
     torch.save(ck, path)
+    sidecar_path(path).unlink()  # as an old checkpoint: written before sidecars, so unverified
     _, hist = train_policy(sampler(), policy_cfg(), tmp_path, progress=False, logger=None)
     assert len(hist) == 4
 

@@ -25,6 +25,7 @@ from semi_torchrl.trainers import (
     train_vqvae,
 )
 from semi_torchrl.trainers.bc import _encode, _optimizer
+from semi_torchrl.trainers.checkpoint import sidecar_path
 
 ROOT = Path(__file__).resolve().parents[1]
 LAT = (4, 4, 4)  # VQ below on 16x16 pixels: D=4, 4x4 cells
@@ -212,6 +213,7 @@ def test_weight_decay_picks_adamw_and_zero_keeps_adam(tmp_path):
     ck = torch.load(tmp_path / "policy_semi.pt", weights_only=True)
     del ck["config"]["weight_decay"]  # a checkpoint written before the knob existed ...
     torch.save(ck, tmp_path / "policy_semi.pt")
+    sidecar_path(tmp_path / "policy_semi.pt").unlink()  # an old checkpoint had no sidecar either
     _, hist = train_policy(sampler(td, "semi"), cfg("semi", steps=3), tmp_path, logger=None,
                            progress=False)  # ... still resumes (its setting was the default)
     assert len(hist) == 3

@@ -194,9 +194,13 @@ def test_main_job_refuses_a_bad_perturbation_before_any_stage_runs():
     from semi_torchrl.utils.config import compose_config
 
     configs = Path(__file__).resolve().parents[1] / "recipes" / "configs"
-    cfg = compose_config(configs, "semi_bc", ["collect.perturb.prob=1.5"], schema=SemiBCConfig)
-    with pytest.raises(ConfigError, match=r"perturb\.prob must be a number in \[0.0, 1.0\], got 1.5"):
-        validate(cfg)
-    cfg = compose_config(configs, "semi_bc", ["data.pedal_horizon=0"], schema=SemiBCConfig)
-    with pytest.raises(ConfigError, match=r"data: pedal_horizon must be an int >= 1 .*, got 0"):
+    # the range table refuses them as the config is composed (pipeline/ranges.py) ...
+    with pytest.raises(ConfigError, match=r"collect\.perturb\.prob=1\.5 is out of range: allowed in \[0, 1\]"):
+        compose_config(configs, "semi_bc", ["collect.perturb.prob=1.5"], schema=SemiBCConfig)
+    with pytest.raises(ConfigError, match=r"data\.pedal_horizon=0 is out of range: allowed >= 1"):
+        compose_config(configs, "semi_bc", ["data.pedal_horizon=0"], schema=SemiBCConfig)
+    # ... and validate, for a config built in code (table2's runs), checks them again
+    cfg = compose_config(configs, "semi_bc", [], schema=SemiBCConfig)
+    cfg.collect.perturb.prob = 1.5
+    with pytest.raises(ConfigError, match=r"collect\.perturb\.prob=1\.5 is out of range"):
         validate(cfg)

@@ -162,9 +162,8 @@ def test_the_backend_switch_refuses_unknown_backends(tmp_path):
     cfg = compose_config(CONFIGS, "semi_bc", [f"out_dir={tmp_path}", "backend=spark"], schema=SemiBCConfig)
     with pytest.raises(ConfigError, match="backend: backend must be one of local, ray, got 'spark'"):
         st.validate(cfg)
-    cfg = compose_config(CONFIGS, "semi_bc", [f"out_dir={tmp_path}", "ray.num_workers=0"], schema=SemiBCConfig)
-    with pytest.raises(ConfigError, match="ray.num_workers must be an int"):
-        st.validate(cfg)
+    with pytest.raises(ConfigError, match=r"ray.num_workers=0 is out of range: allowed >= 1"):
+        compose_config(CONFIGS, "semi_bc", [f"out_dir={tmp_path}", "ray.num_workers=0"], schema=SemiBCConfig)
 
 
 @pytest.mark.slow

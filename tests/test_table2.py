@@ -109,7 +109,7 @@ def test_table2_one_vqvae_per_seed(tmp_path):
 def test_every_table2_preset_composes():
     """Presets: reduced runs the five ablation rows on one VQ-VAE per suite, full trains one
     VQ-VAE per seed, powered is SEMI vs SW only; every ablation row names a known override."""
-    from semi_torchrl.pipeline.config import ABLATION_ROWS, Table2Config
+    from semi_torchrl.pipeline.recipe_configs import ABLATION_ROWS, Table2Config
     from semi_torchrl.utils.config import compose_config
 
     configs = ROOT / "benchmarks" / "configs"
@@ -143,7 +143,7 @@ def test_every_table2_preset_composes():
 def test_rows_per_suite_and_ablation_rows():
     """suite_methods sets one suite's methods (refused beside a different `methods`); ablations
     follow the methods on ablation_suites only; bad names are refused naming what is allowed."""
-    from semi_torchrl.pipeline.config import Table2Config
+    from semi_torchrl.pipeline.recipe_configs import Table2Config
     from semi_torchrl.utils.config import ConfigError, compose_config
 
     mod = _table2_module()
@@ -175,7 +175,7 @@ def test_rows_per_suite_and_ablation_rows():
 def test_results_stem_names_the_files_of_part_of_a_preset():
     """A run of one suite names its own results files instead of overwriting the preset's; a
     name that is not a plain file name is refused before any stage runs."""
-    from semi_torchrl.pipeline.config import Table2Config
+    from semi_torchrl.pipeline.recipe_configs import Table2Config
     from semi_torchrl.utils.config import ConfigError, compose_config
 
     mod = _table2_module()
@@ -196,7 +196,7 @@ def test_a_full_disk_in_table2_names_its_own_round_data_only_when_it_keeps_it(tm
     itself (kept DAgger round data) when keep_round_data=true, and passes it on unchanged else."""
     import errno
 
-    from semi_torchrl.pipeline.config import Table2Config
+    from semi_torchrl.pipeline.recipe_configs import Table2Config
     from semi_torchrl.utils.config import compose_config
 
     mod = _table2_module()
@@ -223,7 +223,7 @@ def test_a_run_that_would_drop_committed_rows_is_refused_before_any_stage(tmp_pa
     would have replaced the committed clean-suite table: such a run is refused up front,
     naming the rows and seeds it would drop; the whole preset, another folder, or
     results_overwrite=true pass."""
-    from semi_torchrl.pipeline.config import Table2Config
+    from semi_torchrl.pipeline.recipe_configs import Table2Config
     from semi_torchrl.utils.config import ConfigError, compose_config
 
     mod = _table2_module()

@@ -14,7 +14,13 @@ from semi_torchrl.data.collection import (
     make_collect_policy,
 )
 from semi_torchrl.data.dart import Perturbation
-from semi_torchrl.data.inspection import contact_sheet, format_summary, summarize
+from semi_torchrl.data.inspection import (
+    check_finite_columns,
+    contact_sheet,
+    format_summary,
+    nonfinite_frames,
+    summarize,
+)
 from semi_torchrl.data.sequences import (
     SequenceSampler,
     frames_view,
@@ -28,11 +34,13 @@ from semi_torchrl.data.storage import (
     METADATA_FILE,
     OPTIONAL_FRAME_KEYS,
     STORAGE_DIR,
+    DamagedDatasetError,
     DatasetInfo,
     DatasetWriter,
     code_fingerprint,
     load_dataset,
     read_metadata,
+    verify_dataset,
 )
 from semi_torchrl.data.undersampling import (
     BRAKE_THRESHOLD,
@@ -45,7 +53,7 @@ from semi_torchrl.data.undersampling import (
 
 __all__ = [
     "BRAKE_THRESHOLD", "EPISODE_LEN", "FORMAT", "FORMAT_VERSION", "FRAME_KEYS", "METADATA_FILE", "OPTIONAL_FRAME_KEYS", "STORAGE_DIR", "STEER_THRESHOLD",
-    "DatasetInfo", "DatasetWriter", "EpisodeScheduleEnv", "IndexSampler", "SequenceSampler", "achieved_ratio",
+    "DamagedDatasetError", "DatasetInfo", "DatasetWriter", "check_finite_columns", "nonfinite_frames", "verify_dataset", "EpisodeScheduleEnv", "IndexSampler", "SequenceSampler", "achieved_ratio",
     "code_fingerprint", "collect", "contact_sheet", "episode_seed", "format_summary", "frames_view",
     "Perturbation", "gather_sequences", "load_dataset", "make_collect_env", "make_collect_policy", "rare_mask", "read_metadata",
     "sequence_indices", "summarize", "undersample_indices",

@@ -1,14 +1,18 @@
-"""Looking at a dataset: counts and distributions (``summarize``), and a contact sheet of frames.
+"""Looking at a dataset: counts and distributions (``summarize``), a contact sheet of frames, and
+the check that its float columns hold numbers (``check_finite_columns``, run before training).
 
 Read-only and built on :func:`~semi_torchrl.data.storage.load_dataset` and the no-copy
 :func:`~semi_torchrl.data.sequences.frames_view`, so a 100k-frame dataset is summarised
-column by column without loading ``pixels``.
+column by column without loading ``pixels`` (``summarize`` does hash every file once: it
+verifies the whole dataset by default). Frames it cannot use (a NaN or inf in a float column,
+an unknown town) are counted and named, never silently left out of a histogram.
 """
 
 from __future__ import annotations
 
 import math
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +20,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from semi_torchrl.data.sequences import frames_view
-from semi_torchrl.data.storage import DatasetInfo, load_dataset
+from semi_torchrl.data.storage import DamagedDatasetError, DatasetInfo, load_dataset
 from semi_torchrl.data.undersampling import (
     BRAKE_THRESHOLD,
     STEER_THRESHOLD,
@@ -25,20 +29,70 @@ from semi_torchrl.data.undersampling import (
 )
 from semi_torchrl.utils.io import atomic_write_with
 
-__all__ = ["contact_sheet", "format_summary", "summarize"]
+__all__ = ["FLOAT_COLUMNS", "check_finite_columns", "contact_sheet", "format_summary", "nonfinite_frames",
+           "summarize"]
+
+# The float columns of the format (pixels are uint8): a NaN in one of them trains to a NaN loss.
+FLOAT_COLUMNS = ("action", "speed", "expert_state", "route_heading_error", "route_lateral_offset")
+_FIRST = 5  # frame indices an error or a summary names per column
 
 
-def _frames(path: str | os.PathLike) -> tuple[TensorDictBase, DatasetInfo]:
+def _frames(path: str | os.PathLike, verify: str = "cheap") -> tuple[TensorDictBase, DatasetInfo]:
     """The committed frames as a no-copy (memmap) view, and the dataset's info."""
-    rb, info = load_dataset(path)
+    rb, info = load_dataset(path, verify=verify)
     return (frames_view(rb) if info.frames else TensorDict({}, [0])), info
 
 
+def nonfinite_frames(frames: TensorDictBase, keys: Sequence[str] | None = None) -> dict[str, torch.Tensor]:
+    """``{column: frame indices}`` of the frames holding a NaN or inf, for the columns that have any.
+
+    ``keys`` default to the :data:`FLOAT_COLUMNS` the frames hold; a key named explicitly must
+    exist. Non-float columns cannot hold either and are skipped.
+    """
+    if keys is not None and (missing := [k for k in keys if k not in frames.keys()]):
+        raise KeyError(f"the frames hold no column {missing}; they hold {sorted(frames.keys())}")
+    out = {}
+    for k in FLOAT_COLUMNS if keys is None else keys:
+        t = frames.get(k) if k in frames.keys() else None
+        if t is not None and t.is_floating_point():
+            bad = ~torch.isfinite(t.reshape(t.shape[0], -1)).all(1)
+            if bad.any():
+                out[k] = bad.nonzero().flatten()
+    return out
+
+
+def check_finite_columns(frames: TensorDictBase, keys: Sequence[str] | None = None, *,
+                         path: str | os.PathLike | None = None) -> None:
+    """Raise a one-line :class:`DamagedDatasetError` (a ``ValueError``) naming each float column
+    of ``frames`` that holds a NaN or inf, with its first frame indices; ``path`` (the dataset)
+    is named in the message. Training on such frames would stop at a non-finite loss, steps
+    later; this says which file holds them before it starts."""
+    bad = nonfinite_frames(frames, keys)
+    if bad:
+        cols = "; ".join(f"{k} at {idx.numel()} frames ({_list(idx)})" for k, idx in bad.items())
+        where, fix = (f"dataset {path}", f"delete {path}") if path is not None else ("frames", "delete it")
+        raise DamagedDatasetError(f"{where}: NaN or inf in the column {cols}: the recording or its file "
+                                  f"(storage/{next(iter(bad))}.memmap) is damaged; re-collect the dataset ({fix})")
+
+
+def _list(idx: torch.Tensor) -> str:
+    head = ", ".join(str(i) for i in idx[:_FIRST].tolist())
+    return f"first {head}" + (", ..." if idx.numel() > _FIRST else "")
+
+
 def summarize(
-    path: str | os.PathLike, *, brake_threshold: float = BRAKE_THRESHOLD, steer_threshold: float = STEER_THRESHOLD
+    path: str | os.PathLike, *, brake_threshold: float = BRAKE_THRESHOLD, steer_threshold: float = STEER_THRESHOLD,
+    verify: str = "full",
 ) -> dict[str, Any]:
-    """Counts and distributions of a dataset (reads every column but ``pixels``)."""
-    data, info = _frames(path)
+    """Counts and distributions of a dataset (reads every column but ``pixels``).
+
+    ``verify`` (default ``"full"``: every block of every file, pixels included) is
+    :func:`~semi_torchrl.data.storage.load_dataset`'s. Frames with a NaN or inf in a float
+    column or an unknown town are left out of the means and histograms and reported under
+    ``unusable_frames`` (count, per column the count and first indices); values outside a
+    histogram's range are counted in its ``outside``.
+    """
+    data, info = _frames(path, verify)
     out: dict[str, Any] = {
         "path": str(info.path), "frames": info.frames, "episodes": info.episodes, "complete": info.complete,
         "target_frames": info.config["frames"], "towns": list(info.towns), "seed": info.seed,
@@ -46,8 +100,17 @@ def summarize(
     }  # fmt: skip
     if not info.frames:
         return out
-    action = data.get("action").clone()
+    bad = nonfinite_frames(data)
     town = data.get("town").clone()
+    if (unknown := ((town < 0) | (town >= len(info.towns))).nonzero().flatten()).numel():
+        bad["town"] = unknown
+    ok = torch.ones(info.frames, dtype=torch.bool)
+    for idx in bad.values():
+        ok[idx] = False
+    out["unusable_frames"] = {"frames": int((~ok).sum()),
+                              "columns": {k: {"frames": idx.numel(), "first": idx[:_FIRST].tolist()}
+                                          for k, idx in bad.items()}}  # fmt: skip
+    action = data.get("action").clone()[ok]
     last = data.get("done").reshape(-1).clone()
     coll = data.get("collision").reshape(-1).clone()
     out["frames_per_town"] = {t: int((town == i).sum()) for i, t in enumerate(info.towns)}
@@ -55,14 +118,15 @@ def summarize(
     out["collision_episodes"] = int((coll & last).sum())
     out["collision_rate"] = out["collision_episodes"] / info.episodes
     out["mean_episode_length"] = info.frames / info.episodes
-    out["mean_speed"] = float(data.get("speed").float().mean())
-    out["mean_abs_lateral_offset"] = float(data.get("route_lateral_offset").abs().mean())
+    out["mean_speed"] = float(data.get("speed").float()[ok].mean())
+    out["mean_abs_lateral_offset"] = float(data.get("route_lateral_offset")[ok].abs().mean())
     hists = {}
     for j, (name, lo) in enumerate((("throttle", 0.0), ("brake", 0.0), ("steer", -1.0))):
         bins = 10 if lo == 0 else 20
         edges = torch.linspace(lo, 1.0, bins + 1)
-        hists[name] = {"edges": [round(float(e), 4) for e in edges],
-                       "counts": torch.histc(action[:, j], bins, lo, 1.0).long().tolist()}  # fmt: skip
+        counts = torch.histc(action[:, j], bins, lo, 1.0).long()  # histc drops values outside [lo, 1]
+        hists[name] = {"edges": [round(float(e), 4) for e in edges], "counts": counts.tolist(),
+                       "outside": int(action.shape[0] - counts.sum())}  # fmt: skip
     out["action_histograms"] = hists
     rare = rare_mask(action, brake_threshold=brake_threshold, steer_threshold=steer_threshold)
     out["rare"] = {
@@ -88,18 +152,27 @@ def format_summary(s: dict[str, Any]) -> str:
             f"{r['rare_frames']} ({100 * r['rare_fraction']:.1f} %), rare : abundant = 1 : {r['abundant_per_rare']:.2f}",
         ]
         for name, h in s["action_histograms"].items():
-            lines.append(f"  {name:8s} [{h['edges'][0]:g}, {h['edges'][-1]:g}] counts {h['counts']}")
+            outside = f", {h['outside']} outside the range" if h.get("outside") else ""
+            lines.append(f"  {name:8s} [{h['edges'][0]:g}, {h['edges'][-1]:g}] counts {h['counts']}{outside}")
+        u = s.get("unusable_frames") or {}
+        if u.get("frames"):
+            cols = "; ".join(f"{k} at {c['frames']} frames (first {', '.join(map(str, c['first']))})"
+                             for k, c in u["columns"].items())
+            lines.append(f"  UNUSABLE: {u['frames']} frames left out of the means and histograms, NaN/inf "
+                         f"or an unknown town in {cols}")
     return "\n".join(lines)
 
 
-def contact_sheet(path: str | os.PathLike, png_path: str | os.PathLike, n: int = 16, seed: int = 0) -> Path:
-    """A PNG grid of ``n`` random BEV frames, titled with episode, step and expert action."""
+def contact_sheet(path: str | os.PathLike, png_path: str | os.PathLike, n: int = 16, seed: int = 0,
+                  *, verify: str = "cheap") -> Path:
+    """A PNG grid of ``n`` random BEV frames, titled with episode, step and expert action
+    (``verify``: :func:`~semi_torchrl.data.storage.load_dataset`'s)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    data, info = _frames(path)
+    data, info = _frames(path, verify)
     if not info.frames:
         raise ValueError(f"{path} holds no frames yet: nothing to draw")
     n = min(int(n), info.frames)

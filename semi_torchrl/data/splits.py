@@ -77,10 +77,11 @@ def end_frames(frames: TensorDictBase, split: Split, undersample: dict | None) -
 
 
 def ratio_summary(frames: TensorDictBase, split: Split, ends: torch.Tensor,
-                  undersample: dict | None) -> dict[str, float | int | None]:
+                  undersample: dict | None) -> dict[str, float | int | str | None]:
     """Rare : abundant of the training frames before and after undersampling (for the report:
     a ratio that does not bind is visible). Rare uses ``undersample``'s thresholds (the
-    defaults without it)."""
+    defaults without it). A ratio without a rare or braking frame is None, with a
+    ``<key>_note`` saying so."""
     th = {k: v for k, v in (undersample or {}).items() if k in ("brake_threshold", "steer_threshold")}
     rows = torch.arange(split.boundary)
     brake = float(th.get("brake_threshold", BRAKE_THRESHOLD))
@@ -92,10 +93,18 @@ def ratio_summary(frames: TensorDictBase, split: Split, ends: torch.Tensor,
         n_ab = idx.numel() - int(rare[idx].sum())
         return n_ab / n_b if n_b else math.inf
 
-    return {"candidates": int(rows.numel()), "kept": int(ends.numel()),
-            "unique_kept": int(ends.unique().numel()),
-            "abundant_per_rare_before": achieved_ratio(frames, rows, **th),
-            "abundant_per_rare_after": achieved_ratio(frames, ends, **th),
-            "abundant_per_brake_before": brake_ratio(rows), "abundant_per_brake_after": brake_ratio(ends),
-            "target": None if not undersample else undersample.get("abundant_per_rare", 3.0),
-            "brake_target": None if not undersample else undersample.get("brake_abundant_per_rare")}
+    out: dict[str, float | int | str | None] = {
+        "candidates": int(rows.numel()), "kept": int(ends.numel()), "unique_kept": int(ends.unique().numel()),
+        "abundant_per_rare_before": achieved_ratio(frames, rows, **th),
+        "abundant_per_rare_after": achieved_ratio(frames, ends, **th),
+        "abundant_per_brake_before": brake_ratio(rows), "abundant_per_brake_after": brake_ratio(ends),
+        "target": None if not undersample else undersample.get("abundant_per_rare", 3.0),
+        "brake_target": None if not undersample else undersample.get("brake_abundant_per_rare")}
+    # No rare (or braking) frame makes a ratio infinite, which strict JSON cannot hold (the stage
+    # records are strict JSON): null, and a note saying why, so a reader does not take it for 0
+    notes = {"abundant_per_rare": "no rare frame", "abundant_per_brake": "no braking frame"}
+    for key, value in list(out.items()):
+        if isinstance(value, float) and math.isinf(value):
+            out[key] = None
+            out[f"{key}_note"] = notes[key.rsplit("_", 1)[0]]
+    return out

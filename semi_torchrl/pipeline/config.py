@@ -22,6 +22,7 @@ from semi_torchrl.data.undersampling import BRAKE_THRESHOLD, STEER_THRESHOLD
 from semi_torchrl.distributed.ray import RayOptions
 from semi_torchrl.modules.policy import CNNNet, SEMINet
 from semi_torchrl.modules.vqvae import VQVAEConfig
+from semi_torchrl.pipeline.ranges import RANGES
 from semi_torchrl.trainers.bc import PolicyTrainConfig
 from semi_torchrl.trainers.vqvae import VQTrainConfig
 
@@ -29,7 +30,6 @@ __all__ = [
     "CollectSection", "DataSection", "RaySection", "UndersampleSection", "VQVAESection", "PolicySection",
     "DaggerSection", "EvalSection", "ReportSection", "SemiBCConfig", "CollectConfig", "TrainVQVAEConfig",
     "TrainPolicyConfig", "EvaluateConfig", "SummarizeConfig", "ShowTownsConfig", "TeleopConfig",
-    "Table2Config", "SCHEMAS", "register_configs",
 ]
 
 
@@ -320,6 +320,7 @@ class SummarizeConfig:
     steer_threshold: float = field(default_factory=lambda: STEER_THRESHOLD)  # rare: |steer| above
     contact_sheet: str | None = None  # also write a grid of random frames to this PNG
     n: int = 16  # frames in the contact sheet
+    verify: str = "full"  # check the files against their commits' hashes: full (every block), cheap, none
 
 
 @dataclass
@@ -343,58 +344,6 @@ class TeleopConfig:
     bev_size: int = 64
 
 
-# The SEMI ablations: which of SEMI's choices carries its gain (Table 1's values: the semi row).
-ABLATION_ROWS: dict[str, dict] = {
-    "semi_p03": {"policy": {"train": {"mask_prob": 0.3}}},
-    "semi_p08": {"policy": {"train": {"mask_prob": 0.8}}},
-    "semi_masks1": {"policy": {"train": {"num_masks": 1}}},
-    "semi_per_frame": {"policy": {"train": {"mask_reference": "per_frame"}}},
-    "semi_no_speed": {"policy": {"net": {"use_speed": False}}},
-}
-
-
-@dataclass
-class Table2Config:
-    """benchmarks/table2.py: every method x seed on the clean and confounded suites."""
-
-    out_dir: str = "runs/table2"  # one main-job run directory per (suite, method, seed)
-    suites: list[str] = field(default_factory=lambda: ["clean", "confounded"])
-    methods: list[str] | None = None  # null: every registered method
-    # per-suite methods, overriding `methods` for that suite (e.g. {confounded: [sw, semi]})
-    suite_methods: dict[str, list[str]] = field(default_factory=dict)
-    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
-    results: str = "benchmarks/results"  # where table2_<preset>.md/.json go
-    # the results files' name; null: table2_<preset>. A run that would drop rows or seeds those
-    # files hold (part of a preset) is refused unless results_overwrite: give it its own stem
-    results_stem: str | None = None
-    results_overwrite: bool = False
-    preset: str = "reduced"  # the name in the results files (set by each preset)
-    plugins: list[str] = field(default_factory=list)  # modules to import first: their towns and methods (docs/extending.md)
-    job: SemiBCConfig = field(default_factory=SemiBCConfig)  # every run's main-job settings
-    # so the encoder is part of each seed's variance; false: one per suite (cheaper)
-    vqvae_per_seed: bool = False  # one VQ-VAE per seed (trained with that seed, shared by its methods)
-    # SEMI ablations: the rows of ablation_rows to run; each runs every seed on
-    # ablation_suites and table2_<preset>_ablations.* pairs it with the semi row on the same tests
-    ablations: list[str] = field(default_factory=list)
-    # row name -> main-job overrides of a SEMI run (add one: +ablation_rows.<name>.policy...=...)
-    ablation_rows: dict[str, Any] = field(default_factory=lambda: {k: dict(v) for k, v in ABLATION_ROWS.items()})
-    ablation_suites: list[str] = field(default_factory=lambda: ["clean"])
-    # keep each finished run's DAgger round datasets and latents (~1 GB per reduced_dagger run);
-    # false deletes them after the run's report (rounds.prune_round_data); a re-run still reuses all
-    keep_round_data: bool = False
-
-
-SCHEMAS: dict[str, type] = {
-    "semi_bc": SemiBCConfig, "collect": CollectConfig, "train_vqvae": TrainVQVAEConfig,
-    "train_policy": TrainPolicyConfig, "evaluate": EvaluateConfig, "summarize": SummarizeConfig,
-    "show_towns": ShowTownsConfig, "teleop": TeleopConfig, "table2": Table2Config,
-}
-
-
-def register_configs() -> None:
-    """Store every schema as ``schema/<recipe>`` in hydra's ConfigStore (idempotent)."""
-    from hydra.core.config_store import ConfigStore
-
-    cs = ConfigStore.instance()
-    for name, node in SCHEMAS.items():
-        cs.store(group="schema", name=name, node=node)
+for _schema in (_Run, CollectConfig, EvaluateConfig, SummarizeConfig, ShowTownsConfig, TeleopConfig):
+    _schema.RANGES = RANGES  # compose_config checks every number against it before anything runs
+# table2's schema and the registry of every schema: pipeline/recipe_configs.py

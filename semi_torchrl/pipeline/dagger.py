@@ -22,6 +22,7 @@ validation loss stays comparable across rounds. Not the paper's method (pure BC)
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from functools import partial
 from pathlib import Path
@@ -101,6 +102,19 @@ def _drive(writer: DatasetWriter, policy: Any, keys: Sequence[str], *, towns: Se
                          progress=progress, on_episode=None)
 
 
+def _source_record(source_dir: str | Path, out_dir: str | Path) -> str:
+    """The source dataset as the round's dataset records it: relative to the round's dataset, so
+    a run directory copied or moved with both resumes an interrupted round; a round begun before
+    that recorded the absolute path, which is kept while it names the same directory."""
+    source = Path(source_dir).resolve()
+    meta = Path(out_dir) / "dataset.json"
+    if meta.is_file():
+        stored = (read_metadata(out_dir).get("config") or {}).get("dagger", {}).get("source")
+        if stored == str(source):
+            return stored
+    return os.path.relpath(source, Path(out_dir).resolve())
+
+
 def drive_and_label(
     source_dir: str | Path,
     out_dir: str | Path,
@@ -133,7 +147,7 @@ def drive_and_label(
     keys = [*FRAME_KEYS, *(k for k in OPTIONAL_FRAME_KEYS if k in src_frames.keys())]
     towns, env_options = list(src.towns), dict(env_options or {})
     config = {"towns": towns, "frames": src.frames + frames, "seed": int(seed),
-              "dagger": {"source": str(Path(source_dir).resolve()), "source_frames": src.frames,
+              "dagger": {"source": _source_record(source_dir, out_dir), "source_frames": src.frames,
                          "policy": _sha256(Path(policy_checkpoint))[:16], "method": method, "frames": frames,
                          "episode_len": episode_len, "n_s": n_s, "env_options": env_options}}
     eps = src_frames.get("episode")

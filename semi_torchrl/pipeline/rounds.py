@@ -12,7 +12,6 @@ the validation routes.
 
 from __future__ import annotations
 
-import json
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -26,7 +25,9 @@ from semi_torchrl.pipeline.dagger import drive_and_label
 from semi_torchrl.pipeline.select import select_by_driving, selects
 from semi_torchrl.pipeline.training import run_train_policy
 from semi_torchrl.trainers import load_policy
+from semi_torchrl.trainers.latents import cache_holds
 from semi_torchrl.utils.config import ConfigError, to_plain
+from semi_torchrl.utils.stages import Stages
 
 __all__ = ["num_rounds", "retrain_seeds", "retrain_name", "selects_of", "train_stage", "dagger_round",
            "retrain_round", "select_policy", "post_bc_stages", "prune_round_data", "StageFn"]
@@ -110,12 +111,13 @@ def dagger_round(cfg: DictConfig, out: Path, res: dict[str, Any], r: int) -> dic
     reuse = None
     if vq:  # a pixel method has no VQ-VAE and no latents
         prev_latents = latents_dir(res) if r == 1 else out / f"dagger{r - 1}" / "latents"
-        cache = prev_latents / "cache.json"
-        if cache.is_file() and json.loads(cache.read_text()).get("dataset") == str(Path(src).resolve()):
+        if cache_holds(prev_latents, src):
             reuse = (prev_latents, int(meta["policy_frames"]))
     trained = train_stage(cfg, res, info.path, d / "policy", seed=int(cfg.seed), latents=d / "latents",
                           reuse=reuse)
-    return trained | {"dataset_dir": str(info.path), "dagger": {
+    # the round's latents are named in its result so that a redo of the round sets them aside too
+    latents = {"latents": str(d / "latents")} if vq else {}
+    return trained | latents | {"dataset_dir": str(info.path), "dagger": {
         "round": r, "frames": info.frames, "policy_frames": meta["policy_frames"],
         "policy_episodes": meta["policy_episodes"], "policy_crashed": meta["policy_crashed"]}}
 
@@ -176,8 +178,9 @@ def prune_round_data(out: str | Path) -> int:
     out = Path(out)
     if not (out / "stages" / "report.json").is_file():
         raise ValueError(f"prune_round_data: {str(out)!r} is not a finished run (no report stage marker)")
-    freed = 0
-    for d in sorted(out.glob("dagger*/dataset")) + sorted(out.glob("dagger*/latents")):
+    freed, gone = 0, sorted(out.glob("dagger*/dataset")) + sorted(out.glob("dagger*/latents"))
+    Stages(out, echo=False).forget_outputs(gone)  # first: a re-run must not redo the rounds for them
+    for d in gone:
         freed += sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
         shutil.rmtree(d)
     return freed

@@ -19,6 +19,12 @@ One output directory per run::
       eval/           routes.jsonl (one line per finished route; a re-run resumes)
       report/         report.md, results.json, <metric>.png, <method>_<town>.gif
 
+The stage results name their files by path; the markers store those inside the run directory
+relative to it and ``Stages`` hands them back resolved in the directory it was opened on, so a
+copied or moved run directory works on its own files (``utils/stages.py``). Each ``*.pt`` has a
+``*.pt.json`` sidecar that every load checks (``trainers/checkpoint.py``), and a reuse checks the
+files a marker recorded: a damaged output redoes its stage and the stages after it.
+
 Each stage's config (``stage_configs``) is its own settings *plus those of every stage it
 depends on*, so changing, say, the VQ-VAE settings of a finished run is reported against the
 VQ-VAE stage and everything after it; ``validate`` raises every config error before any
@@ -34,6 +40,7 @@ from omegaconf import DictConfig
 
 from semi_torchrl.data.dart import Perturbation
 from semi_torchrl.data.labels import check_label_options
+from semi_torchrl.data.storage import METADATA_FILE, verify_dataset
 from semi_torchrl.distributed import collect_with, evaluate_rows
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, get_town
 from semi_torchrl.evaluation.report import load_results, write_report
@@ -42,6 +49,7 @@ from semi_torchrl.evaluation.video import record_video
 from semi_torchrl.methods import get_method
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
 from semi_torchrl.pipeline.context import backend_of, env_options, eval_vqvae, latents_dir
+from semi_torchrl.pipeline.ranges import RANGES
 from semi_torchrl.pipeline.rounds import (
     dagger_round,
     num_rounds,
@@ -63,7 +71,15 @@ from semi_torchrl.pipeline.training import (
 )
 from semi_torchrl.trainers import load_policy, load_vqvae
 from semi_torchrl.trainers.latents import encode_cached
-from semi_torchrl.utils.config import ConfigError, to_plain
+from semi_torchrl.trainers.monitor import LOGGERS
+from semi_torchrl.utils.config import ConfigError, require_file, to_plain
+from semi_torchrl.utils.errors import DamagedFileError
+from semi_torchrl.utils.ranges import check_ranges
+from semi_torchrl.utils.stages import register_dir_check
+
+# A reused stage's dataset (collect, a DAgger round) is checked by its own commits' hashes, a
+# sample of blocks per column (milliseconds): its memmaps are too large to hash on every reuse.
+register_dir_check(METADATA_FILE, lambda d: verify_dataset(d, "cheap"))
 
 __all__ = ["stage_configs", "validate", "collect", "train_vqvae", "encode", "train_policy",
            "dagger_round", "retrain_round", "retrain_name", "retrain_seeds", "select_policy", "post_bc_stages", "final_policy", "evaluate", "report", "summarize", "print_results"]
@@ -177,26 +193,37 @@ def stage_configs(cfg: DictConfig) -> dict[str, dict[str, Any]]:
 
 
 def validate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
-    """Every config error the stages would hit, raised before any of them runs."""
+    """Every config error the stages would hit, raised before any of them runs: the ranges of
+    the numbers, the names (method, towns, logger, backend), the paths that must exist and the
+    BEV size against a given dataset (a run at another size than config.yaml says is refused)."""
+    check_ranges(cfg, RANGES)  # compose_config did for the command line; table2 builds configs too
     configs = stage_configs(cfg)  # method, eval towns, collect.perturb
     backend_of(cfg)
+    if str(cfg.logger) not in LOGGERS:
+        raise ConfigError(f"logger={cfg.logger}: unknown; allowed: {', '.join(LOGGERS)}")
     try:
         check_label_options(str(cfg.data.standstill_brake), cfg.data.pedal_horizon)
     except ValueError as err:
         raise ConfigError(f"data: {err}") from None
+    bev = int(cfg.bev_size)
     if cfg.dataset_dir:
         _, _, frames = open_dataset(cfg.dataset_dir)
-        bev = int(frames.get("pixels").shape[-1])
+        held = int(frames.get("pixels").shape[-1])
+        if held != bev:
+            raise ConfigError(f"bev_size={bev} but dataset_dir {cfg.dataset_dir} holds {held}-px frames: "
+                              f"set bev_size={held} or collect a {bev}-px dataset")
     else:
-        bev = int(cfg.bev_size)
         try:
             for t in cfg.collect.towns:
                 get_town(t)
         except ValueError as err:
             raise ConfigError(f"collect: {err}") from None
     if cfg.vqvae_checkpoint:
+        require_file("vqvae_checkpoint", cfg.vqvae_checkpoint)
         try:
             vqvae = load_vqvae(cfg.vqvae_checkpoint)
+        except DamagedFileError:  # its own one line and exit code, as from every other entry point
+            raise
         except (OSError, ValueError) as err:
             raise ConfigError(f"vqvae_checkpoint: {err}") from None
     else:
@@ -204,7 +231,7 @@ def validate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     try:
         vqvae.latent_shape((bev, bev))
     except ValueError as err:
-        raise ConfigError(f"bev_size {bev} does not fit the VQ-VAE: {err}") from None
+        raise ConfigError(f"bev_size={bev} does not fit the VQ-VAE: {err}") from None
     policy_train_config(cfg.policy, method=str(cfg.method), n_s=int(cfg.n_s), seed=int(cfg.seed),
                         vqvae=vqvae, image_size=(bev, bev))
     return configs

@@ -39,16 +39,18 @@ from semi_torchrl.trainers import (
     train_policy,
     train_vqvae,
 )
+from semi_torchrl.trainers.checkpoint import CheckpointError, load_checkpoint
 from semi_torchrl.trainers.latents import encode_cached
 from semi_torchrl.trainers.monitor import val_summary
 from semi_torchrl.trainers.vqvae import class_shares
-from semi_torchrl.utils.config import ConfigError, to_dataclass, to_plain
+from semi_torchrl.utils.config import ConfigError, require_file, to_dataclass, to_plain
 
 __all__ = [
     "require",
     "open_dataset",
     "make_sampler",
     "check_method",
+    "check_vqvae_path",
     "vqvae_train_config",
     "policy_train_config",
     "run_train_vqvae",
@@ -71,12 +73,24 @@ def check_method(method: str) -> str:
     return method
 
 
+def check_vqvae_path(method: str, path: str | Path | None, where: str = "") -> None:
+    """The one wording, in every recipe, of a latent method without its VQ-VAE checkpoint and
+    of a VQ-VAE path that is no file (``where``: the checkpoint it is for, as a prefix)."""
+    if path is None:
+        if get_method(check_method(method)).needs_vqvae:
+            raise ConfigError(f"{where}method {method!r} reads VQ-VAE latents: pass vqvae=<vqvae.pt>")
+        return
+    require_file("vqvae", path)
+
+
 def open_dataset(path: str | os.PathLike) -> tuple[Any, Any, TensorDictBase]:
     """``(buffer, info, frames)`` of a dataset directory; a bad path is a ConfigError."""
     try:
         rb, info = ds.load_dataset(path)
-    except ValueError as err:
-        raise ConfigError(f"dataset_dir: {err}") from None
+        if info.frames:  # a NaN label would only show steps later, as a non-finite loss
+            ds.check_finite_columns(frames_view(rb), path=path)
+    except ValueError as err:  # a damaged dataset keeps its kind (exit code 4), the rest is config
+        raise (type(err) if isinstance(err, ConfigError) else ConfigError)(f"dataset_dir: {err}") from None
     if info.frames == 0:
         raise ConfigError(f"dataset_dir: {path} holds no frames yet")
     return rb, info, frames_view(rb)
@@ -144,7 +158,7 @@ def run_train_vqvae(
     val = frames[split.boundary :] if split.val_episodes else None
     model = train_vqvae(frames[: split.boundary], cfg, out_dir, val_buffer=val, logger=logger,
                         progress=progress)
-    ckpt = torch.load(out_dir / "vqvae.pt", map_location="cpu", weights_only=True)
+    ckpt = load_checkpoint(out_dir / "vqvae.pt", "vqvae")
     rows = _figure_rows(split, 8)
     png = save_reconstructions(model, frames.get("pixels")[rows].clone(), out_dir / "reconstructions.png")
     last = ckpt["history"][-1] if ckpt["history"] else {}
@@ -187,11 +201,11 @@ def run_train_policy(
         raise ConfigError(f"data: {err}") from None
     vqvae = None
     if m.needs_vqvae or vqvae_path is not None:
-        if vqvae_path is None or not Path(vqvae_path).is_file():
-            raise ConfigError(f"method {method!r} needs a VQ-VAE checkpoint; vqvae={vqvae_path!r} "
-                              "is not a file")
+        check_vqvae_path(method, vqvae_path)
         try:
             vqvae = load_vqvae(vqvae_path)
+        except CheckpointError:
+            raise  # already one line naming the file: the same wording as every other loader
         except ValueError as err:
             raise ConfigError(f"vqvae: {err}") from None
     image_size = tuple(frames.get("pixels").shape[-2:])
@@ -214,7 +228,7 @@ def run_train_policy(
     policy, history = train_policy(train_src, cfg, out_dir, val_source=val_src, vqvae=vqvae,
                                    logger=logger, progress=progress)
     ckpt = out_dir / f"policy_{method}.pt"
-    best = torch.load(ckpt, map_location="cpu", weights_only=True)["best"]
+    best = load_checkpoint(ckpt, "policy")["best"]
     result = {"checkpoint": str(ckpt), "method": method, "steps": len(history), "split": split.to_dict(),
               "end_frames": int(ends.numel()), "val": val_summary(history),
               "undersample": ratio_summary(frames, split, ends, undersample),

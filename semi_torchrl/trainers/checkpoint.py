@@ -4,22 +4,33 @@ Kept apart from `semi_torchrl.trainers.training` so the loops read as optimisati
 is a dict of plain data (state dicts, config dicts, RNG states, the history) with a
 `"kind"` tag, so loading it with `torch.load(weights_only=True)` is safe and a VQ-VAE file
 passed where a policy is expected fails with a message instead of a shape error.
+
+Beside each checkpoint ``atomic_save`` writes ``<name>.json`` (its kind, size and sha256), and
+``load_checkpoint`` (every loader and every resume goes through it) checks the file against it
+first. Why: ``torch.load`` reads a truncated file as a zip error and a flipped byte inside a
+tensor as a good checkpoint; a stage that is about to be reused must be able to tell (checkpoints
+are a few MB, so the full hash costs milliseconds). A checkpoint without a sidecar (written
+before sidecars existed, or copied without it) loads with a warning: nothing tells it from a good
+one, and refusing it would strand every older run.
 """
 
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
-__all__ = ["RESUMABLE", "as_config", "atomic_save", "load_checkpoint", "check_compatible",
-           "load_weights", "check_finite"]
+__all__ = ["RESUMABLE", "SIDECAR_FORMAT", "CheckpointError", "DamagedCheckpointError", "as_config", "atomic_save", "load_checkpoint",
+           "verify_checkpoint", "sidecar_path", "check_compatible", "load_weights", "check_finite"]
 
 import torch
 
-from semi_torchrl.utils.config import config_diff
-from semi_torchrl.utils.io import atomic_write_with
+from semi_torchrl.utils.config import ConfigError, DamagedFileError, config_diff
+from semi_torchrl.utils.io import atomic_write_with, size_and_sha256, write_json_atomic
+
+SIDECAR_FORMAT = 1
 
 # Keys that may change between a run and its resumption: they do not change the weights
 # (``device`` only within floating-point rounding: a run may go on on another device).
@@ -42,23 +53,125 @@ def plain(x: Any) -> Any:
     return json.loads(json.dumps(x))
 
 
+# What to pass instead when a checkpoint of another kind is given (the kind -> its file name).
+_GIVE = {"policy": "policy_<method>.pt", "vqvae": "vqvae.pt"}
+
+
+class CheckpointError(ConfigError):
+    """A checkpoint file that is missing or of another kind: one line a user can act on (a
+    ``ConfigError``, so every recipe prints it without a traceback, exit 2, and a ``ValueError``
+    as before for callers that catch that)."""
+
+
+class DamagedCheckpointError(CheckpointError, DamagedFileError):
+    """A checkpoint that differs from its sidecar or that torch cannot read: a recipe exits with
+    it as damage (4), as with a damaged dataset."""
+
+
+def sidecar_path(path: str | Path) -> Path:
+    """``policy_semi.pt`` -> ``policy_semi.pt.json``: the record of what was saved."""
+    path = Path(path)
+    return path.with_name(path.name + ".json")
+
+
+def _size(n: int) -> str:
+    for unit, scale in (("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.1f} {unit}"
+    return f"{n} B"
+
+
+def _read_sidecar(path: Path) -> dict | None:
+    side = sidecar_path(path)
+    if not side.is_file():
+        return None
+    try:
+        rec = json.loads(side.read_text(encoding="utf-8"))
+        if not isinstance(rec, dict) or not {"kind", "size", "sha256"} <= set(rec):
+            raise ValueError("missing kind/size/sha256")
+    except ValueError as err:  # written atomically, so only a hand edit or disk damage gets here
+        raise DamagedCheckpointError(f"{side} is unreadable ({err}): restore it, or delete it to load "
+                              f"{path.name} unverified") from None
+    return rec
+
+
 def atomic_save(obj: dict, path: Path) -> None:
-    """``torch.save`` that never leaves a torn checkpoint: a resume reads either the previous
-    file or the new one (temporary file, fsync, ``os.replace``, directory fsync)."""
-    atomic_write_with(path, lambda f: torch.save(obj, f))
+    """``torch.save`` that never leaves a torn checkpoint, then its sidecar ``<name>.json``
+    (``kind``, ``size``, ``sha256``) so a load can tell a damaged file from a good one.
+
+    A resume reads either the previous file or the new one (temporary file, fsync,
+    ``os.replace``, directory fsync). The sidecar is written twice: before the rename it
+    accepts both the new file and the one still in place (``previous``), after it only the new
+    one, so a crash at any point leaves a sidecar that accepts whichever file is there.
+    """
+    path = Path(path)
+    records: list[dict] = []
+
+    def record(tmp: Path) -> None:
+        size, sha = size_and_sha256(tmp)
+        rec = {"format": SIDECAR_FORMAT, "kind": obj.get("kind"), "size": size, "sha256": sha}
+        prev = None
+        if path.is_file():  # the file still in place: as it is now, not as its old record says
+            old_size, old_sha = size_and_sha256(path)
+            prev = {"size": old_size, "sha256": old_sha}
+        write_json_atomic(sidecar_path(path), rec | ({"previous": prev} if prev else {}))
+        records.append(rec)
+
+    atomic_write_with(path, lambda f: torch.save(obj, f), before_replace=record)
+    write_json_atomic(sidecar_path(path), records[0])
+
+
+def verify_checkpoint(path: str | Path, kind: str) -> bool:
+    """Check ``path`` against its sidecar (kind, size, sha256); True when verified, False when it
+    has no sidecar (a checkpoint from before sidecars: a one-line warning, the caller loads it
+    anyway). Raises ``CheckpointError`` for a missing file, another kind or a damaged file.
+    Reads only: a failed check changes no file."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path} does not exist (expected a {kind} checkpoint)")
+    rec = _read_sidecar(path)
+    if rec is None:
+        warnings.warn(f"{path} has no {sidecar_path(path).name} (written before checkpoints had "
+                      "sidecars?): cannot verify it, loading it anyway", stacklevel=3)
+        return False
+    if rec["kind"] != kind:
+        raise _kind_error(path, rec["kind"], kind)
+    size, sha = size_and_sha256(path)
+    accepted = [rec, *([rec["previous"]] if rec.get("previous") else [])]
+    if not any(a["size"] == size and a["sha256"] == sha for a in accepted):
+        at_save = f"{_size(rec['size'])} at save" if size != rec["size"] else "as at save"
+        raise damaged(path, f"size {_size(size)}, {at_save}; sha256 differs")
+    return True
+
+
+def damaged(path: Path, why: str) -> DamagedCheckpointError:
+    """The one wording of a damaged checkpoint, whichever loader finds it."""
+    return DamagedCheckpointError(f"{path} is damaged ({why}): restore it or re-run its stage (delete {path.parent})")
+
+
+def _kind_error(path: Path, got: Any, kind: str) -> CheckpointError:
+    give = f": give {_GIVE[kind]}" if kind in _GIVE else ""
+    if isinstance(got, str) and got:
+        return CheckpointError(f"{path} is a {got} checkpoint, not a {kind} checkpoint{give}")
+    return CheckpointError(f"{path} is not a {kind} checkpoint (kind={got!r}){give}")
 
 
 def load_checkpoint(path: Path, kind: str) -> dict:
+    """The checkpoint dict at ``path``, verified (``verify_checkpoint``) and of ``kind``."""
+    path = Path(path)
+    verified = verify_checkpoint(path, kind)
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise ValueError(f"{path} does not exist (expected a {kind} checkpoint)") from None
-    except Exception as err:  # not a torch file at all (unpickling/zip errors vary by input)
-        raise ValueError(f"{path} is not a {kind} checkpoint: torch.load failed "
-                         f"({type(err).__name__}: {str(err).splitlines()[0][:200]})") from None
+    except Exception as err:  # torn or not a torch file (unpickling/zip errors vary by input)
+        first = str(err).splitlines()[0][:160] if str(err) else ""
+        why = f"torch.load: {type(err).__name__}: {first}"
+        if verified:  # the bytes are the ones saved, so not damage: this torch cannot read them
+            raise CheckpointError(f"{path} matches its sidecar but {why} (written by another torch "
+                                  "version?)") from None
+        raise DamagedCheckpointError(f"{path} is damaged or not a {kind} checkpoint ({why}): restore it "
+                                     f"or re-run its stage (delete {path.parent})") from None
     if not isinstance(ckpt, dict) or ckpt.get("kind") != kind:
-        got = ckpt.get("kind") if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise ValueError(f"{path} is not a {kind} checkpoint (kind={got!r})")
+        raise _kind_error(path, ckpt.get("kind") if isinstance(ckpt, dict) else type(ckpt).__name__, kind)
     return ckpt
 
 

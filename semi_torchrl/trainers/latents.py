@@ -32,7 +32,7 @@ from semi_torchrl.trainers._device import check_device, to_device
 from semi_torchrl.trainers.vqvae import load_vqvae
 from semi_torchrl.utils.io import ensure_free_space, fsync_dir, fsync_tree, write_json_atomic
 
-__all__ = ["encode_frames_once", "encode_cached"]
+__all__ = ["encode_frames_once", "encode_cached", "cache_holds"]
 
 
 @torch.no_grad()
@@ -103,6 +103,29 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def _rel(dataset_dir: str | Path, cache_dir: Path) -> str:
+    return os.path.relpath(Path(dataset_dir).resolve(), cache_dir.resolve())
+
+
+def _same(stored: dict, key: dict) -> bool:
+    """The cache holds ``key``'s latents: same frames and VQ-VAE, and the same dataset by its
+    absolute path or by its path relative to the cache (a run directory copied with its
+    dataset: the copy's cache is the copy's; caches from before ``dataset_rel`` by the first)."""
+    where = ("dataset", "dataset_rel")
+    return ({k: v for k, v in stored.items() if k not in where} == {k: v for k, v in key.items() if k not in where}
+            and any(k in stored and stored[k] == key[k] for k in where))
+
+
+def cache_holds(cache_dir: str | Path, dataset_dir: str | Path) -> bool:
+    """Whether the latent cache in ``cache_dir`` encodes the dataset at ``dataset_dir``."""
+    meta = Path(cache_dir) / "cache.json"
+    if not meta.is_file():
+        return False
+    stored = json.loads(meta.read_text())
+    return (stored.get("dataset") == str(Path(dataset_dir).resolve())
+            or stored.get("dataset_rel") == _rel(dataset_dir, Path(cache_dir)))
+
+
 def encode_cached(dataset_dir: str | Path, vqvae_path: str | Path, cache_dir: str | Path,
                   *, device: str = "cpu", reuse: tuple[str | Path, int] | None = None) -> TensorDictBase:
     """Latents of every dataset frame (memmap), encoded once per (dataset, VQ-VAE).
@@ -116,9 +139,9 @@ def encode_cached(dataset_dir: str | Path, vqvae_path: str | Path, cache_dir: st
     rb, info = load_dataset(dataset_dir)
     frames = frames_view(rb)
     key = {"dataset": str(Path(dataset_dir).resolve()), "frames": info.frames,
-           "vqvae_sha256": _sha256(Path(vqvae_path))}
+           "vqvae_sha256": _sha256(Path(vqvae_path)), "dataset_rel": _rel(dataset_dir, cache_dir)}
     meta = cache_dir / "cache.json"
-    if meta.exists() and json.loads(meta.read_text()) == key:
+    if meta.exists() and _same(json.loads(meta.read_text()), key):
         return TensorDict.load_memmap(cache_dir / "storage")
     tmp = cache_dir.with_name(cache_dir.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)

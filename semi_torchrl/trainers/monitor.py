@@ -9,9 +9,10 @@ so turning the bar, the logger or validation on or off never changes the trained
 * Logger: a TorchRL logger (`CSVLogger` by default; `TensorboardLogger` when asked and
   installed). Every `log_every` steps the *mean* of each recorded term over the window is
   logged as `train/<term>` (means, not the last step's value: BC losses on 32-sample
-  batches are noisy). Validation is logged as `val/<term>`. After a resume, the steps
-  between the last checkpoint and the interruption are logged again (CSV rows are
-  appended; the later row of a step wins).
+  batches are noisy). Validation is logged as `val/<term>`. A resumed loop restarts at its
+  checkpoint's step and logs the steps after it again, so the CSV files first drop their
+  rows after that step (`trim_csv_logs`): each step appears once, as in an uninterrupted run.
+  (TensorBoard event files are append-only: there a resumed run's later event of a step wins.)
 * Validation: a fixed subset of held-out samples (chosen once by its own seeded generator),
   scored in eval mode without gradients; the same subset every time, so the numbers are
   comparable across steps and across a resume.
@@ -26,9 +27,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torchrl.record.loggers import Logger, get_logger
+from torchrl.record.loggers import CSVLogger, Logger, get_logger
 
-__all__ = ["LOGGERS", "make_logger", "TrainMonitor", "val_subset", "val_summary"]
+from semi_torchrl.utils.io import atomic_write
+
+__all__ = ["LOGGERS", "make_logger", "TrainMonitor", "trim_csv_logs", "val_subset", "val_summary"]
 
 LOGGERS = ("csv", "tensorboard", "none")
 
@@ -52,6 +55,28 @@ def make_logger(kind: str | Logger | None, log_dir: str | Path, exp_name: str) -
         except ImportError:
             raise ValueError("logger 'tensorboard' needs the tensorboard package; use logger=csv") from None
     return get_logger(kind, logger_name=str(log_dir), experiment_name=exp_name)
+
+
+def trim_csv_logs(logger: Logger | None, last_step: int) -> None:
+    """Drop the rows after ``last_step`` from a `CSVLogger`'s scalar files (``<step>,<value>``
+    lines), before a loop resumed at ``last_step`` logs those steps again; other loggers are
+    left as they are. The files are rewritten whole and atomically, before the logger opens
+    them (it appends through handles it opens on the first `log_scalar`)."""
+    if not isinstance(logger, CSVLogger):
+        return
+    for csv in sorted(Path(logger.experiment.log_dir, "scalars").rglob("*.csv")):
+        lines = csv.read_text(encoding="utf-8").splitlines(keepends=True)
+        kept = [ln for ln in lines if ln.endswith("\n") and _row_step(ln) <= last_step]
+        if kept != lines:
+            atomic_write(csv, "".join(kept))
+
+
+def _row_step(line: str) -> float:
+    """The step of a CSV row; a row that cannot be read (torn by a kill) counts as after any step."""
+    try:
+        return int(line.split(",", 1)[0])
+    except ValueError:
+        return math.inf
 
 
 def val_subset(n: int, size: int, seed: int) -> torch.Tensor:
@@ -90,6 +115,7 @@ class TrainMonitor:
         if isinstance(log_every, bool) or not isinstance(log_every, int) or log_every < 1:
             raise ValueError(f"log_every must be an int >= 1, got {log_every!r}")
         self.logger, self.log_every = logger, log_every
+        trim_csv_logs(logger, start)  # a resume logs the steps after its checkpoint again
         self.bar = tqdm(total=total, initial=start, desc=desc, unit="step", disable=not progress,
                         dynamic_ncols=True, mininterval=1.0)
         self._sums: dict[str, float] = defaultdict(float)

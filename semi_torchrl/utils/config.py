@@ -5,15 +5,20 @@ presets live in one folder per recipe (``recipes/configs/<recipe>/<preset>.yaml`
 from a dataclass schema stored in hydra's ConfigStore at call time (``schema=``), so one
 ``compose_config`` serves every recipe and benchmark with its own folder; compose also never
 changes the working directory or writes an output folder, and ``main(argv)`` can be called
-from a test. Config errors (unknown preset, unknown key, wrong type, a bad path) are
-``ConfigError`` (a ``ValueError``) naming the offending key, and ``run_recipe`` prints them
-as one line without a traceback; any other exception keeps its traceback (it is a bug or
-a runtime failure, not a typo).
+from a test. Config errors (unknown preset, unknown key, wrong type, a value out of its
+range, a bad path) are ``ConfigError`` (a ``ValueError``) naming the offending key, and
+``run_recipe`` prints them as one line without a traceback; so does it a damaged file
+(``DamagedFileError``), an output folder it cannot write (``OutputError``) and Ctrl-C. Any
+other exception keeps its traceback: it is a bug, not something the user can fix.
 """
 
 from __future__ import annotations
 
+import errno
+import os
 import sys
+import tempfile
+import traceback
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
@@ -21,20 +26,22 @@ from typing import Any, TypeVar
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-__all__ = ["ConfigError", "compose_config", "config_diff", "describe", "key_values", "to_dataclass",
+from semi_torchrl.utils.errors import EXIT_CODES, ConfigError, DamagedFileError, OutputError
+from semi_torchrl.utils.ranges import check_ranges
+
+__all__ = ["ConfigError", "DamagedFileError", "OutputError", "EXIT_CODES", "compose_config", "config_diff",
+           "check_out_dir", "require_file", "describe", "key_values", "to_dataclass",
            "to_plain", "run_recipe"]
 
 T = TypeVar("T")
 
-
-class ConfigError(ValueError):
-    """A user-facing configuration mistake (printed without a traceback by `run_recipe`)."""
 
 USAGE = """usage: python {script} [--config-name PRESET] [key=value ...] [--cfg] [--help]
 
   --config-name, -cn PRESET   one of: {presets} (default: {default})
   key=value                   hydra override, e.g. out_dir=runs/x
   --cfg                       print the composed config and exit
+  debug=true                  print the traceback of every error, not just its one line
 """
 
 
@@ -131,6 +138,8 @@ def compose_config(
             want_help = True
         elif arg.startswith("-"):
             raise ConfigError(f"unknown option {arg!r} (see --help)")
+        elif arg.lstrip("+").partition("=")[0] == "debug":
+            continue  # run_recipe's switch, read from argv: not a key of any schema or stage
         else:
             overrides.append(arg)
     presets = _presets(config_dir, recipe)
@@ -151,7 +160,50 @@ def compose_config(
         raise SystemExit(0)
     if cfg.get("plugins"):  # before anything validates a town or method name they register
         import_plugins(cfg.plugins)
+    ranges = getattr(schema, "RANGES", None)
+    if ranges:
+        check_ranges(cfg, ranges)
     return cfg
+
+
+def require_file(key: str, path: Any) -> Path:
+    """``path`` if it is a file, else a one-line ConfigError naming ``key``: the one wording of
+    a missing checkpoint in every recipe."""
+    if path is None or not Path(str(path)).is_file():
+        raise ConfigError(f"{key}={path}: no such file")
+    return Path(str(path))
+
+
+_OS_CAUSES = {errno.EACCES: "permission denied", errno.EPERM: "permission denied",
+              errno.EROFS: "read-only file system", errno.ENOSPC: "no space left on the device",
+              errno.EDQUOT: "disk quota exceeded", errno.ENOTDIR: "a part of the path is a file, not a folder",
+              errno.EEXIST: "a file is in the way (a folder is needed)",
+              errno.EISDIR: "a folder is in the way (a file is needed)"}
+
+
+def _os_cause(err: OSError) -> str | None:
+    """The user-fixable cause of an OSError on a path, in words; None for anything else."""
+    cause = _OS_CAUSES.get(err.errno)
+    if cause is None:
+        return None
+    where = err.filename if err.filename is not None else "?"
+    return f"{cause} ({where})"
+
+
+def check_out_dir(path: Any, key: str = "out_dir") -> Path:
+    """Create ``path`` and prove it writable (a temporary file written and removed), before any
+    stage spends time; a one-line OutputError naming ``key``, the path and the cause otherwise."""
+    out = Path(str(path))
+    try:
+        if out.exists() and not out.is_dir():
+            raise FileExistsError(errno.EEXIST, "exists", str(out))
+        out.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=out, prefix=".write-check-")
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as err:
+        raise OutputError(f"{key}={path}: cannot write there: {_os_cause(err) or err}") from None
+    return out
 
 
 def import_plugins(modules: Iterable[str]) -> list[Any]:
@@ -237,10 +289,39 @@ def key_values(argv: Sequence[str], defaults: dict[str, Any], prog: str,
     return out
 
 
+def _debug(argv: Sequence[str]) -> bool:
+    return any(a.lstrip("+").lower() in ("debug=true", "debug=1", "debug=yes") for a in argv)
+
+
 def run_recipe(main: Callable[[Sequence[str]], Any], argv: Sequence[str] | None = None) -> None:
-    """``main(argv)``, printing a ``ConfigError`` as one ``error:`` line and exiting with 2."""
+    """``main(argv)`` with every user fault as one ``error:`` line on stderr and an exit code:
+
+    * 2: a config error (``ConfigError``: a key, a value, a path, a preset);
+    * 3: an output path the run cannot write (``OutputError``, or an ``OSError`` such as
+      permission denied, read-only, a file in the way, a full disk);
+    * 4: a damaged file the run reads (``DamagedFileError``);
+    * 130: Ctrl-C (``interrupted: rerun the same command to resume``: every stage resumes);
+    * 1: anything else, with its traceback: a bug.
+
+    ``debug=true`` on the command line prints the traceback in every case (same exit code).
+    """
+    args = list(sys.argv[1:] if argv is None else argv)
+    debug = _debug(args)
     try:
-        main(list(sys.argv[1:] if argv is None else argv))
+        main(args)
+    except KeyboardInterrupt:
+        _fail("interrupted: rerun the same command to resume", 130, debug)
     except ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
+        _fail(f"error: {err}", err.exit_code, debug)
+    except OSError as err:
+        cause = _os_cause(err)
+        if cause is None:
+            raise
+        _fail(f"error: {cause}", OutputError.exit_code, debug)  # the path is in the cause
+
+
+def _fail(line: str, code: int, debug: bool) -> None:
+    if debug:
+        traceback.print_exc()
+    print(line, file=sys.stderr)
+    raise SystemExit(code) from None

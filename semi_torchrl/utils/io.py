@@ -17,7 +17,9 @@ left untouched. Appending (e.g. a JSONL log) is not a replace and does not belon
 from __future__ import annotations
 
 import errno
+import hashlib
 import json
+import math
 import os
 import secrets
 import shutil
@@ -26,7 +28,7 @@ from pathlib import Path
 from typing import IO, Any
 
 __all__ = ["FREE_SPACE_MARGIN", "atomic_write", "atomic_write_with", "ensure_free_space", "fsync_dir",
-           "fsync_tree", "repair_jsonl", "write_json_atomic"]
+           "fsync_tree", "repair_jsonl", "size_and_sha256", "write_json_atomic"]
 
 # What a write into a memmap must leave free: the page cache flushes it later, and other files
 # (checkpoints, logs) share the disk.
@@ -54,6 +56,18 @@ def ensure_free_space(path: str | os.PathLike, need_bytes: int, *, what: str,
             f"(+{int(margin) / 2**20:.0f} MiB margin) but {free / 2**20:.1f} MiB are free on the "
             f"filesystem of {str(probe)!r}; free some space and re-run: what is committed is kept"),
             str(probe))
+
+
+def size_and_sha256(path: str | os.PathLike) -> tuple[int, str]:
+    """(size in bytes, sha256 hex) of ``path``, read in 1 MiB blocks (read only: never opens
+    it for writing, so a failed check leaves the file as it was)."""
+    h = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+            size += len(block)
+    return size, h.hexdigest()
 
 
 def fsync_dir(path: str | os.PathLike) -> None:
@@ -92,12 +106,16 @@ def fsync_tree(root: str | os.PathLike) -> None:
         fsync_dir(d)
 
 
-def atomic_write_with(path: str | os.PathLike, write: Callable[[IO[Any]], object], *, binary: bool = True) -> Path:
+def atomic_write_with(path: str | os.PathLike, write: Callable[[IO[Any]], object], *, binary: bool = True,
+                      before_replace: Callable[[Path], object] | None = None) -> Path:
     """Create or replace ``path`` atomically with what ``write(fileobj)`` writes.
 
     For writers that want a file object: ``torch.save(obj, f)``, ``fig.savefig(f, format=...)``,
     ``json.dump(obj, f)``. ``binary=False`` opens the temporary file as UTF-8 text. An
     exception raised by ``write`` leaves the old ``path`` (if any) intact and no temporary file.
+    ``before_replace(tmp)`` runs once the new bytes are durable in ``tmp`` and before the rename:
+    a checkpoint records its hash there, so a crash at any point leaves a record that names
+    whichever file ``path`` then holds (``trainers/checkpoint.py``).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -110,6 +128,8 @@ def atomic_write_with(path: str | os.PathLike, write: Callable[[IO[Any]], object
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        if before_replace is not None:
+            before_replace(tmp)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -133,8 +153,26 @@ def write_json_atomic(path: str | os.PathLike, obj: Any, *, indent: int | None =
     The text is built before the file is touched, so an object that cannot be encoded
     raises without creating or changing anything.
     """
-    text = json.dumps(obj, indent=indent, allow_nan=False) + "\n"
+    try:
+        text = json.dumps(obj, indent=indent, allow_nan=False) + "\n"
+    except ValueError:  # json names no key: find the value, so the bug is one line away from its source
+        where = _non_finite(obj)
+        if where is None:
+            raise
+        raise ValueError(f"{path}: {where[0]}={where[1]} is not finite: strict JSON cannot hold it "
+                         "(write null, with a note saying why)") from None
     return atomic_write(path, text)
+
+
+def _non_finite(obj: Any, key: str = "") -> tuple[str, float] | None:
+    """``(key path, value)`` of the first NaN or infinity in a JSON-like object, else None."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return key or "<value>", obj
+    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, list | tuple) else ()
+    for k, v in items:
+        if (found := _non_finite(v, f"{key}[{k}]" if isinstance(k, int) else f"{key}.{k}" if key else str(k))):
+            return found
+    return None
 
 
 def repair_jsonl(path: str | os.PathLike) -> bool:

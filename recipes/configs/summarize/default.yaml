@@ -1,5 +1,5 @@
 # @package _global_
-# python recipes/summarize.py dataset_dir=DIR [json=true] [contact_sheet=PNG n=16]
+# python recipes/summarize.py dataset_dir=DIR [json=true] [contact_sheet=PNG n=16] [verify=full|cheap|none]
 # Every key and its default: semi_torchrl/pipeline/config.py, or --help.
 defaults:
   - /schema/summarize@_global_

@@ -1,0 +1,84 @@
+"""table2's schema, the SEMI ablation rows and the registry of every recipe's schema.
+
+Why apart from ``pipeline/config.py``: table2 nests a whole main-job config (``job``) and adds
+its own keys, so it sits on top of the recipes' schemas; the registry names them all. Both stay
+importable from ``semi_torchrl.pipeline.config``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from semi_torchrl.pipeline.config import (
+    CollectConfig,
+    EvaluateConfig,
+    SemiBCConfig,
+    ShowTownsConfig,
+    SummarizeConfig,
+    TeleopConfig,
+    TrainPolicyConfig,
+    TrainVQVAEConfig,
+)
+from semi_torchrl.pipeline.ranges import RANGES
+
+__all__ = ["ABLATION_ROWS", "Table2Config", "SCHEMAS", "register_configs"]
+
+
+# The SEMI ablations: which of SEMI's choices carries its gain (Table 1's values: the semi row).
+ABLATION_ROWS: dict[str, dict] = {
+    "semi_p03": {"policy": {"train": {"mask_prob": 0.3}}},
+    "semi_p08": {"policy": {"train": {"mask_prob": 0.8}}},
+    "semi_masks1": {"policy": {"train": {"num_masks": 1}}},
+    "semi_per_frame": {"policy": {"train": {"mask_reference": "per_frame"}}},
+    "semi_no_speed": {"policy": {"net": {"use_speed": False}}},
+}
+
+
+@dataclass
+class Table2Config:
+    """benchmarks/table2.py: every method x seed on the clean and confounded suites."""
+
+    out_dir: str = "runs/table2"  # one main-job run directory per (suite, method, seed)
+    suites: list[str] = field(default_factory=lambda: ["clean", "confounded"])
+    methods: list[str] | None = None  # null: every registered method
+    # per-suite methods, overriding `methods` for that suite (e.g. {confounded: [sw, semi]})
+    suite_methods: dict[str, list[str]] = field(default_factory=dict)
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    results: str = "benchmarks/results"  # where table2_<preset>.md/.json go
+    # the results files' name; null: table2_<preset>. A run that would drop rows or seeds those
+    # files hold (part of a preset) is refused unless results_overwrite: give it its own stem
+    results_stem: str | None = None
+    results_overwrite: bool = False
+    preset: str = "reduced"  # the name in the results files (set by each preset)
+    plugins: list[str] = field(default_factory=list)  # modules to import first: their towns and methods (docs/extending.md)
+    job: SemiBCConfig = field(default_factory=SemiBCConfig)  # every run's main-job settings
+    # so the encoder is part of each seed's variance; false: one per suite (cheaper)
+    vqvae_per_seed: bool = False  # one VQ-VAE per seed (trained with that seed, shared by its methods)
+    # SEMI ablations: the rows of ablation_rows to run; each runs every seed on
+    # ablation_suites and table2_<preset>_ablations.* pairs it with the semi row on the same tests
+    ablations: list[str] = field(default_factory=list)
+    # row name -> main-job overrides of a SEMI run (add one: +ablation_rows.<name>.policy...=...)
+    ablation_rows: dict[str, Any] = field(default_factory=lambda: {k: dict(v) for k, v in ABLATION_ROWS.items()})
+    ablation_suites: list[str] = field(default_factory=lambda: ["clean"])
+    # keep each finished run's DAgger round datasets and latents (~1 GB per reduced_dagger run);
+    # false deletes them after the run's report (rounds.prune_round_data); a re-run still reuses all
+    keep_round_data: bool = False
+
+
+Table2Config.RANGES = RANGES  # as every recipe's schema (pipeline/config.py)
+
+SCHEMAS: dict[str, type] = {
+    "semi_bc": SemiBCConfig, "collect": CollectConfig, "train_vqvae": TrainVQVAEConfig,
+    "train_policy": TrainPolicyConfig, "evaluate": EvaluateConfig, "summarize": SummarizeConfig,
+    "show_towns": ShowTownsConfig, "teleop": TeleopConfig, "table2": Table2Config,
+}
+
+
+def register_configs() -> None:
+    """Store every schema as ``schema/<recipe>`` in hydra's ConfigStore (idempotent)."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    for name, node in SCHEMAS.items():
+        cs.store(group="schema", name=name, node=node)
