@@ -22,3 +22,21 @@ def disk_free(monkeypatch):
         return seen
 
     return set_free
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory):
+    """The smoke main job run once for the session, ``(out_dir, CompletedProcess)``: what
+    test_recipes checks and re-runs, and what test_run_dir_moves copies (it costs ~30 s).
+    With the AVX2 kernels the golden file was recorded with (tests/test_recipes.py)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path_factory.mktemp("smoke") / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2"}
+    r = subprocess.run([sys.executable, str(root / "recipes" / "semi_bc.py"), "--config-name", "smoke",
+                        f"out_dir={out}"], cwd=root, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return out, r

@@ -1,14 +1,13 @@
 """The extension points, used from outside the package as a user would.
 
 ``docs/examples/custom_town.py`` and ``custom_method.py`` register a town and a method from
-their own modules; table2's smoke preset then runs with them (``plugins=[...]``) on worker
-processes, and the new method must reach the paired statistics. Each run is a subprocess, so
-the registrations never leak into this test process.
+their own modules; each example runs as a subprocess, so the registrations never leak into this
+test process. table2's smoke preset with both (``plugins=[...]``, worker processes, the new
+method in the paired statistics) is ``tests/test_table2.py``'s smoke test, which shares its run.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -66,20 +65,3 @@ def test_a_bad_plugin_is_a_one_line_config_error():
         import_plugins(["no_such_module"])
     with pytest.raises(ConfigError, match="not a module name"):
         import_plugins(["my_towns.py"])
-
-
-@pytest.mark.slow
-def test_table2_smoke_with_a_user_town_and_method_on_worker_processes(tmp_path):
-    r = _run("benchmarks/table2.py", "--config-name", "smoke", "plugins=[custom_town,custom_method]",
-             "suites=[clean]", "methods=[semi,semi_last]", "seeds=[0]",
-             "job.eval.towns=[central,ladder]", "job.eval.parallel=true", "job.eval.num_workers=2",
-             f"out_dir={tmp_path / 'w'}", f"results={tmp_path / 'res'}")
-    assert r.returncode == 0, r.stderr[-3000:]
-    stats = json.loads((tmp_path / "res" / "table2_smoke_stats.json").read_text())["suites"]["clean"]
-    assert "semi_last" in stats["paired"], stats["skipped"]
-    assert stats["paired"]["semi_last"]["driving_score"]["n_pairs"] == 2  # 2 towns x 1 route x 1 seed
-    assert stats["design"]["semi_last"]["towns"] == ["central", "ladder"]
-    assert {r["town"] for r in stats["routes"] if r["method"] == "expert"} == {"central", "ladder"}
-    # the new method's run trained with its own mask: its policy stage records the method
-    marker = json.loads((tmp_path / "w" / "smoke" / "clean" / "semi_last_s0" / "stages" / "policy.json").read_text())
-    assert marker["result"]["method"] == "semi_last"

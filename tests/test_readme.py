@@ -44,10 +44,11 @@ def test_headline_check_fails_when_a_number_is_edited(tmp_path, monkeypatch):
 def test_readme_python_blocks_run():
     blocks = re.findall(r"```python\n(.*?)```", README.read_text(encoding="utf-8"), flags=re.S)
     assert len(blocks) >= 2
-    for code in blocks:
-        r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
-                           timeout=300)
-        assert r.returncode == 0, f"{code}\n{r.stderr[-2000:]}"
+    # one interpreter, each block in a fresh namespace (the imports cost more than the blocks)
+    runner = "import sys\nfor i, code in enumerate(sys.argv[1:]):\n    exec(compile(code, f'block {i}', 'exec'), {})"
+    r = subprocess.run([sys.executable, "-c", runner, *blocks], cwd=ROOT, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
 
 
 def test_the_readme_test_command_is_what_ci_runs():

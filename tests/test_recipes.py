@@ -158,11 +158,8 @@ def test_main_job_checks_config_before_running(tmp_path):
 
 # ---------------------------------------------------------------------- main job (smoke)
 @pytest.fixture(scope="module")
-def smoke(tmp_path_factory):
-    out = tmp_path_factory.mktemp("smoke") / "run"
-    r = run_main_job("--config-name", "smoke", f"out_dir={out}")
-    assert r.returncode == 0, r.stderr[-3000:]
-    return out, r
+def smoke(smoke_run):
+    return smoke_run  # conftest.py: one smoke main job per session, shared with test_run_dir_moves
 
 
 @pytest.mark.slow

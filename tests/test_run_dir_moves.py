@@ -173,12 +173,9 @@ def tree_digest(root: Path) -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def copied(tmp_path_factory):
-    """The smoke main job run once, copied with ``cp -a``, and the copy re-run."""
-    root = tmp_path_factory.mktemp("moves")
-    orig, copy = root / "orig", root / "copy"
-    r = run_main_job(f"out_dir={orig}")
-    assert r.returncode == 0, r.stderr[-3000:]
+def copied(tmp_path_factory, smoke_run):
+    """The session's smoke main job (conftest.py), copied with ``cp -a``, and the copy re-run."""
+    orig, copy = smoke_run[0], tmp_path_factory.mktemp("moves") / "copy"
     subprocess.run(["cp", "-a", str(orig), str(copy)], check=True)
     digest = tree_digest(orig)
     before = len(log(copy))

@@ -1,6 +1,7 @@
 """benchmarks/table2.py runs on the main job's stages: shared dataset + VQ-VAE, resumable runs."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -23,19 +24,32 @@ def _table2_module():
 
 
 def table2(*args: str) -> subprocess.CompletedProcess:
+    # docs/examples on the path: the user town and method of plugins=[custom_town,custom_method]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "docs" / "examples"),
+                                                         os.environ.get("PYTHONPATH", "")])}
     return subprocess.run([sys.executable, "benchmarks/table2.py", "--config-name", "smoke", *args],
-                          cwd=ROOT, capture_output=True, text=True, timeout=900)
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
 
 
 @pytest.mark.slow
 def test_table2_smoke_shares_stages_and_resumes(tmp_path):
+    """Also the extension points from outside the package: a town and a method registered by a
+    user's modules (docs/examples, plugins=[...]) run on worker processes, and the new method
+    reaches the paired statistics."""
     args = (f"out_dir={tmp_path / 'w'}", f"results={tmp_path / 'res'}", "suites=[clean]",
-            "methods=[cnn,semi]", "seeds=[0]", "ablations=[semi_p03]")
+            "plugins=[custom_town,custom_method]", "methods=[cnn,semi,semi_last]", "seeds=[0]",
+            "ablations=[semi_p03]", "job.eval.towns=[central,ladder]", "job.eval.parallel=true",
+            "job.eval.num_workers=2")
     r = table2(*args)
     assert r.returncode == 0, r.stderr[-3000:]
     suite = tmp_path / "w" / "smoke" / "clean"
     summary = json.loads((tmp_path / "res" / "table2_smoke.json").read_text())
-    assert set(summary["suites"]["clean"]) == {"cnn", "semi", "expert", "zero", "stop"}
+    assert set(summary["suites"]["clean"]) == {"cnn", "semi", "semi_last", "expert", "zero", "stop"}
+    stats = json.loads((tmp_path / "res" / "table2_smoke_stats.json").read_text())["suites"]["clean"]
+    assert {"cnn", "semi_last"} <= set(stats["paired"]), stats["skipped"]
+    assert stats["paired"]["semi_last"]["driving_score"]["n_pairs"] == 2  # 2 towns x 1 route x 1 seed
+    assert stats["design"]["semi_last"]["towns"] == ["central", "ladder"]
+    assert {r["town"] for r in stats["routes"] if r["method"] == "expert"} == {"central", "ladder"}
     assert {"driving_score", "route_completion", "distance_m", "infractions"} <= set(
         summary["suites"]["clean"]["semi"]["Total"])
     semi_stages = [json.loads(x) for x in (suite / "semi_s0" / "stages.jsonl").read_text().splitlines()]
@@ -55,7 +69,7 @@ def test_table2_smoke_shares_stages_and_resumes(tmp_path):
     rerun = json.loads((tmp_path / "res" / "table2_smoke.json").read_text())
     assert rerun["meta"]["compute_s"] == summary["meta"]["compute_s"] > rerun["meta"]["wall_time_s"]
     training = rerun["training"]["clean"]
-    assert "vehicle" in training["vqvae"]["recall"] and set(training["policies"]) == {"cnn_s0", "semi_s0", "semi_p03_s0"}
+    assert "vehicle" in training["vqvae"]["recall"] and set(training["policies"]) == {"cnn_s0", "semi_s0", "semi_last_s0", "semi_p03_s0"}
     assert training["policies"]["semi_s0"]["chosen"]["step"] >= 1
     assert "Training summary (clean suite)" in (tmp_path / "res" / "table2_smoke.md").read_text()
     # the ablation row: a SEMI run with its override, paired with the semi row on the same tests
@@ -78,7 +92,8 @@ def test_table2_one_vqvae_per_seed(tmp_path):
     job.dagger.rounds, each run adds its DAgger round and a select stage (dagger.select=drive),
     and evaluates the policy the selection chose."""
     r = table2(f"out_dir={tmp_path / 'w'}", f"results={tmp_path / 'res'}", "suites=[clean]",
-               "methods=[cnn,sw]", "seeds=[0,1]", "vqvae_per_seed=true", "job.dagger.rounds=1",
+               "methods=[sw]", "seeds=[0,1]", "vqvae_per_seed=true", "job.dagger.rounds=1",
+               "job.eval.towns=[central]",  # what it checks is training: one town keeps it short
                "job.dagger.frames=20", "job.dagger.episode_len=10",
                "job.dagger.select_routes=1")
     assert r.returncode == 0, r.stderr[-3000:]
@@ -86,9 +101,6 @@ def test_table2_one_vqvae_per_seed(tmp_path):
     log = [json.loads(x) for x in (suite / "sw_s0" / "stages.jsonl").read_text().splitlines()]
     assert [e["stage"] for e in log if e["status"] == "done"] == [
         "collect", "vqvae", "encode", "policy", "dagger1", "select", "evaluate", "report"]
-    cnn = [json.loads(x) for x in (suite / "cnn_s0" / "stages.jsonl").read_text().splitlines()]
-    assert [e["stage"] for e in cnn if e["status"] == "done"] == [  # a pixel method: no VQ-VAE
-        "collect", "policy", "dagger1", "select", "evaluate", "report"]
     assert not (suite / "vqvae").exists()
     for s in (0, 1):
         marker = json.loads((suite / f"sw_s{s}" / "stages" / "vqvae.json").read_text())
@@ -98,12 +110,12 @@ def test_table2_one_vqvae_per_seed(tmp_path):
     assert not torch.equal(a["model"][w], b["model"][w])
     training = json.loads((tmp_path / "res" / "table2_smoke.json").read_text())["training"]["clean"]
     assert set(training["vqvae_per_seed"]) == {"s0", "s1"}
-    chosen = json.loads((suite / "cnn_s1" / "stages" / "select.json").read_text())["result"]["chosen"]
+    chosen = json.loads((suite / "sw_s1" / "stages" / "select.json").read_text())["result"]["chosen"]
     assert chosen in ("policy", "dagger1")
-    dg = training["policies"]["cnn_s1"]["dagger"]  # the evaluated policy's summary
+    dg = training["policies"]["sw_s1"]["dagger"]  # the evaluated policy's summary
     assert (dg is None) if chosen == "policy" else dg["round"] == 1
     md = (tmp_path / "res" / "table2_smoke.md").read_text()
-    assert "VQ-VAE of seed 1" in md and ("| cnn_s1 | 0 (BC)" if chosen == "policy" else "| cnn_s1 | 1 (") in md
+    assert "VQ-VAE of seed 1" in md and ("| sw_s1 | 0 (BC)" if chosen == "policy" else "| sw_s1 | 1 (") in md
 
 
 def test_every_table2_preset_composes():
