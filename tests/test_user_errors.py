@@ -313,12 +313,14 @@ def test_a_resumed_vqvae_logs_each_step_once(data32, tmp_path):
 
 # ---------------------------------------------------------------------- Ctrl-C and the inf record (smoke)
 @pytest.mark.slow
-def test_ctrl_c_is_one_line_and_the_rerun_resumes_and_records_null_ratios(tmp_path):
+def test_ctrl_c_is_one_line_and_the_rerun_resumes_and_records_null_ratios(tmp_path, smoke_run):
     """The smoke main job with ``dagger.frames=300`` (a round without a braking frame: the
     ratio that was infinite): Ctrl-C after the first stage, exit 130, then the same command
-    reuses that stage and completes, its DAgger record holding null and a note."""
-    out = tmp_path / "run"
-    args = [sys.executable, "recipes/semi_bc.py", "--config-name", "smoke", f"out_dir={out}", "dagger.frames=300"]
+    reuses that stage and completes, its DAgger record holding null and a note. It reads the
+    session's smoke dataset and VQ-VAE (conftest.py; read only), so only the policy stages run."""
+    out, smoke = tmp_path / "run", smoke_run[0]
+    args = [sys.executable, "recipes/semi_bc.py", "--config-name", "smoke", f"out_dir={out}", "dagger.frames=300",
+            f"dataset_dir={smoke / 'dataset'}", f"vqvae_checkpoint={smoke / 'vqvae' / 'vqvae.pt'}"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 300
@@ -338,3 +340,16 @@ def test_ctrl_c_is_one_line_and_the_rerun_resumes_and_records_null_ratios(tmp_pa
     und = record["result"]["undersample"]
     assert und["abundant_per_brake_after"] is None  # the round drove without braking once
     assert und["abundant_per_brake_after_note"] == "no braking frame"
+
+
+def test_an_error_raised_while_handling_ctrl_c_is_still_an_interruption(capsys):
+    # Ctrl-C inside tensordict's to_module context in BC training surfaced as a RuntimeError
+    # raised during the KeyboardInterrupt's handling
+    def main(argv):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise RuntimeError("Converting a tensordict to boolean value is not permitted") from None
+
+    code, err = fails(main, [], capsys)
+    assert code == 130 and err.strip() == "interrupted: rerun the same command to resume"

@@ -318,6 +318,23 @@ def run_recipe(main: Callable[[Sequence[str]], Any], argv: Sequence[str] | None 
         if cause is None:
             raise
         _fail(f"error: {cause}", OutputError.exit_code, debug)  # the path is in the cause
+    except Exception as err:
+        # Ctrl-C inside a library's context manager can surface as another error raised while
+        # handling it (seen: tensordict's to_module exit in BC training raises RuntimeError)
+        if not _interrupted(err):
+            raise
+        _fail("interrupted: rerun the same command to resume", 130, debug)
+
+
+def _interrupted(err: BaseException) -> bool:
+    """Whether ``err`` was raised while a KeyboardInterrupt was being handled."""
+    seen: set[int] = set()
+    while err is not None and id(err) not in seen:
+        if isinstance(err, KeyboardInterrupt):
+            return True
+        seen.add(id(err))
+        err = err.__context__ or err.__cause__
+    return False
 
 
 def _fail(line: str, code: int, debug: bool) -> None:
