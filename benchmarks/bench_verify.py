@@ -105,8 +105,8 @@ def bench_smoke(tmp: Path) -> dict[str, Any]:
 
 
 def bench_default_scale(tmp: Path, reps: int) -> dict[str, Any]:
-    from semi_torchrl.utils.hashing import extend_block_hashes, first_mismatch, sample_blocks
     from semi_torchrl.data.storage import BLOCK_BYTES
+    from semi_torchrl.utils.hashing import extend_block_hashes, first_mismatch, sample_blocks
 
     path = tmp / "pixels.memmap"
     size = DEFAULT_FRAMES * FRAME_BYTES
