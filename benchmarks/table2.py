@@ -26,7 +26,6 @@ refused.
     python benchmarks/table2.py suite_methods.confounded=[cnn,oreo,sw,semi,dropout]  # all five there too
     python benchmarks/table2.py --config-name quick      # ~12 min, a first look
     python benchmarks/table2.py --config-name full       # paper scale (hours)
-    python benchmarks/table2.py --config-name powered    # SEMI vs SW sized for the paper's effect
     python benchmarks/table2.py --config-name reduced_dagger  # + 2 DAgger rounds (161 min of stage
                                                          # time for 4 methods x 3 seeds at 77 raw steps/s)
     # part of a preset writes its own results files (here table2_reduced_dagger_confounded.*); with
@@ -80,6 +79,14 @@ def _suite_job(cfg: DictConfig, suite: str, root: Path) -> DictConfig:
         for section in ("collect", "eval"):
             job[section].env_options["confounded"] = SUITES[suite]
     return job
+
+
+def data_seed(job: DictConfig, seed: int) -> int:
+    """The collection seed of seed ``seed``'s own dataset (``data_per_seed``): the job's
+    collection seed plus ``seed``, so seed 0 collects the suite's usual dataset. Collection
+    seeds never hit an evaluation route and datasets of two seeds share no routes
+    (``data.collection.episode_seed``)."""
+    return int(job.collect.seed) + int(seed)
 
 
 def _run(job: DictConfig, names: Sequence[str], timings: dict[str, float], tag: str) -> dict:
@@ -143,15 +150,19 @@ def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]
     ablation rows' results)."""
     job = _suite_job(cfg, suite, root)
     job.method = "semi"  # any latent method: the shared stages do not depend on it
-    per_seed = bool(cfg.vqvae_per_seed)
-    shared = _run(job, ("collect",) if per_seed else ("collect", "vqvae", "encode"), timings,
-                  f"{suite}/shared")
+    per_data = bool(cfg.data_per_seed)
+    per_seed = per_data or bool(cfg.vqvae_per_seed)
+    shared = {} if per_data else _run(job, ("collect",) if per_seed else ("collect", "vqvae", "encode"),
+                                      timings, f"{suite}/shared")
     vqvaes = {int(s): shared.get("vqvae") for s in cfg.seeds}
-    if per_seed:  # seed s's VQ-VAE, trained with seed s on the suite's dataset
+    datasets = {int(s): shared.get("collect", {}).get("dataset_dir") for s in cfg.seeds}
+    if per_seed:  # seed s's VQ-VAE, trained with seed s on the suite's (or seed s's own) dataset
         for s in cfg.seeds:
-            sj = OmegaConf.merge(job, {"out_dir": str(root / f"vqvae_s{s}"), "seed": int(s),
-                                       "dataset_dir": shared["collect"]["dataset_dir"]})
-            vqvaes[int(s)] = _run(sj, ("collect", "vqvae", "encode"), timings, f"{suite}/shared")["vqvae"]
+            over = ({"out_dir": str(root / f"data_s{s}"), "collect": {"seed": data_seed(job, s)}}
+                    if per_data else {"out_dir": str(root / f"vqvae_s{s}"), "dataset_dir": datasets[int(s)]})
+            sj = OmegaConf.merge(job, {"seed": int(s)}, over)
+            res = _run(sj, ("collect", "vqvae", "encode"), timings, f"{suite}/shared")
+            vqvaes[int(s)], datasets[int(s)] = res["vqvae"], res["collect"]["dataset_dir"]
     results, ablated = [], []
     summaries = {"vqvae": vqvaes[int(cfg.seeds[0])].get("metrics"), "policies": {},
                  "vqvae_per_seed": {f"s{s}": v.get("metrics") for s, v in vqvaes.items()}
@@ -160,7 +171,7 @@ def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]
         for seed in cfg.seeds:
             run = OmegaConf.merge(job, over, {
                 "out_dir": str(root / f"{name}_s{seed}"), "method": method, "seed": int(seed),
-                "dataset_dir": shared["collect"]["dataset_dir"],
+                "dataset_dir": datasets[int(seed)],
                 "vqvae_checkpoint": vqvaes[int(seed)]["checkpoint"],
                 "eval": dict.fromkeys(BASELINES, False), "report": {"video": False}})
             print(f"[table2] {suite}: {name} seed {seed}", flush=True)
@@ -179,7 +190,7 @@ def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]
                       f"({freed / 2**30:.2f} GiB; keep_round_data=true keeps it)", flush=True)
     jsonl = root / "baselines.jsonl"
     stages = Stages(root, echo=False)
-    env_options = {"bev_size": shared["collect"]["bev_size"], **OmegaConf.to_container(job.eval.env_options)}
+    env_options = {"bev_size": int(job.bev_size), **OmegaConf.to_container(job.eval.env_options)}
     towns = list(job.eval.towns) if job.eval.towns else eval_towns()  # the methods' towns
     for name in BASELINES:
         conf = {"towns": towns, "num_routes": int(job.eval.num_routes), "max_steps": job.eval.max_steps,

@@ -14,7 +14,7 @@ from semi_torchrl.envs.bev import (
     BEVRasteriser,
     VehicleBox,
 )
-from semi_torchrl.envs.driving_env import DrivingEnv
+from semi_torchrl.envs.driving_env import BRAKE_LIGHT_THRESHOLD, DrivingEnv
 
 SIZE, MPP = 64, 0.75
 
@@ -88,6 +88,35 @@ def test_brake_light_only_when_confounded_and_braking():
     assert brake_pixels(True, 0.8) > 0
     assert brake_pixels(True, 0.0) == 0
     assert brake_pixels(False, 0.8) == 0
+
+
+def _lit(obs) -> bool:
+    return bool((obs["pixels"].transpose(1, 2, 0) == COLOURS["brake_light"]).all(-1).any())
+
+
+def test_expert_light_shows_the_expert_command_not_the_executed_action():
+    """light_source="expert" (a confounded collection): the lamp shows the expert's label of the
+    previous frame, whatever was executed, so DART noise on the brake never lights it."""
+    env = DrivingEnv("central", bev_size=SIZE, confounded=True, light_source="expert", expert=True)
+    obs, _ = env.reset(seed=2)  # the expert brakes from frame 21 on this route
+    seen = set()
+    for t in range(150):  # the expert drives, but its brakes are released and it brakes when it would not
+        label = float(obs["expert_action"][1])
+        action = obs["expert_action"].copy()
+        action[1] = 0.0 if label > BRAKE_LIGHT_THRESHOLD else 0.3 if t % 10 == 0 else action[1]
+        obs, _, term, _, _ = env.step(action)
+        assert _lit(obs) == (label > BRAKE_LIGHT_THRESHOLD), t
+        seen.add((_lit(obs), float(action[1]) > BRAKE_LIGHT_THRESHOLD))
+        if term:
+            break
+    assert {(True, False), (False, True)} <= seen  # lit without an executed brake, and the reverse
+
+
+def test_light_source_is_checked():
+    with pytest.raises(ValueError, match="light_source must be one of action, expert, got 'executed'"):
+        DrivingEnv("rural", bev_size=SIZE, confounded=True, light_source="executed")
+    with pytest.raises(ValueError, match="needs expert=True"):
+        DrivingEnv("rural", bev_size=SIZE, confounded=True, light_source="expert")
 
 
 def test_env_bev_shows_route_ego_and_road():

@@ -175,7 +175,7 @@ def test_expert_follows_the_route_in_every_town(town):
 
 
 def test_route_is_extended_so_a_test_never_runs_out_of_road(monkeypatch):
-    import semi_torchrl.envs.driving_env as de
+    import semi_torchrl.envs.route as de
 
     monkeypatch.setattr(de, "ROUTE_LOOKAHEAD", 60.0)  # extend often within a short test
     env = DrivingEnv("village", bev_size=32, expert=True, max_steps=400)

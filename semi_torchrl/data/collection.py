@@ -185,6 +185,10 @@ def _open_writer(
     """Check the arguments, open (or resume) the dataset; returns the writer and the options of
     every worker's ``make_collect_env`` (shared with ``semi_torchrl.distributed``)."""
     _check_args(towns, frames, seed, num_workers, noise, episode_len, env_options)
+    if env_options.get("confounded") and "light_source" not in env_options:
+        # the expert drives: its light shows its own command, not the DART-perturbed action
+        # (envs/driving_env.py, LIGHT_SOURCES); light_source="action" is the earlier design
+        env_options = {**env_options, "light_source": "expert"}
     max_len = episode_len or max(get_town(t).max_steps for t in towns)
     config = json.loads(json.dumps(
         {"towns": list(towns), "frames": frames, "seed": seed, "noise": float(noise),

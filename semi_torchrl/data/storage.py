@@ -67,7 +67,7 @@ _UNVERIFIABLE_WARNED: set[str] = set()  # datasets without hashes, warned about 
 
 # The sources that decide what a frame holds (paths relative to the package): the env, BEV,
 # expert and towns, and the collection code (episode schedule, DART noise, frame rows).
-_RECORDING_SOURCES = ("envs/driving_env.py", "envs/action.py", "envs/bev.py", "envs/expert.py",
+_RECORDING_SOURCES = ("envs/driving_env.py", "envs/route.py", "envs/action.py", "envs/bev.py", "envs/expert.py",
                       "envs/towns.py", "data/collection.py", "data/dart.py")
 
 

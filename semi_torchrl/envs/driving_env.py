@@ -26,7 +26,6 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from highway_env.utils import wrap_to_pi
 from highway_env.vehicle.kinematics import Vehicle
 
 from semi_torchrl.envs.action import ACTION_HIGH, ACTION_LOW, action_to_controls, resistance
@@ -40,15 +39,18 @@ from semi_torchrl.envs.bev import (
 )
 from semi_torchrl.envs.expert import EXPERT_STATE_DIM, ExpertDriver
 from semi_torchrl.envs.prediction import _Predict
+from semi_torchrl.envs.route import RoutePlanner
 from semi_torchrl.envs.town_map import get_map
 from semi_torchrl.envs.towns import Town, check_seed, get_town
 from semi_torchrl.envs.traffic import LaneLocator, TownRoad, TrafficManager, _LocalLane
 
-BRAKE_LIGHT_THRESHOLD = 0.05  # previous brake above this lights the confounder
+BRAKE_LIGHT_THRESHOLD = 0.05  # previous commanded brake above this lights the confounder
+# The light shows the brake commanded a frame ago: "action", the action stepped with (a policy's
+# at evaluation); "expert", the expert's label, when it drives under DART noise (an actuator
+# perturbation must not light it: docs/protocol.md, "The confounded suite")
+LIGHT_SOURCES = ("action", "expert")
 MAX_SPEED = 40.0
 OFFROAD_MARGIN = 1.0  # m beyond the nearest lane's edge (the whole car has left the road)
-ROUTE_LOOKAHEAD = 250.0  # m of planned route kept ahead of the ego
-ROUTE_VIEW = (20.0, 90.0)  # m of route drawn behind/ahead of the ego in the BEV
 BLOCKED_SPEED, BLOCKED_CLEAR = 0.5, 15.0  # m/s "not moving"; m of free path that makes it "blocked"
 TRAFFIC_RADIUS = 40.0  # m, the surrounding traffic of the min-speed infraction
 
@@ -91,7 +93,7 @@ class _Sim:
         self.road, self.time, self.steps = road, 0.0, 0
 
 
-class DrivingEnv(gym.Env):
+class DrivingEnv(RoutePlanner, gym.Env):
     """One town of the suite as a gymnasium env with a Dict observation (see DESIGN.md keys)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
@@ -108,6 +110,7 @@ class DrivingEnv(gym.Env):
         max_steps: int | None = None,
         density: float = 1.0,
         confounded: bool = False,
+        light_source: str = "action",
         expert: bool = False,
         offroad_is_collision: bool = True,
         blocked_after_s: float = 30.0,
@@ -130,6 +133,11 @@ class DrivingEnv(gym.Env):
             raise ValueError(f"blocked_after_s must be a positive number of seconds, got {blocked_after_s!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if light_source not in LIGHT_SOURCES:
+            raise ValueError(f"light_source must be one of {', '.join(LIGHT_SOURCES)}, got {light_source!r}")
+        if light_source == "expert" and not expert:
+            raise ValueError("light_source='expert' lights the lamp from the expert's label: it needs expert=True")
+        self.light_source = light_source
         self.render_mode = render_mode
         self.policy_frequency, self.simulation_frequency = policy_frequency, simulation_frequency
         self.max_steps, self.density = max_steps, float(density)
@@ -174,110 +182,6 @@ class DrivingEnv(gym.Env):
         self.observation_space = spaces.Dict(obs)
         self.action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, (3,), np.float32)
 
-    # ------------------------------------------------------------------ route
-    def _continue_lanes(self, prev: tuple[str, str, int] | None, roads, first_lane: int = 0):
-        """Pick, for each road of ``roads``, the lane continuing the previous one."""
-        g = self.tmap.network.graph
-        out = []
-        for a, b in roads:
-            if prev is None:
-                out.append((a, b, first_lane))
-            else:
-                lane = g[prev[0]][prev[1]][prev[2]]
-                end = lane.position(lane.length, 0)
-                n = len(g[a][b])
-                best = min(range(n), key=lambda i: float(np.linalg.norm(g[a][b][i].position(0, 0) - end)))
-                out.append((a, b, best))
-            prev = out[-1]
-        return out
-
-    def _extend_route(self) -> None:
-        """Append random destinations until ``ROUTE_LOOKAHEAD`` m of route lie ahead."""
-        rng = self.np_random
-        edges = self.tmap.road_edges
-        while self.route_length - self._dist0 - self._distance_along() < ROUTE_LOOKAHEAD:
-            last = self.route[-1]
-            while True:
-                goal = edges[int(rng.integers(len(edges)))]
-                if goal != last[:2]:
-                    break
-            path = self.tmap.shortest_path(last[1], goal[0])
-            roads = list(zip(path[:-1], path[1:], strict=True)) + [goal]
-            new = self._continue_lanes(last, roads)
-            self._append_lanes(new)
-
-    def _append_lanes(self, new) -> None:
-        g = self.tmap.network.graph
-        for idx in new:
-            lane = g[idx[0]][idx[1]][idx[2]]
-            self.route.append(idx)
-            self.route_lanes.append(lane)
-            self.route_start_s.append(self.route_length)
-            self.route_length += float(lane.length)
-
-    def _replan_from(self, k: int, lane_id: int) -> None:
-        """The ego moved to lane ``lane_id`` of route road ``k``: re-pick the lanes from there."""
-        roads = [r[:2] for r in self.route[k:]]
-        del self.route[k:], self.route_lanes[k:], self.route_start_s[k:]
-        self.route_length = self.route_start_s[-1] + self.route_lanes[-1].length if self.route else 0.0
-        self._append_lanes(self._continue_lanes(None, roads[:1], lane_id) + self._continue_lanes(
-            (roads[0][0], roads[0][1], lane_id), roads[1:]))
-        self._view_k = -1
-
-    def _draw_route(self) -> None:
-        """Rasterise the stretch of route around the ego (re-drawn when the ego reaches a new lane)."""
-        if self._view_k == self.route_k:
-            return
-        self._view_k = self.route_k
-        here = self.route_start_s[self.route_k]
-        lo, hi = here - ROUTE_VIEW[0], here + ROUTE_VIEW[1] + self.route_lanes[self.route_k].length
-        lanes = [ln for ln, s0 in zip(self.route_lanes, self.route_start_s, strict=True)
-                 if s0 + ln.length >= lo and s0 <= hi]
-        self.bev.set_route(lanes)
-
-    def _update_route(self) -> None:
-        """Advance along the route; follow the ego onto another lane of the same road."""
-        ego_lane = self.ego.lane_index
-        for k in range(self.route_k, min(self.route_k + 3, len(self.route))):
-            if self.route[k][:2] == ego_lane[:2]:
-                self.route_k = k
-                if self.route[k][2] != ego_lane[2]:
-                    self._replan_from(k, ego_lane[2])
-                break
-        # Junction lanes need not touch: hand over to the next route lane as soon as it is the
-        # closer one (lane distance counts both lateral offset and overshoot of the lane ends).
-        pos = self.ego.position
-        while (
-            self.route_k + 1 < len(self.route)
-            and self.route_lanes[self.route_k + 1].distance(pos) < self.route_lanes[self.route_k].distance(pos)
-        ):
-            self.route_k += 1
-        self._extend_route()
-        self._draw_route()
-        self.ego.planned = self.route_lanes[self.route_k:self.route_k + 3]
-
-    def _distance_along(self) -> float:
-        lane = self.route_lanes[self.route_k]
-        s = float(np.clip(lane.local_coordinates(self.ego.position)[0], 0.0, lane.length))
-        return self.route_start_s[self.route_k] + s - self._dist0
-
-    def route_signals(self) -> tuple[float, float, float]:
-        """(heading error rad, lateral offset m, distance along the route m) w.r.t. the current route lane."""
-        lane = self.route_lanes[self.route_k]
-        s, lat = lane.local_coordinates(self.ego.position)
-        err = float(wrap_to_pi(self.ego.heading - lane.heading_at(float(np.clip(s, 0, lane.length)))))
-        return err, float(lat), self._distance_along()
-
-    def speed_limit_ahead(self, horizon: float = 30.0) -> float:
-        """The lowest speed limit of the route within ``horizon`` m ahead (what a driver obeys)."""
-        here = self._distance_along() + self._dist0
-        lim = self.route_lanes[self.route_k].speed_limit
-        for k in range(self.route_k + 1, len(self.route)):
-            if self.route_start_s[k] > here + horizon:
-                break
-            lim = min(lim, self.route_lanes[k].speed_limit)
-        return float(lim)
-
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None:
@@ -307,7 +211,7 @@ class DrivingEnv(gym.Env):
         self._draw_route()
         ego.planned = self.route_lanes[:3]
         self.steps = 0
-        self.prev_brake = 0.0
+        self.prev_brake = self._expert_brake = 0.0
         self.last_action = np.zeros(3, np.float32)
         self._still_since, self._still_at = 0.0, 0.0
         if self.expert is not None:
@@ -341,7 +245,8 @@ class DrivingEnv(gym.Env):
         self.traffic.maintain(self.ego, self.np_random, 1.0 / self.policy_frequency)
         self.steps += 1
         self._fresh_seed = None
-        self.prev_brake = float(clipped_a[1])
+        # the brake commanded at the frame just left: the light of the next observation
+        self.prev_brake = self._expert_brake if self.light_source == "expert" else float(clipped_a[1])
         self.last_action = clipped_a
         self._update_route()
         offroad = self.offroad_is_collision and not self.ego.lane.on_lane(self.ego.position, margin=OFFROAD_MARGIN)
@@ -389,6 +294,7 @@ class DrivingEnv(gym.Env):
         }
         if self.expert is not None:
             obs["expert_action"] = self.expert.act().astype(np.float32)
+            self._expert_brake = float(np.clip(obs["expert_action"][1], 0.0, 1.0))
             obs["expert_state"] = self.expert.state()
         return obs
 

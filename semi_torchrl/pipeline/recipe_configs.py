@@ -43,7 +43,7 @@ class Table2Config:
     suites: list[str] = field(default_factory=lambda: ["clean", "confounded"])
     methods: list[str] | None = None  # null: every registered method
     # per-suite methods, overriding `methods` for that suite (e.g. {confounded: [sw, semi]})
-    suite_methods: dict[str, list[str]] = field(default_factory=dict)
+    suite_methods: dict[str, list[str] | None] = field(default_factory=dict)
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     results: str = "benchmarks/results"  # where table2_<preset>.md/.json go
     # the results files' name; null: table2_<preset>. A run that would drop rows or seeds those
@@ -55,6 +55,9 @@ class Table2Config:
     job: SemiBCConfig = field(default_factory=SemiBCConfig)  # every run's main-job settings
     # so the encoder is part of each seed's variance; false: one per suite (cheaper)
     vqvae_per_seed: bool = False  # one VQ-VAE per seed (trained with that seed, shared by its methods)
+    # each seed its own collection (collect.seed + seed), dataset and VQ-VAE, so the data's
+    # variance is in the intervals (implies vqvae_per_seed)
+    data_per_seed: bool = False
     # SEMI ablations: the rows of ablation_rows to run; each runs every seed on
     # ablation_suites and table2_<preset>_ablations.* pairs it with the semi row on the same tests
     ablations: list[str] = field(default_factory=list)
