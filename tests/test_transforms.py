@@ -193,21 +193,51 @@ def test_bad_inputs():
         tr._call(td)
 
 
-def test_random_dropout_is_elementwise_with_same_layout():
-    n, p = 500, 0.6
-    td = TensorDict({"latent": torch.ones(n, 4, 3, 4, 4), "action": torch.zeros(n, 3)}, [n])
-    out = RandomDropoutTransform(p, 4, generator=0)(td)
-    assert out.batch_size == (n, 4) and out["masked_latent"].shape == (n, 4, 4, 3, 4, 4)
-    dropped = out["masked_latent"] == 0
-    assert abs(dropped.float().mean().item() - p) < 0.01
-    # Not shared across channels or frames, unlike the semantic mask.
-    assert (dropped[:, :, :, 0] != dropped[:, :, :, 1]).any()
-    assert (dropped[:, :, 0] != dropped[:, :, 1]).any()
-    assert set(out["masked_latent"].unique().tolist()) <= {0.0, 2.5}
-    again = RandomDropoutTransform(p, 4, generator=0)(td)["masked_latent"]
-    assert torch.equal(again, out["masked_latent"])
-    with pytest.raises(ValueError, match="drop_prob"):
+def test_random_dropout_drops_whole_cells_over_channels_and_frames():
+    td = seq_td(b=64, t=4, d=5, h=6, w=6)
+    out = RandomDropoutTransform(0.6, 4, rescale=False, generator=0)(td)
+    assert out.batch_size == (64, 4) and out["masked_latent"].shape == (64, 4, 4, 5, 6, 6)
+    r = ratio(out, td)  # [B, M, T, D, h, w]
+    assert set(r.unique().tolist()) <= {0.0, 1.0}
+    # Within one mask a cell is zeroed in all D channels and all T frames, or in none.
+    assert torch.equal(r, r[:, :, :1, :1].expand_as(r))
+    cells = r[:, :, 0, 0] == 0  # [B, M, h, w]
+    assert (cells[:, 0] != cells[:, 1]).any()  # the masks are drawn independently
+    single = TensorDict({"latent": td["latent"][:, 0]}, [64])  # one frame: [D, h, w]
+    r1 = RandomDropoutTransform(0.6, 4, generator=0)(single)["masked_latent"] / single["latent"][:, None]
+    assert torch.allclose(r1, r1[:, :, :1].expand_as(r1))
+
+
+def test_random_dropout_drops_cells_at_rate_p_and_rescales_by_semis_rule():
+    from semi_torchrl.methods import get_method
+
+    n, p = 2000, 0.6
+    td = TensorDict({"latent": torch.ones(n, 4, 3, 4, 4)}, [n])
+    for rescale in (False, True):
+        out = RandomDropoutTransform(p, 4, rescale=rescale, generator=1)(td)["masked_latent"]
+        dropped = out[:, :, 0, 0] == 0  # one value per (sample, mask, cell)
+        assert abs(dropped.float().mean().item() - p) < 0.01  # 128k cells
+        semi = get_method("semi").make_mask(8, p, 4, rescale=rescale)
+        drop = get_method("dropout").make_mask(8, p, 4, rescale=rescale)
+        assert drop.rescale is semi.rescale is rescale and drop.keep_value == semi.keep_value
+        keep = 1 / (1 - p) if rescale else 1.0
+        assert torch.allclose(out[~dropped[:, :, None, None].expand_as(out)], torch.tensor(keep))
+
+
+def test_random_dropout_is_seeded_and_draws_what_code_semantics_measures():
+    td = seq_td(b=8)
+    a = RandomDropoutTransform(0.5, 3, generator=7)(td)["masked_latent"]
+    assert torch.equal(a, RandomDropoutTransform(0.5, 3, generator=7)(td)["masked_latent"])
+    assert not torch.equal(a, RandomDropoutTransform(0.5, 3, generator=8)(td)["masked_latent"])
+    # One mask over single frames: the draw is torch.rand(n, h * w) < p, as removal_dropout's.
+    frames = TensorDict({"latent": torch.ones(50, 2, 4, 4)}, [50])
+    got = RandomDropoutTransform(0.6, 1, generator=3)(frames)["masked_latent"][:, 0, 0] == 0
+    ref = torch.rand(50, 16, generator=torch.Generator().manual_seed(3)) < 0.6
+    assert torch.equal(got.view(50, 16), ref)
+    with pytest.raises(ValueError, match="drop_prob must be in"):
         RandomDropoutTransform(1.0, 2)
+    with pytest.raises(ValueError, match="has 2 non-batch dims; expected 3"):
+        RandomDropoutTransform(0.5, 2)(TensorDict({"latent": torch.ones(4, 6, 6)}, [4]))
 
 
 # ----------------------------------------------------------------------------- VQEncode

@@ -115,8 +115,10 @@ def code_semantics(
     * ``removal_semantic``: over the ``cls`` objects (4-connected blobs) of the frames, how often a
       semantic mask (each code dropped with ``mask_prob``, as ``SemanticMaskTransform``) hides at
       least half of the object's pixels; ≈ ``mask_prob`` is the goal.
-    * ``removal_dropout``: the same for cell dropout at the same rate (``RandomDropoutTransform``),
-      for comparison.
+    * ``removal_dropout``: the same for cell dropout at the same rate, for comparison: one
+      Bernoulli(``mask_prob``) draw per latent cell of each frame, the draw
+      ``RandomDropoutTransform`` (the ``dropout`` method) makes per cell and mask (there shared
+      over the channels and a sequence's frames, which a single frame does not see).
     """
     k = CLASS_NAMES.index(cls)
     target = palette_classes(pixels) == k  # [N, H, W]

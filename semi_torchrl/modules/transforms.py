@@ -8,8 +8,10 @@
   spatial mask multiplies every frame (Algorithm 1: "construct masks based on
   z_q(x_0)"). One sample becomes `num_masks` samples: the tensordict gains a trailing batch
   dim of size `num_masks`, other entries are expanded views (no copy).
-* `RandomDropoutTransform` is the `dropout` baseline (element-wise dropout at the same
-  rate) with the identical output layout, so the training code does not branch.
+* `RandomDropoutTransform` is the `dropout` baseline: random latent *cells* at the same
+  rate (one draw per cell (h, w) and mask, shared over the D channels and the T frames, so
+  it hides regions as a semantic mask does, but chosen blindly), with the identical output
+  layout and the same `rescale` rule, so the training code does not branch.
 
 Both masks are training-only augmentations for replay-buffer samples and refuse, with
 their own message, to be attached to an env (see `_MaskBase._refuse_env`).
@@ -360,23 +362,22 @@ class SemanticMaskTransform(_MaskBase):
 
 
 class RandomDropoutTransform(_MaskBase):
-    """`dropout` baseline: element-wise dropout of `latent` at rate `drop_prob`.
+    """`dropout` baseline: random latent cells dropped at rate `drop_prob`.
 
-    Each of the `num_masks` copies draws an independent Bernoulli(1 - drop_prob) mask over
-    every element (cells and channels, every frame); same output layout as
-    `SemanticMaskTransform`. Any feature shape works.
+    For every sample and copy m, keep ~ Bernoulli(1 - drop_prob) once per spatial cell
+    (y, x); that draw multiplies all D channels of the cell and, with a time dim, the cell
+    in every frame (the shape of SEMI's first-frame mask, without the codes). `rescale`:
+    `SemanticMaskTransform`'s rule (True divides kept values by 1 - drop_prob, False keeps
+    them as they are; the methods pass the one flag `mask_rescale` to both).
+
+    Input `latent [*B, D, h, w]` or `[*B, T, D, h, w]` (no codes needed). Output: batch
+    `[*B, num_masks]`, `masked_latent [*B, num_masks, (T,) D, h, w]`.
     """
 
-    def __init__(
-        self,
-        drop_prob: float,
-        num_masks: int,
-        *,
-        in_keys: Sequence[NestedKey] | None = None,
-        out_keys: Sequence[NestedKey] | None = None,
-        rescale: bool = True,
-        generator: GeneratorLike = None,
-    ) -> None:
+    def __init__(self, drop_prob: float, num_masks: int, *,
+                 in_keys: Sequence[NestedKey] | None = None,
+                 out_keys: Sequence[NestedKey] | None = None,
+                 rescale: bool = True, generator: GeneratorLike = None) -> None:
         super().__init__(drop_prob, num_masks, in_keys, out_keys, rescale, generator, "drop_prob")
 
     @property
@@ -385,8 +386,13 @@ class RandomDropoutTransform(_MaskBase):
 
     def _mask(self, latent: Tensor, td: TensorDictBase) -> Tensor:
         bd = td.batch_dims
-        if latent.ndim <= bd:
-            raise ValueError(f"{self.in_keys[0]!r} needs feature dims beyond the batch dims")
         lead, feat = latent.shape[:bd], latent.shape[bd:]
-        keep = self._rand((*lead, self.num_masks, *feat), latent.device) >= self.prob
+        if len(feat) not in (3, 4):
+            raise ValueError(
+                f"{self.in_keys[0]!r} has {len(feat)} non-batch dims; expected 3 ([D,h,w]) "
+                "or 4 ([T,D,h,w]). Is the tensordict batch_size set to the sample dims?"
+            )
+        # One draw per (sample, mask, cell), broadcast over D (and T): [*B, M, (1,) 1, h, w].
+        shape = (*lead, self.num_masks, *([1] * (len(feat) - 2)), *feat[-2:])
+        keep = self._rand(shape, latent.device) >= self.prob
         return latent.unsqueeze(bd) * keep.to(latent.dtype).mul_(self.keep_value)
