@@ -19,6 +19,7 @@ nav:
   - Reproducibility: reproducibility.md
   - Scaling: scaling.md
   - Results: results.md
+  - Tuning: tuning.md
   - Design: DESIGN.md
   - API:
       - semi_torchrl: api/index.md

@@ -4,11 +4,14 @@
         vqvae=runs/vqvae/vqvae.pt towns=[central,village] num_routes=10 expert=true \
         zero=true stop=true out_dir=runs/eval
     python recipes/evaluate.py expert=true zero=true stop=true towns=[village] out_dir=runs/eval_rows
+    python recipes/evaluate.py ... num_routes=50 first_route=50   # routes 50-99 of each town
     python recipes/evaluate.py --help          # every key, its default and meaning
 
 Writes into ``out_dir``: ``routes.jsonl`` (one line per finished route; a re-run resumes),
 ``report.md`` / ``results.json`` / ``<metric>.png`` (``write_report``) and
-``videos/<label>_<town>.gif`` (route 0 of the first checkpoint, or of the first row).
+``videos/<label>_<town>.gif`` (route ``first_route`` of the first checkpoint, or of the first
+row). ``first_route`` picks the routes: ``first_route .. first_route + num_routes - 1`` of each
+town (``backend=local`` only past 0).
 Route completion and the driving score need the expert's distances on the same routes:
 without ``expert=true`` the report leaves them out and says so.
 Each policy checkpoint carries its method, policy config and training seed, and
@@ -39,6 +42,7 @@ from semi_torchrl.evaluation.rollout import BASELINES, reference_results
 from semi_torchrl.evaluation.video import record_video
 from semi_torchrl.methods import get_method
 from semi_torchrl.pipeline.config import EvaluateConfig
+from semi_torchrl.pipeline.stages import check_first_route
 from semi_torchrl.pipeline.training import check_vqvae_path
 from semi_torchrl.trainers import load_policy, load_policy_vqvae, load_vqvae
 from semi_torchrl.trainers.checkpoint import load_checkpoint
@@ -144,6 +148,7 @@ def run(cfg: DictConfig) -> dict[str, Path]:
     torch.set_num_threads(int(cfg.threads))
     out = Path(cfg.out_dir)
     towns = [str(t) for t in _as_list(cfg.towns)] or eval_towns()
+    first = check_first_route(cfg.first_route, cfg.num_routes, str(cfg.backend))
     rows = load_rows(cfg)
     check_out_dir(out)
     jsonl = out / "routes.jsonl"
@@ -152,7 +157,7 @@ def run(cfg: DictConfig) -> dict[str, Path]:
         print(f"[evaluate] {row.label} (method {row.method}, seed {row.seed}) on {towns}", flush=True)
         jobs.append(dict(
             policy=row.policy, method=row.method, towns=towns, num_routes=int(cfg.num_routes),
-            max_steps=cfg.max_steps, vqvae=row.vqvae, seeds=(row.seed,), label=row.label,
+            first_route=first, max_steps=cfg.max_steps, vqvae=row.vqvae, seeds=(row.seed,), label=row.label,
             env_options=_env_options(cfg, row), parallel=bool(cfg.parallel),
             num_workers=int(cfg.num_workers), batch=int(cfg.batch), batch_invariant=bool(cfg.batch_invariant),
         ))
@@ -164,7 +169,7 @@ def run(cfg: DictConfig) -> dict[str, Path]:
     failed = [r for r in results if r.failed]
     notes = (
         f"checkpoints: {list(_as_list(cfg.checkpoints))}; vqvae: {cfg.vqvae}; towns: {towns}; "
-        f"num_routes: {cfg.num_routes}; max_steps: {cfg.max_steps or 'town default'}; "
+        f"num_routes: {cfg.num_routes}; first_route: {first}; max_steps: {cfg.max_steps or 'town default'}; "
         f"confounded: {cfg.confounded}; density: {cfg.density}; failed routes: {len(failed)}"
     )
     paths = write_report(results, out, title=str(cfg.title), notes=notes,
@@ -175,7 +180,7 @@ def run(cfg: DictConfig) -> dict[str, Path]:
         for town in towns:
             dest = out / "videos" / f"{row.label}_{town}.gif"
             try:
-                record_video(row.policy, town, eval_route_seeds(town, 1)[0], dest, method=row.method,
+                record_video(row.policy, town, eval_route_seeds(town, first + 1)[first], dest, method=row.method,
                              vqvae=row.vqvae, max_steps=vmax, env_options=_env_options(cfg, row))
             except Exception as err:  # noqa: BLE001  (a video is a diagnostic, not a result)
                 print(f"[evaluate] no video for {town}: {type(err).__name__}: {err}", flush=True)

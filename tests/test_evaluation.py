@@ -278,3 +278,19 @@ def test_evaluate_recipe_end_to_end(tmp_path):
     assert not (tmp_path / "outputs").exists()  # hydra made no run dir
     rerun = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0 and len((out / "routes.jsonl").read_text().splitlines()) == 16
+
+
+def test_first_route_drives_the_later_evaluation_routes_under_their_own_indices():
+    """first_route=k drives eval_route_seeds(town, k + n)[k:], recorded as routes k..k+n-1, the
+    same drive as that route inside a longer evaluation; bad offsets are refused."""
+    kw = dict(method="expert", towns=["central"], max_steps=4, env_options=ENV, batch=1)
+    (late,) = evaluate_policy(None, num_routes=1, first_route=2, **kw)
+    assert late.route == 2 and late.route_seed == eval_route_seeds("central", 3)[2] != ROUTE0
+    third = evaluate_policy(None, num_routes=3, **kw)[2]
+    assert (third.route, third.route_seed, third.distance_m) == (late.route, late.route_seed, late.distance_m)
+    (again,) = evaluate_policy(None, num_routes=1, first_route=2, routes=[2], **kw)
+    assert again.key == late.key
+    for bad, match in ((dict(first_route=-1), "first_route"), (dict(first_route=2, routes=[0]), r"outside \[2, 3\)"),
+                       (dict(first_route=1, route_seeds=[5]), "route_seeds")):
+        with pytest.raises(ValueError, match=match):
+            evaluate_policy(None, num_routes=1, **kw | bad)

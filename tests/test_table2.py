@@ -120,33 +120,32 @@ def test_table2_one_vqvae_per_seed(tmp_path):
 
 def test_every_table2_preset_composes():
     """Presets: reduced runs the five ablation rows on one VQ-VAE per suite, full trains one
-    VQ-VAE per seed, powered is SEMI vs SW only; every ablation row names a known override."""
+    VQ-VAE per seed; every ablation row names a known override."""
     from semi_torchrl.pipeline.recipe_configs import ABLATION_ROWS, Table2Config
     from semi_torchrl.utils.config import compose_config
 
     configs = ROOT / "benchmarks" / "configs"
     got = {p.stem: compose_config(configs, "table2", ["--config-name", p.stem], default="reduced",
                                   schema=Table2Config) for p in sorted((configs / "table2").glob("*.yaml"))}
-    assert {"reduced", "reduced_dagger", "full", "quick", "smoke", "powered"} <= set(got)
+    assert {"reduced", "reduced_dagger", "full", "quick", "smoke"} <= set(got)
     dag = got["reduced_dagger"]  # the main job's recipe (conv stem + DAgger) on reduced's scale
     assert dag.job.dagger.rounds == 2 and list(dag.job.policy.net.conv) == [64, 64]
     assert list(dag.suites) == ["clean"] and not dag.ablations
     assert dag.job.collect.frames == got["reduced"].job.collect.frames
     assert list(got["reduced"].ablations) == list(ABLATION_ROWS) and not got["reduced"].vqvae_per_seed
     assert got["full"].vqvae_per_seed and list(got["full"].ablations) == list(ABLATION_ROWS)
-    assert list(got["powered"].methods) == ["sw", "semi"] and len(got["powered"].seeds) == 7
     assert not got["smoke"].ablations and not got["quick"].ablations
-    for name in ("reduced", "full", "powered"):  # pinned to what their results were measured with
+    for name in ("reduced", "full"):  # pinned to what their results were measured with
         assert got[name].job.dagger.rounds == 0 and list(got[name].job.policy.net.conv) == [], name
     assert dict(got["reduced"].suite_methods) == {"confounded": ["sw", "semi"]} and not got["full"].suite_methods
     # the committed reduced-based tables were evaluated batched (full, never run, and the recipes
     # evaluate batch-invariant by default), with the VQ-VAE class weights they were
     # trained with, whatever the recipes' default
-    for name in ("reduced", "reduced_dagger", "quick", "powered", "smoke"):
+    for name in ("reduced", "reduced_dagger", "quick", "smoke"):
         assert got[name].job.eval.batch_invariant is False, name
         assert got[name].job.vqvae.model.class_weight_power == 0.75, name
         assert set(got[name].job.vqvae.model.class_weight_scale.values()) == {1.0}, name
-    for name in ("reduced", "reduced_dagger", "quick", "powered", "smoke", "full"):  # Table 1's K
+    for name in ("reduced", "reduced_dagger", "quick", "smoke", "full"):  # Table 1's K
         assert got[name].job.vqvae.model.num_codes == 128, name
     assert got["full"].job.eval.batch_invariant is True
     assert Table2Config().job.eval.batch_invariant is True

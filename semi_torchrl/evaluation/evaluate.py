@@ -162,6 +162,7 @@ def _plan(
     env_options: dict | None = None, jsonl_path: str | os.PathLike | None = None, batch: int = DEFAULT_BATCH,
     label: str | None = None, retry_failed: bool = False, routes: Sequence[int] | None = None,
     route_seeds: Sequence[int] | None = None, batch_invariant: bool = DEFAULT_BATCH_INVARIANT,
+    first_route: int = 0,
 ) -> _Plan:
     """Every argument of ``evaluate_policy`` checked, and the routes it still has to drive."""
     _row(method)  # a clear error for an unknown method, before any env is built
@@ -186,11 +187,16 @@ def _plan(
     towns = list(towns)
     for t in towns:
         get_town(t)
+    if isinstance(first_route, bool) or not isinstance(first_route, int) or first_route < 0:
+        raise ValueError(f"first_route must be an int >= 0, got {first_route!r}")
+    if route_seeds is not None and first_route:
+        raise ValueError("first_route selects evaluation routes; route_seeds replaces them: give one")
     if routes is not None:
         routes = sorted({int(i) for i in routes})
-        bad = [i for i in routes if not 0 <= i < num_routes]
+        bad = [i for i in routes if not first_route <= i < first_route + num_routes]
         if bad:
-            raise ValueError(f"routes {bad} outside [0, num_routes={num_routes})")
+            raise ValueError(f"routes {bad} outside [{first_route}, {first_route + num_routes}) "
+                             f"(first_route={first_route}, num_routes={num_routes})")
     if route_seeds is not None:  # validation routes: collection seeds, never an evaluation route
         route_seeds = [check_collection_seed(int(s)) for s in route_seeds]
         if not route_seeds or num_routes != len(route_seeds):
@@ -205,9 +211,12 @@ def _plan(
     shards: list[RouteShard] = []
     for town in towns:
         cap = max_steps if max_steps is not None else get_town(town).max_steps
-        indexed = list(enumerate(route_seeds if route_seeds is not None else eval_route_seeds(town, num_routes)))
+        # (route index, reset seed); an evaluation route's index is its seed's, whatever first_route
+        indexed = list(enumerate(route_seeds if route_seeds is not None
+                                 else eval_route_seeds(town, first_route + num_routes)[first_route:],
+                                 start=first_route))
         if routes is not None:
-            indexed = [indexed[i] for i in routes]
+            indexed = [indexed[i - first_route] for i in routes]
         for seed, pol in by_seed.items():
             k_ns = _resolve_n_s(pol, method, n_s) if _is_sequence(method) else DEFAULT_N_S
             order += [(town, i, seed, label) for i, _ in indexed]
@@ -268,6 +277,7 @@ def evaluate_policy(
     routes: Sequence[int] | None = None,
     route_seeds: Sequence[int] | None = None,
     batch_invariant: bool = DEFAULT_BATCH_INVARIANT,
+    first_route: int = 0,
 ) -> list[RouteResult]:
     """Evaluate one method on ``num_routes`` routes of each town; one ``RouteResult`` per test.
 
@@ -297,17 +307,22 @@ def evaluate_policy(
             batch-invariant evaluation became the default were computed so
             (benchmarks/results/evidence_batch_invariant.md).
         label: the name in the results (default ``method``).
-        routes: only these route indices (each in ``[0, num_routes)``) of every town, e.g. one
-            task's share of a distributed evaluation; None: all ``num_routes``.
+        routes: only these route indices (each in ``[first_route, first_route + num_routes)``)
+            of every town, e.g. one task's share of a distributed evaluation; None: all
+            ``num_routes``.
         route_seeds: ``num_routes`` collection seeds to drive instead of the evaluation routes
             (validation routes of the training town, as ``dagger.select=drive`` uses them).
+        first_route: drive evaluation routes ``first_route .. first_route + num_routes - 1``
+            (``eval_route_seeds(town, first_route + num_routes)[first_route:]``), recorded under
+            those indices, so their results never pair with another range's; 0: the first
+            ``num_routes``. Routes past the ones the defaults were chosen on: docs/tuning.md.
 
     Returns the results in (town, seed, route) order, whatever order they finished in.
     """
     plan = _plan(policy, method=method, towns=towns, num_routes=num_routes, max_steps=max_steps,
                  vqvae=vqvae, n_s=n_s, seeds=seeds, env_options=env_options, jsonl_path=jsonl_path,
                  batch=batch, label=label, retry_failed=retry_failed, routes=routes,
-                 route_seeds=route_seeds, batch_invariant=batch_invariant)
+                 route_seeds=route_seeds, batch_invariant=batch_invariant, first_route=first_route)
     _drive([plan], parallel=parallel, num_workers=num_workers)
     return plan.results()
 

@@ -195,6 +195,8 @@ class EvalSection:
 
     towns: list[str] | None = None  # null: every evaluation town
     num_routes: int = 10  # paper: 10 pre-computed routes per town
+    # later routes are ones no default was tuned on (docs/tuning.md); backend=local only past 0
+    first_route: int = 0  # routes first_route .. first_route + num_routes - 1 of each town
     max_steps: int | None = 300  # episode cap per route (null: each town's own cap)
     expert: bool = True  # the privileged expert row (upper bound; route completion's reference)
     zero: bool = True  # the zero-action row (the floor a policy must beat)
@@ -290,6 +292,7 @@ class EvaluateConfig:
     vqvae: Any | None = None  # one VQ-VAE path, or a list aligned with checkpoints
     towns: list[str] | None = None  # null: every evaluation town
     num_routes: int = 10  # routes per town (paper: 10)
+    first_route: int = 0  # routes first_route .. first_route + num_routes - 1 (docs/tuning.md)
     max_steps: int | None = None  # episode cap; null: each town's own cap (paper: 2500)
     expert: bool = False  # add the privileged expert row (upper bound; route completion's reference)
     zero: bool = False  # add the zero-action row (the floor a policy must beat)

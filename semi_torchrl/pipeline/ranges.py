@@ -32,6 +32,7 @@ RANGES: dict[str, str] = {
                      "num_downsamples"), NON_NEGATIVE),
     # seeds: numpy and the route seeds take non-negative integers only
     **dict.fromkeys(("seed", "seeds", "select_seed", "select_seeds"), NON_NEGATIVE),
+    "first_route": NON_NEGATIVE,  # an evaluation route index: 0 is the first
     # probabilities and fractions
     **dict.fromkeys(("mask_prob", "probe_mask_prob", "perturb.prob", "prob", "brake_threshold",
                      "steer_threshold", "perturb.throttle", "perturb.steer", "perturb.brake"), PROBABILITY),

@@ -42,7 +42,7 @@ from semi_torchrl.data.dart import Perturbation
 from semi_torchrl.data.labels import check_label_options
 from semi_torchrl.data.storage import METADATA_FILE, verify_dataset
 from semi_torchrl.distributed import collect_with, evaluate_rows
-from semi_torchrl.envs.towns import eval_route_seeds, eval_towns, get_town
+from semi_torchrl.envs.towns import MAX_EVAL_ROUTES, eval_route_seeds, eval_towns, get_town
 from semi_torchrl.evaluation.report import load_results, write_report
 from semi_torchrl.evaluation.rollout import BASELINES, reference_results
 from semi_torchrl.evaluation.video import record_video
@@ -82,7 +82,7 @@ from semi_torchrl.utils.stages import register_dir_check
 register_dir_check(METADATA_FILE, lambda d: verify_dataset(d, "cheap"))
 
 __all__ = ["stage_configs", "validate", "collect", "train_vqvae", "encode", "train_policy",
-           "dagger_round", "retrain_round", "retrain_name", "retrain_seeds", "select_policy", "post_bc_stages", "final_policy", "evaluate", "report", "summarize", "print_results"]
+           "dagger_round", "retrain_round", "retrain_name", "retrain_seeds", "select_policy", "post_bc_stages", "final_policy", "check_first_route", "evaluate", "report", "summarize", "print_results"]
 
 
 def _towns(node: Any) -> list[str]:
@@ -114,6 +114,7 @@ _EXECUTION_KEYS = {"collect": ("num_workers",), "eval": ("batch", "parallel", "n
 # (`perturb` enters as the dataset records it, `_perturb_identity`: None when off.)
 _NEUTRAL: dict[str, Any] = {"perturb": None, "brake_abundant_per_rare": None, "standstill_brake": "keep",
                              "pedal_horizon": 1, "lr_schedule": "constant", "batch_invariant": False,
+                             "first_route": 0,
                              "class_weight_scale": lambda v: all(float(f) == 1.0 for f in v.values())}
 
 
@@ -198,7 +199,7 @@ def validate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     BEV size against a given dataset (a run at another size than config.yaml says is refused)."""
     check_ranges(cfg, RANGES)  # compose_config did for the command line; table2 builds configs too
     configs = stage_configs(cfg)  # method, eval towns, collect.perturb
-    backend_of(cfg)
+    check_first_route(cfg.eval.get("first_route", 0), cfg.eval.num_routes, backend_of(cfg)[0])
     if str(cfg.logger) not in LOGGERS:
         raise ConfigError(f"logger={cfg.logger}: unknown; allowed: {', '.join(LOGGERS)}")
     try:
@@ -296,18 +297,32 @@ def _rows(cfg: DictConfig, policy_ckpt: str) -> list[tuple[str, Any]]:
     return rows + [(name, None) for name in BASELINES if cfg.eval[name]]
 
 
+def check_first_route(first_route: Any, num_routes: Any, backend: str) -> int:
+    """``first_route`` (``eval.first_route``, recipes/evaluate.py's ``first_route``) checked:
+    its routes exist, and the backend can drive them (the Ray path plans routes from 0)."""
+    first, n = int(first_route), int(num_routes)
+    if first + n > MAX_EVAL_ROUTES:
+        raise ConfigError(f"first_route={first} + num_routes={n}: a town has {MAX_EVAL_ROUTES} evaluation routes")
+    if first and backend == "ray":
+        raise ConfigError(f"first_route={first}: backend=ray evaluates routes from 0 only; use backend=local")
+    return first
+
+
 def evaluate(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
-    """Closed-loop tests (§5.1): the trained policy, then the expert, zero and stop rows."""
+    """Closed-loop tests (§5.1): the trained policy, then the expert, zero and stop rows, on
+    evaluation routes ``eval.first_route`` .. ``eval.first_route + eval.num_routes - 1``."""
     final = final_policy(cfg, res)
     vqvae = eval_vqvae(res, final)
     e = cfg.eval
     backend, ray = backend_of(cfg)
+    first = check_first_route(e.get("first_route", 0), e.num_routes, backend)
     rows = []
     for method, policy in _rows(cfg, final["checkpoint"]):
         print(f"[evaluate] {method} on {_towns(e.towns)}, {e.num_routes} route(s) each"
+              + (f" from route {first}" if first else "")
               + (f" (Ray, {ray.num_workers} workers)" if backend == "ray" else ""), flush=True)
         rows.append(dict(
-            policy=policy, method=method, towns=_towns(e.towns), num_routes=int(e.num_routes),
+            policy=policy, method=method, towns=_towns(e.towns), num_routes=int(e.num_routes), first_route=first,
             max_steps=e.max_steps, vqvae=vqvae, seeds=(int(cfg.seed),),
             env_options=env_options(cfg, res["collect"]["bev_size"]), parallel=bool(e.parallel),
             num_workers=int(e.num_workers), batch=int(e.batch), batch_invariant=bool(e.batch_invariant)))

@@ -35,7 +35,7 @@ job:
   eval:
     num_routes: 3
     max_steps: 150
-    # every committed reduced* / quick / powered result was evaluated batched (one encoder and
+    # every committed reduced* / quick result was evaluated batched (one encoder and
     # policy call for the batch), pinned against the recipes' default (true: each route alone)
     batch_invariant: false
   report:
