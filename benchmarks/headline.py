@@ -25,7 +25,7 @@ from semi_torchrl.evaluation.driving_score import score_routes
 from semi_torchrl.evaluation.metrics import RouteResult
 from semi_torchrl.evaluation.paired import BASELINE
 from semi_torchrl.evaluation.rollout import BASELINES, reference_results
-from semi_torchrl.evaluation.stats import t_cdf
+from semi_torchrl.evaluation.seed_level import seed_test
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -39,24 +39,6 @@ VERSUS = "sw"  # the verdict's row: the paper's claim is SEMI against the same s
 def _scored(suite: dict[str, Any]) -> list[RouteResult]:
     rows = [RouteResult.from_dict(r) for r in suite["routes"]]
     return score_routes(rows, reference_results(rows))
-
-
-def seed_test(rows: Sequence[RouteResult], a: str, b: str) -> tuple[float, int]:
-    """Two-sided p of a paired t-test on the per-seed mean driving-score differences a − b
-    (the seed is the unit that was trained; routes within a seed are not independent)."""
-    by = {(r.method, r.town, r.route, r.seed): r.driving_score for r in rows}
-    seeds = sorted({r.seed for r in rows if r.method == a})
-    diffs = []
-    for s in seeds:
-        d = [by[(a, t, k, s)] - by[(b, t, k, s)] for (m, t, k, ss) in by
-             if m == a and ss == s and by.get((b, t, k, s)) is not None and by[(a, t, k, s)] is not None]
-        diffs.append(sum(d) / len(d))
-    n = len(diffs)
-    mean = sum(diffs) / n
-    sd = math.sqrt(sum((x - mean) ** 2 for x in diffs) / (n - 1)) if n > 1 else 0.0
-    if sd == 0:
-        return (0.0 if mean else 1.0), n
-    return 2 * (1 - t_cdf(abs(mean) / (sd / math.sqrt(n)), n - 1)), n
 
 
 def _mean(xs: list[float]) -> float:
@@ -111,7 +93,8 @@ def headline(root: Path = ROOT) -> str:
             if paired is None:
                 cells.append("")
                 continue
-            p, n = seed_test(rows, BASELINE, m)
+            t = seed_test(rows, BASELINE, m)  # per-seed mean differences, df = seeds − 1
+            p, n = t.p, t.n_seeds
             diff = paired["mean_difference"]
             cells.append(f"{_ci(diff, signed=True)}, {_p(p)}")
             verdicts[(name, m)] = (diff, p, n)

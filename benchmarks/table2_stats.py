@@ -3,8 +3,12 @@
 Reads a ``benchmarks/table2.py`` run directory (``<out_dir>/<preset>``: one folder per suite
 with ``<method>_s<seed>/eval/routes.jsonl`` and ``baselines.jsonl``) and writes
 ``<results>/table2_<preset>_stats.json`` and ``.md``: per suite, the paired bootstrap
-differences, the Table 2 Totals with intervals, IQM and probability of improvement, and the
-power of the design (definitions: ``semi_torchrl.evaluation.paired``).  The JSON also
+differences beside the seed-level t-test (a claim needs both: the interval excludes 0 and
+p < 0.05), the Table 2 Totals with intervals, IQM and probability of improvement, each for
+every town, the training town and the unseen towns apart, and the power of the design
+(definitions: ``semi_torchrl.evaluation.paired`` and ``seed_level``).  With both suites, a
+``confusion`` block: SW's confounded loss and every row's recovery fraction of it, with the
+seeds a seed-level test needs (``seed_level.confusion``).  The JSON also
 carries every suite's per-route rows, so the statistics can be recomputed from the committed
 file alone (``root=`` that JSON).  ``table2.py`` calls ``write_stats`` after each run.  A
 suite with SEMI ablation rows (run folders ``<row>_s<seed>`` of SEMI runs) also gets
@@ -39,14 +43,10 @@ from typing import Any
 import numpy as np
 
 from semi_torchrl.evaluation.metrics import RouteResult
-from semi_torchrl.evaluation.paired import (
-    HEADLINE_METRICS,
-    N_RESAMPLES,
-    PAIRED_METRICS,
-    summary,
-)
+from semi_torchrl.evaluation.paired import HEADLINE_METRICS, N_RESAMPLES, PAIRED_METRICS
 from semi_torchrl.evaluation.report import FORMATS, LABELS, MISSING, load_results
 from semi_torchrl.evaluation.rollout import BASELINES
+from semi_torchrl.evaluation.seed_level import TOTAL, confusion, confusion_markdown, suite_summary
 from semi_torchrl.methods import METHODS
 from semi_torchrl.utils.config import key_values
 from semi_torchrl.utils.io import atomic_write, write_json_atomic
@@ -176,32 +176,61 @@ def _power_md(p: Mapping[str, Any] | None, base: str) -> list[str]:
     return md
 
 
+def _groups(s: Mapping[str, Any]) -> list[tuple[str, Mapping[str, Any]]]:
+    """(town group, its statistics): the Total (``s`` itself), then the towns apart."""
+    towns = s.get("towns") or {}
+    return [(TOTAL, s)] + [(g, towns[g]) for g in towns.get("groups", {}) if g != TOTAL and g in towns]
+
+
+def _seed(k: str, e: Mapping[str, Any]) -> str:
+    t = e.get("seed_level") or {}
+    if t.get("p") is None:
+        return f"{MISSING} | {MISSING}"
+    f = FORMATS[k]
+    lo, hi = (MISSING if t.get(x) is None else f.format(t[x]) for x in ("low", "high"))
+    return f"{f.format(t['mean'])} [{lo}, {hi}] | {t['t']:.2f} ({t['df']}), p = {t['p']:.3f}"
+
+
+def _paired_row(other: str, k: str, g: str, e: Mapping[str, Any]) -> str:
+    said = e.get("claim", "no claim")
+    diff, said = (f"**{_ci(k, e['mean_difference'])}**", f"**{said}**") if said != "no claim" \
+        else (_ci(k, e["mean_difference"]), said)
+    return (f"| {other} | {LABELS[k]} | {g} | {diff} | {_seed(k, e)} | {_ci(k, e['total_difference'])} | "
+            f"{_ci(k, e['probability_of_improvement'], '{:.2f}')} | {e['n_pairs']} ({e['n_dropped']}) | {said} |")
+
+
 def summary_markdown(s: Mapping[str, Any], *, title: str, power: bool = True) -> str:
-    """A Markdown section of ``paired.summary``'s dict: paired differences, Totals, IQM, power."""
+    """A Markdown section of ``seed_level.suite_summary``'s dict: paired differences with the
+    seed test, Totals, IQM (Total, training town, unseen towns), power."""
     st, base = s["settings"], s["settings"]["baseline"]
-    conf = round(100 * st["confidence"])
+    conf, groups = round(100 * st["confidence"]), _groups(s)
     md = [f"## {title}", "", f"Bootstrap: {st['n_resamples']} resamples (seed {st['seed']}), "
           f"{st['bootstrap']}; paired by (town, route, seed); {conf} % percentile intervals. "
           f"IQM and probability of improvement: {st['aggregates']}. Definitions: "
-          f"`{s['definitions']}`.", ""]
+          f"`{s['definitions']}`.", "",
+          "Towns: " + "; ".join(f"{g} = {', '.join((s.get('towns') or {}).get('groups', {}).get(g, []))}"
+                                for g, _ in groups[1:]) + "." if len(groups) > 1 else
+          "Towns: the Total only (no training town beside unseen ones).", ""]
     if s["paired"]:
         md += [f"### Paired differences {base} − compared row", "",
-               f"Mean paired diff: mean over tests of ({base} − row); Total diff: difference of "
-               f"the Table 2 Totals; P({base} better): probability of improvement (a lower collision "
-               "rate is better).", "",
-               f"| Compared row | Metric | Mean paired diff [{conf} % CI] | Total diff | "
-               f"P({base} better) | Pairs (dropped) |", "|---|---|---|---|---|---|"]
-        md += [f"| {other} | {LABELS[k]} | {_ci(k, e['mean_difference'])} | "
-               f"{_ci(k, e['total_difference'])} | {_ci(k, e['probability_of_improvement'], '{:.2f}')}"
-               f" | {e['n_pairs']} ({e['n_dropped']}) |"
-               for other, entry in s["paired"].items() for k, e in entry.items()]
+               f"Mean paired diff: mean over tests of ({base} − row), two-level bootstrap; seed-level: "
+               f"the mean of the per-seed mean differences with its t interval, and the paired t-test "
+               f"over seeds (t, df = seeds − 1, two-sided p); Total diff: difference of the Table 2 "
+               f"Totals; P({base} better): probability of improvement (a lower collision rate is "
+               f"better). A claim (bold) needs the bootstrap interval to exclude 0 and p < 0.05.", "",
+               f"| Compared row | Metric | Towns | Mean paired diff [{conf} % CI] | Seed-level mean "
+               f"[{conf} % t CI] | t (df), p | Total diff | P({base} better) | Pairs (dropped) | Claim |",
+               "|---|---|---|---|---|---|---|---|---|---|"]
+        md += [_paired_row(other, k, g, e) for other in s["paired"] for k in s["paired"][other]
+               for g, sub in groups if (e := sub["paired"].get(other, {}).get(k))]
         md.append("")
-    for name, metrics, block in (("Table 2 Totals", HEADLINE_METRICS, s["headline"]),
-                                 ("IQM over tests", PAIRED_METRICS, s["iqm"])):
+    for name, metrics, key in (("Table 2 Totals", HEADLINE_METRICS, "headline"),
+                               ("IQM over tests", PAIRED_METRICS, "iqm")):
         md += [f"### {name} [{conf} % bootstrap CI]", "",
-               "| Method | " + " | ".join(LABELS[k] for k in metrics) + " |",
-               "|" + "---|" * (len(metrics) + 1)]
-        md += [f"| {m} | " + " | ".join(_ci(k, v.get(k)) for k in metrics) + " |" for m, v in block.items()]
+               "| Method | Towns | " + " | ".join(LABELS[k] for k in metrics) + " |",
+               "|" + "---|" * (len(metrics) + 2)]
+        md += [f"| {m} | {g} | " + " | ".join(_ci(k, sub[key][m].get(k)) for k in metrics) + " |"
+               for m in s[key] for g, sub in groups if m in sub[key]]
         md.append("")
     md += [f"Skipped: {x}" for x in s["skipped"]] + ([""] if s["skipped"] else [])
     return "\n".join(md + (_power_md(s.get("power"), base) if power else []))
@@ -252,21 +281,25 @@ def write_stats(suites: Mapping[str, Sequence[RouteResult]], results_dir: str | 
     the rows paired with SEMI (None: every registered method, ``paired.compared_methods``; or
     the ablation rows)."""
     meta = {**_meta(), **(meta or {})}
-    stats = {s: summary(rs, n_resamples=n_resamples, seed=seed, compared=compared)
+    stats = {s: suite_summary(rs, n_resamples=n_resamples, seed=seed, compared=compared)
              | {"routes": [r.to_dict() for r in rs]} for s, rs in suites.items()}
+    both = "clean" in suites and "confounded" in suites  # the recovery of SW's confounded loss
+    conf = confusion(suites["clean"], suites["confounded"], n_resamples=n_resamples, seed=seed) if both else None
     preset = stem.removeprefix("table2_").removesuffix("_stats").removesuffix("_ablations")
     source = ", ".join(x for x in (meta.get("recomputed_from"), meta.get("root")) if x)
     md = [f"# {title}: paired statistics ({preset} preset)", "", f"Command: `{meta['command']}`  ",
           f"Machine: {meta['machine']}" + (f"  \nPer-route results: `{source}`" if source else ""), ""]
     power = compared is None  # the SEMI - SW power analysis belongs to the main table
     md += [summary_markdown(v, title=f"{s} suite", power=power) for s, v in stats.items()]
+    md += confusion_markdown(conf) if conf is not None else []
     res = Path(results_dir)
     res.mkdir(parents=True, exist_ok=True)
     plot = plot_paired(stats, res / f"{stem}_paired.png", title=f"{title} ({preset}): paired "
                        "differences, 95 % bootstrap CIs")
     if plot is not None:
         md += [f"![paired differences]({plot.name})", ""]
-    out = {"json": write_json_atomic(res / f"{stem}.json", {"meta": meta, "suites": stats}),
+    body = {"meta": meta, "suites": stats} | ({"confusion": conf} if conf is not None else {})
+    out = {"json": write_json_atomic(res / f"{stem}.json", body),
            "markdown": atomic_write(res / f"{stem}.md", "\n".join(md) + "\n")}
     return out | ({"plot": plot} if plot is not None else {})
 
