@@ -1,10 +1,17 @@
-"""Print the summary of a demonstration dataset (frames, towns, collisions, action histograms).
+"""Print the summary of a demonstration dataset (frames, towns, collisions, action histograms,
+and how strongly the confounded suite's brake light predicts the brake label).
 
     python recipes/summarize.py dataset_dir=data/central_20k
     python recipes/summarize.py dataset_dir=data/central_20k json=true
     python recipes/summarize.py dataset_dir=data/central_20k contact_sheet=sheet.png n=16
     python recipes/summarize.py dataset_dir=data/central_20k verify=none   # look at a damaged one
     python recipes/summarize.py --help          # every key, its default and meaning
+
+The brake-light block (``confounder`` in the JSON; ``semi_torchrl.data.confounder_strength``,
+"brake" meaning brake > ``brake_threshold``) is there for every dataset: on a clean one the
+light is never lit (a lit frame there is a bug) and the label's autocorrelation, the shortcut a
+copycat policy takes, is worth knowing for any dataset; it costs one pass over the pixels, less
+than the full hash check before it.
 
 Keys and defaults: ``SummarizeConfig`` in ``semi_torchrl/pipeline/config.py``; presets
 ``configs/summarize/``.
@@ -31,6 +38,9 @@ def main(argv: Sequence[str]) -> dict | None:
     try:
         s = ds.summarize(path, brake_threshold=float(cfg.brake_threshold),
                          steer_threshold=float(cfg.steer_threshold), verify=str(cfg.verify))
+        if s["frames"]:  # already verified above
+            s["confounder"] = ds.confounder_strength(path, brake_threshold=float(cfg.brake_threshold),
+                                                     verify="none")
         if cfg.contact_sheet:  # already verified above: its own read need not hash again
             ds.contact_sheet(path, str(cfg.contact_sheet), n=int(cfg.n), verify="none")
     except ValueError as err:  # not a dataset, an empty one, a bad verify, ...; damage keeps its kind

@@ -3,11 +3,14 @@ intervention changes only the light, and the effect is the pedal difference it m
 
 The counterfactual with the light as the env drew it must be the policy's observed input bit
 for bit (else the effect measures a rendering or encoding difference, not the light), and the
-other one must differ from it exactly on the frames the light changes.
+other one must differ from it exactly on the frames the light changes. The probe's env lights
+the lamp from the expert's previous command, as the collection does, never from the DART noise
+on the executed action (docs/protocol.md, "The confounded suite").
 """
 
 import importlib.util
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -21,11 +24,12 @@ from semi_torchrl.envs.towns import eval_route_seeds
 from semi_torchrl.evaluation.baselines import constant_policy
 from semi_torchrl.evaluation.copycat import (
     brake_light_counterfactuals,
+    make_probe_env,
     mean_over_seeds,
     record_copycat,
     summarize_copycat,
 )
-from semi_torchrl.evaluation.rollout import make_eval_env
+from semi_torchrl.evaluation.rollout import expert_step
 from semi_torchrl.modules.transforms import VQEncode
 from semi_torchrl.modules.vqvae import VQVAE
 from semi_torchrl.utils.config import ConfigError
@@ -42,16 +46,20 @@ def recipe():
     return mod
 
 
+@pytest.mark.parametrize("light_source", ["expert", "action"])
 @pytest.mark.parametrize("method", ["semi", "cnn"])
-def test_the_observed_light_reproduces_the_input_and_the_other_changes_it(method):
+def test_the_observed_light_reproduces_the_input_and_the_other_changes_it(method, light_source):
+    """On the probe's own env: "expert" with the expert driving under DART noise, as the probe
+    does (route 7 of central: the expert brakes within 30 frames), its light exactly the
+    expert's previous label; "action" (the earlier design) with a hard brake every third frame."""
     torch.manual_seed(0)
     vq = VQVAE(hidden_channels=8, num_res_blocks=1, num_codes=8, embedding_dim=4).eval()
-    seed = int(eval_route_seeds("central", 1)[0])
-    env = make_eval_env("central", seed, method=method, vqvae=vq if method == "semi" else None,
-                        max_steps=30, expert=True, confounded=True, bev_size=32)
+    seed = int(eval_route_seeds("central", 8)[7])
+    env = make_probe_env("central", seed, method=method, vqvae=vq if method == "semi" else None,
+                         max_steps=30, bev_size=32, light_source=light_source)
     encoder = VQEncode(vq) if method == "semi" else None
     key = "latent" if method == "semi" else "pixels"
-    td = env.reset()
+    td, rng, prev_label = env.reset(), np.random.default_rng(0), 0.0
     lit = dark = 0
     for k in range(30):
         cf = brake_light_counterfactuals(td, env, encoder)
@@ -61,6 +69,13 @@ def test_the_observed_light_reproduces_the_input_and_the_other_changes_it(method
         if method == "semi":  # only the newest frame of the sequence is re-rendered
             assert torch.equal(cf[not light][key][:-1], td[key][:-1])
         lit, dark = lit + light, dark + (not light)
+        if light_source == "expert":  # the label lights it, the noise never does
+            assert light == (prev_label > BRAKE_LIGHT_THRESHOLD), k
+            prev_label = float(td["expert_action"][1])
+            td = expert_step(td, env, rng, 0.1)
+            if td is None:
+                break
+            continue
         # brake hard every third frame, so the light turns on and off
         td["action"] = torch.tensor([0.3, 1.0 if k % 3 == 0 else 0.0, 0.0])
         td = env.step(td)
@@ -81,6 +96,11 @@ def test_a_missing_suite_or_row_is_refused_naming_what_exists(tmp_path):
     (tmp_path / "sw_s0" / "stages" / "evaluate.json").write_text("{}")
     with pytest.raises(ConfigError, match=r"no finished run of \['semi'\].*it has \['sw'\]"):
         main([f"suite_dir={tmp_path}", "rows=[semi]"])
+    with pytest.raises(ConfigError, match="light_source must be one of action, expert, got 'noisy'"):
+        main([f"suite_dir={tmp_path}", "light_source=noisy"])
+    with pytest.raises(ValueError, match="light_source must be one of action, expert, got 'noisy'"):
+        record_copycat(constant_policy([0.0, 0.0, 0.0]), "cnn", None, "central", [1000010], bev_size=32,
+                       light_source="noisy")
 
 
 def test_the_effect_is_the_pedal_difference_on_the_same_frames():
@@ -137,10 +157,58 @@ def test_the_recipe_measures_each_finished_run_of_a_suite(tmp_path):
                "policy": {"method": "cnn", "checkpoint": str(tmp_path / "p" / "policy_cnn.pt")}}
     for name, result in results.items():
         (stages / f"{name}.json").write_text(json.dumps({"result": result}))
-    out = recipe().main([f"suite_dir={tmp_path / 'suite'}", "routes=1", "max_steps=8",
-                         f"out_dir={tmp_path / 'out'}", "name=c"])
+    argv = [f"suite_dir={tmp_path / 'suite'}", "routes=1", "max_steps=8", f"out_dir={tmp_path / 'out'}", "name=c"]
+    out = recipe().main(argv)
     run = out["runs"]["cnn_s0"]
     assert run["frames"] == 8 and run["method"] == "cnn" and out["rows"]["cnn"]["seeds"] == [0]
+    assert run["vqvae"] is None  # a pixel method drives without one
     saved = json.loads((tmp_path / "out" / "c.json").read_text())
     assert saved["runs"]["cnn_s0"]["brake_effect"] == pytest.approx(run["brake_effect"])
-    assert "| cnn | 1 |" in (tmp_path / "out" / "c.md").read_text()
+    command = " ".join(["python recipes/copycat.py", *argv])  # the command as typed, not pytest's
+    assert saved["meta"]["command"] == command and saved["meta"]["config"]["light_source"] == "expert"
+    md = (tmp_path / "out" / "c.md").read_text()
+    assert "| cnn | 1 |" in md and f"Command: `{command}`" in md and "light_source=expert" in md
+
+
+def test_a_moved_suite_finds_its_per_seed_files_under_the_new_suite_dir(tmp_path):
+    mod = recipe()
+    (tmp_path / "new" / "data_s1" / "vqvae").mkdir(parents=True)
+    (tmp_path / "new" / "vqvae").mkdir()
+    for p in (tmp_path / "new" / "data_s1" / "vqvae" / "vqvae.pt", tmp_path / "new" / "vqvae" / "vqvae.pt"):
+        p.write_bytes(b"x")
+    old = str(tmp_path / "old" / "data_s1" / "vqvae" / "vqvae.pt")
+    # the longest tail wins: seed 1's own file, not the suite's shared one
+    assert mod._rerooted(old, tmp_path / "new") == str(tmp_path / "new" / "data_s1" / "vqvae" / "vqvae.pt")
+    assert mod._rerooted(str(tmp_path / "old" / "elsewhere.pt"), tmp_path / "new") == str(tmp_path / "old" / "elsewhere.pt")
+
+
+@pytest.mark.slow
+def test_each_run_of_a_per_seed_suite_is_probed_with_its_own_vqvae(tmp_path, smoke_run):
+    """table2's data_per_seed layout: <suite>/<row>_s<seed>/ whose vqvae marker names
+    <suite>/data_s<seed>/vqvae/vqvae.pt. Two copies of the session's smoke run, seed 1's VQ-VAE
+    perturbed and its marker naming the file where the suite was before it moved: each run is
+    probed with its own VQ-VAE, and the two give different pedals."""
+    from semi_torchrl.trainers.checkpoint import atomic_save
+
+    run, suite = smoke_run[0], tmp_path / "suite"
+    base = json.loads((run / "stages" / "vqvae.json").read_text())
+    src = run / base["result"]["checkpoint"]
+    for s in (0, 1):
+        shutil.copytree(run, suite / f"semi_s{s}", ignore=shutil.ignore_patterns("dataset", "eval", "report"))
+        ck = torch.load(src, map_location="cpu", weights_only=True)
+        if s:
+            ck["model"] = {k: v + 0.05 * torch.randn_like(v) if v.is_floating_point() else v
+                           for k, v in ck["model"].items()}
+        (suite / f"data_s{s}" / "vqvae").mkdir(parents=True)
+        atomic_save(ck, suite / f"data_s{s}" / "vqvae" / "vqvae.pt")
+        recorded = (tmp_path / "old_suite" if s else suite) / f"data_s{s}" / "vqvae" / "vqvae.pt"
+        (suite / f"semi_s{s}" / "stages" / "vqvae.json").write_text(json.dumps(
+            {**base, "result": {"checkpoint": str(recorded), "reused": True}, "paths": []}))
+    (suite / "data_s0" / "stages").mkdir()  # a data dir is no run: it has no evaluate marker
+    out = recipe().main([f"suite_dir={suite}", "routes=1", "max_steps=6", f"out_dir={tmp_path / 'out'}"])
+    runs = out["runs"]
+    assert sorted(runs) == ["semi_s0", "semi_s1"] and out["rows"]["semi"]["seeds"] == [0, 1]
+    for s in (0, 1):
+        assert runs[f"semi_s{s}"]["vqvae"] == str(suite / f"data_s{s}" / "vqvae" / "vqvae.pt")
+    assert runs["semi_s0"]["brake_light_off"] != runs["semi_s1"]["brake_light_off"]
+    assert str(suite / "data_s1" / "vqvae" / "vqvae.pt") in (tmp_path / "out" / "copycat.md").read_text()

@@ -87,12 +87,13 @@ def test_table2_smoke_shares_stages_and_resumes(tmp_path):
 
 
 @pytest.mark.slow
-def test_table2_one_vqvae_per_seed(tmp_path):
-    """vqvae_per_seed: seed s's runs share seed s's VQ-VAE; the suite trains no other one. With
-    job.dagger.rounds, each run adds its DAgger round and a select stage (dagger.select=drive),
-    and evaluates the policy the selection chose."""
+def test_table2_data_and_vqvae_per_seed(tmp_path):
+    """data_per_seed: seed s's runs share seed s's own dataset (collection seed collect.seed + s)
+    and VQ-VAE; the suite collects and trains no other one. With job.dagger.rounds, each run
+    adds its DAgger round and a select stage (dagger.select=drive), and evaluates the policy the
+    selection chose."""
     r = table2(f"out_dir={tmp_path / 'w'}", f"results={tmp_path / 'res'}", "suites=[clean]",
-               "methods=[sw]", "seeds=[0,1]", "vqvae_per_seed=true", "job.dagger.rounds=1",
+               "methods=[sw]", "seeds=[0,1]", "data_per_seed=true", "job.dagger.rounds=1",
                "job.eval.towns=[central]",  # what it checks is training: one town keeps it short
                "job.dagger.frames=20", "job.dagger.episode_len=10",
                "job.dagger.select_routes=1")
@@ -101,11 +102,13 @@ def test_table2_one_vqvae_per_seed(tmp_path):
     log = [json.loads(x) for x in (suite / "sw_s0" / "stages.jsonl").read_text().splitlines()]
     assert [e["stage"] for e in log if e["status"] == "done"] == [
         "collect", "vqvae", "encode", "policy", "dagger1", "select", "evaluate", "report"]
-    assert not (suite / "vqvae").exists()
+    assert not (suite / "vqvae").exists() and not (suite / "dataset").exists()
     for s in (0, 1):
         marker = json.loads((suite / f"sw_s{s}" / "stages" / "vqvae.json").read_text())
-        assert marker["result"]["checkpoint"] == str(suite / f"vqvae_s{s}" / "vqvae" / "vqvae.pt")
-    a, b = (torch.load(suite / f"vqvae_s{s}" / "vqvae" / "vqvae.pt", weights_only=False) for s in (0, 1))
+        assert marker["result"]["checkpoint"] == str(suite / f"data_s{s}" / "vqvae" / "vqvae.pt")
+        meta = json.loads((suite / f"data_s{s}" / "dataset" / "dataset.json").read_text())
+        assert meta["config"]["seed"] == s  # the smoke preset's collect.seed is 0
+    a, b = (torch.load(suite / f"data_s{s}" / "vqvae" / "vqvae.pt", weights_only=False) for s in (0, 1))
     w = next(k for k in a["model"] if k.startswith("encoder."))  # seeded init: the seeds differ
     assert not torch.equal(a["model"][w], b["model"][w])
     training = json.loads((tmp_path / "res" / "table2_smoke.json").read_text())["training"]["clean"]

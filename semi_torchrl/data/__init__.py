@@ -15,8 +15,11 @@ from semi_torchrl.data.collection import (
 )
 from semi_torchrl.data.dart import Perturbation
 from semi_torchrl.data.inspection import (
+    brake_light_frames,
     check_finite_columns,
+    confounder_strength,
     contact_sheet,
+    format_confounder,
     format_summary,
     nonfinite_frames,
     summarize,
@@ -57,4 +60,5 @@ __all__ = [
     "code_fingerprint", "collect", "contact_sheet", "episode_seed", "format_summary", "frames_view",
     "Perturbation", "gather_sequences", "load_dataset", "make_collect_env", "make_collect_policy", "rare_mask", "read_metadata",
     "sequence_indices", "summarize", "undersample_indices",
+    "brake_light_frames", "confounder_strength", "format_confounder",
 ]

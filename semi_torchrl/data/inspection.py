@@ -1,5 +1,6 @@
-"""Looking at a dataset: counts and distributions (``summarize``), a contact sheet of frames, and
-the check that its float columns hold numbers (``check_finite_columns``, run before training).
+"""Looking at a dataset: counts and distributions (``summarize``), a contact sheet of frames, the
+check that its float columns hold numbers (``check_finite_columns``, run before training) and the
+strength of the confounded suite's brake light as a proxy of the label (``confounder_strength``).
 
 Read-only and built on :func:`~semi_torchrl.data.storage.load_dataset` and the no-copy
 :func:`~semi_torchrl.data.sequences.frames_view`, so a 100k-frame dataset is summarised
@@ -16,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
@@ -27,10 +29,12 @@ from semi_torchrl.data.undersampling import (
     achieved_ratio,
     rare_mask,
 )
+from semi_torchrl.envs.bev import BRAKE_LIGHT, PALETTE
+from semi_torchrl.envs.driving_env import BRAKE_LIGHT_THRESHOLD
 from semi_torchrl.utils.io import atomic_write_with
 
-__all__ = ["FLOAT_COLUMNS", "check_finite_columns", "contact_sheet", "format_summary", "nonfinite_frames",
-           "summarize"]
+__all__ = ["FLOAT_COLUMNS", "brake_light_frames", "check_finite_columns", "confounder_strength", "contact_sheet",
+           "format_confounder", "format_summary", "nonfinite_frames", "summarize"]
 
 # The float columns of the format (pixels are uint8): a NaN in one of them trains to a NaN loss.
 FLOAT_COLUMNS = ("action", "speed", "expert_state", "route_heading_error", "route_lateral_offset")
@@ -160,7 +164,124 @@ def format_summary(s: dict[str, Any]) -> str:
                              for k, c in u["columns"].items())
             lines.append(f"  UNUSABLE: {u['frames']} frames left out of the means and histograms, NaN/inf "
                          f"or an unknown town in {cols}")
+        if s.get("confounder"):
+            lines += format_confounder(s["confounder"])
     return "\n".join(lines)
+
+
+LIGHT_CHUNK = 2048  # frames of pixels read at once (24 MiB of 64x64 frames)
+
+
+def brake_light_frames(pixels: torch.Tensor | np.ndarray, *, chunk: int = LIGHT_CHUNK) -> np.ndarray:
+    """Per frame of uint8 ``pixels`` ``[N, 3, H, W]``: is the confounded suite's brake light on?
+
+    The light is drawn last, in a colour nothing else has (``PALETTE[BRAKE_LIGHT]``,
+    ``semi_torchrl/envs/bev.py``), so a frame shows it iff one of its pixels has that colour.
+    Read ``chunk`` frames at a time (a memmap column is never loaded whole)."""
+    if pixels.ndim != 4 or pixels.shape[1] != 3:
+        raise ValueError(f"pixels must be [N, 3, H, W], got shape {tuple(pixels.shape)}")
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        raise ValueError(f"chunk must be a positive int, got {chunk!r}")
+    r, g, b = (int(c) for c in PALETTE[BRAKE_LIGHT])
+    out = np.zeros(pixels.shape[0], dtype=bool)
+    for i in range(0, pixels.shape[0], chunk):
+        px = pixels[i:i + chunk]
+        px = np.asarray(px.numpy() if isinstance(px, torch.Tensor) else px)
+        out[i:i + chunk] = ((px[:, 0] == r) & (px[:, 1] == g) & (px[:, 2] == b)).any(axis=(1, 2))
+    return out
+
+
+def _share(mask: np.ndarray, of: np.ndarray | None = None) -> float | None:
+    """``mean(mask[of])``, None where ``of`` selects nothing."""
+    m = mask if of is None else mask[of]
+    return float(m.mean()) if m.size else None
+
+
+def _mean(x: np.ndarray, where: np.ndarray) -> float | None:
+    return float(x[where].mean()) if where.any() else None
+
+
+def confounder_strength(
+    data: str | os.PathLike | Any, *, brake_threshold: float = BRAKE_THRESHOLD, verify: str = "cheap",
+    chunk: int = LIGHT_CHUNK,
+) -> dict[str, Any]:
+    """How well the brake light drawn in a dataset's frames predicts its brake label.
+
+    ``data``: a dataset directory (opened with ``load_dataset(verify=verify)``), its replay
+    buffer or a TensorDict of frames with ``pixels``, ``action`` (the label: throttle, brake,
+    steer), ``episode`` and ``step``. The light is read from the stored pixels
+    (:func:`brake_light_frames`); "brake" is ``label brake > brake_threshold``. Returns:
+
+    * ``lit_share``, ``brake_share``: the frames lit; the frames braking;
+    * ``auc``: the light's ROC AUC for "brake" (a binary score, ties count 1/2:
+      ``(1 + P(lit | brake) − P(lit | no brake)) / 2``; 0.5 is no information; None when every
+      frame or none brakes), with ``lit_given_brake`` and ``lit_given_no_brake``;
+    * ``brake_when_lit``, ``brake_when_dark``: the mean label brake on lit / dark frames;
+    * ``brake_given_prev_brake``, ``brake_given_prev_no_brake``: P(brake at t | brake or not at
+      t−1) within episodes (how much the label copies itself: what a copycat exploits);
+    * ``light_follows_previous_label``: the share of frames whose light equals "previous label
+      brake > BRAKE_LIGHT_THRESHOLD" (off on an episode's first frame): 1.0 for a collection
+      with ``light_source="expert"``, less where DART noise lit it (``"action"``), and 1 −
+      ``lit_share`` at most for clean data.
+
+    Cheap: one vectorised pass over the pixels in chunks of ``chunk`` frames (a 12k-frame
+    64x64 dataset takes well under a second once its files are in the page cache).
+    """
+    if isinstance(brake_threshold, bool) or not isinstance(brake_threshold, (int, float)) \
+            or not 0.0 <= float(brake_threshold) <= 1.0:
+        raise ValueError(f"brake_threshold must be a number in [0, 1] (a brake label's range), got {brake_threshold!r}")
+    if isinstance(data, (str, os.PathLike)):
+        frames, info = _frames(data, verify)
+        if not info.frames:
+            raise ValueError(f"{data} holds no frames yet: no confounder to measure")
+    else:
+        frames = frames_view(data)
+    if missing := [k for k in ("pixels", "action", "episode", "step") if k not in frames.keys()]:
+        raise KeyError(f"confounder_strength needs the columns {missing}; the frames hold {sorted(frames.keys())}")
+    n = frames.shape[0]
+    if not n:
+        raise ValueError("no frames: no confounder to measure")
+    lit = brake_light_frames(frames.get("pixels"), chunk=chunk)
+    brake = frames.get("action")[:, 1].numpy().astype(np.float64)
+    episode, step = frames.get("episode").reshape(-1).numpy(), frames.get("step").reshape(-1).numpy()
+    pos = brake > brake_threshold
+    tpr, fpr = _share(lit, pos), _share(lit, ~pos)
+    # frame t-1 of the same episode stored just before frame t (the storage's layout)
+    cont = np.zeros(n, dtype=bool)
+    cont[1:] = (episode[1:] == episode[:-1]) & (step[1:] == step[:-1] + 1)
+    prev_pos = np.zeros(n, dtype=bool)
+    prev_pos[1:] = pos[:-1]
+    expected = np.zeros(n, dtype=bool)  # the light the previous label commands; off at step 0
+    expected[1:] = brake[:-1] > BRAKE_LIGHT_THRESHOLD
+    expected &= cont
+    known = cont | (step == 0)
+    return {
+        "frames": int(n), "brake_threshold": float(brake_threshold),
+        "lit_share": float(lit.mean()), "brake_share": float(pos.mean()),
+        "auc": None if tpr is None or fpr is None else 0.5 * (1.0 + tpr - fpr),
+        "lit_given_brake": tpr, "lit_given_no_brake": fpr,
+        "brake_when_lit": _mean(brake, lit), "brake_when_dark": _mean(brake, ~lit),
+        "brake_given_prev_brake": _share(pos, cont & prev_pos),
+        "brake_given_prev_no_brake": _share(pos, cont & ~prev_pos),
+        "light_follows_previous_label": _share(lit == expected, known),
+    }  # fmt: skip
+
+
+def format_confounder(c: dict[str, Any]) -> list[str]:
+    """Human-readable lines of :func:`confounder_strength`'s dict."""
+    def f(x: float | None, spec: str = ".3f") -> str:
+        return "–" if x is None else format(x, spec)
+
+    t, follows = c["brake_threshold"], c["light_follows_previous_label"]
+    return [
+        f"  brake light: lit on {100 * c['lit_share']:.1f} % of frames; brake > {t:g} on "
+        f"{100 * c['brake_share']:.1f} %; AUC of the light for brake > {t:g}: {f(c['auc'])} "
+        f"(P(lit | brake) {f(c['lit_given_brake'])}, P(lit | no brake) {f(c['lit_given_no_brake'])})",
+        f"  label brake when lit {f(c['brake_when_lit'])}, dark {f(c['brake_when_dark'])}; "
+        f"P(brake | brake before) {f(c['brake_given_prev_brake'])}, P(brake | none before) "
+        f"{f(c['brake_given_prev_no_brake'])}; light = previous label's on "
+        f"{f(None if follows is None else 100 * follows, '.1f')} % of frames",
+    ]
 
 
 def contact_sheet(path: str | os.PathLike, png_path: str | os.PathLike, n: int = 16, seed: int = 0,

@@ -1,15 +1,18 @@
 """Does a policy copy its previous brake? Its pedals with the brake light drawn on and off.
 
-The confounded env (``make_env(confounded=True)``, table2's confounded suite) draws the ego's
-previous brake into the BEV as a brake light: the de Haan / OREO "previous action on screen"
-confounder. In the expert's data the light is on exactly when the expert braked a moment ago,
+The confounded env (``make_env(confounded=True)``, table2's confounded suite) draws the driver's
+previous commanded brake into the BEV as a brake light: the de Haan / OREO "previous action on
+screen" confounder. In the expert's data the light is on exactly when the expert braked a moment ago,
 so it predicts the next brake without being its cause, and a copycat policy brakes because the
 light is on. Correlation cannot separate the two (the light and the causes of braking, a
 leader or a junction, come together), so this measures by intervention: the expert drives
 (with the collection recipe's DART noise, so the states are the data's kind of states), the
 policy runs beside it open loop, and at every frame it is asked twice more, with the current
 frame's BEV re-rendered with the light on and with it off (the earlier frames of a sequence
-input as observed)::
+input as observed). The light the env draws is the collection's: the expert's own previous
+command (``light_source="expert"``), never the DART noise added to it, which would light the
+lamp on frames the data never shows lit (docs/protocol.md, "The confounded suite");
+``light_source="action"`` measures under the earlier design, where the executed action lit it::
 
     copycat effect = brake(light on) − brake(light off), on the same state
 
@@ -32,12 +35,12 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from semi_torchrl.envs.action import ACCEL_MAX, BRAKE_MAX
-from semi_torchrl.envs.driving_env import BRAKE_LIGHT_THRESHOLD
+from semi_torchrl.envs.driving_env import BRAKE_LIGHT_THRESHOLD, LIGHT_SOURCES
 from semi_torchrl.evaluation.rollout import expert_step, make_eval_env, prepare_policy
 from semi_torchrl.modules.transforms import VQEncode
 from semi_torchrl.modules.vqvae import VQVAE
 
-__all__ = ["MOVING", "brake_light_counterfactuals", "copycat_effect", "mean_over_seeds",
+__all__ = ["MOVING", "brake_light_counterfactuals", "copycat_effect", "make_probe_env", "mean_over_seeds",
            "record_copycat", "summarize_copycat"]
 
 MOVING = 1.0  # m/s: frames above this speed are "moving" (a standstill brake is no copy)
@@ -73,24 +76,39 @@ def brake_light_counterfactuals(td: TensorDictBase, env: TransformedEnv,
     return out
 
 
+def make_probe_env(town: str, route_seed: int, *, method: str, vqvae: VQVAE | None, bev_size: int,
+                   max_steps: int, light_source: str = "expert") -> TransformedEnv:
+    """The env the probe drives: the confounded evaluation env with the privileged expert, its
+    light lit from ``light_source`` (``"expert"``: the expert's previous label, as in the
+    collection; ``"action"``: the executed, DART-perturbed action, the earlier design)."""
+    if light_source not in LIGHT_SOURCES:
+        raise ValueError(f"light_source must be one of {', '.join(LIGHT_SOURCES)}, got {light_source!r}")
+    return make_eval_env(town, int(route_seed), method=method, vqvae=vqvae, max_steps=max_steps, expert=True,
+                         confounded=True, light_source=light_source, bev_size=bev_size)
+
+
 def record_copycat(policy: Any, method: str, vqvae: VQVAE | None, town: str, route_seeds: Sequence[int],
                    *, bev_size: int, max_steps: int = 150, noise: float = 0.1,
-                   seed: int = 0) -> dict[str, np.ndarray]:
+                   seed: int = 0, light_source: str = "expert") -> dict[str, np.ndarray]:
     """Per frame of the expert's drives on ``route_seeds`` of ``town`` (confounded env): the
     speed, the light as drawn, the expert's action and the policy's action as observed and
     with the light on / off (keys ``RECORDED``).
 
     ``bev_size``: the BEV size of the policy's training data; ``noise``: DART std on the
-    expert's executed action, drawn from ``numpy.random.default_rng(seed)``.
+    expert's executed action, drawn from ``numpy.random.default_rng(seed)``; ``light_source``:
+    what lights the drawn light (``make_probe_env``; the light as drawn is ``env.prev_brake >
+    BRAKE_LIGHT_THRESHOLD``, the expert's previous command by default, never the noise).
     """
     if max_steps < 1 or not len(route_seeds):
         raise ValueError(f"need max_steps >= 1 and at least one route, got {max_steps} and {list(route_seeds)}")
+    if light_source not in LIGHT_SOURCES:
+        raise ValueError(f"light_source must be one of {', '.join(LIGHT_SOURCES)}, got {light_source!r}")
     rng = np.random.default_rng(seed)
     encoder = VQEncode(vqvae.eval()) if vqvae is not None else None
     rec: dict[str, list] = {k: [] for k in RECORDED}
     for rs in route_seeds:
-        env = make_eval_env(town, int(rs), method=method, vqvae=vqvae, max_steps=max_steps,
-                            expert=True, confounded=True, bev_size=bev_size)
+        env = make_probe_env(town, int(rs), method=method, vqvae=vqvae, max_steps=max_steps, bev_size=bev_size,
+                             light_source=light_source)
         actor = prepare_policy(policy, method, env)
         td = env.reset()
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -138,7 +156,8 @@ def summarize_copycat(rec: dict[str, np.ndarray]) -> dict[str, Any]:
 
 
 def copycat_effect(policy: Any, method: str, vqvae: VQVAE | None, town: str, route_seeds: Sequence[int],
-                   *, bev_size: int, max_steps: int = 150, noise: float = 0.1, seed: int = 0) -> dict[str, Any]:
+                   *, bev_size: int, max_steps: int = 150, noise: float = 0.1, seed: int = 0,
+                   light_source: str = "expert") -> dict[str, Any]:
     """``summarize_copycat(record_copycat(...))``: the copycat effect of one policy.
 
     Example (a policy of table2's confounded suite, on routes its tests do not drive)::
@@ -148,7 +167,8 @@ def copycat_effect(policy: Any, method: str, vqvae: VQVAE | None, town: str, rou
         effect["brake_effect"]  # brake(light on) − brake(light off), mean over frames
     """
     return summarize_copycat(record_copycat(policy, method, vqvae, town, route_seeds, bev_size=bev_size,
-                                            max_steps=max_steps, noise=noise, seed=seed))
+                                            max_steps=max_steps, noise=noise, seed=seed,
+                                            light_source=light_source))
 
 
 def mean_over_seeds(runs: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
