@@ -123,6 +123,8 @@ def test_code_semantics_measures_specificity_and_how_often_a_mask_hides_a_vehicl
     assert s["specificity"] == 1.0 and s["objects"] == 200 and s["codes_specific"] == 1
     assert abs(s["removal_semantic"] - 0.6) < 0.03  # one code: hidden with probability p
     assert abs(s["removal_dropout"] - 0.84) < 0.03  # two cells, half suffices: 1 - 0.4²
+    assert abs(s["removal_semantic_all"] - 0.6) < 0.03  # its one code hides all of it
     codes[:, 1, 1] = 0  # half the car now wears the road's code
     s = code_semantics(codes, px, 8, mask_prob=0.6, draws=16, generator=torch.Generator().manual_seed(0))
     assert s["specificity"] == 0.5
+    assert abs(s["removal_semantic_all"] - 0.36) < 0.03  # both codes must go: 0.6²

@@ -115,6 +115,9 @@ def code_semantics(
     * ``removal_semantic``: over the ``cls`` objects (4-connected blobs) of the frames, how often a
       semantic mask (each code dropped with ``mask_prob``, as ``SemanticMaskTransform``) hides at
       least half of the object's pixels; ≈ ``mask_prob`` is the goal.
+    * ``removal_semantic_all``: how often a semantic mask hides *every* pixel of the object, i.e.
+      drops every code covering it (what hiding a confounder needs: a light half hidden still
+      shows).
     * ``removal_dropout``: the same for cell dropout at the same rate, for comparison: one
       Bernoulli(``mask_prob``) draw per latent cell of each frame, the draw
       ``RandomDropoutTransform`` (the ``dropout`` method) makes per cell and mask (there shared
@@ -135,14 +138,14 @@ def code_semantics(
     ids, inv = lab[target].unique(return_inverse=True)  # one entry per object
     out["objects"] = int(ids.numel())
     if not ids.numel():
-        return {**out, "removal_semantic": float("nan"), "removal_dropout": float("nan")}
+        return {**out, **dict.fromkeys(("removal_semantic", "removal_semantic_all", "removal_dropout"), float("nan"))}
     frame = torch.arange(n)[:, None, None].expand(n, *target.shape[1:])[target]
     cell = (torch.arange(h * w).view(h, w).repeat_interleave(f, 0).repeat_interleave(f, 1))
     cell = cell.expand(n, -1, -1)[target]  # latent cell of every object pixel
     code = codes.view(n, -1)[frame, cell]
     size = torch.bincount(inv, minlength=ids.numel()).float()
     for name in ("semantic", "dropout"):
-        hidden = torch.zeros(ids.numel())
+        hidden, whole = torch.zeros(ids.numel()), torch.zeros(ids.numel())
         for _ in range(draws):
             if name == "semantic":
                 drop = torch.rand(n, num_codes, generator=generator) < mask_prob
@@ -151,6 +154,9 @@ def code_semantics(
                 gone = (torch.rand(n, h * w, generator=generator) < mask_prob)[frame, cell]
             share = torch.bincount(inv, weights=gone.float(), minlength=ids.numel()) / size
             hidden += (share >= 0.5).float()
+            whole += (share >= 1.0).float()
         out[f"removal_{name}"] = float((hidden / draws).mean())
+        if name == "semantic":
+            out["removal_semantic_all"] = float((whole / draws).mean())
     out["mask_prob"] = mask_prob
     return out
