@@ -78,12 +78,23 @@ def test_table2_smoke_shares_stages_and_resumes(tmp_path):
     ab = json.loads((tmp_path / "res" / "table2_smoke_ablations.json").read_text())["suites"]["clean"]
     assert set(ab["paired"]) == {"semi_p03"} and ab["design"]["semi_p03"] == ab["design"]["semi"]
     assert {r["method"] for r in ab["routes"]} >= {"semi", "semi_p03", "expert"}
-    r = table2(*args, "ablations=[semi]")
-    assert r.returncode == 2 and "is a method or baseline name" in r.stderr
-    r = table2(*args, "ablations=[semi_p5]")
-    assert r.returncode == 2 and "unknown row 'semi_p5'" in r.stderr
-    r = table2(*args, "suites=[nowhere]")
-    assert r.returncode == 2 and "unknown suite 'nowhere'" in r.stderr
+
+
+def test_bad_rows_exit_2_before_any_stage(tmp_path, capsys):
+    """The command line's exit code and error line (run_recipe, as the script's __main__ runs
+    it), in process: a bad row fails config validation, before any stage writes out_dir."""
+    from semi_torchrl.utils.config import run_recipe
+
+    mod = _table2_module()
+    args = ("--config-name", "smoke", f"out_dir={tmp_path / 'w'}", f"results={tmp_path / 'res'}",
+            "suites=[clean]", "methods=[cnn,semi]", "seeds=[0]", "ablations=[semi_p03]")
+    for over, msg in (("ablations=[semi]", "is a method or baseline name"),
+                      ("ablations=[semi_p5]", "unknown row 'semi_p5'"),
+                      ("suites=[nowhere]", "unknown suite 'nowhere'")):
+        with pytest.raises(SystemExit) as e:
+            run_recipe(mod.main, [*args, over])
+        assert e.value.code == 2 and msg in capsys.readouterr().err, over
+    assert not (tmp_path / "w").exists() and not (tmp_path / "res").exists()
 
 
 @pytest.mark.slow
@@ -96,7 +107,10 @@ def test_table2_data_and_vqvae_per_seed(tmp_path):
                "methods=[sw]", "seeds=[0,1]", "data_per_seed=true", "job.dagger.rounds=1",
                "job.eval.towns=[central]",  # what it checks is training: one town keeps it short
                "job.dagger.frames=20", "job.dagger.episode_len=10",
-               "job.dagger.select_routes=1")
+               "job.dagger.select_routes=1",
+               # in process (the round's and the evaluation's workers are the other test's and
+               # test_dagger's): the data do not depend on them
+               "job.dagger.num_workers=1", "job.eval.parallel=false", "job.collect.frames=150")
     assert r.returncode == 0, r.stderr[-3000:]
     suite = tmp_path / "w" / "smoke" / "clean"
     log = [json.loads(x) for x in (suite / "sw_s0" / "stages.jsonl").read_text().splitlines()]

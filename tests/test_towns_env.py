@@ -263,28 +263,43 @@ def test_traffic_density_option_keeps_a_count_around_the_ego():
     assert len(dense.sim.road.vehicles) == 1 + dense.traffic_count
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("town", sorted(TOWNS))
-def test_parallel_env_and_collector(town):
+def _rollout_and_collect(env_of, town: str) -> None:
+    """Two seeds' expert rollouts of ``town`` differ, on ``env_of(fns)`` (a batched env of the
+    two seeds), and a Collector of the town yields its frames."""
     from functools import partial
 
     from torchrl.collectors import Collector
-    from torchrl.envs import ParallelEnv
 
     from semi_torchrl.envs.expert import make_expert
 
-    penv = ParallelEnv(2, [partial(make_env, town, seed=s, bev_size=32, expert=True) for s in (0, 1)])
+    benv = env_of([partial(make_env, town, seed=s, bev_size=32, expert=True) for s in (0, 1)])
     try:
-        td = penv.rollout(5, make_expert(penv), break_when_any_done=False)
+        td = benv.rollout(5, make_expert(benv), break_when_any_done=False)
         assert td.batch_size == (2, 5)
         assert not torch.equal(td["pixels"][0], td["pixels"][1])
     finally:
-        penv.close()
+        benv.close()
     env = make_env(town, seed=0, bev_size=32, expert=True)
     coll = Collector(env, make_expert(env), frames_per_batch=8, total_frames=16)
     n = sum(b.numel() for b in coll)
     coll.shutdown()
     assert n == 16
+
+
+@pytest.mark.slow
+def test_parallel_env_and_collector():
+    """On worker processes: one town, as each town's env is built in the worker from its name
+    alike; every town runs the same rollout serially below."""
+    from torchrl.envs import ParallelEnv
+
+    _rollout_and_collect(lambda fns: ParallelEnv(2, fns), "central")
+
+
+@pytest.mark.parametrize("town", sorted(TOWNS))
+def test_serial_env_and_collector(town):
+    from torchrl.envs import SerialEnv
+
+    _rollout_and_collect(lambda fns: SerialEnv(2, fns), town)
 
 
 def test_expert_lane_change_target_belongs_to_its_road():

@@ -317,10 +317,12 @@ def test_ctrl_c_is_one_line_and_the_rerun_resumes_and_records_null_ratios(tmp_pa
     """The smoke main job with ``dagger.frames=300`` (a round without a braking frame: the
     ratio that was infinite): Ctrl-C after the first stage, exit 130, then the same command
     reuses that stage and completes, its DAgger record holding null and a note. It reads the
-    session's smoke dataset and VQ-VAE (conftest.py; read only), so only the policy stages run."""
+    session's smoke dataset and VQ-VAE (conftest.py; read only), so only the policy stages run,
+    evaluated in one town without videos."""
     out, smoke = tmp_path / "run", smoke_run[0]
     args = [sys.executable, "recipes/semi_bc.py", "--config-name", "smoke", f"out_dir={out}", "dagger.frames=300",
-            f"dataset_dir={smoke / 'dataset'}", f"vqvae_checkpoint={smoke / 'vqvae' / 'vqvae.pt'}"]
+            f"dataset_dir={smoke / 'dataset'}", f"vqvae_checkpoint={smoke / 'vqvae' / 'vqvae.pt'}",
+            "eval.towns=[central]", "report.video=false"]  # what it checks ends at the DAgger round
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 300
