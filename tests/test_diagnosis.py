@@ -1,5 +1,5 @@
 """The diagnostic tools under benchmarks/diagnostics/: crash classes and the files
-crash_diagnosis writes, vqvae_confusion on a tiny run, and every tool's ``--help`` (usage and
+crash_diagnosis writes, vqvae_confusion and light_masking on a tiny run, and every tool's ``--help`` (usage and
 keys, exit 0). pair_runs' statistics are tested in tests/test_paired.py."""
 
 import importlib.util
@@ -24,7 +24,8 @@ def _module(name: str):
 
 
 @pytest.mark.parametrize("name, key", [("crash_diagnosis", "checkpoint = '???'"),
-                                       ("pair_runs", "label_a = 'A'"), ("vqvae_confusion", "cls = 'route'")])
+                                       ("pair_runs", "label_a = 'A'"), ("vqvae_confusion", "cls = 'route'"),
+                                       ("light_masking", "mask_prob = 0.6")])
 def test_every_tool_prints_its_usage_and_keys_on_help(name, key, capsys):
     with pytest.raises(SystemExit) as e:
         _module(name).main(["--help"])
@@ -75,14 +76,15 @@ def test_crash_diagnosis_drives_a_policy_and_writes_both_files(tmp_path):
     assert "| crash class | crashes |" in (tmp_path / "crash_confounded.md").read_text()
 
 
-def test_vqvae_confusion_on_a_tiny_run(tmp_path):
-    """A 3-episode 32x32 dataset and a 4-step VQ-VAE laid out as a main job's out_dir: each
-    input class's shares sum to 1, the route's recall splits into its boundary and inner
-    parts, and an unknown class is refused naming the classes."""
+def test_vqvae_confusion_and_light_masking_on_a_tiny_run(tmp_path):
+    """A 3-episode 32x32 confounded dataset and a 4-step VQ-VAE laid out as a main job's out_dir:
+    each input class's shares sum to 1, the route's recall splits into its boundary and inner
+    parts, and an unknown class is refused naming the classes. Laid out as a per-seed table2
+    suite, light_masking measures the light on its lit held-out frames."""
     from semi_torchrl.data import collect
 
     collect(tmp_path / "dataset", frames=100, seed=0, num_workers=1, progress=False, episode_len=40,
-            env_options={"bev_size": 32})
+            env_options={"bev_size": 32, "confounded": True})
     spec = importlib.util.spec_from_file_location("recipe_train_vqvae", ROOT / "recipes" / "train_vqvae.py")
     train = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(train)
@@ -106,3 +108,15 @@ def test_vqvae_confusion_on_a_tiny_run(tmp_path):
     assert "| route |" in (tmp_path / "c.md").read_text()
     with pytest.raises(SystemExit, match="cls='car' is not a class"):
         mod.main([f"run={run}", "cls=car", f"out={tmp_path}"])
+    suite = tmp_path / "suite" / "data_s3"  # table2's data_per_seed layout
+    suite.mkdir(parents=True)
+    (suite / "dataset").symlink_to(tmp_path / "dataset")
+    (suite / "vqvae").symlink_to(Path(vq["checkpoint"]).parent)
+    light = _module("light_masking")
+    got = light.main([f"suite={suite.parent}", "frames=8", f"out={tmp_path}", "name=light"])["s3"]
+    assert 0 < got["lit_frames"] <= 8 and 0.0 <= got["recall"] <= 1.0
+    assert 0.0 <= got["removal_semantic_all"] <= got["removal_semantic"] <= 1.0
+    assert got["strength"]["light_follows_previous_label"] == 1.0  # the light shows the label of t-1
+    assert "| s3 |" in (tmp_path / "light.md").read_text()
+    with pytest.raises(SystemExit, match="holds no data_s<seed> directories"):
+        light.main([f"suite={tmp_path}", f"out={tmp_path}"])
