@@ -46,7 +46,14 @@ from semi_torchrl.evaluation.metrics import RouteResult
 from semi_torchrl.evaluation.paired import HEADLINE_METRICS, N_RESAMPLES, PAIRED_METRICS
 from semi_torchrl.evaluation.report import FORMATS, LABELS, MISSING, load_results
 from semi_torchrl.evaluation.rollout import BASELINES
-from semi_torchrl.evaluation.seed_level import TOTAL, confusion, confusion_markdown, suite_summary
+from semi_torchrl.evaluation.seed_level import (
+    TOTAL,
+    confusion,
+    confusion_markdown,
+    row_losses,
+    row_losses_markdown,
+    suite_summary,
+)
 from semi_torchrl.methods import METHODS
 from semi_torchrl.utils.config import key_values
 from semi_torchrl.utils.io import atomic_write, write_json_atomic
@@ -285,12 +292,14 @@ def write_stats(suites: Mapping[str, Sequence[RouteResult]], results_dir: str | 
              | {"routes": [r.to_dict() for r in rs]} for s, rs in suites.items()}
     both = "clean" in suites and "confounded" in suites  # the recovery of SW's confounded loss
     conf = confusion(suites["clean"], suites["confounded"], n_resamples=n_resamples, seed=seed) if both else None
+    losses = row_losses(suites["clean"], suites["confounded"], n_resamples=n_resamples, seed=seed) if both else None
     preset = stem.removeprefix("table2_").removesuffix("_stats").removesuffix("_ablations")
     source = ", ".join(x for x in (meta.get("recomputed_from"), meta.get("root")) if x)
     md = [f"# {title}: paired statistics ({preset} preset)", "", f"Command: `{meta['command']}`  ",
           f"Machine: {meta['machine']}" + (f"  \nPer-route results: `{source}`" if source else ""), ""]
     power = compared is None  # the SEMI - SW power analysis belongs to the main table
     md += [summary_markdown(v, title=f"{s} suite", power=power) for s, v in stats.items()]
+    md += row_losses_markdown(losses) if losses else []
     md += confusion_markdown(conf) if conf is not None else []
     res = Path(results_dir)
     res.mkdir(parents=True, exist_ok=True)
@@ -298,7 +307,7 @@ def write_stats(suites: Mapping[str, Sequence[RouteResult]], results_dir: str | 
                        "differences, 95 % bootstrap CIs")
     if plot is not None:
         md += [f"![paired differences]({plot.name})", ""]
-    body = {"meta": meta, "suites": stats} | ({"confusion": conf} if conf is not None else {})
+    body = {"meta": meta, "suites": stats} | ({"losses": losses, "confusion": conf} if conf is not None else {})
     out = {"json": write_json_atomic(res / f"{stem}.json", body),
            "markdown": atomic_write(res / f"{stem}.md", "\n".join(md) + "\n")}
     return out | ({"plot": plot} if plot is not None else {})

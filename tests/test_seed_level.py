@@ -14,6 +14,8 @@ from semi_torchrl.evaluation.seed_level import (
     claim,
     confusion,
     fieller,
+    row_losses,
+    row_losses_markdown,
     seed_differences,
     seed_test,
     town_groups,
@@ -47,6 +49,18 @@ def suites(rng, *, loss=40.0, seeds=4, routes=2):
                 clean += [row(t, r, s, "sw", swc), row(t, r, s, "semi", swc + rng.normal(0, 3))]
                 conf += [row(t, r, s, "sw", swf), row(t, r, s, "semi", swc), row(t, r, s, "oreo", swf)]
     return clean, conf
+
+
+def test_each_rows_own_confounded_loss_is_established_only_where_both_intervals_agree():
+    clean, conf = suites(np.random.default_rng(0))
+    got = row_losses(clean, conf, n_resamples=300)
+    assert list(got) == ["sw", "semi"]  # oreo ran on the confounded suite only
+    sw, semi = got["sw"]["Total"], got["semi"]["Total"]
+    assert sw["established"] and sw["loss"]["bootstrap"]["value"] == pytest.approx(sw["clean"] - sw["confounded"])
+    assert sw["loss"]["bootstrap"]["value"] == pytest.approx(40.0, abs=3)
+    assert not semi["established"]  # semi confounded drives as sw clean: about its own clean score
+    md = "\n".join(row_losses_markdown(got))
+    assert "| sw | Total |" in md and "**" in md and "| semi | unseen |" in md
 
 
 def test_paired_t_test_matches_the_hand_computed_p_and_interval():

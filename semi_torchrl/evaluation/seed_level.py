@@ -259,6 +259,41 @@ def _confusion_power(sc: Sequence[RouteResult], sf: Sequence[RouteResult], a: st
     return out
 
 
+def row_losses(clean: Sequence[RouteResult], confounded: Sequence[RouteResult], *,
+               rows: Sequence[str] | None = None, **kw: Any) -> dict[str, Any]:
+    """Every learned row's own confounded loss (its clean − its confounded score, paired by test),
+    with both intervals per town group: whether the confounder hurts that row at all (the proof
+    that a suite confounds comes before any method comparison). ``kw``: :func:`confusion`'s."""
+    if rows is None:
+        rows = [m for m in dict.fromkeys(r.method for r in confounded)
+                if m not in BASELINES and any(r.method == m for r in clean)]
+    out = {}
+    for m in rows:
+        c = confusion(clean, confounded, reference_row=m, methods=[], **kw)
+        out[m] = {g: {"clean": e["means"][f"{m}_clean"], "confounded": e["means"][f"{m}_confounded"],
+                      "loss": e["loss"], "established": e["measurable"], "n_tests": e["n_tests"],
+                      "n_seeds": e["n_seeds"]} for g, e in c.get("groups", {}).items()}
+    return out
+
+
+def row_losses_markdown(losses: Mapping[str, Any]) -> list[str]:
+    """The Markdown table of :func:`row_losses`: a loss is established where both its bootstrap
+    and its seed-level interval lie above 0."""
+    md = ["## The confounder's cost to each row (clean − confounded, driving score)", "",
+          "Paired by (town, route, seed). Established (bold) where the crossed bootstrap interval and "
+          "the seed-level t interval both lie above 0.", "",
+          "| Row | Towns | clean | confounded | Loss [95 % bootstrap CI] | Seed-level t CI, p | Tests (seeds) |",
+          "|---|---|---|---|---|---|---|"]
+    for m, groups in losses.items():
+        for g, e in groups.items():
+            b, t = e["loss"]["bootstrap"], e["loss"]["seed_level"]
+            val = f"{_f(b['value'])} [{_f(b['low'])}, {_f(b['high'])}]"
+            md.append(f"| {m} | {g} | {_f(e['clean'])} | {_f(e['confounded'])} | "
+                      f"{f'**{val}**' if e['established'] else val} | [{_f(t['low'])}, {_f(t['high'])}], "
+                      f"p = {_f(t['p'], '{:.3f}')} | {e['n_tests']} ({e['n_seeds']}) |")
+    return md + [""]
+
+
 def _f(x: Any, fmt: str = "{:.1f}") -> str:
     return "–" if x is None else fmt.format(x)
 
