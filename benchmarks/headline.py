@@ -32,6 +32,10 @@ README = ROOT / "README.md"
 SOURCES = {"clean": "benchmarks/results/table2_reduced_stats.json",
            "confounded": "benchmarks/results/table2_reduced_confounded_stats.json"}
 START, END = "<!-- headline:start -->", "<!-- headline:end -->"
+CONFUSION = "benchmarks/results/table2_confusion_stats.json"  # merged per-seed confusion runs
+COPYCAT = "benchmarks/results/copycat_confusion.json"
+CONFUSION_START, CONFUSION_END = "<!-- confusion:start -->", "<!-- confusion:end -->"
+CONFUSION_TARGET = 15.0  # driving-score points SW should lose to the confounder (the suite's design goal)
 TRAIN_TOWN = "central"
 VERSUS = "sw"  # the verdict's row: the paper's claim is SEMI against the same sequence model unmasked
 
@@ -119,13 +123,71 @@ def headline(root: Path = ROOT) -> str:
     ])
 
 
-def render(readme: str, table: str) -> str:
-    """``readme`` with the text between the markers replaced by ``table``."""
-    if START not in readme or END not in readme:
-        raise ValueError(f"README.md lacks the markers {START} ... {END}")
-    before, rest = readme.split(START, 1)
-    _, after = rest.split(END, 1)
-    return f"{before}{START}\n{table}\n{END}{after}"
+def _loss_cell(e: dict[str, Any]) -> str:
+    b, t = e["loss"]["bootstrap"], e["loss"]["seed_level"]
+    p = "" if t["p"] is None else f", {_p(t['p'])}"
+    return _ci({k: b[k] for k in ("value", "low", "high")}, signed=True) + p
+
+
+def confusion_block(root: Path = ROOT) -> str:
+    """The Markdown between the confusion markers: does the confounded suite confound? Each
+    row's own clean − confounded loss (``losses`` of the merged stats file), its copycat probe
+    effect, and the verdict by the same rule as the table above (both intervals above 0), plus
+    the target the suite was designed for (SW loses >= 15 points)."""
+    data = json.loads((root / CONFUSION).read_text(encoding="utf-8"))
+    probe = json.loads((root / COPYCAT).read_text(encoding="utf-8"))["rows"]
+    losses = data["losses"]
+    head = ["row", "clean: driving score", "confounded", "loss: clean − confounded [95 % CI], seed-level p",
+            f"`{TRAIN_TOWN}` loss", "unseen towns' loss", "copycat brake effect"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m, g in losses.items():
+        eff = probe.get(m, {}).get("brake_effect")
+        lines.append(f"| {m} | {g['Total']['clean']:.1f} | {g['Total']['confounded']:.1f} | {_loss_cell(g['Total'])} | "
+                     f"{_loss_cell(g[TRAIN_TOWN])} | {_loss_cell(g['unseen'])} | "
+                     f"{'not probed' if eff is None else f'{eff:+.3f}'} |")
+    sw = losses[VERSUS]["Total"]
+    seeds, tests = sw["n_seeds"], sw["n_tests"]
+    big = sw["loss"]["bootstrap"]["value"] >= CONFUSION_TARGET
+    said = ("established" if sw["established"] else "not established") + (
+        f", and {'at least' if big else 'below'} the {CONFUSION_TARGET:.0f} points the suite was designed for")
+    src = f"[{Path(CONFUSION).stem}]({CONFUSION.replace('.json', '.md')}), [{Path(COPYCAT).stem}]({COPYCAT.replace('.json', '.md')})"
+    decisive = []
+    frac = data.get("confusion", {}).get("groups", {}).get("Total", {}).get("fraction", {}).get(BASELINE)
+    if frac is not None:  # SEMI ran: the decisive comparison on these suites
+        cells = []
+        for name in ("clean", "confounded"):
+            d = data["suites"][name]["paired"][VERSUS]["driving_score"]
+            cells.append(f"{name} {_ci(d['mean_difference'], signed=True)}, {_p(d['seed_level']['p'])} ({d['claim']})")
+        rec = ("not measurable (SW's loss is not established)" if frac["value"] is None else
+               f"{frac['value']:.2f} [{frac['bootstrap']['low']:.2f}, {frac['bootstrap']['high']:.2f}]")
+        decisive = ["", f"SEMI − SW: {'; '.join(cells)}. Recovery fraction (SEMI_conf − SW_conf) / "
+                    f"(SW_clean − SW_conf): {rec}."]
+    return "\n".join([
+        *lines, "",
+        f"The `confusion` preset: behaviour cloning alone, each seed its own collection, dataset and "
+        f"VQ-VAE, a 300-frame cap; {tests} tests per row ({seeds} seeds × 3 routes × 5 towns), paired by "
+        f"test across the suites. Copycat brake effect: the policy's brake with the brake light drawn on "
+        f"minus off, on the same state (`recipes/copycat.py`). Files: {src}.", "",
+        f"**The confounder's cost to SW: {_loss_cell(sw)}: {said}.**", *decisive,
+    ])
+
+
+def render(readme: str, table: str, start: str = START, end: str = END) -> str:
+    """``readme`` with the text between the markers ``start`` and ``end`` replaced by ``table``."""
+    if start not in readme or end not in readme:
+        raise ValueError(f"README.md lacks the markers {start} ... {end}")
+    before, rest = readme.split(start, 1)
+    _, after = rest.split(end, 1)
+    return f"{before}{start}\n{table}\n{end}{after}"
+
+
+def render_all(readme: str, root: Path = ROOT) -> str:
+    """Every generated block of ``readme``: the headline table, and the confusion block where
+    the README has its markers."""
+    out = render(readme, headline(root))
+    if CONFUSION_START in out:
+        out = render(out, confusion_block(root), CONFUSION_START, CONFUSION_END)
+    return out
 
 
 def main(argv: Sequence[str]) -> int:
@@ -136,7 +198,7 @@ def main(argv: Sequence[str]) -> int:
         print(f"headline: unknown argument(s) {unknown}; use --check or nothing", file=sys.stderr)
         return 2
     current = README.read_text(encoding="utf-8")
-    new = render(current, headline())
+    new = render_all(current)
     if "--check" in argv:
         if new != current:
             print("README.md's headline table differs from the results files: "
