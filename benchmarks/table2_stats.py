@@ -24,13 +24,15 @@ committed rows is refused, not silently mixed in.
     python benchmarks/table2_stats.py root=runs/table2/reduced
     python benchmarks/table2_stats.py root=benchmarks/results/table2_reduced_stats.json  # recompute
     python benchmarks/table2_stats.py root=benchmarks/results/table2_reduced_dagger_stats.json,runs/t2/reduced_dagger
-    keys: root (required; one source or several, comma-separated), results (benchmarks/results),
+    python benchmarks/table2_stats.py "root=benchmarks/results/confusion/table2_confusion_*_stats.json" preset=confusion
+    keys: root (required; one source or several, comma-separated, each a path or a glob pattern), results (benchmarks/results),
           preset (the first source's name, or its JSON's), resamples (10000), seed (0)
 """
 
 from __future__ import annotations
 
 import dataclasses
+import glob
 import json
 import math
 import os
@@ -318,7 +320,14 @@ def main(argv: Sequence[str]) -> dict[str, Path]:
                              "resamples": N_RESAMPLES, "seed": 0}, "table2_stats")
     if not keys["root"]:
         raise SystemExit("table2_stats: root=<table2 run directory or stats JSON> is required")
-    roots = [Path(r) for r in keys["root"].split(",") if r]
+    roots = []
+    for r in (r for r in keys["root"].split(",") if r):
+        if any(c in r for c in "*?["):  # a pattern: e.g. every per-seed stats file of a preset
+            if not (hits := sorted(glob.glob(r))):
+                raise SystemExit(f"table2_stats: root pattern {r!r} matches no file")
+            roots += [Path(h) for h in hits]
+        else:
+            roots.append(Path(r))
     sources, commands, presets = [], [], []
     for root in roots:
         if not root.exists():

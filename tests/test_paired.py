@@ -177,6 +177,12 @@ def test_stats_file_of_a_tiny_run_directory(tmp_path):
     again = mod.main([f"root={paths['json']}", f"results={tmp_path / 'res2'}", "resamples=200"])
     redo = json.loads(again["json"].read_text())["suites"]["clean"]
     assert redo["paired"] == clean["paired"] and redo["power"] == clean["power"]
+    # a glob pattern names the same sources (e.g. every per-seed stats file of a preset)
+    pattern = str(paths["json"].parent / "table2_tiny_s*.json")
+    globbed = mod.main([f"root={pattern}", f"results={tmp_path / 'res5'}", "resamples=200", "preset=tiny"])
+    assert json.loads(globbed["json"].read_text())["suites"]["clean"]["paired"] == clean["paired"]
+    with pytest.raises(SystemExit, match="matches no file"):
+        mod.main([f"root={tmp_path / 'none_*.json'}", f"results={tmp_path / 'res6'}"])
     # the ablation row is relabelled from its folder and paired with semi in its own file
     ab = json.loads(paths["ablations_json"].read_text())["suites"]["clean"]
     assert paths["ablations_json"].name == "table2_tiny_ablations.json" and set(ab["paired"]) == {"semi_p03"}
