@@ -136,8 +136,8 @@ def test_table2_data_and_vqvae_per_seed(tmp_path):
 
 
 def test_every_table2_preset_composes():
-    """Presets: reduced runs the five ablation rows on one VQ-VAE per suite, full trains one
-    VQ-VAE per seed; every ablation row names a known override."""
+    """Presets: reduced runs the five ablation rows on one VQ-VAE per suite, full and confusion
+    give each seed its own data and VQ-VAE; every ablation row names a known override."""
     from semi_torchrl.pipeline.recipe_configs import ABLATION_ROWS, Table2Config
     from semi_torchrl.utils.config import compose_config
 
@@ -150,7 +150,10 @@ def test_every_table2_preset_composes():
     assert list(dag.suites) == ["clean"] and not dag.ablations
     assert dag.job.collect.frames == got["reduced"].job.collect.frames
     assert list(got["reduced"].ablations) == list(ABLATION_ROWS) and not got["reduced"].vqvae_per_seed
-    assert got["full"].vqvae_per_seed and list(got["full"].ablations) == list(ABLATION_ROWS)
+    assert got["full"].data_per_seed and list(got["full"].ablations) == list(ABLATION_ROWS)
+    assert got["confusion"].data_per_seed and got["confusion"].job.dagger.rounds == 0
+    assert got["confusion"].job.eval.max_steps == 300 and len(got["confusion"].seeds) >= 10
+    assert not any(got["confusion"].suite_methods.values())  # every method on both suites
     assert not got["smoke"].ablations and not got["quick"].ablations
     for name in ("reduced", "full"):  # pinned to what their results were measured with
         assert got[name].job.dagger.rounds == 0 and list(got[name].job.policy.net.conv) == [], name

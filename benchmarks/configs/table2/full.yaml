@@ -25,7 +25,9 @@ job:
   # The recipes' default; set here against reduced's pin to false
   eval: {num_routes: 10, max_steps: 2500, batch_invariant: true}
   report: {video: false}
-# the encoder is part of each seed's variance (benchmarks/results/table2_reduced_vqvae_per_seed_stats.md)
-vqvae_per_seed: true
+# the data and the encoder are part of each seed's variance: each seed its own collection,
+# dataset and VQ-VAE (benchmarks/results/table2_reduced_vqvae_per_seed_stats.md: a per-seed
+# encoder alone made the seed variance an order of magnitude larger)
+data_per_seed: true
 ablation_suites: [clean]
 ablations: [semi_p03, semi_p08, semi_masks1, semi_per_frame, semi_no_speed]  # ablation_rows
