@@ -34,6 +34,7 @@ SOURCES = {"clean": "benchmarks/results/table2_reduced_stats.json",
 START, END = "<!-- headline:start -->", "<!-- headline:end -->"
 CONFUSION = "benchmarks/results/table2_confusion_stats.json"  # merged per-seed confusion runs
 COPYCAT = "benchmarks/results/copycat_confusion.json"
+LIGHT = "benchmarks/results/light_masking.json"  # can a mask hide the light, per seed
 CONFUSION_START, CONFUSION_END = "<!-- confusion:start -->", "<!-- confusion:end -->"
 CONFUSION_TARGET = 15.0  # driving-score points SW should lose to the confounder (the suite's design goal)
 TRAIN_TOWN = "central"
@@ -150,7 +151,15 @@ def confusion_block(root: Path = ROOT) -> str:
     big = sw["loss"]["bootstrap"]["value"] >= CONFUSION_TARGET
     said = ("established" if sw["established"] else "not established") + (
         f", and {'at least' if big else 'below'} the {CONFUSION_TARGET:.0f} points the suite was designed for")
-    src = f"[{Path(CONFUSION).stem}]({CONFUSION.replace('.json', '.md')}), [{Path(COPYCAT).stem}]({COPYCAT.replace('.json', '.md')})"
+    light = list(json.loads((root / LIGHT).read_text(encoding="utf-8"))["seeds"].values())
+    lit = [x for x in light if x.get("lit_frames")]
+    mean = lambda k: sum(x[k] for x in lit) / len(lit)  # noqa: E731
+    masking = (f"Over {len(lit)} seeds the light's AUC for \"the expert brakes > 0.1\" is "
+               f"{sum(x['strength']['auc'] for x in lit) / len(lit):.2f}, the VQ-VAE reconstructs it "
+               f"(recall {mean('recall'):.2f}), and a semantic mask at p = {lit[0]['mask_prob']} drops every "
+               f"code covering it in {mean('removal_semantic_all'):.2f} of the masks, at least half of it in "
+               f"{mean('removal_semantic'):.2f}.") if lit else ""
+    src = f"[{Path(LIGHT).stem}]({LIGHT.replace('.json', '.md')}), [{Path(CONFUSION).stem}]({CONFUSION.replace('.json', '.md')}), [{Path(COPYCAT).stem}]({COPYCAT.replace('.json', '.md')})"
     decisive = []
     frac = data.get("confusion", {}).get("groups", {}).get("Total", {}).get("fraction", {}).get(BASELINE)
     if frac is not None:  # SEMI ran: the decisive comparison on these suites
@@ -167,7 +176,7 @@ def confusion_block(root: Path = ROOT) -> str:
         f"The `confusion` preset: behaviour cloning alone, each seed its own collection, dataset and "
         f"VQ-VAE, a 300-frame cap; {tests} tests per row ({seeds} seeds × 3 routes × 5 towns), paired by "
         f"test across the suites. Copycat brake effect: the policy's brake with the brake light drawn on "
-        f"minus off, on the same state (`recipes/copycat.py`). Files: {src}.", "",
+        f"minus off, on the same state (`recipes/copycat.py`). {masking} Files: {src}.", "",
         f"**The confounder's cost to SW: {_loss_cell(sw)}: {said}.**", *decisive,
     ])
 

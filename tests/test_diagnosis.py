@@ -112,8 +112,14 @@ def test_vqvae_confusion_and_light_masking_on_a_tiny_run(tmp_path):
     suite.mkdir(parents=True)
     (suite / "dataset").symlink_to(tmp_path / "dataset")
     (suite / "vqvae").symlink_to(Path(vq["checkpoint"]).parent)
+    (suite / "stages").mkdir()
+    (suite / "stages" / "encode.json").write_text("{}")  # its data stages finished
+    (suite.parent / "data_s4").mkdir()  # a seed still collecting: skipped and named
     light = _module("light_masking")
-    got = light.main([f"suite={suite.parent}", "frames=8", f"out={tmp_path}", "name=light"])["s3"]
+    got = light.main([f"suite={suite.parent}", "frames=8", f"out={tmp_path}", "name=light"])
+    assert list(got) == ["s3"] and "Skipped (their data stages have not finished): data_s4" in (
+        tmp_path / "light.md").read_text()
+    got = got["s3"]
     assert 0 < got["lit_frames"] <= 8 and 0.0 <= got["recall"] <= 1.0
     assert 0.0 <= got["removal_semantic_all"] <= got["removal_semantic"] <= 1.0
     assert got["strength"]["light_follows_previous_label"] == 1.0  # the light shows the label of t-1

@@ -16,7 +16,7 @@ dropped together. For every ``data_s<seed>`` of a confounded table2 suite
     python benchmarks/diagnostics/light_masking.py suite=runs/table2/confusion/confounded
     python benchmarks/diagnostics/light_masking.py suite=... mask_prob=0.6 frames=1024 out=runs/x name=x
 
-Writes ``<out>/<name>.json`` and ``.md`` (default ``benchmarks/results/light_masking``).
+Writes ``<out>/<name>.json`` and ``.md`` (default: ``benchmarks/results/light_masking.md`` and its JSON).
 """
 
 from __future__ import annotations
@@ -78,7 +78,9 @@ def main(argv: Sequence[str]) -> dict:
         raise SystemExit(f"light_masking: suite={a['suite']!r} holds no data_s<seed> directories "
                          "(a confounded table2 suite run with data_per_seed=true)")
     torch.set_num_threads(1)
-    res = {p.name[5:]: measure(p, mask_prob=float(a["mask_prob"]), frames=int(a["frames"])) for p in seeds}
+    unfinished = [p.name for p in seeds if not (p / "stages" / "encode.json").exists()]  # still running
+    res = {p.name[5:]: measure(p, mask_prob=float(a["mask_prob"]), frames=int(a["frames"]))
+           for p in seeds if p.name not in unfinished}
     lines = [f"# Can the masks hide the brake light? ({suite.name} suite, held-out lit frames)", "",
              f"Command: `{run_meta(SCRIPT)['command']}`", "",
              f"Semantic masks at p = {a['mask_prob']}. Goal: recall >= 0.9 and the light gone (every code "
@@ -90,7 +92,10 @@ def main(argv: Sequence[str]) -> dict:
         f = lambda k, r=r: "n/a" if r.get(k) is None else f"{r[k]:.3f}"  # noqa: E731
         lines.append(f"| {seed} | {r['lit_frames']} | {f('recall')} | {f('specificity')} | {f('removal_semantic')} "
                      f"| {f('removal_semantic_all')} | {st['auc']:.3f} | {st['lit_share']:.3f} |")
-    write_results(a["out"] or RESULTS, a["name"], {"meta": run_meta(SCRIPT), "seeds": res}, lines)
+    if unfinished:
+        lines += ["", f"Skipped (their data stages have not finished): {', '.join(unfinished)}."]
+    write_results(a["out"] or RESULTS, a["name"], {"meta": run_meta(SCRIPT), "seeds": res,
+                                                   "unfinished": unfinished}, lines)
     print("\n".join(lines))
     return res
 
