@@ -162,7 +162,8 @@ def confusion_block(root: Path = ROOT) -> str:
     src = f"[{Path(LIGHT).stem}]({LIGHT.replace('.json', '.md')}), [{Path(CONFUSION).stem}]({CONFUSION.replace('.json', '.md')}), [{Path(COPYCAT).stem}]({COPYCAT.replace('.json', '.md')})"
     decisive = []
     frac = data.get("confusion", {}).get("groups", {}).get("Total", {}).get("fraction", {}).get(BASELINE)
-    if frac is not None:  # SEMI ran: the decisive comparison on these suites
+    ran = all(VERSUS in data["suites"][n].get("paired", {}) for n in ("clean", "confounded"))
+    if frac is not None and ran:  # SEMI ran on both suites: the decisive comparison
         cells = []
         for name in ("clean", "confounded"):
             d = data["suites"][name]["paired"][VERSUS]["driving_score"]
