@@ -160,6 +160,16 @@ def confusion_block(root: Path = ROOT) -> str:
                f"code covering it in {mean('removal_semantic_all'):.2f} of the masks, at least half of it in "
                f"{mean('removal_semantic'):.2f}.") if lit else ""
     src = f"[{Path(LIGHT).stem}]({LIGHT.replace('.json', '.md')}), [{Path(CONFUSION).stem}]({CONFUSION.replace('.json', '.md')}), [{Path(COPYCAT).stem}]({COPYCAT.replace('.json', '.md')})"
+    ends = data.get("losses_by_ending", {})
+    ending = ""
+    if all(VERSUS in ends.get(k, {}) for k in ("blocked", "vehicle_collision")):
+        b, v = ends["blocked"][VERSUS]["Total"], ends["vehicle_collision"][VERSUS]["Total"]
+        pc = lambda e: f"{100 * e['clean']:.0f} % → {100 * e['confounded']:.0f} %"  # noqa: E731
+        ending = (f" How SW's tests end, clean → confounded: blocked {pc(b)}, by a vehicle collision {pc(v)} "
+                  f"(seed-level p {b['loss']['seed_level']['p']:.2f} and {v['loss']['seed_level']['p']:.2f})")
+        both = b["confounded"] > b["clean"] and v["confounded"] < v["clean"]
+        ending += (": with the light it stops more and collides less, and the driving score nets the two."
+                   if both else ".")
     decisive = []
     frac = data.get("confusion", {}).get("groups", {}).get("Total", {}).get("fraction", {}).get(BASELINE)
     ran = all(VERSUS in data["suites"][n].get("paired", {}) for n in ("clean", "confounded"))
@@ -178,7 +188,7 @@ def confusion_block(root: Path = ROOT) -> str:
         f"VQ-VAE, a 300-frame cap; {tests} tests per row ({seeds} seeds × 3 routes × 5 towns), paired by "
         f"test across the suites. Copycat brake effect: the policy's brake with the brake light drawn on "
         f"minus off, on the same state (`recipes/copycat.py`). {masking} Files: {src}.", "",
-        f"**The confounder's cost to SW: {_loss_cell(sw)}: {said}.**", *decisive,
+        f"**The confounder's cost to SW: {_loss_cell(sw)}: {said}.**{ending}", *decisive,
     ])
 
 

@@ -62,6 +62,7 @@ from semi_torchrl.utils.io import atomic_write, write_json_atomic
 from semi_torchrl.utils.results import machine
 
 RESULTS = Path(__file__).resolve().parent / "results"
+LOSS_ENDINGS = ("blocked", "vehicle_collision")  # per-test 0/1 fields of RouteResult
 
 
 def load_run(root: str | os.PathLike) -> dict[str, list[RouteResult]]:
@@ -295,6 +296,9 @@ def write_stats(suites: Mapping[str, Sequence[RouteResult]], results_dir: str | 
     both = "clean" in suites and "confounded" in suites  # the recovery of SW's confounded loss
     conf = confusion(suites["clean"], suites["confounded"], n_resamples=n_resamples, seed=seed) if both else None
     losses = row_losses(suites["clean"], suites["confounded"], n_resamples=n_resamples, seed=seed) if both else None
+    # how the confounder changes the way a test ends (a copycat stops: blocked; or brakes more: fewer collisions)
+    ends = {m: row_losses(suites["clean"], suites["confounded"], metric=m, n_resamples=n_resamples, seed=seed)
+            for m in LOSS_ENDINGS} if both else {}
     preset = stem.removeprefix("table2_").removesuffix("_stats").removesuffix("_ablations")
     source = ", ".join(x for x in (meta.get("recomputed_from"), meta.get("root")) if x)
     md = [f"# {title}: paired statistics ({preset} preset)", "", f"Command: `{meta['command']}`  ",
@@ -302,6 +306,8 @@ def write_stats(suites: Mapping[str, Sequence[RouteResult]], results_dir: str | 
     power = compared is None  # the SEMI - SW power analysis belongs to the main table
     md += [summary_markdown(v, title=f"{s} suite", power=power) for s, v in stats.items()]
     md += row_losses_markdown(losses) if losses else []
+    for m, e in ends.items():
+        md += row_losses_markdown(e, metric=f"% of tests ended {m.replace('vehicle_', 'by a vehicle ')}", scale=100.0)
     md += confusion_markdown(conf) if conf is not None else []
     res = Path(results_dir)
     res.mkdir(parents=True, exist_ok=True)
@@ -309,7 +315,7 @@ def write_stats(suites: Mapping[str, Sequence[RouteResult]], results_dir: str | 
                        "differences, 95 % bootstrap CIs")
     if plot is not None:
         md += [f"![paired differences]({plot.name})", ""]
-    body = {"meta": meta, "suites": stats} | ({"losses": losses, "confusion": conf} if conf is not None else {})
+    body = {"meta": meta, "suites": stats} | ({"losses": losses, "losses_by_ending": ends, "confusion": conf} if conf is not None else {})
     out = {"json": write_json_atomic(res / f"{stem}.json", body),
            "markdown": atomic_write(res / f"{stem}.md", "\n".join(md) + "\n")}
     return out | ({"plot": plot} if plot is not None else {})

@@ -276,10 +276,11 @@ def row_losses(clean: Sequence[RouteResult], confounded: Sequence[RouteResult], 
     return out
 
 
-def row_losses_markdown(losses: Mapping[str, Any]) -> list[str]:
+def row_losses_markdown(losses: Mapping[str, Any], metric: str = "driving score", scale: float = 1.0) -> list[str]:
     """The Markdown table of :func:`row_losses`: a loss is established where both its bootstrap
-    and its seed-level interval lie above 0."""
-    md = ["## The confounder's cost to each row (clean − confounded, driving score)", "",
+    and its seed-level interval lie above 0 (for a rate such as ``blocked``, a negative loss is
+    a rise on the confounded suite: read the sign)."""
+    md = [f"## The confounder's cost to each row (clean − confounded, {metric})", "",
           "Paired by (town, route, seed). Established (bold) where the crossed bootstrap interval and "
           "the seed-level t interval both lie above 0.", "",
           "| Row | Towns | clean | confounded | Loss [95 % bootstrap CI] | Seed-level t CI, p | Tests (seeds) |",
@@ -287,9 +288,10 @@ def row_losses_markdown(losses: Mapping[str, Any]) -> list[str]:
     for m, groups in losses.items():
         for g, e in groups.items():
             b, t = e["loss"]["bootstrap"], e["loss"]["seed_level"]
-            val = f"{_f(b['value'])} [{_f(b['low'])}, {_f(b['high'])}]"
-            md.append(f"| {m} | {g} | {_f(e['clean'])} | {_f(e['confounded'])} | "
-                      f"{f'**{val}**' if e['established'] else val} | [{_f(t['low'])}, {_f(t['high'])}], "
+            x = lambda v: None if v is None else v * scale  # noqa: E731  (a share shown in %)
+            val = f"{_f(x(b['value']))} [{_f(x(b['low']))}, {_f(x(b['high']))}]"
+            md.append(f"| {m} | {g} | {_f(x(e['clean']))} | {_f(x(e['confounded']))} | "
+                      f"{f'**{val}**' if e['established'] else val} | [{_f(x(t['low']))}, {_f(x(t['high']))}], "
                       f"p = {_f(t['p'], '{:.3f}')} | {e['n_tests']} ({e['n_seeds']}) |")
     return md + [""]
 
