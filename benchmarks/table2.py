@@ -266,7 +266,9 @@ def _held(path: Path) -> dict[str, tuple[set, set]]:
     held = {}
     for suite, body in (data.get("suites") or {}).items():
         if isinstance(body, dict) and "routes" in body:
-            held[suite] = ({r["method"] for r in body["routes"]}, {r["seed"] for r in body["routes"]})
+            # the reference rows run once, as seed 0, whatever the seeds: not a seed of the run
+            held[suite] = ({r["method"] for r in body["routes"]},
+                           {r["seed"] for r in body["routes"] if r["method"] not in BASELINES})
         else:
             held[suite] = (set(body), seeds)
     return held

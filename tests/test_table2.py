@@ -278,5 +278,11 @@ def test_a_run_that_would_drop_committed_rows_is_refused_before_any_stage(tmp_pa
     with pytest.raises(ConfigError, match=r"clean suite: seeds \[1, 2\]"):
         check("seeds=[0]")
     check()  # the preset as committed: every row and seed written again
+    # a per-seed file re-run with one row more: its reference rows (run as seed 0) are no seed it drops
+    cfg = compose_config(ROOT / "benchmarks" / "configs", "table2", [
+        "--config-name", "confusion", f"results={committed / 'confusion'}", "suites=[confounded]", "seeds=[1]",
+        "methods=[cnn,sw,semi]", "ablations=[]", "results_stem=table2_confusion_confounded_s1"],
+        default="reduced", schema=Table2Config)
+    mod.check_results_kept(cfg, mod.results_stem(cfg))
     check(*part, "results_overwrite=true")
     check(*part, results=tmp_path)
