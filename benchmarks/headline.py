@@ -146,6 +146,11 @@ def confusion_block(root: Path = ROOT) -> str:
         lines.append(f"| {m} | {g['Total']['clean']:.1f} | {g['Total']['confounded']:.1f} | {_loss_cell(g['Total'])} | "
                      f"{_loss_cell(g[TRAIN_TOWN])} | {_loss_cell(g['unseen'])} | "
                      f"{'not probed' if eff is None else f'{eff:+.3f}'} |")
+    conf_only = data["suites"]["confounded"].get("headline", {})
+    for m, row in probe.items():  # rows run on the confounded suite alone (for the probe): no loss to show
+        if m not in losses and m in conf_only:
+            lines.append(f"| {m} | not run | {conf_only[m]['driving_score']['value']:.1f} | | | | "
+                         f"{row['brake_effect']:+.3f} |")
     sw = losses[VERSUS]["Total"]
     seeds, tests = sw["n_seeds"], sw["n_tests"]
     big = sw["loss"]["bootstrap"]["value"] >= CONFUSION_TARGET
@@ -170,6 +175,14 @@ def confusion_block(root: Path = ROOT) -> str:
         both = b["confounded"] > b["clean"] and v["confounded"] < v["clean"]
         ending += (": with the light it stops more and collides less, and the driving score nets the two."
                    if both else ".")
+    copy = ""
+    if BASELINE in probe and VERSUS in probe:  # does masking shrink the copy? per seed, same routes
+        a, b = (dict(zip(probe[m]["seeds"], probe[m]["brake_effect_per_seed"], strict=True)) for m in (BASELINE, VERSUS))
+        common = sorted(set(a) & set(b))
+        more = sum(a[k] > b[k] for k in common)
+        copy = (f" SEMI's copycat brake effect is larger than SW's in {more} of {len(common)} seeds "
+                f"({probe[BASELINE]['brake_effect']:+.3f} against {probe[VERSUS]['brake_effect']:+.3f}): "
+                f"the masks {'do not shrink' if more * 2 >= len(common) else 'shrink'} the copy.")
     decisive = []
     frac = data.get("confusion", {}).get("groups", {}).get("Total", {}).get("fraction", {}).get(BASELINE)
     ran = all(VERSUS in data["suites"][n].get("paired", {}) for n in ("clean", "confounded"))
@@ -188,7 +201,7 @@ def confusion_block(root: Path = ROOT) -> str:
         f"VQ-VAE, a 300-frame cap; {tests} tests per row ({seeds} seeds × 3 routes × 5 towns), paired by "
         f"test across the suites. Copycat brake effect: the policy's brake with the brake light drawn on "
         f"minus off, on the same state (`recipes/copycat.py`). {masking} Files: {src}.", "",
-        f"**The confounder's cost to SW: {_loss_cell(sw)}: {said}.**{ending}", *decisive,
+        f"**The confounder's cost to SW: {_loss_cell(sw)}: {said}.**{ending}{copy}", *decisive,
     ])
 
 
