@@ -59,9 +59,9 @@ def measure(seed_dir: Path, *, mask_prob: float = 0.6, frames: int = 1024, val_f
         return {"lit_frames": 0, "strength": confounder_strength(dataset)}
     rows = lit[torch.linspace(0, lit.numel() - 1, min(frames, lit.numel())).round().long().unique()]
     pixels = held[rows].clone()
-    with torch.no_grad():
-        recon = torch.cat([model(pixels[i:i + batch])["recon"] for i in range(0, len(rows), batch)])
-        codes = torch.cat([model.codes(pixels[i:i + batch]) for i in range(0, len(rows), batch)])
+    with torch.no_grad():  # one pass: the forward returns the codes beside the reconstruction
+        outs = [model(pixels[i:i + batch]) for i in range(0, len(rows), batch)]
+    recon, codes = (torch.cat([o[k] for o in outs]) for k in ("recon", "codes"))
     sem = code_semantics(codes, pixels, model.cfg.num_codes, cls="brake_light", mask_prob=mask_prob,
                          generator=torch.Generator().manual_seed(0))
     return {"lit_frames": len(rows), "recall": class_recall(pixels, recon).get("brake_light"),
