@@ -210,12 +210,13 @@ def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]
 
 def _compact(results: list) -> dict:
     """{method: {town|Total: {metric: value}}}: the paper's four survival-weighted as in the
-    paper, driving score / route completion / distance plain means (completion against the
-    suite's expert rows), infraction totals."""
+    paper, driving score / route completion / success rate / distance plain means (completion
+    against the suite's expert rows), infraction totals and per km, the driving score's sd."""
     out = {}
     for method, towns in aggregate_all(results, reference=reference_results(results)).items():
         out[method] = {t: {k: (None if v != v else v) for k, v in agg.weighted.items()} | {
             "infractions": agg.infractions, "n_tests": agg.n_tests, "n_failed": agg.n_failed}
+            | {k: v for k, v in agg.to_dict().items() if k in ("infractions_per_km", "km_driven", "driving_score_std")}
             for t, agg in towns.items()}
     return out
 

@@ -13,7 +13,9 @@ carries every suite's per-route rows, so the statistics can be recomputed from t
 file alone (``root=`` that JSON).  ``table2.py`` calls ``write_stats`` after each run.  A
 suite with SEMI ablation rows (run folders ``<row>_s<seed>`` of SEMI runs) also gets
 ``table2_<preset>_ablations.*``: each row paired with ``semi`` on the same tests.  Each stats
-file has a forest plot of its paired differences beside it (``*_paired.png``).
+file has a forest plot of its paired differences beside it (``*_paired.png``) and the
+performance profiles of the driving score, every row with the expert, zero and stop references
+(``*_profile.png``, rliable's plot; the optimality gap, γ = 100, is in the tables).
 
 ``root`` may name several sources, comma-separated (run directories and stats JSONs): their
 rows are merged by test (town, route, seed, row), so rows run later can be paired
@@ -44,6 +46,8 @@ from typing import Any
 
 import numpy as np
 
+from semi_torchrl.evaluation.aggregates import aggregates_markdown
+from semi_torchrl.evaluation.figures import save_performance_profiles
 from semi_torchrl.evaluation.metrics import RouteResult
 from semi_torchrl.evaluation.paired import HEADLINE_METRICS, N_RESAMPLES, PAIRED_METRICS
 from semi_torchrl.evaluation.report import FORMATS, LABELS, MISSING, load_results
@@ -58,7 +62,7 @@ from semi_torchrl.evaluation.seed_level import (
 )
 from semi_torchrl.methods import METHODS
 from semi_torchrl.utils.config import key_values
-from semi_torchrl.utils.io import atomic_write, write_json_atomic
+from semi_torchrl.utils.io import atomic_write, atomic_write_with, write_json_atomic
 from semi_torchrl.utils.results import machine
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -211,12 +215,13 @@ def _paired_row(other: str, k: str, g: str, e: Mapping[str, Any]) -> str:
 
 def summary_markdown(s: Mapping[str, Any], *, title: str, power: bool = True) -> str:
     """A Markdown section of ``seed_level.suite_summary``'s dict: paired differences with the
-    seed test, Totals, IQM (Total, training town, unseen towns), power."""
+    seed test, Totals, IQM, optimality gap and performance profile (Total, training town,
+    unseen towns), power."""
     st, base = s["settings"], s["settings"]["baseline"]
     conf, groups = round(100 * st["confidence"]), _groups(s)
     md = [f"## {title}", "", f"Bootstrap: {st['n_resamples']} resamples (seed {st['seed']}), "
           f"{st['bootstrap']}; paired by (town, route, seed); {conf} % percentile intervals. "
-          f"IQM and probability of improvement: {st['aggregates']}. Definitions: "
+          f"IQM, probability of improvement, optimality gap, performance profile: {st['aggregates']}. Definitions: "
           f"`{s['definitions']}`.", "",
           "Towns: " + "; ".join(f"{g} = {', '.join((s.get('towns') or {}).get('groups', {}).get(g, []))}"
                                 for g, _ in groups[1:]) + "." if len(groups) > 1 else
@@ -242,6 +247,7 @@ def summary_markdown(s: Mapping[str, Any], *, title: str, power: bool = True) ->
         md += [f"| {m} | {g} | " + " | ".join(_ci(k, sub[key][m].get(k)) for k in metrics) + " |"
                for m in s[key] for g, sub in groups if m in sub[key]]
         md.append("")
+    md += aggregates_markdown(groups, conf)
     md += [f"Skipped: {x}" for x in s["skipped"]] + ([""] if s["skipped"] else [])
     return "\n".join(md + (_power_md(s.get("power"), base) if power else []))
 
@@ -271,8 +277,7 @@ def plot_paired(stats: Mapping[str, Any], path: str | os.PathLike, *, title: str
         ax.set_title(f"{suite}: {LABELS[m]}\n{base} − row ({better} is better for {base})", fontsize=9)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
+    path = atomic_write_with(path, lambda f: fig.savefig(f, format="png", dpi=110))
     plt.close(fig)
     return path
 
@@ -315,10 +320,15 @@ def write_stats(suites: Mapping[str, Sequence[RouteResult]], results_dir: str | 
                        "differences, 95 % bootstrap CIs")
     if plot is not None:
         md += [f"![paired differences]({plot.name})", ""]
+    profile = save_performance_profiles({s: v["performance_profile"] for s, v in stats.items()},
+                                        res / f"{stem}_profile.png", title=f"{title} ({preset}): performance "
+                                        "profiles of the driving score, 95 % crossed-bootstrap bands")
+    if profile is not None:
+        md += [f"![performance profiles of the driving score]({profile.name})", ""]
     body = {"meta": meta, "suites": stats} | ({"losses": losses, "losses_by_ending": ends, "confusion": conf} if conf is not None else {})
     out = {"json": write_json_atomic(res / f"{stem}.json", body),
            "markdown": atomic_write(res / f"{stem}.md", "\n".join(md) + "\n")}
-    return out | ({"plot": plot} if plot is not None else {})
+    return out | ({"plot": plot} if plot is not None else {}) | ({"profile": profile} if profile is not None else {})
 
 
 def main(argv: Sequence[str]) -> dict[str, Path]:

@@ -9,8 +9,8 @@
 
 Writes into ``out_dir``: ``routes.jsonl`` (one line per finished route; a re-run resumes),
 ``report.md`` / ``results.json`` / ``<metric>.png`` (``write_report``) and
-``videos/<label>_<town>.gif`` (route ``first_route`` of the first checkpoint, or of the first
-row). ``first_route`` picks the routes: ``first_route .. first_route + num_routes - 1`` of each
+``videos/<label>_<town>.gif`` / ``.mp4`` (``video_formats``; route ``first_route`` of the first
+checkpoint, or of the first row). ``first_route`` picks the routes: ``first_route .. first_route + num_routes - 1`` of each
 town (``backend=local`` only past 0).
 Route completion and the driving score need the expert's distances on the same routes:
 without ``expert=true`` the report leaves them out and says so.
@@ -39,7 +39,8 @@ from semi_torchrl.distributed import RayOptions, evaluate_rows
 from semi_torchrl.envs.towns import eval_route_seeds, eval_towns
 from semi_torchrl.evaluation.report import write_report
 from semi_torchrl.evaluation.rollout import BASELINES, reference_results
-from semi_torchrl.evaluation.video import record_video
+from semi_torchrl.evaluation.video import record_videos
+from semi_torchrl.evaluation.video_files import check_video_formats
 from semi_torchrl.methods import get_method
 from semi_torchrl.pipeline.config import EvaluateConfig
 from semi_torchrl.pipeline.stages import check_first_route
@@ -149,6 +150,10 @@ def run(cfg: DictConfig) -> dict[str, Path]:
     out = Path(cfg.out_dir)
     towns = [str(t) for t in _as_list(cfg.towns)] or eval_towns()
     first = check_first_route(cfg.first_route, cfg.num_routes, str(cfg.backend))
+    try:
+        formats = check_video_formats(list(cfg.video_formats)) if cfg.video else ()
+    except ValueError as err:  # an unknown format, or mp4 without the [video] extra
+        raise ConfigError(f"video_formats: {err}") from None
     rows = load_rows(cfg)
     check_out_dir(out)
     jsonl = out / "routes.jsonl"
@@ -178,10 +183,10 @@ def run(cfg: DictConfig) -> dict[str, Path]:
         row = rows[0]
         vmax = cfg.video_max_steps if cfg.video_max_steps is not None else cfg.max_steps
         for town in towns:
-            dest = out / "videos" / f"{row.label}_{town}.gif"
+            dest = out / "videos" / f"{row.label}_{town}"
             try:
-                record_video(row.policy, town, eval_route_seeds(town, first + 1)[first], dest, method=row.method,
-                             vqvae=row.vqvae, max_steps=vmax, env_options=_env_options(cfg, row))
+                record_videos(row.policy, town, eval_route_seeds(town, first + 1)[first], dest, method=row.method,
+                              formats=formats, vqvae=row.vqvae, max_steps=vmax, env_options=_env_options(cfg, row))
             except Exception as err:  # noqa: BLE001  (a video is a diagnostic, not a result)
                 print(f"[evaluate] no video for {town}: {type(err).__name__}: {err}", flush=True)
     print(paths["markdown"].read_text(encoding="utf-8"))

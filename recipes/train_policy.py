@@ -23,7 +23,7 @@ import torch
 
 from semi_torchrl.pipeline.config import TrainPolicyConfig
 from semi_torchrl.pipeline.training import check_vqvae_path, open_dataset, require, run_train_policy
-from semi_torchrl.trainers.monitor import LOGGERS
+from semi_torchrl.trainers.monitor import check_logger
 from semi_torchrl.utils.config import (
     ConfigError,
     check_out_dir,
@@ -41,8 +41,10 @@ def main(argv: Sequence[str]) -> dict | None:
     # every fault a user can fix, before the dataset is encoded or a step trained
     open_dataset(cfg.dataset_dir)
     check_vqvae_path(str(cfg.method), cfg.vqvae)
-    if str(cfg.logger) not in LOGGERS:
-        raise ConfigError(f"logger={cfg.logger}: unknown; allowed: {', '.join(LOGGERS)}")
+    try:
+        check_logger(str(cfg.logger))  # an unknown name, or its package (pip extra) missing
+    except ValueError as err:
+        raise ConfigError(f"logger={cfg.logger}: {err}") from None
     check_out_dir(cfg.out_dir)
     torch.set_num_threads(int(cfg.threads))
     result = run_train_policy(

@@ -26,7 +26,7 @@ from semi_torchrl.pipeline.training import (
     run_train_vqvae,
     vqvae_train_config,
 )
-from semi_torchrl.trainers.monitor import LOGGERS
+from semi_torchrl.trainers.monitor import check_logger
 from semi_torchrl.utils.config import ConfigError, check_out_dir, compose_config, run_recipe
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
@@ -36,8 +36,10 @@ def main(argv: Sequence[str]) -> dict | None:
     cfg = compose_config(CONFIGS, "train_vqvae", argv, schema=TrainVQVAEConfig)
     require(cfg, "dataset_dir")
     open_dataset(cfg.dataset_dir)  # a missing or empty dataset: one line before anything is written
-    if str(cfg.logger) not in LOGGERS:
-        raise ConfigError(f"logger={cfg.logger}: unknown; allowed: {', '.join(LOGGERS)}")
+    try:
+        check_logger(str(cfg.logger))  # an unknown name, or its package (pip extra) missing
+    except ValueError as err:
+        raise ConfigError(f"logger={cfg.logger}: {err}") from None
     train_cfg = vqvae_train_config(cfg.vqvae, int(cfg.seed))
     check_out_dir(cfg.out_dir)
     torch.set_num_threads(int(cfg.threads))

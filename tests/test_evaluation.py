@@ -274,7 +274,8 @@ def test_evaluate_recipe_end_to_end(tmp_path):
     assert len(res) == 4 * 2 * 2 and not any(r.failed for r in res)
     for name in ("report.md", "results.json", "collision_rate.png"):
         assert (out / name).stat().st_size > 0
-    assert sorted(p.name for p in (out / "videos").iterdir()) == ["semi_central.gif", "semi_village.gif"]
+    assert sorted(p.name for p in (out / "videos").iterdir()) == [
+        "semi_central.gif", "semi_central.mp4", "semi_village.gif", "semi_village.mp4"]
     assert not (tmp_path / "outputs").exists()  # hydra made no run dir
     rerun = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0 and len((out / "routes.jsonl").read_text().splitlines()) == 16

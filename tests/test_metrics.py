@@ -172,7 +172,7 @@ def test_stats_module_and_metrics_reexports_are_the_same():
     """The t statistics live in stats.py; the old import path from metrics.py still works."""
     from semi_torchrl.evaluation import metrics, stats
 
-    for name in ("MetricSummary", "mean_ci", "t_cdf", "t_quantile", "_betacf", "_betainc"):
+    for name in ("MetricSummary", "mean_ci", "t_cdf", "t_quantile"):
         assert getattr(metrics, name) is getattr(stats, name)
     # t_cdf: symmetric, 1/2 at 0, inverse of t_quantile; df=1 is Cauchy (closed form).
     assert stats.t_cdf(0.0, 7) == pytest.approx(0.5)

@@ -245,8 +245,8 @@ def test_logger_and_progress_options(tmp_path, capsys):
     assert "policy semi" not in capsys.readouterr().err
     train_policy(sampler(), cfg(steps=2), tmp_path / "b", logger=None, progress=True)
     assert "policy semi" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="unknown logger 'wandb'"):
-        train_policy(sampler(), cfg(steps=2), tmp_path / "c", logger="wandb")
+    with pytest.raises(ValueError, match="unknown logger 'wandbb'; valid loggers: csv, tensorboard, wandb"):
+        train_policy(sampler(), cfg(steps=2), tmp_path / "c", logger="wandbb")
     with pytest.raises(ValueError, match="val_every must be a positive int"):
         train_policy(sampler(), cfg(val_every=0), tmp_path / "d")
 

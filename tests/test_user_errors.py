@@ -91,7 +91,8 @@ def data32(tmp_path_factory) -> Path:
     ("eval.num_workers=0", "error: eval.num_workers=0 is out of range: allowed >= 1"),
     ("policy.train.lr=0", "error: policy.train.lr=0.0 is out of range: allowed > 0"),
     ("policy.net.conv=[8,0]", "error: policy.net.conv[1]=0 is out of range: allowed >= 1"),
-    ("logger=csvv", "error: logger=csvv: unknown; allowed: csv, tensorboard, none"),
+    ("logger=csvv", "error: logger=csvv: unknown logger 'csvv'; valid loggers: csv, tensorboard, wandb, mlflow, none"),
+    ("report.video_formats=[avi]", "error: report.video_formats: unknown video format 'avi'; valid formats: gif, mp4"),
 ])
 def test_a_bad_value_is_one_line_before_any_stage(override, line, tmp_path, capsys):
     out = tmp_path / "run"

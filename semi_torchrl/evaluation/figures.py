@@ -1,13 +1,19 @@
-"""Figures: masked reconstructions (paper Fig. 3) and first-layer saliency over the BEV.
+"""Figures: masked reconstructions (paper Fig. 3), first-layer saliency over the BEV, and the
+performance profiles of Table 2's rows.
 
 Uses matplotlib's object API (`Figure`, no pyplot), so it needs no display and does not
-change the global backend of whoever imports it.
+change the global backend of whoever imports it.  The profiles are drawn by
+``rliable.plot_utils`` on an axis of such a `Figure`; that module imports pyplot and seaborn,
+so it is imported only when a profile is drawn.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from matplotlib.figure import Figure
@@ -19,6 +25,7 @@ from semi_torchrl.modules.policy import SEMINet
 from semi_torchrl.modules.semantics import palette_classes
 from semi_torchrl.modules.transforms import SemanticMaskTransform
 from semi_torchrl.modules.vqvae import VQVAE
+from semi_torchrl.utils.io import atomic_write_with
 
 VEHICLE = CLASS_NAMES.index("vehicle")
 
@@ -29,6 +36,7 @@ __all__ = [
     "first_layer_saliency",
     "gradient_saliency",
     "save_saliency_overlay",
+    "save_performance_profiles",
 ]
 
 
@@ -191,3 +199,34 @@ def save_reconstructions(vqvae: VQVAE, pixels: torch.Tensor, path: str | Path) -
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
     return path
+
+
+def _floats(xs: list[float | None]) -> np.ndarray:
+    return np.asarray([np.nan if x is None else x for x in xs], dtype=np.float64)
+
+
+def save_performance_profiles(profiles: Mapping[str, Mapping[str, Mapping[str, Any]]], path: str | Path,
+                              *, title: str, metric: str = "driving_score") -> Path | None:
+    """PNG, one panel per suite: every row's performance profile of ``metric`` (the share of
+    tests with a score > τ) with its 95 % crossed-bootstrap band, drawn by
+    ``rliable.plot_utils.plot_performance_profiles``.  ``profiles``: ``{suite: the
+    "performance_profile" dict of paired.summary}``.  None (no file) when no suite has one."""
+    panels = [(s, {m: e[metric] for m, e in p.items() if metric in e}) for s, p in profiles.items()]
+    panels = [(s, rows) for s, rows in panels if rows]
+    if not panels:
+        return None
+    from rliable import plot_utils  # pyplot and seaborn: only when a profile is drawn
+
+    fig = Figure(figsize=(5.4 * len(panels), 4.4))
+    axes = fig.subplots(1, len(panels), squeeze=False)
+    for ax, (suite, rows) in zip(axes[0], panels, strict=True):
+        taus = _floats(next(iter(rows.values()))["tau"])
+        plot_utils.plot_performance_profiles(
+            {m: _floats(r["value"]) for m, r in rows.items()}, taus,
+            performance_profile_cis={m: (_floats(r["low"]), _floats(r["high"])) for m, r in rows.items()},
+            ax=ax, xlabel=rf"{metric.replace('_', ' ')} ($\tau$)", ylabel=r"fraction of tests with score $> \tau$",
+            labelsize="medium", ticklabelsize="small", legend=True, legendsize="small")
+        ax.set_title(suite, fontsize=10)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return atomic_write_with(path, lambda f: fig.savefig(f, format="png", dpi=110))

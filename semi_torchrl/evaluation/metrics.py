@@ -31,6 +31,11 @@ Leaderboard coefficients in
   town, route, route seed and frame budget); needs the expert's results
   (``aggregate_all(results, reference=expert_results)``), else ``None``.
 * ``driving_score`` = route_completion × 0.60^collisions × 0.65^offroad × 0.70^min_speed.
+* ``success_rate`` (%) per test: 100 if it drove to the frame cap with no vehicle collision,
+  road departure, block or min-speed infraction, else 0 (``route_records.route_success``);
+  a cell's is the plain mean.  Cells also carry ``infractions_per_km``, ``km_driven`` and ``driving_score_std``
+  (:mod:`semi_torchrl.evaluation.leaderboard`); each test's CARLA-Leaderboard-style record
+  (``status``, named infraction lists) is :mod:`semi_torchrl.evaluation.route_records`.
 
 Town (paper: "weight of routes: model's surviving frames in one route divided by
 surviving frames in [all] routes"): collision rate, similarity and average speed are
@@ -55,7 +60,7 @@ columns when towns have equal test counts, as in the paper).
 
 Plain statistics: ``mean_ci`` gives mean ± Student-t 95 % CI over tests (routes and
 seeds pooled); it and the t distribution live in :mod:`semi_torchrl.evaluation.stats`
-(hand-written, no scipy dependency) and are re-exported here.  With n = 1 the CI is
+(``scipy.stats``) and are re-exported here.  With n = 1 the CI is
 undefined and reported as NaN; with n = 0 the mean is NaN too.
 
 Failed tests (policy raised, produced NaN, ...) are recorded as ``RouteResult`` with
@@ -78,23 +83,29 @@ from semi_torchrl.evaluation.driving_score import (
     infraction_fields,
     score_routes,
 )
+from semi_torchrl.evaluation.leaderboard import outcome_fields
 
-# Re-exported: the CI statistics moved to stats.py, existing imports from here keep working.
+# Re-exported: the rollout readers moved to rollout_arrays.py, the CI statistics to stats.py;
+# existing imports from here keep working.
+from semi_torchrl.evaluation.rollout_arrays import (  # noqa: F401
+    DEFAULT_LATERAL_TOLERANCE_M,
+    ROLLOUT_KEYS,
+    frame_similarity,
+    read_array,
+)
+from semi_torchrl.evaluation.route_records import infraction_counts, route_status, route_success
 from semi_torchrl.evaluation.stats import (  # noqa: F401
     MetricSummary,
-    _betacf,
-    _betainc,
     mean_ci,
     t_cdf,
     t_quantile,
 )
 
-DEFAULT_LATERAL_TOLERANCE_M = 2.0
 KMH_PER_MS = 3.6
 # The paper's four metrics, in Table 2 order.
 PAPER_METRICS = ("collision_rate", "similarity", "avg_speed_kmh", "timesteps")
 # Ours: None where the env or the expert reference lacks what they need.
-DRIVING_METRICS = ("driving_score", "route_completion", "distance_m")
+DRIVING_METRICS = ("driving_score", "route_completion", "success_rate", "distance_m")
 METRICS = (*PAPER_METRICS, *DRIVING_METRICS)
 # Direction of "best" used for bolding; speed follows the paper, which bolds the highest.
 HIGHER_IS_BETTER = {m: m != "collision_rate" for m in METRICS}
@@ -107,6 +118,8 @@ _CASTS = {"route": int, "seed": int, "frames": int, "collision_frames": int, "ti
           "driving_score": float}  # None stays None
 # Read and dropped from older result files: the final route_progress (gone from the env).
 _LEGACY_FIELDS = ("completion",)
+# Written by to_dict for readers of the files, recomputed from the fields, so dropped on reading.
+DERIVED_FIELDS = ("success", "status", "infractions")
 
 
 def check_metric(metric: str) -> str:
@@ -147,6 +160,16 @@ class RouteResult:
     def key(self) -> tuple[str, int, int, str]:
         return (self.town, self.route, self.seed, self.method)
 
+    @property
+    def success(self) -> bool | None:
+        """Drove to the frame cap with no collision, departure, block or min-speed infraction."""
+        return route_success(self)
+
+    @property
+    def success_rate(self) -> float | None:
+        """This test's share of a success rate: 100 or 0 (None: unknown); the metric's value."""
+        return None if (ok := self.success) is None else 100.0 * ok
+
     @classmethod
     def failure(
         cls, *, town: str, route: int, seed: int, method: str, reason: str, frames: int = 0
@@ -158,14 +181,16 @@ class RouteResult:
                    frames=int(frames), failed=True, reason=str(reason))
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-safe dict: NaN becomes None (strict JSON has no NaN)."""
+        """JSON-safe dict: NaN becomes None (strict JSON has no NaN); then the derived
+        ``success``, Leaderboard ``status`` and ``infractions`` {Leaderboard key: events}."""
         return {k: None if isinstance(v, float) and not math.isfinite(v) else v
-                for k, v in asdict(self).items()}
+                for k, v in asdict(self).items()} | {
+            "success": self.success, "status": route_status(self), "infractions": infraction_counts(self)}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> RouteResult:
         names = {f.name for f in fields(cls)}
-        unknown = set(d) - names - set(_LEGACY_FIELDS)
+        unknown = set(d) - names - set(_LEGACY_FIELDS) - set(DERIVED_FIELDS)
         if unknown:
             raise ValueError(f"unknown RouteResult fields: {sorted(unknown)}")
         kw = {k: v for k, v in d.items() if k in names}
@@ -176,51 +201,6 @@ class RouteResult:
             if kw.get(k) is not None:
                 kw[k] = kind(kw[k])
         return cls(**kw)
-
-
-def frame_similarity(
-    heading_error: Any, lateral_offset: Any, lateral_tolerance_m: float = DEFAULT_LATERAL_TOLERANCE_M
-) -> np.ndarray:
-    """Per-frame route alignment s_t in [0, 1] (formula in the module docstring)."""
-    if not lateral_tolerance_m > 0:
-        raise ValueError(f"lateral_tolerance_m must be > 0, got {lateral_tolerance_m}")
-    he = _as_1d(heading_error, "route_heading_error")
-    lo = _as_1d(lateral_offset, "route_lateral_offset")
-    if he.shape != lo.shape:
-        raise ValueError(f"heading_error has {he.size} frames, lateral_offset {lo.size}")
-    return np.maximum(0.0, np.cos(he)) * np.maximum(0.0, 1.0 - np.abs(lo) / lateral_tolerance_m)
-
-
-def _as_1d(x: Any, name: str) -> np.ndarray:
-    if hasattr(x, "detach"):  # torch tensor
-        x = x.detach().cpu().numpy()
-    a = np.asarray(x)
-    if a.ndim == 2 and a.shape[1] == 1:
-        a = a[:, 0]
-    if a.ndim != 1:
-        raise ValueError(f"{name} must have shape [T] or [T, 1], got {a.shape}")
-    return a
-
-
-_KEYS = ("collision", "speed", "route_heading_error", "route_lateral_offset")
-
-
-def _read(source: Any, key: str, required: bool) -> np.ndarray | None:
-    """Read ``key`` from a rollout TensorDict (under "next") or a plain mapping."""
-    if hasattr(source, "batch_size"):  # TensorDictBase, without importing tensordict
-        if len(source.batch_size) != 1:
-            raise ValueError(f"expected a rollout of one route, shape [T], got {tuple(source.batch_size)}")
-        nk = ("next", key)
-        if nk in source.keys(include_nested=True):
-            return _as_1d(source.get(nk), key)
-    elif isinstance(source, Mapping):
-        if key in source and source[key] is not None:
-            return _as_1d(source[key], key)
-    else:
-        raise ValueError(f"expected a TensorDict rollout or a mapping of arrays, got {type(source)}")
-    if required:
-        raise ValueError(f"rollout lacks required key {key!r}")
-    return None
 
 
 def route_metrics(
@@ -245,9 +225,9 @@ def route_metrics(
     mismatched or non-finite input; the caller decides whether to record that as
     ``RouteResult.failure``.
     """
-    arrs = {k: _read(source, k, True) for k in _KEYS}
-    done = _read(source, "done", False)
-    extra = {k: _read(source, k, False) for k in DRIVING_KEYS}
+    arrs = {k: read_array(source, k, True) for k in ROLLOUT_KEYS}
+    done = read_array(source, "done", False)
+    extra = {k: read_array(source, k, False) for k in DRIVING_KEYS}
     lengths = {k: a.size for k, a in arrs.items()}
     if done is not None:
         lengths["done"] = done.size
@@ -295,9 +275,10 @@ def metric_values(results: Iterable[RouteResult], metric: str) -> list[float]:
 class Aggregate:
     """One cell column of Table 2: a method in a town (or "Total").
 
-    ``driving_score``/``route_completion``/``distance_m``: plain means (NaN: no test has one);
-    ``infractions``: totals over finished tests (None: key absent); ``n_unreferenced``:
-    finished tests with a distance but no expert reference."""
+    ``driving_score``/``route_completion``/``success_rate``/``distance_m``: plain means (NaN:
+    no test has one); ``infractions``: totals over finished tests (None: key absent);
+    ``n_unreferenced``: finished tests with a distance but no expert reference;
+    ``km_driven``, ``infractions_per_km``, ``driving_score_std``: ``leaderboard.outcome_fields``."""
 
     scope: str
     method: str
@@ -314,6 +295,10 @@ class Aggregate:
     distance_m: float = math.nan
     infractions: dict[str, int | None] = field(default_factory=dict)
     n_unreferenced: int = 0
+    success_rate: float = math.nan
+    km_driven: float = math.nan
+    infractions_per_km: dict[str, float | None] = field(default_factory=dict)
+    driving_score_std: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -362,6 +347,7 @@ def _aggregate(results: Sequence[RouteResult], scope: str) -> Aggregate:
         driving_score=plain["driving_score"].mean, route_completion=plain["route_completion"].mean,
         distance_m=plain["distance_m"].mean, infractions=infractions,
         n_unreferenced=sum(r.distance_m is not None and r.route_completion is None for r in ok),
+        success_rate=plain["success_rate"].mean, **outcome_fields(ok),
     )
 
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from semi_torchrl.evaluation.baselines import BASELINES
 from semi_torchrl.evaluation.driving_score import INFRACTIONS, score_routes
+from semi_torchrl.evaluation.leaderboard import global_records, outcomes_markdown
 from semi_torchrl.evaluation.metrics import (
     DRIVING_METRICS,
     HIGHER_IS_BETTER,
@@ -35,6 +36,13 @@ from semi_torchrl.evaluation.metrics import (
     aggregate_all,
     check_metric,
 )
+from semi_torchrl.evaluation.paper_table2 import (  # noqa: F401  (re-exported)
+    PAPER_METHOD_LABELS,
+    PAPER_TABLE2,
+    PAPER_TABLE2_COLUMNS,
+    PAPER_TABLE2_TEXT,
+)
+from semi_torchrl.evaluation.route_records import route_records
 from semi_torchrl.utils.io import atomic_write, atomic_write_with
 
 LABELS = {
@@ -44,52 +52,16 @@ LABELS = {
     "timesteps": "Average Timesteps",
     "driving_score": "Driving Score",
     "route_completion": "Route Completion(%)",
+    "success_rate": "Success Rate(%)",
     "distance_m": "Distance(m)",
 }
 FORMATS = {"collision_rate": "{:.2f}", "similarity": "{:.1f}", "avg_speed_kmh": "{:.1f}",
            "timesteps": "{:.0f}", "driving_score": "{:.1f}", "route_completion": "{:.1f}",
-           "distance_m": "{:.0f}"}
+           "success_rate": "{:.1f}", "distance_m": "{:.0f}"}
 INFRACTION_LABELS = {"vehicle_collision": "Vehicle collisions", "offroad": "Off-road",
                      "blocked": "Blocked (routes)", "min_speed": "Min speed (routes)"}
 TOTAL = "Total"
 MISSING = "—"
-
-# Paper Table 2, copied verbatim from the text (as printed, so "0.60" and "14" keep their
-# form); columns PAPER_TABLE2_COLUMNS, methods keyed by short name (PAPER_METHOD_LABELS
-# holds the paper's row labels).  PAPER_TABLE2 holds the same numbers as floats.
-PAPER_TABLE2_COLUMNS = ("Town1", "Town2", "Town3", "Town4", "Town5", "Total")
-PAPER_METHOD_LABELS = {"OREO": "OREO [5]", "CNN": "CNN [18]", "SW": "SW", "SEMI": "SEMI(Ours)"}
-PAPER_TABLE2_TEXT: dict[str, dict[str, tuple[str, ...]]] = {
-    "collision_rate": {
-        "OREO": ("0.32", "0.74", "1.19", "0.60", "0.59", "0.64"),
-        "CNN": ("1.28", "8.47", "1.21", "0.86", "3.14", "1.68"),
-        "SW": ("0.92", "0.77", "0.54", "0.23", "0.87", "0.59"),
-        "SEMI": ("0.19", "0.52", "0.46", "0.19", "0.44", "0.33"),
-    },
-    "similarity": {
-        "OREO": ("92.3", "84.6", "91.0", "94.2", "74.4", "88.07"),
-        "CNN": ("92.3", "61.1", "91.1", "83.1", "63.3", "83.33"),
-        "SW": ("91.6", "88.7", "89.9", "95.8", "75.6", "89.21"),
-        "SEMI": ("84.8", "87.6", "94.5", "93.3", "81.4", "88.41"),
-    },
-    "avg_speed_kmh": {
-        "OREO": ("15.5", "15.2", "42.9", "22.5", "21.9", "23.34"),
-        "CNN": ("15.5", "7.68", "26.7", "26.2", "21.7", "23.58"),
-        "SW": ("18.0", "13.4", "18.8", "16.4", "15.5", "16.12"),
-        "SEMI": ("16.5", "14.6", "19.2", "19.9", "14", "17.11"),
-    },
-    "timesteps": {
-        "OREO": ("1216", "534", "840", "1318", "1010", "984"),
-        "CNN": ("312", "118", "825", "928", "318", "500"),
-        "SW": ("431", "1036", "1324", "1681", "918", "1078"),
-        "SEMI": ("2047", "1148", "1303", "2009", "1352", "1572"),
-    },
-}
-PAPER_TABLE2: dict[str, dict[str, tuple[float, ...]]] = {
-    metric: {meth: tuple(float(v) for v in vals) for meth, vals in rows.items()}
-    for metric, rows in PAPER_TABLE2_TEXT.items()
-}
-
 
 # ---------------------------------------------------------------- streamed results
 
@@ -292,6 +264,7 @@ def report_markdown(results: Sequence[RouteResult], *, title: str, notes: str = 
         "faster is not safer).", "",
         render_table(weighted, columns), "",
         *_driving_section(aggs, metrics, reference is not None),
+        *outcomes_markdown(aggs, columns),
         "## Mean ± 95% CI over routes and seeds (Student-t; n/a when n = 1)", "",
         "| Metric | Method | " + " | ".join(columns) + " |", "|" + "---|" * (len(columns) + 2),
     ]
@@ -358,6 +331,7 @@ def write_report(
     title: str,
     notes: str = "",
     reference: Sequence[RouteResult] | None = None,
+    policy_frequency: float | None = None,
 ) -> dict[str, Path]:
     """Write ``report.md``, ``results.json`` and ``<metric>.png`` into ``out_dir``.
 
@@ -365,7 +339,11 @@ def write_report(
     ``reference`` the expert's results on the same routes (``rollout.reference_results``),
     the denominator of route completion: without it, completion and driving score are null
     and the report says so.  ``results.json``'s ``aggregates[method][town or "Total"]``
-    carries ``driving_score``, ``route_completion``, ``distance_m`` and ``infractions``.
+    carries ``driving_score``, ``route_completion``, ``success_rate``, ``distance_m``,
+    ``infractions``, ``infractions_per_km`` and ``driving_score_std``; ``records`` holds one
+    CARLA-Leaderboard-style record per test (``route_records``) and ``global_records[method][town
+    or "Total"]`` their Leaderboard global records (``leaderboard.global_record``);
+    ``policy_frequency`` (env steps per second) gives the records their ``duration_game``.
     Returns ``{"markdown": ..., "json": ..., "plot_<metric>": ...}``.
     """
     if isinstance(results, (str, os.PathLike)):
@@ -377,14 +355,18 @@ def write_report(
     reference = None if reference is None else list(reference)
     aggs = aggregate_all(results, reference=reference)
     columns, metrics = _layout(aggs)
+    scored = score_routes(results, reference)
+    records = route_records(scored, reference, policy_frequency=policy_frequency)
     payload = {
         "title": title,
         "notes": notes,
-        "definitions": "see semi_torchrl.evaluation.metrics module docstring",
+        "definitions": "see the module docstrings of semi_torchrl.evaluation.metrics, route_records and leaderboard",
         "columns": columns,
         "reference": None if reference is None else {
             "methods": sorted({r.method for r in reference}), "routes": len(reference)},
-        "routes": [r.to_dict() for r in score_routes(results, reference)],
+        "routes": [r.to_dict() for r in scored],
+        "records": records,
+        "global_records": global_records(records),
         "aggregates": {meth: {c: a.to_dict() for c, a in per.items()} for meth, per in aggs.items()},
         "paper_table2": {"columns": list(PAPER_TABLE2_COLUMNS), "values": PAPER_TABLE2},
     }

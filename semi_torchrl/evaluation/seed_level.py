@@ -33,17 +33,10 @@ from typing import Any
 
 import numpy as np
 
+from semi_torchrl.evaluation.crossed import N_RESAMPLES, Grid, bootstrap, mean_stat
 from semi_torchrl.evaluation.driving_score import score_routes
 from semi_torchrl.evaluation.metrics import HIGHER_IS_BETTER, RouteResult
-from semi_torchrl.evaluation.paired import (
-    BASELINE,
-    N_RESAMPLES,
-    Grid,
-    _clean,
-    bootstrap,
-    mean_stat,
-    summary,
-)
+from semi_torchrl.evaluation.paired import BASELINE, _clean, summary
 from semi_torchrl.evaluation.rollout import BASELINES, reference_results
 from semi_torchrl.evaluation.stats import SeedTest, paired_t_test, seeds_for_power, t_quantile
 
@@ -128,15 +121,18 @@ def _scored(results: Sequence[RouteResult]) -> list[RouteResult]:
 def suite_summary(results: Sequence[RouteResult], *, train: Iterable[str] | None = None,
                   alpha: float = 0.05, **kw: Any) -> dict[str, Any]:
     """``paired.summary`` (``kw``) of every town, with the seed tests, and under ``towns`` the
-    same (without power) for the training town and the unseen towns (:func:`town_groups`)."""
+    same (without power and performance profiles) for the training town and the unseen towns
+    (:func:`town_groups`)."""
     scored = _scored(results)
     out = add_seed_tests(summary(results, **kw), scored, alpha=alpha)
     groups = town_groups({r.town for r in results if r.method not in BASELINES}, train)
     out["towns"] = {"groups": {g: list(t) for g, t in groups.items()}}
     for g, ts in list(groups.items())[1:]:
         sub = [r for r in results if r.town in ts]
-        s = add_seed_tests(summary(sub, **kw | {"power_against": None}), scored, towns=ts, alpha=alpha)
-        out["towns"][g] = {k: s[k] for k in ("design", "headline", "iqm", "paired", "skipped")}
+        s = add_seed_tests(summary(sub, **kw | {"power_against": None, "profiles": False}), scored,
+                           towns=ts, alpha=alpha)
+        out["towns"][g] = {k: s[k] for k in ("design", "headline", "iqm", "optimality_gap", "paired",
+                                             "skipped")}
     return out
 
 

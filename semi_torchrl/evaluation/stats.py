@@ -1,19 +1,23 @@
-"""Student-t confidence intervals for the evaluation tables, without scipy.
+"""Student-t confidence intervals, the seed-level t-test and its power, from ``scipy.stats``.
 
-The plain "mean ± 95 % CI over tests" columns need one Student-t quantile per cell. That
-is the only thing scipy would be used for in the whole package, so rather than adding a
-heavy dependency (and a version pin) to the install, the quantile is computed here: the
-t CDF through the regularised incomplete beta function (its continued fraction, modified
-Lentz), inverted by bisection. Accurate to ~1e-12, checked against reference t quantiles
-in tests/test_metrics.py; speed is irrelevant at a few hundred cells per report.
+The plain "mean ± 95 % CI over tests" columns need one Student-t quantile per cell, the
+seed-level test of Table 2's claims a t tail probability, and its sample size the noncentral t.
+All three come from ``scipy.stats`` (``t.ppf``, ``t.sf``, ``nct``, ``norm.ppf``); what this
+module adds is the project's conventions around them: the NaN semantics of small samples
+(n < 2 gives a NaN half-width, n = 0 a NaN mean, documented in
+:mod:`semi_torchrl.evaluation.metrics`, which re-exports the CI), the zero-SD case of the t-test
+(p 0 for a non-zero mean, 1 for a zero one, where scipy would return NaN) and the G*Power-style
+search for the fewest seeds.
 
-Re-exported by :mod:`semi_torchrl.evaluation.metrics`, where the CI semantics (n < 2 gives
-a NaN half-width, n = 0 a NaN mean) are documented alongside the metrics.
+Equal to the former hand-written implementation (incomplete beta by continued fraction,
+inverted by bisection; the power as a trapezoid integral over the chi distribution of the
+sample SD) within 1e-12 for the quantiles and p-values; the power differs by < 1e-6 where the
+old integral was coarse (df = 2), < 1e-9 elsewhere, and now is exact (``scipy.stats.nct``).
 
 The seed-level paired t-test of Table 2's claims (:func:`paired_t_test`, on one mean
-difference per training seed) and its sample size (:func:`paired_t_power`, the exact power
-through the noncentral t, and :func:`seeds_for_power`) live here too, for the same reason;
-their use on per-route rows is :mod:`semi_torchrl.evaluation.seed_level`.
+difference per training seed) and its sample size (:func:`paired_t_power`,
+:func:`seeds_for_power`) live here; their use on per-route rows is
+:mod:`semi_torchrl.evaluation.seed_level`.
 """
 
 from __future__ import annotations
@@ -21,68 +25,26 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
-from statistics import NormalDist
 from typing import Any
 
 import numpy as np
+from scipy import stats as sps
 
 __all__ = ["MetricSummary", "SeedTest", "mean_ci", "paired_t_power", "paired_t_test",
            "seeds_for_power", "t_cdf", "t_quantile"]
 
 
-def _betacf(a: float, b: float, x: float) -> float:
-    """Continued fraction of the incomplete beta (modified Lentz, Numerical Recipes 6.4)."""
-    tiny, qab, qap, qam = 1e-300, a + b, a + 1.0, a - 1.0
-    c, d = 1.0, 1.0 - qab * x / qap
-    d = 1.0 / (d if abs(d) > tiny else tiny)
-    h = d
-    for m in range(1, 300):
-        m2 = 2 * m
-        for aa in (m * (b - m) * x / ((qam + m2) * (a + m2)),
-                   -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2))):
-            d = 1.0 + aa * d
-            d = 1.0 / (d if abs(d) > tiny else tiny)
-            c = 1.0 + aa / c
-            c = c if abs(c) > tiny else tiny
-            h *= d * c
-        if abs(d * c - 1.0) < 1e-15:
-            break
-    return h
-
-
-def _betainc(a: float, b: float, x: float) -> float:
-    """Regularised incomplete beta I_x(a, b)."""
-    if x <= 0.0:
-        return 0.0
-    if x >= 1.0:
-        return 1.0
-    lbt = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
-    if x < (a + 1.0) / (a + b + 2.0):
-        return math.exp(lbt) * _betacf(a, b, x) / a
-    return 1.0 - math.exp(lbt) * _betacf(b, a, 1.0 - x) / b
-
-
 def t_cdf(t: float, df: float) -> float:
-    """Student-t CDF."""
-    tail = 0.5 * _betainc(df / 2.0, 0.5, df / (df + t * t))
-    return 1.0 - tail if t >= 0 else tail
+    """Student-t CDF (``scipy.stats.t.cdf``)."""
+    return float(sps.t.cdf(t, df))
 
 
 def t_quantile(p: float, df: float) -> float:
-    """Student-t quantile by bisection on ``t_cdf`` (accurate to ~1e-12)."""
-    if not 0.0 < p < 1.0 or df <= 0:
+    """Student-t quantile (``scipy.stats.t.ppf``); ValueError outside 0 < p < 1, df > 0
+    (scipy would return NaN silently)."""
+    if not 0.0 < p < 1.0 or not df > 0:
         raise ValueError(f"need 0 < p < 1 and df > 0, got p={p}, df={df}")
-    if p < 0.5:
-        return -t_quantile(1.0 - p, df)
-    lo, hi = 0.0, 1.0
-    while t_cdf(hi, df) < p:
-        hi *= 2.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if t_cdf(mid, df) < p else (lo, mid)
-        if hi - lo < 1e-12 * max(1.0, hi):
-            break
-    return 0.5 * (lo + hi)
+    return float(sps.t.ppf(p, df))
 
 
 @dataclass
@@ -149,31 +111,20 @@ def paired_t_test(diffs: Iterable[float], confidence: float = 0.95) -> SeedTest:
         t, p = (math.copysign(math.inf, mean), 0.0) if mean else (0.0, 1.0)
     else:
         t = mean / (sd / math.sqrt(n))
-        p = min(1.0, 2.0 * t_cdf(-abs(t), n - 1))
+        p = min(1.0, 2.0 * float(sps.t.sf(abs(t), n - 1)))
     return SeedTest(n, max(n - 1, 0), mean, sd, t, p, ci.low, ci.high, confidence)
 
 
-def _normal_cdf(x: np.ndarray) -> np.ndarray:
-    return np.vectorize(NormalDist().cdf, otypes=[float])(x)
-
-
-def paired_t_power(n: int, effect_size: float, alpha: float = 0.05, grid: int = 4001) -> float:
+def paired_t_power(n: int, effect_size: float, alpha: float = 0.05) -> float:
     """Exact power of the two-sided level-``alpha`` paired (one-sample) t-test with ``n``
-    pairs when the true mean difference is ``effect_size`` standard deviations (Cohen's d).
-
-    P(|T'| > t_{1−α/2, n−1}), T' noncentral t (df n − 1, noncentrality d√n), integrated over
-    the chi distribution of the sample SD (trapezoid on ``grid`` points)."""
+    pairs when the true mean difference is ``effect_size`` standard deviations (Cohen's d):
+    P(|T'| > t_{1−α/2, n−1}), T' noncentral t with df n − 1 and noncentrality d√n
+    (``scipy.stats.nct``)."""
     if n < 2 or not 0.0 < alpha < 1.0:
         raise ValueError(f"need n >= 2 and 0 < alpha < 1, got n={n}, alpha={alpha}")
     df, delta = n - 1, abs(effect_size) * math.sqrt(n)
     c = t_quantile(1.0 - alpha / 2.0, df)
-    # u ~ chi_df: density 2 u^(df-1) exp(-u²/2) / (2^(df/2) Γ(df/2)); T' = (Z + δ) / (u / √df)
-    u = np.linspace(max(0.0, math.sqrt(df) - 12.0), math.sqrt(df) + 12.0, grid)
-    logf = (math.log(2.0) + (df - 1) * np.log(np.maximum(u, 1e-300)) - u * u / 2.0
-            - (df / 2.0) * math.log(2.0) - math.lgamma(df / 2.0))
-    f, s = np.exp(logf), u / math.sqrt(df)
-    reject = 1.0 - _normal_cdf(c * s - delta) + _normal_cdf(-c * s - delta)
-    return float(np.clip(np.trapezoid(f * reject, u), 0.0, 1.0))
+    return float(np.clip(sps.nct.sf(c, df, delta) + sps.nct.cdf(-c, df, delta), 0.0, 1.0))
 
 
 def seeds_for_power(effect: float, sd: float, alpha: float = 0.05, power: float = 0.8,
@@ -186,7 +137,7 @@ def seeds_for_power(effect: float, sd: float, alpha: float = 0.05, power: float 
     if not 0.0 < power < 1.0:
         raise ValueError(f"power must be in (0, 1), got {power}")
     d = abs(effect) / sd
-    z = NormalDist().inv_cdf(1.0 - alpha / 2.0) + NormalDist().inv_cdf(power)
+    z = float(sps.norm.ppf(1.0 - alpha / 2.0) + sps.norm.ppf(power))
     n = max(2, math.floor((z / d) ** 2))  # the z-test's size: a lower bound for the t-test's
     while n <= max_n and paired_t_power(n, d, alpha) < power:
         n += 1

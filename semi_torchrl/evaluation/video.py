@@ -1,18 +1,23 @@
-"""GIFs of closed-loop drives: the policy's own BEV, one route, for the report.
+"""Videos of closed-loop drives (GIF and/or MP4): the policy's own BEV, one route, for the report.
 
 Kept apart from ``rollout`` (the metrics path) because it is a diagnostic: it renders,
-upscales and encodes frames, and a failure here never costs a result.
+upscales and encodes frames, and a failure here never costs a result. The frames are
+collected by TorchRL's `VideoRecorder` on the evaluation env and written by
+``video_files.VideoFileWriter`` (why that writer: see its module), which also hands the
+video to the run's logger (wandb, mlflow, ...) when one is given.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.record import VideoRecorder
+from torchrl.record.loggers import Logger
 
 from semi_torchrl.envs.towns import get_town
 from semi_torchrl.evaluation.rollout import (
@@ -23,15 +28,10 @@ from semi_torchrl.evaluation.rollout import (
     make_eval_env,
     prepare_policy,
 )
+from semi_torchrl.evaluation.video_files import VIDEO_FORMATS, VideoFileWriter, check_video_formats
 from semi_torchrl.modules.vqvae import VQVAE
 
-__all__ = ["record_video"]
-
-
-def _upscale(frame: np.ndarray, scale: int) -> np.ndarray:
-    """``[3, H, W]`` uint8 → ``[H·s, W·s, 3]`` (nearest: the BEV cells stay crisp)."""
-    img = np.asarray(frame).transpose(1, 2, 0)
-    return np.repeat(np.repeat(img, scale, axis=0), scale, axis=1)
+__all__ = ["VIDEO_FORMATS", "record_video", "record_videos"]
 
 
 def record_video(
@@ -48,32 +48,60 @@ def record_video(
     n_s: int | None = None,
     env_options: dict | None = None,
 ) -> Path:
-    """Roll the policy out on route ``seed`` and save its BEV frames as a GIF.
-
-    GIF via imageio's pillow plugin (no ffmpeg here; ``.mp4`` needs imageio-ffmpeg). The
-    frames are the observation before each action plus the last one, upscaled ×``scale``.
-    Policy errors propagate (a video is a diagnostic, not a metric).
-    """
-    import imageio.v3 as iio
-
+    """One video of route ``seed`` at ``path`` (its suffix, .gif or .mp4, is the format);
+    `record_videos` with that one format."""
     path = Path(path)
-    if path.suffix.lower() not in (".gif", ".mp4"):
+    fmt = path.suffix.lower().lstrip(".")
+    if fmt not in VIDEO_FORMATS:
         raise ValueError(f"video path must end in .gif or .mp4, got {path.name}")
+    return record_videos(policy, town, seed, path.with_suffix(""), formats=(fmt,), method=method,
+                         vqvae=vqvae, max_steps=max_steps, fps=fps, scale=scale, n_s=n_s,
+                         env_options=env_options)[fmt].rename(path)
+
+
+def record_videos(
+    policy: Any,
+    town: str,
+    seed: int,
+    stem: str | os.PathLike,
+    *,
+    method: str,
+    formats: str | Sequence[str] = VIDEO_FORMATS,
+    logger: Logger | None = None,
+    tag: str | None = None,
+    step: int = 0,
+    vqvae: VQVAE | None = None,
+    max_steps: int | None = None,
+    fps: int = 5,
+    scale: int = 4,
+    n_s: int | None = None,
+    env_options: dict | None = None,
+) -> dict[str, Path]:
+    """Roll the policy out on route ``seed`` and save its BEV frames as ``<stem>.<fmt>`` for
+    each of ``formats`` (format → path); with a ``logger``, the video (the MP4 if written)
+    also goes to it as ``tag`` (default ``video/<method>_<town>``).
+
+    The frames are the route's own, in order: the reset frame and the frame after each
+    action, as `VideoRecorder` sees them (``skip=1``: every frame), upscaled ×``scale``.
+    Formats are checked before the drive (an MP4 without imageio-ffmpeg is a one-line
+    ValueError naming the ``[video]`` extra). Policy errors propagate (a video is a
+    diagnostic, not a metric).
+    """
+    fmts = check_video_formats(formats)
+    stem = Path(stem)
     cap = max_steps if max_steps is not None else get_town(town).max_steps
     k_ns = _resolve_n_s(policy, method, n_s) if _is_sequence(method) else DEFAULT_N_S
+    writer = VideoFileWriter(stem, fmts, fps=fps, scale=scale, forward=logger, step=step)
+    recorder = VideoRecorder(writer, tag or f"video/{method}_{town}", in_keys=["pixels"], skip=1,
+                             make_grid=False)
     env = make_eval_env(town, seed, method=method, vqvae=vqvae, n_s=k_ns, max_steps=cap,
                         **(env_options or {}))
     try:
         actor = prepare_policy(policy, method, env)
+        env.append_transform(recorder)
         with _eval_mode(policy), torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            td = env.rollout(cap, actor, break_when_any_done=True)
+            env.rollout(cap, actor, break_when_any_done=True)
     finally:
         env.close()
-    pix = torch.cat([td["pixels"], td["next", "pixels"][-1:]]).numpy()
-    frames = np.stack([_upscale(f, scale) for f in pix])
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix.lower() == ".gif":
-        iio.imwrite(path, frames, duration=1000 / fps, loop=0)
-    else:
-        iio.imwrite(path, frames, fps=fps)
-    return path
+    recorder.dump(step=step)
+    return dict(writer.files)

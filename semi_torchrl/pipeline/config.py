@@ -212,7 +212,8 @@ class EvalSection:
 @dataclass
 class ReportSection:
     title: str = "SEMI behaviour cloning on the town suite (paper Table 2 layout)"
-    video: bool = True  # one GIF per town of the trained policy (route 0)
+    video: bool = True  # one video per town of the trained policy (route 0)
+    video_formats: list[str] = field(default_factory=lambda: ["gif", "mp4"])  # gif | mp4 (mp4: pip install semi-torchrl[video])
     video_max_steps: int | None = None  # null: eval.max_steps
 
 
@@ -226,7 +227,7 @@ class _Run:
     # Set 1 when several runs share the cores. Evaluation has its own `eval.threads`.
     threads: int = 2
     progress: bool = True  # tqdm bars
-    logger: str = "csv"  # csv | tensorboard | none (training scalars under <stage>/logs/)
+    logger: str = "csv"  # csv | tensorboard | wandb | mlflow | none (under <stage>/logs/; report videos too)
     plugins: list[str] = field(default_factory=list)  # modules to import first: their towns and methods (docs/extending.md)
 
 
@@ -308,7 +309,8 @@ class EvaluateConfig:
     backend: str = "local"  # local | ray: evaluate on a Ray cluster (pip install -e .[ray]); same results
     ray: RaySection = field(default_factory=RaySection)  # type: ignore[valid-type]
     retry_failed: bool = False  # re-run routes recorded as failed in routes.jsonl
-    video: bool = True  # one GIF per town of the first row's policy (route 0)
+    video: bool = True  # one video per town of the first row's policy (route 0)
+    video_formats: list[str] = field(default_factory=lambda: ["gif", "mp4"])  # gif | mp4 (mp4: pip install semi-torchrl[video])
     video_max_steps: int | None = None  # null: max_steps
     threads: int = 1
     out_dir: str = "outputs/evaluate"

@@ -22,7 +22,7 @@ from semi_torchrl.pipeline.config import (
 )
 from semi_torchrl.pipeline.ranges import RANGES
 
-__all__ = ["ABLATION_ROWS", "Table2Config", "SCHEMAS", "register_configs"]
+__all__ = ["ABLATION_ROWS", "ExportConfig", "Table2Config", "SCHEMAS", "register_configs"]
 
 
 # The SEMI ablations: which of SEMI's choices carries its gain (Table 1's values: the semi row).
@@ -71,10 +71,31 @@ class Table2Config:
 
 Table2Config.RANGES = RANGES  # as every recipe's schema (pipeline/config.py)
 
+
+@dataclass
+class ExportConfig:
+    """recipes/export.py: a dataset to a Minari dataset (direction=export), or back (import)."""
+
+    direction: str = "export"  # export: dataset_dir -> Minari dataset_id; import: dataset_id -> out_dir
+    dataset_id: str = "???"  # required: the Minari id, (namespace/)name-v<version>; import: or a Minari dataset folder
+    dataset_dir: str | None = None  # export: the dataset to export (dataset.json + storage/)
+    out_dir: str | None = None  # import: the dataset directory to write (train on it with dataset_dir=)
+    root: str | None = None  # the Minari datasets folder; null: $MINARI_DATASETS_PATH, else ~/.minari/datasets
+    overwrite: bool = False  # replace an existing Minari dataset id (export) or out_dir (import)
+    author: str | None = None  # export: the Minari metadata's author
+    author_email: str | None = None  # export: the Minari metadata's author_email
+    code_permalink: str | None = None  # export: the Minari metadata's code_permalink
+    description: str | None = None  # export: added to the generated description
+    verify: str = "cheap"  # export: check the dataset's files first: cheap, full or none
+
+
+ExportConfig.RANGES = RANGES
+
 SCHEMAS: dict[str, type] = {
     "semi_bc": SemiBCConfig, "collect": CollectConfig, "train_vqvae": TrainVQVAEConfig,
     "train_policy": TrainPolicyConfig, "evaluate": EvaluateConfig, "summarize": SummarizeConfig,
     "show_towns": ShowTownsConfig, "teleop": TeleopConfig, "table2": Table2Config,
+    "export": ExportConfig,
 }
 
 

@@ -17,7 +17,7 @@ One output directory per run::
       vqvae/          vqvae.pt, reconstructions.png, logs/, latents/ (the dataset encoded once)
       policy/         policy_<method>.pt, masked_reconstructions.png, saliency.png, logs/
       eval/           routes.jsonl (one line per finished route; a re-run resumes)
-      report/         report.md, results.json, <metric>.png, <method>_<town>.gif
+      report/         report.md, results.json, <metric>.png, <method>_<town>.gif/.mp4 (logs/: wandb, mlflow)
 
 The stage results name their files by path; the markers store those inside the run directory
 relative to it and ``Stages`` hands them back resolved in the directory it was opened on, so a
@@ -45,7 +45,8 @@ from semi_torchrl.distributed import collect_with, evaluate_rows
 from semi_torchrl.envs.towns import MAX_EVAL_ROUTES, eval_route_seeds, eval_towns, get_town
 from semi_torchrl.evaluation.report import load_results, write_report
 from semi_torchrl.evaluation.rollout import BASELINES, reference_results
-from semi_torchrl.evaluation.video import record_video
+from semi_torchrl.evaluation.video import record_videos
+from semi_torchrl.evaluation.video_files import check_video_formats
 from semi_torchrl.methods import get_method
 from semi_torchrl.modules.vqvae import VQVAE, VQVAEConfig
 from semi_torchrl.pipeline.context import backend_of, env_options, eval_vqvae, latents_dir
@@ -71,9 +72,10 @@ from semi_torchrl.pipeline.training import (
 )
 from semi_torchrl.trainers import load_policy, load_vqvae
 from semi_torchrl.trainers.latents import encode_cached
-from semi_torchrl.trainers.monitor import LOGGERS
+from semi_torchrl.trainers.monitor import check_logger
 from semi_torchrl.utils.config import ConfigError, require_file, to_plain
 from semi_torchrl.utils.errors import DamagedFileError
+from semi_torchrl.utils.loggers import close_logger, make_video_logger
 from semi_torchrl.utils.ranges import check_ranges
 from semi_torchrl.utils.stages import register_dir_check
 
@@ -200,8 +202,15 @@ def validate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     check_ranges(cfg, RANGES)  # compose_config did for the command line; table2 builds configs too
     configs = stage_configs(cfg)  # method, eval towns, collect.perturb
     check_first_route(cfg.eval.get("first_route", 0), cfg.eval.num_routes, backend_of(cfg)[0])
-    if str(cfg.logger) not in LOGGERS:
-        raise ConfigError(f"logger={cfg.logger}: unknown; allowed: {', '.join(LOGGERS)}")
+    try:  # an unknown name, or its package (pip extra) missing
+        check_logger(str(cfg.logger))
+    except ValueError as err:
+        raise ConfigError(f"logger={cfg.logger}: {err}") from None
+    try:
+        if cfg.report.video:
+            check_video_formats(list(cfg.report.video_formats))
+    except ValueError as err:
+        raise ConfigError(f"report.video_formats: {err}") from None
     try:
         check_label_options(str(cfg.data.standstill_brake), cfg.data.pedal_horizon)
     except ValueError as err:
@@ -331,7 +340,7 @@ def evaluate(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
 
 
 def report(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
-    """Table 2 layout (Markdown + JSON + plots) and one GIF per town."""
+    """Table 2 layout (Markdown + JSON + plots) and one video (report.video_formats) per town."""
     rep = out / "report"
     results = load_results(res["evaluate"]["routes_jsonl"])
     paths = write_report(results, rep, title=str(cfg.report.title), notes=notes(cfg, res),
@@ -342,10 +351,14 @@ def report(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
         vqvae = eval_vqvae(res, final)
         policy = load_policy(final["checkpoint"], str(cfg.method))
         cap = cfg.report.video_max_steps or cfg.eval.max_steps
-        for town in _towns(cfg.eval.towns):
-            dest = rep / f"{cfg.method}_{town}.gif"
-            record_video(policy, town, eval_route_seeds(town, 1)[0], dest, method=str(cfg.method),
-                         vqvae=vqvae, max_steps=cap,
-                         env_options=env_options(cfg, res["collect"]["bev_size"]))
-            videos[town] = str(dest)
+        log = make_video_logger(str(cfg.logger), rep / "logs", f"report_{cfg.method}")
+        try:
+            for town in _towns(cfg.eval.towns):
+                files = record_videos(policy, town, eval_route_seeds(town, 1)[0], rep / f"{cfg.method}_{town}",
+                                      method=str(cfg.method), formats=list(cfg.report.video_formats),
+                                      logger=log, vqvae=vqvae, max_steps=cap,
+                                      env_options=env_options(cfg, res["collect"]["bev_size"]))
+                videos[town] = {fmt: str(path) for fmt, path in files.items()}
+        finally:
+            close_logger(log)
     return {"markdown": str(paths["markdown"]), "json": str(paths["json"]), "videos": videos}

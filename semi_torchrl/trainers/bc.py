@@ -53,6 +53,7 @@ from semi_torchrl.trainers.checkpoint import (
     load_weights,
     plain,
 )
+from semi_torchrl.trainers.export import export_checkpoint
 from semi_torchrl.trainers.monitor import TrainMonitor, make_logger, val_subset, val_summary
 
 __all__ = ["PolicyTrainConfig", "train_policy",
@@ -263,9 +264,9 @@ def train_policy(
     episodes) adds `val_loss`, `val_loss_<head>` to the history every `val_every` steps
     and picks the checkpoint's ``"best"`` weights. `vqvae`: the pretrained VQ-VAE, required
     by a fine-tuning method (a copy of it is trained; ignored otherwise). `logger`: "csv",
-    "tensorboard", "none"/None or a TorchRL `Logger`. Returns the *last* policy (on the CPU,
-    as `load_policy` gives it, whatever `cfg.device` trained it) and the history; the
-    fine-tuned VQ-VAE is `load_policy_vqvae(checkpoint, which="last")`.
+    "tensorboard", "wandb", "mlflow", "none"/None or a TorchRL `Logger`. Returns the *last*
+    policy (on the CPU, as `load_policy` gives it, whatever `cfg.device` trained it) and the
+    history; the fine-tuned VQ-VAE is `load_policy_vqvae(checkpoint, which="last")`.
     """
     cfg = as_config(PolicyTrainConfig, cfg)
     _check_every(cfg)
@@ -337,6 +338,7 @@ def train_policy(
             if encoder is not None:
                 ck["train"]["vqvae"] = {"model_cfg": asdict(encoder.cfg), "model": raw["vqvae"]}
         atomic_save(ck, ckpt_path)
+        export_checkpoint(ck, ckpt_path)  # pretrained/policy_<method>/: trainers/export.py
 
     def _saved() -> tuple[torch.nn.Module, VQVAE | None]:
         """The weights validated and saved: the EMA's, else the trained ones."""

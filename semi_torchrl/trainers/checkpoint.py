@@ -12,21 +12,31 @@ tensor as a good checkpoint; a stage that is about to be reused must be able to 
 are a few MB, so the full hash costs milliseconds). A checkpoint without a sidecar (written
 before sidecars existed, or copied without it) loads with a warning: nothing tells it from a good
 one, and refusing it would strand every older run.
+
+These files are the *training* state: besides the weights they hold the optimiser and every RNG a
+resume restores, read back with ``torch.load`` (restricted to plain data, but still the pickle
+format). The model others load is the pickle-free export ``trainers/export.py`` writes beside
+each of them (``config.json`` + ``model.safetensors``), which the loaders prefer.
 """
 
 from __future__ import annotations
 
+import functools
 import json
+import re
+import subprocess
 import warnings
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
 __all__ = ["RESUMABLE", "SIDECAR_FORMAT", "CheckpointError", "DamagedCheckpointError", "as_config", "atomic_save", "load_checkpoint",
-           "verify_checkpoint", "sidecar_path", "check_compatible", "load_weights", "check_finite"]
+           "verify_checkpoint", "checkpoint_sha256", "sidecar_path", "check_compatible", "load_weights", "check_finite", "kind_error",
+           "check_version", "git_commit"]
 
 import torch
 
+from semi_torchrl.utils import __version__
 from semi_torchrl.utils.config import ConfigError, DamagedFileError, config_diff
 from semi_torchrl.utils.io import atomic_write_with, size_and_sha256, write_json_atomic
 
@@ -95,9 +105,29 @@ def _read_sidecar(path: Path) -> dict | None:
     return rec
 
 
+@functools.cache
+def git_commit() -> str | None:
+    """The commit of the checkout this package runs from; None outside one (an installed wheel,
+    no git, a repository git refuses): never fails, asked once per process. Only the package's own
+    checkout counts: a venv inside some other repository must not record that one's commit."""
+    root = Path(__file__).resolve().parents[2]
+    if not (root / ".git").exists():
+        return None
+    try:
+        r = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                           text=True, timeout=5, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    out = r.stdout.strip()
+    return out if r.returncode == 0 and re.fullmatch(r"[0-9a-f]{40,64}", out) else None
+
+
 def atomic_save(obj: dict, path: Path) -> None:
     """``torch.save`` that never leaves a torn checkpoint, then its sidecar ``<name>.json``
     (``kind``, ``size``, ``sha256``) so a load can tell a damaged file from a good one.
+
+    The file also records the code that wrote it (``code_version``, ``git_commit``; the
+    caller's own values win), so a load by another version can say so (``check_version``).
 
     A resume reads either the previous file or the new one (temporary file, fsync,
     ``os.replace``, directory fsync). The sidecar is written twice: before the rename it
@@ -105,6 +135,7 @@ def atomic_save(obj: dict, path: Path) -> None:
     one, so a crash at any point leaves a sidecar that accepts whichever file is there.
     """
     path = Path(path)
+    obj = {"code_version": __version__, "git_commit": git_commit(), **obj}
     records: list[dict] = []
 
     def record(tmp: Path) -> None:
@@ -126,22 +157,34 @@ def verify_checkpoint(path: str | Path, kind: str) -> bool:
     has no sidecar (a checkpoint from before sidecars: a one-line warning, the caller loads it
     anyway). Raises ``CheckpointError`` for a missing file, another kind or a damaged file.
     Reads only: a failed check changes no file."""
+    return _verify(Path(path), kind) is not None
+
+
+def checkpoint_sha256(path: str | Path, kind: str) -> str:
+    """``verify_checkpoint``, then the file's sha256 (hashed once either way): what an export
+    records as its source, so a loader can tell an export of this very file from a stale one."""
     path = Path(path)
+    sha = _verify(path, kind)
+    return sha if sha is not None else size_and_sha256(path)[1]
+
+
+def _verify(path: Path, kind: str) -> str | None:
+    """The verified file's sha256, None when it has no sidecar (warned); raises as above."""
     if not path.is_file():
         raise CheckpointError(f"{path} does not exist (expected a {kind} checkpoint)")
     rec = _read_sidecar(path)
     if rec is None:
         warnings.warn(f"{path} has no {sidecar_path(path).name} (written before checkpoints had "
-                      "sidecars?): cannot verify it, loading it anyway", stacklevel=3)
-        return False
+                      "sidecars?): cannot verify it, loading it anyway", stacklevel=4)
+        return None
     if rec["kind"] != kind:
-        raise _kind_error(path, rec["kind"], kind)
+        raise kind_error(path, rec["kind"], kind)
     size, sha = size_and_sha256(path)
     accepted = [rec, *([rec["previous"]] if rec.get("previous") else [])]
     if not any(a["size"] == size and a["sha256"] == sha for a in accepted):
         at_save = f"{_size(rec['size'])} at save" if size != rec["size"] else "as at save"
         raise damaged(path, f"size {_size(size)}, {at_save}; sha256 differs")
-    return True
+    return sha
 
 
 def damaged(path: Path, why: str) -> DamagedCheckpointError:
@@ -149,7 +192,8 @@ def damaged(path: Path, why: str) -> DamagedCheckpointError:
     return DamagedCheckpointError(f"{path} is damaged ({why}): restore it or re-run its stage (delete {path.parent})")
 
 
-def _kind_error(path: Path, got: Any, kind: str) -> CheckpointError:
+def kind_error(path: Path, got: Any, kind: str) -> CheckpointError:
+    """The one wording of a file of another kind (a checkpoint or an export), naming both kinds."""
     give = f": give {_GIVE[kind]}" if kind in _GIVE else ""
     if isinstance(got, str) and got:
         return CheckpointError(f"{path} is a {got} checkpoint, not a {kind} checkpoint{give}")
@@ -171,8 +215,27 @@ def load_checkpoint(path: Path, kind: str) -> dict:
         raise DamagedCheckpointError(f"{path} is damaged or not a {kind} checkpoint ({why}): restore it "
                                      f"or re-run its stage (delete {path.parent})") from None
     if not isinstance(ckpt, dict) or ckpt.get("kind") != kind:
-        raise _kind_error(path, ckpt.get("kind") if isinstance(ckpt, dict) else type(ckpt).__name__, kind)
+        raise kind_error(path, ckpt.get("kind") if isinstance(ckpt, dict) else type(ckpt).__name__, kind)
+    check_version(path, ckpt.get("code_version"), ckpt.get("git_commit"))
     return ckpt
+
+
+def check_version(path: Path, version: Any, commit: Any = None) -> None:
+    """Warn when ``path`` was written by another ``semi_torchrl`` version (None: unknown, a file
+    from before versions were recorded: silent), naming both versions.
+
+    A warning, not a refusal: the module is rebuilt from the config stored with the weights and
+    ``load_state_dict`` refuses any shape that changed, so an older file loads as it was trained;
+    refusing would strand every run at each release. What may differ is behaviour outside the
+    weights (a default, the evaluation), which the warning points at. Only a different *format*
+    (an export's ``format_version``) is refused: its keys could mean something else.
+    """
+    if version is None or version == __version__:
+        return
+    at = f" (commit {str(commit)[:12]})" if commit else ""
+    warnings.warn(f"{path} was written by semi_torchrl {version}{at}, this is semi_torchrl {__version__}: "
+                  "loading it; its weights and architecture are as saved, defaults and behaviour outside "
+                  "them may differ", stacklevel=3)
 
 
 def check_compatible(path: Path, stored: dict, current: dict, *,

@@ -6,13 +6,17 @@ so turning the bar, the logger or validation on or off never changes the trained
 
 * Progress: a tqdm bar over the optimiser steps (starting at the resumed step), showing
   the windowed training loss and the last validation loss. `progress=False` disables it.
-* Logger: a TorchRL logger (`CSVLogger` by default; `TensorboardLogger` when asked and
-  installed). Every `log_every` steps the *mean* of each recorded term over the window is
+* Logger: a TorchRL logger (``semi_torchrl.utils.loggers``: csv by default, tensorboard,
+  wandb, mlflow). Every `log_every` steps the *mean* of each recorded term over the window is
   logged as `train/<term>` (means, not the last step's value: BC losses on 32-sample
-  batches are noisy). Validation is logged as `val/<term>`. A resumed loop restarts at its
+  batches are noisy). Validation is logged as `val/<term>`. Both go through the logger's
+  ``log_metrics`` (one call per window: one wandb history row per step, not one per term),
+  so every backend receives the same names, values and steps. A resumed loop restarts at its
   checkpoint's step and logs the steps after it again, so the CSV files first drop their
   rows after that step (`trim_csv_logs`): each step appears once, as in an uninterrupted run.
-  (TensorBoard event files are append-only: there a resumed run's later event of a step wins.)
+  (TensorBoard event files are append-only: there a resumed run's later event of a step wins;
+  wandb and mlflow start a new run.) A logger `make_logger` built is closed with the
+  monitor (wandb's offline files are complete only after ``finish``).
 * Validation: a fixed subset of held-out samples (chosen once by its own seeded generator),
   scored in eval mode without gradients; the same subset every time, so the numbers are
   comparable across steps and across a resume.
@@ -27,34 +31,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torchrl.record.loggers import CSVLogger, Logger, get_logger
+from torchrl.record.loggers import CSVLogger, Logger
 
 from semi_torchrl.utils.io import atomic_write
+from semi_torchrl.utils.loggers import LOGGERS, check_logger, close_logger, made_here, make_logger
 
-__all__ = ["LOGGERS", "make_logger", "TrainMonitor", "trim_csv_logs", "val_subset", "val_summary"]
-
-LOGGERS = ("csv", "tensorboard", "none")
-
-
-def make_logger(kind: str | Logger | None, log_dir: str | Path, exp_name: str) -> Logger | None:
-    """A TorchRL logger writing under `log_dir/exp_name` (None or "none": no logger).
-
-    Built by TorchRL's `get_logger`; the checks before it stay because `get_logger` accepts
-    other kinds (wandb, mlflow: not dependencies here) with a NotImplementedError for typos,
-    knows no "none", and fails deep inside `TensorboardLogger` when tensorboard is missing.
-    """
-    if kind is None or isinstance(kind, Logger):
-        return kind
-    if kind not in LOGGERS:
-        raise ValueError(f"unknown logger {kind!r}; valid loggers: {', '.join(LOGGERS)}")
-    if kind == "none":
-        return None
-    if kind == "tensorboard":
-        try:
-            import tensorboard  # noqa: F401
-        except ImportError:
-            raise ValueError("logger 'tensorboard' needs the tensorboard package; use logger=csv") from None
-    return get_logger(kind, logger_name=str(log_dir), experiment_name=exp_name)
+__all__ = ["LOGGERS", "check_logger", "make_logger", "TrainMonitor", "trim_csv_logs", "val_subset",
+           "val_summary"]
 
 
 def trim_csv_logs(logger: Logger | None, last_step: int) -> None:
@@ -131,10 +114,9 @@ class TrainMonitor:
         self.bar.update(1)
         if step % self.log_every == 0:
             means = {k: s / self._count for k, s in self._sums.items()}
-            if self.logger is not None:
-                for k, v in means.items():
-                    if math.isfinite(v):
-                        self.logger.log_scalar(f"train/{k}", v, step=step)
+            finite = {f"train/{k}": v for k, v in means.items() if math.isfinite(v)}
+            if self.logger is not None and finite:
+                self.logger.log_metrics(finite, step=step)
             self._postfix["loss"] = f"{means.get('loss', math.nan):.4g}"
             self.bar.set_postfix(self._postfix, refresh=False)
             self._sums.clear()
@@ -142,15 +124,18 @@ class TrainMonitor:
 
     def validation(self, step: int, record: dict[str, float]) -> None:
         """Validation scalars of `step` (keys like `val_loss`), logged as `val/<term>`."""
-        if self.logger is not None:
-            for k, v in record.items():
-                self.logger.log_scalar("val/" + k.removeprefix("val_"), float(v), step=step)
+        if self.logger is not None and record:
+            self.logger.log_metrics({"val/" + k.removeprefix("val_"): float(v) for k, v in record.items()},
+                                    step=step)
         if "val_loss" in record:
             self._postfix["val"] = f"{record['val_loss']:.4g}"
             self.bar.set_postfix(self._postfix, refresh=False)
 
     def close(self) -> None:
+        """Close the bar, and the logger if `make_logger` built it (a caller's own stays open)."""
         self.bar.close()
+        if made_here(self.logger):
+            close_logger(self.logger)
 
     def __enter__(self) -> TrainMonitor:
         return self

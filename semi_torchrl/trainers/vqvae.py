@@ -34,6 +34,7 @@ from semi_torchrl.trainers.checkpoint import (
     load_checkpoint,
     load_weights,
 )
+from semi_torchrl.trainers.export import export_checkpoint, load_exported_vqvae
 from semi_torchrl.trainers.monitor import TrainMonitor, make_logger, val_subset, val_summary
 from semi_torchrl.utils.io import write_json_atomic
 
@@ -163,8 +164,8 @@ def train_vqvae(
     """Train a VQ-VAE on the `pixels` of a frame buffer; checkpoint at `out_dir/vqvae.pt`.
 
     `val_buffer` (held-out frames) adds `val_recon_loss`, `val_perplexity`, ... to the
-    history every `val_every` steps. `logger`: "csv", "tensorboard", "none"/None or a
-    TorchRL `Logger`. Steps and validation run on `cfg.device`; the frames stay where they
+    history every `val_every` steps. `logger`: "csv", "tensorboard", "wandb", "mlflow",
+    "none"/None or a TorchRL `Logger`. Steps and validation run on `cfg.device`; the frames stay where they
     are (batches are moved), and the returned model is on the CPU, as `load_vqvae` gives it.
     """
     cfg = as_config(VQTrainConfig, cfg)
@@ -213,15 +214,14 @@ def train_vqvae(
         step, history = ck["step"], ck["history"]
 
     def save() -> None:
-        atomic_save(
-            {"kind": "vqvae", "config": stored_cfg, "model_cfg": asdict(model.cfg), "step": step,
-             "model": cpu_state(model.state_dict(), device),
-             "optim": cpu_state(opt.state_dict(), device), "history": history,
-             "val": val_summary(history),
-             "rng": {"sample": gen.get_state(), "torch": torch.get_rng_state(),
-                     **device_rng_state(device)}},
-            ckpt_path,
-        )
+        ck = {"kind": "vqvae", "config": stored_cfg, "model_cfg": asdict(model.cfg), "step": step,
+              "model": cpu_state(model.state_dict(), device),
+              "optim": cpu_state(opt.state_dict(), device), "history": history,
+              "val": val_summary(history),
+              "rng": {"sample": gen.get_state(), "torch": torch.get_rng_state(),
+                      **device_rng_state(device)}}
+        atomic_save(ck, ckpt_path)
+        export_checkpoint(ck, ckpt_path)  # pretrained/vqvae/: trainers/export.py
 
     log = make_logger(logger, out_dir / "logs", "vqvae")
     with TrainMonitor("vqvae", cfg.steps, step, progress=progress, logger=log,
@@ -265,8 +265,11 @@ _NEW_BUFFERS = ("class_weights", "quantizer.batches", "quantizer.last_used")
 
 def load_vqvae(path: str | Path) -> VQVAE:
     """The VQ-VAE of a ``vqvae.pt`` (checkpoints written before the palette cross-entropy load as
-    they were)."""
+    they were). Reads its pickle-free export instead when there is one (``trainers/export.py``);
+    ``path`` may also name the export itself."""
     path = Path(path)
+    if (exported := load_exported_vqvae(path)) is not None:
+        return exported
     ck = load_checkpoint(path, "vqvae")
     cfg, state = dict(ck["model_cfg"]), dict(ck["model"])
     legacy = "recon_loss" not in cfg
