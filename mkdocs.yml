@@ -20,6 +20,7 @@ nav:
   - Scaling: scaling.md
   - Results: results.md
   - Tuning: tuning.md
+  - Formats: formats.md
   - Design: DESIGN.md
   - API:
       - semi_torchrl: api/index.md

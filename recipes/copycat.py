@@ -22,6 +22,7 @@ Keys and defaults: ``CopycatConfig`` below; presets ``configs/copycat/``.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import re
 from collections.abc import Sequence
@@ -105,6 +106,14 @@ def load_run(run_dir: Path) -> tuple[str, str, Any, VQVAE | None, int, str | Non
     return method, final["checkpoint"], policy, vq, int(res["collect"]["bev_size"]), source
 
 
+def run_env_options(run_dir: Path) -> dict[str, Any]:
+    """The run's own evaluation env options (its evaluate stage's config: e.g. a 10 Hz control
+    rate), so the probe feeds the policy frames at the rate it was trained on."""
+    path = run_dir / "stages" / "evaluate.json"
+    config = json.loads(path.read_text()).get("config", {}) if path.is_file() else {}
+    return dict(config.get("eval", {}).get("env_options") or {})
+
+
 def find_runs(suite_dir: str, rows: Sequence[str] | None) -> list[tuple[str, int, Path]]:
     """``(row, seed, run dir)`` of the suite's finished runs, ``rows`` only; ConfigError naming
     what the suite has when a row is missing."""
@@ -168,7 +177,8 @@ def main(argv: Sequence[str]) -> dict:
         print(f"[copycat] {row} seed {seed} ({method}, {ckpt}" + (f", VQ-VAE {vq_source})" if vq_source else ")"),
               flush=True)
         effect = copycat_effect(policy, method, vq, a.town, seeds, bev_size=bev, max_steps=a.max_steps,
-                                noise=a.noise, seed=a.seed, light_source=a.light_source)
+                                noise=a.noise, seed=a.seed, light_source=a.light_source,
+                                env_options=run_env_options(run_dir))
         per_run[f"{row}_s{seed}"] = {"row": row, "seed": seed, "method": method, "checkpoint": ckpt,
                                      "vqvae": vq_source, **effect}
     table = mean_over_seeds(list(per_run.values()))

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from wandb_files import SMOKE_LOGGER, offline_env, read_wandb, run_files, wandb_history
 
 from semi_torchrl.data import collect, frames_view, load_dataset, rare_mask
 from semi_torchrl.envs.towns import eval_towns
@@ -44,7 +45,10 @@ AVX2_KERNELS = {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2"}
 
 
 def run_main_job(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", **AVX2_KERNELS}
+    """The main job on ``args`` (which name ``out_dir=``), wandb offline with its settings and
+    cache beside the run dir (tests/wandb_files.py), as the session's smoke run (conftest.py)."""
+    out = Path(next(a for a in args if a.startswith("out_dir=")).split("=", 1)[1])
+    env = {**os.environ, "OMP_NUM_THREADS": "1", **AVX2_KERNELS, **offline_env(out.parent / "wandb_home")}
     return subprocess.run([sys.executable, str(ROOT / "recipes" / "semi_bc.py"), *args], cwd=ROOT,
                           env=env, capture_output=True, text=True, timeout=timeout)
 
@@ -192,6 +196,69 @@ def test_smoke_main_job_end_to_end(smoke):
     assert "| total |" in (out / "timings.md").read_text()
 
 
+def logged_scalars(history: list[dict], log_every: int) -> dict[str, list[tuple[int, float]]]:
+    """What a training loop's logger gets from its checkpoint's ``history`` (the CSV files'
+    names, steps and values; trainers/monitor.py): each ``log_every`` window's mean of every
+    term as ``train/<term>``, validation terms ``val_<t>`` as ``val/<t>``, non-finite means dropped."""
+    out: dict[str, list[tuple[int, float]]] = {}
+    window: dict[str, list[float]] = {}
+    for h in history:
+        for k, v in h.items():
+            if k != "step" and not k.startswith("val_"):
+                window.setdefault(k, []).append(float(v))
+        if h["step"] % log_every == 0:
+            for k, vs in window.items():
+                if torch.isfinite(torch.tensor(sum(vs) / len(vs))):
+                    out.setdefault(f"train/{k}", []).append((h["step"], sum(vs) / len(vs)))
+            window = {}
+        for k, v in h.items():
+            if k.startswith("val_"):
+                out.setdefault("val/" + k.removeprefix("val_"), []).append((h["step"], float(v)))
+    return out
+
+
+@pytest.mark.slow
+def test_smoke_run_logs_its_scalars_and_videos_to_wandb_offline(smoke):
+    """The smoke job runs with ``logger=wandb`` offline (conftest.py): every training loop's
+    first run file holds the scalars the CSV logger would have written (from the checkpoint's
+    history), and the report run one MP4 per town, the very file beside the report."""
+    import hashlib
+
+    import imageio_ffmpeg
+    from omegaconf import OmegaConf
+
+    out, _ = smoke
+    cfg = OmegaConf.load(out / "config.yaml")
+    loops = {"vqvae": ("vqvae/vqvae.pt", cfg.vqvae.train.log_every),
+             "policy": ("policy/policy_semi.pt", cfg.policy.train.log_every),
+             "dagger1/policy": ("dagger1/policy/policy_semi.pt", cfg.policy.train.log_every)}
+    for logs, (ckpt, every) in loops.items():
+        first = run_files(out / logs / "logs")[0]  # a later rerun of the stage adds its own run
+        got = read_wandb(out / logs / "logs", first)
+        want = logged_scalars(torch.load(out / ckpt, weights_only=True)["history"], every)
+        assert {"train/loss", "val/loss"} <= set(want), logs
+        assert sorted(got) == sorted(want), logs
+        for name, rows in want.items():
+            assert [s for s, _ in got[name]] == [s for s, _ in rows], (logs, name)
+            assert [v for _, v in got[name]] == pytest.approx([v for _, v in rows], rel=1e-6), (logs, name)
+    rep = out / "report"
+    run_file = run_files(rep / "logs")[0]
+    logged = {k.rsplit("/", 1)[0]: row for row in wandb_history(rep / "logs", run_file)
+              for k in row if k.endswith("/_type")}
+    towns = eval_towns()
+    steps = {r["town"]: r["timesteps"] for r in json.loads((rep / "results.json").read_text())["routes"]
+             if r["method"] == "semi" and r["route"] == 0}  # the video drives route 0 again
+    assert sorted(logged) == sorted(f"video/semi_{t}" for t in towns)
+    for town in towns:
+        mp4, row = rep / f"semi_{town}.mp4", logged[f"video/semi_{town}"]
+        frames, _ = imageio_ffmpeg.count_frames_and_secs(str(mp4))
+        assert frames == min(steps[town], cfg.report.video_max_steps) + 1, town  # reset frame + one per step
+        assert row[f"video/semi_{town}/_type"] == "video-file"
+        media = run_file.parent / "files" / row[f"video/semi_{town}/path"]
+        assert media.read_bytes() == mp4.read_bytes(), town
+        assert row[f"video/semi_{town}/sha256"] == hashlib.sha256(mp4.read_bytes()).hexdigest()
+
+
 @pytest.mark.slow
 def test_smoke_run_matches_the_golden_summary(smoke):
     """Same seed, same dataset bits, same trained weights, same routes as the recorded run
@@ -223,12 +290,12 @@ def test_smoke_run_matches_the_golden_summary(smoke):
 def test_smoke_rerun_reuses_every_stage_and_refuses_other_settings(smoke):
     out, _ = smoke
     before = len(stage_log(out))
-    r = run_main_job("--config-name", "smoke", f"out_dir={out}")
+    r = run_main_job("--config-name", "smoke", f"out_dir={out}", *SMOKE_LOGGER)
     assert r.returncode == 0, r.stderr[-3000:]
     new = stage_log(out)[before:]
     assert [(e["stage"], e["status"]) for e in new] == [
         (s, "reused") for s in ("collect", "vqvae", "encode", "policy", "dagger1", "select", "evaluate", "report")]
-    r = run_main_job("--config-name", "smoke", f"out_dir={out}", "policy.train.lr=0.5")
+    r = run_main_job("--config-name", "smoke", f"out_dir={out}", *SMOKE_LOGGER, "policy.train.lr=0.5")
     assert r.returncode == 2
     assert "stage 'policy'" in r.stderr and "policy.train.lr: 0.0001 -> 0.5" in r.stderr
     assert len(stage_log(out)) == before + len(new)  # refused before running anything
@@ -246,7 +313,7 @@ def test_smoke_interrupted_stages_restart_from_their_checkpoints(smoke):
         (out / "stages" / f"{name}.json").unlink()
     routes = (out / "eval" / "routes.jsonl").read_text()
     before = len(stage_log(out))
-    r = run_main_job("--config-name", "smoke", f"out_dir={out}")
+    r = run_main_job("--config-name", "smoke", f"out_dir={out}", *SMOKE_LOGGER)
     assert r.returncode == 0, r.stderr[-3000:]
     new = [(e["stage"], e["status"]) for e in stage_log(out)[before:] if e["status"] != "started"]
     assert new == [("collect", "reused"), ("vqvae", "reused"), ("encode", "reused"),

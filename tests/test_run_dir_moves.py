@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from wandb_files import SMOKE_LOGGER, offline_env
 
 from semi_torchrl.trainers.checkpoint import verify_checkpoint
 from semi_torchrl.utils import stages as stages_mod
@@ -161,10 +162,13 @@ def test_an_older_marker_with_absolute_paths_is_read_as_recorded(tmp_path):
 
 
 # ------------------------------------------------------------------ the main job, copied
-def run_main_job(*args: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", **AVX2_KERNELS}
-    return subprocess.run([sys.executable, str(ROOT / "recipes" / "semi_bc.py"), "--config-name", "smoke", *args],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+def run_main_job(out: Path) -> subprocess.CompletedProcess:
+    """The smoke main job in ``out`` with the session's logger (conftest.py): wandb offline, its
+    settings and cache beside ``out``; the copy's stage logs hold the original's wandb runs."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", **AVX2_KERNELS, **offline_env(out.parent / "wandb_home")}
+    return subprocess.run([sys.executable, str(ROOT / "recipes" / "semi_bc.py"), "--config-name", "smoke",
+                           f"out_dir={out}", *SMOKE_LOGGER], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=900)
 
 
 def tree_digest(root: Path) -> dict[str, str]:
@@ -179,7 +183,7 @@ def copied(tmp_path_factory, smoke_run):
     subprocess.run(["cp", "-a", str(orig), str(copy)], check=True)
     digest = tree_digest(orig)
     before = len(log(copy))
-    again = run_main_job(f"out_dir={copy}")
+    again = run_main_job(copy)
     assert again.returncode == 0, again.stderr[-3000:]
     return orig, copy, digest, before, again
 
@@ -206,7 +210,7 @@ def test_a_damaged_final_policy_in_the_copy_is_redone_there(copied):
     with open(ckpt, "r+b") as f:
         f.truncate(ckpt.stat().st_size // 2)
     before = len(log(copy))
-    r = run_main_job(f"out_dir={copy}")
+    r = run_main_job(copy)
     assert r.returncode == 0, r.stderr[-3000:]
     new = statuses(copy, before)
     names = [n for n, _ in new]

@@ -77,19 +77,24 @@ def brake_light_counterfactuals(td: TensorDictBase, env: TransformedEnv,
 
 
 def make_probe_env(town: str, route_seed: int, *, method: str, vqvae: VQVAE | None, bev_size: int,
-                   max_steps: int, light_source: str = "expert") -> TransformedEnv:
+                   max_steps: int, light_source: str = "expert",
+                   env_options: dict[str, Any] | None = None) -> TransformedEnv:
     """The env the probe drives: the confounded evaluation env with the privileged expert, its
     light lit from ``light_source`` (``"expert"``: the expert's previous label, as in the
-    collection; ``"action"``: the executed, DART-perturbed action, the earlier design)."""
+    collection; ``"action"``: the executed, DART-perturbed action, the earlier design).
+    ``env_options``: the policy's own evaluation env options (e.g. its control rate), so its
+    frame history spans the time it was trained on; the light is the probe's to set."""
     if light_source not in LIGHT_SOURCES:
         raise ValueError(f"light_source must be one of {', '.join(LIGHT_SOURCES)}, got {light_source!r}")
+    opts = {k: v for k, v in (env_options or {}).items() if k not in ("confounded", "light_source", "bev_size")}
     return make_eval_env(town, int(route_seed), method=method, vqvae=vqvae, max_steps=max_steps, expert=True,
-                         confounded=True, light_source=light_source, bev_size=bev_size)
+                         confounded=True, light_source=light_source, bev_size=bev_size, **opts)
 
 
 def record_copycat(policy: Any, method: str, vqvae: VQVAE | None, town: str, route_seeds: Sequence[int],
                    *, bev_size: int, max_steps: int = 150, noise: float = 0.1,
-                   seed: int = 0, light_source: str = "expert") -> dict[str, np.ndarray]:
+                   seed: int = 0, light_source: str = "expert",
+                   env_options: dict[str, Any] | None = None) -> dict[str, np.ndarray]:
     """Per frame of the expert's drives on ``route_seeds`` of ``town`` (confounded env): the
     speed, the light as drawn, the expert's action and the policy's action as observed and
     with the light on / off (keys ``RECORDED``).
@@ -108,7 +113,7 @@ def record_copycat(policy: Any, method: str, vqvae: VQVAE | None, town: str, rou
     rec: dict[str, list] = {k: [] for k in RECORDED}
     for rs in route_seeds:
         env = make_probe_env(town, int(rs), method=method, vqvae=vqvae, max_steps=max_steps, bev_size=bev_size,
-                             light_source=light_source)
+                             light_source=light_source, env_options=env_options)
         actor = prepare_policy(policy, method, env)
         td = env.reset()
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -157,7 +162,7 @@ def summarize_copycat(rec: dict[str, np.ndarray]) -> dict[str, Any]:
 
 def copycat_effect(policy: Any, method: str, vqvae: VQVAE | None, town: str, route_seeds: Sequence[int],
                    *, bev_size: int, max_steps: int = 150, noise: float = 0.1, seed: int = 0,
-                   light_source: str = "expert") -> dict[str, Any]:
+                   light_source: str = "expert", env_options: dict[str, Any] | None = None) -> dict[str, Any]:
     """``summarize_copycat(record_copycat(...))``: the copycat effect of one policy.
 
     Example (a policy of table2's confounded suite, on routes its tests do not drive)::
@@ -168,7 +173,7 @@ def copycat_effect(policy: Any, method: str, vqvae: VQVAE | None, town: str, rou
     """
     return summarize_copycat(record_copycat(policy, method, vqvae, town, route_seeds, bev_size=bev_size,
                                             max_steps=max_steps, noise=noise, seed=seed,
-                                            light_source=light_source))
+                                            light_source=light_source, env_options=env_options))
 
 
 def mean_over_seeds(runs: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
