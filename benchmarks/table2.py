@@ -26,6 +26,7 @@ refused.
     python benchmarks/table2.py suite_methods.confounded=[cnn,oreo,sw,semi,dropout]  # all five there too
     python benchmarks/table2.py --config-name quick      # ~12 min, a first look
     python benchmarks/table2.py --config-name full       # paper scale (hours)
+    python benchmarks/table2.py --config-name full dry_run=true  # its task graph and cost; runs nothing
     python benchmarks/table2.py --config-name reduced_dagger  # + 2 DAgger rounds (161 min of stage
                                                          # time for 4 methods x 3 seeds at 77 raw steps/s)
     # part of a preset writes its own results files (here table2_reduced_dagger_confounded.*); with
@@ -60,6 +61,7 @@ from semi_torchrl.evaluation.report import load_results, report_markdown, write_
 from semi_torchrl.evaluation.rollout import BASELINES, reference_results  # noqa: E402
 from semi_torchrl.methods import METHODS, get_method  # noqa: E402
 from semi_torchrl.pipeline import stages as st  # noqa: E402
+from semi_torchrl.pipeline.cost_model import dry_run  # noqa: E402
 from semi_torchrl.pipeline.recipe_configs import Table2Config  # noqa: E402
 from semi_torchrl.pipeline.rounds import prune_round_data  # noqa: E402
 from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
@@ -309,6 +311,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     for suite in cfg.suites:  # bad rows, too; and say which rows will run
         print(f"[table2] {suite}: rows {[r[0] for r in _rows_of(cfg, suite)]} x seeds {list(cfg.seeds)}",
               flush=True)
+    if cfg.dry_run:  # the task graph and its cost; nothing runs (pipeline/cost_model.py)
+        return dry_run(cfg, {suite: _rows_of(cfg, suite) for suite in cfg.suites})
     check_results_kept(cfg, stem)  # nor overwrite rows another run wrote
     torch.set_num_threads(int(cfg.job.threads))
     out = Path(cfg.out_dir) / str(cfg.preset)

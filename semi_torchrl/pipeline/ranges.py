@@ -26,7 +26,8 @@ RANGES: dict[str, str] = {
                      "ckpt_every", "log_every", "val_every", "val_size", "n_s", "num_masks", "episode_len",
                      "max_steps", "video_max_steps", "select_routes", "route_batch", "pedal_horizon",
                      "bev_size", "scale", "every", "n", "dead_code_steps", "num_codes", "embedding_dim",
-                     "hidden_channels", "in_channels", "channels", "compressor", "head_hidden", "conv"), COUNT),
+                     "hidden_channels", "in_channels", "channels", "compressor", "head_hidden", "conv",
+                     "dry_run_workers"), COUNT),
     # counts that may be zero: 0 turns the thing off
     **dict.fromkeys(("dagger.rounds", "rounds", "contact_sheet", "max_retries", "num_res_blocks",
                      "num_downsamples"), NON_NEGATIVE),

@@ -67,6 +67,12 @@ class Table2Config:
     # keep each finished run's DAgger round datasets and latents (~1 GB per reduced_dagger run);
     # false deletes them after the run's report (rounds.prune_round_data); a re-run still reuses all
     keep_round_data: bool = False
+    # print the task graph, each task's measured or estimated time and the wall time on each
+    # dry_run_workers count, and run nothing (pipeline/cost_model.py); dry_run_out: also write
+    # <stem>.md and <stem>.json (null: print only)
+    dry_run: bool = False
+    dry_run_workers: list[int] = field(default_factory=lambda: [1, 8, 32])
+    dry_run_out: str | None = None
 
 
 Table2Config.RANGES = RANGES  # as every recipe's schema (pipeline/config.py)
