@@ -32,9 +32,18 @@ README = ROOT / "README.md"
 SOURCES = {"clean": "benchmarks/results/table2_reduced_stats.json",
            "confounded": "benchmarks/results/table2_reduced_confounded_stats.json"}
 START, END = "<!-- headline:start -->", "<!-- headline:end -->"
-CONFUSION = "benchmarks/results/table2_confusion_stats.json"  # merged per-seed confusion runs
-COPYCAT = "benchmarks/results/copycat_confusion.json"
-LIGHT = "benchmarks/results/light_masking.json"  # can a mask hide the light, per seed
+# The confounded-suite designs tried, in order (docs/results.md, "Designs tried"): the README
+# shows the last one in full and one line for each earlier one. Per design: its merged per-seed
+# runs, its copycat probe, and whether a mask can hide the light, per seed.
+DESIGNS = (
+    {"preset": "confusion", "what": "5 Hz control", "cap": "a 300-frame cap (60 s)",
+     "stats": "benchmarks/results/table2_confusion_stats.json",
+     "copycat": "benchmarks/results/copycat_confusion.json", "light": "benchmarks/results/light_masking.json"},
+    {"preset": "confusion_10hz", "what": "10 Hz control", "cap": "a 600-frame cap (60 s)",
+     "stats": "benchmarks/results/table2_confusion_10hz_stats.json",
+     "copycat": "benchmarks/results/copycat_confusion_10hz.json",
+     "light": "benchmarks/results/light_masking_10hz.json"},
+)
 CONFUSION_START, CONFUSION_END = "<!-- confusion:start -->", "<!-- confusion:end -->"
 CONFUSION_TARGET = 15.0  # driving-score points SW should lose to the confounder (the suite's design goal)
 TRAIN_TOWN = "central"
@@ -130,13 +139,26 @@ def _loss_cell(e: dict[str, Any]) -> str:
     return _ci({k: b[k] for k in ("value", "low", "high")}, signed=True) + p
 
 
+def _earlier(design: dict[str, str], root: Path) -> str:
+    """One line for an earlier design: SW's loss and copycat effect, and its files."""
+    sw = json.loads((root / design["stats"]).read_text(encoding="utf-8"))["losses"][VERSUS]["Total"]
+    probe = json.loads((root / design["copycat"]).read_text(encoding="utf-8"))["rows"].get(VERSUS, {})
+    eff = probe.get("brake_effect")
+    return (f"Design `{design['preset']}` ({design['what']}): SW's loss {_loss_cell(sw)} over {sw['n_seeds']} seeds"
+            + ("" if eff is None else f", copycat brake effect {eff:+.3f}")
+            + f" ([stats]({design['stats'].replace('.json', '.md')})).")
+
+
 def confusion_block(root: Path = ROOT) -> str:
-    """The Markdown between the confusion markers: does the confounded suite confound? Each
-    row's own clean − confounded loss (``losses`` of the merged stats file), its copycat probe
-    effect, and the verdict by the same rule as the table above (both intervals above 0), plus
-    the target the suite was designed for (SW loses >= 15 points)."""
-    data = json.loads((root / CONFUSION).read_text(encoding="utf-8"))
-    probe = json.loads((root / COPYCAT).read_text(encoding="utf-8"))["rows"]
+    """The Markdown between the confusion markers: does the confounded suite confound? For the
+    last design of ``DESIGNS``: each row's own clean − confounded loss (``losses`` of the merged
+    stats file), its copycat probe effect, and the verdict by the same rule as the table above
+    (both intervals above 0), plus the target the suite was designed for (SW loses >= 15
+    points); then one line per earlier design."""
+    design = DESIGNS[-1]
+    stats_f, copy_f, light_f = design["stats"], design["copycat"], design["light"]
+    data = json.loads((root / stats_f).read_text(encoding="utf-8"))
+    probe = json.loads((root / copy_f).read_text(encoding="utf-8"))["rows"]
     losses = data["losses"]
     head = ["row", "clean: driving score", "confounded", "loss: clean − confounded [95 % CI], seed-level p",
             f"`{TRAIN_TOWN}` loss", "unseen towns' loss", "copycat brake effect"]
@@ -156,7 +178,7 @@ def confusion_block(root: Path = ROOT) -> str:
     big = sw["loss"]["bootstrap"]["value"] >= CONFUSION_TARGET
     said = ("established" if sw["established"] else "not established") + (
         f", and {'at least' if big else 'below'} the {CONFUSION_TARGET:.0f} points the suite was designed for")
-    light = list(json.loads((root / LIGHT).read_text(encoding="utf-8"))["seeds"].values())
+    light = list(json.loads((root / light_f).read_text(encoding="utf-8"))["seeds"].values())
     lit = [x for x in light if x.get("lit_frames")]
     mean = lambda k: sum(x[k] for x in lit) / len(lit)  # noqa: E731
     masking = (f"Over {len(lit)} seeds the light's AUC for \"the expert brakes > 0.1\" is "
@@ -164,7 +186,7 @@ def confusion_block(root: Path = ROOT) -> str:
                f"(recall {mean('recall'):.2f}), and a semantic mask at p = {lit[0]['mask_prob']} drops every "
                f"code covering it in {mean('removal_semantic_all'):.2f} of the masks, at least half of it in "
                f"{mean('removal_semantic'):.2f}.") if lit else ""
-    src = f"[{Path(LIGHT).stem}]({LIGHT.replace('.json', '.md')}), [{Path(CONFUSION).stem}]({CONFUSION.replace('.json', '.md')}), [{Path(COPYCAT).stem}]({COPYCAT.replace('.json', '.md')})"
+    src = f"[{Path(light_f).stem}]({light_f.replace('.json', '.md')}), [{Path(stats_f).stem}]({stats_f.replace('.json', '.md')}), [{Path(copy_f).stem}]({copy_f.replace('.json', '.md')})"
     ends = data.get("losses_by_ending", {})
     ending = ""
     if all(VERSUS in ends.get(k, {}) for k in ("blocked", "vehicle_collision")):
@@ -197,11 +219,12 @@ def confusion_block(root: Path = ROOT) -> str:
                     f"(SW_clean − SW_conf): {rec}."]
     return "\n".join([
         *lines, "",
-        f"The `confusion` preset: behaviour cloning alone, each seed its own collection, dataset and "
-        f"VQ-VAE, a 300-frame cap; {tests} tests per row ({seeds} seeds × 3 routes × 5 towns), paired by "
+        f"The `{design['preset']}` preset ({design['what']}): behaviour cloning alone, each seed its own "
+        f"collection, dataset and VQ-VAE, {design['cap']}; {tests} tests per row ({seeds} seeds × 3 routes × 5 towns), paired by "
         f"test across the suites. Copycat brake effect: the policy's brake with the brake light drawn on "
         f"minus off, on the same state (`recipes/copycat.py`). {masking} Files: {src}.", "",
         f"**The confounder's cost to SW: {_loss_cell(sw)}: {said}.**{ending}{copy}", *decisive,
+        *(["", *(_earlier(d, root) for d in DESIGNS[:-1])] if len(DESIGNS) > 1 else []),
     ])
 
 

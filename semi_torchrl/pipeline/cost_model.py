@@ -392,7 +392,8 @@ def dry_run(cfg: DictConfig, rows: Mapping[str, Sequence[tuple[str, str, Any]]])
     payload, md = cost_report(tasks, workers, meta)
     print("\n".join(md))
     if cfg.get("dry_run_out"):
-        stem = Path(cfg.dry_run_out)
+        stem = Path(cfg.dry_run_out)  # the .md to write (its .json beside it); ".md" may be left out
+        stem = stem.with_suffix("") if stem.suffix == ".md" else stem
         write_json_atomic(stem.with_name(stem.name + ".json"), payload)
         atomic_write(stem.with_name(stem.name + ".md"), "\n".join(md) + "\n")
     return payload

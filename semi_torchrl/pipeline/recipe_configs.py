@@ -69,7 +69,7 @@ class Table2Config:
     keep_round_data: bool = False
     # print the task graph, each task's measured or estimated time and the wall time on each
     # dry_run_workers count, and run nothing (pipeline/cost_model.py); dry_run_out: also write
-    # <stem>.md and <stem>.json (null: print only)
+    # that .md and the .json beside it (null: print only)
     dry_run: bool = False
     dry_run_workers: list[int] = field(default_factory=lambda: [1, 8, 32])
     dry_run_out: str | None = None

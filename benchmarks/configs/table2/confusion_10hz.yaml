@@ -5,6 +5,8 @@
 # more often in the data and released less often. Everything measured in seconds stays: the same
 # driving time per dataset (frames x2), per episode and per recovery perturbation, the same frame
 # cap of 60 s, the same epochs over the data (BC steps x2). The physics keep 3 substeps per step.
+# One suite-seed with SW and the CNN: about 15 min of stage time (data 11, SW 2.8, CNN 1.8) with
+# the two suites side by side on 2 idle cores; results: docs/results.md, "Designs tried".
 #   python benchmarks/table2.py --config-name confusion_10hz methods=[sw,cnn] ablations=[]
 # Every key: semi_torchrl/pipeline/config.py (Table2Config; job: SemiBCConfig), or --help.
 defaults:
