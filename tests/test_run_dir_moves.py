@@ -172,8 +172,10 @@ def run_main_job(out: Path) -> subprocess.CompletedProcess:
 
 
 def tree_digest(root: Path) -> dict[str, str]:
+    """The run's own files. Links are left out: wandb's ``debug-core.log`` links to the wandb
+    service's log outside the run (its cache dir), which every later wandb run appends to."""
     return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+            for p in sorted(root.rglob("*")) if p.is_file() and not p.is_symlink()}
 
 
 @pytest.fixture(scope="module")

@@ -84,7 +84,7 @@ def test_the_video_goes_to_wandb_offline(tmp_path, monkeypatch, route_frames):
         monkeypatch.setenv(var, str(tmp_path / "home" / var))
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.setenv("WANDB_SILENT", "true")
-    from test_loggers import wandb_history
+    from wandb_files import wandb_history
 
     logs = tmp_path / "report" / "logs"
     log = make_video_logger("wandb", logs, "report_expert")
