@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy import stats as sps
 
 from semi_torchrl.evaluation.crossed import Grid, _column
 
@@ -29,6 +28,14 @@ PAPER_EFFECT = -0.45  # the paper's SEMI vs SW Total collision rate: 0.33 vs 0.5
 SEED_OPTIONS = (3, 5, 10, 20)
 
 
+
+
+def _sps():  # noqa: ANN202
+    """``scipy.stats``, imported on first use: it costs about 0.5 s, and every spawned worker
+    imports this module through ``semi_torchrl.evaluation`` without needing it."""
+    from scipy import stats
+
+    return stats
 
 @dataclass
 class VarianceComponents:
@@ -83,7 +90,7 @@ def variance_components(grid: Grid, d: np.ndarray) -> VarianceComponents:
 
 
 def _z(alpha: float, power: float) -> float:
-    return float(sps.norm.ppf(1.0 - alpha / 2.0) + sps.norm.ppf(power))
+    return float(_sps().norm.ppf(1.0 - alpha / 2.0) + _sps().norm.ppf(power))
 
 
 def minimum_detectable_effect(vc: VarianceComponents, n_routes: int | None = None,

@@ -28,15 +28,22 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-from scipy import stats as sps
 
 __all__ = ["MetricSummary", "SeedTest", "mean_ci", "paired_t_power", "paired_t_test",
            "seeds_for_power", "t_cdf", "t_quantile"]
 
 
+
+def _sps():  # noqa: ANN202
+    """``scipy.stats``, imported on first use: it costs about 0.5 s, and every spawned worker
+    imports this module through ``semi_torchrl.evaluation`` without needing it."""
+    from scipy import stats
+
+    return stats
+
 def t_cdf(t: float, df: float) -> float:
     """Student-t CDF (``scipy.stats.t.cdf``)."""
-    return float(sps.t.cdf(t, df))
+    return float(_sps().t.cdf(t, df))
 
 
 def t_quantile(p: float, df: float) -> float:
@@ -44,7 +51,7 @@ def t_quantile(p: float, df: float) -> float:
     (scipy would return NaN silently)."""
     if not 0.0 < p < 1.0 or not df > 0:
         raise ValueError(f"need 0 < p < 1 and df > 0, got p={p}, df={df}")
-    return float(sps.t.ppf(p, df))
+    return float(_sps().t.ppf(p, df))
 
 
 @dataclass
@@ -111,7 +118,7 @@ def paired_t_test(diffs: Iterable[float], confidence: float = 0.95) -> SeedTest:
         t, p = (math.copysign(math.inf, mean), 0.0) if mean else (0.0, 1.0)
     else:
         t = mean / (sd / math.sqrt(n))
-        p = min(1.0, 2.0 * float(sps.t.sf(abs(t), n - 1)))
+        p = min(1.0, 2.0 * float(_sps().t.sf(abs(t), n - 1)))
     return SeedTest(n, max(n - 1, 0), mean, sd, t, p, ci.low, ci.high, confidence)
 
 
@@ -124,7 +131,7 @@ def paired_t_power(n: int, effect_size: float, alpha: float = 0.05) -> float:
         raise ValueError(f"need n >= 2 and 0 < alpha < 1, got n={n}, alpha={alpha}")
     df, delta = n - 1, abs(effect_size) * math.sqrt(n)
     c = t_quantile(1.0 - alpha / 2.0, df)
-    return float(np.clip(sps.nct.sf(c, df, delta) + sps.nct.cdf(-c, df, delta), 0.0, 1.0))
+    return float(np.clip(_sps().nct.sf(c, df, delta) + _sps().nct.cdf(-c, df, delta), 0.0, 1.0))
 
 
 def seeds_for_power(effect: float, sd: float, alpha: float = 0.05, power: float = 0.8,
@@ -137,7 +144,7 @@ def seeds_for_power(effect: float, sd: float, alpha: float = 0.05, power: float 
     if not 0.0 < power < 1.0:
         raise ValueError(f"power must be in (0, 1), got {power}")
     d = abs(effect) / sd
-    z = float(sps.norm.ppf(1.0 - alpha / 2.0) + sps.norm.ppf(power))
+    z = float(_sps().norm.ppf(1.0 - alpha / 2.0) + _sps().norm.ppf(power))
     n = max(2, math.floor((z / d) ** 2))  # the z-test's size: a lower bound for the t-test's
     while n <= max_n and paired_t_power(n, d, alpha) < power:
         n += 1
