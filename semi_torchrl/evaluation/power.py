@@ -8,7 +8,7 @@ complete routes × seeds table): ``Var(mean) = σ_route²/R + σ_seed²/S + σ_r
 seeds σ_seed² has 2 df (relative SE √(2/df) = 100 %), so the sizes are rough and reported with
 their df and with σ_seed² = 0 as the other end.  The Total's MDE uses the crossed-bootstrap SE
 of SEMI − SW (:mod:`~semi_torchrl.evaluation.crossed`), scaled to other designs by the same
-model (an assumption).  Normal quantiles: ``scipy.stats.norm``.  The seed-level t-test's own
+model (an assumption).  Normal quantiles: ``scipy.stats.norm`` (``stats.normal_z``).  The seed-level t-test's own
 power is :func:`semi_torchrl.evaluation.stats.paired_t_power`.
 """
 
@@ -23,19 +23,11 @@ from typing import Any
 import numpy as np
 
 from semi_torchrl.evaluation.crossed import Grid, _column
+from semi_torchrl.evaluation.stats import normal_z
 
 PAPER_EFFECT = -0.45  # the paper's SEMI vs SW Total collision rate: 0.33 vs 0.59
 SEED_OPTIONS = (3, 5, 10, 20)
 
-
-
-
-def _sps():  # noqa: ANN202
-    """``scipy.stats``, imported on first use: it costs about 0.5 s, and every spawned worker
-    imports this module through ``semi_torchrl.evaluation`` without needing it."""
-    from scipy import stats
-
-    return stats
 
 @dataclass
 class VarianceComponents:
@@ -89,15 +81,12 @@ def variance_components(grid: Grid, d: np.ndarray) -> VarianceComponents:
         n_routes=r, n_seeds=s, n_towns=t)
 
 
-def _z(alpha: float, power: float) -> float:
-    return float(_sps().norm.ppf(1.0 - alpha / 2.0) + _sps().norm.ppf(power))
-
 
 def minimum_detectable_effect(vc: VarianceComponents, n_routes: int | None = None,
                               n_seeds: int | None = None, alpha: float = 0.05,
                               power: float = 0.8) -> float:
     """|effect| a two-sided level-α z-test detects with ``power``: (z_{1−α/2} + z_power)·SE."""
-    return _z(alpha, power) * math.sqrt(vc.variance_of_mean(n_routes, n_seeds))
+    return normal_z(alpha, power) * math.sqrt(vc.variance_of_mean(n_routes, n_seeds))
 
 
 def _routes_per_town(vc: VarianceComponents, budget_var: float, s: int) -> int | None:
@@ -116,7 +105,7 @@ def required_seeds_routes(vc: VarianceComponents, effect: float, *, scale: float
     unreachable, σ_seed²/S alone exceeds the budget), ``cheapest`` the seed count ≤
     ``max_seeds`` needing the fewest tests, ``min_seeds`` the fewest seeds that can reach it
     at all (with unlimited routes)."""
-    budget = (abs(effect) / (_z(alpha, power) * scale)) ** 2
+    budget = (abs(effect) / (normal_z(alpha, power) * scale)) ** 2
 
     def row(s: int) -> dict[str, Any]:
         rt = _routes_per_town(vc, budget, s)
@@ -155,7 +144,7 @@ def design_power(g: Grid, ba: dict, bb: dict, total_diff: dict, *, effect: float
     if se0 > 0 and math.isfinite(se_total):
         req["total"] = required_seeds_routes(vc, effect * ref_total, scale=se_total / se0, **kw)
     c |= {"target": target, "required": req}
-    mde_total = _z(alpha, power) * se_total
+    mde_total = normal_z(alpha, power) * se_total
     out["total_collision_rate"] = {
         "se_bootstrap": se_total, "mde": mde_total, "reference_total": ref_total,
         "target": effect * ref_total, "mde_relative": mde_total / ref_total if ref_total else math.nan}

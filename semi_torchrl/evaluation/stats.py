@@ -122,6 +122,11 @@ def paired_t_test(diffs: Iterable[float], confidence: float = 0.95) -> SeedTest:
     return SeedTest(n, max(n - 1, 0), mean, sd, t, p, ci.low, ci.high, confidence)
 
 
+def normal_z(alpha: float, power: float) -> float:
+    """z_{1−α/2} + z_power: the normal approximation's factor of a two-sided test's size."""
+    return float(_sps().norm.ppf(1.0 - alpha / 2.0) + _sps().norm.ppf(power))
+
+
 def paired_t_power(n: int, effect_size: float, alpha: float = 0.05) -> float:
     """Exact power of the two-sided level-``alpha`` paired (one-sample) t-test with ``n``
     pairs when the true mean difference is ``effect_size`` standard deviations (Cohen's d):
@@ -144,7 +149,7 @@ def seeds_for_power(effect: float, sd: float, alpha: float = 0.05, power: float 
     if not 0.0 < power < 1.0:
         raise ValueError(f"power must be in (0, 1), got {power}")
     d = abs(effect) / sd
-    z = float(_sps().norm.ppf(1.0 - alpha / 2.0) + _sps().norm.ppf(power))
+    z = normal_z(alpha, power)
     n = max(2, math.floor((z / d) ** 2))  # the z-test's size: a lower bound for the t-test's
     while n <= max_n and paired_t_power(n, d, alpha) < power:
         n += 1
