@@ -22,7 +22,6 @@ Keys and defaults: ``CopycatConfig`` below; presets ``configs/copycat/``.
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import re
 from collections.abc import Sequence
@@ -109,9 +108,8 @@ def load_run(run_dir: Path) -> tuple[str, str, Any, VQVAE | None, int, str | Non
 def run_env_options(run_dir: Path) -> dict[str, Any]:
     """The run's own evaluation env options (its evaluate stage's config: e.g. a 10 Hz control
     rate), so the probe feeds the policy frames at the rate it was trained on."""
-    path = run_dir / "stages" / "evaluate.json"
-    config = json.loads(path.read_text()).get("config", {}) if path.is_file() else {}
-    return dict(config.get("eval", {}).get("env_options") or {})
+    marker = Stages(run_dir, echo=False).done("evaluate") or {}
+    return dict(marker.get("config", {}).get("eval", {}).get("env_options") or {})
 
 
 def find_runs(suite_dir: str, rows: Sequence[str] | None) -> list[tuple[str, int, Path]]:
