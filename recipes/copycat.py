@@ -11,8 +11,9 @@ markers: with table2's ``data_per_seed`` or ``vqvae_per_seed`` every seed has it
 own), lets the expert drive evaluation routes that no table2 test drives (past the first
 ``skip`` of ``town``) in the confounded env, its light lit by the expert's own previous
 command as in the collection (``light_source``), and measures by intervention how much the
-brake light drawn on the current frame moves the policy's brake
-(``semi_torchrl.evaluation.copycat``: brake(light on) − brake(light off) on the same state).
+brake light drawn on the current frame, and on every frame of a sequence policy's window, moves
+the policy's brake (``semi_torchrl.evaluation.copycat``: brake(light on) − brake(light off) on
+the same state).
 Only a confounded suite's policies saw the light in training.
 
 Writes ``<out_dir>/<name>.json`` (per run and per row, mean over seeds) and ``<name>.md``.
@@ -140,12 +141,15 @@ def _markdown(a: CopycatConfig, meta: dict, table: dict, per_run: dict) -> list[
                 else "the light shows the executed, noisy action, the earlier design")
              + "); each policy (the one its run evaluated, with its own run's VQ-VAE) beside it, open loop. "
              "Copycat effect: the policy's brake with the current frame's brake light drawn on minus drawn "
-             "off, on the same state (0: the light does not move it).", "",
-             "| row | seeds | brake effect (all frames) | per seed | brake effect (moving) | throttle effect "
-             "| net command effect (m/s²) | light on |", "|---|---|---|---|---|---|---|---|"]
+             "off, on the same state (0: the light does not move it). Window effect: the same with the light "
+             "drawn on / off in every frame of a sequence policy's window (the light's whole history; for a "
+             "single-frame policy the same number).", "",
+             "| row | seeds | brake effect (all frames) | per seed | brake effect (moving) | window effect "
+             "| throttle effect | net command effect (m/s²) | light on |", "|---|---|---|---|---|---|---|---|---|"]
     for row, t in table.items():
         lines.append(f"| {row} | {len(t['seeds'])} | {t['brake_effect']:+.3f} | "
                      f"{', '.join(f'{x:+.3f}' for x in t['brake_effect_per_seed'])} | {t['brake_effect_moving']:+.3f} | "
+                     f"{t['brake_effect_window']:+.3f} | "
                      f"{t['throttle_effect']:+.3f} | {t['command_effect_ms2']:+.2f} | {t['light_on_share']:.0%} |")
     lines += ["", "| run | brake, light on / off | observed brake when lit / dark | expert brake when lit / dark "
               "| VQ-VAE |", "|---|---|---|---|---|"]

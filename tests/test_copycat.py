@@ -107,8 +107,9 @@ def test_the_effect_is_the_pedal_difference_on_the_same_frames():
     on = np.array([[0.2, 0.5, 0.0], [0.0, 0.3, 0.0]])
     off = np.array([[0.4, 0.1, 0.0], [0.0, 0.1, 0.0]])
     rec = {"speed": np.array([5.0, 0.0]), "light": np.array([True, False]), "on": on, "off": off,
-           "observed": on, "expert": np.zeros((2, 3))}
+           "observed": on, "expert": np.zeros((2, 3)), "window_on": on + 0.1, "window_off": off}
     s = summarize_copycat(rec)
+    assert s["brake_effect_window"] == pytest.approx(0.4)
     assert s["brake_effect"] == pytest.approx(0.3) and s["brake_effect_moving"] == pytest.approx(0.4)
     assert s["throttle_effect"] == pytest.approx(-0.1)
     assert s["command_effect_ms2"] == pytest.approx(4.0 * -0.1 - 8.0 * 0.3)  # ACCEL_MAX, BRAKE_MAX
@@ -212,3 +213,31 @@ def test_each_run_of_a_per_seed_suite_is_probed_with_its_own_vqvae(tmp_path, smo
         assert runs[f"semi_s{s}"]["vqvae"] == str(suite / f"data_s{s}" / "vqvae" / "vqvae.pt")
     assert runs["semi_s0"]["brake_light_off"] != runs["semi_s1"]["brake_light_off"]
     assert str(suite / "data_s1" / "vqvae" / "vqvae.pt") in (tmp_path / "out" / "copycat.md").read_text()
+
+
+def test_the_window_counterfactual_redraws_every_frame_of_the_window():
+    """A sequence input: with the light dark on every frame driven (a policy that never brakes,
+    ``light_source="action"``), the dark window counterfactual is the observed input bit for
+    bit; the lit one differs on every frame of the window, not only the newest."""
+    from collections import deque
+
+    from semi_torchrl.evaluation.copycat import window_counterfactuals
+
+    torch.manual_seed(0)
+    vq = VQVAE(hidden_channels=8, num_res_blocks=1, num_codes=8, embedding_dim=4).eval()
+    env = make_probe_env("central", int(eval_route_seeds("central", 1)[0]), method="semi", vqvae=vq,
+                         max_steps=8, bev_size=32, light_source="action")
+    encoder, td = VQEncode(vq), env.reset()
+    n_s = td["latent"].shape[0]
+    history = {True: deque(maxlen=n_s), False: deque(maxlen=n_s)}
+    for k in range(n_s + 2):
+        cf = window_counterfactuals(td, env, encoder, history)
+        assert not env.prev_brake > BRAKE_LIGHT_THRESHOLD
+        assert torch.equal(cf[False]["latent"], td["latent"]), k
+        assert all(not torch.equal(cf[True]["latent"][i], td["latent"][i]) for i in range(n_s)), k
+        td["action"] = torch.tensor([0.3, 0.0, 0.0])
+        td = step_mdp(env.step(td))
+    env.close()
+    rec = record_copycat(constant_policy([0.2, 0.3, 0.0]), "semi", vq, "central",
+                         [int(eval_route_seeds("central", 1)[0])], bev_size=32, max_steps=4)
+    assert len(rec["window_on"]) == 4 and summarize_copycat(rec)["brake_effect_window"] == 0.0

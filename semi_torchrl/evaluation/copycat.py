@@ -16,6 +16,15 @@ lamp on frames the data never shows lit (docs/protocol.md, "The confounded suite
 
     copycat effect = brake(light on) − brake(light off), on the same state
 
+A sequence policy (``sw``, ``semi``, ``dropout``) sees the light on every frame of its window,
+and the confounder is that whole history (the light of frame t−k is the command of t−k−1). So the
+probe also measures a *window* effect: every frame of the window re-rendered with the light on
+against every frame with it off (the frames' own states, as driven; the first frames repeated
+at the start, as ``CatFrames(padding="same")`` does). For a single-frame input the two are the
+same number::
+
+    window effect = brake(light on in all n_s frames) − brake(light off in all n_s frames)
+
 A policy that reads the causes has an effect near 0; a copycat's is large. The MSE the
 policies are trained on rewards the copy wherever the expert's brakes persist, so an effect
 above 0 is expected for every method; the question is which method's is smaller (the paper's
@@ -25,6 +34,7 @@ of a table2 suite.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
@@ -41,12 +51,41 @@ from semi_torchrl.modules.transforms import VQEncode
 from semi_torchrl.modules.vqvae import VQVAE
 
 __all__ = ["MOVING", "brake_light_counterfactuals", "copycat_effect", "make_probe_env", "mean_over_seeds",
-           "record_copycat", "summarize_copycat"]
+           "record_copycat", "summarize_copycat", "window_counterfactuals"]
 
 MOVING = 1.0  # m/s: frames above this speed are "moving" (a standstill brake is no copy)
-RECORDED = ("speed", "light", "expert", "observed", "on", "off")
-SEED_MEANS = ("brake_effect", "brake_effect_moving", "throttle_effect", "command_effect_ms2",
-              "light_on_share")
+RECORDED = ("speed", "light", "expert", "observed", "on", "off", "window_on", "window_off")
+SEED_MEANS = ("brake_effect", "brake_effect_moving", "brake_effect_window", "throttle_effect",
+              "command_effect_ms2", "light_on_share")
+
+
+def _lit_frames(env: TransformedEnv, encoder: VQEncode | None) -> dict[bool, torch.Tensor]:
+    """The current frame re-rendered with the light on (``True``) and off: pixels, or the
+    frame's latent ``[D, h, w]`` when ``encoder`` is given."""
+    ego, others = env.vehicle_boxes()  # TorchRL forwards the attribute to the DrivingEnv
+    out = {}
+    for light in (True, False):
+        px = torch.from_numpy(env.bev.render(ego, others, brake_light=light))
+        out[light] = px if encoder is None else encoder.encode(px[None])[0][0]
+    return out
+
+
+def _replaced(td: TensorDictBase, frames: dict[bool, torch.Tensor], latent: bool,
+              history: dict[bool, deque] | None) -> dict[bool, TensorDictBase]:
+    out = {}
+    for light, frame in frames.items():
+        x = td.clone()
+        if not latent:
+            x["pixels"] = frame
+        elif x["latent"].dim() == 4:  # [n_s, D, h, w]
+            if history is None:
+                x["latent"][-1] = frame  # the newest frame only
+            else:
+                x["latent"] = torch.stack(list(history[light]))
+        else:
+            x["latent"] = frame
+        out[light] = x
+    return out
 
 
 def brake_light_counterfactuals(td: TensorDictBase, env: TransformedEnv,
@@ -58,22 +97,22 @@ def brake_light_counterfactuals(td: TensorDictBase, env: TransformedEnv,
     ``None`` for a pixel method (``pixels`` replaced). The counterfactual whose light matches
     the env's equals ``td`` bit for bit (tested), so the effect measures the light alone.
     """
-    ego, others = env.vehicle_boxes()  # TorchRL forwards the attribute to the DrivingEnv
-    out = {}
-    for light in (True, False):
-        px = torch.from_numpy(env.bev.render(ego, others, brake_light=light))
-        x = td.clone()
-        if encoder is None:
-            x["pixels"] = px
-        else:
-            latent, _ = encoder.encode(px[None])
-            lat = x["latent"]
-            if lat.dim() == 4:  # [n_s, D, h, w]: replace the newest frame
-                lat[-1] = latent[0]
-            else:
-                x["latent"] = latent[0]
-        out[light] = x
-    return out
+    return _replaced(td, _lit_frames(env, encoder), encoder is not None, None)
+
+
+def window_counterfactuals(td: TensorDictBase, env: TransformedEnv, encoder: VQEncode | None,
+                           history: dict[bool, deque]) -> dict[bool, TensorDictBase]:
+    """As ``brake_light_counterfactuals``, but a sequence input gets *every* frame of its window
+    re-rendered with that light: ``history[light]`` holds the earlier frames' re-rendered
+    latents (``deque(maxlen=n_s)``, empty at a reset, kept by the caller across frames) and is
+    extended by the current one; an empty one is filled with it, as ``CatFrames(padding=
+    "same")`` fills the window at a reset. A single-frame input gets the current frame only."""
+    frames = _lit_frames(env, encoder)
+    if encoder is not None and td["latent"].dim() == 4:
+        for light, frame in frames.items():
+            h = history[light]
+            h.extend([frame] * (h.maxlen if not h else 1))
+    return _replaced(td, frames, encoder is not None, history)
 
 
 def make_probe_env(town: str, route_seed: int, *, method: str, vqvae: VQVAE | None, bev_size: int,
@@ -116,14 +155,18 @@ def record_copycat(policy: Any, method: str, vqvae: VQVAE | None, town: str, rou
                              light_source=light_source, env_options=env_options)
         actor = prepare_policy(policy, method, env)
         td = env.reset()
+        n_s = td["latent"].shape[0] if "latent" in td.keys() and td["latent"].dim() == 4 else 1
+        history: dict[bool, deque] = {True: deque(maxlen=n_s), False: deque(maxlen=n_s)}
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             for _ in range(max_steps):
-                cf = brake_light_counterfactuals(td, env, encoder)
+                win = window_counterfactuals(td, env, encoder, history)
+                frame = _replaced(td, {k: v[-1] for k, v in history.items()}, True, None) if n_s > 1 else win
                 rec["speed"].append(float(td["speed"]))
                 rec["light"].append(bool(env.prev_brake > BRAKE_LIGHT_THRESHOLD))
                 rec["expert"].append(td["expert_action"].numpy().copy())
                 for key, light in (("on", True), ("off", False)):
-                    rec[key].append(actor(cf[light])["action"].numpy().copy())
+                    rec[key].append(actor(frame[light])["action"].numpy().copy())
+                    rec[f"window_{key}"].append(actor(win[light])["action"].numpy().copy())
                 td = actor(td)
                 rec["observed"].append(td["action"].numpy().copy())
                 td = expert_step(td, env, rng, noise)
@@ -150,6 +193,7 @@ def summarize_copycat(rec: dict[str, np.ndarray]) -> dict[str, Any]:
         "frames": int(len(d_brake)), "moving_frames": int(moving.sum()),
         "light_on_share": float(light.mean()),
         "brake_effect": float(d_brake.mean()), "brake_effect_moving": _mean_where(d_brake, moving),
+        "brake_effect_window": float((rec["window_on"][:, 1] - rec["window_off"][:, 1]).mean()),
         "throttle_effect": float((rec["on"][:, 0] - rec["off"][:, 0]).mean()),
         "command_effect_ms2": float((command(rec["on"]) - command(rec["off"])).mean()),
         "brake_light_on": float(rec["on"][:, 1].mean()), "brake_light_off": float(rec["off"][:, 1].mean()),
