@@ -51,23 +51,21 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch  # noqa: E402
 import torchrl  # noqa: E402
+from _table2_report import compact, training_md  # noqa: E402  (sibling module: the summaries)
 from omegaconf import DictConfig, OmegaConf, open_dict  # noqa: E402
 from table2_stats import write_stats  # noqa: E402  (sibling script: the paired statistics)
 
-from semi_torchrl.distributed import RayOptions, evaluate_rows  # noqa: E402
-from semi_torchrl.envs.towns import eval_towns  # noqa: E402
-from semi_torchrl.evaluation.metrics import aggregate_all  # noqa: E402
+from semi_torchrl.distributed import check_backend  # noqa: E402
+from semi_torchrl.distributed.graph import GRAPH_BACKENDS, GraphError, GraphOptions, Task, run_graph  # noqa: E402
 from semi_torchrl.evaluation.report import load_results, report_markdown, write_report  # noqa: E402
 from semi_torchrl.evaluation.rollout import BASELINES, reference_results  # noqa: E402
 from semi_torchrl.methods import METHODS, get_method  # noqa: E402
-from semi_torchrl.pipeline import stages as st  # noqa: E402
+from semi_torchrl.pipeline import table2_tasks as tt  # noqa: E402
 from semi_torchrl.pipeline.cost_model import dry_run  # noqa: E402
 from semi_torchrl.pipeline.recipe_configs import Table2Config  # noqa: E402
-from semi_torchrl.pipeline.rounds import prune_round_data  # noqa: E402
 from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe  # noqa: E402
 from semi_torchrl.utils.io import atomic_write, write_json_atomic  # noqa: E402
 from semi_torchrl.utils.results import machine  # noqa: E402
-from semi_torchrl.utils.stages import Stages  # noqa: E402
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 SUITES = {"clean": False, "confounded": True}
@@ -89,29 +87,6 @@ def data_seed(job: DictConfig, seed: int) -> int:
     seeds never hit an evaluation route and datasets of two seeds share no routes
     (``data.collection.episode_seed``)."""
     return int(job.collect.seed) + int(seed)
-
-
-def _run(job: DictConfig, names: Sequence[str], timings: dict[str, float], tag: str) -> dict:
-    """The named main-job stages of ``job.out_dir``, resumable, timed under ``tag``."""
-    out = Path(job.out_dir)
-    configs = st.validate(job)
-    stages = Stages(out, echo=False)
-    res: dict[str, Any] = {}
-    fns = {"collect": st.collect, "vqvae": st.train_vqvae, "encode": st.encode,
-           "policy": st.train_policy, "evaluate": st.evaluate, "report": st.report}
-    after_bc = dict(st.post_bc_stages(job))  # DAgger rounds, retrains, select (the presets: none)
-    fns |= after_bc
-    if "policy" in names:
-        i = names.index("policy") + 1
-        names = [*names[:i], *after_bc, *names[i:]]
-    for name in names:
-        if name not in configs:  # e.g. a pixel method has no VQ-VAE stages
-            continue
-        res[name] = stages.run(name, lambda n=name: fns[n](job, out, res), config=configs[name])
-        # the stage's own wall time when it ran (its marker), so a re-run that reuses every
-        # stage still reports what the experiment cost
-        timings[f"{tag}/{name}"] = timings.get(f"{tag}/{name}", 0.0) + stages.done(name)["wall_s"]
-    return res
 
 
 def _rows_of(cfg: DictConfig, suite: str) -> list[tuple[str, str, dict]]:
@@ -147,107 +122,119 @@ def _rows_of(cfg: DictConfig, suite: str) -> list[tuple[str, str, dict]]:
     return rows
 
 
-def run_suite(cfg: DictConfig, suite: str, root: Path, timings: dict[str, float]) -> tuple:
-    """One suite end to end; returns (method rows' + baselines' results, training summaries,
-    ablation rows' results)."""
+def _task_resources(cfg: DictConfig) -> tuple[float, float]:
+    """(CPUs, GPUs) a task asks Ray for: ``ray.num_cpus_per_task`` (null: ``job.threads``, what it
+    trains with) and ``ray.num_gpus_per_task`` (null: 1 where a training device is cuda)."""
+    j, r = cfg.job, cfg.ray
+    cpus = float(r.num_cpus_per_task) if r.num_cpus_per_task is not None else float(j.threads)
+    cuda = any(str(d).startswith("cuda") for d in (j.vqvae.train.device, j.policy.train.device))
+    gpus = float(r.num_gpus_per_task) if r.num_gpus_per_task is not None else float(cuda)
+    return cpus, gpus
+
+
+def plan_suite(cfg: DictConfig, suite: str, root: Path) -> list[Task]:
+    """A suite's tasks: its data (shared, or one per seed), its reference rows, then one run per
+    (row, seed), each after the data it trains on. On Ray each task is one worker: it collects
+    and evaluates in its own process (``collect.num_workers`` its CPUs, ``eval.parallel`` off;
+    neither changes a result), and its stages run locally there."""
     job = _suite_job(cfg, suite, root)
     job.method = "semi"  # any latent method: the shared stages do not depend on it
+    cpus, gpus = _task_resources(cfg)
+    if cfg.backend == "ray":
+        job = OmegaConf.merge(job, {"backend": "local", "collect": {"num_workers": max(1, int(cpus))},
+                                    "eval": {"parallel": False}})
     per_data = bool(cfg.data_per_seed)
     per_seed = per_data or bool(cfg.vqvae_per_seed)
-    shared = {} if per_data else _run(job, ("collect",) if per_seed else ("collect", "vqvae", "encode"),
-                                      timings, f"{suite}/shared")
-    vqvaes = {int(s): shared.get("vqvae") for s in cfg.seeds}
-    datasets = {int(s): shared.get("collect", {}).get("dataset_dir") for s in cfg.seeds}
+    seeds = [int(s) for s in cfg.seeds]
+    tasks: list[Task] = []
+    data_of = dict.fromkeys(seeds, f"{suite}/data")
+    if not per_data:
+        names = ("collect",) if per_seed else ("collect", "vqvae", "encode")
+        tasks.append(Task(f"{suite}/data", tt.data_task, (job, names, f"{suite}/shared"), num_cpus=cpus,
+                          num_gpus=gpus))
     if per_seed:  # seed s's VQ-VAE, trained with seed s on the suite's (or seed s's own) dataset
-        for s in cfg.seeds:
+        for s in seeds:
             over = ({"out_dir": str(root / f"data_s{s}"), "collect": {"seed": data_seed(job, s)}}
-                    if per_data else {"out_dir": str(root / f"vqvae_s{s}"), "dataset_dir": datasets[int(s)]})
-            sj = OmegaConf.merge(job, {"seed": int(s)}, over)
-            res = _run(sj, ("collect", "vqvae", "encode"), timings, f"{suite}/shared")
-            vqvaes[int(s)], datasets[int(s)] = res["vqvae"], res["collect"]["dataset_dir"]
+                    if per_data else {"out_dir": str(root / f"vqvae_s{s}")})
+            sj = OmegaConf.merge(job, {"seed": s}, over)
+            data_of[s] = f"{suite}/data_s{s}"
+            tasks.append(Task(data_of[s], tt.data_task, (sj, ("collect", "vqvae", "encode"), f"{suite}/shared"),
+                              deps=() if per_data else (f"{suite}/data",), num_cpus=cpus, num_gpus=gpus))
+    tasks.append(Task(f"{suite}/reference", tt.reference_task, (job, str(root), suite), num_cpus=cpus))
+    for name, method, over in _rows_of(cfg, suite):
+        for seed in seeds:
+            run = OmegaConf.merge(job, over, {
+                "out_dir": str(root / f"{name}_s{seed}"), "method": method, "seed": seed,
+                "eval": dict.fromkeys(BASELINES, False), "report": {"video": False}})
+            tasks.append(Task(f"{suite}/{name}_s{seed}", tt.run_task,
+                              (run, f"{suite}: {name} seed {seed}", f"{suite}/{name}", bool(cfg.keep_round_data)),
+                              deps=(data_of[seed],), num_cpus=cpus, num_gpus=gpus))
+    return tasks
+
+
+def assemble_suite(cfg: DictConfig, suite: str, root: Path, done: dict[str, Any]) -> tuple:
+    """A suite's (method rows' + baselines' results, training summaries, ablation rows' results)
+    from its finished tasks' results, in the local order (rows, then seeds), and its report."""
+    seeds = [int(s) for s in cfg.seeds]
+    per_seed = bool(cfg.data_per_seed) or bool(cfg.vqvae_per_seed)
+    vqvaes = {s: done[f"{suite}/data_s{s}" if per_seed else f"{suite}/data"]["vqvae"] for s in seeds}
     results, ablated = [], []
-    summaries = {"vqvae": vqvaes[int(cfg.seeds[0])].get("metrics"), "policies": {},
+    summaries = {"vqvae": vqvaes[seeds[0]].get("metrics"), "policies": {},
                  "vqvae_per_seed": {f"s{s}": v.get("metrics") for s, v in vqvaes.items()}
                  if per_seed else None}
-    for name, method, over in _rows_of(cfg, suite):
-        for seed in cfg.seeds:
-            run = OmegaConf.merge(job, over, {
-                "out_dir": str(root / f"{name}_s{seed}"), "method": method, "seed": int(seed),
-                "dataset_dir": datasets[int(seed)],
-                "vqvae_checkpoint": vqvaes[int(seed)]["checkpoint"],
-                "eval": dict.fromkeys(BASELINES, False), "report": {"video": False}})
-            print(f"[table2] {suite}: {name} seed {seed}", flush=True)
-            res = _run(run, ("collect", "vqvae", "encode", "policy", "evaluate", "report"),
-                       timings, f"{suite}/{name}")
-            rows = load_results(res["evaluate"]["routes_jsonl"])
+    for name, method, _ in _rows_of(cfg, suite):
+        for seed in seeds:
+            r = done[f"{suite}/{name}_s{seed}"]
+            rows = load_results(r["routes_jsonl"])
             if name == method:
                 results += rows
             else:  # an ablation: its run is a SEMI run, its row is named after the ablation
-                ablated += [dataclasses.replace(r, method=name) for r in rows]
-            p = st.final_policy(run, res)  # the evaluated policy (dagger.select)
-            summaries["policies"][f"{name}_s{seed}"] = {
-                k: p.get(k) for k in ("chosen", "last_train_loss", "undersample", "steps", "dagger", "retrain")}
-            if not cfg.keep_round_data and (freed := prune_round_data(run.out_dir)):
-                print(f"[table2] {suite}: {name} seed {seed}: deleted its DAgger round data "
-                      f"({freed / 2**30:.2f} GiB; keep_round_data=true keeps it)", flush=True)
-    jsonl = root / "baselines.jsonl"
-    stages = Stages(root, echo=False)
-    env_options = {"bev_size": int(job.bev_size), **OmegaConf.to_container(job.eval.env_options)}
-    towns = list(job.eval.towns) if job.eval.towns else eval_towns()  # the methods' towns
-    for name in BASELINES:
-        conf = {"towns": towns, "num_routes": int(job.eval.num_routes), "max_steps": job.eval.max_steps,
-                "env_options": env_options}
-        row = dict(policy=None, method=name, towns=towns, num_routes=int(job.eval.num_routes),
-                   max_steps=job.eval.max_steps, seeds=(0,), env_options=env_options,
-                   batch=int(job.eval.batch))
-        stages.run(f"baseline_{name}", lambda r=row: len(evaluate_rows(
-            [r], backend=str(job.backend), ray=RayOptions.of(job.ray), jsonl_path=jsonl)),
-            config=conf)
-        timings[f"{suite}/eval/{name}"] = stages.done(f"baseline_{name}")["wall_s"]
-    results += [r for r in load_results(jsonl) if r.method in BASELINES]
+                ablated += [dataclasses.replace(x, method=name) for x in rows]
+            summaries["policies"][f"{name}_s{seed}"] = r["policy"]
+    results += [r for r in load_results(done[f"{suite}/reference"]["routes_jsonl"]) if r.method in BASELINES]
     write_report(results, root / "report", title=f"Table 2 ({suite} suite)",
                  reference=reference_results(results))
     return results, summaries, ablated
 
 
-def _compact(results: list) -> dict:
-    """{method: {town|Total: {metric: value}}}: the paper's four survival-weighted as in the
-    paper, driving score / route completion / success rate / distance plain means (completion
-    against the suite's expert rows), infraction totals and per km, the driving score's sd."""
-    out = {}
-    for method, towns in aggregate_all(results, reference=reference_results(results)).items():
-        out[method] = {t: {k: (None if v != v else v) for k, v in agg.weighted.items()} | {
-            "infractions": agg.infractions, "n_tests": agg.n_tests, "n_failed": agg.n_failed}
-            | {k: v for k, v in agg.to_dict().items() if k in ("infractions_per_km", "km_driven", "driving_score_std")}
-            for t, agg in towns.items()}
-    return out
+def graph_options(cfg: DictConfig, out: Path) -> GraphOptions:
+    """The ``backend`` and ``ray:`` keys checked (before any stage) as the graph's options."""
+    if cfg.backend not in GRAPH_BACKENDS:
+        raise ConfigError(f"backend: {cfg.backend!r} is not one of {', '.join(GRAPH_BACKENDS)}")
+    if cfg.backend == "ray":
+        try:
+            check_backend("ray")
+        except ImportError as err:
+            raise ConfigError(str(err)) from None
+        if not cfg.job.eval.batch_invariant:
+            raise ConfigError("backend=ray evaluates each run in one process; job.eval.batch_invariant="
+                              "false would make its floats depend on that: set it true (the default)")
+    r = cfg.ray
+    cpus, gpus = _task_resources(cfg)
+    if not cpus > 0 or gpus < 0:
+        raise ConfigError(f"ray.num_cpus_per_task must be > 0 and ray.num_gpus_per_task >= 0, got {cpus:g} and {gpus:g}")
+    try:
+        return GraphOptions(address=r.address, max_retries=r.max_retries, start_timeout_s=float(r.start_timeout_s),
+                            poll_s=float(r.poll_s), shared_dir=str(out.resolve()))
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
 
 
-def _training_md(suite: str, sm: dict) -> list[str]:
-    """Why the rows drive as they do: the suite's VQ-VAE and each policy's chosen checkpoint."""
-    md = [f"### Training summary ({suite} suite)", ""]
-    per_seed = sm.get("vqvae_per_seed") or {}
-    for seed, v in (per_seed.items() if per_seed else [("", sm.get("vqvae") or {})]):
-        if not v:
-            continue
-        fmt = lambda d: ", ".join(f"{k} {x:.3f}" for k, x in (d or {}).items())  # noqa: E731
-        sem = v.get("semantics") or {}
-        prec = f"precision {fmt(v['precision'])}; " if v.get("precision") else ""
-        md += [f"VQ-VAE{f' of seed {seed[1:]}' if seed else ''} (held-out frames): recall {fmt(v.get('recall'))}; {prec}vehicle-specific codes on {sem.get('specificity', float('nan')):.3f} "
-               f"of the vehicle cells; a semantic mask hides a vehicle {sem.get('removal_semantic', float('nan')):.3f} "
-               f"of the time at p = {sem.get('mask_prob')} (cell dropout {sem.get('removal_dropout', float('nan')):.3f}).", ""]
-    md += ["| run | DAgger round (its policy's episodes: crashed / driven) | steps | chosen step | held-out loss | last train loss | rare : abundant before → after |",
-           "|---|---|---|---|---|---|---|"]
-    for name, p in sm["policies"].items():
-        ch, u, dg = p.get("chosen") or {}, p.get("undersample") or {}, p.get("dagger")
-        vl = ch.get("val_loss")
-        rt = p.get("retrain")  # job.dagger.select_seeds: the last round retrained with another seed
-        rnd = (f"{dg['round']} ({dg['policy_crashed']} / {dg['policy_episodes']})" if dg
-               else f"{rt['round']}, retrained with seed {rt['seed']}" if rt else "0 (BC)")
-        md.append(f"| {name} | {rnd} | {p.get('steps')} | {ch.get('step')} | {'n/a' if vl is None else f'{vl:.4f}'} | "
-                  f"{p.get('last_train_loss') or float('nan'):.4f} | 1 : {u.get('abundant_per_rare_before', float('nan')):.2f}"
-                  f" → 1 : {u.get('abundant_per_rare_after', float('nan')):.2f} |")
-    return md + [""]
+def run_suites(cfg: DictConfig, out: Path, timings: dict[str, float]) -> tuple[dict[str, tuple], dict]:
+    """Every suite's tasks as one graph (``backend``: in turn here, or on Ray as soon as their
+    inputs exist); ``{suite: assemble_suite(...)}`` and the graph's own figures."""
+    tasks = [t for suite in cfg.suites for t in plan_suite(cfg, suite, out / suite)]
+    opts = graph_options(cfg, out)
+    if cfg.backend == "ray":
+        out.mkdir(parents=True, exist_ok=True)  # every task checks it sees it (a shared filesystem)
+    rep = run_graph(tasks, backend=str(cfg.backend), options=opts)
+    rep.raise_failures()
+    for t in tasks:  # the stages' own wall times, summed per row and stage over its seeds
+        for k, v in rep.results[t.name]["timings"].items():
+            timings[k] = timings.get(k, 0.0) + v
+    graph = {"backend": str(cfg.backend), "tasks": len(tasks), "wall_s": round(rep.wall_s, 1),
+             "ray_startup_s": round(rep.startup_s, 2), "retries": rep.retries}
+    return {suite: assemble_suite(cfg, suite, out / suite, rep.results) for suite in cfg.suites}, graph
 
 
 def results_stem(cfg: DictConfig) -> str:
@@ -316,10 +303,11 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     check_results_kept(cfg, stem)  # nor overwrite rows another run wrote
     torch.set_num_threads(int(cfg.job.threads))
     out = Path(cfg.out_dir) / str(cfg.preset)
+    graph_options(cfg, out)  # a bad backend or ray key fails here, before any stage
     timings: dict[str, float] = {}
     start = time.perf_counter()
     try:
-        runs = {suite: run_suite(cfg, suite, out / suite, timings) for suite in cfg.suites}
+        runs, graph = run_suites(cfg, out, timings)
     except OSError as e:  # a full disk (ensure_free_space): say what table2 itself could free
         if e.errno != errno.ENOSPC or not cfg.keep_round_data:
             raise
@@ -336,9 +324,10 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         "wall_time_s": round(wall, 1),  # this invocation (small when every stage was reused)
         "compute_s": round(sum(timings.values()), 1),  # the stages' own wall times, when they ran
         "stage_seconds": {k: round(v, 1) for k, v in timings.items()},
+        "graph": graph,  # backend, tasks, the graph's wall time, Ray's start-up, retried tasks
     }
     res_dir = Path(cfg.results)
-    summary = {"meta": meta, "suites": {s: _compact(r) for s, r in reports.items()},
+    summary = {"meta": meta, "suites": {s: compact(r) for s, r in reports.items()},
                "training": {s: sm for s, (_, sm, _) in runs.items()}}
     write_json_atomic(res_dir / f"{stem}.json", summary)
     j = cfg.job
@@ -354,7 +343,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     for suite, results in reports.items():
         md += [report_markdown(results, title=f"{suite} suite",
                                reference=reference_results(results)), ""]
-        md += _training_md(suite, summary["training"][suite])
+        md += training_md(suite, summary["training"][suite])
     md += ["## Stage wall times (s)", "", "| stage | s |", "|---|---|"]
     md += [f"| {k} | {v:.0f} |" for k, v in meta["stage_seconds"].items()]
     atomic_write(res_dir / f"{stem}.md", "\n".join(md) + "\n")
@@ -372,7 +361,11 @@ def run(cfg: DictConfig) -> dict[str, Any]:
 
 def main(argv: Sequence[str]) -> dict | None:
     cfg = compose_config(CONFIGS, "table2", argv, default="reduced", schema=Table2Config)
-    return run(cfg)
+    try:
+        return run(cfg)
+    except GraphError as err:  # tasks failed for good: each named, the finished ones kept
+        print(f"error: {err}", file=sys.stderr, flush=True)
+        raise SystemExit(1) from None
 
 
 if __name__ == "__main__":

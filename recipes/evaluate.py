@@ -23,31 +23,109 @@ one method with different training seeds pool into one row (the seed dimension o
 Keys and defaults: ``EvaluateConfig`` in ``semi_torchrl/pipeline/config.py``; presets
 ``configs/evaluate/``. Nothing changes directory or writes an output folder: relative paths
 are the cwd's.
+
+With ``parallel=true`` the worker pool's forkserver starts on this script's first lines, so it
+imports the libraries while this process does (``start_forkserver_early``). With the
+environment variable ``SEMI_TORCHRL_EVAL_TIMINGS=<file>`` the run also writes when each of its
+phases ended (imports, config, rows, rollout, report...) to that JSON file
+(``benchmarks/bench_eval_e2e.py`` reads it); the outputs are the same either way.
 """
 
 from __future__ import annotations
 
+import gc
+import json
+import os
+import sys
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch
-from omegaconf import DictConfig, ListConfig, OmegaConf
+# When each phase of this run ended (``time.time()``), written out where TIMINGS_ENV names a file
+STAMPS: dict[str, float] = {"start": time.time()}
+TIMINGS_ENV = "SEMI_TORCHRL_EVAL_TIMINGS"
+# workers.py's _PRELOAD and _ONE_THREAD_ENV (tests/test_bench_eval_e2e.py checks they agree):
+# importing that module here would cost the very imports the early start overlaps
+FORKSERVER_PRELOAD = ["semi_torchrl.evaluation.evaluate"]
+ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+_TRUE = ("true", "yes", "1", "on")
 
-from semi_torchrl.distributed import RayOptions, evaluate_rows
-from semi_torchrl.envs.towns import eval_route_seeds, eval_towns
-from semi_torchrl.evaluation.report import write_report
-from semi_torchrl.evaluation.rollout import BASELINES, reference_results
-from semi_torchrl.evaluation.video import record_videos
-from semi_torchrl.evaluation.video_files import check_video_formats
-from semi_torchrl.methods import get_method
-from semi_torchrl.pipeline.config import EvaluateConfig
-from semi_torchrl.pipeline.stages import check_first_route
-from semi_torchrl.pipeline.training import check_vqvae_path
-from semi_torchrl.trainers import load_policy, load_policy_vqvae, load_vqvae
-from semi_torchrl.trainers.checkpoint import load_checkpoint
-from semi_torchrl.utils.config import (
+
+def _last_override(argv: Sequence[str], key: str) -> str | None:
+    """The value of the last ``key=value`` (or ``+key=`` / ``++key=``) on the command line."""
+    value = None
+    for arg in argv:
+        k, eq, v = arg.lstrip("+").partition("=")
+        if eq and k == key:
+            value = v.strip().strip("'\"").lower()
+    return value
+
+
+def wants_worker_pool(argv: Sequence[str]) -> bool:
+    """Whether the command line asks for local worker processes (``parallel=true``, more than
+    one worker, ``backend`` local), read off argv before the config is composed: composing it
+    needs the heavy imports the early start overlaps. A miss only loses that overlap."""
+    if _last_override(argv, "parallel") not in _TRUE or _last_override(argv, "backend") not in (None, "local"):
+        return False
+    workers = _last_override(argv, "num_workers")
+    return workers is None or (workers.isdigit() and int(workers) > 1)  # the schema's default is 2
+
+
+def start_forkserver_early(argv: Sequence[str]) -> bool:
+    """Start the worker pool's forkserver now, before this process imports torch and the rest.
+
+    Why: the forkserver imports torch, torchrl, highway-env and this package once before it
+    forks a worker (``evaluation.workers``), and it used to start at the first shard, after this
+    process had done the same imports and planned the routes: 4-5 s of start-up between the
+    two on the 2-core machine (bench_eval_e2e's "startup"; 0.2-0.3 s now). On two cores the
+    two import phases now run side by side instead of one after the other. It is the server ``workers.run_shards`` would start, with
+    the same preload and one-thread environment, so the workers and their results are the
+    same; a server started for nothing exits with this process. Returns whether it started one.
+    """
+    import multiprocessing as mp
+
+    if not wants_worker_pool(argv) or "forkserver" not in mp.get_all_start_methods():
+        return False
+    from multiprocessing import forkserver
+
+    mp.get_context("forkserver").set_forkserver_preload(list(FORKSERVER_PRELOAD))
+    old = {k: os.environ.get(k) for k in ONE_THREAD_ENV}
+    os.environ.update(ONE_THREAD_ENV)
+    try:
+        forkserver.ensure_running()  # returns at once: the server imports on its own core
+    except OSError:  # no server now: the pool starts one itself, or reports why it cannot
+        return False
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return True
+
+
+if __name__ == "__main__" and start_forkserver_early(sys.argv[1:]):
+    STAMPS["forkserver_started"] = time.time()
+
+import torch  # noqa: E402
+from omegaconf import DictConfig, ListConfig, OmegaConf  # noqa: E402
+
+from semi_torchrl.distributed import RayOptions, evaluate_rows  # noqa: E402
+from semi_torchrl.envs.towns import eval_route_seeds, eval_towns  # noqa: E402
+from semi_torchrl.evaluation import evaluate as _evaluate  # noqa: E402
+from semi_torchrl.evaluation.report import write_report  # noqa: E402
+from semi_torchrl.evaluation.rollout import BASELINES, reference_results  # noqa: E402
+from semi_torchrl.evaluation.video import record_videos  # noqa: E402
+from semi_torchrl.evaluation.video_files import check_video_formats  # noqa: E402
+from semi_torchrl.methods import get_method  # noqa: E402
+from semi_torchrl.pipeline.config import EvaluateConfig  # noqa: E402
+from semi_torchrl.pipeline.stages import check_first_route  # noqa: E402
+from semi_torchrl.pipeline.training import check_vqvae_path  # noqa: E402
+from semi_torchrl.trainers import load_policy, load_policy_vqvae, load_vqvae  # noqa: E402
+from semi_torchrl.trainers.checkpoint import load_checkpoint  # noqa: E402
+from semi_torchrl.utils.config import (  # noqa: E402
     ConfigError,
     check_out_dir,
     compose_config,
@@ -55,7 +133,16 @@ from semi_torchrl.utils.config import (
     run_recipe,
 )
 
+STAMPS["imports"] = time.time()
 CONFIGS = Path(__file__).resolve().parent / "configs"
+
+
+def write_timings(path: str | os.PathLike) -> None:
+    """``STAMPS`` and the drive's own (``evaluate.TIMINGS``) as JSON: the phase boundaries
+    ``benchmarks/bench_eval_e2e.py`` reads (docs in that file)."""
+    stamps = {**STAMPS, **_evaluate.TIMINGS}
+    Path(path).write_text(json.dumps(dict(sorted(stamps.items(), key=lambda kv: kv[1])), indent=1) + "\n",
+                          encoding="utf-8")
 
 
 @dataclass
@@ -156,6 +243,7 @@ def run(cfg: DictConfig) -> dict[str, Path]:
         raise ConfigError(f"video_formats: {err}") from None
     rows = load_rows(cfg)
     check_out_dir(out)
+    STAMPS["rows"] = time.time()
     jsonl = out / "routes.jsonl"
     jobs = []
     for row in rows:
@@ -171,6 +259,7 @@ def run(cfg: DictConfig) -> dict[str, Path]:
                                 jsonl_path=jsonl, retry_failed=bool(cfg.retry_failed))
     except ImportError as err:  # backend=ray without the extra
         raise ConfigError(str(err)) from None
+    STAMPS["rollout"] = time.time()
     failed = [r for r in results if r.failed]
     notes = (
         f"checkpoints: {list(_as_list(cfg.checkpoints))}; vqvae: {cfg.vqvae}; towns: {towns}; "
@@ -179,6 +268,7 @@ def run(cfg: DictConfig) -> dict[str, Path]:
     )
     paths = write_report(results, out, title=str(cfg.title), notes=notes,
                          reference=reference_results(results))
+    STAMPS["report"] = time.time()
     if cfg.video:
         row = rows[0]
         vmax = cfg.video_max_steps if cfg.video_max_steps is not None else cfg.max_steps
@@ -189,16 +279,26 @@ def run(cfg: DictConfig) -> dict[str, Path]:
                               formats=formats, vqvae=row.vqvae, max_steps=vmax, env_options=_env_options(cfg, row))
             except Exception as err:  # noqa: BLE001  (a video is a diagnostic, not a result)
                 print(f"[evaluate] no video for {town}: {type(err).__name__}: {err}", flush=True)
+        STAMPS["video"] = time.time()
     print(paths["markdown"].read_text(encoding="utf-8"))
     for r in failed:
         print(f"[evaluate] FAILED {r.method} {r.town} route {r.route} seed {r.seed}: {r.reason}")
+    STAMPS["end"] = time.time()
+    if os.environ.get(TIMINGS_ENV):
+        write_timings(os.environ[TIMINGS_ENV])
     return paths
 
 
 def main(argv: Sequence[str]) -> dict[str, Path] | None:
     cfg = compose_config(CONFIGS, "evaluate", argv, schema=EvaluateConfig)
+    STAMPS["config"] = time.time()
     return run(cfg)
 
 
 if __name__ == "__main__":
     run_recipe(main)
+    # Nothing is left to run: keep the objects torch, tensordict and torchrl built at import
+    # out of the garbage collections of the interpreter's exit. Why: those passes took 1.6-2 s
+    # of every run's wall time on the 2-core machine (0.2-0.3 s with this; bench_eval_e2e's
+    # "exit"). The outputs are closed and synced already; atexit handlers still run.
+    gc.freeze()

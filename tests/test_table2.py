@@ -235,7 +235,7 @@ def test_a_full_disk_in_table2_names_its_own_round_data_only_when_it_keeps_it(tm
     def full(*a, **k):
         raise OSError(errno.ENOSPC, "no space left for episode 3", str(tmp_path))
 
-    monkeypatch.setattr(mod, "run_suite", full)
+    monkeypatch.setattr(mod, "run_suites", full)
     for keep in (True, False):
         cfg = compose_config(ROOT / "benchmarks" / "configs", "table2",
                              ["--config-name", "smoke", f"out_dir={tmp_path}", f"results={tmp_path}",

@@ -16,6 +16,7 @@ route's result depends only on its policy and route seed; tested).
 from __future__ import annotations
 
 import os
+import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -48,7 +49,14 @@ from semi_torchrl.methods import DEFAULT_N_S
 from semi_torchrl.modules.vqvae import VQVAE
 from semi_torchrl.utils.io import repair_jsonl
 
-__all__ = ["evaluate_policy", "evaluate_rows_local"]
+__all__ = ["TIMINGS", "evaluate_policy", "evaluate_rows_local"]
+
+# Wall-clock stamps (``time.time()``) of the last ``_drive`` in this process: ``drive_start``,
+# ``drive_end`` and, with worker processes, ``first_shard_start`` and ``workers_ready`` (the
+# earliest, and the ``num_workers``-th earliest, start of a shard: the pool's start-up ends
+# there). Why: benchmarks/bench_eval_e2e.py splits a run of the recipe into start-up and
+# rollout with them (the recipe writes them out when asked); nothing else reads them.
+TIMINGS: dict[str, float] = {}
 
 
 def _frames_done(env: Any) -> int:
@@ -123,15 +131,16 @@ def _run_shard(shard: RouteShard, policy: Any, *, method: str, label: str, vqvae
     return [finished[i] for i, _ in shard.routes]
 
 
-def _worker_shard(payload: dict, item: tuple[int, RouteShard]) -> list[RouteResult]:
+def _worker_shard(payload: dict, item: tuple[int, RouteShard]) -> tuple[float, list[RouteResult]]:
     """Worker-side entry of ``workers.run_shards``: row ``i``'s shard with this worker's copy
-    of that row's policy."""
+    of that row's policy; returns when the worker began it (``TIMINGS``) and its results."""
+    began = time.time()
     i, shard = item
     row = payload[i]
-    return _run_shard(shard, row["policies"][shard.seed], method=row["method"], label=row["label"],
-                      vqvae=row["vqvae"], env_options=row["env_options"], batch=row["batch"],
-                      batch_invariant=row["batch_invariant"],
-                      on_result=lambda r: None)
+    return began, _run_shard(shard, row["policies"][shard.seed], method=row["method"], label=row["label"],
+                             vqvae=row["vqvae"], env_options=row["env_options"], batch=row["batch"],
+                             batch_invariant=row["batch_invariant"],
+                             on_result=lambda r: None)
 
 
 @dataclass
@@ -233,6 +242,16 @@ def _drive(plans: Sequence[_Plan], *, parallel: bool, num_workers: int) -> None:
     worker processes (a shard whose worker died twice is recorded as failed routes)."""
     if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 1:
         raise ValueError(f"num_workers must be an int >= 1, got {num_workers!r}")
+    TIMINGS.clear()
+    TIMINGS["drive_start"] = time.time()
+    try:
+        _drive_on(plans, parallel=parallel, num_workers=num_workers)
+    finally:
+        TIMINGS["drive_end"] = time.time()
+
+
+def _drive_on(plans: Sequence[_Plan], *, parallel: bool, num_workers: int) -> None:
+    """``_drive``'s work, on its checked arguments."""
     if not (parallel and num_workers > 1):
         for plan in plans:
             for shard in plan.shards:
@@ -246,10 +265,22 @@ def _drive(plans: Sequence[_Plan], *, parallel: bool, num_workers: int) -> None:
     def lost(item: tuple[int, RouteShard], reason: str) -> None:
         i, shard = item
         warnings.warn(f"evaluation of {plans[i].label} in {shard.town} (seed {shard.seed}, routes "
-                      f"{[r for r, _ in shard.routes]}): {reason}; retrying", stacklevel=3)
+                      f"{[r for r, _ in shard.routes]}): {reason}; retrying", stacklevel=4)
+
+    starts: list[float] = []
+
+    def done(item: tuple[int, RouteShard], out: tuple[float, list[RouteResult]]) -> None:
+        began, rs = out
+        starts.append(began)
+        for r in rs:
+            plans[item[0]].finish(r)
 
     gone = run_shards(_worker_shard, items, payload=payload, num_workers=num_workers, on_lost=lost,
-                      on_done=lambda item, rs: [plans[item[0]].finish(r) for r in rs])
+                      on_done=done)
+    if starts:
+        starts.sort()
+        TIMINGS["first_shard_start"] = starts[0]
+        TIMINGS["workers_ready"] = starts[min(num_workers, len(starts)) - 1]
     for i, shard in gone:  # died twice: recorded as failures, the evaluation goes on
         for r, _ in shard.routes:
             plans[i].finish(RouteResult.failure(town=shard.town, route=r, seed=shard.seed,

@@ -318,6 +318,10 @@ def plot_metric(aggs: Mapping[str, Mapping[str, Aggregate]], columns: Sequence[s
     ax.set_title(f"{LABELS[metric]}: mean ± 95% CI over routes and seeds")
     ax.legend(fontsize="small")
     fig.tight_layout()
+    # tight_layout leaves a placeholder layout engine, for which savefig draws the whole figure
+    # once more before the real draw; that draw changes nothing here (the PNGs are byte for
+    # byte the same) and was a quarter of each plot's time
+    fig.set_layout_engine(None)
     return atomic_write_with(path, lambda f: fig.savefig(f, format="png", dpi=100))
 
 

@@ -22,7 +22,7 @@ from semi_torchrl.pipeline.config import (
 )
 from semi_torchrl.pipeline.ranges import RANGES
 
-__all__ = ["ABLATION_ROWS", "ExportConfig", "Table2Config", "SCHEMAS", "register_configs"]
+__all__ = ["ABLATION_ROWS", "ExportConfig", "Table2Config", "Table2RaySection", "SCHEMAS", "register_configs"]
 
 
 # The SEMI ablations: which of SEMI's choices carries its gain (Table 1's values: the semi row).
@@ -33,6 +33,19 @@ ABLATION_ROWS: dict[str, dict] = {
     "semi_per_frame": {"policy": {"train": {"mask_reference": "per_frame"}}},
     "semi_no_speed": {"policy": {"net": {"use_speed": False}}},
 }
+
+
+@dataclass
+class Table2RaySection:
+    """table2's ``ray:`` (``backend=ray``): where its task graph runs and what a task asks for
+    (``semi_torchrl.distributed.graph``)."""
+
+    address: str | None = None  # null: $RAY_ADDRESS, else a `ray start` instance here, else a new one
+    num_cpus_per_task: float | None = None  # null: job.threads (a task trains with that many threads)
+    num_gpus_per_task: float | None = None  # null: 1 where job.vqvae/policy.train.device is cuda, else 0
+    max_retries: int = 2  # re-runs of a task whose worker died; a task's own error is not retried
+    start_timeout_s: float = 900.0  # no task started or finished for this long, none running: an error
+    poll_s: float = 10.0  # the driver's wait timeout between progress and liveness checks
 
 
 @dataclass
@@ -52,6 +65,10 @@ class Table2Config:
     results_overwrite: bool = False
     preset: str = "reduced"  # the name in the results files (set by each preset)
     plugins: list[str] = field(default_factory=list)  # modules to import first: their towns and methods (docs/extending.md)
+    # local: every task in turn in this process; ray: every data, training and evaluation task
+    # a Ray task, started as soon as its inputs exist (pip install -e .[ray]; docs/scaling.md)
+    backend: str = "local"
+    ray: Table2RaySection = field(default_factory=Table2RaySection)
     job: SemiBCConfig = field(default_factory=SemiBCConfig)  # every run's main-job settings
     # so the encoder is part of each seed's variance; false: one per suite (cheaper)
     vqvae_per_seed: bool = False  # one VQ-VAE per seed (trained with that seed, shared by its methods)

@@ -1,0 +1,214 @@
+"""``recipes/evaluate.py`` end to end, one worker against two: what a user waits for.
+
+What is timed: the whole user command, each run a fresh interpreter (so imports, the worker
+pool's start-up, the report and the interpreter's exit all count),
+
+    python recipes/evaluate.py expert=true num_routes=16 max_steps=300 towns=[central] \\
+        video=false out_dir=<tmp> parallel=false num_workers=1      # and parallel=true num_workers=2
+
+the two variants alternating, ``repeats`` runs each, from the launch of the process to its exit.
+Reported: the median wall time of each, their ratio (target: 2 workers >= 1.7x 1), and the
+median time of each phase. The phases come from the stamps the recipe writes to the file named
+by the environment variable ``SEMI_TORCHRL_EVAL_TIMINGS`` (``recipes/evaluate.py``):
+
+* ``interpreter``: launch to the recipe's first line (Python's own start);
+* ``imports``: the recipe's imports (torch, torchrl, highway-env, this package...);
+* ``setup``: the config, the rows (checkpoints; none here) and the route plan;
+* ``startup``: with workers, from the drive's start to every worker having begun a shard;
+* ``rollout``: the routes driven (with workers: from then to the last shard's results);
+* ``report``: ``report.md``, ``results.json`` and the ``<metric>.png`` plots;
+* ``exit``: the recipe's last line to the process's exit (the interpreter's teardown).
+
+Every run's ``routes.jsonl`` must hold the same lines as the first run's (in finishing order,
+which workers change, so compared as sorted lines): the benchmark stops with an error if not.
+
+    python benchmarks/bench_eval_e2e.py                  # writes benchmarks/results/bench_eval_e2e.*
+    python benchmarks/bench_eval_e2e.py routes=2 max_steps=10 repeats=1 warmup=false out=runs/b  # quick
+    python benchmarks/bench_eval_e2e.py --help
+
+Keys and defaults: ``BenchEvalE2EConfig`` below.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from semi_torchrl.utils.config import ConfigError, compose_config, run_recipe
+from semi_torchrl.utils.results import run_meta, write_results
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = Path(__file__).resolve().parent / "results"
+CONFIGS = Path(__file__).resolve().parent / "configs"
+TIMINGS_ENV = "SEMI_TORCHRL_EVAL_TIMINGS"  # recipes/evaluate.py's switch
+PHASES = ("interpreter", "imports", "setup", "startup", "rollout", "report", "exit")
+
+
+@dataclass
+class BenchEvalE2EConfig:
+    routes: int = 16  # num_routes of the evaluated command
+    max_steps: int = 300  # max_steps of the evaluated command
+    town: str = "central"  # towns=[town]
+    workers: int = 2  # num_workers of the parallel variant (against parallel=false num_workers=1)
+    repeats: int = 3  # runs of each variant, alternating
+    warmup: bool = True  # one untimed 1-route, 1-step run first (the page cache, the .pyc files)
+    out: str | None = None  # results folder (null: benchmarks/results)
+    name: str = "bench_eval_e2e"  # results file stem
+    keep: str | None = None  # keep each run's output folder here (null: deleted after the check)
+
+
+def command(out_dir: str | os.PathLike, *, routes: int, max_steps: int, town: str, workers: int) -> list[str]:
+    """The user command, with one variant's ``parallel`` / ``num_workers``."""
+    mode = ["parallel=true", f"num_workers={workers}"] if workers > 1 else ["parallel=false", "num_workers=1"]
+    return [sys.executable, "recipes/evaluate.py", "expert=true", f"num_routes={routes}",
+            f"max_steps={max_steps}", f"towns=[{town}]", "video=false", f"out_dir={out_dir}", *mode]
+
+
+def phases(launch: float, exited: float, stamps: dict[str, float]) -> dict[str, float]:
+    """A run's wall time cut at the recipe's stamps (module docstring); the phases sum to it."""
+    drive = stamps["drive_start"]
+    ready = stamps.get("workers_ready", drive)  # in-process: no start-up
+    # the recipe's last lines (printing the report) count as the report
+    cuts = [launch, stamps["start"], stamps["imports"], drive, ready, stamps["drive_end"], stamps["end"], exited]
+    return {p: b - a for p, a, b in zip(PHASES, cuts[:-1], cuts[1:], strict=True)}
+
+
+def _wait_group(pgid: int, timeout_s: float = 120.0) -> None:
+    """Until no process of the run's process group is left (ProcessLookupError: it is empty)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.02)
+
+
+def run_once(cmd: list[str], out_dir: Path) -> tuple[float, dict[str, float], float]:
+    """One fresh interpreter: (wall seconds from launch to its exit, phases, lingering seconds).
+
+    The wall ends when the recipe's process exits, as a shell prompt returns; the pool's
+    forkserver exits after it (its own interpreter teardown): that tail is ``lingering``, and
+    the next run starts only once it is gone, so runs never overlap."""
+    stamps_file = out_dir.parent / f"{out_dir.name}.timings.json"
+    log = out_dir.parent / f"{out_dir.name}.log"
+    env = {**os.environ, TIMINGS_ENV: str(stamps_file)}
+    with open(log, "w", encoding="utf-8") as f:
+        launch = time.time()
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+        code = proc.wait()
+        exited = time.time()
+        _wait_group(proc.pid)
+        gone = time.time()
+    if code != 0:
+        tail = log.read_text(encoding="utf-8", errors="replace").strip()[-2000:]
+        raise RuntimeError(f"{' '.join(cmd[1:])} exited {code}: {tail}")
+    stamps = json.loads(stamps_file.read_text(encoding="utf-8"))
+    return exited - launch, phases(launch, exited, stamps), gone - exited
+
+
+def _routes(out_dir: Path) -> list[str]:
+    return sorted(ln for ln in (out_dir / "routes.jsonl").read_text(encoding="utf-8").splitlines() if ln.strip())
+
+
+def _check(cfg: BenchEvalE2EConfig) -> None:
+    for key in ("routes", "max_steps", "repeats"):
+        if getattr(cfg, key) < 1:
+            raise ConfigError(f"{key}={getattr(cfg, key)} is out of range: allowed >= 1")
+    if cfg.workers < 2:
+        raise ConfigError(f"workers={cfg.workers} is out of range: allowed >= 2 (compared with 1)")
+
+
+def bench(cfg: BenchEvalE2EConfig, work: Path) -> dict:
+    """Every run, alternating; the medians, the ratio and whether all routes agree."""
+    kw = dict(routes=cfg.routes, max_steps=cfg.max_steps, town=cfg.town)
+    variants = {"1 worker": 1, f"{cfg.workers} workers": cfg.workers}
+    if cfg.warmup:
+        warm = work / "warmup"
+        run_once(command(warm, **{**kw, "routes": 1, "max_steps": 1}, workers=1), warm)
+    runs: dict[str, list[dict]] = {v: [] for v in variants}
+    first: list[str] | None = None
+    for k in range(cfg.repeats):
+        for v, w in variants.items():
+            dest = work / f"{v.replace(' ', '_')}_{k}"
+            load = os.getloadavg()[0]
+            wall, ph, linger = run_once(command(dest, **kw, workers=w), dest)
+            lines = _routes(dest)
+            if first is None:
+                first = lines
+            elif lines != first:
+                raise RuntimeError(f"{dest}/routes.jsonl differs from the first run's: the variants must "
+                                   "drive the same routes bit for bit")
+            runs[v].append({"wall_s": wall, "phases_s": ph, "lingering_s": linger, "load_1min_before": load})
+            print(json.dumps({"variant": v, "repeat": k, "wall_s": round(wall, 2), "lingering_s": round(linger, 2),
+                              **{p: round(s, 2) for p, s in ph.items()}}), flush=True)
+    med = {v: {"wall_s": statistics.median(r["wall_s"] for r in rs),
+               "phases_s": {p: statistics.median(r["phases_s"][p] for r in rs) for p in PHASES},
+               "lingering_s": statistics.median(r["lingering_s"] for r in rs)}
+           for v, rs in runs.items()}
+    one, many = (med[v]["wall_s"] for v in variants)
+    return {"runs": runs, "median": med, "ratio": one / many, "routes_identical": True,
+            "routes_per_run": len(first or [])}
+
+
+def markdown(meta: dict, res: dict, cfg: BenchEvalE2EConfig) -> list[str]:
+    variants = list(res["median"])
+    lines = [
+        "# bench_eval_e2e", "", f"Command: `{meta['command'].strip()}`  ", f"Machine: {meta['machine']}  ",
+        f"Load average (1 min) before the runs: {meta['load_before']:.2f}, after: {meta['load_after']:.2f}", "",
+        f"Timed, each run a fresh interpreter from launch to exit: `{meta['timed_command']}` with "
+        f"`parallel=false num_workers=1` and with `parallel=true num_workers={cfg.workers}`, alternating, "
+        f"{cfg.repeats} runs each; medians. Every run's `routes.jsonl` held the same "
+        f"{res['routes_per_run']} lines.", "",
+        f"**{variants[1]} vs {variants[0]}: {res['ratio']:.2f}x end to end** (target >= 1.7x)", "",
+        "| variant | wall (s) | " + " | ".join(PHASES) + " | after the exit |",
+        "|---|---|" + "---|" * (len(PHASES) + 1),
+    ]
+    for v in variants:
+        m = res["median"][v]
+        lines.append(f"| {v} | {m['wall_s']:.1f} | " + " | ".join(f"{m['phases_s'][p]:.2f}" for p in PHASES)
+                     + f" | {m['lingering_s']:.2f} |")
+    lines += ["", "Every run's wall time (s), in order: " + "; ".join(
+        f"{v}: " + ", ".join(f"{r['wall_s']:.1f}" for r in res["runs"][v]) for v in variants) + "."]
+    lines += ["", "Phases (s, medians, so they need not sum to the median wall): module docstring of "
+              "benchmarks/bench_eval_e2e.py. *After the exit*: how long the run's other processes (the "
+              "pool's forkserver, tearing down its interpreter) outlived it; not in the wall time, "
+              "and the next run started after it."]
+    return lines
+
+
+def main(argv: Sequence[str]) -> None:
+    composed = compose_config(CONFIGS, "bench_eval_e2e", argv, schema=BenchEvalE2EConfig)
+    cfg: BenchEvalE2EConfig = OmegaConf.to_object(composed)
+    _check(cfg)
+    out = Path(cfg.out) if cfg.out else RESULTS
+    work = Path(cfg.keep) if cfg.keep else Path(tempfile.mkdtemp(prefix="bench_eval_e2e_"))
+    work.mkdir(parents=True, exist_ok=True)
+    load_before = os.getloadavg()[0]
+    try:
+        res = bench(cfg, work)
+    finally:
+        if not cfg.keep:
+            shutil.rmtree(work, ignore_errors=True)
+    timed = " ".join(command("<tmp>", routes=cfg.routes, max_steps=cfg.max_steps, town=cfg.town, workers=1)[1:-2])
+    meta = run_meta("benchmarks/bench_eval_e2e.py", config=OmegaConf.to_container(composed),
+                    timed_command=f"python {timed}", load_before=load_before, load_after=os.getloadavg()[0],
+                    target="2 workers >= 1.7x 1 worker, end to end, on a quiet 2-core host")
+    write_results(out, cfg.name, {"meta": meta, **res}, markdown(meta, res, cfg))
+    print(f"{list(res['median'])[1]} vs 1 worker: {res['ratio']:.2f}x; wrote {out / cfg.name}.json/.md", flush=True)
+
+
+if __name__ == "__main__":
+    run_recipe(main)
