@@ -134,15 +134,19 @@ def _task_resources(cfg: DictConfig) -> tuple[float, float]:
 
 def plan_suite(cfg: DictConfig, suite: str, root: Path) -> list[Task]:
     """A suite's tasks: its data (shared, or one per seed), its reference rows, then one run per
-    (row, seed), each after the data it trains on. On Ray each task is one worker: it collects
-    and evaluates in its own process (``collect.num_workers`` its CPUs, ``eval.parallel`` off;
-    neither changes a result), and its stages run locally there."""
+    (row, seed), each after the data it trains on. On Ray each task is one worker running its
+    stages locally: it collects with ``collect.num_workers`` = its CPUs and, with
+    ``eval.batch_invariant``, evaluates in its own process (neither changes a result; without
+    it, evaluation shards the routes over ``eval.num_workers`` processes as the local run does,
+    past the task's CPUs for that stage)."""
     job = _suite_job(cfg, suite, root)
     job.method = "semi"  # any latent method: the shared stages do not depend on it
     cpus, gpus = _task_resources(cfg)
     if cfg.backend == "ray":
-        job = OmegaConf.merge(job, {"backend": "local", "collect": {"num_workers": max(1, int(cpus))},
-                                    "eval": {"parallel": False}})
+        # with eval.batch_invariant (the default) a route's floats do not depend on the batching,
+        # so a task evaluates in its own process; without it, as the local run shards the routes
+        over = {"eval": {"parallel": False}} if cfg.job.eval.batch_invariant else {}
+        job = OmegaConf.merge(job, {"backend": "local", "collect": {"num_workers": max(1, int(cpus))}}, over)
     per_data = bool(cfg.data_per_seed)
     per_seed = per_data or bool(cfg.vqvae_per_seed)
     seeds = [int(s) for s in cfg.seeds]
@@ -206,9 +210,6 @@ def graph_options(cfg: DictConfig, out: Path) -> GraphOptions:
             check_backend("ray")
         except ImportError as err:
             raise ConfigError(str(err)) from None
-        if not cfg.job.eval.batch_invariant:
-            raise ConfigError("backend=ray evaluates each run in one process; job.eval.batch_invariant="
-                              "false would make its floats depend on that: set it true (the default)")
     r = cfg.ray
     cpus, gpus = _task_resources(cfg)
     if not cpus > 0 or gpus < 0:

@@ -33,7 +33,6 @@ __all__ = ["MetricSummary", "SeedTest", "mean_ci", "paired_t_power", "paired_t_t
            "seeds_for_power", "t_cdf", "t_quantile"]
 
 
-
 def _sps():  # noqa: ANN202
     """``scipy.stats``, imported on first use: it costs about 0.5 s, and every spawned worker
     imports this module through ``semi_torchrl.evaluation`` without needing it."""
@@ -41,9 +40,13 @@ def _sps():  # noqa: ANN202
 
     return stats
 
+
 def t_cdf(t: float, df: float) -> float:
-    """Student-t CDF (``scipy.stats.t.cdf``)."""
-    return float(_sps().t.cdf(t, df))
+    """Student-t CDF: ``scipy.special.stdtr``, the function ``scipy.stats.t.cdf`` evaluates,
+    without importing ``scipy.stats`` (about 0.5 s of every evaluation report)."""
+    from scipy import special
+
+    return float(special.stdtr(df, t))
 
 
 def t_quantile(p: float, df: float) -> float:
@@ -51,7 +54,9 @@ def t_quantile(p: float, df: float) -> float:
     (scipy would return NaN silently)."""
     if not 0.0 < p < 1.0 or not df > 0:
         raise ValueError(f"need 0 < p < 1 and df > 0, got p={p}, df={df}")
-    return float(_sps().t.ppf(p, df))
+    from scipy import special  # what scipy.stats.t.ppf evaluates (see t_cdf)
+
+    return float(special.stdtrit(df, p))
 
 
 @dataclass
