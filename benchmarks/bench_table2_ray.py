@@ -4,7 +4,7 @@ buys on one machine, and what Ray's own start-up costs.
 What is timed: the whole table2 command, a fresh interpreter and a fresh ``out_dir`` each run,
 
     python benchmarks/table2.py --config-name smoke suites=[clean] methods=[sw,cnn] seeds=[0,1] \\
-        job.threads=1 job.policy.train.steps=300 out_dir=<tmp> results=<tmp>    # + backend=ray
+        job.threads=1 job.policy.train.steps=500 out_dir=<tmp> results=<tmp>    # + backend=ray
 
 so one data task, the reference rows and four training + evaluation runs: the local backend
 runs them one after the other, Ray runs the four runs two at a time on the two CPUs (each task
@@ -64,7 +64,7 @@ print(json.dumps({{"init_s": t1 - t0, "first_task_s": t2 - t1}}))
 class BenchTable2RayConfig:
     methods: list[str] = field(default_factory=lambda: ["sw", "cnn"])
     seeds: list[int] = field(default_factory=lambda: [0, 1])  # runs = methods x seeds (>= 4 for the target)
-    steps: int = 300  # BC steps per run (job.policy.train.steps)
+    steps: int = 500  # BC steps per run (job.policy.train.steps)
     cpus: int = 2  # the local Ray instance's CPUs (ray.init(num_cpus=...)) for the start-up row
     repeats: int = 2  # runs of each backend, alternating
     out: str | None = None  # results folder (null: benchmarks/results)

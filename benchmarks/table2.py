@@ -19,7 +19,9 @@ screen" confounder), this script runs the main job's own stages
 Every stage is resumable the main job's way (markers under ``stages/``; collection and
 training resume from their checkpoints, evaluation skips finished routes), so an interrupted
 run is continued by re-running the same command, and a finished stage with other settings is
-refused.
+refused. Each unit (a suite's or seed's data, the reference rows, one row and seed) is a task
+of one graph (``plan_suite``): ``backend=local`` runs them in turn here, ``backend=ray`` as Ray
+tasks, each as soon as its data exists (``semi_torchrl.distributed.graph``).
 
     python benchmarks/table2.py                          # the reduced preset (about 66 min at 139 raw steps/s)
     python benchmarks/table2.py suites=[clean]           # its clean suite only
@@ -27,6 +29,7 @@ refused.
     python benchmarks/table2.py --config-name quick      # ~12 min, a first look
     python benchmarks/table2.py --config-name full       # paper scale (hours)
     python benchmarks/table2.py --config-name full dry_run=true  # its task graph and cost; runs nothing
+    python benchmarks/table2.py backend=ray job.threads=1  # every run a Ray task (docs/scaling.md)
     python benchmarks/table2.py --config-name reduced_dagger  # + 2 DAgger rounds (161 min of stage
                                                          # time for 4 methods x 3 seeds at 77 raw steps/s)
     # part of a preset writes its own results files (here table2_reduced_dagger_confounded.*); with
