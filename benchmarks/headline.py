@@ -139,6 +139,14 @@ def _loss_cell(e: dict[str, Any]) -> str:
     return _ci({k: b[k] for k in ("value", "low", "high")}, signed=True) + p
 
 
+def _effect(row: dict[str, Any] | None) -> str:
+    """A row's copycat brake effect on the current frame; on the whole window where probed."""
+    if not row or row.get("brake_effect") is None:
+        return "not probed"
+    w = row.get("brake_effect_window")
+    return f"{row['brake_effect']:+.3f}" + ("" if w is None else f"; {w:+.3f}")
+
+
 def _earlier(design: dict[str, str], root: Path) -> str:
     """One line for an earlier design: SW's loss and copycat effect, and its files."""
     sw = json.loads((root / design["stats"]).read_text(encoding="utf-8"))["losses"][VERSUS]["Total"]
@@ -161,18 +169,15 @@ def confusion_block(root: Path = ROOT) -> str:
     probe = json.loads((root / copy_f).read_text(encoding="utf-8"))["rows"]
     losses = data["losses"]
     head = ["row", "clean: driving score", "confounded", "loss: clean − confounded [95 % CI], seed-level p",
-            f"`{TRAIN_TOWN}` loss", "unseen towns' loss", "copycat brake effect"]
+            f"`{TRAIN_TOWN}` loss", "unseen towns' loss", "copycat brake effect: current frame; window"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m, g in losses.items():
-        eff = probe.get(m, {}).get("brake_effect")
         lines.append(f"| {m} | {g['Total']['clean']:.1f} | {g['Total']['confounded']:.1f} | {_loss_cell(g['Total'])} | "
-                     f"{_loss_cell(g[TRAIN_TOWN])} | {_loss_cell(g['unseen'])} | "
-                     f"{'not probed' if eff is None else f'{eff:+.3f}'} |")
+                     f"{_loss_cell(g[TRAIN_TOWN])} | {_loss_cell(g['unseen'])} | {_effect(probe.get(m))} |")
     conf_only = data["suites"]["confounded"].get("headline", {})
     for m, row in probe.items():  # rows run on the confounded suite alone (for the probe): no loss to show
         if m not in losses and m in conf_only:
-            lines.append(f"| {m} | not run | {conf_only[m]['driving_score']['value']:.1f} | | | | "
-                         f"{row['brake_effect']:+.3f} |")
+            lines.append(f"| {m} | not run | {conf_only[m]['driving_score']['value']:.1f} | | | | {_effect(row)} |")
     sw = losses[VERSUS]["Total"]
     seeds, tests = sw["n_seeds"], sw["n_tests"]
     big = sw["loss"]["bootstrap"]["value"] >= CONFUSION_TARGET
@@ -222,7 +227,8 @@ def confusion_block(root: Path = ROOT) -> str:
         f"The `{design['preset']}` preset ({design['what']}): behaviour cloning alone, each seed its own "
         f"collection, dataset and VQ-VAE, {design['cap']}; {tests} tests per row ({seeds} seeds × 3 routes × 5 towns), paired by "
         f"test across the suites. Copycat brake effect: the policy's brake with the brake light drawn on "
-        f"minus off, on the same state (`recipes/copycat.py`). {masking} Files: {src}.", "",
+        f"minus off, on the same state, on the current frame and on every frame of a sequence policy's "
+        f"window (`recipes/copycat.py`). {masking} Files: {src}.", "",
         f"**The confounder's cost to SW: {_loss_cell(sw)}: {said}.**{ending}{copy}", *decisive,
         *(["", *(_earlier(d, root) for d in DESIGNS[:-1])] if len(DESIGNS) > 1 else []),
     ])
