@@ -19,7 +19,7 @@ pytest.importorskip("ray")
 
 ROOT = Path(__file__).resolve().parents[1]
 ARGS = ("--config-name", "smoke", "suites=[clean]", "methods=[sw]", "seeds=[0]", "job.threads=1",
-        "job.policy.train.steps=400", "job.policy.train.ckpt_every=50")
+        "job.eval.towns=[central]", "job.policy.train.steps=400", "job.policy.train.ckpt_every=50")
 
 
 def _cmd(out: Path, *extra: str) -> list[str]:
