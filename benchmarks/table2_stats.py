@@ -27,8 +27,10 @@ committed rows is refused, not silently mixed in.
     python benchmarks/table2_stats.py root=benchmarks/results/table2_reduced_stats.json  # recompute
     python benchmarks/table2_stats.py root=benchmarks/results/table2_reduced_dagger_stats.json,runs/t2/reduced_dagger
     python benchmarks/table2_stats.py "root=benchmarks/results/confusion/table2_confusion_*_stats.json" preset=confusion
+    python benchmarks/table2_stats.py "root=benchmarks/results/confusion_10hz/*_stats.json" preset=confusion_10hz rows=sw,cnn
     keys: root (required; one source or several, comma-separated, each a path or a glob pattern), results (benchmarks/results),
-          preset (the first source's name, or its JSON's), resamples (10000), seed (0)
+          preset (the first source's name, or its JSON's), resamples (10000), seed (0),
+          rows (null: every row; else comma-separated rows to keep, with the reference rows)
 """
 
 from __future__ import annotations
@@ -333,7 +335,7 @@ def write_stats(suites: Mapping[str, Sequence[RouteResult]], results_dir: str | 
 
 def main(argv: Sequence[str]) -> dict[str, Path]:
     keys = key_values(argv, {"root": None, "results": str(RESULTS), "preset": None,
-                             "resamples": N_RESAMPLES, "seed": 0}, "table2_stats")
+                             "resamples": N_RESAMPLES, "seed": 0, "rows": None}, "table2_stats")
     if not keys["root"]:
         raise SystemExit("table2_stats: root=<table2 run directory or stats JSON> is required")
     roots = []
@@ -358,6 +360,12 @@ def main(argv: Sequence[str]) -> dict[str, Path]:
             presets.append(root.name)
         sources.append(suites)
     suites = merge_sources(sources)
+    if keys["rows"]:  # some rows only (e.g. a row that has not run every seed yet is left out)
+        keep = {r for r in str(keys["rows"]).split(",") if r}
+        have = {r.method for rs in suites.values() for r in rs}
+        if missing := sorted(keep - have):
+            raise SystemExit(f"table2_stats: rows {missing} are in no source; they hold {sorted(have)}")
+        suites = {s: [r for r in rs if r.method in keep or r.method in BASELINES] for s, rs in suites.items()}
     preset = (keys["preset"] or presets[0]).removesuffix("_ablations")
     jsons = [str(r) for r in roots if r.suffix == ".json"]
     meta = {"recomputed_from": ", ".join(jsons), "original_command": " | ".join(c or "?" for c in commands)} if jsons else {}

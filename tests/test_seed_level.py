@@ -158,3 +158,19 @@ def test_stats_file_reports_towns_apart_the_seed_test_and_the_confusion_block(tm
     for town in ("Total", "central", "unseen"):
         assert f"| sw | Driving Score | {town} |" in md and f"| semi | {town} |" in md
     assert "Causal confusion" in md and "| Total | semi |" in md and "no claim" in md
+
+
+def test_stats_merge_keeps_the_rows_asked_for_and_names_an_absent_one(tmp_path):
+    """``rows=`` merges some rows only (a row that has not run every seed yet would refuse the
+    pairing), the reference rows always kept."""
+    spec = importlib.util.spec_from_file_location("table2_stats", ROOT / "benchmarks" / "table2_stats.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    clean, conf = suites(np.random.default_rng(1), seeds=3, routes=1)
+    src = mod.write_stats({"clean": clean, "confounded": conf}, tmp_path / "a", "table2_x_stats",
+                          meta={"command": "test", "machine": "test"}, n_resamples=50)["json"]
+    out = mod.main([f"root={src}", f"results={tmp_path / 'b'}", "resamples=50", "rows=sw"])
+    rows = {r["method"] for r in json.loads(out["json"].read_text())["suites"]["clean"]["routes"]}
+    assert "sw" in rows and "semi" not in rows and rows - {"sw"} <= {"expert", "zero", "stop"}
+    with pytest.raises(SystemExit, match=r"rows \['bogus'\] are in no source; they hold \["):
+        mod.main([f"root={src}", f"results={tmp_path / 'c'}", "rows=bogus"])
