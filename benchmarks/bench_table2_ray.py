@@ -4,7 +4,7 @@ buys on one machine, and what Ray's own start-up costs.
 What is timed: the whole table2 command, a fresh interpreter and a fresh ``out_dir`` each run,
 
     python benchmarks/table2.py --config-name smoke suites=[clean] methods=[sw,cnn] seeds=[0,1] \\
-        job.threads=1 job.policy.train.steps=500 out_dir=<tmp> results=<tmp>    # + backend=ray
+        job.threads=1 job.policy.train.steps=3000 out_dir=<tmp> results=<tmp>    # + backend=ray
 
 so one data task, the reference rows and four training + evaluation runs: the local backend
 runs them one after the other, Ray runs the four runs two at a time on the two CPUs (each task
@@ -64,7 +64,9 @@ print(json.dumps({{"init_s": t1 - t0, "first_task_s": t2 - t1}}))
 class BenchTable2RayConfig:
     methods: list[str] = field(default_factory=lambda: ["sw", "cnn"])
     seeds: list[int] = field(default_factory=lambda: [0, 1])  # runs = methods x seeds (>= 4 for the target)
-    steps: int = 500  # BC steps per run (job.policy.train.steps)
+    # BC steps per run (job.policy.train.steps): at the smoke preset's tiny nets 500 steps take
+    # seconds and the fixed costs (interpreters, Ray's start-up) decide the ratio (about 1x)
+    steps: int = 3000
     cpus: int = 2  # the local Ray instance's CPUs (ray.init(num_cpus=...)) for the start-up row
     repeats: int = 2  # runs of each backend, alternating
     out: str | None = None  # results folder (null: benchmarks/results)
@@ -78,11 +80,19 @@ def command(out: Path, cfg: BenchTable2RayConfig, backend: str) -> list[str]:
             f"backend={backend}"]
 
 
+def _sorted_routes(suites: dict) -> dict:
+    """The stats' per-suite route lists in a fixed order: they follow the routes files, whose
+    line order is the order parallel evaluation workers finished in."""
+    for body in suites.values():
+        body["routes"] = sorted(body["routes"], key=lambda r: json.dumps(r, sort_keys=True))
+    return suites
+
+
 def outcome(out: Path) -> dict:
     """Per-route results of every routes file (sorted lines) and the merged statistics."""
     suite = out / "w" / "smoke" / "clean"
     files = sorted([suite / "baselines.jsonl", *suite.glob("*_s*/eval/routes.jsonl")])
-    stats = json.loads((out / "res" / "table2_smoke_stats.json").read_text())["suites"]
+    stats = _sorted_routes(json.loads((out / "res" / "table2_smoke_stats.json").read_text())["suites"])
     return {"routes": {str(p.relative_to(suite)): sorted(p.read_text().splitlines()) for p in files}, "stats": stats}
 
 
@@ -122,7 +132,7 @@ def bench(cfg: BenchTable2RayConfig, work: Path) -> dict:
             graph = json.loads((dest / "res" / "table2_smoke.json").read_text())["meta"]["graph"]
             runs[b].append({"wall_s": wall, "graph_wall_s": graph["wall_s"], "ray_startup_s": graph["ray_startup_s"],
                             "load_1min_before": load})
-            print(json.dumps({"backend": b, "repeat": k, "wall_s": round(wall, 1), **graph}), flush=True)
+            print(json.dumps({"backend": b, "repeat": k, "wall_s": round(wall, 1), "graph": graph}), flush=True)
             shutil.rmtree(dest, ignore_errors=True)
     med = {b: statistics.median(r["wall_s"] for r in rs) for b, rs in runs.items()}
     return {"runs": runs, "median_wall_s": med, "ratio": med["local"] / med["ray"],

@@ -35,7 +35,11 @@ def _routes(out: Path) -> dict[str, list[str]]:
 
 
 def _stats(out: Path) -> dict:
-    return json.loads((out / "res" / "table2_smoke_stats.json").read_text())["suites"]
+    """The merged statistics, their route lists sorted (they follow the routes files' order)."""
+    suites = json.loads((out / "res" / "table2_smoke_stats.json").read_text())["suites"]
+    for body in suites.values():
+        body["routes"] = sorted(body["routes"], key=lambda r: json.dumps(r, sort_keys=True))
+    return suites
 
 
 def _started(start_logs: Path, task: str) -> int | None:
