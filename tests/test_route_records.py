@@ -154,7 +154,7 @@ def test_table2_compact_carries_the_rates():
     spec = importlib.util.spec_from_file_location("table2", ROOT / "benchmarks" / "table2.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    cell = mod._compact([CLEAN, CRASH, *EXPERT])["semi"]["Total"]
+    cell = mod.compact([CLEAN, CRASH, *EXPERT])["semi"]["Total"]
     assert cell["success_rate"] == 50.0 and cell["km_driven"] == 2.0
     assert cell["infractions_per_km"]["vehicle_collision"] == pytest.approx(0.5)
     assert json.loads(json.dumps(cell, allow_nan=False)) == cell  # strict JSON: no NaN left

@@ -40,7 +40,8 @@ RANGES: dict[str, str] = {
     **dict.fromkeys(("val_fraction", "ema_decay"), FRACTION),
     # rates, weights and scales
     **dict.fromkeys(("lr", "brake_abundant_per_rare", "speed_scale", "num_cpus_per_worker", "start_timeout_s",
-                     "route_m", "max_class_weight", "class_weight_scale"), POSITIVE),
+                     "route_m", "max_class_weight", "class_weight_scale", "num_cpus_per_task", "poll_s"), POSITIVE),
+    "num_gpus_per_task": NON_NEGATIVE,  # table2's ray section: 0 asks for no GPU
     **dict.fromkeys(("abundant_per_rare", "aux_weight", "weight_decay", "beta", "oversample", "noise",
                      "density", "class_weight_power"), NON_NEGATIVE),
 }
