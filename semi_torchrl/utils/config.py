@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import errno
 import os
+import signal
 import sys
 import tempfile
+import threading
 import traceback
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -307,6 +309,14 @@ def run_recipe(main: Callable[[Sequence[str]], Any], argv: Sequence[str] | None 
     """
     args = list(sys.argv[1:] if argv is None else argv)
     debug = _debug(args)
+    seen: list[bool] = []
+
+    def on_sigint(signum: int, frame: Any) -> None:  # Python's own handler, remembered: a Ctrl-C
+        seen.append(True)  # inside C code (seen: matplotlib's resample) can surface as another error
+        signal.default_int_handler(signum, frame)
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
     try:
         main(args)
     except KeyboardInterrupt:
@@ -321,9 +331,12 @@ def run_recipe(main: Callable[[Sequence[str]], Any], argv: Sequence[str] | None 
     except Exception as err:
         # Ctrl-C inside a library's context manager can surface as another error raised while
         # handling it (seen: tensordict's to_module exit in BC training raises RuntimeError)
-        if not _interrupted(err):
+        if not (_interrupted(err) or seen):
             raise
         _fail("interrupted: rerun the same command to resume", 130, debug)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
 
 
 def _interrupted(err: BaseException) -> bool:
