@@ -119,6 +119,30 @@ def test_light_source_is_checked():
         DrivingEnv("rural", bev_size=SIZE, confounded=True, light_source="expert")
 
 
+def test_a_car_started_braked_is_lit_first_and_the_clean_suite_sees_no_difference():
+    """start_braked: the previous command at reset is a full brake, so the confounded light is
+    lit on the first frame and goes out once the driver releases; without the light the option
+    changes nothing the policy sees."""
+    for source, expert in (("action", False), ("expert", True)):
+        env = DrivingEnv("central", bev_size=SIZE, confounded=True, light_source=source, expert=expert,
+                         start_braked=True)
+        obs, _ = env.reset(seed=3)
+        assert _lit(obs)
+        label = float(obs["expert_action"][1]) if expert else 0.0  # what lights the next frame
+        obs, *_ = env.step([0.5, 0.0, 0.0])
+        assert _lit(obs) == (label > BRAKE_LIGHT_THRESHOLD)
+        env.close()
+    runs = []
+    for braked in (False, True):
+        env = DrivingEnv("central", bev_size=SIZE, start_braked=braked)
+        obs, _ = env.reset(seed=3)
+        frames = [obs["pixels"]] + [env.step([0.4, 0.0, 0.0])[0]["pixels"] for _ in range(5)]
+        runs.append(np.stack(frames))
+    np.testing.assert_array_equal(*runs)
+    with pytest.raises(ValueError, match="start_braked must be true or false, got 'yes'"):
+        DrivingEnv("rural", bev_size=SIZE, start_braked="yes")
+
+
 def test_env_bev_shows_route_ego_and_road():
     env = DrivingEnv("central", bev_size=SIZE)
     obs, _ = env.reset(seed=0)

@@ -114,6 +114,7 @@ class DrivingEnv(RoutePlanner, gym.Env):
         expert: bool = False,
         offroad_is_collision: bool = True,
         blocked_after_s: float = 30.0,
+        start_braked: bool = False,
         render_mode: str | None = None,
     ) -> None:
         self.town: Town = get_town(town)
@@ -131,6 +132,8 @@ class DrivingEnv(RoutePlanner, gym.Env):
             raise ValueError(f"density must be a number in [0, 4], got {density!r}")
         if not isinstance(blocked_after_s, int | float) or blocked_after_s <= 0:
             raise ValueError(f"blocked_after_s must be a positive number of seconds, got {blocked_after_s!r}")
+        if not isinstance(start_braked, bool):
+            raise ValueError(f"start_braked must be true or false, got {start_braked!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if light_source not in LIGHT_SOURCES:
@@ -138,6 +141,10 @@ class DrivingEnv(RoutePlanner, gym.Env):
         if light_source == "expert" and not expert:
             raise ValueError("light_source='expert' lights the lamp from the expert's label: it needs expert=True")
         self.light_source = light_source
+        # A car that waits at its start with the brake held, as after parking: its previous
+        # command is a full brake, so the confounded suite's light is lit on the first frame and a
+        # copycat of its own brake never pulls away (docs/protocol.md, "The confounded suite").
+        self.start_braked = start_braked
         self.render_mode = render_mode
         self.policy_frequency, self.simulation_frequency = policy_frequency, simulation_frequency
         self.max_steps, self.density = max_steps, float(density)
@@ -211,7 +218,7 @@ class DrivingEnv(RoutePlanner, gym.Env):
         self._draw_route()
         ego.planned = self.route_lanes[:3]
         self.steps = 0
-        self.prev_brake = self._expert_brake = 0.0
+        self.prev_brake = self._expert_brake = 1.0 if self.start_braked else 0.0
         self.last_action = np.zeros(3, np.float32)
         self._still_since, self._still_at = 0.0, 0.0
         if self.expert is not None:
