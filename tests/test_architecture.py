@@ -98,11 +98,15 @@ def test_no_import_cycle_between_modules():
 def test_import_semi_torchrl_alone_and_every_module_on_its_own():
     """Each module imports in a fresh interpreter (a hidden cycle fails at import time)."""
     names = [m for m in modules() if m != "semi_torchrl"]
-    code = ";".join(["import importlib, sys"] + [
-        f"importlib.import_module({m!r}); [sys.modules.pop(k) for k in list(sys.modules) "
-        "if k.startswith('semi_torchrl')]" for m in names])
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
+    procs = []
+    for part in (names[0::2], names[1::2]):  # two interpreters side by side: the two cores
+        code = ";".join(["import importlib, sys"] + [
+            f"importlib.import_module({m!r}); [sys.modules.pop(k) for k in list(sys.modules) "
+            "if k.startswith('semi_torchrl')]" for m in part])
+        procs.append(subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True, cwd=ROOT))
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err[-2000:]
 
 
 def test_no_module_over_400_lines():

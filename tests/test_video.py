@@ -64,6 +64,27 @@ def test_gif_and_mp4_hold_the_routes_own_frames(tmp_path, route_frames):
                        max_steps=STEPS, env_options=ENV)
     assert one == tmp_path / "one.mp4" and not (tmp_path / "one.gif").exists()
     assert len(mp4_frames(one)) == len(route_frames)
+    assert gif_times(files["gif"]) == [200] * len(route_frames)  # ms per frame: real time at 5 Hz
+
+
+def test_a_video_plays_at_the_env_control_rate(tmp_path):
+    opts = {**ENV, "policy_frequency": 10, "simulation_frequency": 30}
+    gif = record_video(None, "central", ROUTE0, tmp_path / "v.gif", method="expert", max_steps=STEPS,
+                       env_options=opts)
+    times = gif_times(gif)  # Pillow stores two equal frames as one, showing it for both times
+    assert min(times) == 100 and sum(times) == 100 * (STEPS + 1)  # 10 Hz: 100 ms a frame
+
+
+def gif_times(path) -> list[int]:
+    """Each stored GIF frame's display time (ms)."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        times = []
+        for k in range(im.n_frames):
+            im.seek(k)
+            times.append(int(im.info["duration"]))
+    return times
 
 
 def test_bad_formats_and_a_missing_encoder_are_one_line_errors(tmp_path, monkeypatch):

@@ -44,6 +44,7 @@ from semi_torchrl.envs.town_map import get_map
 from semi_torchrl.envs.towns import Town, check_seed, get_town
 from semi_torchrl.envs.traffic import LaneLocator, TownRoad, TrafficManager, _LocalLane
 
+DEFAULT_POLICY_FREQUENCY = 5  # Hz: the control rate of every preset but the 10 Hz ones
 BRAKE_LIGHT_THRESHOLD = 0.05  # previous commanded brake above this lights the confounder
 # The light shows the brake commanded a frame ago: "action", the action stepped with (a policy's
 # at evaluation); "expert", the expert's label, when it drives under DART noise (an actuator
@@ -105,7 +106,7 @@ class DrivingEnv(RoutePlanner, gym.Env):
         bev_size: int = 64,
         meters_per_pixel: float = 0.85,
         ego_row_fraction: float = 0.78,
-        policy_frequency: int = 5,
+        policy_frequency: int = DEFAULT_POLICY_FREQUENCY,
         simulation_frequency: int = 15,
         max_steps: int | None = None,
         density: float = 1.0,

@@ -19,6 +19,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record import VideoRecorder
 from torchrl.record.loggers import Logger
 
+from semi_torchrl.envs.driving_env import DEFAULT_POLICY_FREQUENCY
 from semi_torchrl.envs.towns import get_town
 from semi_torchrl.evaluation.rollout import (
     DEFAULT_N_S,
@@ -34,29 +35,16 @@ from semi_torchrl.modules.vqvae import VQVAE
 __all__ = ["VIDEO_FORMATS", "record_video", "record_videos"]
 
 
-def record_video(
-    policy: Any,
-    town: str,
-    seed: int,
-    path: str | os.PathLike,
-    *,
-    method: str,
-    vqvae: VQVAE | None = None,
-    max_steps: int | None = None,
-    fps: int = 5,
-    scale: int = 4,
-    n_s: int | None = None,
-    env_options: dict | None = None,
-) -> Path:
+def record_video(policy: Any, town: str, seed: int, path: str | os.PathLike, **kwargs: Any) -> Path:
     """One video of route ``seed`` at ``path`` (its suffix, .gif or .mp4, is the format);
-    `record_videos` with that one format."""
+    `record_videos` with that one format and the same keyword arguments."""
     path = Path(path)
     fmt = path.suffix.lower().lstrip(".")
     if fmt not in VIDEO_FORMATS:
         raise ValueError(f"video path must end in .gif or .mp4, got {path.name}")
-    return record_videos(policy, town, seed, path.with_suffix(""), formats=(fmt,), method=method,
-                         vqvae=vqvae, max_steps=max_steps, fps=fps, scale=scale, n_s=n_s,
-                         env_options=env_options)[fmt].rename(path)
+    if "formats" in kwargs:
+        raise TypeError("record_video takes its format from the path's suffix; formats= is record_videos'")
+    return record_videos(policy, town, seed, path.with_suffix(""), formats=(fmt,), **kwargs)[fmt].rename(path)
 
 
 def record_videos(
@@ -72,7 +60,7 @@ def record_videos(
     step: int = 0,
     vqvae: VQVAE | None = None,
     max_steps: int | None = None,
-    fps: int = 5,
+    fps: int | None = None,
     scale: int = 4,
     n_s: int | None = None,
     env_options: dict | None = None,
@@ -82,7 +70,9 @@ def record_videos(
     also goes to it as ``tag`` (default ``video/<method>_<town>``).
 
     The frames are the route's own, in order: the reset frame and the frame after each
-    action, as `VideoRecorder` sees them (``skip=1``: every frame), upscaled ×``scale``.
+    action, as `VideoRecorder` sees them (``skip=1``: every frame), upscaled ×``scale``, played
+    at ``fps`` (None: the env's control rate, ``policy_frequency``, so the video runs in real
+    time at 5 Hz and at 10 Hz alike).
     Formats are checked before the drive (an MP4 without imageio-ffmpeg is a one-line
     ValueError naming the ``[video]`` extra). Policy errors propagate (a video is a
     diagnostic, not a metric).
@@ -91,6 +81,8 @@ def record_videos(
     stem = Path(stem)
     cap = max_steps if max_steps is not None else get_town(town).max_steps
     k_ns = _resolve_n_s(policy, method, n_s) if _is_sequence(method) else DEFAULT_N_S
+    if fps is None:
+        fps = int((env_options or {}).get("policy_frequency", DEFAULT_POLICY_FREQUENCY))
     writer = VideoFileWriter(stem, fmts, fps=fps, scale=scale, forward=logger, step=step)
     recorder = VideoRecorder(writer, tag or f"video/{method}_{town}", in_keys=["pixels"], skip=1,
                              make_grid=False)
