@@ -18,7 +18,8 @@ What it costs: files of 1 MiB or more (datasets, latents, checkpoints) are hard 
 use barely grows; every smaller file (stage markers, logs, JSON) is a copy, because those are
 the files a run appends to or rewrites. Nothing under ``src`` is written: a run replaces its
 checkpoints atomically (a new file), never in place. The stage markers' paths that name
-``src`` are rewritten to ``dst``.
+``src`` are rewritten to ``dst``. A run already in ``dst`` is kept as it is, so running the
+command again after more rows or seeds finished in ``src`` copies only those.
 
     keys: src, dst (required: <out_dir>/<preset> directories), suites (comma-separated; default
           every suite in src), until (policy: the last stage kept in each run)
@@ -113,10 +114,10 @@ def main(argv: Sequence[str]) -> list[Path]:
             raise SystemExit(f"table2_reuse: src has no suite {suite!r}; it has "
                              f"{', '.join(sorted(p.name for p in src.iterdir() if p.is_dir()))}")
         runs = sorted(p for p in (src / suite).iterdir() if p.is_dir() and (p / "stages").is_dir())
-        if clash := [str(dst / suite / r.name) for r in runs if (dst / suite / r.name).exists()]:
-            raise SystemExit(f"table2_reuse: {clash[0]} exists; remove it or choose another dst "
-                             "(nothing already there is overwritten)")
         for run in runs:
+            if (dst / suite / run.name).exists():  # copied before, or run there since: never overwritten
+                print(f"[reuse] {suite}/{run.name}: already in {dst / suite}, kept as it is", flush=True)
+                continue
             dropped = reuse_run(run, dst / suite / run.name, str(keys["until"]), names)
             print(f"[reuse] {suite}/{run.name}" + (f": dropped {', '.join(dropped)}" if dropped else ""), flush=True)
             copied.append(dst / suite / run.name)

@@ -61,8 +61,12 @@ def test_the_copy_keeps_training_drops_the_tests_and_leaves_the_source_as_it_was
     assert collect["config"]["dataset_dir"].startswith(str(dst.resolve()))
     assert not (dst / "confounded" / "baselines.jsonl").exists()  # the reference rows follow the tests
     assert _digests(src) == before
-    with pytest.raises(SystemExit, match="data_s0 exists; remove it or choose another dst"):
-        table2_reuse.main([f"src={src}", f"dst={dst}"])
+    (run / "stages" / "evaluate.json").write_text("{}")  # dst's own work since the copy
+    (src / "confounded" / "cnn_s0").mkdir()
+    (src / "confounded" / "cnn_s0" / "stages").mkdir()  # a row that finished later in src
+    before = _digests(src)
+    assert table2_reuse.main([f"src={src}", f"dst={dst}"]) == [dst / "confounded" / "cnn_s0"]
+    assert (run / "stages" / "evaluate.json").read_text() == "{}"  # a run already there is kept
     with pytest.raises(SystemExit, match="src has no suite 'clean'; it has confounded"):
         table2_reuse.main([f"src={src}", f"dst={tmp_path / 'other'}", "suites=clean"])
     assert _digests(src) == before
