@@ -43,6 +43,15 @@ DESIGNS = (
      "stats": "benchmarks/results/table2_confusion_10hz_stats.json",
      "copycat": "benchmarks/results/copycat_confusion_10hz.json",
      "light": "benchmarks/results/light_masking_10hz.json"},
+    {"preset": "confusion_start", "what": "10 Hz control, collection and tests started braked",
+     "cap": "a 600-frame cap (60 s)", "stats": "benchmarks/results/table2_confusion_start_stats.json"},
+    # the policies and VQ-VAEs of confusion_10hz (only the tests differ), so its probe and light
+    {"preset": "confusion_start_test", "what": "10 Hz control, the tests started braked",
+     "cap": "a 600-frame cap (60 s)", "stats": "benchmarks/results/table2_confusion_start_test_stats.json",
+     "note": "Its demonstrations, VQ-VAEs and policies are `confusion_10hz`'s, re-tested, so the copycat "
+             "probe and the light's figures are that design's.",
+     "copycat": "benchmarks/results/copycat_confusion_10hz.json",
+     "light": "benchmarks/results/light_masking_10hz.json"},
 )
 CONFUSION_START, CONFUSION_END = "<!-- confusion:start -->", "<!-- confusion:end -->"
 CONFUSION_TARGET = 15.0  # driving-score points SW should lose to the confounder (the suite's design goal)
@@ -150,7 +159,8 @@ def _effect(row: dict[str, Any] | None) -> str:
 def _earlier(design: dict[str, str], root: Path) -> str:
     """One line for an earlier design: SW's loss and copycat effect, and its files."""
     sw = json.loads((root / design["stats"]).read_text(encoding="utf-8"))["losses"][VERSUS]["Total"]
-    probe = json.loads((root / design["copycat"]).read_text(encoding="utf-8"))["rows"].get(VERSUS, {})
+    probe = (json.loads((root / design["copycat"]).read_text(encoding="utf-8"))["rows"].get(VERSUS, {})
+             if design.get("copycat") else {})  # a design may not have been probed
     eff = probe.get("brake_effect")
     return (f"Design `{design['preset']}` ({design['what']}): SW's loss {_loss_cell(sw)} over {sw['n_seeds']} seeds"
             + ("" if eff is None else f", copycat brake effect {eff:+.3f}")
@@ -228,7 +238,7 @@ def confusion_block(root: Path = ROOT) -> str:
         f"collection, dataset and VQ-VAE, {design['cap']}; {tests} tests per row ({seeds} seeds × 3 routes × 5 towns), paired by "
         f"test across the suites. Copycat brake effect: the policy's brake with the brake light drawn on "
         f"minus off, on the same state, on the current frame and on every frame of a sequence policy's "
-        f"window (`recipes/copycat.py`). {masking} Files: {src}.", "",
+        f"window (`recipes/copycat.py`). {design.get('note', '')} {masking} Files: {src}.".replace("  ", " "), "",
         f"**The confounder's cost to SW: {_loss_cell(sw)}: {said}.**{ending}{copy}", *decisive,
         *(["", *(_earlier(d, root) for d in DESIGNS[:-1])] if len(DESIGNS) > 1 else []),
     ])

@@ -11,7 +11,7 @@ changelog, which is history by design) is checked for
 * pointers that lead nowhere: a repo-relative path under ``benchmarks/``, ``docs/``,
   ``recipes/``, ``semi_torchrl/`` or ``tests/`` in a Markdown link or backtick span of a ``.md``
   file, or in a comment or docstring, must exist in the checkout (globs and placeholders, with
-  ``<``, ``*`` or ``{``, are not checked); relative Markdown links resolve against the file's
+  ``<``, ``*``, ``[`` or ``{``, are not checked); relative Markdown links resolve against the file's
   folder.
 
 Each failure lists every offending ``file:line``.
@@ -134,7 +134,7 @@ def _repo_paths(text: str) -> list[tuple[int, str]]:
     out = []
     for m in REPO_PATH.finditer(text):
         path = m.group(0)
-        if PLACEHOLDER.search(path):
+        if PLACEHOLDER.search(path) or text[m.end():m.end() + 1] == "[":  # a glob's [...] class
             continue
         path = path.split("#", 1)[0].rstrip(".")
         if path:
@@ -197,7 +197,8 @@ def test_the_history_pattern_finds_labels_and_spares_prose(text, hits):
 
 
 def test_the_path_checks_skip_placeholders_and_resolve_markdown_links(tmp_path):
-    paths = [p for _, p in _repo_paths("see benchmarks/results/<name>.md, docs/DESIGN.md. and tests/x_*.py")]
+    paths = [p for _, p in _repo_paths("see benchmarks/results/<name>.md, docs/DESIGN.md. and tests/x_*.py "
+                                       "and tests/x_s[02]_a.py")]
     assert paths == ["docs/DESIGN.md"]
     md = "[a](../README.md) [b](missing.md) [c](https://x.org/docs/y) `docs/nope.md` `docs/`"
     found = _dangling_in_markdown("docs/x.md", md)
