@@ -26,7 +26,7 @@ import contextlib
 import os
 import re
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +62,9 @@ class CopycatConfig:
     noise: float = 0.1  # DART std on the expert's executed action (the collection recipe's)
     light_source: str = "expert"  # what lights the lamp: expert (its previous label, the collection's) or action
     seed: int = 0  # noise seed
+    # merged over each run's own evaluation env options: runs re-tested under another protocol
+    # are probed as the rows they are compared with, e.g. +env_options.start_braked=false
+    env_options: dict[str, Any] = field(default_factory=dict)
     threads: int = 1
     out_dir: str = "outputs/copycat"
     name: str = "copycat"  # the results files' name
@@ -139,7 +142,8 @@ def _markdown(a: CopycatConfig, meta: dict, table: dict, per_run: dict) -> list[
              f"expert driving with DART noise {a.noise} in the confounded env (light_source={a.light_source}: "
              + ("the light shows the expert's previous command, as in the collection" if a.light_source == "expert"
                 else "the light shows the executed, noisy action, the earlier design")
-             + "); each policy (the one its run evaluated, with its own run's VQ-VAE) beside it, open loop. "
+             + ")" + (f", env options {a.env_options} over each run's own" if a.env_options else "")
+             + "; each policy (the one its run evaluated, with its own run's VQ-VAE) beside it, open loop. "
              "Copycat effect: the policy's brake with the current frame's brake light drawn on minus drawn "
              "off, on the same state (0: the light does not move it). Window effect: the same with the light "
              "drawn on / off in every frame of a sequence policy's window (the light's whole history; for a "
@@ -180,7 +184,7 @@ def main(argv: Sequence[str]) -> dict:
               flush=True)
         effect = copycat_effect(policy, method, vq, a.town, seeds, bev_size=bev, max_steps=a.max_steps,
                                 noise=a.noise, seed=a.seed, light_source=a.light_source,
-                                env_options=run_env_options(run_dir))
+                                env_options={**run_env_options(run_dir), **a.env_options})
         per_run[f"{row}_s{seed}"] = {"row": row, "seed": seed, "method": method, "checkpoint": ckpt,
                                      "vqvae": vq_source, **effect}
     table = mean_over_seeds(list(per_run.values()))

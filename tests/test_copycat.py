@@ -171,6 +171,23 @@ def test_the_recipe_measures_each_finished_run_of_a_suite(tmp_path):
     assert "| cnn | 1 |" in md and f"Command: `{command}`" in md and "light_source=expert" in md
 
 
+def test_env_options_override_the_runs_own_for_every_probed_run(tmp_path, monkeypatch):
+    """A run re-tested under another protocol (its evaluate stage started braked) is probed as
+    the rows it is compared with: ``env_options`` is merged over the run's own."""
+    mod = recipe()
+    stages = tmp_path / "suite" / "semi_s3" / "stages"
+    stages.mkdir(parents=True)
+    (stages / "evaluate.json").write_text(json.dumps(
+        {"result": {}, "config": {"eval": {"env_options": {"start_braked": True, "policy_frequency": 10}}}}))
+    seen = []
+    monkeypatch.setattr(mod, "load_run", lambda run_dir: ("semi", "ckpt", None, None, 32, None))
+    monkeypatch.setattr(mod, "copycat_effect", lambda *a, env_options, **k: seen.append(env_options) or {})
+    monkeypatch.setattr(mod, "mean_over_seeds", lambda runs: {})
+    monkeypatch.setattr(mod, "_markdown", lambda *a: [])
+    mod.main([f"suite_dir={tmp_path / 'suite'}", "+env_options.start_braked=false", f"out_dir={tmp_path / 'out'}"])
+    assert seen == [{"start_braked": False, "policy_frequency": 10}]
+
+
 def test_a_moved_suite_finds_its_per_seed_files_under_the_new_suite_dir(tmp_path):
     mod = recipe()
     (tmp_path / "new" / "data_s1" / "vqvae").mkdir(parents=True)
