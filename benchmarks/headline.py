@@ -1,14 +1,16 @@
 """The README's headline table, generated from the committed Table 2 statistics files.
 
 Why generated: a number lives in one results file (``benchmarks/results/table2_*_stats.json``,
-written by ``benchmarks/table2.py``); the README shows it, and ``tests/test_readme.py`` fails
-when the two disagree. The table is Table 2 of the paper's protocol (``reduced`` preset:
-behaviour cloning alone, 3 training seeds, 3 routes in each of the 5 towns) on the clean and the
-confounded suite, with the reference rows and SEMI − row as a paired interval. A claim needs
-both tests: the two-level bootstrap interval (``evaluation/paired.py``) excludes 0 *and* a
-seed-level paired t-test (the per-seed mean differences, df = seeds − 1) gives p < 0.05.
+written by ``benchmarks/table2.py`` and merged by ``benchmarks/table2_stats.py``); the README
+shows it, and ``tests/test_readme.py`` fails when the two disagree. The headline is the decisive
+experiment: the paper's recipe (behaviour cloning alone, Table 1's hyper-parameters) on the clean
+suite and on the confounded suite that is proven to confuse SW (``confusion_start_test``), each
+seed its own collection, dataset and VQ-VAE, with the reference rows and SEMI − row as a paired
+interval. A claim needs both tests: the two-level bootstrap interval (``evaluation/paired.py``)
+excludes 0 *and* a seed-level paired t-test (the per-seed mean differences, df = seeds − 1) gives
+p < 0.05.
 
-    python benchmarks/headline.py            # rewrite the table in README.md
+    python benchmarks/headline.py            # rewrite the generated blocks in README.md
     python benchmarks/headline.py --check    # exit 1 if README.md differs from the files
 """
 
@@ -29,12 +31,13 @@ from semi_torchrl.evaluation.seed_level import seed_test
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
-SOURCES = {"clean": "benchmarks/results/table2_reduced_stats.json",
-           "confounded": "benchmarks/results/table2_reduced_confounded_stats.json"}
+# suite shown -> (merged stats file, the suite's key in it)
+HEADLINE_STATS = "benchmarks/results/table2_confusion_start_test_stats.json"
+SOURCES = {"clean": (HEADLINE_STATS, "clean"), "confounded": (HEADLINE_STATS, "confounded")}
 START, END = "<!-- headline:start -->", "<!-- headline:end -->"
-# The confounded-suite designs tried, in order (docs/results.md, "Designs tried"): the README
-# shows the last one in full and one line for each earlier one. Per design: its merged per-seed
-# runs, its copycat probe, and whether a mask can hide the light, per seed.
+# The confounded-suite designs tried, in order (docs/results.md, "Designs tried", lists each
+# with its numbers): the README shows the last one. Per design: its merged per-seed runs, its
+# copycat probe, and whether a mask can hide the light, per seed.
 DESIGNS = (
     {"preset": "confusion", "what": "5 Hz control", "cap": "a 300-frame cap (60 s)",
      "stats": "benchmarks/results/table2_confusion_stats.json",
@@ -48,9 +51,9 @@ DESIGNS = (
     # the policies and VQ-VAEs of confusion_10hz (only the tests differ), so its probe and light
     {"preset": "confusion_start_test", "what": "10 Hz control, the tests started braked",
      "cap": "a 600-frame cap (60 s)", "stats": "benchmarks/results/table2_confusion_start_test_stats.json",
-     "note": "Its demonstrations, VQ-VAEs and policies are `confusion_10hz`'s, re-tested, so the copycat "
-             "probe and the light's figures are that design's.",
-     "copycat": "benchmarks/results/copycat_confusion_10hz.json",
+     "note": "Its demonstrations and VQ-VAEs are `confusion_10hz`'s (SW's and the CNN's policies too, "
+             "re-tested); every row is probed with free starts, as trained.",
+     "copycat": ("benchmarks/results/copycat_confusion_10hz.json", "benchmarks/results/copycat_confusion_10hz_semi.json"),
      "light": "benchmarks/results/light_masking_10hz.json"},
 )
 CONFUSION_START, CONFUSION_END = "<!-- confusion:start -->", "<!-- confusion:end -->"
@@ -90,9 +93,8 @@ def _verdict(diff: dict[str, float], p: float) -> str:
 def headline(root: Path = ROOT) -> str:
     """The Markdown between the README's markers: one table, a legend and the verdict."""
     suites = {}
-    for name, rel in SOURCES.items():
-        data = json.loads((root / rel).read_text(encoding="utf-8"))
-        (body,) = data["suites"].values()
+    for name, (rel, key) in SOURCES.items():
+        body = json.loads((root / rel).read_text(encoding="utf-8"))["suites"][key]
         suites[name] = (body, _scored(body), rel)
     clean = suites["clean"][0]
     methods = [m for m in clean["headline"] if m not in BASELINES] + [m for m in BASELINES if m in clean["headline"]]
@@ -122,19 +124,22 @@ def headline(root: Path = ROOT) -> str:
             cells.append(f"{_ci(diff, signed=True)}, {_p(p)}")
             verdicts[(name, m)] = (diff, p, n)
         lines.append("| " + " | ".join(cells) + " |")
-    design = clean["design"][BASELINE]
-    tests, seeds = design["tests"], len(design["seeds"])
+    sizes = {name: (b["design"][BASELINE]["tests"], len(b["design"][BASELINE]["seeds"]))
+             for name, (b, _, _) in suites.items() if BASELINE in b["design"]}
+    size = "; ".join(f"{name}: {t} tests per row ({n} seeds × 3 routes × 5 towns)" for name, (t, n) in sizes.items()) \
+        if len(set(sizes.values())) > 1 else "{} tests per row ({} seeds × 3 routes × 5 towns)".format(*next(iter(sizes.values())))
     sw = [f"{name} {_ci(d, signed=True)}, {_p(p)}" for (name, m), (d, p, _) in verdicts.items() if m == VERSUS]
     calls = {name: _verdict(d, p) for (name, m), (d, p, _) in verdicts.items() if m == VERSUS}
     said = {"SEMI better": "SEMI is better", "SEMI worse": "SW is better", "no claim": "no difference is established"}
     lead = "SEMI beats SW" if "SEMI better" in calls.values() and "SEMI worse" not in calls.values() \
         else "SEMI does not beat SW"
     verdict = lead + ": " + "; ".join(f"on the {n} suite {said[c]}" for n, c in calls.items())
-    src = ", ".join(f"[{name}]({rel.replace('.json', '.md')})" for name, (_, _, rel) in suites.items())
+    files = dict.fromkeys(rel for _, _, rel in suites.values())  # one link per file, in order
+    src = ", ".join(f"[{Path(rel).stem}]({rel.replace('.json', '.md')})" for rel in files)
     return "\n".join([
         *lines, "",
         f"Driving score: route completion × infraction penalties, 0–100; `stop` (full brake) scores 0 "
-        f"and the expert 100. {tests} tests per row ({seeds} training seeds × 3 routes × 5 towns), "
+        f"and the expert 100. {size}, "
         f"the mean over tests; intervals: two-level bootstrap over seeds and routes. "
         f"Files: {src}; generated by `python benchmarks/headline.py`.", "",
         f"**Verdict: {verdict}** (SEMI − SW: {'; '.join(sw)}; a claim needs the interval to "
@@ -156,27 +161,19 @@ def _effect(row: dict[str, Any] | None) -> str:
     return f"{row['brake_effect']:+.3f}" + ("" if w is None else f"; {w:+.3f}")
 
 
-def _earlier(design: dict[str, str], root: Path) -> str:
-    """One line for an earlier design: SW's loss and copycat effect, and its files."""
-    sw = json.loads((root / design["stats"]).read_text(encoding="utf-8"))["losses"][VERSUS]["Total"]
-    probe = (json.loads((root / design["copycat"]).read_text(encoding="utf-8"))["rows"].get(VERSUS, {})
-             if design.get("copycat") else {})  # a design may not have been probed
-    eff = probe.get("brake_effect")
-    return (f"Design `{design['preset']}` ({design['what']}): SW's loss {_loss_cell(sw)} over {sw['n_seeds']} seeds"
-            + ("" if eff is None else f", copycat brake effect {eff:+.3f}")
-            + f" ([stats]({design['stats'].replace('.json', '.md')})).")
-
-
 def confusion_block(root: Path = ROOT) -> str:
     """The Markdown between the confusion markers: does the confounded suite confound? For the
     last design of ``DESIGNS``: each row's own clean − confounded loss (``losses`` of the merged
     stats file), its copycat probe effect, and the verdict by the same rule as the table above
     (both intervals above 0), plus the target the suite was designed for (SW loses >= 15
-    points); then one line per earlier design."""
+    points), and SEMI's recovery fraction where SEMI ran."""
     design = DESIGNS[-1]
-    stats_f, copy_f, light_f = design["stats"], design["copycat"], design["light"]
+    stats_f, light_f = design["stats"], design["light"]
+    copy_fs = (design["copycat"],) if isinstance(design["copycat"], str) else design["copycat"]
     data = json.loads((root / stats_f).read_text(encoding="utf-8"))
-    probe = json.loads((root / copy_f).read_text(encoding="utf-8"))["rows"]
+    probe = {}  # rows probed in several files (e.g. SEMI's, run later on the same protocol)
+    for f in copy_fs:
+        probe.update(json.loads((root / f).read_text(encoding="utf-8"))["rows"])
     losses = data["losses"]
     head = ["row", "clean: driving score", "confounded", "loss: clean − confounded [95 % CI], seed-level p",
             f"`{TRAIN_TOWN}` loss", "unseen towns' loss", "copycat brake effect: current frame; window"]
@@ -201,7 +198,7 @@ def confusion_block(root: Path = ROOT) -> str:
                f"(recall {mean('recall'):.2f}), and a semantic mask at p = {lit[0]['mask_prob']} drops every "
                f"code covering it in {mean('removal_semantic_all'):.2f} of the masks, at least half of it in "
                f"{mean('removal_semantic'):.2f}.") if lit else ""
-    src = f"[{Path(light_f).stem}]({light_f.replace('.json', '.md')}), [{Path(stats_f).stem}]({stats_f.replace('.json', '.md')}), [{Path(copy_f).stem}]({copy_f.replace('.json', '.md')})"
+    src = ", ".join(f"[{Path(f).stem}]({f.replace('.json', '.md')})" for f in (light_f, stats_f, *copy_fs))
     ends = data.get("losses_by_ending", {})
     ending = ""
     if all(VERSUS in ends.get(k, {}) for k in ("blocked", "vehicle_collision")):
@@ -221,17 +218,26 @@ def confusion_block(root: Path = ROOT) -> str:
                 f"({probe[BASELINE]['brake_effect']:+.3f} against {probe[VERSUS]['brake_effect']:+.3f}): "
                 f"the masks {'do not shrink' if more * 2 >= len(common) else 'shrink'} the copy.")
     decisive = []
-    frac = data.get("confusion", {}).get("groups", {}).get("Total", {}).get("fraction", {}).get(BASELINE)
-    ran = all(VERSUS in data["suites"][n].get("paired", {}) for n in ("clean", "confounded"))
-    if frac is not None and ran:  # SEMI ran on both suites: the decisive comparison
-        cells = []
-        for name in ("clean", "confounded"):
-            d = data["suites"][name]["paired"][VERSUS]["driving_score"]
-            cells.append(f"{name} {_ci(d['mean_difference'], signed=True)}, {_p(d['seed_level']['p'])} ({d['claim']})")
-        rec = ("not measurable (SW's loss is not established)" if frac["value"] is None else
-               f"{frac['value']:.2f} [{frac['bootstrap']['low']:.2f}, {frac['bootstrap']['high']:.2f}]")
-        decisive = ["", f"SEMI − SW: {'; '.join(cells)}. Recovery fraction (SEMI_conf − SW_conf) / "
-                    f"(SW_clean − SW_conf): {rec}."]
+    groups = data.get("confusion", {}).get("groups", {})
+    if BASELINE in groups.get("Total", {}).get("fraction", {}):  # SEMI ran on the confounded suite
+        cells, recovers = [], None
+        num = lambda x: f"{x:.2f}".replace("-", "−")  # noqa: E731
+        for g, label in (("Total", "all towns"), (TRAIN_TOWN, f"`{TRAIN_TOWN}`"), ("unseen", "unseen towns")):
+            frac = groups.get(g, {}).get("fraction", {}).get(BASELINE)
+            if not frac or frac["value"] is None:  # SW's loss there is not established
+                cells.append(f"{label} not measurable (an interval of SW's loss there reaches 0)")
+                continue
+            b, fl = frac["bootstrap"], frac["fieller"]
+            bounded = bool(fl.get("bounded"))
+            fieller = f"[{num(fl['low'])}, {num(fl['high'])}]" if bounded else "unbounded"
+            cells.append(f"{label} {num(frac['value'])} [{num(b['low'])}, {num(b['high'])}] (seed-level {fieller})")
+            if g == "Total":  # the claim, by the same rule as every other: both intervals above 0
+                recovers = b["low"] > 0 and bounded and fl["low"] > 0
+        lead = ("SEMI recovers part of SW's loss: both intervals of its recovery fraction are above 0"
+                if recovers else "SEMI does not fix this confounder: no recovery is established over all towns")
+        decisive = ["", f"**{lead}.** Recovery fraction (SEMI_conf − SW_conf) / (SW_clean − SW_conf), 1 = all of "
+                    "SW's loss recovered, 0 = none, with its bootstrap [95 % CI] and a seed-level Fieller "
+                    "interval: " + "; ".join(cells) + "."]
     return "\n".join([
         *lines, "",
         f"The `{design['preset']}` preset ({design['what']}): behaviour cloning alone, each seed its own "
@@ -240,7 +246,6 @@ def confusion_block(root: Path = ROOT) -> str:
         f"minus off, on the same state, on the current frame and on every frame of a sequence policy's "
         f"window (`recipes/copycat.py`). {design.get('note', '')} {masking} Files: {src}.".replace("  ", " "), "",
         f"**The confounder's cost to SW: {_loss_cell(sw)}: {said}.**{ending}{copy}", *decisive,
-        *(["", *(_earlier(d, root) for d in DESIGNS[:-1])] if len(DESIGNS) > 1 else []),
     ])
 
 
