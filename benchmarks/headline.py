@@ -31,31 +31,20 @@ from semi_torchrl.evaluation.seed_level import seed_test
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
-# suite shown -> (merged stats file, the suite's key in it)
-HEADLINE_STATS = "benchmarks/results/table2_confusion_start_test_stats.json"
-SOURCES = {"clean": (HEADLINE_STATS, "clean"), "confounded": (HEADLINE_STATS, "confounded")}
 START, END = "<!-- headline:start -->", "<!-- headline:end -->"
-# The confounded-suite designs tried, in order (docs/results.md, "Designs tried", lists each
-# with its numbers): the README shows the last one. Per design: its merged per-seed runs, its
-# copycat probe, and whether a mask can hide the light, per seed.
-DESIGNS = (
-    {"preset": "confusion", "what": "5 Hz control", "cap": "a 300-frame cap (60 s)",
-     "stats": "benchmarks/results/table2_confusion_stats.json",
-     "copycat": "benchmarks/results/copycat_confusion.json", "light": "benchmarks/results/light_masking.json"},
-    {"preset": "confusion_10hz", "what": "10 Hz control", "cap": "a 600-frame cap (60 s)",
-     "stats": "benchmarks/results/table2_confusion_10hz_stats.json",
-     "copycat": "benchmarks/results/copycat_confusion_10hz.json",
-     "light": "benchmarks/results/light_masking_10hz.json"},
-    {"preset": "confusion_start", "what": "10 Hz control, collection and tests started braked",
-     "cap": "a 600-frame cap (60 s)", "stats": "benchmarks/results/table2_confusion_start_stats.json"},
-    # the policies and VQ-VAEs of confusion_10hz (only the tests differ), so its probe and light
-    {"preset": "confusion_start_test", "what": "10 Hz control, the tests started braked",
-     "cap": "a 600-frame cap (60 s)", "stats": "benchmarks/results/table2_confusion_start_test_stats.json",
-     "note": "Its demonstrations and VQ-VAEs are `confusion_10hz`'s (SW's and the CNN's policies too, "
-             "re-tested); every row is probed with free starts, as trained.",
-     "copycat": ("benchmarks/results/copycat_confusion_10hz.json", "benchmarks/results/copycat_confusion_10hz_semi.json"),
-     "light": "benchmarks/results/light_masking_10hz.json"},
-)
+# The confounded-suite design the README shows: the last of the designs tried (docs/results.md,
+# "Designs tried", lists each with its numbers). Its merged per-seed runs (both suites: the
+# headline table and the confusion block read the same file), its copycat probes (SEMI's was run
+# later, on the same protocol) and whether a mask can hide the light, per seed.
+DESIGN = {
+    "preset": "confusion_start_test", "what": "10 Hz control, the tests started braked",
+    "cap": "a 600-frame cap (60 s)", "stats": "benchmarks/results/table2_confusion_start_test_stats.json",
+    "note": "Its demonstrations and VQ-VAEs are `confusion_10hz`'s (SW's and the CNN's policies too, "
+            "re-tested); every row is probed with free starts, as trained.",
+    "copycat": ("benchmarks/results/copycat_confusion_10hz.json", "benchmarks/results/copycat_confusion_10hz_semi.json"),
+    "light": "benchmarks/results/light_masking_10hz.json",
+}
+SUITES = ("clean", "confounded")  # the headline's columns: the suites' keys in DESIGN["stats"]
 CONFUSION_START, CONFUSION_END = "<!-- confusion:start -->", "<!-- confusion:end -->"
 CONFUSION_TARGET = 15.0  # driving-score points SW should lose to the confounder (the suite's design goal)
 TRAIN_TOWN = "central"
@@ -92,10 +81,9 @@ def _verdict(diff: dict[str, float], p: float) -> str:
 
 def headline(root: Path = ROOT) -> str:
     """The Markdown between the README's markers: one table, a legend and the verdict."""
-    suites = {}
-    for name, (rel, key) in SOURCES.items():
-        body = json.loads((root / rel).read_text(encoding="utf-8"))["suites"][key]
-        suites[name] = (body, _scored(body), rel)
+    rel = DESIGN["stats"]
+    data = json.loads((root / rel).read_text(encoding="utf-8"))
+    suites = {name: (data["suites"][name], _scored(data["suites"][name])) for name in SUITES}
     clean = suites["clean"][0]
     methods = [m for m in clean["headline"] if m not in BASELINES] + [m for m in BASELINES if m in clean["headline"]]
     head = ["row"]
@@ -106,7 +94,7 @@ def headline(root: Path = ROOT) -> str:
     verdicts = {}
     for m in methods:
         cells = [f"**{m}**" if m == BASELINE else m]
-        for name, (body, rows, _) in suites.items():
+        for name, (body, rows) in suites.items():
             if m not in body["headline"]:
                 cells += ["not run", "", ""]
                 continue
@@ -124,18 +112,17 @@ def headline(root: Path = ROOT) -> str:
             cells.append(f"{_ci(diff, signed=True)}, {_p(p)}")
             verdicts[(name, m)] = (diff, p, n)
         lines.append("| " + " | ".join(cells) + " |")
-    sizes = {name: (b["design"][BASELINE]["tests"], len(b["design"][BASELINE]["seeds"]))
-             for name, (b, _, _) in suites.items() if BASELINE in b["design"]}
-    size = "; ".join(f"{name}: {t} tests per row ({n} seeds × 3 routes × 5 towns)" for name, (t, n) in sizes.items()) \
-        if len(set(sizes.values())) > 1 else "{} tests per row ({} seeds × 3 routes × 5 towns)".format(*next(iter(sizes.values())))
+    sizes = {name: f"{b['design'][BASELINE]['tests']} tests per row ({len(b['design'][BASELINE]['seeds'])} seeds "
+                   "× 3 routes × 5 towns)" for name, (b, _) in suites.items() if BASELINE in b["design"]}
+    size = (next(iter(sizes.values())) if len(set(sizes.values())) == 1
+            else "; ".join(f"{name}: {text}" for name, text in sizes.items()))
     sw = [f"{name} {_ci(d, signed=True)}, {_p(p)}" for (name, m), (d, p, _) in verdicts.items() if m == VERSUS]
     calls = {name: _verdict(d, p) for (name, m), (d, p, _) in verdicts.items() if m == VERSUS}
     said = {"SEMI better": "SEMI is better", "SEMI worse": "SW is better", "no claim": "no difference is established"}
     lead = "SEMI beats SW" if "SEMI better" in calls.values() and "SEMI worse" not in calls.values() \
         else "SEMI does not beat SW"
     verdict = lead + ": " + "; ".join(f"on the {n} suite {said[c]}" for n, c in calls.items())
-    files = dict.fromkeys(rel for _, _, rel in suites.values())  # one link per file, in order
-    src = ", ".join(f"[{Path(rel).stem}]({rel.replace('.json', '.md')})" for rel in files)
+    src = f"[{Path(rel).stem}]({rel.replace('.json', '.md')})"
     return "\n".join([
         *lines, "",
         f"Driving score: route completion × infraction penalties, 0–100; `stop` (full brake) scores 0 "
@@ -162,16 +149,15 @@ def _effect(row: dict[str, Any] | None) -> str:
 
 
 def confusion_block(root: Path = ROOT) -> str:
-    """The Markdown between the confusion markers: does the confounded suite confound? For the
-    last design of ``DESIGNS``: each row's own clean − confounded loss (``losses`` of the merged
+    """The Markdown between the confusion markers: does the confounded suite confound? For
+    ``DESIGN``: each row's own clean − confounded loss (``losses`` of the merged
     stats file), its copycat probe effect, and the verdict by the same rule as the table above
     (both intervals above 0), plus the target the suite was designed for (SW loses >= 15
     points), and SEMI's recovery fraction where SEMI ran."""
-    design = DESIGNS[-1]
-    stats_f, light_f = design["stats"], design["light"]
-    copy_fs = (design["copycat"],) if isinstance(design["copycat"], str) else design["copycat"]
+    design = DESIGN
+    stats_f, light_f, copy_fs = design["stats"], design["light"], design["copycat"]
     data = json.loads((root / stats_f).read_text(encoding="utf-8"))
-    probe = {}  # rows probed in several files (e.g. SEMI's, run later on the same protocol)
+    probe = {}  # each row from the probe file that holds it
     for f in copy_fs:
         probe.update(json.loads((root / f).read_text(encoding="utf-8"))["rows"])
     losses = data["losses"]

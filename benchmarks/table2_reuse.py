@@ -55,11 +55,11 @@ def _copy_tree(src: Path, dst: Path) -> None:
         target = dst / path.relative_to(src)
         if path.is_dir():
             target.mkdir(parents=True, exist_ok=True)
-        elif path.stat().st_size >= LINK_BYTES:
-            target.parent.mkdir(parents=True, exist_ok=True)
+            continue
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if path.stat().st_size >= LINK_BYTES:
             os.link(path, target)
         else:
-            target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(path, target)
 
 
@@ -81,13 +81,12 @@ def reuse_run(src: Path, dst: Path, until: str, names: Sequence[tuple[str, str]]
     _copy_tree(src, dst)
     drop = order[order.index(until) + 1:] if until in order else []
     for marker in sorted((dst / "stages").glob("*.json")):
+        body = json.loads(marker.read_text())
         if marker.stem in drop:
-            body = json.loads(marker.read_text())
             for rel in body.get("files", {}):  # the outputs it recorded, inside the run
                 (dst / rel).unlink(missing_ok=True)
             marker.unlink()
             continue
-        body = json.loads(marker.read_text())
         for old, new in names:
             body = _retarget(body, old, new)
         write_json_atomic(marker, body)
