@@ -103,6 +103,8 @@ class BenchEvalConfig:
     # which measurements beside `env` (the env alone, always): batches, threads, workers, rows,
     # invariant (not in the default list: its own results file, bench_eval_invariant.md)
     variants: list[str] = field(default_factory=lambda: ["batches", "threads", "workers", "rows"])
+    # where the encoder and the network run (evaluate_policy's device): cpu | cuda | cuda:N
+    device: str = "cpu"
 
 
 class _ExpertAfterNet(nn.Module):
@@ -116,6 +118,8 @@ class _ExpertAfterNet(nn.Module):
     def forward(self, latent: torch.Tensor, speed: torch.Tensor, expert_action: torch.Tensor) -> torch.Tensor:
         t = time.perf_counter()
         out = self.net(latent, speed)
+        if out.is_cuda:  # the kernels are queued: the network's time is when they have run
+            torch.cuda.synchronize(out.device)
         CLOCK.s["net"] += time.perf_counter() - t
         return expert_action.to(out.dtype) + 0.0 * out
 
@@ -233,7 +237,8 @@ def main(argv: Sequence[str]) -> None:
     policy = make_bench_policy(vqvae, net=args.net)
     seeds = eval_route_seeds(args.town, args.routes)
     kw = dict(policy=policy, method="semi", towns=[args.town], num_routes=args.routes,
-              max_steps=args.max_steps, vqvae=vqvae, env_options={"expert": True}, batch_invariant=False)
+              max_steps=args.max_steps, vqvae=vqvae, env_options={"expert": True}, batch_invariant=False,
+              device=args.device)
     evaluate_policy(**{**kw, "num_routes": 1, "max_steps": 5})  # warm caches (maps, kernels)
     frames, sec = bench_env(args.town, seeds, args.max_steps)
     env_rate = frames / sec
@@ -331,7 +336,9 @@ def main(argv: Sequence[str]) -> None:
     (out / "bench_eval.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     lines = [
         "# bench_eval", "", f"Command: `{meta['command'].strip()}`  ",
-        f"Machine: {meta['machine']}, torch {meta['torch']}, torchrl {meta['torchrl']}", "",
+        f"Machine: {meta['machine']}, torch {meta['torch']}, torchrl {meta['torchrl']}; "
+        f"encoder and network on `{args.device}`"
+        + (f" ({torch.cuda.get_device_name(torch.device(args.device))})" if args.device != "cpu" else ""), "",
         f"`{args.town}`, {args.routes} evaluation routes, cap {args.max_steps} frames, the same "
         f"{frames} frames in every row (the expert's action after a full-size SEMI network, "
         f"net={args.net}, + VQ-VAE encoder: see the module docstring)"

@@ -19,6 +19,11 @@ by the environment variable ``SEMI_TORCHRL_EVAL_TIMINGS`` (``recipes/evaluate.py
 * ``report``: ``report.md``, ``results.json`` and the ``<metric>.png`` plots;
 * ``exit``: the recipe's last line to the process's exit (the interpreter's teardown).
 
+Where the imports go: one more interpreter runs the recipe's imports under ``python -X
+importtime`` (``recipes/evaluate.py --help``, which imports everything and stops), and each
+module's own time is summed by top-level package (``imports_by_package``): one run, so a
+split of the phase, not a second measurement of it.
+
 Every run's ``routes.jsonl`` must hold the same lines as the first run's (in finishing order,
 which workers change, so compared as sorted lines): the benchmark stops with an error if not.
 
@@ -119,6 +124,27 @@ def run_once(cmd: list[str], out_dir: Path) -> tuple[float, dict[str, float], fl
     return exited - launch, phases(launch, exited, stamps), gone - exited
 
 
+def import_breakdown(top: int = 8) -> dict[str, float]:
+    """Seconds of the recipe's imports by top-level package (``-X importtime``'s self times,
+    summed), the ``top`` largest and the rest as ``other``; ``total`` is their sum."""
+    proc = subprocess.run([sys.executable, "-X", "importtime", "recipes/evaluate.py", "--help"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    if proc.returncode != 0:
+        raise RuntimeError(f"recipes/evaluate.py --help exited {proc.returncode}: {proc.stderr[-2000:]}")
+    per: dict[str, float] = {}
+    for line in proc.stderr.splitlines():
+        if not line.startswith("import time:") or "self [us]" in line:
+            continue
+        self_us, _cum, name = line[len("import time:"):].split("|", 2)
+        pkg = name.strip().split(".")[0]
+        per[pkg] = per.get(pkg, 0.0) + int(self_us) / 1e6
+    ranked = sorted(per.items(), key=lambda kv: -kv[1])
+    out = dict(ranked[:top])
+    out["other"] = sum(v for _, v in ranked[top:])
+    out["total"] = sum(per.values())
+    return out
+
+
 def _routes(out_dir: Path) -> list[str]:
     return sorted(ln for ln in (out_dir / "routes.jsonl").read_text(encoding="utf-8").splitlines() if ln.strip())
 
@@ -159,8 +185,10 @@ def bench(cfg: BenchEvalE2EConfig, work: Path) -> dict:
                "lingering_s": statistics.median(r["lingering_s"] for r in rs)}
            for v, rs in runs.items()}
     one, many = (med[v]["wall_s"] for v in variants)
-    return {"runs": runs, "median": med, "ratio": one / many, "routes_identical": True,
-            "routes_per_run": len(first or [])}
+    # each repeat's two runs ran back to back: their ratio shows how far the host's speed moved
+    pairs = [a["wall_s"] / b["wall_s"] for a, b in zip(*runs.values(), strict=True)]
+    return {"runs": runs, "median": med, "ratio": one / many, "pair_ratios": pairs, "routes_identical": True,
+            "routes_per_run": len(first or []), "imports_by_package": import_breakdown()}
 
 
 def markdown(meta: dict, res: dict, cfg: BenchEvalE2EConfig) -> list[str]:
@@ -182,6 +210,17 @@ def markdown(meta: dict, res: dict, cfg: BenchEvalE2EConfig) -> list[str]:
                      + f" | {m['lingering_s']:.2f} |")
     lines += ["", "Every run's wall time (s), in order: " + "; ".join(
         f"{v}: " + ", ".join(f"{r['wall_s']:.1f}" for r in res["runs"][v]) for v in variants) + "."]
+    pairs = res["pair_ratios"]
+    lines += ["", f"Ratio within each repeat (its two runs back to back): {', '.join(f'{p:.2f}' for p in pairs)} "
+              f"(min {min(pairs):.2f}, max {max(pairs):.2f}). Every run's phases are in the .json (``runs``): "
+              "the rollouts are what moves with the host's speed, the fixed costs (imports, report, "
+              "exit) stay, so a host whose one core runs faster gives a lower ratio."]
+    imp = res["imports_by_package"]
+    lines += ["", f"The recipe's imports by package (s, `python -X importtime recipes/evaluate.py --help`, one run, "
+              f"{imp['total']:.2f} s in all): " + ", ".join(f"{k} {v:.2f}" for k, v in imp.items() if k != "total")
+              + ". Most of it is the libraries' own: tensordict imports torch._dynamo (sympy among it), "
+              "highway-env imports pandas and matplotlib, torchrl imports ray (urllib3 among it) whenever "
+              "it is installed."]
     lines += ["", "Phases (s, medians, so they need not sum to the median wall): module docstring of "
               "benchmarks/bench_eval_e2e.py. *After the exit*: how long the run's other processes (the "
               "pool's forkserver, tearing down its interpreter) outlived it; not in the wall time, "

@@ -127,10 +127,12 @@ def _rows_of(cfg: DictConfig, suite: str) -> list[tuple[str, str, dict]]:
 
 def _task_resources(cfg: DictConfig) -> tuple[float, float]:
     """(CPUs, GPUs) a task asks Ray for: ``ray.num_cpus_per_task`` (null: ``job.threads``, what it
-    trains with) and ``ray.num_gpus_per_task`` (null: 1 where a training device is cuda)."""
+    trains with) and ``ray.num_gpus_per_task`` (null: 1 where a training or the evaluation
+    device is cuda)."""
     j, r = cfg.job, cfg.ray
     cpus = float(r.num_cpus_per_task) if r.num_cpus_per_task is not None else float(j.threads)
-    cuda = any(str(d).startswith("cuda") for d in (j.vqvae.train.device, j.policy.train.device))
+    devices = (j.vqvae.train.device, j.policy.train.device, j.eval.get("device", "cpu"))
+    cuda = any(str(d).startswith("cuda") for d in devices)
     gpus = float(r.num_gpus_per_task) if r.num_gpus_per_task is not None else float(cuda)
     return cpus, gpus
 

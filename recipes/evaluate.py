@@ -8,8 +8,8 @@
     python recipes/evaluate.py --help          # every key, its default and meaning
 
 Writes into ``out_dir``: ``routes.jsonl`` (one line per finished route; a re-run resumes),
-``report.md`` / ``results.json`` / ``<metric>.png`` (``write_report``) and
-``videos/<label>_<town>.gif`` / ``.mp4`` (``video_formats``; route ``first_route`` of the first
+``report.md`` / ``results.json`` (``write_report``), with ``plots=true`` the ``<metric>.png`` bar
+charts, and ``videos/<label>_<town>.gif`` / ``.mp4`` (``video_formats``; route ``first_route`` of the first
 checkpoint, or of the first row). ``first_route`` picks the routes: ``first_route .. first_route + num_routes - 1`` of each
 town (``backend=local`` only past 0).
 Route completion and the driving score need the expert's distances on the same routes:
@@ -20,6 +20,8 @@ separate checkpoint (``train_vqvae``'s ``vqvae.pt``), passed as ``vqvae=``, exce
 method that fine-tunes its encoder (``oreo``): its checkpoint holds the fine-tuned VQ-VAE,
 which is used (a ``vqvae=`` given for it is ignored, with a printed note). Checkpoints of
 one method with different training seeds pool into one row (the seed dimension of the CIs).
+``device=cuda`` runs the encoder and the policy on a GPU, the simulator staying on the CPU
+(docs/scaling.md).
 Keys and defaults: ``EvaluateConfig`` in ``semi_torchrl/pipeline/config.py``; presets
 ``configs/evaluate/``. Nothing changes directory or writes an output folder: relative paths
 are the cwd's.
@@ -48,7 +50,7 @@ STAMPS: dict[str, float] = {"start": time.time()}
 TIMINGS_ENV = "SEMI_TORCHRL_EVAL_TIMINGS"
 # workers.py's _PRELOAD and _ONE_THREAD_ENV (tests/test_bench_eval_e2e.py checks they agree):
 # importing that module here would cost the very imports the early start overlaps
-FORKSERVER_PRELOAD = ["semi_torchrl.evaluation.evaluate"]
+FORKSERVER_PRELOAD = ["semi_torchrl.evaluation.evaluate", "semi_torchrl.evaluation._freeze"]
 ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 _TRUE = ("true", "yes", "1", "on")
 
@@ -132,6 +134,7 @@ from semi_torchrl.utils.config import (  # noqa: E402
     require_file,
     run_recipe,
 )
+from semi_torchrl.utils.device import check_device  # noqa: E402
 
 STAMPS["imports"] = time.time()
 CONFIGS = Path(__file__).resolve().parent / "configs"
@@ -234,6 +237,10 @@ def _env_options(cfg: DictConfig, row: Row) -> dict:
 def run(cfg: DictConfig) -> dict[str, Path]:
     """Evaluate every row, write the report and videos; returns ``write_report``'s paths."""
     torch.set_num_threads(int(cfg.threads))
+    try:
+        check_device(str(cfg.device))
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
     out = Path(cfg.out_dir)
     towns = [str(t) for t in _as_list(cfg.towns)] or eval_towns()
     first = check_first_route(cfg.first_route, cfg.num_routes, str(cfg.backend))
@@ -253,6 +260,7 @@ def run(cfg: DictConfig) -> dict[str, Path]:
             first_route=first, max_steps=cfg.max_steps, vqvae=row.vqvae, seeds=(row.seed,), label=row.label,
             env_options=_env_options(cfg, row), parallel=bool(cfg.parallel),
             num_workers=int(cfg.num_workers), batch=int(cfg.batch), batch_invariant=bool(cfg.batch_invariant),
+            device=str(cfg.device),
         ))
     try:
         results = evaluate_rows(jobs, backend=str(cfg.backend), ray=RayOptions.of(cfg.ray),
@@ -267,7 +275,7 @@ def run(cfg: DictConfig) -> dict[str, Path]:
         f"confounded: {cfg.confounded}; density: {cfg.density}; failed routes: {len(failed)}"
     )
     paths = write_report(results, out, title=str(cfg.title), notes=notes,
-                         reference=reference_results(results))
+                         reference=reference_results(results), plots=bool(cfg.plots))
     STAMPS["report"] = time.time()
     if cfg.video:
         row = rows[0]

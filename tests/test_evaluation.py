@@ -265,7 +265,7 @@ def test_evaluate_recipe_end_to_end(tmp_path):
     out = tmp_path / "eval"
     cmd = [sys.executable, str(REPO / "recipes" / "evaluate.py"), f"checkpoints=[{','.join(ckpts)}]",
            f"vqvae={tmp_path / 'vq' / 'vqvae.pt'}", "towns=[central,village]", "num_routes=2",
-           "max_steps=4", "expert=true", "zero=true", f"out_dir={out}", "video_max_steps=3"]
+           "max_steps=4", "expert=true", "zero=true", f"out_dir={out}", "video_max_steps=3", "plots=true"]
     proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "Collision Rate" in proc.stdout

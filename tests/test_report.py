@@ -84,6 +84,17 @@ def test_files_written(report):
     assert data["aggregates"]["CNN"]["Town2"]["n_failed"] == 1
 
 
+def test_plots_false_writes_the_same_tables_and_no_png(report, tmp_path):
+    """``plots=False`` (evaluate.py's default) drops only the PNGs: report.md and
+    results.json are byte for byte those of the run that drew them."""
+    out, paths = report
+    bare = write_report(out.parent / "fixed.json", tmp_path, title="Fixed", notes="synthetic fixture",
+                        plots=False)
+    assert set(bare) == {"markdown", "json"} and not list(tmp_path.glob("*.png"))
+    for k in bare:
+        assert bare[k].read_bytes() == paths[k].read_bytes()
+
+
 def test_bolding_and_values(report):
     md = report[1]["markdown"].read_text()
     header, rows = _parse(md, "## Table 2 (ours)")

@@ -71,6 +71,7 @@ class RayOptions:
     route_batch: int | None = None  # routes per evaluation task (null: a town's routes; 1: most parallel)
     max_retries: int = 1  # an evaluation task whose worker died is re-run this often, then reported
     start_timeout_s: float = 300.0  # a collection worker not started by then is an error, not a hang
+    num_gpus_per_worker: float = 0.0  # GPUs per evaluation task, for device=cuda (0.25: four share one)
 
     def __post_init__(self) -> None:
         for name in ("num_workers", "max_retries"):
@@ -82,6 +83,8 @@ class RayOptions:
             raise ValueError(f"ray.route_batch must be a positive int or null, got {self.route_batch!r}")
         if not self.num_cpus_per_worker > 0 or not self.start_timeout_s > 0:
             raise ValueError("ray.num_cpus_per_worker and ray.start_timeout_s must be > 0")
+        if isinstance(self.num_gpus_per_worker, bool) or not self.num_gpus_per_worker >= 0:
+            raise ValueError(f"ray.num_gpus_per_worker must be >= 0, got {self.num_gpus_per_worker!r}")
 
     @classmethod
     def of(cls, x: RayOptions | Mapping[str, Any] | None) -> RayOptions:
@@ -111,11 +114,16 @@ def init_ray(address: str | None = None) -> Any:
     return ray
 
 
-def _check_cpus(ray: Any, opts: RayOptions) -> None:
-    cpus = float(ray.cluster_resources().get("CPU", 0))
+def _check_cpus(ray: Any, opts: RayOptions, gpus_per_worker: float = 0.0) -> None:
+    """A worker that asks for more CPUs or GPUs than the cluster has would wait forever."""
+    have = ray.cluster_resources()
+    cpus, gpus = float(have.get("CPU", 0)), float(have.get("GPU", 0))
     if cpus < opts.num_cpus_per_worker:
         raise RayWorkerError(f"the Ray cluster has {cpus:g} CPU(s); a worker needs "
                              f"ray.num_cpus_per_worker={opts.num_cpus_per_worker:g}: no worker could start")
+    if gpus < gpus_per_worker:
+        raise RayWorkerError(f"the Ray cluster has {gpus:g} GPU(s); an evaluation task needs "
+                             f"ray.num_gpus_per_worker={gpus_per_worker:g}: no task could start")
 
 
 def _get(ray: Any, ref: Any, what: str) -> Any:
@@ -168,6 +176,10 @@ def evaluate_ray(
     dies after ``options.max_retries`` re-runs is a RayWorkerError.
     """
     opts = RayOptions.of(options)
+    on_gpu = sorted({str(r["device"]) for r in rows if str(r.get("device", "cpu")).startswith("cuda")})
+    if on_gpu and not opts.num_gpus_per_worker > 0:  # Ray hides every GPU from a task that asks for none
+        raise ValueError(f"device={on_gpu[0]} on Ray needs ray.num_gpus_per_worker > 0 (e.g. 1, or 0.25 "
+                         "for four tasks per GPU): Ray shows a task only the GPUs it asked for")
     path = Path(jsonl_path) if jsonl_path is not None else None
     done: dict[tuple, RouteResult] = {}
     if path is not None and path.exists():
@@ -213,8 +225,9 @@ def evaluate_ray(
 def _run_eval_tasks(tasks: list, new: dict[tuple, RouteResult], path: Path | None, opts: RayOptions) -> None:
     """Run the tasks, ``num_workers`` at a time; commit their results in task order."""
     ray = init_ray(opts.address)
-    _check_cpus(ray, opts)
-    remote = ray.remote(_eval_task).options(num_cpus=opts.num_cpus_per_worker, max_retries=opts.max_retries)
+    _check_cpus(ray, opts, opts.num_gpus_per_worker)
+    remote = ray.remote(_eval_task).options(num_cpus=opts.num_cpus_per_worker, num_gpus=opts.num_gpus_per_worker,
+                                            max_retries=opts.max_retries)
     threads = max(1, int(opts.num_cpus_per_worker))
     shipped: dict[int, Any] = {}  # id(object) -> its ObjectRef: each policy / VQ-VAE sent once
     registry = WithRegistry(None)  # the driver's user towns and methods, for every task

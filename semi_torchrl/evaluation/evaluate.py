@@ -28,6 +28,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from semi_torchrl.envs.towns import check_collection_seed, eval_route_seeds, get_town
 from semi_torchrl.evaluation.batched import RouteShard, run_routes_batched, split_shards
+from semi_torchrl.evaluation.device import models_on, on_device
 from semi_torchrl.evaluation.invariant import RowwiseActor
 from semi_torchrl.evaluation.metrics import RouteResult, route_metrics
 from semi_torchrl.evaluation.report import append_route_result, load_results
@@ -47,9 +48,12 @@ from semi_torchrl.evaluation.rollout import (
 from semi_torchrl.evaluation.workers import run_shards
 from semi_torchrl.methods import DEFAULT_N_S
 from semi_torchrl.modules.vqvae import VQVAE
+from semi_torchrl.utils.device import check_device
 from semi_torchrl.utils.io import repair_jsonl
 
 __all__ = ["TIMINGS", "evaluate_policy", "evaluate_rows_local"]
+
+CPU = torch.device("cpu")
 
 # Wall-clock stamps (``time.time()``) of the last ``_drive`` in this process: ``drive_start``,
 # ``drive_end`` and, with worker processes, ``first_shard_start`` and ``workers_ready`` (the
@@ -76,12 +80,15 @@ def _failure(town: str, route: int, seed: int, label: str, err: BaseException, f
 def _run_route(
     policy: Any, *, method: str, label: str, town: str, route: int, route_seed: int,
     seed: int, max_steps: int, vqvae: VQVAE | None, n_s: int, env_options: dict, split: str = "eval",
+    device: torch.device = CPU,
 ) -> RouteResult:
-    """One test; any exception of the policy, env or metrics becomes a recorded failure."""
+    """One test; any exception of the policy, env or metrics becomes a recorded failure.
+    ``policy`` and ``vqvae`` are already on ``device`` (``models_on``)."""
     env = make_eval_env(town, route_seed, method=method, vqvae=vqvae, n_s=n_s, split=split,
-                        max_steps=max_steps, **env_options)
+                        max_steps=max_steps, device=device, **env_options)
     try:
         actor = prepare_policy(policy, method, env)
+        actor = on_device(actor, None if policy is None else actor, device)
         try:
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
                 td = env.rollout(max_steps, actor, break_when_any_done=True)
@@ -94,17 +101,20 @@ def _run_route(
 
 
 def _run_shard(shard: RouteShard, policy: Any, *, method: str, label: str, vqvae: VQVAE | None,
-               env_options: dict, batch: int, batch_invariant: bool,
+               env_options: dict, batch: int, batch_invariant: bool, device: str = "cpu",
                on_result: Callable[[RouteResult], None]) -> list[RouteResult]:
     """A shard's routes, ``batch`` at a time; if the batch raises, the routes it had not
-    finished run one at a time, so each failure is recorded against its own route."""
+    finished run one at a time, so each failure is recorded against its own route. The
+    networks run on ``device``, copied there in this process (``evaluation.device``)."""
     row = _row(method)
+    dev = torch.device(device)
+    policy, vqvae = models_on(dev, policy, vqvae)
     opts = {**env_options, **(row.env_options if isinstance(row, Baseline) else {})}
     rowwise = batch_invariant and not isinstance(row, Baseline)  # a baseline runs no network
 
     def prepare(p: Any, env: Any) -> Any:
         actor = prepare_policy(p, method, env)
-        return RowwiseActor(actor) if rowwise else actor
+        return on_device(RowwiseActor(actor) if rowwise else actor, None if p is None else actor, dev)
 
     finished: dict[int, RouteResult] = {}
 
@@ -117,7 +127,7 @@ def _run_shard(shard: RouteShard, policy: Any, *, method: str, label: str, vqvae
             try:
                 run_routes_batched(
                     policy, prepare=prepare,
-                    make_transforms=lambda: eval_transforms(method, vqvae, shard.n_s, rowwise=rowwise),
+                    make_transforms=lambda: eval_transforms(method, vqvae, shard.n_s, rowwise=rowwise, device=dev),
                     town=shard.town, routes=shard.routes, method=method, label=label,
                     seed=shard.seed, max_steps=shard.max_steps, env_options=opts, batch=batch,
                     on_result=keep, split=shard.split)
@@ -127,7 +137,8 @@ def _run_shard(shard: RouteShard, policy: Any, *, method: str, label: str, vqvae
             if i not in finished:
                 keep(_run_route(policy, method=method, label=label, town=shard.town, route=i,
                                 route_seed=rs, seed=shard.seed, max_steps=shard.max_steps,
-                                vqvae=vqvae, n_s=shard.n_s, env_options=env_options, split=shard.split))
+                                vqvae=vqvae, n_s=shard.n_s, env_options=env_options, split=shard.split,
+                                device=dev))
     return [finished[i] for i, _ in shard.routes]
 
 
@@ -139,7 +150,7 @@ def _worker_shard(payload: dict, item: tuple[int, RouteShard]) -> tuple[float, l
     row = payload[i]
     return began, _run_shard(shard, row["policies"][shard.seed], method=row["method"], label=row["label"],
                              vqvae=row["vqvae"], env_options=row["env_options"], batch=row["batch"],
-                             batch_invariant=row["batch_invariant"],
+                             batch_invariant=row["batch_invariant"], device=row["device"],
                              on_result=lambda r: None)
 
 
@@ -171,10 +182,11 @@ def _plan(
     env_options: dict | None = None, jsonl_path: str | os.PathLike | None = None, batch: int = DEFAULT_BATCH,
     label: str | None = None, retry_failed: bool = False, routes: Sequence[int] | None = None,
     route_seeds: Sequence[int] | None = None, batch_invariant: bool = DEFAULT_BATCH_INVARIANT,
-    first_route: int = 0,
+    first_route: int = 0, device: str = "cpu",
 ) -> _Plan:
     """Every argument of ``evaluate_policy`` checked, and the routes it still has to drive."""
     _row(method)  # a clear error for an unknown method, before any env is built
+    device = str(check_device(device))  # a string: it travels to workers that never touched CUDA
     label = label or method
     env_options = dict(env_options or {})
     if "max_steps" in env_options:
@@ -233,7 +245,7 @@ def _plan(
             if todo:
                 shards.append(RouteShard(town, seed, todo, cap, k_ns, "eval" if route_seeds is None else "collect"))
     kw = dict(method=method, label=label, vqvae=vqvae, env_options=env_options, batch=batch,
-              batch_invariant=bool(batch_invariant))
+              batch_invariant=bool(batch_invariant), device=device)
     return _Plan(label, order, done, shards, by_seed, kw, path)
 
 
@@ -309,6 +321,7 @@ def evaluate_policy(
     route_seeds: Sequence[int] | None = None,
     batch_invariant: bool = DEFAULT_BATCH_INVARIANT,
     first_route: int = 0,
+    device: str = "cpu",
 ) -> list[RouteResult]:
     """Evaluate one method on ``num_routes`` routes of each town; one ``RouteResult`` per test.
 
@@ -347,13 +360,16 @@ def evaluate_policy(
             (``eval_route_seeds(town, first_route + num_routes)[first_route:]``), recorded under
             those indices, so their results never pair with another range's; 0: the first
             ``num_routes``. Routes past the ones the defaults were chosen on: docs/tuning.md.
+        device: ``cpu``, ``cuda`` or ``cuda:N``: where the encoder and the policy run; the
+            simulator, the records and the results stay on the CPU (``evaluation.device``).
 
     Returns the results in (town, seed, route) order, whatever order they finished in.
     """
     plan = _plan(policy, method=method, towns=towns, num_routes=num_routes, max_steps=max_steps,
                  vqvae=vqvae, n_s=n_s, seeds=seeds, env_options=env_options, jsonl_path=jsonl_path,
                  batch=batch, label=label, retry_failed=retry_failed, routes=routes,
-                 route_seeds=route_seeds, batch_invariant=batch_invariant, first_route=first_route)
+                 route_seeds=route_seeds, batch_invariant=batch_invariant, first_route=first_route,
+                 device=device)
     _drive([plan], parallel=parallel, num_workers=num_workers)
     return plan.results()
 

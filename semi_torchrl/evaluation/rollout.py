@@ -92,15 +92,18 @@ def _is_sequence(method: str) -> bool:
 
 
 def eval_transforms(method: str, vqvae: VQVAE | None = None, n_s: int = DEFAULT_N_S, *,
-                    rowwise: bool = False) -> list[Transform]:
+                    rowwise: bool = False, device: torch.device | None = None) -> list[Transform]:
     """The observation transforms ``method`` needs on top of ``make_env`` (no masking);
-    ``rowwise``: each frame of a batch encoded alone (``evaluation.invariant``)."""
+    ``rowwise``: each frame of a batch encoded alone (``evaluation.invariant``); ``device``: the
+    encoder pinned there, its outputs back on the CPU (``evaluation.device``; None or the CPU:
+    the transform as before)."""
     if not _reads_latent(method):
         return []
     if not isinstance(vqvae, VQVAE):
         raise ValueError(f"method {method!r} reads VQ-VAE latents: pass vqvae=<a trained VQVAE>")
     encode = RowwiseVQEncode if rowwise else VQEncode
-    ts: list[Transform] = [encode(vqvae.eval(), finetune=False)]  # frozen at test time
+    pin = device if device is not None and device.type != "cpu" else None
+    ts: list[Transform] = [encode(vqvae.eval(), finetune=False, device=pin)]  # frozen at test time
     if _is_sequence(method):
         if isinstance(n_s, bool) or not isinstance(n_s, int) or n_s < 1:
             raise ValueError(f"n_s must be an int >= 1, got {n_s!r}")
@@ -121,6 +124,7 @@ def make_eval_env(
     vqvae: VQVAE | None = None,
     n_s: int = DEFAULT_N_S,
     split: str = "eval",
+    device: torch.device | None = None,
     **env_options: Any,
 ) -> TransformedEnv:
     """``make_env(town, seed=seed, split="eval")`` plus the transforms ``method`` reads.
@@ -128,9 +132,10 @@ def make_eval_env(
     ``seed`` must be an evaluation route seed (see ``eval_route_seeds``); ``method="expert"``
     turns on the env's privileged expert (``expert=True``). ``split="collect"``: a validation
     route instead, a collection seed of the training town (``evaluate_policy(route_seeds=)``).
+    ``device``: where the encoder runs (``eval_transforms``).
     """
     row = _row(method)
-    transforms = eval_transforms(method, vqvae, n_s)
+    transforms = eval_transforms(method, vqvae, n_s, device=device)
     if isinstance(row, Baseline):
         env_options = {**env_options, **row.env_options}
     env = make_env(town, seed=seed, split=split, **env_options)

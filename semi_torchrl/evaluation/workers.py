@@ -57,8 +57,9 @@ __all__ = ["run_shards"]
 _STATE: dict[str, Any] = {}
 
 # What the forkserver imports once for every worker it forks: the evaluation entry points and,
-# through them, torch, tensordict, torchrl, gymnasium and highway-env.
-_PRELOAD = ["semi_torchrl.evaluation.evaluate"]
+# through them, torch, tensordict, torchrl, gymnasium and highway-env; then ``_freeze``, which
+# freezes them out of the garbage collections (its docstring).
+_PRELOAD = ["semi_torchrl.evaluation.evaluate", "semi_torchrl.evaluation._freeze"]
 # The environment a pool's processes start with: one OpenMP and one OpenBLAS thread (docstring)
 _ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 

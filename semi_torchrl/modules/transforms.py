@@ -1,7 +1,7 @@
-"""TorchRL transforms for SEMI: VQ encoding and the masks of §3.2.
+"""TorchRL transforms for SEMI: the masks of §3.2 (and, re-exported, the VQ encoding).
 
-* `VQEncode` turns `pixels` into `latent` (z_e) and `codes`; usable in a `TransformedEnv`
-  (evaluation: the policy reads `latent`) and in a replay buffer.
+* `VQEncode` (`semi_torchrl.modules.vq_encode`, re-exported here) turns `pixels` into
+  `latent` (z_e) and `codes`; usable in a `TransformedEnv` and in a replay buffer.
 * `SemanticMaskTransform` is the OREO/SEMI mask: for each sample and each of `num_masks`
   copies it drops whole codebook entries (every cell whose code is dropped, all D
   channels). In SEMI the cells are chosen from the sequence's FIRST frame and the same
@@ -29,19 +29,18 @@ samples); gather sequences with `semi_torchrl.data.sequences` instead.
 
 from __future__ import annotations
 
-import copy
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from typing import Literal, NoReturn
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torch import Tensor, nn
-from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
+from torch import Tensor
+from torchrl.data import Composite, TensorSpec
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 
-from semi_torchrl.modules.vqvae import VQVAE
+from semi_torchrl.modules.vq_encode import VQEncode
 
 __all__ = ["VQEncode", "SemanticMaskTransform", "RandomDropoutTransform"]
 
@@ -56,119 +55,6 @@ def _make_generator(generator: GeneratorLike) -> torch.Generator | None:
     raise ValueError(
         f"generator must be a torch.Generator, an int seed or None, got {type(generator).__name__}"
     )
-
-
-class VQEncode(Transform):
-    """`pixels [*B, 3, H, W]` -> `latent [*B, D, h, w]` (z_e) and `codes [*B, h, w]`.
-
-    Any leading dims work, including a time dim (`[B, T, 3, H, W]`).
-
-    Frozen (default): both outputs are computed under `torch.no_grad()` from `vqvae`
-    without changing its parameters or codebook. `finetune=True` is the OREO variant
-    where the encoder keeps training during BC: `latent` comes from `vqvae` *with*
-    gradients, while `codes` come from a frozen deep copy taken at construction, so the
-    masks stay those of the pretrained quantiser. Optimise `trainable_parameters()`.
-    """
-
-    def __init__(
-        self,
-        vqvae: VQVAE,
-        in_keys: Sequence[NestedKey] | None = None,
-        out_keys: Sequence[NestedKey] | None = None,
-        *,
-        finetune: bool = False,
-    ) -> None:
-        in_keys = list(in_keys) if in_keys is not None else ["pixels"]
-        out_keys = list(out_keys) if out_keys is not None else ["latent", "codes"]
-        if len(in_keys) != 1 or len(out_keys) != 2:
-            raise ValueError(
-                f"VQEncode needs 1 in_key (pixels) and 2 out_keys (latent, codes), "
-                f"got in_keys={in_keys}, out_keys={out_keys}"
-            )
-        if not isinstance(vqvae, VQVAE):
-            raise ValueError(f"vqvae must be a semi_torchrl.vqvae.VQVAE, got {type(vqvae).__name__}")
-        super().__init__(in_keys=in_keys, out_keys=out_keys)
-        self.vqvae = vqvae
-        self.finetune = bool(finetune)
-        self.code_model: VQVAE | None = None
-        if self.finetune:
-            self.code_model = copy.deepcopy(vqvae).requires_grad_(False).eval()
-
-    def trainable_parameters(self) -> Iterator[nn.Parameter]:
-        """Encoder parameters that receive gradients (empty when frozen)."""
-        return iter(self.vqvae.encoder.parameters()) if self.finetune else iter(())
-
-    def encode(self, pixels: Tensor) -> tuple[Tensor, Tensor]:
-        """(latent, codes) for a pixel tensor, following the frozen/finetune rule.
-
-        Pixels are moved to the VQ-VAE's device first: a replay buffer's storage usually
-        lives on the CPU while the encoder runs on the accelerator (in a `TransformedEnv`
-        TorchRL already moved the transform to the env's device, so this is a no-op).
-        """
-        pixels = pixels.to(next(self.vqvae.parameters()).device)
-        if self.finetune:
-            latent = self.vqvae.encode(pixels)
-            with torch.no_grad():
-                codes = self.code_model.codes(pixels)
-            return latent, codes
-        with torch.no_grad():
-            latent = self.vqvae.encode(pixels)
-            flat = latent.movedim(-3, -1).reshape(-1, latent.shape[-3])
-            codes = self.vqvae.quantizer.nearest(flat)
-        return latent, codes.reshape(*latent.shape[:-3], *latent.shape[-2:])
-
-    def _encode_into(self, td: TensorDictBase, *, tolerant: bool) -> TensorDictBase:
-        pixels = td.get(self.in_keys[0], default=None)
-        if pixels is None:
-            if tolerant:
-                return td
-            raise KeyError(f"VQEncode: key {self.in_keys[0]!r} not found in the tensordict")
-        latent, codes = self.encode(pixels)
-        td.set(self.out_keys[0], latent)
-        td.set(self.out_keys[1], codes)
-        return td
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Replay buffer / module path: with `finetune=True` the latent carries gradients."""
-        return self._encode_into(tensordict, tolerant=False)
-
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        # Env step path. Always without gradients, even with finetune=True: nothing
-        # backpropagates through an env's observations, and a rollout would otherwise
-        # keep one autograd graph per frame alive.
-        with torch.no_grad():
-            return self._encode_into(next_tensordict, tolerant=self.missing_tolerance)
-
-    def _reset(
-        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
-    ) -> TensorDictBase:
-        # The base `Transform._reset` does nothing, so the reset frame must be encoded
-        # here. Tolerant of a missing `pixels` entry like TorchRL's own observation
-        # transforms on reset; done with an argument rather than by flipping
-        # `missing_tolerance` through TorchRL's private `_set_missing_tolerance`.
-        with torch.no_grad():
-            return self._encode_into(tensordict_reset, tolerant=True)
-
-    def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
-        if not isinstance(observation_spec, Composite):
-            raise ValueError("VQEncode needs a Composite observation spec")
-        in_key = self.in_keys[0]
-        if in_key not in observation_spec.keys(True, True):
-            return observation_spec
-        pix = observation_spec[in_key]
-        lead = pix.shape[:-3]
-        d, h, w = self.vqvae.latent_shape(tuple(pix.shape[-2:]))
-        observation_spec[self.out_keys[0]] = Unbounded(
-            shape=(*lead, d, h, w), dtype=torch.float32, device=pix.device
-        )
-        observation_spec[self.out_keys[1]] = Bounded(
-            low=0,
-            high=self.vqvae.cfg.num_codes - 1,
-            shape=(*lead, h, w),
-            dtype=torch.int64,
-            device=pix.device,
-        )
-        return observation_spec
 
 
 class _MaskBase(Transform):

@@ -60,7 +60,7 @@ VQTrainSection = _subset(VQTrainConfig, "VQTrainSection", ("seed", "vqvae"))
 PolicyTrainSection = _subset(PolicyTrainConfig, "PolicyTrainSection",
                              ("method", "seed", "num_codes", "policy"))
 # ``ray``: where backend=ray runs (semi_torchrl.distributed.RayOptions: address, num_workers,
-# num_cpus_per_worker, route_batch, max_retries, start_timeout_s)
+# num_cpus_per_worker, route_batch, max_retries, start_timeout_s, num_gpus_per_worker)
 RaySection = _subset(RayOptions, "RaySection", ())
 
 
@@ -206,6 +206,7 @@ class EvalSection:
     parallel: bool = True  # shard the routes over num_workers processes (each batched)
     num_workers: int = 2
     threads: int = 1  # torch threads while evaluating (the env is the bottleneck)
+    device: str = "cpu"  # cpu | cuda | cuda:N: where the encoder and the policy run (the simulator: the CPU)
     env_options: dict[str, Any] = field(default_factory=dict)
 
 
@@ -312,7 +313,9 @@ class EvaluateConfig:
     video: bool = True  # one video per town of the first row's policy (route 0)
     video_formats: list[str] = field(default_factory=lambda: ["gif", "mp4"])  # gif | mp4 (mp4: pip install semi-torchrl[video])
     video_max_steps: int | None = None  # null: max_steps
+    plots: bool = False  # also draw <metric>.png (0.75 s of matplotlib; report.md has the numbers)
     threads: int = 1
+    device: str = "cpu"  # cpu | cuda | cuda:N: where the encoder and the policy run (the simulator: the CPU)
     out_dir: str = "outputs/evaluate"
     title: str = "Closed-loop evaluation (paper Table 2 layout)"
 

@@ -42,6 +42,7 @@ RANGES: dict[str, str] = {
     **dict.fromkeys(("lr", "brake_abundant_per_rare", "speed_scale", "num_cpus_per_worker", "start_timeout_s",
                      "route_m", "max_class_weight", "class_weight_scale", "num_cpus_per_task", "poll_s"), POSITIVE),
     "num_gpus_per_task": NON_NEGATIVE,  # table2's ray section: 0 asks for no GPU
+    "num_gpus_per_worker": NON_NEGATIVE,  # an evaluation task's GPUs on Ray (device=cuda)
     **dict.fromkeys(("abundant_per_rare", "aux_weight", "weight_decay", "beta", "oversample", "noise",
                      "density", "class_weight_power"), NON_NEGATIVE),
 }

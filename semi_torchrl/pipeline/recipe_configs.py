@@ -42,7 +42,7 @@ class Table2RaySection:
 
     address: str | None = None  # null: $RAY_ADDRESS, else a `ray start` instance here, else a new one
     num_cpus_per_task: float | None = None  # null: job.threads (a task trains with that many threads)
-    num_gpus_per_task: float | None = None  # null: 1 where job.vqvae/policy.train.device is cuda, else 0
+    num_gpus_per_task: float | None = None  # null: 1 where job.vqvae/policy.train.device or job.eval.device is cuda, else 0
     max_retries: int = 2  # re-runs of a task whose worker died; a task's own error is not retried
     start_timeout_s: float = 900.0  # no task started or finished for this long, none running: an error
     poll_s: float = 10.0  # the driver's wait timeout between progress and liveness checks

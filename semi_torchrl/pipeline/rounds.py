@@ -147,7 +147,7 @@ def select_policy(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, 
         seed=int(cfg.dagger.select_seed), max_steps=e.max_steps,
         env_options=env_options(cfg, res["collect"]["bev_size"]), parallel=bool(e.parallel),
         num_workers=int(e.num_workers), batch=int(e.batch), batch_invariant=bool(e.batch_invariant),
-        backend=backend, ray=ray)
+        device=str(e.get("device", "cpu")), backend=backend, ray=ray)
 
 
 def post_bc_stages(cfg: DictConfig) -> list[tuple[str, StageFn]]:

@@ -70,6 +70,7 @@ def select_by_driving(
     num_workers: int = 2,
     batch: int = DEFAULT_BATCH,
     batch_invariant: bool = DEFAULT_BATCH_INVARIANT,
+    device: str = "cpu",
     backend: str = "local",
     ray: Any = None,
 ) -> dict[str, Any]:
@@ -85,7 +86,8 @@ def select_by_driving(
         raise ValueError("'expert' is the reference row's name; name the candidates otherwise")
     common = dict(towns=list(towns), num_routes=num_routes, max_steps=max_steps,
                   route_seeds=validation_route_seeds(seed, num_routes), env_options=dict(env_options),
-                  parallel=parallel, num_workers=num_workers, batch=batch, batch_invariant=batch_invariant)
+                  parallel=parallel, num_workers=num_workers, batch=batch, batch_invariant=batch_invariant,
+                  device=device)
     rows = [dict(policy=None, method="expert", **common)]
     rows += [dict(policy=p, method=method, label=name, vqvae=vq, n_s=n_s, **common)
              for name, (p, vq) in candidates.items()]

@@ -74,6 +74,7 @@ from semi_torchrl.trainers import load_policy, load_vqvae
 from semi_torchrl.trainers.latents import encode_cached
 from semi_torchrl.trainers.monitor import check_logger
 from semi_torchrl.utils.config import ConfigError, require_file, to_plain
+from semi_torchrl.utils.device import check_device
 from semi_torchrl.utils.errors import DamagedFileError
 from semi_torchrl.utils.loggers import close_logger, make_video_logger
 from semi_torchrl.utils.ranges import check_ranges
@@ -106,7 +107,7 @@ def _resolved(path: Any) -> str | None:
 # eval.batch_invariant (the default), a route's floats; with it false the eval
 # keys can change those at full model size, and so a drive (CPU kernels change with the batch's
 # row count: evaluation/invariant.py).
-_EXECUTION_KEYS = {"collect": ("num_workers",), "eval": ("batch", "parallel", "num_workers", "threads"),
+_EXECUTION_KEYS = {"collect": ("num_workers",), "eval": ("batch", "parallel", "num_workers", "threads", "device"),
                    "train": ("device",)}
 
 
@@ -202,6 +203,10 @@ def validate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     check_ranges(cfg, RANGES)  # compose_config did for the command line; table2 builds configs too
     configs = stage_configs(cfg)  # method, eval towns, collect.perturb
     check_first_route(cfg.eval.get("first_route", 0), cfg.eval.num_routes, backend_of(cfg)[0])
+    try:
+        check_device(cfg.eval.get("device", "cpu"))
+    except ValueError as err:
+        raise ConfigError(f"eval.{err}") from None
     try:  # an unknown name, or its package (pip extra) missing
         check_logger(str(cfg.logger))
     except ValueError as err:
@@ -334,7 +339,8 @@ def evaluate(cfg: DictConfig, out: Path, res: dict[str, Any]) -> dict[str, Any]:
             policy=policy, method=method, towns=_towns(e.towns), num_routes=int(e.num_routes), first_route=first,
             max_steps=e.max_steps, vqvae=vqvae, seeds=(int(cfg.seed),),
             env_options=env_options(cfg, res["collect"]["bev_size"]), parallel=bool(e.parallel),
-            num_workers=int(e.num_workers), batch=int(e.batch), batch_invariant=bool(e.batch_invariant)))
+            num_workers=int(e.num_workers), batch=int(e.batch), batch_invariant=bool(e.batch_invariant),
+            device=str(e.get("device", "cpu"))))
     results = evaluate_rows(rows, backend=backend, ray=ray, jsonl_path=out / "eval" / "routes.jsonl")
     return {"routes_jsonl": str(out / "eval" / "routes.jsonl"), "summary": summarize(results)}
 
