@@ -212,7 +212,7 @@ def markdown(meta: dict, res: dict, cfg: BenchEvalE2EConfig) -> list[str]:
         f"{v}: " + ", ".join(f"{r['wall_s']:.1f}" for r in res["runs"][v]) for v in variants) + "."]
     pairs = res["pair_ratios"]
     lines += ["", f"Ratio within each repeat (its two runs back to back): {', '.join(f'{p:.2f}' for p in pairs)} "
-              f"(min {min(pairs):.2f}, max {max(pairs):.2f}). Every run's phases are in the .json (``runs``): "
+              f"(min {min(pairs):.2f}, max {max(pairs):.2f}). Every run's phases are in the .json (`runs`): "
               "the rollouts are what moves with the host's speed, the fixed costs (imports, report, "
               "exit) stay, so a host whose one core runs faster gives a lower ratio."]
     imp = res["imports_by_package"]
