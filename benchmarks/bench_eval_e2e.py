@@ -6,7 +6,10 @@ pool's start-up, the report and the interpreter's exit all count),
     python recipes/evaluate.py expert=true num_routes=16 max_steps=300 towns=[central] \\
         video=false out_dir=<tmp> parallel=false num_workers=1      # and parallel=true num_workers=2
 
-the two variants alternating, ``repeats`` runs each, from the launch of the process to its exit.
+the two variants alternating, ``repeats`` runs each, from the launch of the process to its exit;
+with ``ceiling`` (the default) a third variant alternates with them: ``workers`` separate
+one-worker commands on consecutive shares of the routes (``first_route``), started together and
+timed to the last exit: what two processes give on the host with no pool at all.
 Reported: the median wall time of each, their ratio (target: 2 workers >= 1.7x 1), and the
 median time of each phase. The phases come from the stamps the recipe writes to the file named
 by the environment variable ``SEMI_TORCHRL_EVAL_TIMINGS`` (``recipes/evaluate.py``):
@@ -71,13 +74,19 @@ class BenchEvalE2EConfig:
     out: str | None = None  # results folder (null: benchmarks/results)
     name: str = "bench_eval_e2e"  # results file stem
     keep: str | None = None  # keep each run's output folder here (null: deleted after the check)
+    # also time `workers` separate one-worker interpreters started together, each on its share of
+    # the routes (first_route): what two processes on this host give with no pool at all
+    ceiling: bool = True
 
 
-def command(out_dir: str | os.PathLike, *, routes: int, max_steps: int, town: str, workers: int) -> list[str]:
-    """The user command, with one variant's ``parallel`` / ``num_workers``."""
+def command(out_dir: str | os.PathLike, *, routes: int, max_steps: int, town: str, workers: int,
+            first_route: int = 0) -> list[str]:
+    """The user command, with one variant's ``parallel`` / ``num_workers`` (and, for a part of
+    the ``ceiling`` variant, its ``first_route``)."""
     mode = ["parallel=true", f"num_workers={workers}"] if workers > 1 else ["parallel=false", "num_workers=1"]
+    part = [f"first_route={first_route}"] if first_route else []
     return [sys.executable, "recipes/evaluate.py", "expert=true", f"num_routes={routes}",
-            f"max_steps={max_steps}", f"towns=[{town}]", "video=false", f"out_dir={out_dir}", *mode]
+            f"max_steps={max_steps}", f"towns=[{town}]", "video=false", f"out_dir={out_dir}", *mode, *part]
 
 
 def phases(launch: float, exited: float, stamps: dict[str, float]) -> dict[str, float]:
@@ -100,28 +109,46 @@ def _wait_group(pgid: int, timeout_s: float = 120.0) -> None:
         time.sleep(0.02)
 
 
-def run_once(cmd: list[str], out_dir: Path) -> tuple[float, dict[str, float], float]:
-    """One fresh interpreter: (wall seconds from launch to its exit, phases, lingering seconds).
+def run_group(jobs: list[tuple[list[str], Path]]) -> tuple[float, list[dict[str, float]], float]:
+    """Fresh interpreters started together: (wall seconds from the launch to the last exit, each
+    one's phases, lingering seconds).
 
-    The wall ends when the recipe's process exits, as a shell prompt returns; the pool's
+    The wall ends when the last recipe process exits, as a shell prompt returns; the pool's
     forkserver exits after it (its own interpreter teardown): that tail is ``lingering``, and
     the next run starts only once it is gone, so runs never overlap."""
-    stamps_file = out_dir.parent / f"{out_dir.name}.timings.json"
-    log = out_dir.parent / f"{out_dir.name}.log"
-    env = {**os.environ, TIMINGS_ENV: str(stamps_file)}
-    with open(log, "w", encoding="utf-8") as f:
-        launch = time.time()
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT,
-                                start_new_session=True)
-        code = proc.wait()
-        exited = time.time()
+    logs, procs, stamps = [], [], []
+    launch = time.time()
+    for cmd, out_dir in jobs:
+        stamps.append(out_dir.parent / f"{out_dir.name}.timings.json")
+        logs.append(open(out_dir.parent / f"{out_dir.name}.log", "w", encoding="utf-8"))  # noqa: SIM115
+        procs.append(subprocess.Popen(cmd, cwd=ROOT, env={**os.environ, TIMINGS_ENV: str(stamps[-1])},
+                                      stdout=logs[-1], stderr=subprocess.STDOUT, start_new_session=True))
+    exits: dict[int, float] = {}
+    try:
+        while len(exits) < len(procs):  # each one's own exit time (a wait in turn would blur them)
+            for i, proc in enumerate(procs):
+                if i not in exits and proc.poll() is not None:
+                    exits[i] = time.time()
+            time.sleep(0.005)
+    finally:
+        for f in logs:
+            f.close()
+    last = max(exits.values())
+    for proc in procs:
         _wait_group(proc.pid)
-        gone = time.time()
-    if code != 0:
-        tail = log.read_text(encoding="utf-8", errors="replace").strip()[-2000:]
-        raise RuntimeError(f"{' '.join(cmd[1:])} exited {code}: {tail}")
-    stamps = json.loads(stamps_file.read_text(encoding="utf-8"))
-    return exited - launch, phases(launch, exited, stamps), gone - exited
+    gone = time.time()
+    for (cmd, _), proc, f in zip(jobs, procs, logs, strict=True):
+        if proc.returncode != 0:
+            tail = Path(f.name).read_text(encoding="utf-8", errors="replace").strip()[-2000:]
+            raise RuntimeError(f"{' '.join(cmd[1:])} exited {proc.returncode}: {tail}")
+    phs = [phases(launch, exits[i], json.loads(stamps[i].read_text(encoding="utf-8"))) for i in range(len(jobs))]
+    return last - launch, phs, gone - last
+
+
+def run_once(cmd: list[str], out_dir: Path) -> tuple[float, dict[str, float], float]:
+    """One fresh interpreter: (wall seconds from launch to its exit, phases, lingering seconds)."""
+    wall, (ph,), linger = run_group([(cmd, out_dir)])
+    return wall, ph, linger
 
 
 def import_breakdown(top: int = 8) -> dict[str, float]:
@@ -161,6 +188,8 @@ def bench(cfg: BenchEvalE2EConfig, work: Path) -> dict:
     """Every run, alternating; the medians, the ratio and whether all routes agree."""
     kw = dict(routes=cfg.routes, max_steps=cfg.max_steps, town=cfg.town)
     variants = {"1 worker": 1, f"{cfg.workers} workers": cfg.workers}
+    if cfg.ceiling:
+        variants[f"{cfg.workers} interpreters"] = -cfg.workers  # run as `ceiling_jobs`
     if cfg.warmup:
         warm = work / "warmup"
         run_once(command(warm, **{**kw, "routes": 1, "max_steps": 1}, workers=1), warm)
@@ -170,8 +199,14 @@ def bench(cfg: BenchEvalE2EConfig, work: Path) -> dict:
         for v, w in variants.items():
             dest = work / f"{v.replace(' ', '_')}_{k}"
             load = os.getloadavg()[0]
-            wall, ph, linger = run_once(command(dest, **kw, workers=w), dest)
-            lines = _routes(dest)
+            if w > 0:
+                wall, ph, linger = run_once(command(dest, **kw, workers=w), dest)
+                lines = _routes(dest)
+            else:
+                jobs = ceiling_jobs(dest, kw, -w)
+                wall, phs, linger = run_group(jobs)
+                ph = max(phs, key=lambda p: sum(p.values()))  # the part that ended last
+                lines = sorted(ln for _, d in jobs for ln in _routes(d))
             if first is None:
                 first = lines
             elif lines != first:
@@ -184,11 +219,27 @@ def bench(cfg: BenchEvalE2EConfig, work: Path) -> dict:
                "phases_s": {p: statistics.median(r["phases_s"][p] for r in rs) for p in PHASES},
                "lingering_s": statistics.median(r["lingering_s"] for r in rs)}
            for v, rs in runs.items()}
-    one, many = (med[v]["wall_s"] for v in variants)
-    # each repeat's two runs ran back to back: their ratio shows how far the host's speed moved
-    pairs = [a["wall_s"] / b["wall_s"] for a, b in zip(*runs.values(), strict=True)]
-    return {"runs": runs, "median": med, "ratio": one / many, "pair_ratios": pairs, "routes_identical": True,
-            "routes_per_run": len(first or []), "imports_by_package": import_breakdown()}
+    names = list(variants)
+    one, many = med[names[0]]["wall_s"], med[names[1]]["wall_s"]
+    # each repeat's runs ran back to back: their ratio shows how far the host's speed moved
+    pairs = [a["wall_s"] / b["wall_s"] for a, b in zip(runs[names[0]], runs[names[1]], strict=True)]
+    out = {"runs": runs, "median": med, "ratio": one / many, "pair_ratios": pairs, "routes_identical": True,
+           "routes_per_run": len(first or []), "imports_by_package": import_breakdown()}
+    if cfg.ceiling:
+        out["ceiling_ratio"] = one / med[names[2]]["wall_s"]
+    return out
+
+
+def ceiling_jobs(dest: Path, kw: dict, parts: int) -> list[tuple[list[str], Path]]:
+    """``parts`` one-worker commands on consecutive shares of the routes (``first_route``)."""
+    n, jobs, start = kw["routes"], [], 0
+    for j in range(parts):
+        size = n // parts + (1 if j < n % parts else 0)
+        if size:
+            d = dest.parent / f"{dest.name}_part{j}"
+            jobs.append((command(d, **{**kw, "routes": size}, workers=1, first_route=start), d))
+        start += size
+    return jobs
 
 
 def markdown(meta: dict, res: dict, cfg: BenchEvalE2EConfig) -> list[str]:
@@ -201,6 +252,11 @@ def markdown(meta: dict, res: dict, cfg: BenchEvalE2EConfig) -> list[str]:
         f"{cfg.repeats} runs each; medians. Every run's `routes.jsonl` held the same "
         f"{res['routes_per_run']} lines.", "",
         f"**{variants[1]} vs {variants[0]}: {res['ratio']:.2f}x end to end** (target >= 1.7x)", "",
+        *([f"The ceiling, {variants[2]} (each `parallel=false num_workers=1` on its consecutive share of the "
+           f"routes by `first_route`, started together, timed to the last exit; its phases are the last "
+           f"one's): {res['ceiling_ratio']:.2f}x the one worker. That is what two processes give on this host "
+           "with no pool at all, each paying its own imports; the pool's gap to it is what the pool costs.", ""]
+          if "ceiling_ratio" in res else []),
         "| variant | wall (s) | " + " | ".join(PHASES) + " | after the exit |",
         "|---|---|" + "---|" * (len(PHASES) + 1),
     ]

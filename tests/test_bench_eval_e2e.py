@@ -60,13 +60,17 @@ def test_tiny_run_writes_both_files_and_both_variants_drive_the_same_routes(tmp_
     bench_eval_e2e.main(["routes=2", "max_steps=10", "repeats=1", "warmup=false", f"out={out}", f"keep={keep}"])
     data = json.loads((out / "bench_eval_e2e.json").read_text())
     assert data["routes_identical"] and data["routes_per_run"] == 2
-    assert set(data["median"]) == {"1 worker", "2 workers"} and data["ratio"] > 0
+    assert set(data["median"]) == {"1 worker", "2 workers", "2 interpreters"} and data["ratio"] > 0
+    assert data["ceiling_ratio"] > 0 and len(data["pair_ratios"]) == 1
+    assert set(data["imports_by_package"]) >= {"torch", "other", "total"}
     assert data["meta"]["command"].startswith("python benchmarks/bench_eval_e2e.py")
     assert "parallel" not in data["meta"]["timed_command"] and "num_routes=2" in data["meta"]["timed_command"]
     md = (out / "bench_eval_e2e.md").read_text()
     assert "end to end" in md and "| 2 workers |" in md
     one, two = (sorted((keep / f"{v}_0" / "routes.jsonl").read_text().splitlines()) for v in ("1_worker", "2_workers"))
     assert one == two and len(one) == 2
+    parts = [(keep / f"2_interpreters_0_part{j}" / "routes.jsonl").read_text().splitlines() for j in (0, 1)]
+    assert [len(p) for p in parts] == [1, 1] and sorted(parts[0] + parts[1]) == one  # route 0, then route 1
     stamps = json.loads((keep / "2_workers_0.timings.json").read_text())  # the recipe's own
     assert stamps["start"] < stamps["forkserver_started"] < stamps["imports"] < stamps["workers_ready"]
     assert "forkserver_started" not in json.loads((keep / "1_worker_0.timings.json").read_text())
