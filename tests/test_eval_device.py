@@ -15,6 +15,7 @@ from test_user_errors import (  # the recipes' one-line errors (tests/ is on sys
     one_line,
     recipe,
 )
+from torchrl.envs.transforms import Compose, UnsqueezeTransform
 
 from semi_torchrl.distributed.ray import evaluate_ray
 from semi_torchrl.evaluation.device import OnDevice, models_on, on_device
@@ -66,7 +67,9 @@ def test_a_pinned_encoder_stays_put_when_torchrl_moves_the_transforms(nets):
     pinned.vqvae.load_state_dict(free.vqvae.state_dict())
     for (a, b) in zip(free.encode(pixels), pinned.encode(pixels), strict=True):
         assert torch.equal(a, b)
-    assert pinned.to("meta") is pinned and next(pinned.vqvae.parameters()).device == CPU
+    pinned.to("meta")
+    Compose(pinned, UnsqueezeTransform(-4, in_keys=["latent"])).to("meta")  # as TorchRL moves an env's
+    assert next(pinned.vqvae.parameters()).device == CPU
     assert next(free.to("meta").vqvae.parameters()).device.type == "meta"
     with pytest.raises(ValueError, match="device pins a frozen encoder"):
         VQEncode(VQVAE(**VQ), finetune=True, device="cpu")

@@ -70,14 +70,12 @@ class VQEncode(Transform):
         if self.pinned is not None:
             if self.finetune:
                 raise ValueError("VQEncode: device pins a frozen encoder (evaluation); finetune=True moves with .to()")
-            self.vqvae.to(self.pinned)
-
-    def to(self, *args, **kwargs) -> VQEncode:
-        """``Transform.to``, except that a pinned encoder stays on its device (class docstring)."""
-        if self.pinned is None:
-            return super().to(*args, **kwargs)
-        self.empty_cache()
-        return self
+            vqvae.to(self.pinned)
+            # Out of the module tree: ``nn.Module.to`` reaches every registered child, through a
+            # ``Compose`` too (TorchRL moves an env's whole transform), so a registered encoder
+            # would be moved back. Frozen, it needs no state dict or parameters() of this module.
+            del self._modules["vqvae"]
+            object.__setattr__(self, "vqvae", vqvae)
 
     def trainable_parameters(self) -> Iterator[nn.Parameter]:
         """Encoder parameters that receive gradients (empty when frozen)."""
