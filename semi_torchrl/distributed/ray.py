@@ -114,7 +114,7 @@ def init_ray(address: str | None = None) -> Any:
     return ray
 
 
-def _check_cpus(ray: Any, opts: RayOptions, gpus_per_worker: float = 0.0) -> None:
+def _check_resources(ray: Any, opts: RayOptions, gpus_per_worker: float = 0.0) -> None:
     """A worker that asks for more CPUs or GPUs than the cluster has would wait forever."""
     have = ray.cluster_resources()
     cpus, gpus = float(have.get("CPU", 0)), float(have.get("GPU", 0))
@@ -225,7 +225,7 @@ def evaluate_ray(
 def _run_eval_tasks(tasks: list, new: dict[tuple, RouteResult], path: Path | None, opts: RayOptions) -> None:
     """Run the tasks, ``num_workers`` at a time; commit their results in task order."""
     ray = init_ray(opts.address)
-    _check_cpus(ray, opts, opts.num_gpus_per_worker)
+    _check_resources(ray, opts, opts.num_gpus_per_worker)
     remote = ray.remote(_eval_task).options(num_cpus=opts.num_cpus_per_worker, num_gpus=opts.num_gpus_per_worker,
                                             max_retries=opts.max_retries)
     threads = max(1, int(opts.num_cpus_per_worker))

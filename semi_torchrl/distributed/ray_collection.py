@@ -27,7 +27,13 @@ from semi_torchrl.data.collection import (
 )
 from semi_torchrl.data.dart import Perturbation
 from semi_torchrl.data.storage import DatasetInfo, DatasetWriter
-from semi_torchrl.distributed.ray import RayOptions, RayWorkerError, _check_cpus, _get, init_ray
+from semi_torchrl.distributed.ray import (
+    RayOptions,
+    RayWorkerError,
+    _check_resources,
+    _get,
+    init_ray,
+)
 from semi_torchrl.envs.towns import WithTowns
 
 __all__ = ["collect_ray", "drive_ray"]
@@ -165,7 +171,7 @@ def drive_ray(
     and the DAgger rounds (``pipeline/dagger.py``), so both give their local datasets."""
     opts = RayOptions.of(options)
     ray = init_ray(opts.address)
-    _check_cpus(ray, opts)
+    _check_resources(ray, opts)
     threads = max(1, int(opts.num_cpus_per_worker))
     tag = uuid.uuid4().hex[:8]
     starts = _worker_starts(writer.episodes, num_workers)

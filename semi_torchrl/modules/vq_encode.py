@@ -86,16 +86,16 @@ class VQEncode(Transform):
 
         Pixels are moved to the VQ-VAE's device first: a replay buffer's storage usually
         lives on the CPU while the encoder runs on the accelerator (in a `TransformedEnv`
-        TorchRL already moved the transform to the env's device, so this is a no-op).
+        TorchRL moved the transform to the env's device, so this is a no-op unless the encoder
+        is pinned elsewhere, whose outputs then go back to the pixels' device).
         """
+        home = pixels.device
+        pixels = pixels.to(next(self.vqvae.parameters()).device)
         if self.finetune:
-            pixels = pixels.to(next(self.vqvae.parameters()).device)
             latent = self.vqvae.encode(pixels)
             with torch.no_grad():
                 codes = self.code_model.codes(pixels)
             return latent, codes
-        home = pixels.device
-        pixels = pixels.to(next(self.vqvae.parameters()).device)
         with torch.no_grad():
             latent = self.vqvae.encode(pixels)
             flat = latent.movedim(-3, -1).reshape(-1, latent.shape[-3])
